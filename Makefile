@@ -1,0 +1,38 @@
+# Quick start: `make demo`, `make test`. Both create .venv on first use.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+OUT ?= out
+
+.PHONY: demo test lint typecheck unit slow bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	@mkdir -p $(OUT)
+	$(BIN)/gcs plan scenarios/wind_turbine.yaml -o $(OUT)/wind_turbine.plan.json
+	$(BIN)/gcs check scenarios/wind_turbine.yaml $(OUT)/wind_turbine.plan.json
+	@echo "plan written to $(OUT)/wind_turbine.plan.json"
+
+lint: $(STAMP)
+	$(BIN)/ruff check gcs planning mavlink_bridge tests benchmarks
+
+typecheck: $(STAMP)
+	$(BIN)/mypy gcs planning mavlink_bridge
+
+unit: $(STAMP)
+	$(BIN)/pytest -q -m "not slow and not sitl"
+
+test: lint typecheck $(STAMP)
+	$(BIN)/pytest -q -m "not sitl"
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) $(OUT)
