@@ -1,0 +1,176 @@
+"""A fleet plan and its JSON document, format ``stl-fleet-plan/1``.
+
+The document is one JSON object (see docs/plan_format.md)::
+
+    {"format": "stl-fleet-plan/1", "scenario": NAME, "frame": "ENU",
+     "dt": Ts, "horizon": T_N,
+     "robustness": {"exact": r, "smooth": r~, "requirements": {name: rho}},
+     "solver": {...stage timings [s], iterations, status...},
+     "vehicles": {NAME: {"t": [...], "position": [[x, y, z], ...],
+                         "velocity": [...], "acceleration": [...], "yaw": [...],
+                         "tasks": [{"task", "start", "end"}]}}}
+
+Conversion to and from the document is pure (dicts); reading and writing the
+file is the shell's job.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from planning.errors import PlanFormatError
+from planning.tasks import TaskWindow
+from planning.trajectory import Trajectory
+
+PLAN_FORMAT = "stl-fleet-plan/1"
+
+
+@dataclass(frozen=True)
+class Robustness:
+    """Robustness of a plan [m].
+
+    Attributes:
+        exact: exact robustness of the whole mission formula (2).
+        smooth: smooth (or weighted smooth) robustness the optimizer maximised,
+            NaN when no optimizer ran.
+        requirements: exact robustness of every named requirement.
+    """
+
+    exact: float
+    smooth: float
+    requirements: Mapping[str, float]
+
+    def violated(self) -> dict[str, float]:
+        """Requirements whose robustness is not positive, worst first."""
+        bad = {k: v for k, v in self.requirements.items() if not v > 0}
+        return dict(sorted(bad.items(), key=lambda kv: kv[1]))
+
+
+@dataclass(frozen=True)
+class VehiclePlan:
+    """One vehicle's planned trajectory and its task windows."""
+
+    trajectory: Trajectory
+    tasks: tuple[TaskWindow, ...] = ()
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A whole fleet plan on the scenario's sampling grid."""
+
+    scenario: str
+    dt_s: float
+    horizon_s: float
+    vehicles: Mapping[str, VehiclePlan]
+    robustness: Robustness
+    solver: Mapping[str, Any] = field(default_factory=dict)
+
+    def trajectories(self) -> dict[str, Trajectory]:
+        """Vehicle name -> trajectory."""
+        return {name: vp.trajectory for name, vp in self.vehicles.items()}
+
+
+def _num(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def plan_to_document(plan: Plan) -> dict[str, Any]:
+    """The plan as a JSON-ready dict (non-finite numbers become null)."""
+    vehicles: dict[str, Any] = {}
+    for name, vp in plan.vehicles.items():
+        tr = vp.trajectory
+        vehicles[name] = {
+            "t": [round(float(x), 6) for x in tr.t_s],
+            "position": np.round(tr.position_enu_m, 6).tolist(),
+            "velocity": np.round(tr.velocity_enu_mps, 6).tolist(),
+            "acceleration": np.round(tr.acceleration_enu_mps2, 6).tolist(),
+            "yaw": np.round(tr.yaw_enu_rad, 6).tolist(),
+            "tasks": [{"task": w.task, "start": w.start_s, "end": w.end_s} for w in vp.tasks],
+        }
+    return {
+        "format": PLAN_FORMAT,
+        "scenario": plan.scenario,
+        "frame": "ENU",
+        "dt": plan.dt_s,
+        "horizon": plan.horizon_s,
+        "robustness": {
+            "exact": _num(plan.robustness.exact),
+            "smooth": _num(plan.robustness.smooth),
+            "requirements": {k: _num(v) for k, v in plan.robustness.requirements.items()},
+        },
+        "solver": dict(plan.solver),
+        "vehicles": vehicles,
+    }
+
+
+def _get(doc: Mapping[str, Any], key: str, path: str) -> Any:
+    if key not in doc:
+        raise PlanFormatError(f"{path}{key}: missing")
+    return doc[key]
+
+
+def _array(value: Any, shape_tail: tuple[int, ...], path: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise PlanFormatError(f"{path}: not an array of numbers ({exc})") from None
+    if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
+        raise PlanFormatError(f"{path}: expected shape (n, {', '.join(map(str, shape_tail))}), got {arr.shape}".replace("(n, )", "(n,)"))
+    if not np.all(np.isfinite(arr)):
+        raise PlanFormatError(f"{path}: contains NaN or infinite values")
+    return arr
+
+
+def plan_from_document(doc: Any) -> Plan:
+    """Parse a plan document; :class:`PlanFormatError` names the bad key."""
+    if not isinstance(doc, Mapping):
+        raise PlanFormatError("plan: the document must be a JSON object")
+    fmt = _get(doc, "format", "")
+    if fmt != PLAN_FORMAT:
+        raise PlanFormatError(f"format: expected {PLAN_FORMAT!r}, got {fmt!r}")
+    if _get(doc, "frame", "") != "ENU":
+        raise PlanFormatError("frame: only 'ENU' plans are supported")
+    rob = _get(doc, "robustness", "")
+    reqs = {str(k): (math.nan if v is None else float(v)) for k, v in dict(rob.get("requirements", {})).items()}
+    robustness = Robustness(
+        exact=math.nan if rob.get("exact") is None else float(rob["exact"]),
+        smooth=math.nan if rob.get("smooth") is None else float(rob["smooth"]),
+        requirements=reqs,
+    )
+    vehicles: dict[str, VehiclePlan] = {}
+    vdoc = _get(doc, "vehicles", "")
+    if not isinstance(vdoc, Mapping) or not vdoc:
+        raise PlanFormatError("vehicles: must be a non-empty object")
+    for name, v in vdoc.items():
+        p = f"vehicles.{name}."
+        if not isinstance(v, Mapping):
+            raise PlanFormatError(f"vehicles.{name}: must be an object")
+        t = _array(_get(v, "t", p), (), p + "t")
+        try:
+            traj = Trajectory(
+                t,
+                _array(_get(v, "position", p), (3,), p + "position"),
+                _array(_get(v, "velocity", p), (3,), p + "velocity"),
+                _array(_get(v, "acceleration", p), (3,), p + "acceleration"),
+                _array(_get(v, "yaw", p), (), p + "yaw"),
+            )
+        except ValueError as exc:
+            raise PlanFormatError(f"vehicles.{name}: {exc}") from None
+        windows = tuple(
+            TaskWindow(str(w["task"]), str(name), float(w["start"]), float(w["end"]))
+            for w in v.get("tasks", [])
+        )
+        vehicles[str(name)] = VehiclePlan(traj, windows)
+    return Plan(
+        scenario=str(_get(doc, "scenario", "")),
+        dt_s=float(_get(doc, "dt", "")),
+        horizon_s=float(_get(doc, "horizon", "")),
+        vehicles=vehicles,
+        robustness=robustness,
+        solver=dict(doc.get("solver", {})),
+    )

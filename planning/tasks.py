@@ -1,0 +1,63 @@
+"""Tasks (what must be inspected) and task windows (who does it, when).
+
+A task is one pylon target or one blade side. Its name is the requirement
+name used everywhere: ``target:T3``, ``blade:blade1_front``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+from planning.scenario import Box, Scenario
+
+
+class TaskKind(enum.Enum):
+    """What kind of inspection a task is."""
+
+    TARGET = "target"
+    BLADE_SIDE = "blade"
+
+
+@dataclass(frozen=True)
+class Task:
+    """One inspection task.
+
+    Attributes:
+        name: requirement name, ``target:<name>`` or ``blade:<side name>``.
+        kind: target or blade side.
+        region: the box to stay in while doing it [m; ENU].
+        duration_s: how long to stay (T_ins or T_bla) [s].
+        vehicles: who may do it.
+        blade: for a blade side, the blade's name; else None.
+    """
+
+    name: str
+    kind: TaskKind
+    region: Box
+    duration_s: float
+    vehicles: tuple[str, ...]
+    blade: str | None = None
+
+
+@dataclass(frozen=True)
+class TaskWindow:
+    """A task assigned to a vehicle over [start_s, end_s] mission time [s]."""
+
+    task: str
+    vehicle: str
+    start_s: float
+    end_s: float
+
+
+def scenario_tasks(scenario: Scenario) -> tuple[Task, ...]:
+    """Every task of the scenario: targets first, then blade sides, in file order."""
+    tasks: list[Task] = []
+    for t in scenario.targets:
+        tasks.append(Task(f"target:{t.name}", TaskKind.TARGET, t.region,
+                          scenario.timing.inspect_time_s, t.vehicles))
+    for b in scenario.blades:
+        for s in b.sides:
+            tasks.append(Task(f"blade:{s.name}", TaskKind.BLADE_SIDE, s.region,
+                              scenario.timing.blade_time_s, b.vehicles, blade=b.name))
+    return tuple(tasks)
