@@ -16,7 +16,7 @@ COMMANDS: tuple[str, ...] = ("plan", "check", "sim", "fly", "upload", "export", 
 
 
 def _available() -> dict[str, object]:
-    modules = {}
+    modules: dict[str, object] = {}
     for name in COMMANDS:
         try:
             modules[name] = importlib.import_module(f"gcs.commands.{name}")
