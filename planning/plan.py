@@ -126,6 +126,15 @@ def _array(value: Any, shape_tail: tuple[int, ...], path: str) -> np.ndarray:
     return arr
 
 
+def _opt_float(value: Any, path: str) -> float:
+    """A number, or NaN for JSON null; anything else is a format error."""
+    if value is None:
+        return math.nan
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise PlanFormatError(f"{path}: expected a number, got {value!r}")
+    return float(value)
+
+
 def plan_from_document(doc: Any) -> Plan:
     """Parse a plan document; :class:`PlanFormatError` names the bad key."""
     if not isinstance(doc, Mapping):
@@ -136,10 +145,15 @@ def plan_from_document(doc: Any) -> Plan:
     if _get(doc, "frame", "") != "ENU":
         raise PlanFormatError("frame: only 'ENU' plans are supported")
     rob = _get(doc, "robustness", "")
-    reqs = {str(k): (math.nan if v is None else float(v)) for k, v in dict(rob.get("requirements", {})).items()}
+    if not isinstance(rob, Mapping):
+        raise PlanFormatError("robustness: must be an object")
+    req_doc = rob.get("requirements", {})
+    if not isinstance(req_doc, Mapping):
+        raise PlanFormatError("robustness.requirements: must be an object")
+    reqs = {str(k): _opt_float(v, f"robustness.requirements.{k}") for k, v in req_doc.items()}
     robustness = Robustness(
-        exact=math.nan if rob.get("exact") is None else float(rob["exact"]),
-        smooth=math.nan if rob.get("smooth") is None else float(rob["smooth"]),
+        exact=_opt_float(rob.get("exact"), "robustness.exact"),
+        smooth=_opt_float(rob.get("smooth"), "robustness.smooth"),
         requirements=reqs,
     )
     vehicles: dict[str, VehiclePlan] = {}
@@ -161,15 +175,28 @@ def plan_from_document(doc: Any) -> Plan:
             )
         except ValueError as exc:
             raise PlanFormatError(f"vehicles.{name}: {exc}") from None
-        windows = tuple(
-            TaskWindow(str(w["task"]), str(name), float(w["start"]), float(w["end"]))
-            for w in v.get("tasks", [])
-        )
-        vehicles[str(name)] = VehiclePlan(traj, windows)
+        tasks_doc = v.get("tasks", [])
+        if not isinstance(tasks_doc, list):
+            raise PlanFormatError(f"{p}tasks: must be a list")
+        windows = []
+        for i, w in enumerate(tasks_doc):
+            wp = f"{p}tasks[{i}]."
+            if not isinstance(w, Mapping):
+                raise PlanFormatError(f"{p}tasks[{i}]: must be an object")
+            start = _opt_float(_get(w, "start", wp), wp + "start")
+            end = _opt_float(_get(w, "end", wp), wp + "end")
+            if not (math.isfinite(start) and math.isfinite(end) and start <= end):
+                raise PlanFormatError(f"{p}tasks[{i}]: needs finite start <= end, got {start}, {end}")
+            windows.append(TaskWindow(str(_get(w, "task", wp)), str(name), start, end))
+        vehicles[str(name)] = VehiclePlan(traj, tuple(windows))
+    dt = _opt_float(_get(doc, "dt", ""), "dt")
+    horizon = _opt_float(_get(doc, "horizon", ""), "horizon")
+    if not (dt > 0 and horizon > 0):
+        raise PlanFormatError(f"dt, horizon: must be positive numbers, got {dt}, {horizon}")
     return Plan(
         scenario=str(_get(doc, "scenario", "")),
-        dt_s=float(_get(doc, "dt", "")),
-        horizon_s=float(_get(doc, "horizon", "")),
+        dt_s=dt,
+        horizon_s=horizon,
         vehicles=vehicles,
         robustness=robustness,
         solver=dict(doc.get("solver", {})),

@@ -1,0 +1,106 @@
+"""``gcs plan SCENARIO.yaml -o PLAN.json``: validate, MILP, seed, optimize, write."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from gcs.plan_file import write_plan
+from gcs.requirements_table import print_requirements, violation_lines
+from gcs.scenario_file import load_scenario
+from planning.errors import InfeasibleError, PlanningError, ScenarioError
+
+HELP = "Plan a fleet mission (validate -> MILP -> seed -> optimize) and write the plan JSON."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario YAML file")
+    parser.add_argument(
+        "-o", "--output", help="plan file to write (default: out/<scenario name>.plan.json)"
+    )
+    parser.add_argument("--seed-only", action="store_true", help="skip the optimizer; write the MILP seed")
+    parser.add_argument(
+        "--weighted", action="store_true",
+        help="attrition-aware planner: maximise the weighted robustness (wSTL, paper 4.4)",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only the result")
+
+
+class _Progress:
+    """Progress lines on stderr: stage, IPOPT iterations, best robustness so far."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.t0 = time.perf_counter()
+        self._last_iter_print = 0.0
+
+    def __call__(self, stage: str, info: dict[str, Any]) -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        if "iteration" in info and not info.get("final"):
+            # IPOPT calls back every iteration; a line every 0.25 s is plenty.
+            if now - self._last_iter_print < 0.25:
+                return
+            self._last_iter_print = now
+        parts = []
+        for key, value in info.items():
+            if key == "final":
+                continue
+            parts.append(f"{key}={value:.4g}" if isinstance(value, float) else f"{key}={value}")
+        print(f"[{now - self.t0:6.2f} s] {stage}: {' '.join(parts)}", file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from planning.pipeline import plan_mission  # heavy imports (casadi, cvxpy) only when planning
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"gcs plan: {exc.one_line()}", file=sys.stderr)
+        return 2
+    out = Path(args.output) if args.output else Path("out") / f"{scenario.name}.plan.json"
+    progress = _Progress(args.quiet)
+    try:
+        plan = plan_mission(
+            scenario, seed_only=args.seed_only, weighted=args.weighted, progress=progress
+        )
+    except InfeasibleError as exc:
+        print(f"gcs plan: {args.scenario}: no plan: {exc}", file=sys.stderr)
+        return 2
+    except PlanningError as exc:
+        print(f"gcs plan: {args.scenario}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        write_plan(plan, out)
+    except OSError as exc:
+        print(f"gcs plan: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    rob = plan.robustness
+    margin = scenario.safety.robustness_margin
+    if not args.quiet:
+        print_requirements(rob.requirements, margin, sys.stderr, title=f"plan {scenario.name}")
+    total = plan.solver.get("total_s")
+    took = f" in {total:.2f} s" if isinstance(total, (int, float)) else ""
+    print(
+        f"gcs plan: wrote {out}{took}: exact robustness {rob.exact:+.3f} m, "
+        f"smooth {rob.smooth:+.3f} (margin {margin:g} m)",
+        file=sys.stderr,
+    )
+    lines = violation_lines(rob.requirements)
+    for line in lines:
+        print(f"gcs plan: {line}", file=sys.stderr)
+    if lines or not rob.exact > 0:
+        if not lines:
+            print(f"gcs plan: VIOLATED mission: robustness {rob.exact:+.3f} m", file=sys.stderr)
+        return 1
+    if rob.exact < margin:
+        print(
+            f"gcs plan: warning: exact robustness {rob.exact:+.3f} m is below the scenario's "
+            f"robustness_margin {margin:g} m (satisfied, but with less margin than asked)",
+            file=sys.stderr,
+        )
+    return 0

@@ -1,0 +1,48 @@
+"""Operator-facing tables of requirement robustness (used by plan, check, report)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import TextIO
+
+from rich.console import Console
+from rich.table import Table
+
+
+def status_of(rho: float, margin: float) -> str:
+    """``ok`` above the margin, ``thin`` in (0, margin], ``VIOLATED`` otherwise."""
+    if not math.isfinite(rho) or rho <= 0.0:
+        return "VIOLATED"
+    return "ok" if rho >= margin else "thin"
+
+
+def requirements_table(
+    requirements: Mapping[str, float], margin: float, title: str = "requirements"
+) -> Table:
+    """A rich table: requirement, exact robustness [m], status; worst first."""
+    table = Table(title=title, title_justify="left")
+    table.add_column("requirement")
+    table.add_column("robustness [m]", justify="right")
+    table.add_column("status")
+    for name, rho in sorted(requirements.items(), key=lambda kv: (kv[1], kv[0])):
+        st = status_of(rho, margin)
+        style = {"ok": "green", "thin": "yellow", "VIOLATED": "bold red"}[st]
+        table.add_row(name, f"{rho:+.3f}", f"[{style}]{st}[/{style}]")
+    return table
+
+
+def print_requirements(
+    requirements: Mapping[str, float], margin: float, stream: TextIO, title: str = "requirements"
+) -> None:
+    """Print the table to ``stream`` (colours only on a terminal)."""
+    Console(file=stream, highlight=False).print(requirements_table(requirements, margin, title))
+
+
+def violation_lines(requirements: Mapping[str, float]) -> list[str]:
+    """One line per violated requirement: ``VIOLATED target:T3: robustness -0.120 m``."""
+    bad = sorted(
+        ((k, v) for k, v in requirements.items() if not (math.isfinite(v) and v > 0)),
+        key=lambda kv: kv[1],
+    )
+    return [f"VIOLATED {k}: robustness {v:+.3f} m" for k, v in bad]
