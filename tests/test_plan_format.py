@@ -12,7 +12,14 @@ import pytest
 
 from gcs.plan_file import read_plan, write_plan
 from planning.errors import PlanFormatError
-from planning.plan import PLAN_FORMAT, Plan, Robustness, VehiclePlan, plan_from_document, plan_to_document
+from planning.plan import (
+    PLAN_FORMAT,
+    Plan,
+    Robustness,
+    VehiclePlan,
+    plan_from_document,
+    plan_to_document,
+)
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
 
