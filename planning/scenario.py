@@ -223,7 +223,10 @@ class ReplanConfig:
 
 @dataclass(frozen=True)
 class Scenario:
-    """One fleet mission, validated."""
+    """One fleet mission, validated.
+
+    ``description`` is free text for people (shown by the CLI); it never affects planning.
+    """
 
     name: str
     timing: Timing
@@ -237,6 +240,7 @@ class Scenario:
     targets: tuple[Target, ...] = ()
     blades: tuple[Blade, ...] = ()
     origin: Origin | None = None
+    description: str = ""
 
     def vehicle(self, name: str) -> Vehicle:
         """The vehicle called ``name`` (KeyError naming it otherwise)."""
