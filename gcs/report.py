@@ -1,0 +1,116 @@
+"""Post-flight report files: verdict JSON, Markdown and a Figure-12-like PNG.
+
+The figure follows the paper's Figure 12: position, velocity and acceleration
+of every vehicle over time, the mutual distances against the minimum
+separation, the distance to each blade against its band, task windows shaded.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gcs.plan_file import write_json_atomic
+from planning.scenario import Scenario
+from planning.trajectory import Trajectory
+from planning.verdict import Verdict, segment_distance, verdict_markdown, verdict_to_document
+
+
+@dataclass(frozen=True)
+class ReportFiles:
+    """Where the report was written."""
+
+    json: Path
+    markdown: Path
+    figure: Path
+
+
+def plot_flight(
+    path: Path,
+    scenario: Scenario,
+    flown: Mapping[str, Trajectory],
+    verdict: Verdict,
+    planned: Mapping[str, Trajectory] | None = None,
+) -> Path:
+    """Write the PNG figure; matplotlib's Agg backend, no display needed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = sorted(flown)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    rows = 4 + (1 if scenario.blades else 0)
+    fig, axes = plt.subplots(rows, 1, figsize=(10, 2.3 * rows), sharex=True)
+    labels = [("position [m]", "position_enu_m"), ("velocity [m/s]", "velocity_enu_mps"), ("acceleration [m/s^2]", "acceleration_enu_mps2")]
+    styles = ["-", "--", ":"]
+    for ax, (ylabel, attr) in zip(axes[:3], labels, strict=False):
+        for i, name in enumerate(names):
+            tr = flown[name]
+            data = getattr(tr, attr)
+            for axis in range(3):
+                ax.plot(tr.t_s, data[:, axis], styles[axis], color=colors[i % len(colors)], lw=1.0,
+                        label=f"{name} {'xyz'[axis]}" if ax is axes[0] else None)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    if planned:
+        for i, name in enumerate(names):
+            if name in planned:
+                tr = planned[name]
+                for axis in range(3):
+                    axes[0].plot(tr.t_s, tr.position_enu_m[:, axis], color=colors[i % len(colors)], lw=0.5, alpha=0.5)
+    axes[0].legend(ncol=max(1, len(names)), fontsize=6, loc="upper right")
+    ax = axes[3]
+    for a, b in itertools.combinations(names, 2):
+        d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
+        ax.plot(flown[a].t_s, d, lw=1.0, label=f"{a}-{b}")
+    ax.axhline(scenario.safety.min_separation_m, color="red", lw=1.0, ls="--", label="min separation")
+    ax.set_ylabel("distance [m]")
+    ax.legend(fontsize=6, loc="upper right")
+    ax.grid(alpha=0.3)
+    if scenario.blades:
+        ax = axes[4]
+        for blade in scenario.blades:
+            for i, name in enumerate(names):
+                if name not in blade.vehicles:
+                    continue
+                d = segment_distance(flown[name].position_enu_m, np.asarray(blade.rotor_shaft), np.asarray(blade.leading_edge))
+                ax.plot(flown[name].t_s, d, color=colors[i % len(colors)], lw=1.0, label=f"{name} to {blade.name}")
+            ax.axhspan(blade.distance_m - blade.margin_m, blade.distance_m + blade.margin_m, color="green", alpha=0.15)
+        ax.set_ylabel("blade distance [m]")
+        ax.legend(fontsize=6, loc="upper right")
+        ax.grid(alpha=0.3)
+    for task in verdict.tasks:
+        if task.start_s is None or task.end_s is None or task.vehicle is None:
+            continue
+        i = names.index(task.vehicle) if task.vehicle in names else 0
+        for ax in axes:
+            ax.axvspan(task.start_s, task.end_s, color=colors[i % len(colors)], alpha=0.08)
+        axes[0].text(task.start_s, axes[0].get_ylim()[1], task.task.split(":", 1)[-1], fontsize=6, va="top")
+    axes[-1].set_xlabel("mission time [s]")
+    word = "satisfied" if verdict.satisfied else "VIOLATED"
+    fig.suptitle(f"{scenario.name}: flown trajectories, formula {word} (robustness {verdict.exact:+.3f} m)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    stem: Path,
+    scenario: Scenario,
+    flown: Mapping[str, Trajectory],
+    verdict: Verdict,
+    planned: Mapping[str, Trajectory] | None = None,
+) -> ReportFiles:
+    """Write ``<stem>.verdict.json``, ``<stem>.verdict.md`` and ``<stem>.png``."""
+    json_path = write_json_atomic(verdict_to_document(verdict), stem.with_name(stem.name + ".verdict.json"))
+    md_path = stem.with_name(stem.name + ".verdict.md")
+    md_path.write_text(verdict_markdown(verdict, scenario.name), encoding="utf-8")
+    fig_path = plot_flight(stem.with_name(stem.name + ".png"), scenario, flown, verdict, planned)
+    return ReportFiles(json_path, md_path, fig_path)
