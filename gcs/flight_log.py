@@ -1,0 +1,218 @@
+"""The flight log: every telemetry sample, replan and event of a flight, as JSON lines.
+
+The log is the flight's source of truth: the post-flight verdict and
+``gcs report`` are computed from it, never from the plan. Each line is
+written and flushed as it happens, so a crash, a Ctrl-C or a lost link
+loses nothing that was already received. A truncated last line (the process
+killed mid-write) is skipped on reading with a warning, never an error.
+
+Line types (``"type"`` key), all positions in scenario ENU metres and times
+in mission seconds:
+
+- ``header``: scenario and plan paths, vehicle names, start wall time.
+- ``state``: ``vehicle, t, pos, vel, yaw, mode, armed`` (one telemetry sample).
+- ``replan``: ``vehicle, t_event, status, compute_s, latency_s, message`` and,
+  when accepted, the new window's samples ``window: {t, position, velocity,
+  acceleration, yaw}``.
+- ``event``: ``t, level, text``.
+- ``end``: ``t, reason``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from planning.trajectory import Trajectory
+from planning.verdict import FlownTrack, ReplanRecord
+
+log = logging.getLogger(__name__)
+
+
+def _finite_list(v: Sequence[float]) -> list[float | None]:
+    return [round(float(x), 5) if math.isfinite(float(x)) else None for x in v]
+
+
+def trajectory_doc(tr: Trajectory) -> dict[str, Any]:
+    """Samples of a trajectory as lists (for replan windows in the log)."""
+    return {
+        "t": np.round(tr.t_s, 6).tolist(),
+        "position": np.round(tr.position_enu_m, 5).tolist(),
+        "velocity": np.round(tr.velocity_enu_mps, 5).tolist(),
+        "acceleration": np.round(tr.acceleration_enu_mps2, 5).tolist(),
+        "yaw": np.round(tr.yaw_enu_rad, 5).tolist(),
+    }
+
+
+def trajectory_from_doc(doc: Mapping[str, Any]) -> Trajectory:
+    """Inverse of :func:`trajectory_doc`."""
+    return Trajectory(
+        np.asarray(doc["t"], dtype=float),
+        np.asarray(doc["position"], dtype=float),
+        np.asarray(doc["velocity"], dtype=float),
+        np.asarray(doc["acceleration"], dtype=float),
+        np.asarray(doc["yaw"], dtype=float),
+    )
+
+
+class FlightLog:
+    """Append-only JSON-lines writer, safe to call from several threads."""
+
+    def __init__(self, path: str | Path, header: Mapping[str, Any]) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._fh: TextIO | None = self.path.open("w", encoding="utf-8", buffering=1)
+        self._write({"type": "header", **header})
+
+    def _write(self, record: Mapping[str, Any]) -> None:
+        line = json.dumps(record, allow_nan=False)
+        with self._lock:
+            if self._fh is None:
+                return
+            self._fh.write(line + "\n")
+            self._fh.flush()
+
+    def state(
+        self,
+        vehicle: str,
+        t_s: float,
+        pos_enu_m: Sequence[float],
+        vel_enu_mps: Sequence[float],
+        yaw_enu_rad: float,
+        mode: str = "",
+        armed: bool = False,
+    ) -> None:
+        """One telemetry sample of ``vehicle`` (non-finite values are written as null)."""
+        self._write(
+            {
+                "type": "state",
+                "vehicle": vehicle,
+                "t": round(float(t_s), 4),
+                "pos": _finite_list(pos_enu_m),
+                "vel": _finite_list(vel_enu_mps),
+                "yaw": _finite_list([yaw_enu_rad])[0],
+                "mode": mode,
+                "armed": bool(armed),
+            }
+        )
+
+    def replan(self, record: ReplanRecord, window: Trajectory | None) -> None:
+        """A replan attempt, with the accepted window if any."""
+        doc: dict[str, Any] = {
+            "type": "replan",
+            "vehicle": record.vehicle,
+            "t_event": record.t_event_s,
+            "status": record.status,
+            "compute_s": record.compute_s,
+            "latency_s": record.latency_s,
+            "message": record.message,
+        }
+        if window is not None:
+            doc["window"] = trajectory_doc(window)
+        self._write(doc)
+
+    def event(self, t_s: float, text: str, level: str = "INFO") -> None:
+        """An operator-visible event."""
+        self._write({"type": "event", "t": round(float(t_s), 4), "level": level, "text": text})
+
+    def close(self, t_s: float, reason: str) -> None:
+        """Write the ``end`` line and close the file."""
+        self._write({"type": "end", "t": round(float(t_s), 4), "reason": reason})
+        with self._lock:
+            if self._fh is not None:
+                self._fh.close()
+                self._fh = None
+
+
+@dataclass(frozen=True)
+class FlightData:
+    """A flight log read back."""
+
+    header: Mapping[str, Any]
+    tracks: Mapping[str, FlownTrack]
+    replans: tuple[ReplanRecord, ...]
+    windows: Mapping[str, tuple[Trajectory, ...]]
+    events: tuple[tuple[float, str, str], ...]
+    end_reason: str | None = None
+    skipped_lines: int = 0
+    modes: Mapping[str, tuple[tuple[float, str], ...]] = field(default_factory=dict)
+
+
+def read_flight_log(path: str | Path) -> FlightData:
+    """Parse a flight log; bad lines are counted and skipped, never fatal."""
+    header: dict[str, Any] = {}
+    samples: dict[str, list[tuple[float, list[float], list[float], float]]] = {}
+    modes: dict[str, list[tuple[float, str]]] = {}
+    replans: list[ReplanRecord] = []
+    windows: dict[str, list[Trajectory]] = {}
+    events: list[tuple[float, str, str]] = []
+    end_reason: str | None = None
+    skipped = 0
+    with Path(path).open(encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, 1):
+            try:
+                rec = json.loads(line)
+                kind = rec["type"]
+                if kind == "header":
+                    header = rec
+                elif kind == "state":
+                    pos, vel = rec["pos"], rec["vel"]
+                    if None in pos or None in vel:
+                        continue
+                    yaw = rec["yaw"] if rec["yaw"] is not None else math.nan
+                    samples.setdefault(rec["vehicle"], []).append((float(rec["t"]), pos, vel, yaw))
+                    m = modes.setdefault(rec["vehicle"], [])
+                    if not m or m[-1][1] != rec.get("mode", ""):
+                        m.append((float(rec["t"]), str(rec.get("mode", ""))))
+                elif kind == "replan":
+                    replans.append(
+                        ReplanRecord(
+                            rec["vehicle"], float(rec["t_event"]), str(rec["status"]),
+                            float(rec["compute_s"]), rec.get("latency_s"), str(rec.get("message", "")),
+                        )
+                    )
+                    if "window" in rec:
+                        windows.setdefault(rec["vehicle"], []).append(trajectory_from_doc(rec["window"]))
+                elif kind == "event":
+                    events.append((float(rec["t"]), str(rec["level"]), str(rec["text"])))
+                elif kind == "end":
+                    end_reason = str(rec.get("reason", ""))
+            except (ValueError, KeyError, TypeError) as exc:
+                skipped += 1
+                log.warning("%s:%d: skipped a bad flight-log line (%s)", path, lineno, exc)
+    tracks: dict[str, FlownTrack] = {}
+    for veh, rows in samples.items():
+        rows.sort(key=lambda r: r[0])
+        # Telemetry can repeat a timestamp (two messages in one tick): keep the last.
+        dedup: dict[float, tuple[float, list[float], list[float], float]] = {r[0]: r for r in rows}
+        ordered = [dedup[t] for t in sorted(dedup)]
+        if len(ordered) < 2:
+            continue
+        yaw = np.array([r[3] for r in ordered], dtype=float)
+        yaw = np.where(np.isfinite(yaw), yaw, 0.0)
+        tracks[veh] = FlownTrack(
+            veh,
+            np.array([r[0] for r in ordered]),
+            np.array([r[1] for r in ordered], dtype=float),
+            np.array([r[2] for r in ordered], dtype=float),
+            yaw,
+        )
+    return FlightData(
+        header=header,
+        tracks=tracks,
+        replans=tuple(replans),
+        windows={k: tuple(v) for k, v in windows.items()},
+        events=tuple(events),
+        end_reason=end_reason,
+        skipped_lines=skipped,
+        modes={k: tuple(v) for k, v in modes.items()},
+    )
