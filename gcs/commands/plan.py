@@ -8,10 +8,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gcs.plan_file import write_plan
+from gcs.plan_file import write_json_atomic
 from gcs.requirements_table import print_requirements, violation_lines
 from gcs.scenario_file import load_scenario
 from planning.errors import InfeasibleError, PlanningError, ScenarioError
+from planning.plan import plan_to_document
 
 HELP = "Plan a fleet mission (validate -> MILP -> seed -> optimize) and write the plan JSON."
 
@@ -75,7 +76,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"gcs plan: {args.scenario}: {exc}", file=sys.stderr)
         return 2
     try:
-        write_plan(plan, out)
+        doc = plan_to_document(plan)
+        # Where the plan came from, so that view/fly/report can find the scenario again.
+        doc["scenario_file"] = str(Path(args.scenario).resolve())
+        write_json_atomic(doc, out)
     except OSError as exc:
         print(f"gcs plan: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,59 @@
+"""``gcs report FLIGHT``: regenerate a flight's verdict, Markdown report and figure."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from gcs.postflight import FlightFiles, analyse_flight
+from planning.errors import PlanFormatError, ScenarioError
+
+HELP = "Recompute the post-flight verdict of a recorded flight from its flight log."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("flight", help="the flight's .rrd or .jsonl file (or their common stem)")
+    parser.add_argument("--scenario", help="scenario YAML (default: the one named in the flight log)")
+    parser.add_argument("--plan", help="plan JSON (default: the one named in the flight log)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from gcs.plan_file import read_plan
+    from gcs.scenario_file import load_scenario
+
+    files = FlightFiles.for_path(args.flight)
+    if not files.log.exists():
+        print(f"gcs report: {files.log}: no flight log (expected next to the recording)", file=sys.stderr)
+        return 2
+    try:
+        scenario = load_scenario(args.scenario) if args.scenario else None
+        plan = read_plan(args.plan) if args.plan else None
+        result = analyse_flight(files, scenario, plan)
+    except ScenarioError as exc:
+        print(f"gcs report: {exc.one_line()}", file=sys.stderr)
+        return 2
+    except PlanFormatError as exc:
+        print(f"gcs report: {exc}", file=sys.stderr)
+        return 2
+    except (KeyError, ValueError) as exc:
+        print(f"gcs report: {files.log}: unusable flight log ({exc})", file=sys.stderr)
+        return 2
+    print_summary(result, sys.stdout)
+    return 0 if result.verdict.satisfied else 1
+
+
+def print_summary(result, stream) -> None:  # type: ignore[no-untyped-def]
+    """A few lines for the operator: verdict, violations, tasks, where the files are."""
+    v = result.verdict
+    word = "SATISFIED" if v.satisfied else "VIOLATED"
+    print(f"post-flight verdict: {word} (exact robustness of the flown tracks {v.exact:+.3f} m)", file=stream)
+    for name, rho in v.violated().items():
+        print(f"  VIOLATED {name}: {rho:+.3f} m", file=stream)
+    done = sum(1 for t in v.tasks if t.vehicle is not None)
+    print(f"  tasks done: {done}/{len(v.tasks)}", file=stream)
+    if v.min_separation_pair:
+        print(f"  min separation: {v.min_separation_m:.2f} m ({'-'.join(v.min_separation_pair)})", file=stream)
+    for veh, err in sorted(v.max_tracking_error_m.items()):
+        print(f"  max tracking error {veh}: {err:.2f} m", file=stream)
+    print(f"  replans: {len(v.replans)}", file=stream)
+    print(f"  report: {result.files.markdown}  figure: {result.files.figure}  verdict: {result.files.json}", file=stream)

@@ -1,0 +1,104 @@
+"""After a flight: files of a flight, and the verdict computed from its log.
+
+A flight recorded as ``FLIGHT.rrd`` keeps its other files beside it, with the
+same stem: ``FLIGHT.jsonl`` (the flight log, the source of truth),
+``FLIGHT.verdict.json``, ``FLIGHT.verdict.md`` and ``FLIGHT.png``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from gcs.flight_log import FlightData, read_flight_log
+from gcs.plan_file import read_plan
+from gcs.report import ReportFiles, write_report
+from gcs.scenario_file import load_scenario
+from planning.plan import Plan
+from planning.scenario import Scenario
+from planning.trajectory import Trajectory
+from planning.verdict import Verdict, flight_verdict, resample_track
+
+
+@dataclass(frozen=True)
+class FlightFiles:
+    """The files of one flight, all sharing ``stem``."""
+
+    stem: Path
+
+    @classmethod
+    def for_path(cls, path: str | Path) -> FlightFiles:
+        """From any of the flight's files (``.rrd``, ``.jsonl``, ...) or its stem."""
+        p = Path(path)
+        name = p.name
+        for suffix in (".verdict.json", ".verdict.md", ".rrd", ".jsonl", ".png"):
+            if name.endswith(suffix):
+                return cls(p.with_name(name[: -len(suffix)]))
+        return cls(p)
+
+    def _with(self, suffix: str) -> Path:
+        return self.stem.with_name(self.stem.name + suffix)
+
+    @property
+    def recording(self) -> Path:
+        return self._with(".rrd")
+
+    @property
+    def log(self) -> Path:
+        return self._with(".jsonl")
+
+
+def spliced_reference(plan: Plan, data: FlightData) -> dict[str, Trajectory]:
+    """The plan with every accepted replan window spliced in, per vehicle."""
+    out: dict[str, Trajectory] = {}
+    for name, vp in plan.vehicles.items():
+        traj = vp.trajectory
+        for window in data.windows.get(name, ()):
+            traj = splice(traj, window)
+        out[name] = traj
+    return out
+
+
+def splice(base: Trajectory, window: Trajectory) -> Trajectory:
+    """``base`` with the samples inside ``window``'s time span replaced by ``window``'s."""
+    import numpy as np
+
+    t = base.t_s
+    before = t < window.t0_s - 1e-9
+    after = t > window.t_end_s + 1e-9
+    return Trajectory(
+        np.concatenate([t[before], window.t_s, t[after]]),
+        np.concatenate([base.position_enu_m[before], window.position_enu_m, base.position_enu_m[after]]),
+        np.concatenate([base.velocity_enu_mps[before], window.velocity_enu_mps, base.velocity_enu_mps[after]]),
+        np.concatenate([base.acceleration_enu_mps2[before], window.acceleration_enu_mps2, base.acceleration_enu_mps2[after]]),
+        np.concatenate([base.yaw_enu_rad[before], window.yaw_enu_rad, base.yaw_enu_rad[after]]),
+    )
+
+
+@dataclass(frozen=True)
+class PostFlight:
+    """The verdict of a flight and where its report went."""
+
+    verdict: Verdict
+    files: ReportFiles
+    data: FlightData
+
+
+def analyse_flight(
+    files: FlightFiles, scenario: Scenario | None = None, plan: Plan | None = None
+) -> PostFlight:
+    """Read the flight log, compute the verdict from it, write the report files.
+
+    The scenario and plan are read from the paths in the log's header unless given.
+    """
+    data = read_flight_log(files.log)
+    if scenario is None:
+        scenario = load_scenario(data.header["scenario"])
+    if plan is None:
+        plan = read_plan(data.header["plan"])
+    reference = spliced_reference(plan, data)
+    verdict = flight_verdict(scenario, data.tracks, reference, data.replans)
+    dt, horizon = scenario.timing.dt_s, scenario.timing.horizon_s
+    flown = {n: resample_track(tr, dt, horizon) for n, tr in data.tracks.items()}
+    report = write_report(files.stem, scenario, flown, verdict, reference)
+    return PostFlight(verdict, report, data)
