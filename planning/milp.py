@@ -1,0 +1,438 @@
+"""Task assignment: the MILP (4) of section 4.2, in cvxpy, solved by HiGHS.
+
+The graph (the paper's G = (V, E, W, D)): one depot per vehicle (its home),
+one node per pylon target and one node per blade (all its sides, done in a
+row by one vehicle; see :mod:`planning.visits`). Nodes are fully connected
+to each other and to every depot; depots are not connected to each other.
+Each vehicle has its own edge weights, because its limits differ: ``w[i, j | d]``
+is vehicle d's grid-snapped flight time from node i to node j (around the
+obstacles) plus the time it spends doing node j. A blade node comes in a few
+variants (side order, starting extreme point) of which exactly one is used.
+
+Binary ``z[i, j | d]`` selects edges. Constraints, as in (4b)-(4e):
+
+* (4b) flow conservation at every node, per vehicle;
+* (4c) every node is entered exactly once by the whole fleet (the paper
+  writes ``>= 1``; with positive weights an optimum never visits twice, and
+  exactly-once is what the seed needs);
+* (4d)/(4e) each vehicle leaves and re-enters its own depot once (a "stay
+  home" self-loop lets a vehicle without work stay);
+* each vehicle's route time is at most the horizon T_N (so the seed fits);
+  a vehicle may only use nodes it is capable of (``vehicles`` lists).
+
+Objective: the paper minimises the fleet's total flight time (4a) and says
+it "included the mission time ... to distribute it equally among fleet
+members". We minimise ``makespan + total_time_weight * total time``
+(:attr:`Objective.BALANCED`, default), or the paper's plain total
+(:attr:`Objective.TOTAL_TIME`).
+
+Subtours: the paper drops subtour elimination and reconnects disconnected
+subtours afterwards. We do better at little cost: 2-cycles are cut up front,
+then solve -> find subtours -> add a cut ``sum z(S) <= |S| - 1`` per subtour
+for every vehicle -> re-solve (lazy constraints), up to ``max_iterations``;
+if subtours remain after that, they are spliced into their vehicle's route
+at the cheapest place (the paper's reconnection).
+
+The problem is built from sparse matrices (a handful of vector constraints),
+so cvxpy's canonicalisation stays in the milliseconds.
+"""
+
+from __future__ import annotations
+
+import enum
+import itertools
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from planning.errors import InfeasibleError
+from planning.scenario import Scenario
+from planning.visits import FlightModel, Visit, can_do, scenario_visits
+
+_TOL = 1e-6
+
+
+class Objective(enum.Enum):
+    """What the MILP minimises."""
+
+    BALANCED = "balanced"  # makespan + total_time_weight * total flight time
+    TOTAL_TIME = "total_time"  # the paper's (4a)
+
+
+@dataclass(frozen=True)
+class RoutingSolution:
+    """Solution of :func:`solve_routing`.
+
+    Attributes:
+        routes: vehicle -> visit indices (0-based, i.e. matrix row - 1) in flying order.
+        route_costs: vehicle -> route cost [s] (depot to depot).
+        objective: the MILP objective value [s] (after reconnection: recomputed).
+        solve_time_s: HiGHS's own solve time, summed over iterations [s].
+        iterations: number of MILP solves (1 = no subtour appeared).
+        reconnected: whether leftover subtours were spliced in afterwards.
+    """
+
+    routes: Mapping[str, tuple[int, ...]]
+    route_costs: Mapping[str, float]
+    objective: float
+    solve_time_s: float
+    iterations: int
+    reconnected: bool
+
+
+def solve_routing(
+    costs: Mapping[str, np.ndarray],
+    visit_node: Sequence[int],
+    node_names: Sequence[str],
+    *,
+    max_route_s: float | None = None,
+    objective: Objective = Objective.BALANCED,
+    total_time_weight: float = 0.05,
+    max_iterations: int = 30,
+) -> RoutingSolution:
+    """Solve the multi-vehicle routing MILP on explicit edge costs.
+
+    Args:
+        costs: vehicle -> (1+V, 1+V) matrix [s]; index 0 is the vehicle's
+            depot, index v+1 is visit v. ``cost[i, j]`` is the time to go from
+            i to j *and do j*. ``inf`` marks an edge the vehicle may not use
+            (capability). The diagonal is ignored.
+        visit_node: node index of every visit (visits of one node are
+            alternative variants; exactly one is done).
+        node_names: name of every node (for error messages).
+        max_route_s: upper bound on every vehicle's route cost [s] (the horizon), or None.
+        objective: what to minimise.
+        total_time_weight: weight of the total time next to the makespan (BALANCED).
+        max_iterations: MILP solves before falling back to reconnection.
+
+    Raises:
+        InfeasibleError: a node no vehicle can do (within ``max_route_s``),
+            or no assignment fits every route within ``max_route_s``.
+    """
+    vehicles = list(costs)
+    visit_node_arr = np.asarray(visit_node, dtype=int)
+    n_visits = visit_node_arr.shape[0]
+    n_nodes = len(node_names)
+    _check_each_node_doable(costs, visit_node_arr, node_names, max_route_s)
+
+    # Enumerate arcs (d, i, j) with finite cost; (d, 0, 0) is "stay home".
+    arc_d, arc_i, arc_j, arc_c = [], [], [], []
+    for d, name in enumerate(vehicles):
+        c = np.asarray(costs[name], dtype=float)
+        if c.shape != (n_visits + 1, n_visits + 1):
+            raise ValueError(f"costs[{name!r}] must be {(n_visits + 1,) * 2}, got {c.shape}")
+        ok = np.isfinite(c)
+        same = visit_node_arr[:, None] == visit_node_arr[None, :]
+        ok[1:, 1:] &= ~same  # variants of one node never follow each other
+        np.fill_diagonal(ok, False)
+        ok[0, 0] = True
+        ii, jj = np.nonzero(ok)
+        arc_d.append(np.full(ii.shape, d))
+        arc_i.append(ii)
+        arc_j.append(jj)
+        arc_c.append(np.where((ii == 0) & (jj == 0), 0.0, c[ii, jj]))
+    a_d = np.concatenate(arc_d)
+    a_i = np.concatenate(arc_i)
+    a_j = np.concatenate(arc_j)
+    a_c = np.concatenate(arc_c)
+    n_arcs = a_d.shape[0]
+    cols = np.arange(n_arcs)
+    n_veh = len(vehicles)
+
+    def rows(selector: np.ndarray, row_of: np.ndarray, n_rows: int, vals: np.ndarray | float = 1.0) -> sp.csr_matrix:
+        v = np.broadcast_to(np.asarray(vals, dtype=float), selector.shape)[selector]
+        return sp.csr_matrix((v, (row_of[selector], cols[selector])), shape=(n_rows, n_arcs))
+
+    # (4d)/(4e): leave and re-enter the own depot once.
+    dep_out = rows(a_i == 0, a_d, n_veh)
+    dep_in = rows(a_j == 0, a_d, n_veh)
+    # (4b): in == out at every visit, per vehicle.
+    flow = (rows(a_j > 0, a_d * n_visits + (a_j - 1), n_veh * n_visits)
+            - rows(a_i > 0, a_d * n_visits + (a_i - 1), n_veh * n_visits))
+    # (4c): each node entered exactly once over all its variants and vehicles.
+    enters = a_j > 0
+    node_of_j = np.where(enters, visit_node_arr[np.maximum(a_j - 1, 0)], 0)
+    once = rows(enters, node_of_j, n_nodes)
+    # Route cost per vehicle.
+    route = rows(np.ones(n_arcs, dtype=bool), a_d, n_veh, a_c)
+    # 2-cycles between two nodes, any vehicle, either direction.
+    inner = (a_i > 0) & (a_j > 0)
+    node_i = np.where(inner, visit_node_arr[np.maximum(a_i - 1, 0)], 0)
+    node_j = np.where(inner, visit_node_arr[np.maximum(a_j - 1, 0)], 0)
+    lo_n, hi_n = np.minimum(node_i, node_j), np.maximum(node_i, node_j)
+    pair_sel = inner & (lo_n != hi_n)
+    two_cycle = rows(pair_sel, lo_n * n_nodes + hi_n, n_nodes * n_nodes)
+    two_cycle = two_cycle[np.asarray(two_cycle.getnnz(axis=1) > 0).ravel()]
+
+    z = cp.Variable(n_arcs, boolean=True)
+    makespan = cp.Variable(nonneg=True)
+    route_t = route @ z
+    base = [dep_out @ z == 1, dep_in @ z == 1, flow @ z == 0, once @ z == 1, route_t <= makespan]
+    if two_cycle.shape[0]:
+        base.append(two_cycle @ z <= 1)
+    if max_route_s is not None:
+        base.append(route_t <= max_route_s)
+    total = a_c @ z
+    goal = (makespan + total_time_weight * total) if objective is Objective.BALANCED else total
+
+    cut_rows: list[np.ndarray] = []
+    cut_rhs: list[float] = []
+    solve_time = 0.0
+    iterations = 0
+    routes: dict[str, list[int]] = {}
+    cycles: dict[str, list[list[int]]] = {}
+    while True:
+        iterations += 1
+        cons = list(base)
+        if cut_rows:
+            cons.append(sp.csr_matrix(np.vstack(cut_rows)) @ z <= np.asarray(cut_rhs))
+        prob = cp.Problem(cp.Minimize(goal), cons)
+        prob.solve(solver=cp.HIGHS, verbose=False)
+        if prob.solver_stats is not None and prob.solver_stats.solve_time is not None:
+            solve_time += float(prob.solver_stats.solve_time)
+        if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
+            limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
+            raise InfeasibleError(
+                f"task assignment: no assignment of all tasks to {', '.join(vehicles)} fits{limit} "
+                f"(MILP status {prob.status}); lengthen the horizon or allow more vehicles per task"
+            )
+        chosen = np.nonzero(z.value > 0.5)[0]
+        routes, cycles = _decompose(vehicles, a_d[chosen], a_i[chosen], a_j[chosen])
+        if not any(cycles.values()) or iterations >= max_iterations:
+            break
+        for subs in cycles.values():
+            for cyc in subs:
+                group = set(int(visit_node_arr[v - 1]) for v in cyc)
+                in_s = inner & np.isin(node_i, list(group)) & np.isin(node_j, list(group))
+                cut_rows.append(in_s.astype(float))
+                cut_rhs.append(len(group) - 1.0)
+
+    reconnected = False
+    for name, subs in cycles.items():
+        for cyc in subs:
+            routes[name] = _splice(np.asarray(costs[name], dtype=float), routes[name], cyc)
+            reconnected = True
+    route_costs = {name: _route_cost(np.asarray(costs[name], dtype=float), routes[name]) for name in vehicles}
+    if reconnected:
+        span = max(route_costs.values())
+        tot = sum(route_costs.values())
+        obj = span + total_time_weight * tot if objective is Objective.BALANCED else tot
+        if max_route_s is not None and span > max_route_s + _TOL:
+            raise InfeasibleError(
+                f"task assignment: reconnecting subtours made a route {span:.2f} s long, over {max_route_s:.2f} s"
+            )
+    else:
+        obj = float(prob.value)
+    return RoutingSolution(
+        routes=MappingProxyType({k: tuple(v - 1 for v in r) for k, r in routes.items()}),
+        route_costs=MappingProxyType(route_costs),
+        objective=obj,
+        solve_time_s=solve_time,
+        iterations=iterations,
+        reconnected=reconnected,
+    )
+
+
+def _check_each_node_doable(
+    costs: Mapping[str, np.ndarray], visit_node: np.ndarray, node_names: Sequence[str], max_route_s: float | None
+) -> None:
+    """Name the first node no vehicle can do alone from its depot (within the horizon)."""
+    for g, name in enumerate(node_names):
+        visits = np.nonzero(visit_node == g)[0] + 1
+        best = np.inf
+        capable = False
+        for c in costs.values():
+            c = np.asarray(c, dtype=float)
+            there_back = c[0, visits] + c[visits, 0]
+            if np.any(np.isfinite(there_back)):
+                capable = True
+                best = min(best, float(np.min(there_back)))
+        if not capable:
+            raise InfeasibleError(f"task {name}: no vehicle is allowed to do it (check its 'vehicles' list)")
+        if max_route_s is not None and best > max_route_s + _TOL:
+            raise InfeasibleError(
+                f"task {name}: even alone, the fastest capable vehicle needs {best:.2f} s from home and back, "
+                f"over the horizon of {max_route_s:.2f} s"
+            )
+
+
+def _decompose(
+    vehicles: Sequence[str], d: np.ndarray, i: np.ndarray, j: np.ndarray
+) -> tuple[dict[str, list[int]], dict[str, list[list[int]]]]:
+    """Split chosen arcs into each vehicle's depot route (matrix indices) and its detached cycles."""
+    routes: dict[str, list[int]] = {}
+    cycles: dict[str, list[list[int]]] = {}
+    for k, name in enumerate(vehicles):
+        sel = d == k
+        succ = {int(a): int(b) for a, b in zip(i[sel], j[sel], strict=True)}
+        tour: list[int] = []
+        node = succ.get(0, 0)
+        while node != 0:
+            tour.append(node)
+            node = succ[node]
+        seen = set(tour) | {0}
+        subs: list[list[int]] = []
+        for start in sorted(succ):
+            if start in seen:
+                continue
+            cyc = [start]
+            seen.add(start)
+            node = succ[start]
+            while node != start:
+                cyc.append(node)
+                seen.add(node)
+                node = succ[node]
+            subs.append(cyc)
+        routes[name] = tour
+        cycles[name] = subs
+    return routes, cycles
+
+
+def _route_cost(c: np.ndarray, tour: Sequence[int]) -> float:
+    seq = [0, *tour, 0]
+    return float(sum(c[a, b] for a, b in zip(seq[:-1], seq[1:], strict=True))) if tour else 0.0
+
+
+def _splice(c: np.ndarray, tour: list[int], cycle: list[int]) -> list[int]:
+    """Insert a detached cycle into the tour where it costs least (any rotation, any gap)."""
+    best: tuple[float, list[int]] | None = None
+    for r in range(len(cycle)):
+        rot = cycle[r:] + cycle[:r]
+        for pos in range(len(tour) + 1):
+            cand = tour[:pos] + rot + tour[pos:]
+            cost = _route_cost(c, cand)
+            if best is None or cost < best[0]:
+                best = (cost, cand)
+    assert best is not None
+    return best[1]
+
+
+# --------------------------------------------------------------------------- scenario level
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """Who does which task, in which order (the MILP's answer).
+
+    Attributes:
+        sequences: vehicle -> ordered task names (``target:T1``, ``blade:blade1_front``, ...).
+        visits: vehicle -> the visits (nodes with their chosen variant) in flying order.
+        route_times_s: vehicle -> minimum route duration home to home [s]
+            (grid-snapped flights plus the minimum task times).
+        objective: MILP objective [s].
+        solve_time_s: HiGHS solve time summed over subtour iterations [s].
+        subtour_iterations: number of MILP solves.
+        reconnected: whether leftover subtours were spliced in (paper's fallback).
+    """
+
+    sequences: Mapping[str, tuple[str, ...]]
+    visits: Mapping[str, tuple[Visit, ...]]
+    route_times_s: Mapping[str, float]
+    objective: float
+    solve_time_s: float
+    subtour_iterations: int
+    reconnected: bool = False
+
+    @property
+    def makespan_s(self) -> float:
+        """The longest route [s]."""
+        return max(self.route_times_s.values(), default=0.0)
+
+
+@dataclass(frozen=True)
+class RoutingInstance:
+    """The explicit MILP data of a scenario (for the seed, tests and diagnostics).
+
+    Attributes:
+        visits: every visit variant.
+        node_names: every node, in order; ``visit_node[v]`` indexes it.
+        visit_node: node index of each visit.
+        costs: vehicle -> (1+V, 1+V) edge costs [s] (see :func:`solve_routing`).
+    """
+
+    visits: tuple[Visit, ...]
+    node_names: tuple[str, ...]
+    visit_node: tuple[int, ...]
+    costs: Mapping[str, np.ndarray]
+
+
+def routing_instance(scenario: Scenario, model: FlightModel | None = None) -> RoutingInstance:
+    """Build the graph and each vehicle's edge costs from the scenario."""
+    model = model or FlightModel(scenario)
+    visits = scenario_visits(scenario)
+    node_names = tuple(dict.fromkeys(v.node for v in visits))
+    index = {n: k for k, n in enumerate(node_names)}
+    visit_node = tuple(index[v.node] for v in visits)
+    dt = scenario.timing.dt_s
+    costs: dict[str, np.ndarray] = {}
+    for veh in scenario.vehicles:
+        n = len(visits)
+        c = np.full((n + 1, n + 1), np.inf)
+        inner = [model.visit_segments(v, veh) if can_do(v, veh) else None for v in visits]
+        entry = [s[0].profile.p0_enu_m if s else None for s in inner]
+        exit_ = [s[-1].profile.p1_enu_m if s else None for s in inner]
+        do = [sum(x.n_steps for x in s) if s else 0 for s in inner]
+        home = veh.home_enu_m
+        for a in range(n + 1):
+            if a > 0 and inner[a - 1] is None:
+                continue
+            src = home if a == 0 else exit_[a - 1]
+            assert src is not None
+            for b in range(n + 1):
+                if a == b or (b > 0 and inner[b - 1] is None):
+                    continue
+                if a > 0 and b > 0 and visit_node[a - 1] == visit_node[b - 1]:
+                    continue
+                dst = home if b == 0 else entry[b - 1]
+                assert dst is not None
+                steps = model.flight_steps(src, dst, veh) + (do[b - 1] if b > 0 else 0)
+                c[a, b] = steps * dt
+        costs[veh.name] = c
+    return RoutingInstance(visits, node_names, visit_node, MappingProxyType(costs))
+
+
+def assign_tasks(
+    scenario: Scenario,
+    *,
+    objective: Objective = Objective.BALANCED,
+    total_time_weight: float = 0.05,
+    model: FlightModel | None = None,
+    max_iterations: int = 30,
+) -> Assignment:
+    """Assign every task to a vehicle and order each vehicle's tasks (MILP (4)).
+
+    Every route must fit the horizon T_N, so the seed built from the
+    assignment (:func:`planning.seed.seed_plan`) always fits.
+
+    Raises:
+        InfeasibleError: naming the task no vehicle can do within the horizon,
+            or saying that no assignment fits all tasks.
+    """
+    inst = routing_instance(scenario, model)
+    if not inst.visits:
+        return Assignment(
+            MappingProxyType({v: () for v in scenario.vehicle_names}),
+            MappingProxyType({v: () for v in scenario.vehicle_names}),
+            MappingProxyType(dict.fromkeys(scenario.vehicle_names, 0.0)),
+            0.0, 0.0, 0,
+        )
+    sol = solve_routing(
+        inst.costs, inst.visit_node, inst.node_names,
+        max_route_s=scenario.timing.n_steps * scenario.timing.dt_s,
+        objective=objective, total_time_weight=total_time_weight, max_iterations=max_iterations,
+    )
+    visits = {v: tuple(inst.visits[k] for k in sol.routes[v]) for v in scenario.vehicle_names}
+    sequences = {v: tuple(itertools.chain.from_iterable(x.tasks for x in vis)) for v, vis in visits.items()}
+    return Assignment(
+        sequences=MappingProxyType(sequences),
+        visits=MappingProxyType(visits),
+        route_times_s=MappingProxyType(dict(sol.route_costs)),
+        objective=sol.objective,
+        solve_time_s=sol.solve_time_s,
+        subtour_iterations=sol.iterations,
+        reconnected=sol.reconnected,
+    )

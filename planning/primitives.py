@@ -1,0 +1,360 @@
+"""Minimum-time motion primitives for a double integrator with box limits.
+
+Each vehicle is a double integrator per ENU axis with symmetric bounds
+``|v_j| <= V_j`` and ``|a_j| <= A_j`` (the paper's model S^(j)). Two families
+of closed forms live here:
+
+* :func:`min_time_1d` / :func:`axis_min_time`: the classic rest-to-rest
+  minimum time of one axis (bang-bang when the distance is short, i.e. the
+  triangular profile; bang-coast-bang when the speed limit is reached, the
+  trapezoidal profile), and the max over the three axes.
+* :func:`straight_line_min_time` and :class:`GridProfile`: what the seed
+  actually flies. The vehicle moves on the straight segment ``p0 -> p1`` with
+  one trapezoidal profile of a path parameter ``s in [0, 1]``; axis ``j``
+  moves ``s * D_j``, so the path stays straight (which makes the obstacle
+  test of a segment exact) and every axis is slowed to the one that binds.
+  This is a 1D problem with effective limits ``min_j V_j/|D_j|`` and
+  ``min_j A_j/|D_j|``; it equals the per-axis max whenever the same axis
+  binds velocity and acceleration (e.g. equal limits on all axes).
+
+Why not the Mueller/Hehn/D'Andrea quintic segments the paper cites? They
+minimise jerk for a *fixed* duration and need a feasibility search for the
+time; for a double integrator under box limits the trapezoid is the exact
+minimum-time answer in closed form, and the seed only has to be feasible.
+
+:class:`GridProfile` additionally snaps the profile to the sampling grid: the
+acceleration switches only at sample instants, so the sampled seed satisfies
+the planner's discrete model ``p[k+1] = p[k] + v[k] dt + a[k] dt^2/2``
+exactly (zero multiple-shooting defects for the optimizer's warm start).
+
+:class:`Router` adds obstacle avoidance: a shortest path on the visibility
+graph of the corners (and edge midpoints) of the obstacle boxes inflated by a
+margin. The vehicle stops at each corner waypoint (rest-to-rest legs), which
+is slower than flying through but feasible by construction.
+
+All positions are [m; scenario ENU], times [s], limits [m/s], [m/s^2].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse.csgraph import shortest_path
+
+from planning.scenario import Box
+
+_EPS = 1e-12
+
+
+def min_time_1d(distance_m: float, max_velocity_mps: float, max_acceleration_mps2: float) -> float:
+    """Rest-to-rest minimum time [s] to travel ``|distance_m|`` on one axis.
+
+    Triangular profile (accelerate, decelerate) when the distance is shorter
+    than ``V^2/A``, where the speed limit is never reached: ``2 sqrt(D/A)``.
+    Trapezoidal profile otherwise (accelerate to ``V``, coast, decelerate):
+    ``D/V + V/A``.
+    """
+    d = abs(float(distance_m))
+    v, a = float(max_velocity_mps), float(max_acceleration_mps2)
+    if v <= 0 or a <= 0:
+        raise ValueError("velocity and acceleration limits must be positive")
+    if d <= v * v / a:
+        return 2.0 * math.sqrt(d / a)
+    return d / v + v / a
+
+
+def axis_min_time(
+    p0_enu_m: Sequence[float],
+    p1_enu_m: Sequence[float],
+    max_velocity_mps: Sequence[float],
+    max_acceleration_mps2: Sequence[float],
+) -> float:
+    """Rest-to-rest minimum time [s] with independent axes: the max over axes of :func:`min_time_1d`.
+
+    A lower bound of :func:`straight_line_min_time`, equal to it when the
+    same axis binds both limits.
+    """
+    return max(
+        min_time_1d(float(p1_enu_m[j]) - float(p0_enu_m[j]), max_velocity_mps[j], max_acceleration_mps2[j])
+        for j in range(3)
+    )
+
+
+def _effective_limits(
+    delta_m: np.ndarray, max_velocity_mps: Sequence[float], max_acceleration_mps2: Sequence[float]
+) -> tuple[float, float]:
+    """Limits of the path parameter s in [0, 1] so that every axis respects its own."""
+    v = np.asarray(max_velocity_mps, dtype=float)
+    a = np.asarray(max_acceleration_mps2, dtype=float)
+    moving = np.abs(delta_m) > _EPS
+    if not np.any(moving):
+        return math.inf, math.inf
+    d = np.abs(delta_m[moving])
+    return float(np.min(v[moving] / d)), float(np.min(a[moving] / d))
+
+
+def straight_line_min_time(
+    p0_enu_m: Sequence[float],
+    p1_enu_m: Sequence[float],
+    max_velocity_mps: Sequence[float],
+    max_acceleration_mps2: Sequence[float],
+) -> float:
+    """Rest-to-rest minimum time [s] along the straight segment, all axes synchronised."""
+    delta = np.asarray(p1_enu_m, dtype=float) - np.asarray(p0_enu_m, dtype=float)
+    v_s, a_s = _effective_limits(delta, max_velocity_mps, max_acceleration_mps2)
+    if math.isinf(v_s):
+        return 0.0
+    return min_time_1d(1.0, v_s, a_s)
+
+
+@dataclass(frozen=True)
+class GridProfile:
+    """A rest-to-rest straight-line trapezoid whose switches fall on the sample grid.
+
+    The path parameter accelerates for ``accel_steps`` samples, coasts, and
+    decelerates for ``accel_steps`` samples; ``n_steps`` intervals of ``dt_s``
+    in total (``accel_steps == 0`` only for a pure hold).
+
+    Attributes:
+        p0_enu_m: start [m; ENU].
+        p1_enu_m: end [m; ENU].
+        n_steps: duration in sampling intervals.
+        accel_steps: length of the acceleration (and deceleration) phase in intervals.
+        dt_s: sampling period [s].
+    """
+
+    p0_enu_m: tuple[float, float, float]
+    p1_enu_m: tuple[float, float, float]
+    n_steps: int
+    accel_steps: int
+    dt_s: float
+
+    @property
+    def duration_s(self) -> float:
+        """Duration [s]."""
+        return self.n_steps * self.dt_s
+
+    @property
+    def path_acceleration(self) -> float:
+        """Acceleration of the path parameter s [1/s^2] during the first phase."""
+        if self.accel_steps == 0:
+            return 0.0
+        m, n, h = self.accel_steps, self.n_steps, self.dt_s
+        return 1.0 / (m * (n - m) * h * h)
+
+    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """States at the ``n_steps + 1`` knots: position, velocity, acceleration, each (n+1, 3).
+
+        Acceleration row k is held over [t_k, t_k+1); the last row is zero
+        (the vehicle is at rest at ``p1``).
+        """
+        p0 = np.asarray(self.p0_enu_m, dtype=float)
+        delta = np.asarray(self.p1_enu_m, dtype=float) - p0
+        n, m, h = self.n_steps, self.accel_steps, self.dt_s
+        k = np.arange(n + 1, dtype=float)
+        if m == 0:
+            s = np.zeros(n + 1)
+            sd = np.zeros(n + 1)
+            sdd = np.zeros(n + 1)
+        else:
+            a = self.path_acceleration
+            t = k * h
+            t_acc = m * h
+            t_dec = (n - m) * h
+            t_end = n * h
+            v_c = a * t_acc
+            s = np.where(
+                t <= t_acc,
+                0.5 * a * t * t,
+                np.where(t <= t_dec, 0.5 * a * t_acc**2 + v_c * (t - t_acc), 1.0 - 0.5 * a * (t_end - t) ** 2),
+            )
+            sd = np.where(t <= t_acc, a * t, np.where(t <= t_dec, v_c, a * (t_end - t)))
+            sdd = np.where(k < m, a, np.where(k < n - m, 0.0, -a))
+            sdd[-1] = 0.0
+            s[-1], sd[-1] = 1.0, 0.0
+        pos = p0[None, :] + s[:, None] * delta[None, :]
+        vel = sd[:, None] * delta[None, :]
+        acc = sdd[:, None] * delta[None, :]
+        return pos, vel, acc
+
+
+def grid_profile(
+    p0_enu_m: Sequence[float],
+    p1_enu_m: Sequence[float],
+    max_velocity_mps: Sequence[float],
+    max_acceleration_mps2: Sequence[float],
+    dt_s: float,
+    min_steps: int = 0,
+) -> GridProfile:
+    """The shortest grid-snapped straight-line profile lasting at least ``min_steps`` intervals.
+
+    Among the feasible acceleration phases it takes the longest one (the
+    gentlest acceleration that still respects the speed limit), so a profile
+    stretched beyond its minimum duration flies smoothly rather than
+    bang-coast-bang.
+    """
+    p0 = tuple(float(x) for x in p0_enu_m)
+    p1 = tuple(float(x) for x in p1_enu_m)
+    delta = np.asarray(p1) - np.asarray(p0)
+    v_s, a_s = _effective_limits(delta, max_velocity_mps, max_acceleration_mps2)
+    if math.isinf(v_s):
+        return GridProfile(p0, p1, max(0, int(min_steps)), 0, dt_s)  # type: ignore[arg-type]
+    k_v = 1.0 / (v_s * dt_s)  # need n - m >= k_v
+    k_a = 1.0 / (a_s * dt_s * dt_s)  # need m (n - m) >= k_a
+    n = max(int(min_steps), int(math.ceil(min_time_1d(1.0, v_s, a_s) / dt_s - 1e-9)), 2)
+    while True:
+        disc = n * n - 4.0 * k_a
+        if disc >= 0:
+            m_lo = max(1, int(math.ceil((n - math.sqrt(disc)) / 2.0 - 1e-9)))
+            m_hi = min(n // 2, int(math.floor(n - k_v + 1e-9)))
+            # Guard the rounding tolerance: keep only phases that truly satisfy both limits.
+            while m_hi >= m_lo and (m_hi * (n - m_hi) < k_a * (1 - 1e-12) or n - m_hi < k_v * (1 - 1e-12)):
+                m_hi -= 1
+            if m_lo <= m_hi:
+                return GridProfile(p0, p1, n, m_hi, dt_s)  # type: ignore[arg-type]
+        n += 1
+
+
+# --------------------------------------------------------------------------- obstacles
+
+
+def segments_hit_boxes(
+    p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
+    """Whether each segment ``p0[i] -> p1[i]`` meets the open box ``(lo[i, b], hi[i, b])``.
+
+    Args:
+        p0, p1: (M, 3) segment ends [m; ENU].
+        lo, hi: (M, B, 3) or (B, 3) box corners [m; ENU].
+
+    Returns:
+        (M, B) booleans (slab test; touching the boundary does not count).
+    """
+    p0 = np.asarray(p0, dtype=float)[:, None, :]
+    d = np.asarray(p1, dtype=float)[:, None, :] - p0
+    lo = np.broadcast_to(lo, (p0.shape[0],) + np.shape(lo)[-2:])
+    hi = np.broadcast_to(hi, (p0.shape[0],) + np.shape(hi)[-2:])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_a = (lo - p0) / d
+        t_b = (hi - p0) / d
+    t_in = np.minimum(t_a, t_b)
+    t_out = np.maximum(t_a, t_b)
+    parallel = np.abs(d) < _EPS
+    inside_slab = (p0 > lo) & (p0 < hi)
+    t_in = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), t_in)
+    t_out = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), t_out)
+    enter = np.max(t_in, axis=2)
+    leave = np.min(t_out, axis=2)
+    lo_t = np.maximum(enter, 0.0)
+    hi_t = np.minimum(leave, 1.0)
+    return np.asarray(hi_t - lo_t > 1e-9, dtype=bool)
+
+
+class Router:
+    """Obstacle-avoiding waypoint paths between points of one scenario (built once, queried many times).
+
+    The free space is the workspace minus the obstacle boxes inflated by
+    ``margin_m``. A straight segment is used when it is free; otherwise the
+    shortest (by length) path on the visibility graph of the inflated boxes'
+    corners and edge midpoints (pushed ``clearance_m`` further out). An
+    endpoint that lies within ``margin_m`` of an obstacle (a target hugging
+    the tower) is allowed: that obstacle is then tested without inflation for
+    the segments touching that endpoint. When no free path exists the
+    straight segment is returned (the optimizer has to repair it).
+    """
+
+    def __init__(
+        self,
+        workspace: Box,
+        obstacles: Sequence[Box],
+        margin_m: float = 0.3,
+        clearance_m: float = 0.05,
+    ) -> None:
+        self._lo = np.asarray([b.lo for b in obstacles], dtype=float).reshape(-1, 3)
+        self._hi = np.asarray([b.hi for b in obstacles], dtype=float).reshape(-1, 3)
+        self._margin = float(margin_m)
+        self._corners = self._candidates(workspace, margin_m + clearance_m)
+        n = self._corners.shape[0]
+        ii, jj = np.triu_indices(n, k=1)
+        free = ~self._blocked(self._corners[ii], self._corners[jj])
+        length = np.linalg.norm(self._corners[jj] - self._corners[ii], axis=1)
+        graph = np.zeros((n + 2, n + 2))
+        graph[ii[free], jj[free]] = np.maximum(length[free], 1e-9)
+        self._graph = graph + graph.T
+        self._cache: dict[tuple[tuple[float, ...], tuple[float, ...]], tuple[tuple[float, float, float], ...]] = {}
+
+    def _candidates(self, workspace: Box, pad: float) -> np.ndarray:
+        if self._lo.shape[0] == 0:
+            return np.zeros((0, 3))
+        pts: list[np.ndarray] = []
+        for lo, hi in zip(self._lo - pad, self._hi + pad, strict=True):
+            mid = (lo + hi) / 2
+            levels = np.stack([lo, mid, hi])  # 3 levels per axis -> corners, edge and face midpoints
+            grid = np.array(np.meshgrid(levels[:, 0], levels[:, 1], levels[:, 2], indexing="ij")).reshape(3, -1).T
+            pts.append(grid)
+        cand = np.vstack(pts)
+        ws_lo, ws_hi = np.asarray(workspace.lo) + 1e-6, np.asarray(workspace.hi) - 1e-6
+        in_ws = np.all((cand >= ws_lo) & (cand <= ws_hi), axis=1)
+        inside_obstacle = np.any(
+            np.all((cand[:, None, :] > self._lo - self._margin) & (cand[:, None, :] < self._hi + self._margin), axis=2),
+            axis=1,
+        )
+        return np.unique(cand[in_ws & ~inside_obstacle], axis=0)
+
+    def _blocked(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(M,) whether segment a[i] -> b[i] enters an (inflated) obstacle."""
+        if self._lo.shape[0] == 0 or a.shape[0] == 0:
+            return np.zeros(a.shape[0], dtype=bool)
+        m = self._margin
+        lo_m, hi_m = self._lo - m, self._hi + m
+        near_a = np.all((a[:, None, :] > lo_m) & (a[:, None, :] < hi_m), axis=2)
+        near_b = np.all((b[:, None, :] > lo_m) & (b[:, None, :] < hi_m), axis=2)
+        relax = (near_a | near_b)[:, :, None]
+        lo = np.where(relax, self._lo[None], lo_m[None])
+        hi = np.where(relax, self._hi[None], hi_m[None])
+        return np.any(segments_hit_boxes(a, b, lo, hi), axis=1)
+
+    def path(
+        self, a: Sequence[float], b: Sequence[float]
+    ) -> tuple[tuple[float, float, float], ...]:
+        """Waypoints [m; ENU] from ``a`` to ``b``, both included (cached)."""
+        key = (tuple(float(x) for x in a), tuple(float(x) for x in b))
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        out = self._search(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+        self._cache[key] = out
+        return out
+
+    def _search(self, a: np.ndarray, b: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+        direct = (_vec(a), _vec(b))
+        if np.allclose(a, b) or self.is_free(a, b) or self._corners.shape[0] == 0:
+            return direct
+        n = self._corners.shape[0]
+        graph = self._graph.copy()
+        for col, p in ((n, a), (n + 1, b)):
+            rep = np.repeat(p[None, :], n, axis=0)
+            free = ~self._blocked(rep, self._corners)
+            dist = np.linalg.norm(self._corners - p[None, :], axis=1)
+            graph[col, :n] = np.where(free, np.maximum(dist, 1e-9), 0.0)
+            graph[:n, col] = graph[col, :n]
+        dist_from_a, pred = shortest_path(graph, method="D", directed=False, return_predecessors=True,
+                                          indices=n)
+        if not math.isfinite(float(dist_from_a[n + 1])):
+            return direct
+        chain = [n + 1]
+        while chain[-1] != n:
+            chain.append(int(pred[chain[-1]]))
+        nodes = np.vstack([self._corners, a[None, :], b[None, :]])
+        return tuple(_vec(nodes[k]) for k in reversed(chain))
+
+    def is_free(self, a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> bool:
+        """Whether the straight segment a -> b avoids every inflated obstacle."""
+        return not bool(self._blocked(np.asarray([a], float), np.asarray([b], float))[0])
+
+
+def _vec(a: np.ndarray) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
