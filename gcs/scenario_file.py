@@ -1,0 +1,95 @@
+"""Read a scenario file (YAML) into a validated :class:`~planning.scenario.Scenario`.
+
+Reading is the shell's job; validation is :func:`planning.scenario_schema.parse_scenario`.
+Every failure -- a missing or unreadable file, a YAML syntax error (with its
+line and column), a key written twice, an invalid scenario -- is a
+:class:`~planning.errors.ScenarioError` whose one-line message starts with the
+file name.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from planning.errors import ScenarioError
+from planning.scenario import Scenario
+from planning.scenario_schema import parse_scenario
+
+__all__ = ["load_scenario", "read_scenario_mapping"]
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key written twice in one mapping.
+
+    Plain ``safe_load`` keeps the last value silently, which hides typos such as
+    two ``max_velocity`` lines in one vehicle.
+    """
+
+
+def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+    loader.flatten_mapping(node)
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+        try:
+            hash(key)
+        except TypeError:
+            continue  # the base constructor reports unhashable keys itself
+        line = key_node.start_mark.line + 1
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None,
+                f"key {key!r} is written twice (first on line {seen[key]})",
+                key_node.start_mark)
+        seen[key] = line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def read_scenario_mapping(path: str | os.PathLike[str]) -> Any:
+    """The parsed YAML of ``path`` (not yet validated).
+
+    Raises:
+        ScenarioError: the file is missing, unreadable, not UTF-8, or not valid YAML.
+    """
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError("", "no such file", source) from None
+    except IsADirectoryError:
+        raise ScenarioError("", "is a directory, not a scenario file", source) from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError("", f"not a UTF-8 text file ({exc.reason} at byte {exc.start})",
+                            source) from None
+    except OSError as exc:
+        raise ScenarioError("", f"cannot read: {exc.strerror or exc}", source) from None
+    try:
+        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 -- a SafeLoader subclass
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        what = " ".join(str(p) for p in (exc.context, exc.problem) if p)
+        raise ScenarioError("", f"{where}YAML syntax error: {' '.join(what.split())}",
+                            source) from None
+    except yaml.YAMLError as exc:
+        raise ScenarioError("", f"YAML syntax error: {' '.join(str(exc).split())}", source) from None
+    if data is None:
+        raise ScenarioError("", "the file is empty; a scenario needs at least the keys "
+                            "name, timing, workspace, vehicles, safety", source)
+    return data
+
+
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """Read and validate the scenario file at ``path``.
+
+    Raises:
+        ScenarioError: anything wrong with the file, as one line ``FILE: key.path: reason``.
+    """
+    return parse_scenario(read_scenario_mapping(path), str(path))
