@@ -1,0 +1,732 @@
+"""Autopilot personalities (PX4, ArduCopter): modes, arming, commands, failsafes, AUTO missions.
+
+The :class:`AutopilotLogic` decides, every physics step, which
+:class:`~mavlink_bridge.sim.vehicle.Setpoint` the vehicle's controller tracks.
+The rules that matter to a ground station follow the real firmware:
+
+* PX4 enters OFFBOARD only if setpoints have streamed above 2 Hz for the whole
+  last second (a gap of 0.5 s or more anywhere in that second refuses the
+  switch). If setpoints then stop for longer than ``COM_OF_LOSS_T`` it fails
+  safe: it holds (AUTO.LOITER) for ``COM_FAIL_ACT_T`` seconds and then takes
+  the ``COM_OBL_RC_ACT`` action (default here 4, land).
+* ArduCopter in GUIDED ignores position targets until it is armed and has
+  taken off with ``MAV_CMD_NAV_TAKEOFF``; velocity/acceleration targets time
+  out after ``GUID_TIMEOUT`` (the vehicle then stops and holds).
+* Both disarm by themselves after landing, and after arming without taking off.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, TypeAlias
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from mavlink_bridge.sim.geo import HomeGeo
+from mavlink_bridge.sim.mission import MissionItem, MissionServer
+from mavlink_bridge.sim.params import ParamEncoding, ParamSpec, ParamStore
+from mavlink_bridge.sim.vehicle import Limits, PointMass, Setpoint
+from planning.scenario import Autopilot
+
+# pymavlink messages carry their fields as dynamic attributes.
+Message: TypeAlias = Any
+
+FORCE_ARM_MAGIC = 21196
+"""param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in flight."""
+
+_STREAM_WINDOW_S = 1.0
+_STREAM_MAX_GAP_S = 0.5  # "above 2 Hz"
+_REACHED_ALT_M = 0.3
+_GROUND_ALT_M = 0.05
+
+
+class Behaviour(enum.Enum):
+    """What the vehicle does in a mode."""
+
+    HOLD = "hold"
+    TAKEOFF = "takeoff"
+    LAND = "land"
+    RTL = "rtl"
+    OFFBOARD = "offboard"
+    MISSION = "mission"
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One flight mode: its name, HEARTBEAT ``custom_mode`` and behaviour."""
+
+    name: str
+    custom_mode: int
+    behaviour: Behaviour
+
+
+def _px4_mode(name: str, main: int, sub: int, behaviour: Behaviour) -> Mode:
+    return Mode(name, (main << 16) | (sub << 24), behaviour)
+
+
+_PX4_MODES = (
+    _px4_mode("MANUAL", 1, 0, Behaviour.HOLD),
+    _px4_mode("ALTCTL", 2, 0, Behaviour.HOLD),
+    _px4_mode("POSCTL", 3, 0, Behaviour.HOLD),
+    _px4_mode("AUTO.READY", 4, 1, Behaviour.HOLD),
+    _px4_mode("AUTO.TAKEOFF", 4, 2, Behaviour.TAKEOFF),
+    _px4_mode("AUTO.LOITER", 4, 3, Behaviour.HOLD),
+    _px4_mode("AUTO.MISSION", 4, 4, Behaviour.MISSION),
+    _px4_mode("AUTO.RTL", 4, 5, Behaviour.RTL),
+    _px4_mode("AUTO.LAND", 4, 6, Behaviour.LAND),
+    _px4_mode("ACRO", 5, 0, Behaviour.HOLD),
+    _px4_mode("OFFBOARD", 6, 0, Behaviour.OFFBOARD),
+    _px4_mode("STABILIZED", 7, 0, Behaviour.HOLD),
+)
+
+_ARDUCOPTER_MODES = (
+    Mode("STABILIZE", 0, Behaviour.HOLD),
+    Mode("ACRO", 1, Behaviour.HOLD),
+    Mode("ALT_HOLD", 2, Behaviour.HOLD),
+    Mode("AUTO", 3, Behaviour.MISSION),
+    Mode("GUIDED", 4, Behaviour.OFFBOARD),
+    Mode("LOITER", 5, Behaviour.HOLD),
+    Mode("RTL", 6, Behaviour.RTL),
+    Mode("LAND", 9, Behaviour.LAND),
+    Mode("POSHOLD", 16, Behaviour.HOLD),
+    Mode("BRAKE", 17, Behaviour.HOLD),
+)
+
+
+@dataclass(frozen=True)
+class Personality:
+    """What differs between the firmwares, as data.
+
+    Attributes:
+        kind: which firmware.
+        mav_autopilot: HEARTBEAT ``autopilot`` (MAV_AUTOPILOT_*).
+        modes: every mode it knows.
+        boot_mode, hold_mode, takeoff_mode, land_mode, rtl_mode, mission_mode,
+            offboard_mode: names of the modes with those roles.
+        no_arm_modes: modes in which arming is refused.
+        encoding: integer parameter encoding.
+    """
+
+    kind: Autopilot
+    mav_autopilot: int
+    modes: tuple[Mode, ...]
+    boot_mode: str
+    hold_mode: str
+    takeoff_mode: str
+    land_mode: str
+    rtl_mode: str
+    mission_mode: str
+    offboard_mode: str
+    no_arm_modes: frozenset[str]
+    encoding: ParamEncoding
+
+    def mode(self, name: str) -> Mode:
+        """The mode called ``name``."""
+        for m in self.modes:
+            if m.name == name:
+                return m
+        raise KeyError(f"{self.kind.value} has no mode {name!r}")
+
+    def mode_by_custom(self, custom_mode: int) -> Mode | None:
+        """The mode whose HEARTBEAT ``custom_mode`` this is, if any."""
+        for m in self.modes:
+            if m.custom_mode == custom_mode:
+                return m
+        return None
+
+    def mode_from_set_mode(self, main_or_custom: float, sub: float) -> Mode | None:
+        """Decode DO_SET_MODE param2/param3 (PX4 main/sub; ArduPilot custom mode number)."""
+        if not (math.isfinite(main_or_custom)):
+            return None
+        if self.kind is Autopilot.PX4:
+            main = int(main_or_custom)
+            sub_i = int(sub) if math.isfinite(sub) else 0
+            if main == 4 and sub_i == 0:
+                sub_i = 3  # AUTO without a sub mode means hold
+            return self.mode_by_custom((main << 16) | (sub_i << 24))
+        return self.mode_by_custom(int(main_or_custom))
+
+
+PX4 = Personality(
+    kind=Autopilot.PX4,
+    mav_autopilot=mavlink.MAV_AUTOPILOT_PX4,
+    modes=_PX4_MODES,
+    boot_mode="AUTO.LOITER",
+    hold_mode="AUTO.LOITER",
+    takeoff_mode="AUTO.TAKEOFF",
+    land_mode="AUTO.LAND",
+    rtl_mode="AUTO.RTL",
+    mission_mode="AUTO.MISSION",
+    offboard_mode="OFFBOARD",
+    no_arm_modes=frozenset({"AUTO.LAND", "AUTO.RTL"}),
+    encoding=ParamEncoding.BYTEWISE,
+)
+
+ARDUPILOT = Personality(
+    kind=Autopilot.ARDUPILOT,
+    mav_autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+    modes=_ARDUCOPTER_MODES,
+    boot_mode="STABILIZE",
+    hold_mode="LOITER",
+    takeoff_mode="GUIDED",
+    land_mode="LAND",
+    rtl_mode="RTL",
+    mission_mode="AUTO",
+    offboard_mode="GUIDED",
+    no_arm_modes=frozenset({"AUTO", "RTL", "LAND", "BRAKE"}),
+    encoding=ParamEncoding.C_CAST,
+)
+
+
+def personality(kind: Autopilot) -> Personality:
+    """The personality of firmware ``kind``."""
+    return PX4 if kind is Autopilot.PX4 else ARDUPILOT
+
+
+def param_specs(kind: Autopilot, limits: Limits, system_id: int) -> list[ParamSpec]:
+    """The simulated parameters of ``kind``, defaults derived from the vehicle's ``limits``.
+
+    Speed/acceleration parameters cap the physical ``limits`` (they default to
+    them, so they change nothing until lowered).
+    """
+    vxy = max(limits.max_velocity_mps[:2])
+    vz = limits.max_velocity_mps[2]
+    axy = max(limits.max_acceleration_mps2[:2])
+    az = limits.max_acceleration_mps2[2]
+    if kind is Autopilot.PX4:
+        return [
+            ParamSpec("MAV_SYS_ID", system_id, is_int=True, lo=1, hi=255),
+            ParamSpec("COM_OF_LOSS_T", 1.0, lo=0.0, hi=60.0),
+            ParamSpec("COM_OBL_RC_ACT", 4, is_int=True, lo=0, hi=7),
+            ParamSpec("COM_FAIL_ACT_T", 5.0, lo=0.0, hi=25.0),
+            ParamSpec("COM_DISARM_LAND", 2.0, lo=-1.0, hi=20.0),
+            ParamSpec("COM_DISARM_PRFLT", 10.0, lo=-1.0, hi=20.0),
+            ParamSpec("MIS_TAKEOFF_ALT", 2.5, lo=0.0, hi=100.0),
+            ParamSpec("MPC_XY_VEL_MAX", vxy, lo=0.0, hi=20.0),
+            ParamSpec("MPC_XY_CRUISE", min(5.0, vxy), lo=0.0, hi=20.0),
+            ParamSpec("MPC_Z_VEL_MAX_UP", vz, lo=0.5, hi=8.0),
+            ParamSpec("MPC_Z_VEL_MAX_DN", vz, lo=0.5, hi=4.0),
+            ParamSpec("MPC_ACC_HOR_MAX", axy, lo=2.0, hi=15.0),
+            ParamSpec("MPC_ACC_UP_MAX", az, lo=1.0, hi=15.0),
+            ParamSpec("MPC_LAND_SPEED", min(0.7, vz), lo=0.6, hi=4.0),
+            ParamSpec("NAV_ACC_RAD", 2.0, lo=0.05, hi=200.0),
+            ParamSpec("RTL_RETURN_ALT", 10.0, lo=0.0, hi=150.0),
+        ]
+    return [
+        ParamSpec("SYSID_THISMAV", system_id, is_int=True, lo=1, hi=255),
+        ParamSpec("GUID_TIMEOUT", 3.0, lo=0.1, hi=5.0),
+        ParamSpec("DISARM_DELAY", 10, is_int=True, lo=0, hi=127),
+        ParamSpec("WPNAV_SPEED", round(min(5.0, vxy) * 100), lo=20, hi=2000),
+        ParamSpec("WPNAV_SPEED_UP", round(vz * 100), lo=10, hi=1000),
+        ParamSpec("WPNAV_SPEED_DN", round(vz * 100), lo=10, hi=500),
+        ParamSpec("WPNAV_ACCEL", round(axy * 100), lo=50, hi=1500),
+        ParamSpec("WPNAV_RADIUS", 200, lo=5, hi=1000),
+        ParamSpec("LAND_SPEED", round(min(0.5, vz) * 100), lo=30, hi=200),
+        ParamSpec("RTL_ALT", 1000, is_int=True, lo=200, hi=300000),
+        ParamSpec("PILOT_TKOFF_ALT", 0, lo=0, hi=1000),
+    ]
+
+
+@dataclass(frozen=True)
+class _Target:
+    """The internal autopilot target of HOLD/TAKEOFF/RTL/MISSION [m; NED]."""
+
+    pos_ned_m: tuple[float, float, float]
+    yaw_ned_rad: float | None = None
+
+
+class AutopilotLogic:
+    """Flight logic of one vehicle: modes, arming, commands, failsafes, missions.
+
+    Args:
+        pers: the firmware personality.
+        params: the vehicle's parameters (read every step, so a PARAM_SET acts at once).
+        mission: the vehicle's mission store.
+        body: the point mass it flies.
+        geo: WGS84 position of the local origin.
+        physical_limits: the airframe's own limits (parameters can only lower them).
+    """
+
+    def __init__(
+        self,
+        pers: Personality,
+        params: ParamStore,
+        mission: MissionServer,
+        body: PointMass,
+        geo: HomeGeo,
+        physical_limits: Limits,
+    ) -> None:
+        self.pers = pers
+        self.params = params
+        self.mission = mission
+        self.body = body
+        self.geo = geo
+        self.physical_limits = physical_limits
+        self.outbox: list[Message] = []
+        """Messages the logic wants sent (MISSION_ITEM_REACHED, STATUSTEXT); drained by the node."""
+        self.counters = {"setpoints": 0, "setpoints_ignored": 0, "failsafes": 0}
+        mission.on_change = self._mission_changed
+        self.reset(0.0)
+
+    # ----------------------------------------------------------------- state
+    def reset(self, now_s: float) -> None:
+        """Boot state: disarmed, boot mode, no setpoints (used at start and on reboot)."""
+        self.armed = False
+        self.mode = self.pers.mode(self.pers.boot_mode)
+        self.failsafe_since_s: float | None = None
+        self._sp_times: deque[float] = deque()
+        self._last_sp: Setpoint | None = None
+        self._last_sp_s = -math.inf
+        self._target: _Target | None = None
+        self._guided_airborne = False
+        self._landed_since_s: float | None = now_s
+        self._has_flown = False
+        self._armed_at_s = now_s
+        self._cruise_mps: float | None = None
+        self._mission_phase_s: float | None = None
+        self._mission_done = False
+        self.landed = True
+
+    @property
+    def system_status(self) -> int:
+        """HEARTBEAT ``system_status`` (MAV_STATE_*)."""
+        if self.failsafe_since_s is not None:
+            return mavlink.MAV_STATE_CRITICAL
+        return mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+
+    @property
+    def landed_state(self) -> int:
+        """EXTENDED_SYS_STATE ``landed_state`` (MAV_LANDED_STATE_*)."""
+        if self.landed:
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        b = self.mode.behaviour
+        if b is Behaviour.TAKEOFF and self._target is not None:
+            if self.body.state.pos_ned_m[2] > self._target.pos_ned_m[2] + _REACHED_ALT_M:
+                return mavlink.MAV_LANDED_STATE_TAKEOFF
+        if b is Behaviour.LAND:
+            return mavlink.MAV_LANDED_STATE_LANDING
+        return mavlink.MAV_LANDED_STATE_IN_AIR
+
+    def _p(self, name: str) -> float:
+        return self.params.get(name)
+
+    def limits(self) -> Limits:
+        """The controller limits in force: the airframe's, capped by parameters."""
+        v = list(self.physical_limits.max_velocity_mps)
+        a = list(self.physical_limits.max_acceleration_mps2)
+        if self.pers.kind is Autopilot.PX4:
+            vxy, vz = self._p("MPC_XY_VEL_MAX"), min(self._p("MPC_Z_VEL_MAX_UP"), self._p("MPC_Z_VEL_MAX_DN"))
+            axy, az = self._p("MPC_ACC_HOR_MAX"), self._p("MPC_ACC_UP_MAX")
+        else:
+            vxy = 1e9
+            vz = min(self._p("WPNAV_SPEED_UP"), self._p("WPNAV_SPEED_DN")) / 100.0
+            axy, az = self._p("WPNAV_ACCEL") / 100.0, 1e9
+        caps_v = (vxy, vxy, vz)
+        caps_a = (axy, axy, az)
+        return Limits(
+            tuple(max(1e-3, min(v[i], caps_v[i])) for i in range(3)),  # type: ignore[arg-type]
+            tuple(max(1e-3, min(a[i], caps_a[i])) for i in range(3)),  # type: ignore[arg-type]
+            self.physical_limits.max_yaw_rate_rps,
+        )
+
+    def _cruise_speed(self) -> float:
+        if self._cruise_mps is not None:
+            return self._cruise_mps
+        if self.pers.kind is Autopilot.PX4:
+            return self._p("MPC_XY_CRUISE")
+        return self._p("WPNAV_SPEED") / 100.0
+
+    def _land_speed(self) -> float:
+        if self.pers.kind is Autopilot.PX4:
+            return self._p("MPC_LAND_SPEED")
+        return self._p("LAND_SPEED") / 100.0
+
+    def _pos(self) -> tuple[float, float, float]:
+        p = self.body.state.pos_ned_m
+        return float(p[0]), float(p[1]), float(p[2])
+
+    def _hold_here(self) -> None:
+        self._target = _Target(self._pos(), self.body.state.yaw_ned_rad)
+
+    # ----------------------------------------------------------------- modes
+    def _enter(self, mode: Mode, now_s: float) -> None:
+        previous = self.mode
+        self.mode = mode
+        self._mission_phase_s = None
+        if mode.behaviour in (Behaviour.HOLD, Behaviour.RTL) or (
+            mode.behaviour is Behaviour.OFFBOARD and self.pers.kind is Autopilot.ARDUPILOT
+        ):
+            if previous is not mode or self._target is None:
+                self._hold_here()
+        if mode.behaviour is Behaviour.RTL:
+            self._rtl_phase = "climb"
+        if mode.behaviour is Behaviour.MISSION:
+            self._mission_done = False
+            if self.pers.kind is Autopilot.ARDUPILOT and self.mission.current_seq == 0:
+                self.mission.set_current(1)  # ArduPilot's item 0 is home
+
+    def set_mode(self, mode: Mode, now_s: float) -> int:
+        """A mode change requested by a ground station; returns MAV_RESULT_*."""
+        b = mode.behaviour
+        if b is Behaviour.OFFBOARD and self.pers.kind is Autopilot.PX4 and not self.setpoint_stream_ok(now_s):
+            return mavlink.MAV_RESULT_DENIED
+        if b is Behaviour.MISSION and not self._mission_items():
+            return mavlink.MAV_RESULT_DENIED
+        if b is Behaviour.TAKEOFF and not self.armed:
+            return mavlink.MAV_RESULT_DENIED
+        self.failsafe_since_s = None
+        if b is Behaviour.TAKEOFF:
+            self._start_takeoff(math.nan, now_s)
+            return mavlink.MAV_RESULT_ACCEPTED
+        self._enter(mode, now_s)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _mission_items(self) -> tuple[MissionItem, ...]:
+        items = self.mission.items
+        if self.pers.kind is Autopilot.ARDUPILOT:
+            return items[1:]
+        return items
+
+    def _mission_changed(self) -> None:
+        self._mission_phase_s = None
+        self._mission_done = False
+
+    # ----------------------------------------------------------------- setpoints
+    def setpoint_stream_ok(self, now_s: float) -> bool:
+        """Whether setpoints have streamed above 2 Hz for the whole last second."""
+        times = [t for t in self._sp_times if t > now_s - _STREAM_WINDOW_S - _STREAM_MAX_GAP_S]
+        if not times or times[0] > now_s - _STREAM_WINDOW_S:
+            return False
+        points = times + [now_s]
+        return all(b - a < _STREAM_MAX_GAP_S for a, b in zip(points, points[1:], strict=False))
+
+    def on_setpoint(self, sp: Setpoint, now_s: float) -> None:
+        """A SET_POSITION_TARGET_* arrived (already converted to local NED)."""
+        self.counters["setpoints"] += 1
+        self._sp_times.append(now_s)
+        while self._sp_times and self._sp_times[0] < now_s - 3.0:
+            self._sp_times.popleft()
+        if self.pers.kind is Autopilot.ARDUPILOT:
+            if self.mode.behaviour is not Behaviour.OFFBOARD or not (self.armed and self._guided_airborne):
+                self.counters["setpoints_ignored"] += 1
+                return
+            if sp.pos_ned_m is not None and not any(math.isnan(x) for x in sp.pos_ned_m):
+                self._target = _Target(sp.pos_ned_m, sp.yaw_ned_rad)
+        self._last_sp = sp
+        self._last_sp_s = now_s
+
+    # ----------------------------------------------------------------- commands
+    def arm(self, arm: bool, force: bool, now_s: float) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM; returns MAV_RESULT_*."""
+        if arm:
+            if self.armed:
+                return mavlink.MAV_RESULT_ACCEPTED
+            if self.mode.name in self.pers.no_arm_modes and not force:
+                return mavlink.MAV_RESULT_DENIED
+            if self.pers.kind is Autopilot.PX4 and self.mode.behaviour is Behaviour.MISSION and not self._mission_items():
+                return mavlink.MAV_RESULT_DENIED
+            if not self.body.state.on_ground and not force:
+                return mavlink.MAV_RESULT_DENIED
+            self.armed = True
+            self._armed_at_s = now_s
+            self._landed_since_s = now_s
+            self._has_flown = False
+            self._guided_airborne = False
+            self._hold_here()
+            return mavlink.MAV_RESULT_ACCEPTED
+        if not self.armed:
+            return mavlink.MAV_RESULT_ACCEPTED
+        if not self.landed and not force:
+            return mavlink.MAV_RESULT_DENIED
+        self._disarm()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _disarm(self) -> None:
+        self.armed = False
+        self._guided_airborne = False
+        self.failsafe_since_s = None
+        if self.pers.kind is Autopilot.PX4 and self.mode.behaviour in (Behaviour.LAND, Behaviour.TAKEOFF):
+            self.mode = self.pers.mode(self.pers.hold_mode)
+
+    def takeoff(self, alt_param_m: float, now_s: float) -> int:
+        """MAV_CMD_NAV_TAKEOFF (param7: PX4 AMSL altitude or NaN; ArduPilot relative altitude)."""
+        if not self.armed:
+            return mavlink.MAV_RESULT_DENIED
+        if self.pers.kind is Autopilot.ARDUPILOT:
+            if self.mode.behaviour is not Behaviour.OFFBOARD or not self.landed:
+                return mavlink.MAV_RESULT_DENIED
+            if not math.isfinite(alt_param_m) or alt_param_m <= 0:
+                return mavlink.MAV_RESULT_DENIED
+        self.failsafe_since_s = None
+        self._start_takeoff(alt_param_m, now_s)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _start_takeoff(self, alt_param_m: float, now_s: float) -> None:
+        n, e, _ = self._pos()
+        yaw = self.body.state.yaw_ned_rad
+        if self.pers.kind is Autopilot.PX4:
+            if math.isfinite(alt_param_m):
+                rel = alt_param_m - self.geo.alt_amsl_m
+            else:
+                rel = self._p("MIS_TAKEOFF_ALT")
+            self.mode = self.pers.mode(self.pers.takeoff_mode)
+        else:
+            rel = alt_param_m
+            self._guided_airborne = True
+        self._target = _Target((n, e, -max(rel, 0.5)), yaw)
+
+    def land(self, now_s: float) -> int:
+        """MAV_CMD_NAV_LAND."""
+        self.failsafe_since_s = None
+        self._enter(self.pers.mode(self.pers.land_mode), now_s)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def rtl(self, now_s: float) -> int:
+        """MAV_CMD_NAV_RETURN_TO_LAUNCH."""
+        self.failsafe_since_s = None
+        self._enter(self.pers.mode(self.pers.rtl_mode), now_s)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def start_mission(self, now_s: float) -> int:
+        """MAV_CMD_MISSION_START."""
+        return self.set_mode(self.pers.mode(self.pers.mission_mode), now_s)
+
+    def change_speed(self, speed_mps: float) -> int:
+        """MAV_CMD_DO_CHANGE_SPEED (param2 [m/s]; -1 keeps it)."""
+        if speed_mps > 0 and math.isfinite(speed_mps):
+            self._cruise_mps = speed_mps
+        elif speed_mps != -1:
+            return mavlink.MAV_RESULT_DENIED
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    # ----------------------------------------------------------------- step
+    def step(self, now_s: float) -> Setpoint | None:
+        """Apply failsafes and auto-disarm; return what the controller should track."""
+        if not self.armed:
+            self.landed = self.body.state.on_ground
+            return None
+        self._check_offboard_loss(now_s)
+        sp = self._behaviour_setpoint(now_s)
+        wants_up = sp is not None and self.body.velocity_command(sp)[2] < -0.05
+        self.landed = self.body.state.on_ground and not wants_up
+        if not self.landed:
+            self._has_flown = True
+            self._landed_since_s = None
+        elif self._landed_since_s is None:
+            self._landed_since_s = now_s
+        self._auto_disarm(now_s)
+        return sp if self.armed else None
+
+    def _auto_disarm(self, now_s: float) -> None:
+        if self._landed_since_s is None:
+            return
+        landed_for = now_s - self._landed_since_s
+        if self.pers.kind is Autopilot.PX4:
+            delay = self._p("COM_DISARM_LAND") if self._has_flown else self._p("COM_DISARM_PRFLT")
+        else:
+            delay = 1.0 if self.mode.behaviour is Behaviour.LAND and self._has_flown else self._p("DISARM_DELAY")
+        if delay > 0 and landed_for >= delay:
+            self._disarm()
+
+    def _check_offboard_loss(self, now_s: float) -> None:
+        if self.pers.kind is Autopilot.PX4:
+            if self.mode.behaviour is Behaviour.OFFBOARD and now_s - self._last_sp_s > self._p("COM_OF_LOSS_T"):
+                self.counters["failsafes"] += 1
+                self._enter(self.pers.mode(self.pers.hold_mode), now_s)
+                self.failsafe_since_s = now_s
+                self.outbox.append(_statustext("Failsafe: offboard signal lost, holding"))
+            if self.failsafe_since_s is not None and self.mode.name == self.pers.hold_mode:
+                if now_s - self.failsafe_since_s >= self._p("COM_FAIL_ACT_T"):
+                    self._failsafe_action(now_s)
+        elif self.mode.behaviour is Behaviour.OFFBOARD and self._last_sp is not None:
+            sp = self._last_sp
+            has_pos = sp.pos_ned_m is not None and not any(math.isnan(x) for x in sp.pos_ned_m)
+            if not has_pos and now_s - self._last_sp_s > self._p("GUID_TIMEOUT"):
+                self._last_sp = None
+                self._hold_here()
+
+    def _failsafe_action(self, now_s: float) -> None:
+        action = int(self._p("COM_OBL_RC_ACT"))
+        self.failsafe_since_s = None
+        if action == 3:
+            self._enter(self.pers.mode(self.pers.rtl_mode), now_s)
+        elif action == 4:
+            self._enter(self.pers.mode(self.pers.land_mode), now_s)
+        elif action in (6, 7):
+            self._disarm()
+        self.outbox.append(_statustext(f"Failsafe action {action} after offboard loss"))
+
+    def _behaviour_setpoint(self, now_s: float) -> Setpoint | None:
+        b = self.mode.behaviour
+        if b is Behaviour.OFFBOARD:
+            if self.pers.kind is Autopilot.PX4:
+                return self._last_sp
+            if not self._guided_airborne:
+                return Setpoint(pos_ned_m=self._pos()[:2] + (0.0,)) if self.landed else self._hold_sp()
+            sp = self._last_sp
+            if sp is not None and (sp.pos_ned_m is None or any(math.isnan(x) for x in sp.pos_ned_m)):
+                return sp
+            return self._hold_sp()
+        if b is Behaviour.HOLD:
+            if self.landed and self._target is not None and self._target.pos_ned_m[2] >= -_GROUND_ALT_M:
+                return Setpoint(pos_ned_m=self._target.pos_ned_m)
+            return self._hold_sp()
+        if b is Behaviour.TAKEOFF:
+            if self._target is not None and abs(self.body.state.pos_ned_m[2] - self._target.pos_ned_m[2]) < _REACHED_ALT_M:
+                self.mode = self.pers.mode(self.pers.hold_mode)
+            return self._hold_sp()
+        if b is Behaviour.LAND:
+            return self._land_sp()
+        if b is Behaviour.RTL:
+            return self._rtl_sp()
+        return self._mission_sp(now_s)
+
+    def _hold_sp(self) -> Setpoint:
+        if self._target is None:
+            self._hold_here()
+        assert self._target is not None
+        return Setpoint(pos_ned_m=self._target.pos_ned_m, yaw_ned_rad=self._target.yaw_ned_rad,
+                        max_speed_xy_mps=self._cruise_speed())
+
+    def _land_sp(self, north_east: tuple[float, float] | None = None) -> Setpoint:
+        if north_east is None:
+            if self._target is None:
+                self._hold_here()
+            assert self._target is not None
+            north_east = (self._target.pos_ned_m[0], self._target.pos_ned_m[1])
+        return Setpoint(
+            pos_ned_m=(north_east[0], north_east[1], math.nan),
+            vel_ned_mps=(0.0, 0.0, self._land_speed()),
+            yaw_ned_rad=self._target.yaw_ned_rad if self._target else None,
+        )
+
+    def _rtl_sp(self) -> Setpoint:
+        if self.pers.kind is Autopilot.PX4:
+            rtl_alt = self._p("RTL_RETURN_ALT")
+        else:
+            rtl_alt = self._p("RTL_ALT") / 100.0
+        n, e, d = self._pos()
+        phase = getattr(self, "_rtl_phase", "climb")
+        if phase == "climb":
+            cruise_d = min(d, -rtl_alt)
+            if abs(d - cruise_d) < _REACHED_ALT_M:
+                self._rtl_phase = phase = "return"
+            else:
+                return Setpoint(pos_ned_m=(self._target.pos_ned_m[0], self._target.pos_ned_m[1], cruise_d)
+                                if self._target else (n, e, cruise_d))
+            self._rtl_alt_d = cruise_d
+        if phase == "return":
+            alt_d = getattr(self, "_rtl_alt_d", d)
+            if math.hypot(n, e) < 0.3:
+                self._rtl_phase = "land"
+            else:
+                return Setpoint(pos_ned_m=(0.0, 0.0, alt_d), max_speed_xy_mps=self._cruise_speed())
+        return self._land_sp((0.0, 0.0))
+
+    # ----------------------------------------------------------------- missions
+    def _item_ned(self, item: MissionItem) -> tuple[float, float, float]:
+        n, e, d = self._pos()
+        if item.frame in (mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL):
+            if item.x == 0 and item.y == 0:
+                return n, e, -(item.z - self.geo.alt_amsl_m)
+            return self.geo.geodetic_to_ned(item.x * 1e-7, item.y * 1e-7, item.z)
+        if item.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                          mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT):
+            if item.x == 0 and item.y == 0:
+                return n, e, -item.z
+            n2, e2, _ = self.geo.geodetic_to_ned(item.x * 1e-7, item.y * 1e-7, self.geo.alt_amsl_m)
+            return n2, e2, -item.z
+        if item.frame == mavlink.MAV_FRAME_LOCAL_NED:
+            return item.x * 1e-4, item.y * 1e-4, item.z
+        return n, e, d
+
+    def _advance_mission(self, item: MissionItem) -> None:
+        self.outbox.append(mavlink.MAVLink_mission_item_reached_message(item.seq))
+        self._mission_phase_s = None
+        if not self.mission.set_current(item.seq + 1):
+            self._mission_done = True
+            if self.pers.kind is Autopilot.PX4:
+                self._enter(self.pers.mode(self.pers.hold_mode), 0.0)
+            else:
+                self._hold_here()
+        self.outbox.append(self.mission.current_message())
+
+    def _mission_sp(self, now_s: float) -> Setpoint | None:
+        items = self.mission.items
+        seq = self.mission.current_seq
+        if self._mission_done or not 0 <= seq < len(items):
+            return self._hold_sp()
+        item = items[seq]
+        cmd = item.command
+        pos = np.asarray(self.body.state.pos_ned_m)
+        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            n, e, _ = self._pos()
+            if self._target is None or self._mission_phase_s is None:
+                self._target = _Target((n, e, -max(self._item_ned(item)[2] * -1, 0.5)), self.body.state.yaw_ned_rad)
+                self._mission_phase_s = now_s
+            if abs(pos[2] - self._target.pos_ned_m[2]) < _REACHED_ALT_M:
+                self._advance_mission(item)
+            return self._hold_sp()
+        if cmd in (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_TIME):
+            goal = self._item_ned(item)
+            yaw = math.radians(item.param4) if math.isfinite(item.param4) and cmd == mavlink.MAV_CMD_NAV_WAYPOINT else None
+            self._target = _Target(goal, yaw if yaw is not None else (self._target.yaw_ned_rad if self._target else None))
+            radius = self._acceptance_radius(item)
+            hold_s = item.param1 if math.isfinite(item.param1) and item.param1 > 0 else 0.0
+            if self._mission_phase_s is None:
+                if float(np.linalg.norm(pos - np.asarray(goal))) < radius:
+                    self._mission_phase_s = now_s
+            if self._mission_phase_s is not None and now_s - self._mission_phase_s >= hold_s:
+                self._advance_mission(item)
+            return self._hold_sp()
+        if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+            self.change_speed(item.param2)
+            self._advance_mission(item)
+            return self._hold_sp()
+        if cmd == mavlink.MAV_CMD_CONDITION_YAW:
+            base = self.body.state.yaw_ned_rad if item.param4 == 1 else 0.0
+            sign = -1.0 if item.param3 == -1 else 1.0
+            yaw = base + sign * math.radians(item.param1)
+            if self._target is None:
+                self._hold_here()
+            assert self._target is not None
+            if self._mission_phase_s is None:
+                self._target = _Target(self._target.pos_ned_m, yaw)
+                self._mission_phase_s = now_s
+            err = (self.body.state.yaw_ned_rad - self._target.yaw_ned_rad + math.pi) % (2 * math.pi) - math.pi  # type: ignore[operator]
+            if abs(err) < math.radians(3.0):
+                self._advance_mission(item)
+            return self._hold_sp()
+        if cmd == mavlink.MAV_CMD_NAV_LAND:
+            goal = self._item_ned(item)
+            if self._mission_phase_s is None:
+                self._target = _Target((goal[0], goal[1], float(pos[2])), self._target.yaw_ned_rad if self._target else None)
+                if math.hypot(pos[0] - goal[0], pos[1] - goal[1]) < 0.5:
+                    self._mission_phase_s = now_s
+                return self._hold_sp()
+            if self.landed:
+                self._advance_mission(item)
+                return None
+            return self._land_sp((goal[0], goal[1]))
+        if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._advance_mission(item)
+            self._enter(self.pers.mode(self.pers.rtl_mode), now_s)
+            return self._rtl_sp()
+        # Unsupported items are skipped, as PX4 does with items it cannot fly.
+        self._advance_mission(item)
+        return self._hold_sp()
+
+    def _acceptance_radius(self, item: MissionItem) -> float:
+        if math.isfinite(item.param2) and item.param2 > 0:
+            return item.param2
+        if self.pers.kind is Autopilot.PX4:
+            return self._p("NAV_ACC_RAD")
+        return self._p("WPNAV_RADIUS") / 100.0
+
+
+def _statustext(text: str) -> Message:
+    return mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING, text.encode("ascii")[:50])

@@ -1,0 +1,337 @@
+"""The simulated fleet: every vehicle of a scenario on its own MAVLink UDP endpoint.
+
+PX4 SITL conventions: vehicle ``i`` (0-based) sends to ``127.0.0.1:base_port+i``
+(14540+i, where MAVSDK and our GCS listen with ``udpin``) and to ``gcs_port``
+(14550), and answers whoever sends to it. Its own socket is bound to
+``local_base_port+i`` (PX4 uses 14580+i) or to an ephemeral port.
+
+The fleet runs on an injected clock. With a :class:`ManualClock` and
+:meth:`SimFleet.step` it flies as fast as the CPU allows (for tests with no
+external client); with ``start(background=True)`` and a
+:class:`MonotonicClock` it runs in real time for MAVSDK, QGroundControl or
+our own GCS.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import TracebackType
+
+import numpy as np
+
+from mavlink_bridge.clock import Clock
+from mavlink_bridge.frames import enu_to_geodetic, enu_to_ned, ned_to_enu
+from mavlink_bridge.sim.autopilot import personality
+from mavlink_bridge.sim.faults import Blackout, FaultState, Gust
+from mavlink_bridge.sim.geo import HomeGeo
+from mavlink_bridge.sim.node import VehicleNode, VehicleSpec
+from mavlink_bridge.sim.vehicle import Limits
+from planning.scenario import Autopilot, Origin, Scenario
+
+DEFAULT_ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
+"""Used when a scenario has no origin (PX4 SITL's default home, Zurich)."""
+
+DEFAULT_BASE_PORT = 14540
+DEFAULT_GCS_PORT = 14550
+DEFAULT_LOCAL_BASE_PORT = 14580
+
+
+class SimError(RuntimeError):
+    """The simulator could not start (e.g. a port is taken); the message names it."""
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """Where one simulated vehicle lives on the network."""
+
+    name: str
+    system_id: int
+    local_port: int
+    remote_ports: tuple[int, ...]
+
+
+def specs_from_scenario(scenario: Scenario, autopilot: Autopilot | None = None) -> list[VehicleSpec]:
+    """One :class:`VehicleSpec` per scenario vehicle, homes in scenario ENU.
+
+    Args:
+        scenario: the fleet (homes, limits, MAVLink ids).
+        autopilot: overrides every vehicle's firmware if given.
+    """
+    origin = scenario.origin or DEFAULT_ORIGIN
+    specs = []
+    for i, v in enumerate(scenario.vehicles):
+        home = (float(v.home_enu_m[0]), float(v.home_enu_m[1]), float(v.home_enu_m[2]))
+        lat, lon, alt = enu_to_geodetic(home, origin)
+        sysid = v.mavlink.system_id if v.mavlink.system_id else i + 1
+        specs.append(
+            VehicleSpec(
+                name=v.name,
+                system_id=sysid,
+                pers=personality(autopilot or v.mavlink.autopilot),
+                home_enu_m=home,
+                home_geo=HomeGeo(float(lat), float(lon), float(alt)),
+                limits=Limits.from_enu(v.max_velocity_mps, v.max_acceleration_mps2),
+                component_id=v.mavlink.component_id,
+            )
+        )
+    return specs
+
+
+VehicleRef = int | str
+
+
+class SimFleet:
+    """An in-process fleet of simulated vehicles speaking MAVLink 2 over UDP.
+
+    Args:
+        vehicles: a scenario, or explicit vehicle specs.
+        clock: the time source (ManualClock for faster than real time).
+        autopilot: firmware of every vehicle (overrides the scenario's).
+        base_port: vehicle i sends to ``host:base_port+i``.
+        gcs_port: every vehicle also sends here; None for no GCS port.
+        local_base_port: vehicle i binds ``local_base_port+i``; None for ephemeral ports.
+        host: loopback address to use.
+        seed: seed of every random fault decision.
+        physics_dt_s: physics/network tick [s].
+
+    Use as a context manager, or call :meth:`start` and :meth:`stop`.
+    All public methods are thread-safe.
+    """
+
+    def __init__(
+        self,
+        vehicles: Scenario | Sequence[VehicleSpec],
+        clock: Clock,
+        *,
+        autopilot: Autopilot | None = None,
+        base_port: int = DEFAULT_BASE_PORT,
+        gcs_port: int | None = DEFAULT_GCS_PORT,
+        local_base_port: int | None = None,
+        host: str = "127.0.0.1",
+        seed: int = 0,
+        physics_dt_s: float = 0.01,
+    ) -> None:
+        if isinstance(vehicles, Scenario):
+            self.specs = specs_from_scenario(vehicles, autopilot)
+        else:
+            self.specs = list(vehicles)
+        ids = [s.system_id for s in self.specs]
+        if len(set(ids)) != len(ids):
+            raise SimError(f"duplicate MAVLink system ids {ids}; give each vehicle its own")
+        if not physics_dt_s > 0:
+            raise SimError(f"physics_dt_s must be positive, got {physics_dt_s}")
+        self.clock = clock
+        self.base_port = base_port
+        self.gcs_port = gcs_port
+        self.local_base_port = local_base_port
+        self.host = host
+        self.seed = seed
+        self.physics_dt_s = physics_dt_s
+        self.nodes: list[VehicleNode] = []
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._last_tick_s: float | None = None
+        self.ticks = 0
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self, background: bool = False) -> SimFleet:
+        """Open the sockets and boot every vehicle; with ``background`` run the tick loop in a thread."""
+        with self._lock:
+            if self.nodes:
+                raise SimError("the fleet is already started")
+            now = self.clock.now()
+            try:
+                for i, spec in enumerate(self.specs):
+                    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    sock.setblocking(False)
+                    local = 0 if self.local_base_port is None else self.local_base_port + i
+                    try:
+                        sock.bind((self.host, local))
+                    except OSError as exc:
+                        sock.close()
+                        raise SimError(f"vehicle {spec.name!r}: cannot bind UDP {self.host}:{local}: {exc}") from exc
+                    remotes = [(self.host, self.base_port + i)]
+                    if self.gcs_port is not None:
+                        remotes.append((self.host, self.gcs_port))
+                    faults = FaultState(seed=self.seed * 1000 + spec.system_id)
+                    self.nodes.append(VehicleNode(spec, sock, remotes, faults, now))
+            except BaseException:
+                self._close_sockets()
+                raise
+            self._last_tick_s = now
+        if background:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="sim-fleet", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the tick thread (if any) and close every socket."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        with self._lock:
+            self._close_sockets()
+
+    def _close_sockets(self) -> None:
+        for n in self.nodes:
+            n.sock.close()
+        self.nodes = []
+
+    def __enter__(self) -> SimFleet:
+        if not self.nodes:
+            self.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        deadline = self.clock.now()
+        while not self._stop.is_set():
+            deadline += self.physics_dt_s
+            self.clock.sleep_until(deadline)
+            self.tick()
+
+    # ----------------------------------------------------------------- stepping
+    def tick(self) -> None:
+        """One network + physics step at the clock's current time."""
+        with self._lock:
+            now = self.clock.now()
+            dt = 0.0 if self._last_tick_s is None else now - self._last_tick_s
+            self._last_tick_s = now
+            for n in self.nodes:
+                n.poll(now)
+                n.step(now, dt)
+            self.ticks += 1
+
+    def step(self, duration_s: float) -> None:
+        """Run ticks for ``duration_s`` [s] of clock time (instant on an auto-advancing ManualClock)."""
+        if self._thread is not None:
+            raise SimError("step() is for manual stepping; this fleet runs in a background thread")
+        end = self.clock.now() + duration_s
+        t = self.clock.now()
+        while t < end - 1e-9:
+            t = min(t + self.physics_dt_s, end)
+            self.clock.sleep_until(t)
+            self.tick()
+
+    # ----------------------------------------------------------------- inspection
+    def node(self, vehicle: VehicleRef) -> VehicleNode:
+        """The node of a vehicle by index or name."""
+        with self._lock:
+            if isinstance(vehicle, int):
+                return self.nodes[vehicle]
+            for n in self.nodes:
+                if n.spec.name == vehicle:
+                    return n
+        raise KeyError(f"no simulated vehicle {vehicle!r}; known: {[s.name for s in self.specs]}")
+
+    def endpoints(self) -> list[Endpoint]:
+        """Where every vehicle is on the network."""
+        with self._lock:
+            return [
+                Endpoint(n.spec.name, n.spec.system_id, n.sock.getsockname()[1], tuple(p for _, p in n.remotes))
+                for n in self.nodes
+            ]
+
+    def position_ned_m(self, vehicle: VehicleRef) -> np.ndarray:
+        """Position [m; the vehicle's local NED, origin at its home]."""
+        with self._lock:
+            return self.node(vehicle).body.state.pos_ned_m.copy()
+
+    def velocity_ned_mps(self, vehicle: VehicleRef) -> np.ndarray:
+        """Velocity [m/s; NED]."""
+        with self._lock:
+            return self.node(vehicle).body.state.vel_ned_mps.copy()
+
+    def position_enu_m(self, vehicle: VehicleRef) -> np.ndarray:
+        """Position [m; scenario ENU]."""
+        with self._lock:
+            n = self.node(vehicle)
+            return ned_to_enu(n.body.state.pos_ned_m) + np.asarray(n.spec.home_enu_m)
+
+    def armed(self, vehicle: VehicleRef) -> bool:
+        """Whether the vehicle is armed."""
+        with self._lock:
+            return self.node(vehicle).autopilot.armed
+
+    def mode_name(self, vehicle: VehicleRef) -> str:
+        """The vehicle's current flight mode (e.g. ``OFFBOARD``, ``AUTO.LOITER``, ``GUIDED``)."""
+        with self._lock:
+            return self.node(vehicle).autopilot.mode.name
+
+    def counters(self, vehicle: VehicleRef) -> dict[str, int]:
+        """Traffic, garbage, fault and autopilot counters of one vehicle."""
+        with self._lock:
+            n = self.node(vehicle)
+            return {**n.counters, **n.faults.counters, **n.autopilot.counters, **n.mission.counters}
+
+    # ----------------------------------------------------------------- faults
+    def _faulted(self, vehicle: VehicleRef | None) -> list[VehicleNode]:
+        return list(self.nodes) if vehicle is None else [self.node(vehicle)]
+
+    def gust(
+        self, vehicle: VehicleRef | None, acc_ned_mps2: Sequence[float], duration_s: float, start_in_s: float = 0.0
+    ) -> None:
+        """A force gust: extra acceleration [m/s^2; NED] for ``duration_s`` [s], ``start_in_s`` from now."""
+        with self._lock:
+            t0 = self.clock.now() + start_in_s
+            acc = (float(acc_ned_mps2[0]), float(acc_ned_mps2[1]), float(acc_ned_mps2[2]))
+            for n in self._faulted(vehicle):
+                n.faults.gusts.append(Gust(t0, duration_s, acc))
+
+    def velocity_impulse(self, vehicle: VehicleRef | None, dv_ned_mps: Sequence[float], start_in_s: float = 0.0) -> None:
+        """A sharp gust: add ``dv_ned_mps`` [m/s; NED] to the velocity at once (or ``start_in_s`` from now)."""
+        with self._lock:
+            t0 = self.clock.now() + start_in_s
+            dv = (float(dv_ned_mps[0]), float(dv_ned_mps[1]), float(dv_ned_mps[2]))
+            for n in self._faulted(vehicle):
+                n.faults.impulses.append((t0, dv))
+
+    def set_wind(self, vehicle: VehicleRef | None, wind_ned_mps: Sequence[float]) -> None:
+        """Steady wind [m/s; NED] (the air's velocity)."""
+        with self._lock:
+            w = (float(wind_ned_mps[0]), float(wind_ned_mps[1]), float(wind_ned_mps[2]))
+            for n in self._faulted(vehicle):
+                n.faults.wind_ned_mps = w
+
+    def set_wind_enu(self, vehicle: VehicleRef | None, wind_enu_mps: Sequence[float]) -> None:
+        """Steady wind [m/s; scenario ENU]."""
+        self.set_wind(vehicle, tuple(enu_to_ned(np.asarray(wind_enu_mps, dtype=float))))
+
+    def set_packet_loss(self, vehicle: VehicleRef | None, incoming: float = 0.0, outgoing: float = 0.0) -> None:
+        """Probability [0, 1] of losing each packet to (``incoming``) and from (``outgoing``) the vehicle."""
+        if not (0.0 <= incoming <= 1.0 and 0.0 <= outgoing <= 1.0):
+            raise ValueError(f"packet loss must be in [0, 1], got incoming={incoming}, outgoing={outgoing}")
+        with self._lock:
+            for n in self._faulted(vehicle):
+                n.faults.loss_in = incoming
+                n.faults.loss_out = outgoing
+
+    def set_latency(self, vehicle: VehicleRef | None, latency_s: float) -> None:
+        """Delay [s] added to every packet in both directions."""
+        if latency_s < 0:
+            raise ValueError(f"latency must be >= 0, got {latency_s}")
+        with self._lock:
+            for n in self._faulted(vehicle):
+                n.faults.latency_s = latency_s
+
+    def blackout(self, vehicle: VehicleRef | None, duration_s: float, start_in_s: float = 0.0) -> None:
+        """No packets either way for ``duration_s`` [s], starting ``start_in_s`` from now."""
+        with self._lock:
+            t0 = self.clock.now() + start_in_s
+            for n in self._faulted(vehicle):
+                n.faults.blackouts.append(Blackout(t0, duration_s))
+
+    def reboot(self, vehicle: VehicleRef | None, duration_s: float = 2.0, start_in_s: float = 0.0) -> None:
+        """Reboot the autopilot: silent for ``duration_s`` [s], then disarmed on the ground below."""
+        with self._lock:
+            for n in self._faulted(vehicle):
+                n.faults.reboot_at_s = self.clock.now() + start_in_s
+                n.faults.reboot_duration_s = duration_s

@@ -1,0 +1,226 @@
+"""Vehicle side of the MAVLink mission protocol (mission type MISSION only).
+
+Upload: MISSION_COUNT -> we request each item with MISSION_REQUEST_INT (or
+legacy MISSION_REQUEST if the client spoke legacy) -> MISSION_ITEM_INT ->
+MISSION_ACK(ACCEPTED). Items are taken strictly in order; an out-of-sequence
+item is dropped and the expected one re-requested. A request unanswered for
+``item_timeout_s`` is repeated up to ``max_retries`` times, after which the
+upload is cancelled and the previous mission kept (uploads are atomic, as in
+PX4). Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then one item per
+request. MISSION_CLEAR_ALL clears; MISSION_SET_CURRENT moves the current item.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any, TypeAlias
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+# pymavlink messages carry their fields as dynamic attributes.
+Message: TypeAlias = Any
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One stored item, exactly as MISSION_ITEM_INT carries it.
+
+    ``x``/``y`` are latitude/longitude [deg * 1e7] in global frames (or local
+    metres * 1e4 in local frames), ``z`` the altitude [m] in ``frame``.
+    """
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+
+    @classmethod
+    def from_message(cls, msg: Message) -> MissionItem:
+        """From MISSION_ITEM_INT or legacy MISSION_ITEM (float lat/lon [deg])."""
+        if msg.get_type() == "MISSION_ITEM":
+            global_frame = msg.frame in (
+                mavlink.MAV_FRAME_GLOBAL,
+                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+            )
+            scale = 1e7 if global_frame else 1e4
+            x, y = int(round(msg.x * scale)), int(round(msg.y * scale))
+            frame = {
+                mavlink.MAV_FRAME_GLOBAL: mavlink.MAV_FRAME_GLOBAL_INT,
+                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT: mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+            }.get(msg.frame, msg.frame)
+        else:
+            x, y, frame = int(msg.x), int(msg.y), msg.frame
+        return cls(
+            int(msg.seq), int(frame), int(msg.command), int(msg.current), int(msg.autocontinue),
+            float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4), x, y, float(msg.z),
+        )
+
+    def to_int_message(self, target_system: int, target_component: int) -> Message:
+        """As MISSION_ITEM_INT addressed to the requester."""
+        return mavlink.MAVLink_mission_item_int_message(
+            target_system, target_component, self.seq, self.frame, self.command, self.current,
+            self.autocontinue, self.param1, self.param2, self.param3, self.param4, self.x, self.y, self.z,
+            mavlink.MAV_MISSION_TYPE_MISSION,
+        )
+
+    def to_legacy_message(self, target_system: int, target_component: int) -> Message:
+        """As legacy MISSION_ITEM (float coordinates) for clients that asked with MISSION_REQUEST."""
+        global_int = {
+            mavlink.MAV_FRAME_GLOBAL_INT: mavlink.MAV_FRAME_GLOBAL,
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+        }
+        frame = global_int.get(self.frame, self.frame)
+        scale = 1e-7 if self.frame in global_int else 1e-4
+        return mavlink.MAVLink_mission_item_message(
+            target_system, target_component, self.seq, frame, self.command, self.current,
+            self.autocontinue, self.param1, self.param2, self.param3, self.param4,
+            self.x * scale, self.y * scale, self.z, mavlink.MAV_MISSION_TYPE_MISSION,
+        )
+
+
+@dataclass
+class _Upload:
+    count: int
+    items: list[MissionItem]
+    peer: tuple[int, int]
+    legacy: bool
+    last_request_s: float
+    retries: int = 0
+
+
+class MissionServer:
+    """The stored mission of one vehicle and its transfer state machine.
+
+    Args:
+        item_timeout_s: how long to wait for a requested item before asking again [s].
+        max_retries: re-requests of one item before the upload is cancelled.
+        on_change: called after the stored mission was replaced or cleared.
+    """
+
+    def __init__(
+        self,
+        item_timeout_s: float = 0.25,
+        max_retries: int = 5,
+        on_change: Callable[[], None] | None = None,
+    ) -> None:
+        self.items: tuple[MissionItem, ...] = ()
+        self.current_seq = 0
+        self.item_timeout_s = item_timeout_s
+        self.max_retries = max_retries
+        self.on_change = on_change
+        self._upload: _Upload | None = None
+        self.counters = {"uploads": 0, "downloads": 0, "cancelled": 0, "out_of_sequence": 0}
+
+    @property
+    def uploading(self) -> bool:
+        """Whether an upload is in progress."""
+        return self._upload is not None
+
+    def _replace(self, items: tuple[MissionItem, ...]) -> None:
+        self.items = items
+        self.current_seq = 0
+        if self.on_change is not None:
+            self.on_change()
+
+    def current_message(self) -> Message:
+        """MISSION_CURRENT for the current item."""
+        return mavlink.MAVLink_mission_current_message(self.current_seq, len(self.items))
+
+    def _request(self, up: _Upload, seq: int) -> Message:
+        if up.legacy:
+            return mavlink.MAVLink_mission_request_message(up.peer[0], up.peer[1], seq, mavlink.MAV_MISSION_TYPE_MISSION)
+        return mavlink.MAVLink_mission_request_int_message(up.peer[0], up.peer[1], seq, mavlink.MAV_MISSION_TYPE_MISSION)
+
+    @staticmethod
+    def _ack(peer: tuple[int, int], result: int, mission_type: int = 0) -> Message:
+        return mavlink.MAVLink_mission_ack_message(peer[0], peer[1], result, mission_type)
+
+    def handle(self, msg: Message, now_s: float) -> list[Message]:
+        """React to one mission-protocol message; returns the replies."""
+        kind = msg.get_type()
+        peer = (msg.get_srcSystem(), msg.get_srcComponent())
+        mission_type = getattr(msg, "mission_type", 0)
+        if kind in ("MISSION_COUNT", "MISSION_REQUEST_LIST", "MISSION_CLEAR_ALL") and mission_type != 0:
+            # Geofence and rally points are not simulated.
+            if kind == "MISSION_REQUEST_LIST":
+                return [mavlink.MAVLink_mission_count_message(peer[0], peer[1], 0, mission_type)]
+            return [self._ack(peer, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)]
+        if kind == "MISSION_COUNT":
+            if msg.count == 0:
+                self._upload = None
+                self._replace(())
+                return [self._ack(peer, mavlink.MAV_MISSION_ACCEPTED)]
+            self._upload = _Upload(int(msg.count), [], peer, legacy=False, last_request_s=now_s)
+            return [self._request(self._upload, 0)]
+        if kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            up = self._upload
+            if up is None or mission_type != 0:
+                return []
+            up.legacy = kind == "MISSION_ITEM"
+            expected = len(up.items)
+            if msg.seq != expected:
+                self.counters["out_of_sequence"] += 1
+                up.last_request_s = now_s
+                return [self._request(up, expected)]
+            up.items.append(MissionItem.from_message(msg))
+            up.retries = 0
+            up.last_request_s = now_s
+            if len(up.items) < up.count:
+                return [self._request(up, len(up.items))]
+            self._upload = None
+            self.counters["uploads"] += 1
+            self._replace(tuple(up.items))
+            return [self._ack(peer, mavlink.MAV_MISSION_ACCEPTED)]
+        if kind == "MISSION_REQUEST_LIST":
+            self.counters["downloads"] += 1
+            return [mavlink.MAVLink_mission_count_message(peer[0], peer[1], len(self.items), 0)]
+        if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            if mission_type != 0:
+                return []
+            if not 0 <= msg.seq < len(self.items):
+                return [self._ack(peer, mavlink.MAV_MISSION_INVALID_SEQUENCE)]
+            item = replace(self.items[msg.seq], current=int(msg.seq == self.current_seq))
+            if kind == "MISSION_REQUEST":
+                return [item.to_legacy_message(*peer)]
+            return [item.to_int_message(*peer)]
+        if kind == "MISSION_CLEAR_ALL":
+            self._upload = None
+            self._replace(())
+            return [self._ack(peer, mavlink.MAV_MISSION_ACCEPTED)]
+        if kind == "MISSION_SET_CURRENT":
+            if self.set_current(int(msg.seq)):
+                return [self.current_message()]
+            return [self._ack(peer, mavlink.MAV_MISSION_INVALID_SEQUENCE)]
+        return []
+
+    def set_current(self, seq: int) -> bool:
+        """Make ``seq`` the current item; False if there is no such item."""
+        if not 0 <= seq < len(self.items):
+            return False
+        self.current_seq = seq
+        return True
+
+    def tick(self, now_s: float) -> list[Message]:
+        """Repeat an unanswered request, or cancel the upload after too many."""
+        up = self._upload
+        if up is None or now_s - up.last_request_s < self.item_timeout_s:
+            return []
+        if up.retries >= self.max_retries:
+            self._upload = None
+            self.counters["cancelled"] += 1
+            return [self._ack(up.peer, mavlink.MAV_MISSION_OPERATION_CANCELLED)]
+        up.retries += 1
+        up.last_request_s = now_s
+        return [self._request(up, len(up.items))]
