@@ -47,6 +47,9 @@ Dialect differences handled here (see docs/missions.md):
 * DO_CHANGE_SPEED: param1 1 = ground speed, param2 speed [m/s], param3 -1
   (throttle unchanged), param4 0 (absolute). Both read param2; ArduCopter
   ignores param1/param3.
+* Waypoint hold (param1): PX4 keeps a float; ArduCopter stores whole seconds
+  and drops params 2-4, so holds are rounded and param2 is sent as 0
+  (``Fidelity.hold_rounding_s`` reports the loss).
 * NAV_LAND: PX4 uses param4 as yaw (sent as the final heading, never NaN);
   ArduPilot ignores it.
 
@@ -195,6 +198,9 @@ class Fidelity:
         stop_and_go_duration_s: duration when the vehicle accelerates and
             brakes at its acceleration limit on every leg (a pessimistic model
             of an autopilot that stops at each waypoint) [s].
+        hold_rounding_s: total |commanded - planned| hold over all waypoints
+            from the dialect's hold resolution (ArduCopter: whole seconds) [s];
+            the mission can drift from the plan's timeline by up to this much.
     """
 
     tolerance_m: float
@@ -205,6 +211,7 @@ class Fidelity:
     plan_duration_s: float
     mission_duration_s: float
     stop_and_go_duration_s: float
+    hold_rounding_s: float = 0.0
 
     @property
     def duration_difference_s(self) -> float:
@@ -589,8 +596,14 @@ def mission_for_vehicle(
         plan_duration_s=float(d.t[-1] - d.t[0]),
         mission_duration_s=mission_dur,
         stop_and_go_duration_s=stop_dur,
+        hold_rounding_s=sum(abs(_hold_param(w.hold_s, dia is Dialect.PX4) - w.hold_s) for w in waypoints),
     )
     return VehicleMission(vehicle_name, dia, tuple(items), home, waypoints, fidelity)
+
+
+def _hold_param(hold_s: float, px4: bool) -> float:
+    # ArduCopter stores the waypoint delay as whole seconds (uint16); PX4 keeps a float.
+    return round(hold_s, 3) if px4 else float(round(hold_s))
 
 
 def _items(
@@ -629,8 +642,8 @@ def _items(
         note = f"dwell {wp.task}" if wp.task else f"waypoint {j}"
         items.append(MissionItem(
             MavCmd.NAV_WAYPOINT, rel,
-            param1=round(wp.hold_s, 3),
-            param2=opts.acceptance_radius_m,
+            param1=_hold_param(wp.hold_s, px4),
+            param2=opts.acceptance_radius_m if px4 else 0.0,
             param3=0.0,
             param4=yaw if px4 else 0.0,
             lat_deg=float(lat[j]), lon_deg=float(lon[j]),

@@ -1,0 +1,434 @@
+"""GCS side of the MAVLink mission protocol over a pymavlink connection.
+
+Upload (https://mavlink.io/en/services/mission.html): we send MISSION_COUNT;
+the vehicle asks for every item with MISSION_REQUEST_INT (or, from older
+firmware, legacy MISSION_REQUEST, answered with a float-coordinate
+MISSION_ITEM); we answer each request with that item; the vehicle ends with
+MISSION_ACK. ACCEPTED means the new mission is stored; any other result
+cancels the transfer and the vehicle keeps its previous mission -- we never
+clear before uploading. A message we sent that gets no answer within
+``item_timeout_s`` is sent again, at most ``max_retries`` times; the whole
+transfer is also bounded by ``overall_timeout_s``.
+
+Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then MISSION_REQUEST_INT /
+MISSION_ITEM_INT per item, and we end with MISSION_ACK(ACCEPTED).
+
+Every failure is a :class:`MissionProtocolError` naming the vehicle, the
+operation, the item (seq) concerned and the reason, with the vehicle's
+``MAV_MISSION_RESULT`` where it sent one.
+
+Wire encoding (the one place it happens): latitude/longitude [deg] become
+int32 degrees * 1e7; params and altitude are float32.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from planning.mission_items import MavCmd, MissionItem
+
+MISSION_TYPE_MISSION = 0
+_GLOBAL_INT_FRAMES = {5, 6, 11}  # GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT, GLOBAL_TERRAIN_ALT_INT
+_GLOBAL_FLOAT_FRAMES = {0, 3, 10}
+_INT_TO_FLOAT_FRAME = {5: 0, 6: 3, 11: 10}
+_FLOAT_TO_INT_FRAME = {v: k for k, v in _INT_TO_FLOAT_FRAME.items()}
+_POSITIONLESS = {int(MavCmd.CONDITION_YAW), int(MavCmd.DO_CHANGE_SPEED), int(MavCmd.NAV_RETURN_TO_LAUNCH)}
+
+
+def mission_result_name(result: int) -> str:
+    """``MAV_MISSION_RESULT`` value -> name (``MAV_MISSION_INVALID_PARAM1``...)."""
+    entry = mavlink2.enums["MAV_MISSION_RESULT"].get(int(result))
+    return entry.name if entry is not None else f"MAV_MISSION_RESULT({result})"
+
+
+def _result_description(result: int) -> str:
+    entry = mavlink2.enums["MAV_MISSION_RESULT"].get(int(result))
+    return entry.description.strip().rstrip(".") if entry is not None else "unknown result"
+
+
+class MissionProtocolError(Exception):
+    """A mission transfer failed.
+
+    Attributes:
+        system_id: the vehicle.
+        operation: ``upload``, ``download``, ``clear``, ``set_current``, ``verify``.
+        seq: the item concerned (None if the failure is not about one item).
+        reason: what happened, in words.
+        result: the vehicle's MAV_MISSION_RESULT, if it sent one.
+    """
+
+    def __init__(self, system_id: int, operation: str, seq: int | None, reason: str,
+                 result: int | None = None) -> None:
+        self.system_id = system_id
+        self.operation = operation
+        self.seq = seq
+        self.reason = reason
+        self.result = result
+        where = f" at item {seq}" if seq is not None else ""
+        super().__init__(f"vehicle {system_id}: mission {operation} failed{where}: {reason}")
+
+
+class MissionRejected(MissionProtocolError):
+    """The vehicle answered with an error MISSION_ACK; it keeps its previous mission."""
+
+
+class MissionTimeout(MissionProtocolError):
+    """The vehicle stopped answering (after every retry)."""
+
+
+class MissionMismatch(MissionProtocolError):
+    """The mission read back differs from the one uploaded.
+
+    Attributes:
+        differences: one line per differing item field.
+    """
+
+    def __init__(self, system_id: int, differences: Sequence[str]) -> None:
+        self.differences = tuple(differences)
+        first = self.differences[0] if self.differences else "no difference"
+        seq = None
+        if self.differences and self.differences[0].startswith("item "):
+            seq = int(self.differences[0].split()[1].rstrip(":"))
+        super().__init__(system_id, "verify", seq,
+                         f"{len(self.differences)} difference(s), first: {first}")
+
+
+@dataclass(frozen=True)
+class WireItem:
+    """A mission item as MISSION_ITEM_INT carries it (x/y int32 deg*1e7 in global frames)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+
+    @classmethod
+    def from_item(cls, seq: int, item: MissionItem, current: bool = False) -> WireItem:
+        """Encode: lat/lon [deg] -> int32 * 1e7, params and z -> float32."""
+        f32 = np.float32
+        return cls(seq, int(item.frame), int(item.command), int(current), int(item.autocontinue),
+                   float(f32(item.param1)), float(f32(item.param2)), float(f32(item.param3)),
+                   float(f32(item.param4)), int(round(item.lat_deg * 1e7)),
+                   int(round(item.lon_deg * 1e7)), float(f32(item.alt_m)))
+
+    @classmethod
+    def from_message(cls, msg: Any) -> WireItem:
+        """From MISSION_ITEM_INT or legacy MISSION_ITEM (float degrees)."""
+        if msg.get_type() == "MISSION_ITEM":
+            frame = int(msg.frame)
+            scale = 1e7 if frame in _GLOBAL_FLOAT_FRAMES else 1e4
+            return cls(int(msg.seq), _FLOAT_TO_INT_FRAME.get(frame, frame), int(msg.command),
+                       int(msg.current), int(msg.autocontinue), float(msg.param1), float(msg.param2),
+                       float(msg.param3), float(msg.param4), int(round(msg.x * scale)),
+                       int(round(msg.y * scale)), float(msg.z))
+        return cls(int(msg.seq), int(msg.frame), int(msg.command), int(msg.current),
+                   int(msg.autocontinue), float(msg.param1), float(msg.param2), float(msg.param3),
+                   float(msg.param4), int(msg.x), int(msg.y), float(msg.z))
+
+    def to_item(self) -> MissionItem:
+        """Decode back to degrees (global frames) -- local frames keep their raw x/y."""
+        scale = 1e-7 if self.frame in _GLOBAL_INT_FRAMES | _GLOBAL_FLOAT_FRAMES else 1e-4
+        return MissionItem(self.command, self.frame, self.param1, self.param2, self.param3,
+                           self.param4, self.x * scale, self.y * scale, self.z, bool(self.autocontinue))
+
+
+@dataclass(frozen=True)
+class TransferReport:
+    """How a transfer went.
+
+    Attributes:
+        count: items transferred.
+        resends: messages we had to send again after a timeout.
+        legacy_requests: requests answered with legacy MISSION_ITEM.
+        duration_s: wall time [s].
+    """
+
+    count: int
+    resends: int
+    legacy_requests: int
+    duration_s: float
+
+
+def _f32_equal(a: float, b: float) -> bool:
+    if math.isnan(a) or math.isnan(b):
+        return math.isnan(a) and math.isnan(b)
+    return bool(np.float32(a) == np.float32(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-6)
+
+
+def _f32_pos_equal(a: float, b: float) -> bool:
+    # One float32 ulp at the value, plus the int32 1e-7 rounding of the way back.
+    ulp = float(np.spacing(np.float32(abs(a) if abs(a) > 0 else 1.0)))
+    return abs(a - b) <= ulp + 1e-7
+
+
+def compare_items(sent: Sequence[MissionItem], received: Sequence[MissionItem], *,
+                  skip_home: bool = False, float32_positions: bool = False) -> list[str]:
+    """Differences between an uploaded and a downloaded mission, one line each.
+
+    Positions compare at the wire's resolution (int32 degrees * 1e7, i.e. one
+    unit = 1e-7 deg ~ 1 cm), params and altitude as float32. Integer and float
+    variants of a global frame count as equal (ArduPilot reports
+    GLOBAL_RELATIVE_ALT for items sent as GLOBAL_RELATIVE_ALT_INT), and the
+    frame of items without a position is ignored. With ``skip_home`` item 0
+    (ArduPilot's home, which the vehicle overwrites) is not compared. With
+    ``float32_positions`` (a legacy MISSION_ITEM transfer, whose lat/lon are
+    float32 degrees: ~4e-6 deg, about 0.4 m, near 47 deg) positions compare at
+    float32 resolution instead.
+    """
+    out: list[str] = []
+    if len(sent) != len(received):
+        out.append(f"count: uploaded {len(sent)} items, vehicle has {len(received)}")
+    for seq, (a, b) in enumerate(zip(sent, received, strict=False)):
+        if skip_home and seq == 0:
+            continue
+        wa, wb = WireItem.from_item(seq, a), WireItem.from_item(seq, b)
+        if wa.command != wb.command:
+            out.append(f"item {seq}: command {wa.command} != {wb.command}")
+            continue
+        if wa.command not in _POSITIONLESS:
+            fa = _FLOAT_TO_INT_FRAME.get(wa.frame, wa.frame)
+            fb = _FLOAT_TO_INT_FRAME.get(wb.frame, wb.frame)
+            if fa != fb:
+                out.append(f"item {seq}: frame {wa.frame} != {wb.frame}")
+            if float32_positions:
+                bad = not (_f32_pos_equal(a.lat_deg, b.lat_deg) and _f32_pos_equal(a.lon_deg, b.lon_deg))
+            else:
+                bad = abs(wa.x - wb.x) > 1 or abs(wa.y - wb.y) > 1
+            if bad:
+                out.append(f"item {seq}: position {a.lat_deg:.7f},{a.lon_deg:.7f} != "
+                           f"{b.lat_deg:.7f},{b.lon_deg:.7f}")
+            if not _f32_equal(wa.z, wb.z):
+                out.append(f"item {seq}: altitude {wa.z} != {wb.z}")
+        for k, (pa, pb) in enumerate(zip(a.params, b.params, strict=True), start=1):
+            if not _f32_equal(pa, pb):
+                out.append(f"item {seq}: param{k} {pa} != {pb}")
+        if wa.autocontinue != wb.autocontinue:
+            out.append(f"item {seq}: autocontinue {wa.autocontinue} != {wb.autocontinue}")
+    return out
+
+
+class MissionClient:
+    """Mission transfers with one vehicle over a pymavlink connection.
+
+    Args:
+        conn: a pymavlink ``mavfile`` (its ``mav`` encodes, ``recv_match`` decodes);
+            MAVLink 2 is needed only for non-default mission types, not used here.
+        target_system: the vehicle's system id.
+        target_component: the autopilot's component id.
+        item_timeout_s: wait for each answer before sending again [s] (protocol default 1.5).
+        max_retries: resends of one message before giving up (protocol: 5).
+        overall_timeout_s: bound on one whole transfer [s].
+    """
+
+    def __init__(self, conn: Any, target_system: int, target_component: int = 1, *,
+                 item_timeout_s: float = 1.5, max_retries: int = 5,
+                 overall_timeout_s: float = 60.0) -> None:
+        self.conn = conn
+        self.target_system = target_system
+        self.target_component = target_component
+        self.item_timeout_s = item_timeout_s
+        self.max_retries = max_retries
+        self.overall_timeout_s = overall_timeout_s
+
+    # ------------------------------------------------------------ receiving
+
+    def _ours(self, msg: Any) -> bool:
+        if msg.get_srcSystem() != self.target_system:
+            return False
+        ts = getattr(msg, "target_system", None)
+        if ts not in (None, 0, self.conn.mav.srcSystem):
+            return False
+        return getattr(msg, "mission_type", MISSION_TYPE_MISSION) == MISSION_TYPE_MISSION
+
+    def _recv(self, types: Sequence[str], until_s: float) -> Any | None:
+        while True:
+            remaining = until_s - time.monotonic()
+            if remaining <= 0:
+                return None
+            msg = self.conn.recv_match(type=list(types), blocking=True, timeout=min(remaining, 0.1))
+            if msg is not None and self._ours(msg):
+                return msg
+
+    def _send(self, msg: Any) -> None:
+        self.conn.mav.send(msg)
+
+    def _exchange(self, op: str, seq: int | None, send: Any, types: Sequence[str],
+                  deadline_s: float, counter: list[int]) -> Any:
+        """Send ``send``, wait for one of ``types``; resend on timeout."""
+        for attempt in range(self.max_retries + 1):
+            if attempt:
+                counter[0] += 1
+            self._send(send)
+            until = min(time.monotonic() + self.item_timeout_s, deadline_s)
+            msg = self._recv(types, until)
+            if msg is not None:
+                return msg
+            if time.monotonic() >= deadline_s:
+                break
+        what = f"no {' or '.join(types)} after {counter[0] + 1} sends"
+        raise MissionTimeout(self.target_system, op, seq, f"{what} (timeout {self.item_timeout_s} s)")
+
+    def _msg(self, name: str, *args: Any) -> Any:
+        cls = getattr(mavlink2, f"MAVLink_{name}_message")
+        return cls(*args)
+
+    # ------------------------------------------------------------ operations
+
+    def upload(self, items: Sequence[MissionItem]) -> TransferReport:
+        """Upload ``items`` (index = seq); the vehicle keeps its old mission on failure.
+
+        Raises:
+            MissionRejected: an error ACK (its MAV_MISSION_RESULT and the item it came after).
+            MissionTimeout: the vehicle stopped answering.
+            MissionProtocolError: the vehicle asked for an item that does not exist.
+        """
+        t0 = time.monotonic()
+        deadline = t0 + self.overall_timeout_s
+        ts, tc = self.target_system, self.target_component
+        wire = [WireItem.from_item(i, it, current=(i == 0)) for i, it in enumerate(items)]
+        counter = [0]
+        legacy = 0
+        count_msg = self._msg("mission_count", ts, tc, len(wire), MISSION_TYPE_MISSION)
+        answers = ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"]
+        msg = self._exchange("upload", None, count_msg, answers, deadline, counter)
+        last_sent: Any = count_msg
+        last_seq: int | None = None
+        while True:
+            kind = msg.get_type()
+            if kind == "MISSION_ACK":
+                if msg.type == mavlink2.MAV_MISSION_ACCEPTED and (last_seq == len(wire) - 1 or not wire):
+                    return TransferReport(len(wire), counter[0], legacy, time.monotonic() - t0)
+                if msg.type == mavlink2.MAV_MISSION_ACCEPTED:
+                    raise MissionRejected(ts, "upload", last_seq,
+                                          f"vehicle accepted after item {last_seq} of {len(wire)}", 0)
+                result = int(msg.type)
+                raise MissionRejected(
+                    ts, "upload", last_seq,
+                    f"{mission_result_name(result)} ({_result_description(result)})"
+                    + (f"; item: {_describe(items[last_seq])}" if last_seq is not None else ""),
+                    result,
+                )
+            seq = int(msg.seq)
+            if not 0 <= seq < len(wire):
+                raise MissionProtocolError(ts, "upload", seq,
+                                           f"vehicle requested item {seq} of a {len(wire)}-item mission")
+            w = wire[seq]
+            if kind == "MISSION_REQUEST":
+                legacy += 1
+                frame = _INT_TO_FLOAT_FRAME.get(w.frame, w.frame)
+                scale = 1e-7 if w.frame in _GLOBAL_INT_FRAMES | _GLOBAL_FLOAT_FRAMES else 1e-4
+                last_sent = self._msg("mission_item", ts, tc, w.seq, frame, w.command, w.current,
+                                      w.autocontinue, w.param1, w.param2, w.param3, w.param4,
+                                      w.x * scale, w.y * scale, w.z, MISSION_TYPE_MISSION)
+            else:
+                last_sent = self._msg("mission_item_int", ts, tc, w.seq, w.frame, w.command,
+                                      w.current, w.autocontinue, w.param1, w.param2, w.param3,
+                                      w.param4, w.x, w.y, w.z, MISSION_TYPE_MISSION)
+            last_seq = seq
+            msg = self._exchange("upload", seq, last_sent, answers, deadline, counter)
+
+    def download(self) -> tuple[MissionItem, ...]:
+        """The vehicle's mission, item by item.
+
+        Raises:
+            MissionTimeout: no answer after every retry.
+            MissionRejected: the vehicle ended the transfer with an error ACK.
+        """
+        items, _ = self.download_with_report()
+        return items
+
+    def download_with_report(self) -> tuple[tuple[MissionItem, ...], TransferReport]:
+        """:meth:`download` plus its :class:`TransferReport`."""
+        t0 = time.monotonic()
+        deadline = t0 + self.overall_timeout_s
+        ts, tc = self.target_system, self.target_component
+        counter = [0]
+        req = self._msg("mission_request_list", ts, tc, MISSION_TYPE_MISSION)
+        msg = self._exchange("download", None, req, ["MISSION_COUNT"], deadline, counter)
+        n = int(msg.count)
+        out: list[MissionItem] = []
+        for seq in range(n):
+            req = self._msg("mission_request_int", ts, tc, seq, MISSION_TYPE_MISSION)
+            while True:
+                msg = self._exchange("download", seq, req, ["MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"],
+                                     deadline, counter)
+                if msg.get_type() == "MISSION_ACK":
+                    result = int(msg.type)
+                    raise MissionRejected(ts, "download", seq,
+                                          f"{mission_result_name(result)} ({_result_description(result)})",
+                                          result)
+                if int(msg.seq) == seq:
+                    break
+                # A stale item from an earlier request: ask again.
+            out.append(WireItem.from_message(msg).to_item())
+        self._send(self._msg("mission_ack", ts, tc, mavlink2.MAV_MISSION_ACCEPTED, MISSION_TYPE_MISSION))
+        return tuple(out), TransferReport(n, counter[0], 0, time.monotonic() - t0)
+
+    def clear(self) -> None:
+        """MISSION_CLEAR_ALL -> ACK."""
+        ts, tc = self.target_system, self.target_component
+        msg = self._exchange("clear", None, self._msg("mission_clear_all", ts, tc, MISSION_TYPE_MISSION),
+                             ["MISSION_ACK"], time.monotonic() + self.overall_timeout_s, [0])
+        if msg.type != mavlink2.MAV_MISSION_ACCEPTED:
+            result = int(msg.type)
+            raise MissionRejected(ts, "clear", None, mission_result_name(result), result)
+
+    def set_current(self, seq: int) -> None:
+        """Make ``seq`` the current item (MISSION_SET_CURRENT -> MISSION_CURRENT(seq))."""
+        ts, tc = self.target_system, self.target_component
+        deadline = time.monotonic() + self.overall_timeout_s
+        counter = [0]
+        req = self._msg("mission_set_current", ts, tc, seq)
+        for _ in range(self.max_retries + 1):
+            msg = self._exchange("set_current", seq, req, ["MISSION_CURRENT", "MISSION_ACK"], deadline, counter)
+            if msg.get_type() == "MISSION_ACK":
+                result = int(msg.type)
+                raise MissionRejected(ts, "set_current", seq, mission_result_name(result), result)
+            if int(msg.seq) == seq:
+                return
+        raise MissionTimeout(ts, "set_current", seq, "MISSION_CURRENT never reported the new item")
+
+    def upload_and_verify(self, items: Sequence[MissionItem], *, skip_home: bool = False
+                          ) -> tuple[TransferReport, tuple[MissionItem, ...]]:
+        """Upload, download back and compare; :class:`MissionMismatch` on any difference."""
+        report = self.upload(items)
+        back = self.download()
+        diffs = compare_items(items, back, skip_home=skip_home,
+                              float32_positions=report.legacy_requests > 0)
+        if diffs:
+            raise MissionMismatch(self.target_system, diffs)
+        return report, back
+
+
+def _describe(item: MissionItem) -> str:
+    try:
+        name = MavCmd(item.command).name
+    except ValueError:
+        name = str(item.command)
+    extra = f" ({item.note})" if item.note else ""
+    return f"{name}{extra} params={list(item.params)} at {item.lat_deg:.7f},{item.lon_deg:.7f},{item.alt_m:.2f} m"
+
+
+def connect(url: str, *, source_system: int = 255, source_component: int = 190) -> Any:
+    """A MAVLink 2 pymavlink connection to ``url`` (``udpin:0.0.0.0:14540``, ``tcp:host:5760``...)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    return mavutil.mavlink_connection(url, source_system=source_system,
+                                      source_component=source_component, dialect="common")
