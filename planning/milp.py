@@ -51,7 +51,7 @@ import scipy.sparse as sp
 
 from planning.errors import InfeasibleError
 from planning.scenario import Scenario
-from planning.visits import FlightModel, Visit, can_do, scenario_visits
+from planning.visits import BladeNodes, FlightModel, Visit, can_do, scenario_visits
 
 _TOL = 1e-6
 
@@ -191,7 +191,7 @@ def solve_routing(
         if cut_rows:
             cons.append(sp.csr_matrix(np.vstack(cut_rows)) @ z <= np.asarray(cut_rhs))
         prob = cp.Problem(cp.Minimize(goal), cons)
-        prob.solve(solver=cp.HIGHS, verbose=False)
+        prob.solve(solver=cp.HIGHS, verbose=False, mip_rel_gap=1e-7)
         if prob.solver_stats is not None and prob.solver_stats.solve_time is not None:
             solve_time += float(prob.solver_stats.solve_time)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
@@ -360,10 +360,12 @@ class RoutingInstance:
     costs: Mapping[str, np.ndarray]
 
 
-def routing_instance(scenario: Scenario, model: FlightModel | None = None) -> RoutingInstance:
+def routing_instance(
+    scenario: Scenario, model: FlightModel | None = None, blade_nodes: BladeNodes = BladeNodes.PER_BLADE
+) -> RoutingInstance:
     """Build the graph and each vehicle's edge costs from the scenario."""
     model = model or FlightModel(scenario)
-    visits = scenario_visits(scenario)
+    visits = scenario_visits(scenario, blade_nodes)
     node_names = tuple(dict.fromkeys(v.node for v in visits))
     index = {n: k for k, n in enumerate(node_names)}
     visit_node = tuple(index[v.node] for v in visits)
@@ -402,17 +404,35 @@ def assign_tasks(
     total_time_weight: float = 0.05,
     model: FlightModel | None = None,
     max_iterations: int = 30,
+    blade_nodes: BladeNodes | None = None,
 ) -> Assignment:
     """Assign every task to a vehicle and order each vehicle's tasks (MILP (4)).
 
     Every route must fit the horizon T_N, so the seed built from the
     assignment (:func:`planning.seed.seed_plan`) always fits.
 
+    Args:
+        blade_nodes: PER_BLADE (the paper: one vehicle covers a whole blade in
+            a row), PER_SIDE (each side its own node), or None (default): the
+            paper's PER_BLADE, falling back to PER_SIDE when that does not fit
+            the horizon (PER_SIDE is a relaxation, so it is never worse).
+
     Raises:
         InfeasibleError: naming the task no vehicle can do within the horizon,
             or saying that no assignment fits all tasks.
     """
-    inst = routing_instance(scenario, model)
+    model = model or FlightModel(scenario)
+    if blade_nodes is None:
+        if not scenario.blades:
+            blade_nodes = BladeNodes.PER_BLADE
+        else:
+            try:
+                return assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight,
+                                    model=model, max_iterations=max_iterations,
+                                    blade_nodes=BladeNodes.PER_BLADE)
+            except InfeasibleError:
+                blade_nodes = BladeNodes.PER_SIDE
+    inst = routing_instance(scenario, model, blade_nodes)
     if not inst.visits:
         return Assignment(
             MappingProxyType({v: () for v in scenario.vehicle_names}),

@@ -172,8 +172,15 @@ def _vec(a: np.ndarray) -> Vec3:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
-def scenario_visits(scenario: Scenario) -> tuple[Visit, ...]:
-    """Every visit variant of every node: one per target, several per blade."""
+class BladeNodes(enum.Enum):
+    """How blades enter the MILP graph."""
+
+    PER_BLADE = "per_blade"  # the paper: all sides of a blade are one node (one vehicle, in a row)
+    PER_SIDE = "per_side"  # each side is its own node (any capable vehicle; a relaxation of PER_BLADE)
+
+
+def scenario_visits(scenario: Scenario, blade_nodes: BladeNodes = BladeNodes.PER_BLADE) -> tuple[Visit, ...]:
+    """Every visit variant of every node: one per target, several per blade (or per blade side)."""
     visits: list[Visit] = []
     t_ins, t_bla = scenario.timing.inspect_time_s, scenario.timing.blade_time_s
     for t in scenario.targets:
@@ -183,25 +190,34 @@ def scenario_visits(scenario: Scenario) -> tuple[Visit, ...]:
         if not b.sides:
             continue
         lines = {s.name: _blade_line(b, s) for s in b.sides}
-        orders = [tuple(b.sides)]
-        if len(b.sides) > 1:
-            orders.append(tuple(reversed(b.sides)))
-        for order in orders:
-            for start in ("leading_edge", "rotor_shaft"):
-                pieces: list[Hold | Sweep] = []
-                from_le = start == "leading_edge"
-                for side in order:
-                    rs_end, le_end, yaw = lines[side.name]
-                    p0, p1 = (le_end, rs_end) if from_le else (rs_end, le_end)
-                    pieces.append(Sweep(f"blade:{side.name}", _vec(p0), _vec(p1), t_bla, yaw))
-                    from_le = not from_le
-                visits.append(Visit(
-                    f"blade:{b.name}",
-                    tuple(f"blade:{s.name}" for s in order),
-                    tuple(pieces),
-                    b.vehicles,
-                    f"{'>'.join(s.name for s in order)} from {start}",
-                ))
+        if blade_nodes is BladeNodes.PER_SIDE:
+            groups: list[tuple[str, list[tuple[BladeSide, ...]]]] = [
+                (f"blade:{side.name}", [(side,)]) for side in b.sides
+            ]
+        else:
+            orders = [tuple(b.sides)]
+            if len(b.sides) > 1:
+                orders.append(tuple(reversed(b.sides)))
+            groups = [(f"blade:{b.name}", orders)]
+        for node, node_orders in groups:
+            for order in node_orders:
+                for start in ("leading_edge", "rotor_shaft"):
+                    pieces: list[Hold | Sweep] = []
+                    from_le = start == "leading_edge"
+                    for side in order:
+                        rs_end, le_end, yaw = lines[side.name]
+                        p0, p1 = (le_end, rs_end) if from_le else (rs_end, le_end)
+                        pieces.append(Sweep(f"blade:{side.name}", _vec(p0), _vec(p1), t_bla, yaw))
+                        from_le = not from_le
+                    if len(pieces) == 1 and pieces[0].start_enu_m == pieces[0].end_enu_m and start == "rotor_shaft":
+                        continue  # a degenerate (point) sweep has one direction only
+                    visits.append(Visit(
+                        node,
+                        tuple(f"blade:{s.name}" for s in order),
+                        tuple(pieces),
+                        b.vehicles,
+                        f"{'>'.join(s.name for s in order)} from {start}",
+                    ))
     return tuple(visits)
 
 
