@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import math
 import os
+import queue
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -223,12 +224,79 @@ def compare_items(sent: Sequence[MissionItem], received: Sequence[MissionItem], 
     return out
 
 
+class Transport(Protocol):
+    """What the client needs from a link: send a message, receive one of some types."""
+
+    source_system: int
+
+    def send(self, msg: Any) -> None:
+        """Pack and write one message."""
+        ...
+
+    def recv(self, types: Sequence[str], timeout_s: float) -> Any | None:
+        """The next message of one of ``types``, or None after ``timeout_s`` [s]."""
+        ...
+
+
+class MavfileTransport:
+    """A pymavlink ``mavfile`` read directly (nobody else may read it meanwhile)."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+        self.source_system = int(conn.mav.srcSystem)
+
+    def send(self, msg: Any) -> None:
+        self.conn.mav.send(msg)
+
+    def recv(self, types: Sequence[str], timeout_s: float) -> Any | None:
+        return self.conn.recv_match(type=list(types), blocking=True, timeout=timeout_s)
+
+
+class LinkTransport:
+    """A running :class:`mavlink_bridge.link.VehicleLink`: its receive thread feeds a queue.
+
+    Use as a context manager (or call :meth:`close`) to detach the listener.
+    """
+
+    def __init__(self, link: Any) -> None:
+        self.link = link
+        self.source_system = int(link.source_system)
+        self._q: queue.Queue[Any] = queue.Queue()
+        link.add_listener(self._q.put)
+
+    def send(self, msg: Any) -> None:
+        self.link.send_message(msg)
+
+    def recv(self, types: Sequence[str], timeout_s: float) -> Any | None:
+        until = time.monotonic() + timeout_s
+        while True:
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                return None
+            try:
+                msg = self._q.get(timeout=remaining)
+            except queue.Empty:
+                return None
+            if msg.get_type() in types:
+                return msg
+
+    def close(self) -> None:
+        self.link.remove_listener(self._q.put)
+
+    def __enter__(self) -> LinkTransport:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 class MissionClient:
-    """Mission transfers with one vehicle over a pymavlink connection.
+    """Mission transfers with one vehicle.
 
     Args:
-        conn: a pymavlink ``mavfile`` (its ``mav`` encodes, ``recv_match`` decodes);
-            MAVLink 2 is needed only for non-default mission types, not used here.
+        conn: a :class:`Transport`, or a pymavlink ``mavfile`` (wrapped in
+            :class:`MavfileTransport`). MAVLink 2 is needed only for
+            non-default mission types, which are not used here.
         target_system: the vehicle's system id.
         target_component: the autopilot's component id.
         item_timeout_s: wait for each answer before sending again [s] (protocol default 1.5).
@@ -239,7 +307,8 @@ class MissionClient:
     def __init__(self, conn: Any, target_system: int, target_component: int = 1, *,
                  item_timeout_s: float = 1.5, max_retries: int = 5,
                  overall_timeout_s: float = 60.0) -> None:
-        self.conn = conn
+        self.transport: Transport = conn if hasattr(conn, "recv") and hasattr(conn, "send") \
+            and not hasattr(conn, "recv_match") else MavfileTransport(conn)
         self.target_system = target_system
         self.target_component = target_component
         self.item_timeout_s = item_timeout_s
@@ -252,7 +321,7 @@ class MissionClient:
         if msg.get_srcSystem() != self.target_system:
             return False
         ts = getattr(msg, "target_system", None)
-        if ts not in (None, 0, self.conn.mav.srcSystem):
+        if ts not in (None, 0, self.transport.source_system):
             return False
         return getattr(msg, "mission_type", MISSION_TYPE_MISSION) == MISSION_TYPE_MISSION
 
@@ -261,12 +330,12 @@ class MissionClient:
             remaining = until_s - time.monotonic()
             if remaining <= 0:
                 return None
-            msg = self.conn.recv_match(type=list(types), blocking=True, timeout=min(remaining, 0.1))
+            msg = self.transport.recv(types, min(remaining, 0.1))
             if msg is not None and self._ours(msg):
                 return msg
 
     def _send(self, msg: Any) -> None:
-        self.conn.mav.send(msg)
+        self.transport.send(msg)
 
     def _exchange(self, op: str, seq: int | None, send: Any, types: Sequence[str],
                   deadline_s: float, counter: list[int]) -> Any:
