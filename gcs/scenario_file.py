@@ -22,8 +22,13 @@ from planning.scenario_schema import parse_scenario
 __all__ = ["load_scenario", "read_scenario_mapping"]
 
 
-class _StrictLoader(yaml.SafeLoader):
-    """``yaml.SafeLoader`` that refuses a key written twice in one mapping.
+# libyaml's parser when PyYAML was built with it (about 10x faster), else pure Python;
+# both construct only plain data (the "safe" constructor).
+_SafeLoader: type[yaml.SafeLoader] = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _StrictLoader(_SafeLoader):  # type: ignore[valid-type,misc]
+    """A safe YAML loader that refuses a key written twice in one mapping.
 
     Plain ``safe_load`` keeps the last value silently, which hides typos such as
     two ``max_velocity`` lines in one vehicle.
@@ -71,7 +76,7 @@ def read_scenario_mapping(path: str | os.PathLike[str]) -> Any:
     except OSError as exc:
         raise ScenarioError("", f"cannot read: {exc.strerror or exc}", source) from None
     try:
-        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 -- a SafeLoader subclass
+        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 -- a safe loader
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
