@@ -230,3 +230,28 @@ def test_operators_return_new_nodes_and_flatten_anonymous_conjunctions() -> None
         Interval(3, 1)
     with pytest.raises(ValueError):
         And((p, q), weights=(1.0, -1.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 70), st.integers(1, 40), st.integers(0, 2**31), st.sampled_from([0.7, 10.0, 300.0]))
+def test_block_window_reductions_equal_direct_ones(width: int, length: int, seed: int, lam: float) -> None:
+    from planning.stl import windows
+    from planning.stl.casadi_backend import CASADI
+    from planning.stl.exact import NUMPY
+
+    col = np.random.default_rng(seed).uniform(-20, 20, size=length + width - 1)
+    table = NUMPY.windows(col, 0, width, length)
+    want = {
+        "min": table.min(axis=1), "max": table.max(axis=1),
+        "smin": NUMPY.row_smin(table, lam), "smax": NUMPY.row_smax(table, lam),
+    }
+    dm = ca.DM(col)
+    for ops, arg, unpack in ((NUMPY, col, np.asarray), (CASADI, dm, lambda v: np.asarray(v).ravel())):
+        got = {
+            "min": windows.window_min(ops, arg, width, length),
+            "max": windows.window_max(ops, arg, width, length),
+            "smin": windows.window_smin(ops, arg, width, length, lam),
+            "smax": windows.window_smax(ops, arg, width, length, lam),
+        }
+        for k in want:
+            np.testing.assert_allclose(unpack(got[k]), want[k], rtol=1e-10, atol=1e-10, err_msg=k)

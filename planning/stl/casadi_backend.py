@@ -57,6 +57,26 @@ class CasadiOps:
         return -x
 
     @staticmethod
+    def minimum(a: Mat, b: Mat) -> Mat:
+        return ca.fmin(a, b)
+
+    @staticmethod
+    def maximum(a: Mat, b: Mat) -> Mat:
+        return ca.fmax(a, b)
+
+    @staticmethod
+    def abs(x: Mat) -> Mat:
+        return ca.fabs(x)
+
+    @staticmethod
+    def exp(x: Mat) -> Mat:
+        return ca.exp(x)
+
+    @staticmethod
+    def log1p(x: Mat) -> Mat:
+        return ca.log1p(x)
+
+    @staticmethod
     def component(x: Mat, j: int) -> Mat:
         return x[:, j]
 

@@ -25,6 +25,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from planning.stl import windows
 from planning.stl.formula import (
     Always,
     And,
@@ -69,6 +70,25 @@ class Semantics:
         if self.weighted and weights is not None:
             table = ops.weight_disj(table, _normalised(weights))
         return ops.row_max(table) if self.smoothing is None else ops.row_smax(table, self.smoothing)
+
+
+    def window_conj(self, ops: Any, col: Matrix, width: int, length: int,
+                    weights: tuple[float, ...] | None) -> Matrix:
+        """(Weighted) minimum over the windows col[t : t+width], t = 0..length-1."""
+        if (self.weighted and weights is not None) or not windows.prefer_blocks(width, length):
+            return self.conj(ops, ops.windows(col, 0, width, length), weights)
+        if self.smoothing is None:
+            return windows.window_min(ops, col, width, length)
+        return windows.window_smin(ops, col, width, length, self.smoothing)
+
+    def window_disj(self, ops: Any, col: Matrix, width: int, length: int,
+                    weights: tuple[float, ...] | None) -> Matrix:
+        """(Weighted) maximum over the windows col[t : t+width], t = 0..length-1."""
+        if (self.weighted and weights is not None) or not windows.prefer_blocks(width, length):
+            return self.disj(ops, ops.windows(col, 0, width, length), weights)
+        if self.smoothing is None:
+            return windows.window_max(ops, col, width, length)
+        return windows.window_smax(ops, col, width, length, self.smoothing)
 
 
 EXACT = Semantics()
@@ -150,8 +170,12 @@ class Evaluation:
         # Under negation a conjunction becomes a disjunction of negations, etc.
         conj, disj = (sem.disj, sem.conj) if neg else (sem.conj, sem.disj)
         if isinstance(f, Predicate):
-            v = f.fn(_Rows(self.signals, ops, t0, n), ops)
-            return ops.neg(v) if neg else v
+            rows = _Rows(self.signals, ops, t0, n)
+            if neg:
+                # A predicate function may know its own negation (one node less per sample).
+                negated = getattr(f.fn, "negated", None)
+                return negated()(rows, ops) if negated is not None else ops.neg(f.fn(rows, ops))
+            return f.fn(rows, ops)
         if isinstance(f, Not):
             return self._eval(f.child, t0, n, not neg)
         if isinstance(f, And):
@@ -164,9 +188,9 @@ class Evaluation:
         if isinstance(f, Always | Eventually):
             iv = f.interval
             child = self._eval(f.child, t0 + iv.a, n + iv.width - 1, neg)
-            table = ops.windows(child, 0, iv.width, n)
-            reduce = conj if isinstance(f, Always) else disj
-            return reduce(ops, table, f.time_weights)
+            if isinstance(f, Always) != neg:
+                return sem.window_conj(ops, child, iv.width, n, f.time_weights)
+            return sem.window_disj(ops, child, iv.width, n, f.time_weights)
         if isinstance(f, Next):
             return self._eval(f.child, t0 + f.steps, n, neg)
         if isinstance(f, Until):

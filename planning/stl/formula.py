@@ -41,6 +41,8 @@ class PredicateFn(Protocol):
     ``signals`` maps a signal name to its (L, dim) rows for the L requested
     samples; ``ops`` is the array backend (:class:`planning.stl.ops.NumpyOps` or
     :class:`planning.stl.casadi_backend.CasadiOps`). Returns a column of L values.
+    A function may also offer ``negated()`` returning the function of -mu, which
+    the interpreters use under a negation.
     """
 
     def __call__(self, signals: Mapping[str, Matrix], ops: Any) -> Matrix: ...

@@ -55,6 +55,26 @@ class NumpyOps:
         return -x
 
     @staticmethod
+    def minimum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.minimum(a, b)
+
+    @staticmethod
+    def maximum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.maximum(a, b)
+
+    @staticmethod
+    def abs(x: np.ndarray) -> np.ndarray:
+        return np.abs(x)
+
+    @staticmethod
+    def exp(x: np.ndarray) -> np.ndarray:
+        return np.exp(x)
+
+    @staticmethod
+    def log1p(x: np.ndarray) -> np.ndarray:
+        return np.log1p(x)
+
+    @staticmethod
     def component(x: np.ndarray, j: int) -> np.ndarray:
         """Column j of an (L, dim) signal."""
         return x[:, j]

@@ -34,6 +34,10 @@ class AxisBound:
         c = ops.component(signals[self.signal], self.axis)
         return self.bound - c if self.upper else c - self.bound
 
+    def negated(self) -> AxisBound:
+        """-mu as a predicate function of the same kind."""
+        return AxisBound(self.signal, self.axis, self.bound, not self.upper)
+
 
 @dataclass(frozen=True)
 class Affine:
