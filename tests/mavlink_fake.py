@@ -64,8 +64,13 @@ class FakeVehicle:
             self.mav.signing.sign_outgoing = True
             self.mav.signing.link_id = link_id
             self.mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+            # ...and drop incoming frames that are not signed with the same key.
+            self.parser.signing.secret_key = signing_key
+            self.parser.signing.allow_unsigned_callback = lambda _mav, _msg_id: False
+            self.parser.signing.timestamp = self.mav.signing.timestamp
         self.scripts: dict[int, Script] = {}
         self.received: list[Any] = []
+        self.rejected = 0
         self.commands: list[Any] = []
         self.extra_periodic: list[Callable[[], Any]] = []
         self._lock = threading.Lock()
@@ -121,8 +126,16 @@ class FakeVehicle:
                 return
             if self.gcs_address is None:
                 self.gcs_address = addr
-            for msg in self.parser.parse_buffer(data) or []:
-                self._on(msg)
+            try:
+                msgs = self.parser.parse_buffer(data) or []
+            except mavlink2.MAVError:
+                self.rejected += 1
+                continue
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA":
+                    self.rejected += 1
+                else:
+                    self._on(msg)
 
     def _on(self, msg: Any) -> None:
         self.received.append(msg)
