@@ -1,0 +1,76 @@
+"""``gcs sim SCENARIO.yaml``: run the simulated fleet in real time until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+
+from gcs.scenario_file import load_scenario
+from mavlink_bridge.clock import MonotonicClock
+from mavlink_bridge.sim.fleet import (
+    DEFAULT_BASE_PORT,
+    DEFAULT_GCS_PORT,
+    DEFAULT_LOCAL_BASE_PORT,
+    SimError,
+    SimFleet,
+)
+from planning.errors import ScenarioError
+from planning.scenario import Autopilot
+
+HELP = "Simulate the scenario's fleet over MAVLink/UDP (PX4 SITL ports) at each vehicle's home until Ctrl-C."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario YAML file")
+    parser.add_argument(
+        "--autopilot", choices=[a.value for a in Autopilot], default=None,
+        help="firmware to simulate for every vehicle (default: each vehicle's mavlink.autopilot)",
+    )
+    parser.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+                        help=f"vehicle i sends to UDP base-port+i (default {DEFAULT_BASE_PORT})")
+    parser.add_argument("--gcs-port", type=int, default=DEFAULT_GCS_PORT,
+                        help=f"every vehicle also sends here; 0 to disable (default {DEFAULT_GCS_PORT})")
+    parser.add_argument("--local-base-port", type=int, default=DEFAULT_LOCAL_BASE_PORT,
+                        help=f"vehicle i binds UDP local-base-port+i (default {DEFAULT_LOCAL_BASE_PORT})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the fault model")
+
+
+def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    """Run until Ctrl-C (or until ``stop`` is set, for tests)."""
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"gcs sim: {exc.one_line()}", file=sys.stderr)
+        return 2
+    for name, port in (("--base-port", args.base_port), ("--local-base-port", args.local_base_port)):
+        if not 1 <= port <= 65535 - len(scenario.vehicles):
+            print(f"gcs sim: {name} {port} is not a usable UDP port", file=sys.stderr)
+            return 2
+    autopilot = Autopilot(args.autopilot) if args.autopilot else None
+    fleet = SimFleet(
+        scenario, MonotonicClock(), autopilot=autopilot, base_port=args.base_port,
+        gcs_port=args.gcs_port or None, local_base_port=args.local_base_port, seed=args.seed,
+    )
+    try:
+        fleet.start(background=True)
+    except SimError as exc:
+        print(f"gcs sim: {exc}", file=sys.stderr)
+        return 2
+    try:
+        for ep, spec in zip(fleet.endpoints(), fleet.specs, strict=True):
+            remote = ", ".join(f"127.0.0.1:{p}" for p in ep.remote_ports)
+            print(
+                f"{ep.name}: system id {ep.system_id} ({spec.pers.kind.value}), "
+                f"listening on 127.0.0.1:{ep.local_port}, sending to {remote}",
+                flush=True,
+            )
+        print("gcs sim: running; Ctrl-C to stop", flush=True)
+        waiter = stop or threading.Event()
+        while not waiter.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        print("gcs sim: stopped", file=sys.stderr)
+    finally:
+        fleet.stop()
+    return 0
