@@ -443,6 +443,32 @@ def _check_region(r: _Reader, box: Box, ws: Box, obstacles: Sequence[Box], what:
                           "so no vehicle can enter it")
 
 
+def _segment_point_distance(p: Vec3, a: Vec3, b: Vec3) -> float:
+    ab = [b[j] - a[j] for j in range(3)]
+    t = sum((p[j] - a[j]) * ab[j] for j in range(3)) / sum(x * x for x in ab)
+    t = min(1.0, max(0.0, t))
+    return math.dist(p, tuple(a[j] + t * ab[j] for j in range(3)))
+
+
+def _distance_range(box: Box, a: Vec3, b: Vec3, samples: int = 400) -> tuple[float, float]:
+    """The smallest and largest distance [m] from points of ``box`` to the segment ab.
+
+    The distance to a segment is convex in the point, so its maximum over the
+    box is at a corner; the minimum is found along the segment (each sample's
+    nearest box point), accurate to |ab| / (2 samples).
+    """
+    corners = [(x, y, z) for x in (box.lo[0], box.hi[0]) for y in (box.lo[1], box.hi[1])
+               for z in (box.lo[2], box.hi[2])]
+    d_max = max(_segment_point_distance(c, a, b) for c in corners)
+    d_min = math.inf
+    for k in range(samples + 1):
+        t = k / samples
+        q = tuple(a[j] + t * (b[j] - a[j]) for j in range(3))
+        nearest = tuple(min(max(q[j], box.lo[j]), box.hi[j]) for j in range(3))
+        d_min = min(d_min, math.dist(q, nearest))
+    return d_min, d_max
+
+
 # --------------------------------------------------------------------------- entry points
 
 
@@ -500,6 +526,12 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
         for s, sr in zip(b.sides, sreaders, strict=True):
             side_entries.append((s.name, sr))
             _check_region(sr, s.region, workspace, obstacles, "blade side")
+            d_min, d_max = _distance_range(s.region, b.rotor_shaft, b.leading_edge)
+            lo_band, hi_band = b.distance_m - b.margin_m, b.distance_m + b.margin_m
+            if d_min >= hi_band or d_max <= lo_band:
+                raise sr.error(f"no point of blade side {s.name!r} is within {_fmt(lo_band)}.."
+                               f"{_fmt(hi_band)} m of the blade (distance +- margin); its points are "
+                               f"{d_min:.2f}..{d_max:.2f} m away")
         for key, point in (("rotor_shaft", b.rotor_shaft), ("leading_edge", b.leading_edge)):
             if not workspace.contains(point):
                 raise r.error(f"{_fmt_vec(point)} is outside the workspace "

@@ -236,6 +236,10 @@ BAD: list[tuple[str, Any, str, str]] = [
     ("blade-degenerate", _set("blades[0].leading_edge", [7, 5, 4]), "blades[0].leading_edge",
      "must differ from rotor_shaft"),
     ("blade-margin", _set("blades[0].margin", 2.0), "blades[0].margin", "must be < distance"),
+    ("side-too-far", _set("blades[0].sides[0]", {"name": "far", "min": [0, 8, 1], "max": [1, 9, 2]}),
+     "blades[0].sides[0]", "no point of blade side 'far' is within 1.5..2.5 m of the blade"),
+    ("side-too-close", _set("blades[0].sides[0]", {"name": "near", "min": [7.2, 5.2, 2], "max": [7.6, 5.6, 3]}),
+     "blades[0].sides[0]", "its points are 0.28..0.85 m away"),
     ("blade-no-sides", _set("blades[0].sides", []), "blades[0].sides", "must not be empty"),
     ("dt-not-dividing", _set("timing.dt", 0.07), "timing.dt", "must divide the horizon"),
     ("dt-too-large", _set("timing.dt", 5.0), "timing.dt", "at most half the horizon"),
@@ -345,10 +349,25 @@ def test_directory_and_empty_file(tmp_path: Path) -> None:
 def test_semantic_error_from_file_names_file(tmp_path: Path) -> None:
     m = minimal()
     m["vehicles"][1]["max_velocity"] = -1
-    p = _write(tmp_path, yaml.safe_dump(m))
+    text = yaml.safe_dump(m, sort_keys=False)
+    p = _write(tmp_path, text)
     with pytest.raises(ScenarioError) as info:
         load_scenario(p)
-    assert str(info.value) == f"{p}: vehicles[1].max_velocity: must be > 0, got -1"
+    lines = text.splitlines()
+    expected = 1 + max(i for i, s in enumerate(lines) if s.strip().startswith("max_velocity:"))
+    assert str(info.value) == f"{p}: vehicles[1].max_velocity: must be > 0, got -1 (line {expected})"
+
+
+def test_line_of_a_missing_key_is_its_parent(tmp_path: Path) -> None:
+    text = "name: x\ntiming:\n  dt: 0.1\nworkspace: {min: [0, 0, 0], max: [1, 1, 1]}\n"
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(_write(tmp_path, text))
+    assert info.value.key_path == ""
+    text = text + "vehicles: []\nsafety: {min_separation: 1, robustness_margin: 0}\n"
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(_write(tmp_path, text))
+    assert info.value.key_path == "timing"
+    assert info.value.reason.endswith("missing key 'horizon' (required keys: dt, horizon) (line 2)")
 
 
 # ------------------------------------------------------------------ round trip (property)
@@ -390,3 +409,17 @@ def test_round_trip(m: dict[str, Any]) -> None:
     # ... and through YAML text, as a file would be written
     text = yaml.dump(back, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper))
     assert parse_scenario(yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader)), "z") == s
+
+
+def test_schema_module_is_pure() -> None:
+    """planning/ reads no files: the schema works on plain data only."""
+    import ast
+
+    import planning.scenario_schema as schema
+
+    tree = ast.parse(Path(schema.__file__).read_text(encoding="utf-8"))
+    imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+                for alias in node.names}
+    imported |= {(node.module or "").split(".")[0] for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom)}
+    assert not imported & {"os", "pathlib", "io", "yaml", "socket", "time", "gcs", "mavlink_bridge"}
