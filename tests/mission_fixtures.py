@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -106,3 +107,21 @@ def inspection_plan(sc: Scenario) -> Plan:
         _, t0, t1 = dwells[0]
         vps[veh.name] = VehiclePlan(traj, (TaskWindow(f"target:{tgt}", veh.name, t0, t1),))
     return Plan(sc.name, 0.1, 10.0, vps, Robustness(0.1, float("nan"), {}))
+
+
+def write_inputs(tmp_path: os.PathLike[str], sc: Scenario | None = None) -> tuple[str, str]:
+    """The fixture scenario and plan as files; returns (scenario path, plan path)."""
+    import json
+    import pathlib
+
+    import yaml
+
+    from planning.plan import plan_to_document
+    from planning.scenario_schema import scenario_to_mapping
+
+    sc = sc or scenario()
+    d = pathlib.Path(tmp_path)
+    s_path, p_path = d / "scenario.yaml", d / "plan.json"
+    s_path.write_text(yaml.safe_dump(scenario_to_mapping(sc), sort_keys=False))
+    p_path.write_text(json.dumps(plan_to_document(inspection_plan(sc))))
+    return str(s_path), str(p_path)
