@@ -316,6 +316,14 @@ class AutopilotLogic:
 
     def limits(self) -> Limits:
         """The controller limits in force: the airframe's, capped by parameters."""
+        cached = getattr(self, "_limits_cache", None)
+        if cached is not None and cached[0] == self.params.version:
+            return cached[1]
+        limits = self._compute_limits()
+        self._limits_cache = (self.params.version, limits)
+        return limits
+
+    def _compute_limits(self) -> Limits:
         v = list(self.physical_limits.max_velocity_mps)
         a = list(self.physical_limits.max_acceleration_mps2)
         if self.pers.kind is Autopilot.PX4:

@@ -73,6 +73,8 @@ class ParamStore:
         self._order = list(self._specs)
         self._values = {s.name: float(s.default) for s in self._specs.values()}
         self.encoding = encoding
+        self.version = 0
+        """Incremented by every successful set, so readers can cache derived values."""
 
     def names(self) -> list[str]:
         """Parameter names in index order."""
@@ -93,6 +95,7 @@ class ParamStore:
         if not math.isfinite(value) or not spec.lo <= value <= spec.hi:
             return False
         self._values[name] = float(round(value)) if spec.is_int else float(value)
+        self.version += 1
         return True
 
     def _wire_value(self, spec: ParamSpec) -> float:

@@ -168,19 +168,31 @@ class PointMass:
 
     def velocity_command(self, sp: Setpoint) -> np.ndarray:
         """The velocity the position loop asks for [m/s; NED], saturated per axis."""
+        return np.array(self._velocity_command(sp, self.state.pos_ned_m.tolist()))
+
+    def _velocity_command(self, sp: Setpoint, pos: list[float]) -> list[float]:
+        # Scalar arithmetic: numpy's per-call overhead dominates on 3-vectors.
         g = self.gains
-        v_cmd = np.zeros(3)
+        v_cmd = [0.0, 0.0, 0.0]
         if sp.pos_ned_m is not None:
-            err = np.asarray(sp.pos_ned_m, dtype=float) - self.state.pos_ned_m
-            v_cmd = np.nan_to_num(err * np.array([g.pos_xy, g.pos_xy, g.pos_z]), nan=0.0)
+            kp = (g.pos_xy, g.pos_xy, g.pos_z)
+            for i in range(3):
+                err = sp.pos_ned_m[i] - pos[i]
+                if err == err:  # not NaN: this axis is position-controlled
+                    v_cmd[i] = kp[i] * err
         if sp.vel_ned_mps is not None:
-            v_cmd = v_cmd + np.nan_to_num(np.asarray(sp.vel_ned_mps, dtype=float), nan=0.0)
-        if sp.max_speed_xy_mps is not None:
+            for i in range(3):
+                ff = sp.vel_ned_mps[i]
+                if ff == ff:
+                    v_cmd[i] += ff
+        cap = sp.max_speed_xy_mps
+        if cap is not None and cap > 0:
             speed = math.hypot(v_cmd[0], v_cmd[1])
-            if speed > sp.max_speed_xy_mps > 0:
-                v_cmd[:2] *= sp.max_speed_xy_mps / speed
-        vmax = np.asarray(self.limits.max_velocity_mps)
-        return np.clip(v_cmd, -vmax, vmax)
+            if speed > cap:
+                v_cmd[0] *= cap / speed
+                v_cmd[1] *= cap / speed
+        vmax = self.limits.max_velocity_mps
+        return [max(-vmax[i], min(vmax[i], v_cmd[i])) for i in range(3)]
 
     def step(self, dt_s: float, sp: Setpoint | None, armed: bool) -> None:
         """Advance the state by ``dt_s`` [s] tracking ``sp`` (None: motors idle)."""
@@ -188,26 +200,38 @@ class PointMass:
             return
         n = max(1, int(math.ceil(dt_s / _MAX_SUBSTEP_S - 1e-9)))
         h = dt_s / n
+        st = self.state
+        pos, vel, acc = st.pos_ned_m.tolist(), st.vel_ned_mps.tolist(), st.acc_ned_mps2.tolist()
+        integ = self._vel_integral.tolist()
         for _ in range(n):
-            self._substep(h, sp, armed)
+            self._substep(h, sp, armed, pos, vel, acc, integ)
+        st.pos_ned_m = np.array(pos)
+        st.vel_ned_mps = np.array(vel)
+        st.acc_ned_mps2 = np.array(acc)
+        self._vel_integral = np.array(integ)
 
-    def _substep(self, h: float, sp: Setpoint | None, armed: bool) -> None:
+    def _substep(
+        self, h: float, sp: Setpoint | None, armed: bool,
+        pos: list[float], vel: list[float], acc: list[float], integ: list[float],
+    ) -> None:
         st = self.state
         g = self.gains
-        amax = np.asarray(self.limits.max_acceleration_mps2)
+        amax = self.limits.max_acceleration_mps2
+        a_cmd = [0.0, 0.0, 0.0]
         if armed and sp is not None:
-            v_cmd = self.velocity_command(sp)
-            err = v_cmd - st.vel_ned_mps
-            kp = np.array([g.vel_p_xy, g.vel_p_xy, g.vel_p_z])
-            ki = np.array([g.vel_i_xy, g.vel_i_xy, g.vel_i_z])
-            a_raw = kp * err + self._vel_integral
-            if sp.acc_ned_mps2 is not None:
-                a_raw = a_raw + np.nan_to_num(np.asarray(sp.acc_ned_mps2, dtype=float), nan=0.0)
-            a_cmd = np.clip(a_raw, -amax, amax)
-            # Anti-windup: integrate only on axes that are not saturated.
-            free = np.abs(a_raw) < amax
-            self._vel_integral = self._vel_integral + np.where(free, ki * err * h, 0.0)
-            self._vel_integral = np.clip(self._vel_integral, -amax, amax)
+            v_cmd = self._velocity_command(sp, pos)
+            kp = (g.vel_p_xy, g.vel_p_xy, g.vel_p_z)
+            ki = (g.vel_i_xy, g.vel_i_xy, g.vel_i_z)
+            ff = sp.acc_ned_mps2
+            for i in range(3):
+                err = v_cmd[i] - vel[i]
+                a_raw = kp[i] * err + integ[i]
+                if ff is not None and ff[i] == ff[i]:
+                    a_raw += ff[i]
+                a_cmd[i] = max(-amax[i], min(amax[i], a_raw))
+                # Anti-windup: integrate only on axes that are not saturated.
+                if abs(a_raw) < amax[i]:
+                    integ[i] = max(-amax[i], min(amax[i], integ[i] + ki[i] * err * h))
             if sp.yaw_ned_rad is not None and math.isfinite(sp.yaw_ned_rad):
                 yaw_err = _wrap_pi(sp.yaw_ned_rad - st.yaw_ned_rad)
                 rmax = self.limits.max_yaw_rate_rps
@@ -215,25 +239,28 @@ class PointMass:
             else:
                 st.yaw_rate_rps = 0.0
         else:
-            a_cmd = np.zeros(3)
-            self._vel_integral = np.zeros(3)
+            integ[0] = integ[1] = integ[2] = 0.0
             st.yaw_rate_rps = 0.0
-        # The airframe reaches the commanded acceleration with a lag.
+        # The airframe reaches the commanded acceleration with a lag, and feels drag against the air.
         alpha = min(1.0, h / self.airframe.accel_lag_s)
-        st.acc_ned_mps2 = st.acc_ned_mps2 + alpha * (a_cmd - st.acc_ned_mps2)
-        total = st.acc_ned_mps2 - self.airframe.drag_per_s * (st.vel_ned_mps - self.wind_ned_mps)
-        total = total + self.external_acc_ned_mps2
-        if not armed and not st.on_ground:
-            total = total + np.array([0.0, 0.0, GRAVITY_MPS2])
-        st.vel_ned_mps = st.vel_ned_mps + total * h
-        st.pos_ned_m = st.pos_ned_m + st.vel_ned_mps * h
+        drag = self.airframe.drag_per_s
+        wind = self.wind_ned_mps
+        ext = self.external_acc_ned_mps2
+        falling = not armed and pos[2] < -1e-3
+        for i in range(3):
+            acc[i] += alpha * (a_cmd[i] - acc[i])
+            total = acc[i] - drag * (vel[i] - float(wind[i])) + float(ext[i])
+            if falling and i == 2:
+                total += GRAVITY_MPS2
+            vel[i] += total * h
+            pos[i] += vel[i] * h
         st.yaw_ned_rad = _wrap_pi(st.yaw_ned_rad + st.yaw_rate_rps * h)
-        if st.pos_ned_m[2] >= 0.0:
+        if pos[2] >= 0.0:
             # Ground contact: no sinking, and friction holds the vehicle still.
-            st.pos_ned_m[2] = 0.0
-            if st.vel_ned_mps[2] >= 0.0:
-                st.vel_ned_mps = np.zeros(3)
-                st.acc_ned_mps2[2] = min(st.acc_ned_mps2[2], 0.0)
-                st.acc_ned_mps2[:2] = 0.0
-                self._vel_integral[:2] = 0.0
-                self._vel_integral[2] = min(self._vel_integral[2], 0.0)
+            pos[2] = 0.0
+            if vel[2] >= 0.0:
+                vel[0] = vel[1] = vel[2] = 0.0
+                acc[0] = acc[1] = 0.0
+                acc[2] = min(acc[2], 0.0)
+                integ[0] = integ[1] = 0.0
+                integ[2] = min(integ[2], 0.0)
