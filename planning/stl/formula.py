@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any, Protocol
 
 # A "matrix" is a numpy array or a CasADi SX/MX/DM matrix, depending on the backend.
@@ -168,7 +169,7 @@ class Predicate(Formula):
     fn: PredicateFn
     label: str = ""
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return 0
 
@@ -183,7 +184,7 @@ class Not(Formula):
     def children(self) -> tuple[Formula, ...]:
         return (self.child,)
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return self.child.horizon
 
@@ -204,7 +205,7 @@ class And(Formula):
     def children(self) -> tuple[Formula, ...]:
         return self.args
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return max(c.horizon for c in self.args)
 
@@ -225,7 +226,7 @@ class Or(Formula):
     def children(self) -> tuple[Formula, ...]:
         return self.args
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return max(c.horizon for c in self.args)
 
@@ -241,7 +242,7 @@ class Implies(Formula):
     def children(self) -> tuple[Formula, ...]:
         return (self.lhs, self.rhs)
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return max(self.lhs.horizon, self.rhs.horizon)
 
@@ -261,7 +262,7 @@ class Always(Formula):
     def children(self) -> tuple[Formula, ...]:
         return (self.child,)
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return self.interval.b + self.child.horizon
 
@@ -281,7 +282,7 @@ class Eventually(Formula):
     def children(self) -> tuple[Formula, ...]:
         return (self.child,)
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return self.interval.b + self.child.horizon
 
@@ -301,7 +302,7 @@ class Next(Formula):
     def children(self) -> tuple[Formula, ...]:
         return (self.child,)
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return self.steps + self.child.horizon
 
@@ -325,7 +326,7 @@ class Until(Formula):
     def children(self) -> tuple[Formula, ...]:
         return (self.lhs, self.rhs)
 
-    @property
+    @cached_property
     def horizon(self) -> int:
         return self.interval.b + max(self.lhs.horizon, self.rhs.horizon)
 

@@ -37,6 +37,8 @@ class NumpyOps:
     @staticmethod
     def windows(col: np.ndarray, offset: int, width: int, length: int) -> np.ndarray:
         """(length, width) table with entry [t, s] = col[offset + t + s] (a view, no copy)."""
+        if length == 1:
+            return col[offset : offset + width][None, :]
         return sliding_window_view(col[offset : offset + length + width - 1], width)
 
     @staticmethod
