@@ -24,7 +24,7 @@ import json
 import logging
 import math
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -37,7 +37,7 @@ from planning.verdict import FlownTrack, ReplanRecord
 log = logging.getLogger(__name__)
 
 
-def _finite_list(v: Sequence[float]) -> list[float | None]:
+def _finite_list(v: Iterable[float]) -> list[float | None]:
     return [round(float(x), 5) if math.isfinite(float(x)) else None for x in v]
 
 
@@ -85,8 +85,8 @@ class FlightLog:
         self,
         vehicle: str,
         t_s: float,
-        pos_enu_m: Sequence[float],
-        vel_enu_mps: Sequence[float],
+        pos_enu_m: Iterable[float],
+        vel_enu_mps: Iterable[float],
         yaw_enu_rad: float,
         mode: str = "",
         armed: bool = False,
