@@ -340,3 +340,23 @@ def test_faster_than_real_time_on_manual_clock() -> None:
         wall = time.perf_counter() - t0
     assert fleet.clock.now() == pytest.approx(5.0)
     assert 5.0 / wall > 1.0
+
+
+def test_rtl_climbs_returns_home_and_lands(px4) -> None:  # type: ignore[no-untyped-def]
+    fleet, gcs = px4
+    gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"RTL_RETURN_ALT", 4.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    takeoff_px4(fleet, gcs)
+    stream(fleet, gcs, 1.2, 20.0, (0.0, 0.0, -3.0))
+    setpoint(gcs, 5.0, 3.0, -3.0)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
+    stream(fleet, gcs, 5.0, 20.0, (5.0, 3.0, -3.0))
+    assert command(fleet, gcs, 20) == mavlink.MAV_RESULT_ACCEPTED
+    lowest_d = 0.0
+    for _ in range(40):
+        pump(fleet, gcs, 0.5)
+        lowest_d = min(lowest_d, fleet.position_ned_m(0)[2])
+        if not fleet.armed(0):
+            break
+    assert lowest_d < -3.8  # climbed to RTL_RETURN_ALT first
+    assert math.dist(fleet.position_ned_m(0), (0.0, 0.0, 0.0)) < 0.5
+    assert not fleet.armed(0)

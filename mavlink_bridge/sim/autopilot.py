@@ -289,6 +289,8 @@ class AutopilotLogic:
         self._cruise_mps: float | None = None
         self._mission_phase_s: float | None = None
         self._mission_done = False
+        self._rtl_phase = "climb"
+        self._rtl_alt_d = 0.0
         self.landed = True
 
     @property
@@ -618,7 +620,7 @@ class AutopilotLogic:
         else:
             rtl_alt = self._p("RTL_ALT") / 100.0
         n, e, d = self._pos()
-        phase = getattr(self, "_rtl_phase", "climb")
+        phase = self._rtl_phase
         if phase == "climb":
             cruise_d = min(d, -rtl_alt)
             if abs(d - cruise_d) < _REACHED_ALT_M:
@@ -628,7 +630,7 @@ class AutopilotLogic:
                                 if self._target else (n, e, cruise_d))
             self._rtl_alt_d = cruise_d
         if phase == "return":
-            alt_d = getattr(self, "_rtl_alt_d", d)
+            alt_d = self._rtl_alt_d
             if math.hypot(n, e) < 0.3:
                 self._rtl_phase = "land"
             else:
