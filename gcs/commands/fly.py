@@ -1,0 +1,321 @@
+"""``gcs fly SCENARIO.yaml PLAN.json --sim | --connect NAME=URL ... | --manifest M``.
+
+Flies the plan: pre-flight checks, take-off, every vehicle on one mission
+clock, replanning a vehicle that drifts further than ``replan.threshold``,
+landing at the end (or at once on Ctrl-C or a lost link), then the
+post-flight verdict from the recorded telemetry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gcs.plan_file import read_plan
+from gcs.scenario_file import load_scenario
+from planning.errors import PlanFormatError, ScenarioError
+from planning.scenario import Autopilot, Scenario
+
+HELP = "Fly a plan (in-process simulator or real vehicles), replan on deviation, record, and judge the flight."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario YAML file")
+    parser.add_argument("plan", help="plan JSON file (stl-fleet-plan/1)")
+    where = parser.add_argument_group("vehicles")
+    where.add_argument("--sim", action="store_true", help="fly the in-process simulator (one vehicle per scenario vehicle)")
+    where.add_argument("--connect", action="append", default=[], metavar="NAME=URL",
+                       help="vehicle NAME at pymavlink URL (udpin:0.0.0.0:14540, tcp:127.0.0.1:5760, /dev/ttyACM0); repeatable")
+    where.add_argument("--manifest", help="SITL fleet manifest (sitl_configs/manifests/*.yaml) giving the URLs")
+    where.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, raw or hex) for every link")
+    sim = parser.add_argument_group("simulator (with --sim)")
+    sim.add_argument("--speed", type=float, default=1.0, help="fly this many times faster than real time (default 1)")
+    sim.add_argument("--autopilot", choices=["px4", "ardupilot"], help="simulate every vehicle as this autopilot")
+    sim.add_argument("--gust", action="append", default=[], metavar="VEH:T:E,N,U:DUR",
+                     help="a gust on VEH at mission time T [s]: extra acceleration E,N,U [m/s^2] for DUR [s]")
+    sim.add_argument("--impulse", action="append", default=[], metavar="VEH:T:E,N,U",
+                     help="a sharp gust: velocity change E,N,U [m/s] on VEH at mission time T")
+    sim.add_argument("--blackout", action="append", default=[], metavar="VEH:T:DUR",
+                     help="no packets to or from VEH for DUR [s] from mission time T")
+    sim.add_argument("--packet-loss", action="append", default=[], metavar="VEH:IN,OUT",
+                     help="probability of losing each packet to (IN) and from (OUT) VEH")
+    sim.add_argument("--wind", metavar="E,N,U", help="steady wind [m/s; ENU] on every vehicle")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the simulator's random faults")
+    parser.add_argument("--record", help="recording FLIGHT.rrd (default: next to the plan, PLAN-stem.flight.rrd)")
+    parser.add_argument("--no-record", action="store_true", help="no rerun recording (the flight log is always kept)")
+    parser.add_argument("--no-replan", action="store_true", help="never replan (follow the plan whatever happens)")
+    parser.add_argument("--rate", type=float, default=20.0, help="setpoint rate [Hz] (default 20)")
+    parser.add_argument("--accept-violations", action="store_true",
+                        help="fly a plan whose own robustness is not positive (each violation is still listed)")
+
+
+@dataclass(frozen=True)
+class _Fault:
+    kind: str
+    vehicle: str
+    t_s: float
+    vector: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    duration_s: float = 0.0
+
+
+def _vec3(text: str, what: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise ValueError(f"{what}: expected three numbers E,N,U, got {text!r}")
+    vals = tuple(float(p) for p in parts)
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{what}: values must be finite, got {text!r}")
+    return (vals[0], vals[1], vals[2])
+
+
+def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
+    """The fault options as data; ValueError naming the bad option."""
+    names = set(scenario.vehicle_names)
+    out: list[_Fault] = []
+
+    def vehicle(v: str, opt: str) -> str:
+        if v not in names:
+            raise ValueError(f"{opt}: no vehicle {v!r} in the scenario (vehicles: {', '.join(scenario.vehicle_names)})")
+        return v
+
+    for g in args.gust:
+        p = g.split(":")
+        if len(p) != 4:
+            raise ValueError(f"--gust {g!r}: expected VEH:T:E,N,U:DUR")
+        out.append(_Fault("gust", vehicle(p[0], "--gust"), float(p[1]), _vec3(p[2], "--gust"), float(p[3])))
+    for g in args.impulse:
+        p = g.split(":")
+        if len(p) != 3:
+            raise ValueError(f"--impulse {g!r}: expected VEH:T:E,N,U")
+        out.append(_Fault("impulse", vehicle(p[0], "--impulse"), float(p[1]), _vec3(p[2], "--impulse")))
+    for b in args.blackout:
+        p = b.split(":")
+        if len(p) != 3:
+            raise ValueError(f"--blackout {b!r}: expected VEH:T:DUR")
+        out.append(_Fault("blackout", vehicle(p[0], "--blackout"), float(p[1]), duration_s=float(p[2])))
+    for pl in args.packet_loss:
+        p = pl.split(":")
+        if len(p) != 2 or len(p[1].split(",")) != 2:
+            raise ValueError(f"--packet-loss {pl!r}: expected VEH:IN,OUT")
+        i, o = (float(x) for x in p[1].split(","))
+        if not (0 <= i <= 1 and 0 <= o <= 1):
+            raise ValueError(f"--packet-loss {pl!r}: probabilities must be in [0, 1]")
+        out.append(_Fault("loss", vehicle(p[0], "--packet-loss"), 0.0, (i, o, 0.0)))
+    for f in out:
+        if not (math.isfinite(f.t_s) and f.t_s >= 0 and math.isfinite(f.duration_s) and f.duration_s >= 0):
+            raise ValueError(f"--{f.kind}: time and duration must be finite and >= 0")
+    return out
+
+
+def _free_udp_base(count: int, preferred: int = 14540) -> int:
+    """A base port such that base..base+count-1 are free UDP ports on loopback."""
+    for base in [preferred] + list(range(24540, 60000, 97)):
+        socks = []
+        try:
+            for i in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError("no free UDP port range for the simulated fleet")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        scenario = load_scenario(args.scenario)
+        plan = read_plan(args.plan)
+    except ScenarioError as exc:
+        print(f"gcs fly: {exc.one_line()}", file=sys.stderr)
+        return 2
+    except PlanFormatError as exc:
+        print(f"gcs fly: {exc}", file=sys.stderr)
+        return 2
+    from planning.mission import evaluate
+    from planning.plan_checks import consistency_errors
+
+    errors = consistency_errors(scenario, plan)
+    if errors:
+        for e in errors:
+            print(f"gcs fly: {args.plan} does not match {args.scenario}: {e}", file=sys.stderr)
+        return 2
+    if not (args.rate > 2.0 and args.rate <= 100.0):
+        print(f"gcs fly: --rate must be in (2, 100] Hz (PX4 needs more than 2 Hz), got {args.rate}", file=sys.stderr)
+        return 2
+    if not (args.speed > 0 and math.isfinite(args.speed)):
+        print(f"gcs fly: --speed must be positive, got {args.speed}", file=sys.stderr)
+        return 2
+    if args.sim == bool(args.connect or args.manifest):
+        print("gcs fly: say where the vehicles are: --sim, or --connect NAME=URL / --manifest FILE", file=sys.stderr)
+        return 2
+    try:
+        faults = parse_faults(args, scenario)
+        if args.wind:
+            wind = _vec3(args.wind, "--wind")
+    except ValueError as exc:
+        print(f"gcs fly: {exc}", file=sys.stderr)
+        return 2
+    if faults and not args.sim:
+        print("gcs fly: fault injection (--gust, --blackout, ...) needs --sim", file=sys.stderr)
+        return 2
+    rob = evaluate(scenario, plan.trajectories())
+    if not rob.exact > 0:
+        for k, v in rob.violated().items():
+            print(f"gcs fly: plan VIOLATES {k}: robustness {v:+.3f} m", file=sys.stderr)
+        if not args.accept_violations:
+            print("gcs fly: refusing to fly a plan that violates the mission (--accept-violations to fly it anyway)", file=sys.stderr)
+            return 1
+    return _fly(args, scenario, plan, faults, wind if args.wind else None)
+
+
+def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_Fault], wind: tuple[float, float, float] | None) -> int:
+    import numpy as np
+
+    from gcs.commands.report import print_summary
+    from gcs.console import ConsoleView
+    from gcs.executor import FlightEnd, FlyOptions, MissionExecutor, ReplannerLike
+    from gcs.flight_log import FlightLog
+    from gcs.postflight import FlightFiles, analyse_flight
+    from gcs.recording import FlightRecorder
+    from mavlink_bridge.clock import MonotonicClock
+    from mavlink_bridge.frames import enu_to_ned
+    from mavlink_bridge.link import Dialect, VehicleLink
+    from mavlink_bridge.signing import SigningConfig, SigningKeyError
+
+    record = Path(args.record) if args.record else Path(args.plan).with_name(Path(args.plan).name.removesuffix(".json").removesuffix(".plan") + ".flight.rrd")
+    files = FlightFiles.for_path(record)
+    clock = MonotonicClock(args.speed if args.sim else 1.0)
+    signing = None
+    if args.signing_key:
+        try:
+            signing = SigningConfig.from_key_file(args.signing_key)
+        except (SigningKeyError, OSError) as exc:
+            print(f"gcs fly: --signing-key: {exc}", file=sys.stderr)
+            return 2
+    fleet = None
+    urls: dict[str, str] = {}
+    if args.sim:
+        from mavlink_bridge.sim.fleet import SimFleet
+
+        base = _free_udp_base(len(scenario.vehicles))
+        autopilot = Autopilot(args.autopilot) if args.autopilot else None
+        fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed)
+        urls = {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
+    else:
+        from gcs.commands.upload import parse_connect
+
+        try:
+            if args.manifest:
+                from gcs.sitl_manifest import ManifestError, load_manifest
+
+                try:
+                    urls.update({n: v.connect for n, v in load_manifest(args.manifest, scenario).items()})
+                except ManifestError as exc:
+                    print(f"gcs fly: {exc}", file=sys.stderr)
+                    return 2
+            urls.update(parse_connect(args.connect, scenario))
+        except ValueError as exc:
+            print(f"gcs fly: {exc}", file=sys.stderr)
+            return 2
+        missing = [n for n in scenario.vehicle_names if n not in urls]
+        if missing:
+            print(f"gcs fly: no connection for {', '.join(missing)} (use --connect NAME=URL or --manifest)", file=sys.stderr)
+            return 2
+
+    # Replanners are built before anything flies: their build time never lands mid-flight.
+    replanners: dict[str, ReplannerLike] = {}
+    if not args.no_replan:
+        t0 = time.perf_counter()
+        try:
+            from planning.replanner import Replanner
+
+            for name in scenario.vehicle_names:
+                replanners[name] = Replanner(scenario, plan, name)
+            print(f"gcs fly: replanners built in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
+        except Exception as exc:  # no replanner is a degraded mode, not a reason to crash
+            print(f"gcs fly: warning: replanning disabled ({type(exc).__name__}: {exc})", file=sys.stderr)
+            replanners = {}
+
+    header = {
+        "scenario": str(Path(args.scenario).resolve()),
+        "plan": str(Path(args.plan).resolve()),
+        "vehicles": list(scenario.vehicle_names),
+        "started_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "sim": bool(args.sim),
+        "speed": args.speed if args.sim else 1.0,
+        "faults": [f.__dict__ for f in faults],
+    }
+    log = FlightLog(files.log, header)
+    recorder = None if args.no_record else FlightRecorder(files.recording, scenario)
+    if recorder is not None:
+        recorder.log_plan(plan.trajectories())
+    links: dict[str, VehicleLink] = {}
+    end_reason = "aborted"
+    try:
+        if fleet is not None:
+            fleet.start(background=True)
+            if wind is not None:
+                fleet.set_wind_enu(None, wind)
+            for f in faults:
+                if f.kind == "loss":
+                    fleet.set_packet_loss(f.vehicle, f.vector[0], f.vector[1])
+        for v in scenario.vehicles:
+            dialect = Dialect.ARDUPILOTMEGA if (args.autopilot or v.mavlink.autopilot.value) == "ardupilot" else Dialect.COMMON
+            links[v.name] = VehicleLink(
+                urls[v.name], clock=clock, target_system=v.mavlink.system_id, name=v.name,
+                dialect=dialect, signing=signing,
+            ).start()
+
+        def schedule_faults(t0_clock: float) -> None:
+            if fleet is None:
+                return
+            now = clock.now()
+            for f in faults:
+                start_in = max(0.0, t0_clock + f.t_s - now)
+                if f.kind == "gust":
+                    fleet.gust(f.vehicle, enu_to_ned(np.asarray(f.vector)).tolist(), f.duration_s, start_in_s=start_in)
+                elif f.kind == "impulse":
+                    fleet.velocity_impulse(f.vehicle, enu_to_ned(np.asarray(f.vector)).tolist(), start_in_s=start_in)
+                elif f.kind == "blackout":
+                    fleet.blackout(f.vehicle, f.duration_s, start_in_s=start_in)
+
+        with ConsoleView(sys.stderr, threshold_m=scenario.replan.threshold_m) as console:
+            executor = MissionExecutor(
+                scenario, plan, links, clock, log, recorder=recorder, console=console,
+                replanners=replanners, options=FlyOptions(rate_hz=args.rate, replan=not args.no_replan),
+                on_mission_start=schedule_faults,
+            )
+            outcome = executor.run()
+        end_reason = outcome.end.value
+        print(f"gcs fly: flight ended: {outcome.message}", file=sys.stderr)
+    finally:
+        log.close(0.0, end_reason)
+        if recorder is not None:
+            recorder.close()
+        for link in links.values():
+            link.close()
+        if fleet is not None:
+            fleet.stop()
+    if outcome.end is FlightEnd.PREFLIGHT_FAILED:
+        return 1
+    try:
+        result = analyse_flight(files, scenario, plan)
+    except (ValueError, KeyError) as exc:
+        print(f"gcs fly: no verdict: {exc}", file=sys.stderr)
+        return 1
+    print_summary(result, sys.stderr)
+    if recorder is not None:
+        print(f"gcs fly: recording {files.recording} (open it with: gcs view {files.recording})", file=sys.stderr)
+    print(f"gcs fly: flight log {files.log}", file=sys.stderr)
+    return 0 if (result.verdict.satisfied and outcome.end is FlightEnd.COMPLETED) else 1
