@@ -140,11 +140,18 @@ def mission_formula(scenario: Scenario, trajectories_are_named: bool = True) -> 
     """
     if not trajectories_are_named:
         raise ValueError("mission signals are named by vehicle; positional signals are not supported")
-    return _mission_formula(scenario)
+    try:
+        return _mission_formula(scenario)
+    except TypeError:  # a hand-built scenario holding a list is not hashable: build uncached
+        return _build_mission_formula(scenario)
 
 
 @functools.lru_cache(maxsize=32)
 def _mission_formula(scenario: Scenario) -> And:
+    return _build_mission_formula(scenario)
+
+
+def _build_mission_formula(scenario: Scenario) -> And:
     reqs = mission_requirements(scenario)
     return And(tuple(f for f, _ in reqs.values()), tuple(wt for _, wt in reqs.values()), name=MISSION)
 
