@@ -1,11 +1,12 @@
 # One drone, two targets, no obstacles: the smallest useful mission, for fast
 # tests and examples (all geometry invented). Frame: local ENU [m].
 #
-# Feasibility: a rest-to-rest flight home -> T1 -> T2 -> home at the limits
-# takes about 4.2 s of the 5 s horizon.
+# Feasibility: a rest-to-rest flight home -> T1 -> T2 -> home at the limits,
+# hovering at the box centres, takes about 4.7 s of the 6 s horizon (3.3 s
+# when entering each box at its nearest point).
 name: single_drone
 description: One drone inspects two neighbouring areas and returns home.
-timing: {dt: 0.1, horizon: 5.0, inspect_time: 0.5}
+timing: {dt: 0.1, horizon: 6.0, inspect_time: 0.5}
 workspace: {min: [0, 0, 0], max: [4, 4, 3]}
 
 targets:
@@ -14,7 +15,7 @@ targets:
 
 vehicles:
   - name: uav1
-    home: [0.7, 2.2, 0.5]
+    home: [1.7, 2.2, 0.5]
     max_velocity: 1.0
     max_acceleration: 2.0
     replan_max_velocity: 2.0

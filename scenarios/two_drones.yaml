@@ -2,7 +2,8 @@
 # examples (all geometry invented). Frame: local ENU (x east, y north, z up) [m].
 #
 # Feasibility: a rest-to-rest flight at the limits (uav1: T1 T2; uav2: T3)
-# takes about 6.1 s and 4.2 s of the 8 s horizon; boxes visited by different
+# hovering at the box centres, takes about 6.7 s and 5.2 s of the 8 s horizon
+# (5.2 s and 4.2 s entering each box at its nearest point); boxes visited by different
 # drones are at least 1.6 m apart.
 name: two_drones
 description: Two drones (one PX4, one ArduPilot) inspect three areas beside a pillar.
@@ -20,7 +21,7 @@ targets:
 
 vehicles:
   - name: uav1
-    home: [1.6, 1.6, 0.5]
+    home: [2.0, 2.0, 0.5]
     max_velocity: 1.0
     max_acceleration: 1.5
     replan_max_velocity: 2.0
