@@ -255,3 +255,21 @@ def test_block_window_reductions_equal_direct_ones(width: int, length: int, seed
         }
         for k in want:
             np.testing.assert_allclose(unpack(got[k]), want[k], rtol=1e-10, atol=1e-10, err_msg=k)
+
+
+def test_no_overflow_through_nested_windows_at_large_lambda_r() -> None:
+    p = PREDS[0]
+    f = (p.always(0, 30) | ~p.eventually(0, 30)).eventually(0, 30)
+    x = np.zeros((f.horizon + 5, 2))
+    x[:, 0] = np.where(np.arange(x.shape[0]) % 7 == 0, -5.0, 5.0)  # lambda |r| = 5000
+    lam = 1000.0
+    exact = robustness_signal(f, {"x": x})
+    smooth = smooth_robustness_signal(f, {"x": x}, lam)
+    assert np.isfinite(smooth).all()
+    assert np.all(smooth <= exact + 1e-12) and np.all(exact - smooth < 0.05)
+    xs = ca.SX.sym("x", *x.shape)
+    expr = casadi_robustness(f, {"x": xs}, Semantics(smoothing=lam))
+    fn = ca.Function("f", [xs], [expr, ca.gradient(expr, xs)])
+    value, grad = fn(x)
+    assert float(value) == pytest.approx(smooth[0], abs=1e-9)
+    assert np.isfinite(np.asarray(grad)).all()
