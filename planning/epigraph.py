@@ -1,0 +1,306 @@
+"""Margins of the mission requirements with every choice fixed from the seed.
+
+The epigraph stage maximises ``t`` subject to ``margin >= t`` for every row
+of the margins built here. Each row is a lower bound of the exact robustness
+of one requirement at one sample, so ``t`` at the optimum is a certified lower
+bound of the exact robustness of formula (2):
+
+- workspace, target and blade-side boxes, home: ``p - lo`` and ``hi - p`` per
+  axis (linear);
+- obstacles: the exact robustness of "outside the box" is the max over its six
+  faces of the signed face distances; we fix one face per sample (linear, and
+  a lower bound of the max);
+- separation: ``|p_i - p_j| - Gamma_dis`` (the only nonlinear family besides the
+  blade band, and each row touches six variables, so the exact Hessian stays
+  block-sparse);
+- blade band: ``dist - (Gamma - eps)`` and ``(Gamma + eps) - dist`` with the
+  distance to the blade segment, over the blade-side window only;
+- ``eventually``/``or`` are fixed to the seed's vehicle and visit window,
+  turning each task into box constraints on positions in that window.
+
+Choosing from the seed (which ignores obstacles and other vehicles) is done
+so that the fixed choices are reachable: a run of samples where the seed
+passes through or close to an obstacle gets *one* face for the whole run, the
+face needing the least total push and leaving room inside the workspace.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from planning.plan import VehiclePlan
+from planning.scenario import Blade, Box, Scenario
+from planning.tasks import Task, TaskKind, TaskWindow, scenario_tasks
+from planning.transcription import FleetTranscription
+
+#: Samples closer than this to an obstacle in the seed share one fixed face [m].
+FACE_RUN_DISTANCE_M = 0.6
+#: Regularises |p_i - p_j| at coincident seed points (bias below 1e-6 m).
+_SQRT_EPS = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class MarginRows:
+    """Symbolic margins of one named requirement: each row is a lower bound of its robustness [m]."""
+
+    requirement: str
+    rows: ca.SX
+
+
+@dataclass(frozen=True)
+class FixedChoice:
+    """A task fixed to a vehicle and the sample interval [k_start, k_end] (inclusive)."""
+
+    task: str
+    vehicle: str
+    k_start: int
+    k_end: int
+
+
+def box_margin_numpy(p: np.ndarray, box: Box) -> np.ndarray:
+    """Exact robustness of "inside ``box``" for each row of ``p`` (n, 3) [m]."""
+    lo = np.asarray(box.lo)
+    hi = np.asarray(box.hi)
+    return np.minimum(p - lo, hi - p).min(axis=1)
+
+
+def segment_distance_numpy(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance [m] of each row of ``p`` (n, 3) to the segment [a, b]."""
+    u = b - a
+    s = np.clip(((p - a) @ u) / float(u @ u), 0.0, 1.0)
+    q = a + s[:, None] * u
+    return np.linalg.norm(p - q, axis=1)
+
+
+def segment_closest_numpy(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Closest point of segment [a, b] to each row of ``p`` (n, 3) [m; ENU]."""
+    u = b - a
+    s = np.clip(((p - a) @ u) / float(u @ u), 0.0, 1.0)
+    return a + s[:, None] * u
+
+
+def _blade_band_rows(pos: ca.SX, blade: Blade) -> ca.SX:
+    a = np.asarray(blade.rotor_shaft, dtype=float)
+    b = np.asarray(blade.leading_edge, dtype=float)
+    u = b - a
+    n = pos.shape[1]
+    rel = pos - ca.repmat(ca.DM(a), 1, n)
+    s = ca.fmin(ca.fmax(ca.mtimes(ca.DM(u / float(u @ u)).T, rel), 0.0), 1.0)
+    d = ca.sqrt(ca.sum1((rel - ca.mtimes(ca.DM(u), s)) ** 2) + _SQRT_EPS).T
+    return ca.vertcat(d - (blade.distance_m - blade.margin_m), (blade.distance_m + blade.margin_m) - d)
+
+
+def _task_margin_numpy(p: np.ndarray, task: Task, blade: Blade | None) -> np.ndarray:
+    m = box_margin_numpy(p, task.region)
+    if blade is not None:
+        d = segment_distance_numpy(p, np.asarray(blade.rotor_shaft, float), np.asarray(blade.leading_edge, float))
+        m = np.minimum(m, np.minimum(d - (blade.distance_m - blade.margin_m), blade.distance_m + blade.margin_m - d))
+    return m
+
+
+def _best_subwindow(margin: np.ndarray, k_lo: int, k_hi: int, length: int, n_steps: int) -> int:
+    """Start k in [k_lo, k_hi - length] maximising the seed's min margin over [k, k + length]."""
+    k_lo = max(0, min(k_lo, n_steps - length))
+    k_hi = max(k_lo + length, min(k_hi, n_steps))
+    starts = np.arange(k_lo, k_hi - length + 1)
+    if starts.size == 0:
+        return k_lo
+    windows = np.lib.stride_tricks.sliding_window_view(margin[k_lo:k_hi + 1], length + 1)
+    return int(starts[int(np.argmax(windows.min(axis=1)[: starts.size]))])
+
+
+def fix_task_windows(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> tuple[FixedChoice, ...]:
+    """Each task's vehicle and sample window, taken from the seed's task windows.
+
+    When the seed's window is longer than the task needs, the sub-window where
+    the seed is deepest inside the task region is chosen. A task missing from
+    the seed is left out (its requirement then fails and is reported).
+    """
+    dt = scenario.timing.dt_s
+    n = scenario.timing.n_steps
+    tasks = {t.name: t for t in scenario_tasks(scenario)}
+    blades = {b.name: b for b in scenario.blades}
+    out: list[FixedChoice] = []
+    seen: set[str] = set()
+    for vname, vp in seed.items():
+        p = vp.trajectory.position_enu_m
+        for w in vp.tasks:
+            task = tasks.get(w.task)
+            if task is None or w.task in seen:
+                continue
+            seen.add(w.task)
+            length = scenario.timing.steps(task.duration_s)
+            blade = blades[task.blade] if task.kind is TaskKind.BLADE_SIDE and task.blade else None
+            margin = _task_margin_numpy(p, task, blade)
+            k0 = _best_subwindow(margin, int(round(w.start_s / dt)), int(round(w.end_s / dt)), length, n)
+            out.append(FixedChoice(w.task, vname, k0, k0 + length))
+    return tuple(out)
+
+
+def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, the obstacle face to stay outside of: (axis (n,), sign (n,) +1 upper / -1 lower).
+
+    Far from the obstacle, the face the seed is farthest outside of. In a run
+    of samples closer than :data:`FACE_RUN_DISTANCE_M` (or inside), one face for
+    the whole run: the admissible face (with room between it and the
+    workspace boundary) needing the least total push.
+    """
+    lo = np.asarray(obstacle.lo)
+    hi = np.asarray(obstacle.hi)
+    faces = np.hstack([lo - seed_pos, seed_pos - hi])  # (n, 6): faces 0-2 lower, 3-5 upper
+    best = np.argmax(faces, axis=1)
+    room = np.concatenate([lo - np.asarray(workspace.lo), np.asarray(workspace.hi) - hi])
+    admissible = room > FACE_RUN_DISTANCE_M
+    close = faces.max(axis=1) < FACE_RUN_DISTANCE_M
+    k = 0
+    n = seed_pos.shape[0]
+    while k < n:
+        if not close[k]:
+            k += 1
+            continue
+        k_end = k
+        while k_end + 1 < n and close[k_end + 1]:
+            k_end += 1
+        push = np.maximum(0.0, FACE_RUN_DISTANCE_M - faces[k:k_end + 1]).sum(axis=0)
+        push[~admissible] = np.inf
+        if np.all(np.isinf(push)):
+            push = np.maximum(0.0, FACE_RUN_DISTANCE_M - faces[k:k_end + 1]).sum(axis=0)
+        best[k:k_end + 1] = int(np.argmin(push))
+        k = k_end + 1
+    return best % 3, np.where(best >= 3, 1.0, -1.0)
+
+
+@dataclass(frozen=True, eq=False)
+class LinearRows:
+    """Single-variable linear margins ``sign * x[index] + const`` of one requirement [m].
+
+    Kept numeric (not SX) so that the optimizer can turn the rows the seed
+    satisfies by a wide margin into plain variable bounds (see
+    :mod:`planning.optimizer`), and evaluate them with numpy.
+    """
+
+    requirement: str
+    index: np.ndarray
+    sign: np.ndarray
+    const: np.ndarray
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        """The margins at decision vector ``x`` [m]."""
+        return self.sign * x[self.index] + self.const
+
+
+@dataclass(frozen=True, eq=False)
+class EpigraphMargins:
+    """All margins and the choices they were fixed with.
+
+    Attributes:
+        linear: box and obstacle-face rows (single-variable, linear).
+        nonlinear: blade-band and separation rows (SX).
+        tasks: the fixed task choices.
+        separation_samples: per vehicle pair, the samples whose separation row
+            is in ``nonlinear`` (the others are checked after the solve).
+    """
+
+    linear: tuple[LinearRows, ...]
+    nonlinear: tuple[MarginRows, ...]
+    tasks: tuple[FixedChoice, ...]
+    separation_samples: Mapping[tuple[str, str], np.ndarray]
+
+
+def _box_linear(requirement: str, offset: int, ks: np.ndarray, box: Box) -> LinearRows:
+    """``p - lo`` and ``hi - p`` rows at samples ``ks`` of the vehicle block at ``offset``."""
+    ks = np.asarray(ks, dtype=int)
+    idx = (offset + 3 * ks[:, None] + np.arange(3)[None, :]).reshape(-1)
+    lo = np.tile(np.asarray(box.lo, dtype=float), ks.size)
+    hi = np.tile(np.asarray(box.hi, dtype=float), ks.size)
+    return LinearRows(requirement, np.concatenate([idx, idx]),
+                      np.concatenate([np.ones(idx.size), -np.ones(idx.size)]), np.concatenate([-lo, hi]))
+
+
+def separation_distances(positions: Mapping[str, np.ndarray], names: tuple[str, ...]
+                         ) -> dict[tuple[str, str], np.ndarray]:
+    """Distance [m] per sample between every pair of vehicles (positions (N+1, 3))."""
+    out: dict[tuple[str, str], np.ndarray] = {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            out[(a, b)] = np.linalg.norm(positions[a] - positions[b], axis=1)
+    return out
+
+
+def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str, VehiclePlan],
+                  separation_samples: Mapping[tuple[str, str], np.ndarray] | None = None) -> EpigraphMargins:
+    """Margins of every requirement of formula (2) with the seed's choices fixed.
+
+    ``separation_samples`` selects, per vehicle pair, the samples that get a
+    separation row (default: all).
+    """
+    n = fleet.n_steps
+    all_k = np.arange(n + 1)
+    linear: list[LinearRows] = []
+    nonlinear: list[MarginRows] = []
+    choices = fix_task_windows(scenario, seed)
+    tasks = {t.name: t for t in scenario_tasks(scenario)}
+    blades = {b.name: b for b in scenario.blades}
+
+    for vv in fleet.vehicles:
+        linear.append(_box_linear(f"workspace:{vv.name}", vv.offset, all_k, scenario.workspace))
+    for vv in fleet.vehicles:
+        seed_p = seed[vv.name].trajectory.position_enu_m
+        idx, sign, const = [], [], []
+        for obs in scenario.obstacles:
+            axis, sgn = fix_obstacle_faces(seed_p, obs, scenario.workspace)
+            # Signed distance outside the fixed face: sign * p[axis] - (hi or lo)[axis].
+            idx.append(vv.offset + 3 * all_k + axis)
+            sign.append(sgn)
+            const.append(np.where(sgn > 0, -np.asarray(obs.hi)[axis], np.asarray(obs.lo)[axis]))
+        if idx:
+            linear.append(LinearRows(f"obstacles:{vv.name}", np.concatenate(idx), np.concatenate(sign),
+                                     np.concatenate(const)))
+    names = tuple(vv.name for vv in fleet.vehicles)
+    sep_k: dict[tuple[str, str], np.ndarray] = {}
+    if len(names) > 1:
+        rows = []
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                ks = all_k if separation_samples is None else np.asarray(separation_samples[(a, b)], dtype=int)
+                sep_k[(a, b)] = ks
+                if ks.size == 0:
+                    continue
+                diff = fleet.vehicle(a).pos[:, ks.tolist()] - fleet.vehicle(b).pos[:, ks.tolist()]
+                rows.append(ca.sqrt(ca.sum1(diff * diff) + _SQRT_EPS).T - scenario.safety.min_separation_m)
+        if rows:
+            nonlinear.append(MarginRows("separation", ca.vertcat(*rows)))
+    for c in choices:
+        task = tasks[c.task]
+        vv = fleet.vehicle(c.vehicle)
+        linear.append(_box_linear(c.task, vv.offset, np.arange(c.k_start, c.k_end + 1), task.region))
+        if task.kind is TaskKind.BLADE_SIDE and task.blade is not None:
+            nonlinear.append(MarginRows(c.task, _blade_band_rows(vv.pos[:, c.k_start:c.k_end + 1],
+                                                                 blades[task.blade])))
+    for vv in fleet.vehicles:
+        # Formula (2)'s home requirement is hm at the final sample (see planning.mission).
+        linear.append(_box_linear(f"home:{vv.name}", vv.offset, np.array([n]),
+                                  scenario.vehicle(vv.name).home_region))
+    return EpigraphMargins(tuple(linear), tuple(nonlinear), choices, sep_k)
+
+
+def robustness_cap(scenario: Scenario) -> float:
+    """An upper limit of the robustness of formula (2) [m].
+
+    Home boxes, task boxes and blade bands cannot be satisfied by more than
+    their half-width, so neither can the whole conjunction.
+    """
+    caps = [v.home_radius_m for v in scenario.vehicles]
+    caps += [min(t.region.half_size) for t in scenario_tasks(scenario)]
+    caps += [b.margin_m for b in scenario.blades if b.sides]
+    return float(min(caps))
+
+
+def windows_from_choices(choices: tuple[FixedChoice, ...], vehicle: str, dt_s: float) -> tuple[TaskWindow, ...]:
+    """The fixed task choices of ``vehicle`` as task windows [s], in time order."""
+    mine = sorted((c for c in choices if c.vehicle == vehicle), key=lambda c: c.k_start)
+    return tuple(TaskWindow(c.task, vehicle, c.k_start * dt_s, c.k_end * dt_s) for c in mine)

@@ -1,0 +1,86 @@
+"""Stage 2 of the optimizer: the full smooth (or wSTL-weighted) robustness of formula (2).
+
+Problem (1) of the paper (weighted: problem (5)): maximise the smooth
+robustness of the whole mission formula over the same multiple-shooting
+transcription as stage 1, warm-started from the stage-1 trajectory. Every
+``eventually`` and ``or`` is free again, so the optimizer may move or
+reassign task visits (Figure 7).
+
+Why limited memory: the objective is a log-sum-exp over thousands of terms,
+so its exact Hessian is a dense outer product of gradients (the prototype
+never finished building it in 300 s). L-BFGS needs only gradients, which
+CasADi's reverse mode gives at a few times the cost of one evaluation.
+
+The stage result is accepted only if the *exact* robustness (evaluated
+independently by :func:`planning.mission.evaluate`) does not drop below that
+of the stage-1 trajectory.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+
+import casadi as ca
+import numpy as np
+
+from planning.mission import evaluate, mission_casadi
+from planning.optimizer import (
+    ACCEL_REGULARISATION,
+    ProgressFn,
+    SolverOptions,
+    StageReport,
+    _solve,
+    _vehicle_plans,
+)
+from planning.plan import VehiclePlan
+from planning.scenario import Scenario
+from planning.transcription import FleetTranscription, build_fleet
+
+#: Default settings of the smooth stage: L-BFGS, a looser tolerance (the
+#: acceptance test is on the exact robustness anyway) and a time limit.
+SMOOTH_OPTIONS = SolverOptions(tol=1e-3, max_iter=300, max_wall_time_s=60.0, limited_memory=True)
+
+
+def smoothing_for(scenario: Scenario) -> float:
+    """The lambda of the smooth stage: the scenario's ``smoothing`` (see docs/optimizer.md)."""
+    return float(scenario.smoothing)
+
+
+def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], stage1: FleetTranscription,
+                    x_stage1: np.ndarray, *, weighted: bool = False, progress: ProgressFn | None = None,
+                    options: SolverOptions | None = None, smoothing: float | None = None,
+                    timer: Callable[[], float] = time.perf_counter,
+                    ) -> tuple[dict[str, VehiclePlan], StageReport]:
+    """Maximise the smooth (``weighted``: wSTL smooth) robustness, warm-started from stage 1."""
+    name = "weighted" if weighted else "smooth"
+    opts = options or SMOOTH_OPTIONS
+    lam = smoothing_for(scenario) if smoothing is None else float(smoothing)
+    t0 = timer()
+    n = scenario.timing.n_steps
+    dt = scenario.timing.dt_s
+    fleet = build_fleet(scenario.vehicles, n, dt, n_extra=0)
+    exprs = mission_casadi(scenario, {vv.name: vv.pos.T for vv in fleet.vehicles}, weighted=weighted,
+                           smoothing=lam)
+    rho = exprs["mission"]
+    energy = ca.sumsqr(ca.vertcat(*[ca.vec(vv.acc) for vv in fleet.vehicles])) * dt
+    nlp = {"x": fleet.x, "f": -rho + ACCEL_REGULARISATION * energy, "g": fleet.dynamics}
+    ng = int(fleet.dynamics.numel())
+    # The stage-1 vector is [t, vehicle blocks...] with the same block layout.
+    x0 = np.clip(np.asarray(x_stage1[stage1.x.numel() - fleet.x.numel():], dtype=float), fleet.lbx, fleet.ubx)
+    pre_build_s = timer() - t0
+    x, stats, build_s, solve_s = _solve(name, nlp, x0, fleet.lbx, fleet.ubx, np.zeros(ng), np.zeros(ng), opts,
+                                        progress, lambda _x, f: -f, timer)
+    status = str(stats.get("return_status", "unknown"))
+    windows = {k: v.tasks for k, v in plans.items()}
+    new_plans = _vehicle_plans(scenario, fleet, x, windows)
+    before = evaluate(scenario, {k: v.trajectory for k, v in plans.items()}, weighted=weighted)
+    after = evaluate(scenario, {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted)
+    accepted = bool(math.isfinite(after.exact) and after.exact >= before.exact - 1e-9)
+    report = StageReport(name, pre_build_s + build_s, solve_s, max(0, int(stats.get("iter_count", 0))), status,
+                         float(after.smooth), accepted)
+    if progress is not None:
+        progress(f"optimize:{name}", {"done": True, "objective": after.smooth, "exact": after.exact,
+                                      "accepted": accepted, "status": status})
+    return new_plans, report

@@ -1,0 +1,181 @@
+"""The optimizer: dynamics and limits hold, robustness is certified, infeasible cases are reported."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planning.milp import assign_tasks
+from planning.mission import evaluate
+from planning.optimizer import OptimizerResult, optimize
+from planning.plan import VehiclePlan
+from planning.scenario import (
+    Blade,
+    BladeSide,
+    Box,
+    MavlinkConfig,
+    ReplanConfig,
+    Safety,
+    Scenario,
+    Target,
+    Timing,
+    Vehicle,
+)
+from planning.seed import seed_plan
+from planning.tasks import TaskWindow
+from planning.trajectory import Trajectory
+from planning.transcription import dynamics_defect
+
+
+def _vehicle(name: str, home: tuple[float, float, float], vmax: tuple[float, float, float],
+             amax: tuple[float, float, float], sysid: int) -> Vehicle:
+    return Vehicle(name, home, 0.5, vmax, amax, (2.0, 2.0, 2.0), (5.0, 5.0, 5.0), MavlinkConfig(sysid))
+
+
+def small_scenario(horizon_s: float = 20.0, dt_s: float = 0.1, far_target: bool = False) -> Scenario:
+    """Two heterogeneous drones, a pillar between them, two targets and one blade side."""
+    t2 = Box("T2", (7.5, 4.0, 0.5), (8.5, 5.0, 1.5))
+    if far_target:
+        t2 = Box("T2", (8.5, 18.5, 4.5), (9.5, 19.5, 5.5))
+    return Scenario(
+        name="optimizer_test",
+        timing=Timing(dt_s, horizon_s, 1.0, 1.0),
+        workspace=Box("workspace", (0.0, 0.0, 0.0), (10.0, 20.0, 6.0)),
+        vehicles=(
+            _vehicle("u1", (1.0, 1.0, 1.0), (1.0, 1.0, 0.8), (1.0, 1.0, 0.8), 1),
+            _vehicle("u2", (9.0, 1.0, 1.0), (0.7, 0.8, 0.5), (0.7, 0.7, 0.5), 2),
+        ),
+        safety=Safety(1.0, 0.2),
+        replan=ReplanConfig(1.0),
+        obstacles=(Box("pillar", (1.5, 2.2, 0.0), (2.5, 3.0, 5.0)),),
+        targets=(
+            Target("T1", Box("T1", (2.5, 4.0, 1.5), (3.5, 5.0, 2.5)), math.pi / 2, ("u1", "u2")),
+            Target("T2", t2, None, ("u2",)),
+        ),
+        blades=(Blade("b1", (5.0, 7.0, 4.0), (5.0, 7.0, 1.5), 1.5, 0.5, ("u1",),
+                      (BladeSide("b1_front", Box("b1_front", (4.0, 5.0, 1.5), (6.0, 6.0, 4.0))),)),),
+    )
+
+
+ROUTE = {
+    "u1": [("target:T1", (3.0, 4.5, 2.0)), ("blade:b1_front", (5.0, 5.5, 2.75))],
+    "u2": [("target:T2", (8.0, 4.5, 1.0))],
+}
+
+
+def line_seed(scenario: Scenario, route: dict[str, list[tuple[str, tuple[float, float, float]]]],
+              speed_fraction: float = 0.8) -> dict[str, VehiclePlan]:
+    """A crude seed: straight legs at a fraction of the slowest axis limit, 1.3 s dwells, then home.
+
+    It ignores acceleration limits and obstacles, like a careless MILP seed would.
+    """
+    dt = scenario.timing.dt_s
+    n = scenario.timing.n_steps
+    t = np.arange(n + 1) * dt
+    out: dict[str, VehiclePlan] = {}
+    for v in scenario.vehicles:
+        speed = speed_fraction * min(v.max_velocity_mps)
+        pts = [np.asarray(v.home_enu_m, dtype=float)]
+        times = [0.0]
+        windows = []
+        for task, p in route.get(v.name, []):
+            q = np.asarray(p, dtype=float)
+            arrive = times[-1] + float(np.linalg.norm(q - pts[-1])) / speed + 1.0
+            pts += [q, q]
+            times += [arrive, arrive + 1.3]
+            windows.append(TaskWindow(task, v.name, arrive, arrive + 1.3))
+        home = np.asarray(v.home_enu_m, dtype=float)
+        back = min(times[-1] + float(np.linalg.norm(home - pts[-1])) / speed + 1.0, scenario.timing.horizon_s - 0.2)
+        pts += [home, home]
+        times += [max(back, times[-1] + dt), scenario.timing.horizon_s + 1.0]
+        pos = np.stack([np.interp(t, times, [q[j] for q in pts]) for j in range(3)], axis=1)
+        vel = np.gradient(pos, dt, axis=0)
+        vel[0] = vel[-1] = 0.0
+        out[v.name] = VehiclePlan(Trajectory(t, pos, vel, np.zeros_like(pos), np.zeros(n + 1)), tuple(windows))
+    return out
+
+
+@pytest.fixture(scope="module")
+def solved() -> tuple[Scenario, dict[str, VehiclePlan], OptimizerResult]:
+    """The small mission seeded by the real MILP + motion-primitive seed."""
+    scn = small_scenario()
+    seed = seed_plan(scn, assign_tasks(scn))
+    return scn, seed, optimize(scn, seed)
+
+
+def test_dynamics_and_heterogeneous_bounds_hold_at_every_step(solved) -> None:
+    scn, _, result = solved
+    for veh in scn.vehicles:
+        tr = result.vehicles[veh.name].trajectory
+        assert tr.t_s.shape == (scn.timing.n_steps + 1,)
+        assert dynamics_defect(tr.position_enu_m, tr.velocity_enu_mps, tr.acceleration_enu_mps2,
+                               scn.timing.dt_s) < 1e-6
+        assert np.all(np.abs(tr.velocity_enu_mps) <= np.asarray(veh.max_velocity_mps) + 1e-6), veh.name
+        assert np.all(np.abs(tr.acceleration_enu_mps2) <= np.asarray(veh.max_acceleration_mps2) + 1e-6), veh.name
+        np.testing.assert_allclose(tr.position_enu_m[0], veh.home_enu_m, atol=1e-9)
+        np.testing.assert_allclose(tr.velocity_enu_mps[0], 0.0, atol=1e-9)
+        np.testing.assert_allclose(tr.velocity_enu_mps[-1], 0.0, atol=1e-9)
+    # The slower drone really is held to its own, tighter limits.
+    u2 = result.vehicles["u2"].trajectory
+    assert np.max(np.abs(u2.velocity_enu_mps[:, 2])) <= 0.5 + 1e-6
+
+
+def test_robustness_improves_on_the_seed_and_meets_the_margin(solved) -> None:
+    scn, seed, result = solved
+    before = evaluate(scn, {k: v.trajectory for k, v in seed.items()})
+    after = evaluate(scn, {k: v.trajectory for k, v in result.vehicles.items()})
+    assert after.exact >= before.exact - 1e-9
+    # The seed skims the pillar; the optimizer buys real margin.
+    assert after.exact > before.exact + 0.05
+    assert after.exact > scn.safety.robustness_margin
+    assert result.stages[0].status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def test_reported_bound_is_certified_and_tight(solved) -> None:
+    scn, _, result = solved
+    rob = evaluate(scn, {k: v.trajectory for k, v in result.vehicles.items()})
+    # The epigraph bound never exceeds the independently evaluated exact robustness ...
+    assert result.robustness_bound <= rob.exact + 1e-6
+    for name, bound in result.requirement_bounds.items():
+        assert bound <= rob.requirements[name] + 1e-6, name
+    # ... and on this small mission, the fixed choices are the best ones, so it is tight.
+    assert result.robustness_bound == pytest.approx(rob.exact, abs=2e-3)
+
+
+def test_headings_hold_the_target_yaw_and_face_the_blade(solved) -> None:
+    scn, _, result = solved
+    vp = result.vehicles["u1"]
+    windows = {w.task: w for w in vp.tasks}
+    tr = vp.trajectory
+    dt = scn.timing.dt_s
+    w = windows["target:T1"]
+    ks = np.arange(round(w.start_s / dt), round(w.end_s / dt) + 1)
+    np.testing.assert_allclose(tr.yaw_enu_rad[ks], math.pi / 2, atol=1e-9)
+    w = windows["blade:b1_front"]
+    ks = np.arange(round(w.start_s / dt), round(w.end_s / dt) + 1)
+    # The blade is due north (+y) of the side region.
+    assert np.all(np.abs(tr.yaw_enu_rad[ks] - math.pi / 2) < 0.3)
+
+
+def test_task_out_of_reach_is_reported_not_raised() -> None:
+    scn = small_scenario(horizon_s=10.0, far_target=True)
+    seed = line_seed(scn, {"u1": ROUTE["u1"], "u2": [("target:T2", (9.0, 19.0, 5.0))]}, speed_fraction=3.0)
+    result = optimize(scn, seed)
+    rob = evaluate(scn, {k: v.trajectory for k, v in result.vehicles.items()})
+    assert result.robustness_bound < 0
+    assert rob.exact < 0
+    assert "target:T2" in rob.violated()
+    for veh in scn.vehicles:
+        tr = result.vehicles[veh.name].trajectory
+        assert np.all(np.abs(tr.velocity_enu_mps) <= np.asarray(veh.max_velocity_mps) + 1e-6)
+
+
+def test_seed_on_the_wrong_grid_is_refused() -> None:
+    from planning.errors import PlanningError
+
+    scn = small_scenario()
+    seed = line_seed(small_scenario(dt_s=0.2), ROUTE)
+    with pytest.raises(PlanningError, match="samples"):
+        optimize(scn, seed)
