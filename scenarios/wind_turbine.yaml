@@ -22,8 +22,12 @@
 #     the tower's lower faces (0.4..0.5 m off them) and around the blade tip.
 #     They form three clusters of adjacent boxes, one beside each home; a
 #     rest-to-rest flight at the drones' limits (uav1: T8 T7 T9 front; uav2:
-#     T1 T2 T3; uav3: back T5 T4 T6) takes 12.2, 10.4 and 12.5 s. Boxes of
-#     different clusters are at least 1 m apart;
+#     T1 T2 T3; uav3: back T5 T4 T6), entering each box at its nearest point
+#     (0.25 m inside), takes 12.2, 10.4 and 12.5 s. Hovering at every box
+#     centre instead takes about 14.6, 13.1 and 14.1 s, so a seed built that
+#     way must be compressed in time; no layout of nine 1 m targets and two
+#     sides fits that model in 13 s. Boxes of different clusters are at
+#     least 1 m apart;
 #   - the blade sides: 1 m boxes beside the leading edge, upwind (front) and
 #     downwind beside the tower (back), inside the 2.5 +- 1 m band;
 #   - the homes (0.5 m above ground, near the turbine), the capabilities
