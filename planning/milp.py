@@ -93,6 +93,7 @@ def solve_routing(
     objective: Objective = Objective.BALANCED,
     total_time_weight: float = 0.05,
     max_iterations: int = 30,
+    mip_rel_gap: float = 1e-4,
 ) -> RoutingSolution:
     """Solve the multi-vehicle routing MILP on explicit edge costs.
 
@@ -108,6 +109,7 @@ def solve_routing(
         objective: what to minimise.
         total_time_weight: weight of the total time next to the makespan (BALANCED).
         max_iterations: MILP solves before falling back to reconnection.
+        mip_rel_gap: HiGHS's relative optimality gap of each solve.
 
     Raises:
         InfeasibleError: a node no vehicle can do (within ``max_route_s``),
@@ -191,7 +193,7 @@ def solve_routing(
         if cut_rows:
             cons.append(sp.csr_matrix(np.vstack(cut_rows)) @ z <= np.asarray(cut_rhs))
         prob = cp.Problem(cp.Minimize(goal), cons)
-        prob.solve(solver=cp.HIGHS, verbose=False, mip_rel_gap=1e-7)
+        prob.solve(solver=cp.HIGHS, verbose=False, mip_rel_gap=mip_rel_gap)
         if prob.solver_stats is not None and prob.solver_stats.solve_time is not None:
             solve_time += float(prob.solver_stats.solve_time)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
@@ -405,6 +407,7 @@ def assign_tasks(
     model: FlightModel | None = None,
     max_iterations: int = 30,
     blade_nodes: BladeNodes | None = None,
+    enforce_horizon: bool = True,
 ) -> Assignment:
     """Assign every task to a vehicle and order each vehicle's tasks (MILP (4)).
 
@@ -416,6 +419,10 @@ def assign_tasks(
             a row), PER_SIDE (each side its own node), or None (default): the
             paper's PER_BLADE, falling back to PER_SIDE when that does not fit
             the horizon (PER_SIDE is a relaxation, so it is never worse).
+        enforce_horizon: bound every route by T_N (default). Without it the
+            MILP always answers (if every task has a capable vehicle) and
+            ``route_times_s`` say how much too long the routes are; seed with
+            ``seed_plan(..., compress=True)`` then.
 
     Raises:
         InfeasibleError: naming the task no vehicle can do within the horizon,
@@ -426,12 +433,19 @@ def assign_tasks(
         if not scenario.blades:
             blade_nodes = BladeNodes.PER_BLADE
         else:
+            horizon = scenario.timing.n_steps * scenario.timing.dt_s
             try:
-                return assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight,
-                                    model=model, max_iterations=max_iterations,
-                                    blade_nodes=BladeNodes.PER_BLADE)
+                # Cheap test first: a blade node that alone does not fit the horizon rules PER_BLADE out.
+                inst = routing_instance(scenario, model, BladeNodes.PER_BLADE)
+                _check_each_node_doable(inst.costs, np.asarray(inst.visit_node), inst.node_names, horizon)
+                whole = assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight,
+                                     model=model, max_iterations=max_iterations,
+                                     blade_nodes=BladeNodes.PER_BLADE, enforce_horizon=enforce_horizon)
+                if whole.makespan_s <= horizon + _TOL:
+                    return whole
             except InfeasibleError:
-                blade_nodes = BladeNodes.PER_SIDE
+                pass
+            blade_nodes = BladeNodes.PER_SIDE
     inst = routing_instance(scenario, model, blade_nodes)
     if not inst.visits:
         return Assignment(
@@ -442,7 +456,7 @@ def assign_tasks(
         )
     sol = solve_routing(
         inst.costs, inst.visit_node, inst.node_names,
-        max_route_s=scenario.timing.n_steps * scenario.timing.dt_s,
+        max_route_s=scenario.timing.n_steps * scenario.timing.dt_s if enforce_horizon else None,
         objective=objective, total_time_weight=total_time_weight, max_iterations=max_iterations,
     )
     visits = {v: tuple(inst.visits[k] for k in sol.routes[v]) for v in scenario.vehicle_names}

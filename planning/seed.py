@@ -46,6 +46,7 @@ def seed_plan(
     model: FlightModel | None = None,
     dwell_margin_s: float = 0.2,
     home_hold_s: float = 1.0,
+    compress: bool = False,
 ) -> dict[str, VehiclePlan]:
     """Seed trajectories of every vehicle, sampled on dt from 0 to the horizon (N+1 samples).
 
@@ -55,13 +56,17 @@ def seed_plan(
         model: the flight model used for the assignment (rebuilt if None).
         dwell_margin_s: extra time added to each task when the horizon allows [s].
         home_hold_s: time reserved at home at the end when the horizon allows [s].
+        compress: when a route does not fit, squeeze it in time to the horizon
+            instead of raising: velocities then exceed the limits by the factor
+            need/horizon and accelerations by its square. Only a warm start
+            for an optimizer that enforces the limits itself.
 
     Raises:
-        InfeasibleError: a vehicle's route does not fit the horizon.
+        InfeasibleError: a vehicle's route does not fit the horizon (unless ``compress``).
     """
     model = model or FlightModel(scenario)
     return {
-        veh.name: _vehicle_seed(scenario, veh, assignment, model, dwell_margin_s, home_hold_s)
+        veh.name: _vehicle_seed(scenario, veh, assignment, model, dwell_margin_s, home_hold_s, compress)
         for veh in scenario.vehicles
     }
 
@@ -95,12 +100,15 @@ def _vehicle_seed(
     model: FlightModel,
     dwell_margin_s: float,
     home_hold_s: float,
+    compress: bool,
 ) -> VehiclePlan:
     timing = scenario.timing
     dt = timing.dt_s
     n_total = timing.n_steps
     segs = _timeline(veh, assignment, model)
     need = sum(s.n_steps for s in segs)
+    if need > n_total and compress:
+        return _compressed(_sample(segs, veh, dt, need), n_total * dt)
     if need > n_total:
         raise InfeasibleError(
             f"seed: vehicle {veh.name}'s route needs {need * dt:.2f} s, "
@@ -185,3 +193,21 @@ def _sample(segs: Sequence[Segment], veh: Vehicle, dt: float, n_total: int) -> V
         yaw_all,
     )
     return VehiclePlan(traj, tuple(windows))
+
+
+def _compressed(plan: VehiclePlan, horizon_s: float) -> VehiclePlan:
+    """The plan squeezed in time onto [0, horizon_s] with the same number of intervals as the grid."""
+    tr = plan.trajectory
+    dt = tr.dt_s
+    n = int(round(horizon_s / dt))
+    r = tr.t_end_s / horizon_s  # > 1
+    samples = [tr.sample(k * dt * r) for k in range(n + 1)]
+    traj = Trajectory(
+        np.arange(n + 1) * dt,
+        np.asarray([x.position_enu_m for x in samples]),
+        np.asarray([x.velocity_enu_mps for x in samples]) * r,
+        np.asarray([x.acceleration_enu_mps2 for x in samples]) * r * r,
+        np.asarray([x.yaw_enu_rad for x in samples]),
+    )
+    windows = tuple(TaskWindow(w.task, w.vehicle, w.start_s / r, w.end_s / r) for w in plan.tasks)
+    return VehiclePlan(traj, windows)

@@ -209,7 +209,7 @@ def scenario_visits(scenario: Scenario, blade_nodes: BladeNodes = BladeNodes.PER
                         p0, p1 = (le_end, rs_end) if from_le else (rs_end, le_end)
                         pieces.append(Sweep(f"blade:{side.name}", _vec(p0), _vec(p1), t_bla, yaw))
                         from_le = not from_le
-                    if len(pieces) == 1 and pieces[0].start_enu_m == pieces[0].end_enu_m and start == "rotor_shaft":
+                    if len(pieces) == 1 and isinstance(pieces[0], Sweep) and pieces[0].start_enu_m == pieces[0].end_enu_m and start == "rotor_shaft":
                         continue  # a degenerate (point) sweep has one direction only
                     visits.append(Visit(
                         node,

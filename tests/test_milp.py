@@ -69,7 +69,7 @@ def test_milp_matches_brute_force(seed: int, objective: Objective) -> None:
     names = [f"n{g}" for g in range(max(visit_node) + 1)]
     sol = solve_routing(costs, visit_node, names, objective=objective, total_time_weight=0.05)
     ref = brute_force(costs, visit_node, 0.05, objective)
-    assert sol.objective == pytest.approx(ref, rel=1e-6)
+    assert sol.objective == pytest.approx(ref, rel=1e-3)
     # Every node done exactly once, vehicle 0 never does node 0.
     done = [visit_node[v] for r in sol.routes.values() for v in r]
     assert sorted(done) == list(range(len(names)))
@@ -90,7 +90,7 @@ def test_horizon_bound_matches_brute_force() -> None:
         assert not np.isfinite(brute_force(costs, visit_node, 0.0, Objective.TOTAL_TIME, bound))
         return
     assert max(sol.route_costs.values()) <= bound + 1e-6
-    assert sol.objective == pytest.approx(brute_force(costs, visit_node, 0.0, Objective.TOTAL_TIME, bound), rel=1e-6)
+    assert sol.objective == pytest.approx(brute_force(costs, visit_node, 0.0, Objective.TOTAL_TIME, bound), rel=1e-3)
 
 
 def _two_clusters() -> tuple[dict[str, np.ndarray], list[int]]:
@@ -107,7 +107,7 @@ def test_subtours_are_cut_and_the_optimum_is_found() -> None:
     assert sol.iterations >= 2  # the first solve had a detached subtour
     assert not sol.reconnected
     assert sorted(sol.routes["uav"]) == list(range(6))
-    assert sol.objective == pytest.approx(brute_force(costs, visit_node, 0.0, Objective.TOTAL_TIME), rel=1e-6)
+    assert sol.objective == pytest.approx(brute_force(costs, visit_node, 0.0, Objective.TOTAL_TIME), rel=1e-3)
 
 
 def test_leftover_subtours_are_reconnected_like_the_paper() -> None:
@@ -139,7 +139,7 @@ def test_capabilities_are_honoured_on_a_scenario() -> None:
             assert name in next(t.vehicles for t in sc.targets if f"target:{t.name}" == task)
     assert a.solve_time_s > 0 and a.subtour_iterations >= 1
     assert a.objective == pytest.approx(
-        brute_force(dict(inst.costs), list(inst.visit_node), 0.05), rel=1e-6)
+        brute_force(dict(inst.costs), list(inst.visit_node), 0.05), rel=1e-3)
 
 
 def test_balanced_objective_shares_the_work() -> None:

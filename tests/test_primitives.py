@@ -46,9 +46,9 @@ def test_three_axes_take_the_slowest_axis() -> None:
 def test_straight_line_is_never_faster_than_independent_axes() -> None:
     rng = np.random.default_rng(3)
     for _ in range(50):
-        p1 = rng.uniform(-5, 5, 3)
-        v = rng.uniform(0.3, 2, 3)
-        a = rng.uniform(0.3, 2, 3)
+        p1 = rng.uniform(-5, 5, 3).tolist()
+        v = rng.uniform(0.3, 2, 3).tolist()
+        a = rng.uniform(0.3, 2, 3).tolist()
         assert straight_line_min_time((0, 0, 0), p1, v, a) >= axis_min_time((0, 0, 0), p1, v, a) - 1e-12
 
 
