@@ -25,9 +25,10 @@
 #     T1 T2 T3; uav3: back T5 T4 T6), entering each box at its nearest point
 #     (0.25 m inside), takes 12.2, 10.4 and 12.5 s. Hovering at every box
 #     centre instead takes about 14.6, 13.1 and 14.1 s, so a seed built that
-#     way must be compressed in time; no layout of nine 1 m targets and two
-#     sides fits that model in 13 s. Boxes of different clusters are at
-#     least 1 m apart;
+#     way must be compressed in time: in that model four 1 m tasks (>= 3 s
+#     each) plus the legs from and to home exceed 13 s, and eleven tasks on
+#     three drones give at least two of them four. Boxes of different
+#     clusters are at least 1 m apart;
 #   - the blade sides: 1 m boxes beside the leading edge, upwind (front) and
 #     downwind beside the tower (back), inside the 2.5 +- 1 m band;
 #   - the homes (0.5 m above ground, near the turbine), the capabilities
