@@ -27,7 +27,7 @@
 #     centre instead takes about 14.6, 13.1 and 14.1 s, so a seed built that
 #     way must be compressed in time: in that model four 1 m tasks (>= 3 s
 #     each) plus the legs from and to home exceed 13 s, and eleven tasks on
-#     three drones give at least two of them four. Boxes of different
+#     three drones give one of them four or more. Boxes of different
 #     clusters are at least 1 m apart;
 #   - the blade sides: 1 m boxes beside the leading edge, upwind (front) and
 #     downwind beside the tower (back), inside the 2.5 +- 1 m band;
