@@ -63,7 +63,9 @@ def specs_from_scenario(scenario: Scenario, autopilot: Autopilot | None = None) 
     origin = scenario.origin or DEFAULT_ORIGIN
     specs = []
     for i, v in enumerate(scenario.vehicles):
-        home = (float(v.home_enu_m[0]), float(v.home_enu_m[1]), float(v.home_enu_m[2]))
+        # A vehicle boots on the ground below its scenario home (the workspace floor):
+        # that point is its EKF origin, and the plan's home is above it.
+        home = (float(v.home_enu_m[0]), float(v.home_enu_m[1]), float(scenario.workspace.lo[2]))
         lat, lon, alt = enu_to_geodetic(home, origin)
         sysid = v.mavlink.system_id if v.mavlink.system_id else i + 1
         specs.append(
