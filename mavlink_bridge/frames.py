@@ -57,6 +57,16 @@ def ned_to_enu(v_ned: ArrayLike) -> np.ndarray:
     return _swap(_as_vectors(v_ned, "NED vector"))
 
 
+def enu_to_ned_vec3(v_enu: tuple[float, float, float]) -> tuple[float, float, float]:
+    """One 3-vector [ENU] as NED with plain floats (the per-message fast path; same map as :func:`enu_to_ned`)."""
+    return (float(v_enu[1]), float(v_enu[0]), -float(v_enu[2]))
+
+
+def ned_to_enu_vec3(v_ned: tuple[float, float, float]) -> tuple[float, float, float]:
+    """One 3-vector [NED] as ENU with plain floats (same map as :func:`ned_to_enu`)."""
+    return (float(v_ned[1]), float(v_ned[0]), -float(v_ned[2]))
+
+
 def wrap_pi(angle_rad: float) -> float:
     """An angle [rad] wrapped to [-pi, pi)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
@@ -100,6 +110,11 @@ class VehicleFrame:
     def scenario_to_local_ned(self, p_enu: ArrayLike) -> np.ndarray:
         """Position [m; scenario ENU] as position [m; vehicle-local NED] (3 or Nx3)."""
         return enu_to_ned(_as_vectors(p_enu, "position") - np.asarray(self.offset_enu_m))
+
+    def scenario_to_local_ned_vec3(self, p_enu: tuple[float, float, float]) -> tuple[float, float, float]:
+        """One position [m; scenario ENU] as [m; vehicle-local NED] with plain floats (fast path)."""
+        o = self.offset_enu_m
+        return enu_to_ned_vec3((p_enu[0] - o[0], p_enu[1] - o[1], p_enu[2] - o[2]))
 
     def local_ned_to_scenario(self, p_ned: ArrayLike) -> np.ndarray:
         """Position [m; vehicle-local NED] as position [m; scenario ENU] (3 or Nx3)."""

@@ -244,6 +244,8 @@ class VehicleLink:
         command_policy: default retry/timeout policy.
         name: vehicle name used in messages (default: the connection string).
         baud: serial baud rate.
+        poll_interval_s: longest real-time wait of the service thread for
+            incoming data before it checks the heartbeat deadline [s].
     """
 
     def __init__(
@@ -261,6 +263,7 @@ class VehicleLink:
         command_policy: CommandPolicy | None = None,
         name: str | None = None,
         baud: int = 57600,
+        poll_interval_s: float = 0.05,
     ) -> None:
         self.connection = connection
         self.name = name or connection
@@ -272,6 +275,7 @@ class VehicleLink:
         self.dialect = dialect
         self._mod = dialect.module()
         self._policy = command_policy or CommandPolicy()
+        self._poll_s = poll_interval_s
         self._hb_period = 1.0 / heartbeat_rate_hz if heartbeat_rate_hz > 0 else math.inf
         self._conn = _open_transport(connection, source_system, source_component, baud)
         mav = self._mod.MAVLink(self._conn, srcSystem=source_system, srcComponent=source_component)
@@ -424,26 +428,19 @@ class VehicleLink:
                 next_hb += self._hb_period
                 if next_hb <= now:  # fell behind (suspended process): resynchronise
                     next_hb = now + self._hb_period
+            wait_s = min(self._poll_s, max(0.0, next_hb - now))
             try:
-                msg = self._conn.recv_match(blocking=True, timeout=0.02)
+                self._conn.select(wait_s)
+                while not self._stop.is_set():
+                    msg = self._conn.recv_msg()
+                    if msg is None:
+                        break
+                    self._handle(msg)
             except (OSError, ValueError) as exc:
                 if self._stop.is_set():
                     return
                 log.warning("%s: receive failed: %s", self.name, exc)
-                time.sleep(0.05)
-                continue
-            if msg is None:
-                continue
-            self._handle(msg)
-            # Drain whatever else is already buffered before the next heartbeat check.
-            while True:
-                try:
-                    more = self._conn.recv_msg()
-                except (OSError, ValueError):
-                    break
-                if more is None:
-                    break
-                self._handle(more)
+                time.sleep(self._poll_s)
 
     def _handle(self, msg: Any) -> None:
         mtype = msg.get_type()

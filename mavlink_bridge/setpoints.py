@@ -34,7 +34,7 @@ from typing import Protocol
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.clock import Clock
-from mavlink_bridge.frames import VehicleFrame, enu_to_ned, yaw_enu_to_ned
+from mavlink_bridge.frames import VehicleFrame, enu_to_ned_vec3, yaw_enu_to_ned
 from planning.scenario import Box, Scenario, Vec3
 from planning.trajectory import Trajectory, TrajectorySample
 
@@ -96,18 +96,13 @@ class GlobalSetpoint:
     yaw_ned_rad: float
 
 
-def _v3(a: object) -> Vec3:
-    seq = list(a)  # type: ignore[call-overload]
-    return (float(seq[0]), float(seq[1]), float(seq[2]))
-
-
 def local_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms: int) -> LocalSetpointNed:
     """A trajectory sample [scenario ENU] as a setpoint in the vehicle's local NED frame."""
     return LocalSetpointNed(
         time_boot_ms=time_boot_ms,
-        pos_ned_m=_v3(frame.scenario_to_local_ned(sample.position_enu_m)),
-        vel_ned_mps=_v3(enu_to_ned(sample.velocity_enu_mps)),
-        acc_ned_mps2=_v3(enu_to_ned(sample.acceleration_enu_mps2)),
+        pos_ned_m=frame.scenario_to_local_ned_vec3(sample.position_enu_m),
+        vel_ned_mps=enu_to_ned_vec3(sample.velocity_enu_mps),
+        acc_ned_mps2=enu_to_ned_vec3(sample.acceleration_enu_mps2),
         yaw_ned_rad=yaw_enu_to_ned(sample.yaw_enu_rad),
     )
 
@@ -120,8 +115,8 @@ def global_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms:
         lat_e7=int(round(lat * 1e7)),
         lon_e7=int(round(lon * 1e7)),
         rel_alt_m=rel_alt,
-        vel_ned_mps=_v3(enu_to_ned(sample.velocity_enu_mps)),
-        acc_ned_mps2=_v3(enu_to_ned(sample.acceleration_enu_mps2)),
+        vel_ned_mps=enu_to_ned_vec3(sample.velocity_enu_mps),
+        acc_ned_mps2=enu_to_ned_vec3(sample.acceleration_enu_mps2),
         yaw_ned_rad=yaw_enu_to_ned(sample.yaw_enu_rad),
     )
 

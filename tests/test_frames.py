@@ -14,8 +14,10 @@ from mavlink_bridge.frames import (
     VehicleFrame,
     enu_to_geodetic,
     enu_to_ned,
+    enu_to_ned_vec3,
     geodetic_to_enu,
     ned_to_enu,
+    ned_to_enu_vec3,
     yaw_enu_to_ned,
     yaw_ned_to_enu,
 )
@@ -135,3 +137,12 @@ def test_global_relative_altitude_is_above_vehicle_origin() -> None:
     assert lat == pytest.approx(enu_to_geodetic([50.0, 0.0, 12.0], ORIGIN)[0])
     with pytest.raises(ValueError, match="origin"):
         VehicleFrame((0.0, 0.0, 0.0)).scenario_to_global_relative([0.0, 0.0, 0.0])
+
+
+@given(vec3, vec3)
+def test_fast_path_matches_array_path(offset: np.ndarray, p: np.ndarray) -> None:
+    f = VehicleFrame(tuple(offset))
+    tp = (float(p[0]), float(p[1]), float(p[2]))
+    np.testing.assert_array_equal(enu_to_ned_vec3(tp), enu_to_ned(p))
+    np.testing.assert_array_equal(ned_to_enu_vec3(tp), ned_to_enu(p))
+    np.testing.assert_allclose(f.scenario_to_local_ned_vec3(tp), f.scenario_to_local_ned(p), rtol=0, atol=1e-12)
