@@ -91,7 +91,7 @@ class FlyOptions:
     position_timeout_s: float = 3.0
     prestream_s: float = 1.2
     takeoff_timeout_s: float = 20.0
-    start_tolerance_m: float = 0.35
+    start_tolerance_m: float = 0.15
     home_tolerance_m: float = 1.0
     min_battery_pct: float = 20.0
     link_timeout_s: float = 1.5
@@ -381,8 +381,9 @@ class MissionExecutor:
                 if snap.local_position is None:
                     far.append(name)
                     continue
-                pos, _ = snap.local_position.value.to_scenario(r.frame)
-                if np.linalg.norm(pos - r.reference.position_enu_m[0]) > opts.start_tolerance_m:
+                pos, vel = snap.local_position.value.to_scenario(r.frame)
+                # At the start position *and* settled there, not passing through it on the climb.
+                if np.linalg.norm(pos - r.reference.position_enu_m[0]) > opts.start_tolerance_m or np.linalg.norm(vel) > 0.25:
                     far.append(name)
             self._refresh_console()
             if not far:

@@ -100,12 +100,18 @@ class Trajectory:
     def sample(self, t_s: float) -> TrajectorySample:
         """Evaluate the trajectory at mission time ``t_s`` [s].
 
-        Before the first knot the first state is held (zero velocity and
-        acceleration are *not* implied: the knot's own values are returned);
-        after the last knot the vehicle holds the last position at rest.
+        Before the first knot the first position and velocity are held with
+        zero acceleration (a vehicle waiting for the mission to start must not
+        be pushed by the first interval's acceleration feedforward); after the
+        last knot the vehicle holds the last position at rest.
         """
         t = self.t_s
-        if t_s <= t[0]:
+        if t_s < t[0]:
+            return TrajectorySample(
+                float(t_s), _vec(self.position_enu_m[0]), _vec(self.velocity_enu_mps[0]),
+                (0.0, 0.0, 0.0), float(self.yaw_enu_rad[0]),
+            )
+        if t_s == t[0]:
             k, tau, h = 0, 0.0, float(t[1] - t[0])
         elif t_s >= t[-1]:
             p = self.position_enu_m[-1]
