@@ -57,9 +57,11 @@ ProgressFn = Callable[[str, dict[str, Any]], None]
 #: pins down, which IPOPT rewards with fewer iterations and smooth flight.
 ACCEL_REGULARISATION = 1e-4
 #: Linear rows the seed satisfies by this much become variable bounds [m].
-FAR_MARGIN_M = 1.5
+FAR_MARGIN_M = 3.0
 #: Separation rows are built where the pair is closer than Gamma_dis + this [m].
 SEPARATION_SCREEN_M = 2.0
+#: A sample without a separation row within this of binding triggers a re-solve [m].
+SEPARATION_ACTIVE_M = 0.1
 #: Re-solves allowed when skipped separation samples come close.
 MAX_SEPARATION_ROUNDS = 3
 
@@ -315,6 +317,22 @@ def _separation_selection(scenario: Scenario, positions: Mapping[str, np.ndarray
     return out
 
 
+def _skipped_separation_binds(scenario: Scenario, positions: Mapping[str, np.ndarray],
+                               selection: Mapping[tuple[str, str], np.ndarray], t: float) -> bool:
+    """Whether a sample without a separation row has a margin below ``t + SEPARATION_ACTIVE_M``.
+
+    Only then can a row there change the solution; otherwise the reported
+    bound (computed over every sample anyway) stays valid without a re-solve.
+    """
+    dist = separation_distances(positions, scenario.vehicle_names)
+    for pair, d in dist.items():
+        skipped = np.ones(d.size, dtype=bool)
+        skipped[selection[pair]] = False
+        if np.any(skipped & (d - scenario.safety.min_separation_m < t + SEPARATION_ACTIVE_M)):
+            return True
+    return False
+
+
 def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
                       options: SolverOptions | None = None, progress: ProgressFn | None = None,
                       timer: Callable[[], float] = time.perf_counter,
@@ -376,11 +394,10 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
         solve_total += solve_s
         iterations += max(0, int(stats.get("iter_count", 0)))
         positions = {vv.name: fleet.unpack(x, vv.name)[0] for vv in fleet.vehicles}
-        grown = _separation_selection(scenario, positions, selection)
-        if all(np.array_equal(grown[p], selection[p]) for p in selection):
+        if not _skipped_separation_binds(scenario, positions, selection, float(x[0])):
             break
-        # Some skipped samples came close: add their rows and re-solve from here.
-        selection = grown
+        # A sample without a row came close enough to bind: add rows and re-solve from here.
+        selection = _separation_selection(scenario, positions, selection)
         x_start = x
 
     values: dict[str, list[np.ndarray]] = {}

@@ -18,6 +18,7 @@ of the stage-1 trajectory.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -25,7 +26,7 @@ from collections.abc import Callable, Mapping
 import casadi as ca
 import numpy as np
 
-from planning.mission import evaluate, mission_casadi
+from planning.mission import evaluate, mission_casadi, mission_requirements
 from planning.optimizer import (
     ACCEL_REGULARISATION,
     ProgressFn,
@@ -44,8 +45,22 @@ SMOOTH_OPTIONS = SolverOptions(tol=1e-3, max_iter=300, max_wall_time_s=60.0, lim
 
 
 def smoothing_for(scenario: Scenario) -> float:
-    """The lambda of the smooth stage: the scenario's ``smoothing`` (see docs/optimizer.md)."""
-    return float(scenario.smoothing)
+    """The lambda of the smooth stage [1/m] (see docs/optimizer.md).
+
+    A log-sum-exp min over M terms underestimates by up to ln(M)/lambda. With
+    the scenario's lambda (10 in the paper) and thousands of terms that bias
+    (about 0.7 m for the wind turbine) swamps the margin zeta, so the smooth
+    objective would mostly reward terms that are far from the minimum. We use
+    the larger of the scenario's lambda and 4 ln(M) / zeta, which keeps the
+    bias below zeta / 4; M counts one term per sample and requirement.
+    """
+    n_req = len(mission_requirements(scenario))
+    m = (scenario.timing.n_steps + 1) * max(1, n_req)
+    zeta = scenario.safety.robustness_margin
+    lam = float(scenario.smoothing)
+    if zeta > 0:
+        lam = max(lam, 4.0 * math.log(m) / zeta)
+    return lam
 
 
 def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], stage1: FleetTranscription,
@@ -78,9 +93,12 @@ def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], stage1
     before = evaluate(scenario, {k: v.trajectory for k, v in plans.items()}, weighted=weighted)
     after = evaluate(scenario, {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted)
     accepted = bool(math.isfinite(after.exact) and after.exact >= before.exact - 1e-9)
+    # The objective at the stage's own lambda (the plan's ``smooth`` uses the scenario's).
+    objective = evaluate(dataclasses.replace(scenario, smoothing=lam),
+                         {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted).smooth
     report = StageReport(name, pre_build_s + build_s, solve_s, max(0, int(stats.get("iter_count", 0))), status,
-                         float(after.smooth), accepted)
+                         float(objective), accepted)
     if progress is not None:
-        progress(f"optimize:{name}", {"done": True, "objective": after.smooth, "exact": after.exact,
-                                      "accepted": accepted, "status": status})
+        progress(f"optimize:{name}", {"done": True, "objective": objective, "exact": after.exact,
+                                      "accepted": accepted, "status": status, "smoothing": lam})
     return new_plans, report

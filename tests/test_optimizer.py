@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from gcs.scenario_file import load_scenario
 from planning.milp import assign_tasks
 from planning.mission import evaluate
 from planning.optimizer import OptimizerResult, optimize
-from planning.plan import VehiclePlan
+from planning.pipeline import plan_mission
+from planning.plan import VehiclePlan, plan_to_document
 from planning.scenario import (
     Blade,
     BladeSide,
@@ -179,3 +183,71 @@ def test_seed_on_the_wrong_grid_is_refused() -> None:
     seed = line_seed(small_scenario(dt_s=0.2), ROUTE)
     with pytest.raises(PlanningError, match="samples"):
         optimize(scn, seed)
+
+
+# --- the whole pipeline -------------------------------------------------------
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def test_plan_mission_two_drones_meets_the_margin_with_consistent_report() -> None:
+    scn = load_scenario(SCENARIOS / "two_drones.yaml")
+    events: list[str] = []
+    plan = plan_mission(scn, progress=lambda stage, info: events.append(stage))
+    assert plan.robustness.exact > scn.safety.robustness_margin
+    assert plan.solver["meets_margin"] is True
+    stages = plan.solver["stages"]
+    for key in ("milp_s", "seed_s", "build_s", "solve_s", "evaluate_s", "total_s"):
+        assert stages[key] >= 0.0, key
+    assert plan.solver["iterations"] > 0
+    # Progress names the stages in order, with IPOPT iterations in between.
+    order = [s for i, s in enumerate(events) if i == 0 or events[i - 1] != s]
+    assert order == ["milp", "seed", "optimize:epigraph", "evaluate", "done"]
+    # The plan's robustness is the independent evaluation of its trajectories.
+    again = evaluate(scn, plan.trajectories())
+    assert plan.robustness.exact == pytest.approx(again.exact, abs=1e-12)
+    assert plan.solver["robustness_bound"] <= plan.robustness.exact + 1e-6
+    doc = json.loads(json.dumps(plan_to_document(plan)))
+    assert len(doc["vehicles"]["uav1"]["t"]) == scn.timing.n_steps + 1
+
+
+def test_plan_mission_seed_only_skips_the_optimizer() -> None:
+    scn = load_scenario(SCENARIOS / "single_drone.yaml")
+    plan = plan_mission(scn, seed_only=True)
+    assert plan.solver["status"] == "seed_only"
+    assert "build_s" not in plan.solver["stages"]
+    assert math.isfinite(plan.robustness.exact)
+
+
+def test_plan_mission_out_of_reach_task_gives_a_flagged_plan() -> None:
+    scn = small_scenario(horizon_s=10.0, far_target=True)
+    plan = plan_mission(scn)
+    assert plan.solver["seed"] == "compressed"
+    assert plan.robustness.exact < 0
+    assert plan.solver["meets_margin"] is False
+    assert "target:T2" in plan.robustness.violated()
+    for veh in scn.vehicles:
+        tr = plan.vehicles[veh.name].trajectory
+        assert np.all(np.abs(tr.velocity_enu_mps) <= np.asarray(veh.max_velocity_mps) + 1e-6)
+        assert np.all(np.abs(tr.acceleration_enu_mps2) <= np.asarray(veh.max_acceleration_mps2) + 1e-6)
+
+
+def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop() -> None:
+    scn = load_scenario(SCENARIOS / "single_drone.yaml")
+    seed = seed_plan(scn, assign_tasks(scn))
+    stage1 = optimize(scn, seed)
+    both = optimize(scn, seed, weighted=True)
+    assert [s.name for s in both.stages] == ["epigraph", "weighted"]
+    r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()}).exact
+    r2 = evaluate(scn, {k: v.trajectory for k, v in both.vehicles.items()}).exact
+    assert r2 >= r1 - 1e-9
+    if not both.stages[1].accepted:
+        assert r2 == pytest.approx(r1, abs=1e-12)
+
+
+@pytest.mark.slow
+def test_wind_turbine_plan_meets_the_margin() -> None:
+    scn = load_scenario(SCENARIOS / "wind_turbine.yaml")
+    plan = plan_mission(scn)
+    assert plan.robustness.exact > scn.safety.robustness_margin
+    assert not plan.robustness.violated()
