@@ -13,11 +13,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# The main job on the bundled scenario: plan, check, fly it on the in-process
+# simulator in real time with a wind gust on uav2 mid-mission (it replans),
+# then the post-flight verdict. Every file lands in $(OUT)/.
+DEMO_GUST ?= uav2:5.0:0,3,0:1.0
 demo: $(STAMP)
 	@mkdir -p $(OUT)
 	$(BIN)/gcs plan scenarios/wind_turbine.yaml -o $(OUT)/wind_turbine.plan.json
 	$(BIN)/gcs check scenarios/wind_turbine.yaml $(OUT)/wind_turbine.plan.json
-	@echo "plan written to $(OUT)/wind_turbine.plan.json"
+	$(BIN)/gcs fly scenarios/wind_turbine.yaml $(OUT)/wind_turbine.plan.json --sim --gust $(DEMO_GUST)
+	@echo "plan:      $(OUT)/wind_turbine.plan.json"
+	@echo "recording: $(OUT)/wind_turbine.flight.rrd   (gcs view $(OUT)/wind_turbine.flight.rrd)"
+	@echo "verdict:   $(OUT)/wind_turbine.flight.verdict.md, figure $(OUT)/wind_turbine.flight.png"
 
 lint: $(STAMP)
 	$(BIN)/ruff check gcs planning mavlink_bridge tests benchmarks
