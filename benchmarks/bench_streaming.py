@@ -12,6 +12,10 @@ this process while streaming (1.0 = one core). Each configuration runs
 ``--runs`` times for ``--duration`` seconds; the JSON keeps every run and
 the medians. The machine is shared, so read the medians.
 
+Each configuration runs with normal scheduling and, where permitted, with the
+streamer thread at SCHED_FIFO priority 10 (``realtime_priority``), which is
+how a ground station on a shared or busy computer would run it.
+
 Run: ``.venv/bin/python benchmarks/bench_streaming.py [--runs 3] [--duration 3] [--quick]``.
 Writes ``benchmarks/results/streaming.json``.
 """
@@ -84,7 +88,7 @@ def _trajectory(i: int, horizon_s: float) -> Trajectory:
     return Trajectory(t, p, v, a, w * t + np.pi / 2)
 
 
-def run_once(n_vehicles: int, rate_hz: float, duration_s: float) -> dict[str, Any]:
+def run_once(n_vehicles: int, rate_hz: float, duration_s: float, realtime: bool = False) -> dict[str, Any]:
     parent, child = mp.Pipe()
     proc = mp.get_context("spawn").Process(target=_sink_process, args=(n_vehicles, child), daemon=True)
     proc.start()
@@ -94,7 +98,9 @@ def run_once(n_vehicles: int, rate_hz: float, duration_s: float) -> dict[str, An
         VehicleLink(f"udpout:127.0.0.1:{port}", clock=clock, target_system=i + 1, name=f"uav{i + 1}").start()
         for i, port in enumerate(ports)
     ]
-    streamer = SetpointStreamer(clock, rate_hz=rate_hz, record_lateness=True)
+    streamer = SetpointStreamer(
+        clock, rate_hz=rate_hz, record_lateness=True, realtime_priority=10 if realtime else None
+    )
     limits = SetpointLimits(WORKSPACE, (3.0, 3.0, 2.0), (2.0, 2.0, 2.0))
     for i, link in enumerate(links):
         streamer.add_vehicle(
@@ -122,7 +128,8 @@ def run_once(n_vehicles: int, rate_hz: float, duration_s: float) -> dict[str, An
         "rate_hz": rate_hz,
         "duration_s": duration_s,
         "messages_sent": sent,
-        "messages_expected": int(round(n_vehicles * rate_hz * duration_s)),
+        "messages_expected": n_vehicles * (streamer.ticks + streamer.skipped_ticks),
+        "scheduling": "SCHED_FIFO" if streamer.realtime_active else "normal",
         "messages_received_by_sinks": int(sum(received)),
         "ticks": streamer.ticks,
         "skipped_ticks": streamer.skipped_ticks,
@@ -142,27 +149,41 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--quick", action="store_true", help="1 run of 1.5 s per configuration")
     ap.add_argument("--vehicles", type=int, nargs="+", default=[3, 20, 50])
     ap.add_argument("--rates", type=float, nargs="+", default=[20.0, 50.0])
+    ap.add_argument(
+        "--scheduling",
+        nargs="+",
+        choices=["normal", "fifo"],
+        default=["normal", "fifo"],
+        help="streamer thread scheduling; fifo = SCHED_FIFO priority 10 (needs permission)",
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "streaming.json")
     args = ap.parse_args(argv)
     runs, duration = (1, 1.5) if args.quick else (args.runs, args.duration)
-    configs = [(n, r) for r in args.rates for n in args.vehicles]
+    configs = [(sched, n, r) for sched in args.scheduling for r in args.rates for n in args.vehicles]
     results = []
-    for n, rate in configs:
-        per_run = [run_once(n, rate, duration) for _ in range(runs)]
+    for sched, n, rate in configs:
+        per_run = [run_once(n, rate, duration, realtime=sched == "fifo") for _ in range(runs)]
         med = {
             k: statistics.median(r[k] for r in per_run)
             for k in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "cpu_ratio")
         }
-        results.append({"vehicles": n, "rate_hz": rate, "median": med, "runs": per_run})
+        got = per_run[-1]["scheduling"]
+        results.append({"scheduling": got, "vehicles": n, "rate_hz": rate, "median": med, "runs": per_run})
         print(
-            f"{n:3d} vehicles x {rate:4.0f} Hz: p50 {med['lateness_p50_ms']:.3f} ms, "
+            f"[{got}] {n:3d} vehicles x {rate:4.0f} Hz: p50 {med['lateness_p50_ms']:.3f} ms, "
             f"p99 {med['lateness_p99_ms']:.3f} ms, max {med['lateness_max_ms']:.2f} ms, "
             f"CPU {med['cpu_ratio'] * 100:.1f} % of a core "
             f"(sent {per_run[-1]['messages_sent']}/{per_run[-1]['messages_expected']}, "
             f"received {per_run[-1]['messages_received_by_sinks']})",
             flush=True,
         )
-    worst = next((r for r in results if r["vehicles"] == 50 and r["rate_hz"] == 50.0), None)
+    def target_met(scheduling: str) -> bool | None:
+        row = next(
+            (r for r in results if r["vehicles"] == 50 and r["rate_hz"] == 50.0 and r["scheduling"] == scheduling),
+            None,
+        )
+        return None if row is None else bool(row["median"]["lateness_p99_ms"] < TARGET_P99_MS)
+
     doc = {
         "benchmark": "setpoint streaming",
         "how": __doc__,
@@ -170,14 +191,18 @@ def main(argv: list[str]) -> int:
         "runs_per_config": runs,
         "duration_s": duration,
         "target_p99_ms_at_50x50": TARGET_P99_MS,
-        "target_met": None if worst is None else worst["median"]["lateness_p99_ms"] < TARGET_P99_MS,
+        "target_met_normal_scheduling": target_met("normal"),
+        "target_met_sched_fifo": target_met("SCHED_FIFO"),
         "load_average_1_5_15min_at_end": list(os.getloadavg()),
         "results": results,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
-    verdict = {None: "not measured", True: "met", False: "NOT met"}[doc["target_met"]]
-    print(f"wrote {args.out}; 50 x 50 Hz p99 < {TARGET_P99_MS} ms target {verdict}; load {os.getloadavg()}")
+    words = {None: "not measured", True: "met", False: "NOT met"}
+    print(
+        f"wrote {args.out}; 50 x 50 Hz p99 < {TARGET_P99_MS} ms: normal {words[doc['target_met_normal_scheduling']]}, "
+        f"SCHED_FIFO {words[doc['target_met_sched_fifo']]}; load {os.getloadavg()}"
+    )
     return 0
 
 

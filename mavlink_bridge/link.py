@@ -38,6 +38,8 @@ import importlib
 import logging
 import math
 import os
+import queue
+import select
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -198,9 +200,10 @@ class LinkStats:
 
 
 class _Pending:
+    """Acks of one in-flight command, in arrival order (IN_PROGRESS then final may come back to back)."""
+
     def __init__(self) -> None:
-        self.event = threading.Event()
-        self.ack: Any = None
+        self.acks: queue.SimpleQueue[Any] = queue.SimpleQueue()
 
 
 MessageListener = Callable[[Any], None]
@@ -245,7 +248,8 @@ class VehicleLink:
         name: vehicle name used in messages (default: the connection string).
         baud: serial baud rate.
         poll_interval_s: longest real-time wait of the service thread for
-            incoming data before it checks the heartbeat deadline [s].
+            incoming data before it checks the heartbeat deadline [s]; lower
+            it when the clock runs faster than real time.
     """
 
     def __init__(
@@ -263,7 +267,7 @@ class VehicleLink:
         command_policy: CommandPolicy | None = None,
         name: str | None = None,
         baud: int = 57600,
-        poll_interval_s: float = 0.05,
+        poll_interval_s: float = 0.25,
     ) -> None:
         self.connection = connection
         self.name = name or connection
@@ -291,6 +295,7 @@ class VehicleLink:
         self._telemetry = TelemetryStore()
         self._heartbeat_seen = threading.Event()
         self._stop = threading.Event()
+        self._wake_r, self._wake_w = os.pipe()
         self._thread: threading.Thread | None = None
         self._closed = False
         self.stats = LinkStats()
@@ -311,15 +316,19 @@ class VehicleLink:
     def close(self) -> None:
         """Stop the service thread and close the transport."""
         self._stop.set()
-        if self._thread is not None:
+        if self._closed:
+            return
+        os.write(self._wake_w, b"x")
+        if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(2.0)
             self._thread = None
-        if not self._closed:
-            self._closed = True
-            try:
-                self._conn.close()
-            except OSError:
-                pass
+        self._closed = True
+        for fd in (self._wake_r, self._wake_w):
+            os.close(fd)
+        try:
+            self._conn.close()
+        except OSError:
+            pass
 
     def __enter__(self) -> VehicleLink:
         return self.start()
@@ -430,7 +439,7 @@ class VehicleLink:
                     next_hb = now + self._hb_period
             wait_s = min(self._poll_s, max(0.0, next_hb - now))
             try:
-                self._conn.select(wait_s)
+                self._wait_readable(wait_s)
                 while not self._stop.is_set():
                     msg = self._conn.recv_msg()
                     if msg is None:
@@ -441,6 +450,15 @@ class VehicleLink:
                     return
                 log.warning("%s: receive failed: %s", self.name, exc)
                 time.sleep(self._poll_s)
+
+    def _wait_readable(self, timeout_s: float) -> None:
+        # Wait on the transport and on our wake-up pipe, so close() interrupts at once
+        # and an idle link costs one wake-up per heartbeat, not one per poll.
+        fd = getattr(self._conn, "fd", None)
+        if fd is None:
+            self._conn.select(timeout_s)
+            return
+        select.select([fd, self._wake_r], [], [], timeout_s)
 
     def _handle(self, msg: Any) -> None:
         mtype = msg.get_type()
@@ -487,8 +505,7 @@ class VehicleLink:
         with self._pending_lock:
             pending = self._pending.get(msg.command)
         if pending is not None:
-            pending.ack = msg
-            pending.event.set()
+            pending.acks.put(msg)
 
     # -- commands ---------------------------------------------------------------------
     def _unused(self) -> float:
@@ -556,13 +573,17 @@ class VehicleLink:
                 self._pending.pop(command, None)
 
     def _wait_ack(self, pending: _Pending, until_s: float) -> Any:
+        # Poll in short real-time slices: the deadline is on the injected clock.
         while True:
-            if pending.event.is_set():
-                pending.event.clear()
-                return pending.ack
+            try:
+                return pending.acks.get(timeout=0.005)
+            except queue.Empty:
+                pass
             if self._clock.now() >= until_s or self._closed:
-                return None
-            pending.event.wait(0.005)
+                try:
+                    return pending.acks.get_nowait()
+                except queue.Empty:
+                    return None
 
     def arm(self, *, force: bool = False) -> CommandResult:
         """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1."""

@@ -26,6 +26,7 @@ import collections
 import enum
 import logging
 import math
+import os
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -340,6 +341,11 @@ class SetpointStreamer:
         boot_time_s: clock time that ``time_boot_ms`` counts from.
         record_lateness: keep (send time - deadline) [s] of every message in
             :attr:`lateness_s` (bounded to the last 1e6), for benchmarks.
+        realtime_priority: if set (1-99), the background thread asks Linux
+            for SCHED_FIFO at this priority, so other processes on a loaded
+            machine cannot delay its deadlines; refused (no permission,
+            not Linux) -> a logged warning and normal scheduling.
+            :attr:`realtime_active` says which one it got.
     """
 
     def __init__(
@@ -350,6 +356,7 @@ class SetpointStreamer:
         variant: SetpointVariant = SetpointVariant.LOCAL_NED,
         boot_time_s: float = 0.0,
         record_lateness: bool = False,
+        realtime_priority: int | None = None,
     ) -> None:
         if not 0.0 < rate_hz <= MAX_RATE_HZ:
             raise ValueError(f"rate_hz must be in (0, {MAX_RATE_HZ}], got {rate_hz}")
@@ -358,6 +365,8 @@ class SetpointStreamer:
         self.period_s = 1.0 / rate_hz
         self.variant = variant
         self.boot_time_s = boot_time_s
+        self.realtime_priority = realtime_priority
+        self.realtime_active = False
         self._lock = threading.Lock()
         self._streams: dict[str, _VehicleStream] = {}
         self._stop = threading.Event()
@@ -416,7 +425,7 @@ class SetpointStreamer:
             raise RuntimeError("streamer already started")
         self._begin(first_deadline_s, mission_start_s)
         self._stop.clear()
-        self._thread = threading.Thread(target=self._loop, args=(None,), name="setpoint-streamer", daemon=True)
+        self._thread = threading.Thread(target=self._thread_main, name="setpoint-streamer", daemon=True)
         self._thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:
@@ -437,6 +446,23 @@ class SetpointStreamer:
         self._begin(first_deadline_s, mission_start_s)
         self._stop.clear()
         self._loop(self._t0_checked() + duration_s - 0.5 * self.period_s)
+
+    def _thread_main(self) -> None:
+        if self.realtime_priority is not None:
+            self._enter_realtime(self.realtime_priority)
+        self._loop(None)
+
+    def _enter_realtime(self, priority: int) -> None:
+        setter = getattr(os, "sched_setscheduler", None)
+        if setter is None:
+            log.warning("realtime streaming unavailable on this platform; using normal scheduling")
+            return
+        try:
+            setter(0, os.SCHED_FIFO, os.sched_param(priority))  # 0 = this thread on Linux
+        except (OSError, ValueError) as exc:
+            log.warning("realtime priority %d refused (%s); using normal scheduling", priority, exc)
+            return
+        self.realtime_active = True
 
     def _t0_checked(self) -> float:
         assert self._t0 is not None

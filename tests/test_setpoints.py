@@ -318,3 +318,26 @@ def test_rate_bounds_and_duplicate_vehicle() -> None:
     no_origin = StreamTarget("x", RecordingSink(), VehicleFrame((0.0, 0.0, 0.0)), SetpointLimits.for_vehicle(SCENARIO, "uav1"), 1)
     with pytest.raises(ValueError, match="origin"):
         g.add_vehicle(no_origin, tr)
+
+
+def test_refused_realtime_priority_falls_back_with_warning(caplog: pytest.LogCaptureFixture) -> None:
+    clock = ManualClock(auto_advance=False)
+    sink = RecordingSink()
+    streamer = SetpointStreamer(clock, rate_hz=20.0, realtime_priority=1000)  # out of range: refused
+    streamer.add_vehicle(target("uav1", sink), line_trajectory((0.0, 0.0, 2.0), (0.0, 0.0, 0.0)))
+    with caplog.at_level(logging.WARNING, logger="mavlink_bridge.setpoints"):
+        streamer.start(first_deadline_s=0.0)
+        assert wait_for(lambda: len(sink.packets) == 1)
+        threading.Timer(0.05, clock.advance, args=(0.01,)).start()
+        streamer.stop()
+    assert not streamer.realtime_active
+    assert any("realtime priority 1000 refused" in r.getMessage() for r in caplog.records)
+
+
+def wait_for(pred: object, timeout_s: float = 2.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():  # type: ignore[operator]
+            return True
+        time.sleep(0.002)
+    return False
