@@ -15,8 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from planning.mission import requirement_robustness
+from planning.mission import mission_requirements, mission_signals, requirement_robustness
 from planning.scenario import Scenario
+from planning.stl.exact import robustness_signal
+from planning.stl.formula import Always, Eventually
 from planning.tasks import Task, TaskKind, scenario_tasks
 from planning.trajectory import Trajectory
 
@@ -85,6 +87,7 @@ class Verdict:
         min_separation_m: smallest distance between two vehicles, with the pair and time.
         max_tracking_error_m: per vehicle, largest distance from the reference plan [m].
         replans: every replan of the flight.
+        flight_end: how the flight ended (completed, interrupted, link lost...).
     """
 
     satisfied: bool
@@ -96,6 +99,8 @@ class Verdict:
     min_separation_t_s: float | None
     max_tracking_error_m: Mapping[str, float]
     replans: tuple[ReplanRecord, ...] = field(default_factory=tuple)
+    #: How the flight ended, from the flight log (None when not known).
+    flight_end: str | None = None
 
     def violated(self) -> dict[str, float]:
         """Requirements not satisfied on the flown tracks, worst first."""
@@ -173,6 +178,7 @@ def flight_verdict(
     tracks: Mapping[str, FlownTrack],
     reference: Mapping[str, Trajectory],
     replans: Sequence[ReplanRecord] = (),
+    flight_end: str | None = None,
 ) -> Verdict:
     """The verdict of a flight from its tracks, against the final reference plans."""
     dt, horizon = scenario.timing.dt_s, scenario.timing.horizon_s
@@ -182,7 +188,7 @@ def flight_verdict(
         # A vehicle with no telemetry at all cannot have satisfied anything: it is
         # reported as a violated requirement rather than silently skipped.
         reqs = {f"telemetry:{v}": -math.inf for v in missing}
-        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans))
+        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end)
     reqs = dict(requirement_robustness(scenario, flown))
     exact = min(reqs.values()) if reqs else math.nan
     best_d, pair, t_min = math.inf, None, None
@@ -208,7 +214,29 @@ def flight_verdict(
         min_separation_t_s=t_min,
         max_tracking_error_m=errors,
         replans=tuple(replans),
+        flight_end=flight_end,
     )
+
+
+def requirement_signals(
+    scenario: Scenario, trajectories: Mapping[str, Trajectory]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per named requirement of formula (2): (mission times [s], robustness [m]) over the flight.
+
+    The value at time t is the exact robustness at t of the requirement's
+    body: for an "always" requirement (workspace, obstacles, separation,
+    home) its instantaneous margin, for a task ("eventually") the margin of
+    doing the task starting at t. The requirement's own robustness is the
+    minimum (always) or maximum (eventually) of this signal over its interval.
+    """
+    signals = mission_signals(scenario, trajectories)
+    dt = scenario.timing.dt_s
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, (formula, _weight) in mission_requirements(scenario).items():
+        body = formula.child if isinstance(formula, (Always, Eventually)) else formula
+        values = robustness_signal(body, signals)
+        out[name] = (np.arange(values.shape[0]) * dt, values)
+    return out
 
 
 def _num(x: float | None) -> float | None:
@@ -219,6 +247,7 @@ def verdict_to_document(verdict: Verdict) -> dict[str, Any]:
     """JSON-ready form of a verdict (non-finite numbers become null)."""
     return {
         "satisfied": verdict.satisfied,
+        "flight_end": verdict.flight_end,
         "exact": _num(verdict.exact),
         "requirements": {k: _num(v) for k, v in verdict.requirements.items()},
         "violated": {k: _num(v) for k, v in verdict.violated().items()},
@@ -251,6 +280,8 @@ def verdict_markdown(verdict: Verdict, scenario_name: str) -> str:
     lines = [f"# Post-flight verdict: {scenario_name}", ""]
     word = "SATISFIED" if verdict.satisfied else "VIOLATED"
     lines.append(f"**{word}**: exact robustness of the mission formula {verdict.exact:+.3f} m (flown tracks).")
+    if verdict.flight_end is not None:
+        lines += ["", f"Flight ended: {verdict.flight_end}."]
     lines += ["", "| requirement | robustness [m] |", "|---|---:|"]
     for k, v in sorted(verdict.requirements.items(), key=lambda kv: kv[1]):
         mark = "" if v > 0 else " **violated**"

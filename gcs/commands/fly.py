@@ -186,11 +186,11 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
     from gcs.console import ConsoleView
     from gcs.executor import FlightEnd, FlyOptions, MissionExecutor, ReplannerLike
     from gcs.flight_log import FlightLog
-    from gcs.postflight import FlightFiles, analyse_flight
+    from gcs.postflight import FlightFiles, analyse_flight, record_robustness
     from gcs.recording import FlightRecorder
     from mavlink_bridge.clock import MonotonicClock
     from mavlink_bridge.frames import enu_to_ned
-    from mavlink_bridge.link import Dialect, VehicleLink
+    from mavlink_bridge.link import Dialect, LinkError, VehicleLink
     from mavlink_bridge.signing import SigningConfig, SigningKeyError
 
     record = Path(args.record) if args.record else Path(args.plan).with_name(Path(args.plan).name.removesuffix(".json").removesuffix(".plan") + ".flight.rrd")
@@ -261,7 +261,8 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
     if recorder is not None:
         recorder.log_plan(plan.trajectories())
     links: dict[str, VehicleLink] = {}
-    end_reason = "aborted"
+    outcome = None
+    executor = None
     try:
         if fleet is not None:
             fleet.start(background=True)
@@ -272,10 +273,15 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
                     fleet.set_packet_loss(f.vehicle, f.vector[0], f.vector[1])
         for v in scenario.vehicles:
             dialect = Dialect.ARDUPILOTMEGA if (args.autopilot or v.mavlink.autopilot.value) == "ardupilot" else Dialect.COMMON
-            links[v.name] = VehicleLink(
-                urls[v.name], clock=clock, target_system=v.mavlink.system_id, name=v.name,
-                dialect=dialect, signing=signing,
-            ).start()
+            try:
+                links[v.name] = VehicleLink(
+                    urls[v.name], clock=clock, target_system=v.mavlink.system_id, name=v.name,
+                    dialect=dialect, signing=signing,
+                ).start()
+            except (OSError, LinkError, ValueError) as exc:
+                print(f"gcs fly: {v.name}: cannot open {urls[v.name]}: {exc}", file=sys.stderr)
+                log.event(0.0, f"{v.name}: cannot open {urls[v.name]}: {exc}", "ERROR")
+                return 1
 
         def schedule_faults(t0_clock: float) -> None:
             if fleet is None:
@@ -297,25 +303,40 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
                 on_mission_start=schedule_faults,
             )
             outcome = executor.run()
-        end_reason = outcome.end.value
         print(f"gcs fly: flight ended: {outcome.message}", file=sys.stderr)
+    except KeyboardInterrupt:  # outside the executor (before take-off): nothing is flying yet
+        print("gcs fly: interrupted before the flight started", file=sys.stderr)
     finally:
-        log.close(0.0, end_reason)
-        if recorder is not None:
-            recorder.close()
+        t_end = executor.mission_time() if executor is not None else 0.0
+        log.close(t_end if math.isfinite(t_end) else 0.0, outcome.message if outcome is not None else "aborted before take-off")
         for link in links.values():
             link.close()
         if fleet is not None:
             fleet.stop()
+        if outcome is None or outcome.end is FlightEnd.PREFLIGHT_FAILED:
+            if recorder is not None:
+                recorder.close()
+    if outcome is None:
+        return 130
     if outcome.end is FlightEnd.PREFLIGHT_FAILED:
+        print(f"gcs fly: refusing to fly: {outcome.message}", file=sys.stderr)
         return 1
     try:
         result = analyse_flight(files, scenario, plan)
     except (ValueError, KeyError) as exc:
         print(f"gcs fly: no verdict: {exc}", file=sys.stderr)
+        if recorder is not None:
+            recorder.close()
         return 1
+    if recorder is not None:
+        try:
+            record_robustness(recorder, scenario, result)
+        finally:
+            recorder.close()
     print_summary(result, sys.stderr)
     if recorder is not None:
         print(f"gcs fly: recording {files.recording} (open it with: gcs view {files.recording})", file=sys.stderr)
     print(f"gcs fly: flight log {files.log}", file=sys.stderr)
+    if outcome.end is FlightEnd.INTERRUPTED:
+        return 130
     return 0 if (result.verdict.satisfied and outcome.end is FlightEnd.COMPLETED) else 1
