@@ -10,7 +10,9 @@ Timing error = (time the write returned) - (the message's deadline), on the
 monotonic clock, over every message sent. CPU = process_time / wall time of
 this process while streaming (1.0 = one core). Each configuration runs
 ``--runs`` times for ``--duration`` seconds; the JSON keeps every run and
-the medians. The machine is shared, so read the medians.
+the medians, plus how idle the machine was and how much CPU the hypervisor
+stole during each run (/proc/stat): on a saturated shared VM the tail is the
+machine's, not the streamer's.
 
 Each configuration runs with normal scheduling and, where permitted, with the
 streamer thread at SCHED_FIFO priority 10 (``realtime_priority``), which is
@@ -77,6 +79,25 @@ def _sink_process(n: int, conn: Any) -> None:
     conn.send(counts)
 
 
+def _machine_cpu() -> list[int] | None:
+    """Aggregate /proc/stat CPU jiffies (user nice system idle iowait irq softirq steal), Linux only."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    return [int(x) for x in fields[1:9]]
+
+
+def _machine_share(before: list[int] | None, after: list[int] | None) -> dict[str, float] | None:
+    """Share of the machine's CPU time that was idle and stolen by the hypervisor during a run."""
+    if before is None or after is None:
+        return None
+    d = [b - a for a, b in zip(before, after, strict=True)]
+    total = sum(d) or 1
+    return {"idle_pct": 100.0 * (d[3] + d[4]) / total, "steal_pct": 100.0 * d[7] / total}
+
+
 def _trajectory(i: int, horizon_s: float) -> Trajectory:
     """A circle of radius 10 m at 1 m/s around a per-vehicle centre (smooth, within limits)."""
     t = np.arange(0.0, horizon_s + 0.05, 0.1)
@@ -108,11 +129,13 @@ def run_once(n_vehicles: int, rate_hz: float, duration_s: float, realtime: bool 
             _trajectory(i, duration_s + 5.0),
         )
     time.sleep(0.2)  # let the link threads settle
+    machine0 = _machine_cpu()
     cpu0, wall0 = time.process_time(), time.perf_counter()
     streamer.start(first_deadline_s=clock.now() + 0.05)
     time.sleep(duration_s + 0.05)
     streamer.stop()
     cpu1, wall1 = time.process_time(), time.perf_counter()
+    machine = _machine_share(machine0, _machine_cpu())
     time.sleep(0.1)
     parent.send("stop")
     received = parent.recv()
@@ -139,7 +162,17 @@ def run_once(n_vehicles: int, rate_hz: float, duration_s: float, realtime: bool 
         "lateness_max_ms": float(late_ms.max()),
         "lateness_min_ms": float(late_ms.min()),
         "cpu_ratio": (cpu1 - cpu0) / (wall1 - wall0),
+        "machine_during_run": machine,
     }
+
+
+def _fmt_share(per_run: list[dict[str, Any]]) -> str:
+    shares = [r["machine_during_run"] for r in per_run if r["machine_during_run"]]
+    if not shares:
+        return "n/a"
+    idle = statistics.median(s["idle_pct"] for s in shares)
+    steal = statistics.median(s["steal_pct"] for s in shares)
+    return f"{idle:.0f}/{steal:.0f} %"
 
 
 def main(argv: list[str]) -> int:
@@ -174,7 +207,8 @@ def main(argv: list[str]) -> int:
             f"p99 {med['lateness_p99_ms']:.3f} ms, max {med['lateness_max_ms']:.2f} ms, "
             f"CPU {med['cpu_ratio'] * 100:.1f} % of a core "
             f"(sent {per_run[-1]['messages_sent']}/{per_run[-1]['messages_expected']}, "
-            f"received {per_run[-1]['messages_received_by_sinks']})",
+            f"received {per_run[-1]['messages_received_by_sinks']}; machine idle/steal "
+            f"{_fmt_share(per_run)})",
             flush=True,
         )
     def target_met(scheduling: str) -> bool | None:

@@ -315,3 +315,24 @@ def test_streamer_sends_through_link(gcs: VehicleLink) -> None:
     assert all(m.z == pytest.approx(-2.0) and m.vy == pytest.approx(1.0) for m in got)
     stamps = np.diff([m.time_boot_ms for m in got])
     assert set(stamps.tolist()) <= {20, 40, 60}
+
+
+def test_no_global_side_effects_at_import_or_open() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys\n"
+        "import mavlink_bridge.link, mavlink_bridge.setpoints, mavlink_bridge.frames, mavlink_bridge.signing\n"
+        "assert 'pymavlink.mavutil' not in sys.modules, 'mavutil imported at import time'\n"
+        "assert 'MAVLINK_DIALECT' not in os.environ and 'MAVLINK20' not in os.environ\n"
+        "from mavlink_bridge.clock import MonotonicClock\n"
+        "link = mavlink_bridge.link.VehicleLink('udpin:127.0.0.1:0', clock=MonotonicClock())\n"
+        "link.close()\n"
+        "assert 'MAVLINK_DIALECT' not in os.environ and 'MAVLINK20' not in os.environ, dict(os.environ)\n"
+        "print('clean')\n"
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith("MAVLINK")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "clean"
