@@ -19,9 +19,11 @@ Decision vector ``x = [P (3, n+1), V (3, n+1), A (3, n), s]`` column-major,
 with the double integrator ``p+ = p + v h + a h^2/2``, ``v+ = v + a h``
 (acceleration held over each step, [m, m/s, m/s^2; ENU]) as equality rows.
 ``s`` [m] is the common safety margin the objective maximises (up to a cap)
-and every safety row subtracts: workspace ``lo + s <= p <= hi - s``, an
-obstacle face ``n . p >= d + s``, a separation half-space
-``n . p >= n . o + Gamma + s``. All constraints are linear in ``x``, so IPOPT
+and every safety row subtracts: an obstacle face ``n . p >= d + s`` (the
+nearest ``n_obstacle_rows`` obstacles per knot), a separation half-space
+``n . p >= n . o + Gamma + s``. The workspace and task boxes are plain bounds
+on the positions (no rows: they are the bulk of the constraints, and the
+workspace boundary is rarely what limits a replan). All constraints are linear in ``x``, so IPOPT
 solves a convex QP; IPOPT beat HiGHS' and qrqp's active-set QP solvers and
 OSQP by an order of magnitude on this structure (docs/replanner.md).
 """
@@ -68,10 +70,8 @@ class ProblemInputs:
             (equal at fixed knots: the start and the rejoin state).
         vel_lo_enu_mps, vel_hi_enu_mps: (n+1, 3) velocity bounds [m/s; ENU].
         acc_lo_enu_mps2, acc_hi_enu_mps2: (n, 3) acceleration bounds [m/s^2; ENU].
-        ws_lo_enu_m, ws_hi_enu_m: (n+1, 3) bounds of the margin-carrying
-            workspace rows [m; ENU] (+-inf where a knot carries none).
-        obs_normal: (n_obs, n+1, 3) unit outward face normals.
-        obs_offset_m: (n_obs, n+1) face offsets d [m] (-inf: row inactive).
+        obs_normal: (n_obstacle_rows, n+1, 3) unit outward face normals.
+        obs_offset_m: (n_obstacle_rows, n+1) face offsets d [m] (-inf: row inactive).
         sep_normal: (n_sep, n+1, 3) unit normals from the other vehicle.
         sep_offset_m: (n_sep, n+1) n . o + Gamma [m] (-inf: row inactive).
         margin_lo_m, margin_hi_m: bounds of the common margin ``s`` [m].
@@ -87,8 +87,6 @@ class ProblemInputs:
     vel_hi_enu_mps: np.ndarray
     acc_lo_enu_mps2: np.ndarray
     acc_hi_enu_mps2: np.ndarray
-    ws_lo_enu_m: np.ndarray
-    ws_hi_enu_m: np.ndarray
     obs_normal: np.ndarray
     obs_offset_m: np.ndarray
     sep_normal: np.ndarray
@@ -130,7 +128,7 @@ class ReplanProblem:
     def __init__(
         self,
         n_steps: int,
-        n_obstacles: int,
+        n_obstacle_rows: int,
         n_others: int,
         weights: ProblemWeights,
         max_cpu_time_s: float,
@@ -139,7 +137,7 @@ class ReplanProblem:
             raise ValueError(f"n_steps must be at least 1, got {n_steps}")
         n = n_steps
         self.n_steps = n
-        self.n_obstacles = n_obstacles
+        self.n_obstacles = n_obstacle_rows
         self.n_others = n_others
         P = ca.SX.sym("P", 3, n + 1)
         V = ca.SX.sym("V", 3, n + 1)
@@ -147,22 +145,20 @@ class ReplanProblem:
         s = ca.SX.sym("s")
         h = ca.SX.sym("h", n)
         ref = ca.SX.sym("ref", 3, n + 1)
-        obs_n = ca.SX.sym("obs_n", 3, max(n_obstacles, 1) * (n + 1))
+        obs_n = ca.SX.sym("obs_n", 3, max(n_obstacle_rows, 1) * (n + 1))
         sep_n = ca.SX.sym("sep_n", 3, max(n_others, 1) * (n + 1))
 
         dyn = []
         for k in range(n):
             dyn.append(P[:, k + 1] - P[:, k] - V[:, k] * h[k] - A[:, k] * (h[k] ** 2 / 2))
             dyn.append(V[:, k + 1] - V[:, k] - A[:, k] * h[k])
-        ws_lo, ws_hi, obs, sep = [], [], [], []
+        obs, sep = [], []
         for k in range(1, n):
-            ws_lo.append(P[:, k] - s)
-            ws_hi.append(P[:, k] + s)
-            for b in range(n_obstacles):
+            for b in range(n_obstacle_rows):
                 obs.append(ca.dot(obs_n[:, b * (n + 1) + k], P[:, k]) - s)
             for o in range(n_others):
                 sep.append(ca.dot(sep_n[:, o * (n + 1) + k], P[:, k]) - s)
-        g = ca.vertcat(*dyn, *ws_lo, *ws_hi, *obs, *sep)
+        g = ca.vertcat(*dyn, *obs, *sep)
         effort = sum(h[k] * ca.sumsqr(A[:, k]) for k in range(n))
         dev = sum(h[k] * ca.sumsqr(P[:, k + 1] - ref[:, k + 1]) for k in range(n))
         f = weights.effort * effort + weights.deviation * dev - weights.margin * s
@@ -216,15 +212,11 @@ class ReplanProblem:
         sep_lb = inp.sep_offset_m[:, inner].T.ravel()
         lbg = np.concatenate([
             np.zeros(6 * n),
-            cm(inp.ws_lo_enu_m[inner]),
-            np.full(3 * (n - 1), -np.inf),
             obs_lb,
             sep_lb,
         ])
         ubg = np.concatenate([
             np.zeros(6 * n),
-            np.full(3 * (n - 1), np.inf),
-            cm(inp.ws_hi_enu_m[inner]),
             np.full(obs_lb.shape, np.inf),
             np.full(sep_lb.shape, np.inf),
         ])

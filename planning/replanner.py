@@ -51,7 +51,7 @@ from planning.errors import PlanningError
 from planning.min_time import min_time_3d, min_time_to_box
 from planning.plan import Plan
 from planning.replan_problem import ProblemInputs, ProblemWeights, ReplanProblem
-from planning.scenario import Scenario
+from planning.scenario import Box, Scenario
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
 
@@ -83,6 +83,8 @@ class ReplanOptions:
         deviation_weight: weight of the deviation from the reference path
             sum h |p - ref|^2 (the plan, shifted by the fading offset).
         margin_weight: reward per metre of common safety margin [1/m].
+        obstacle_rows: obstacles constrained per knot, the nearest to the
+            reference path (the others are checked on the result).
         margin_cap_m: margin beyond which only effort counts [m]; None means
             the scenario's ``safety.robustness_margin`` (zeta).
         min_margin_m: the least acceptable safety margin [m] (0: the STL
@@ -98,6 +100,7 @@ class ReplanOptions:
     deviation_weight: float = 1.0
     margin_weight: float = 100.0
     margin_cap_m: float | None = None
+    obstacle_rows: int = 3
     min_margin_m: float = 0.0
     prebuild: bool = True
 
@@ -181,6 +184,7 @@ class Replanner:
         self._windows = tuple(sorted(plan.vehicles[vehicle].tasks, key=lambda w: w.start_s))
         self._others = tuple(n for n in plan.vehicles if n != vehicle)
         self._regions = _task_regions(scenario)
+        self._n_obstacle_rows = min(len(scenario.obstacles), self.options.obstacle_rows)
         n_total = self._traj.t_s.shape[0] - 1
         self._buckets = _bucket_sizes(n_total)
         self._weights = ProblemWeights(
@@ -279,7 +283,7 @@ class Replanner:
         prob = self._problems.get(n_steps)
         if prob is None:
             prob = ReplanProblem(
-                n_steps, len(self.scenario.obstacles), len(self._others), self._weights,
+                n_steps, self._n_obstacle_rows, len(self._others), self._weights,
                 self.options.time_budget_s,
             )
             self._problems[n_steps] = prob
@@ -363,15 +367,26 @@ class Replanner:
         inner = np.zeros(n + 1, dtype=bool)
         inner[1:n_win] = True
         ws = sc.workspace
-        ws_lo = np.where(inner[:, None], np.asarray(ws.lo, dtype=float), -inf)
-        ws_hi = np.where(inner[:, None], np.asarray(ws.hi, dtype=float), inf)
+        ws_lo = np.asarray(ws.lo, dtype=float) + _TIGHTEN_M
+        ws_hi = np.asarray(ws.hi, dtype=float) - _TIGHTEN_M
+        pos_lo[1:n] = np.maximum(pos_lo[1:n], ws_lo)
+        pos_hi[1:n] = np.minimum(pos_hi[1:n], ws_hi)
+        if np.any(pos_lo > pos_hi):
+            return _Failure("a task region lies outside the workspace", 0.0, False)
 
-        obs_normal = np.zeros((len(sc.obstacles), n + 1, 3))
-        obs_offset = np.full((len(sc.obstacles), n + 1), -inf)
-        for b, box in enumerate(sc.obstacles):
-            normals, offsets = _box_faces(ref_win, np.asarray(box.lo, float), np.asarray(box.hi, float))
-            obs_normal[b, : n_win + 1] = normals
-            obs_offset[b, : n_win + 1] = np.where(inner[: n_win + 1], offsets, -inf)
+        # Per knot, rows for the nearest obstacles to the reference path.
+        n_rows = self._n_obstacle_rows
+        obs_normal = np.zeros((n_rows, n + 1, 3))
+        obs_offset = np.full((n_rows, n + 1), -inf)
+        if n_rows:
+            faces = [_box_faces(ref_win, np.asarray(b.lo, float), np.asarray(b.hi, float)) for b in sc.obstacles]
+            clearance = np.stack([_box_outside(ref_win, b) for b in sc.obstacles])  # (n_obs, k)
+            nearest = np.argsort(clearance, axis=0)[:n_rows]  # (rows, k)
+            for r in range(n_rows):
+                for k in range(1, n_win):
+                    normals, offsets = faces[nearest[r, k]]
+                    obs_normal[r, k] = normals[k]
+                    obs_offset[r, k] = offsets[k]
 
         gamma = sc.safety.min_separation_m
         sep_normal = np.zeros((len(self._others), n + 1, 3))
@@ -391,7 +406,7 @@ class Replanner:
         inputs = ProblemInputs(
             h_s=h, ref_enu_m=ref, guess_pos_enu_m=ref, guess_vel_enu_mps=guess_vel,
             pos_lo_enu_m=pos_lo, pos_hi_enu_m=pos_hi, vel_lo_enu_mps=vel_lo, vel_hi_enu_mps=vel_hi,
-            acc_lo_enu_mps2=acc_lo, acc_hi_enu_mps2=acc_hi, ws_lo_enu_m=ws_lo, ws_hi_enu_m=ws_hi,
+            acc_lo_enu_mps2=acc_lo, acc_hi_enu_mps2=acc_hi,
             obs_normal=obs_normal, obs_offset_m=obs_offset,
             sep_normal=sep_normal, sep_offset_m=sep_offset,
             margin_lo_m=floor, margin_hi_m=cap,
@@ -575,6 +590,12 @@ def _box_faces(ref: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndar
     normals[np.arange(ref.shape[0]), axis] = sign
     offsets = np.where(face < 3, hi[axis], -lo[axis])
     return normals, offsets
+
+
+def _box_outside(points: np.ndarray, box: Box) -> np.ndarray:
+    """Signed distance-like clearance of each point from ``box`` [m] (exact robustness of "not in box")."""
+    lo, hi = np.asarray(box.lo, dtype=float), np.asarray(box.hi, dtype=float)
+    return np.max(np.concatenate([lo - points, points - hi], axis=1), axis=1)
 
 
 def _separating_normals(ref: np.ndarray, other: np.ndarray, plan: np.ndarray) -> np.ndarray:
