@@ -92,6 +92,10 @@ class LinkError(Exception):
     """A link failed: cannot open, closed, misuse. The message names the connection."""
 
 
+class LinkClosedError(LinkError, ConnectionError):
+    """The link was closed; also an OSError, so senders that handle socket errors handle this."""
+
+
 class HeartbeatTimeout(LinkError):
     """No vehicle HEARTBEAT arrived within the timeout."""
 
@@ -412,7 +416,7 @@ class VehicleLink:
     def send_message(self, msg: Any) -> None:
         """Pack (sequence, signature) and write ``msg``; UDP writes never block."""
         if self._closed:
-            raise LinkError(f"{self.name}: link is closed")
+            raise LinkClosedError(f"{self.name}: link is closed")
         with self._send_lock:
             self._mav.send(msg)
             self.stats.sent += 1
@@ -659,6 +663,7 @@ __all__ = [
     "Dialect",
     "FlightMode",
     "HeartbeatTimeout",
+    "LinkClosedError",
     "LinkError",
     "LinkStats",
     "UnsupportedModeError",

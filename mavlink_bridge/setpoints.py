@@ -309,6 +309,7 @@ class _VehicleStream:
         self.last_valid: LocalSetpointNed | GlobalSetpoint | None = None
         self.stats = StreamStats()
         self.refusing = False
+        self.send_failing = False
 
 
 @dataclass
@@ -562,10 +563,13 @@ class SetpointStreamer:
                 continue
             try:
                 stream.target.sink.send_message(p.msg)
-            except OSError as exc:
+            except Exception as exc:  # one vehicle's failing sink must not stop the others' streams
                 stream.stats.send_errors += 1
-                log.warning("vehicle %s: setpoint send failed: %s", stream.target.name, exc)
+                level = logging.DEBUG if stream.send_failing else logging.WARNING
+                log.log(level, "vehicle %s: setpoint send failed: %s: %s", stream.target.name, type(exc).__name__, exc)
+                stream.send_failing = True
                 continue
+            stream.send_failing = False
             stream.stats.sent += 1
             if self.lateness_s is not None:
                 self.lateness_s.append(self._clock.now() - deadline_s)

@@ -341,3 +341,21 @@ def wait_for(pred: object, timeout_s: float = 2.0) -> bool:
             return True
         time.sleep(0.002)
     return False
+
+
+def test_failing_sink_does_not_stop_other_vehicles(caplog: pytest.LogCaptureFixture) -> None:
+    class BrokenSink(RecordingSink):
+        def send_message(self, msg: mavlink2.MAVLink_message) -> None:
+            raise ConnectionError("link is closed")
+
+    clock = ManualClock()
+    good = RecordingSink()
+    streamer = SetpointStreamer(clock, rate_hz=10.0)
+    streamer.add_vehicle(target("uav1", BrokenSink()), line_trajectory((0.0, 0.0, 2.0), (0.0, 0.0, 0.0)))
+    streamer.add_vehicle(target("uav2", good), line_trajectory((10.0, 5.0, 2.0), (0.0, 0.0, 0.0)))
+    with caplog.at_level(logging.WARNING, logger="mavlink_bridge.setpoints"):
+        streamer.run_for(1.0)
+    assert len(good.packets) == 10
+    stats = streamer.stats()
+    assert stats["uav1"].send_errors == 10 and stats["uav1"].sent == 0
+    assert len([r for r in caplog.records if "uav1" in r.getMessage()]) == 1  # no log flood
