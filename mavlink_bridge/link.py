@@ -614,6 +614,28 @@ class VehicleLink:
         base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
         return self.command_long(MAV_CMD_DO_SET_MODE, (float(base), float(req.custom_mode), float(req.custom_sub_mode)))
 
+    def wait_for_mode(self, mode: FlightMode, timeout_s: float = 3.0) -> bool:
+        """Wait until HEARTBEAT reports ``mode`` (the ack only says the vehicle agreed to switch)."""
+        ap = self._known_autopilot()
+        if ap is None:
+            raise LinkError(f"{self.name}: no HEARTBEAT yet")
+        wanted = mode_request(ap, mode).name
+        return self._wait_status(lambda st: st.mode_name == wanted, timeout_s)
+
+    def wait_for_armed(self, armed: bool = True, timeout_s: float = 3.0) -> bool:
+        """Wait until HEARTBEAT reports the armed flag equal to ``armed``."""
+        return self._wait_status(lambda st: st.armed == armed, timeout_s)
+
+    def _wait_status(self, pred: Callable[[VehicleStatus], bool], timeout_s: float) -> bool:
+        deadline = self._clock.now() + timeout_s
+        while True:
+            st = self._telemetry.snapshot(self._clock.now()).status
+            if st is not None and pred(st.value):
+                return True
+            if self._clock.now() >= deadline or self._closed:
+                return False
+            time.sleep(0.005)
+
     def takeoff(self, altitude_m: float) -> CommandResult:
         """MAV_CMD_NAV_TAKEOFF to ``altitude_m`` above home.
 

@@ -166,7 +166,8 @@ def test_arm_and_offboard_px4(gcs: VehicleLink) -> None:
         cmd = fv.commands[-1]
         # MAVSDK sends base mode 129 (custom | armed) when armed; main mode 6.
         assert (cmd.command, cmd.param1, cmd.param2, cmd.param3) == (176, 129.0, 6.0, 0.0)
-        assert wait_until(lambda: gcs.telemetry().status.value.mode_name == "OFFBOARD")  # type: ignore[union-attr]
+        assert gcs.wait_for_mode(FlightMode.OFFBOARD, 2.0) and gcs.wait_for_armed(True, 2.0)
+        assert not gcs.wait_for_mode(FlightMode.LAND, 0.1)  # not what the vehicle reports
         assert gcs.set_mode(FlightMode.HOLD).ok
         assert (fv.commands[-1].param2, fv.commands[-1].param3) == (4.0, 3.0)
         assert gcs.disarm().ok and fv.commands[-1].param1 == 0.0
@@ -336,3 +337,60 @@ def test_no_global_side_effects_at_import_or_open() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "clean"
+
+
+def test_tcp_connection_and_ardupilotmega_dialect() -> None:
+    """A tcp: connection string to a fake ArduPilot TCP server (like SITL's SERIAL0 on 5760)."""
+    import threading
+
+    from mavlink_bridge.link import Dialect
+
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    commands: list[object] = []
+    stop = threading.Event()
+
+    def serve() -> None:
+        conn, _ = server.accept()
+        conn.settimeout(0.02)
+
+        class W:
+            def write(self, b: bytes) -> None:
+                conn.sendall(b)
+
+        mav = mavlink2.MAVLink(W(), srcSystem=1, srcComponent=1)
+        parser = mavlink2.MAVLink(None)
+        next_hb = 0.0
+        while not stop.is_set():
+            if time.monotonic() >= next_hb:
+                mav.heartbeat_send(mavlink2.MAV_TYPE_QUADROTOR, ARDUPILOT, 1, 4, mavlink2.MAV_STATE_STANDBY)
+                next_hb = time.monotonic() + 0.05
+            try:
+                data = conn.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            if not data:
+                break
+            for m in parser.parse_buffer(data) or []:
+                if m.get_type() == "COMMAND_LONG":
+                    commands.append(m)
+                    mav.command_ack_send(m.command, mavlink2.MAV_RESULT_ACCEPTED, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        conn.close()
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    link = VehicleLink(f"tcp:127.0.0.1:{port}", clock=MonotonicClock(), dialect=Dialect.ARDUPILOTMEGA, command_policy=FAST)
+    try:
+        status = link.wait_heartbeat(3.0)
+        assert status.autopilot is Autopilot.ARDUPILOT and status.mode_name == "GUIDED"
+        assert link.arm().ok
+        assert len(commands) == 1
+    finally:
+        link.close()
+        stop.set()
+        t.join(2.0)
+        server.close()
