@@ -253,7 +253,8 @@ class VehicleLink:
         baud: serial baud rate.
         poll_interval_s: longest real-time wait of the service thread for
             incoming data before it checks the heartbeat deadline [s]; lower
-            it when the clock runs faster than real time.
+            it only for very fast clocks (waits already scale with a
+            MonotonicClock's ``speed``).
     """
 
     def __init__(
@@ -284,6 +285,7 @@ class VehicleLink:
         self._mod = dialect.module()
         self._policy = command_policy or CommandPolicy()
         self._poll_s = poll_interval_s
+        self._clock_speed = float(getattr(clock, "speed", 1.0)) or 1.0
         self._hb_period = 1.0 / heartbeat_rate_hz if heartbeat_rate_hz > 0 else math.inf
         self._conn = _open_transport(connection, source_system, source_component, baud)
         mav = self._mod.MAVLink(self._conn, srcSystem=source_system, srcComponent=source_component)
@@ -441,7 +443,8 @@ class VehicleLink:
                 next_hb += self._hb_period
                 if next_hb <= now:  # fell behind (suspended process): resynchronise
                     next_hb = now + self._hb_period
-            wait_s = min(self._poll_s, max(0.0, next_hb - now))
+            # Clock seconds to real seconds (MonotonicClock may run faster than real time).
+            wait_s = min(self._poll_s, max(0.0, next_hb - now) / self._clock_speed)
             try:
                 self._wait_readable(wait_s)
                 while not self._stop.is_set():

@@ -119,8 +119,8 @@ def test_heartbeat_timeout_is_typed(gcs: VehicleLink) -> None:
 
 
 def test_gcs_heartbeat_at_1hz_on_the_clock() -> None:
-    # 1 Hz on a clock running 10x faster = 10 Hz real; poll often enough for that clock.
-    link = VehicleLink("udpin:127.0.0.1:0", clock=MonotonicClock(speed=10.0), poll_interval_s=0.01)
+    # 1 Hz on a clock running 10x faster = 10 Hz real.
+    link = VehicleLink("udpin:127.0.0.1:0", clock=MonotonicClock(speed=10.0))
     try:
         with fake_for(link) as fv:
             link.wait_heartbeat(2.0)
