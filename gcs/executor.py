@@ -152,6 +152,11 @@ class _VehicleRun:
     lost: bool = False
     out_of_mode_since_s: float | None = None
     pending: _PendingSwap | None = None
+    #: After a failed replan the vehicle holds; from this mission time on it tries again [s].
+    retry_at_s: float | None = None
+    #: Previous sample (mission time [s], velocity [m/s; ENU]), for the acceleration estimate.
+    prev_vel: tuple[float, np.ndarray] | None = None
+    acc_enu_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
     errors: list[tuple[float, float]] = field(default_factory=list)
 
 
@@ -539,6 +544,10 @@ class MissionExecutor:
         yaw = (math.pi / 2 - att.value.yaw_ned_rad) if att is not None else math.nan
         yaw = (yaw + math.pi) % (2 * math.pi) - math.pi if math.isfinite(yaw) else yaw
         self.log.state(r.name, t_sample, pos, vel, yaw, st.mode_name if st else "", bool(st and st.armed))
+        if r.prev_vel is not None and t_sample - r.prev_vel[0] > 1e-3:
+            acc = (vel - r.prev_vel[1]) / (t_sample - r.prev_vel[0])
+            r.acc_enu_mps2 = 0.5 * r.acc_enu_mps2 + 0.5 * acc  # a little smoothing of a differenced signal
+        r.prev_vel = (t_sample, vel)
         if self.phase != "mission":
             return
         horizon = self.scenario.timing.horizon_s
@@ -555,12 +564,13 @@ class MissionExecutor:
             except Exception:
                 log.exception("recording a state failed")
         opts = self.options
+        retry = r.holding and r.retry_at_s is not None and t_sample >= r.retry_at_s
         if (
             opts.replan
-            and r.error_m > self.scenario.replan.threshold_m
+            and (r.error_m > self.scenario.replan.threshold_m or retry)
             and 0.0 <= t_sample < horizon - 1.0
             and not r.replanning
-            and not r.holding
+            and (not r.holding or retry)
             and not r.lost
             and t_sample - r.last_replan_t >= opts.replan_cooldown_s
             and r.name in self.replanners
@@ -613,20 +623,28 @@ class MissionExecutor:
         k = math.ceil(t_event / dt - 1e-9)
         if 1e-9 < k * dt - t_event < 0.25 * dt:  # no sliver of a first interval for the solver
             t_event = k * dt
-        # Predict the state at t_event with the vehicle's current velocity: by the
-        # time the replan is ready the vehicle is there, so the splice is seamless.
-        p_pred = pos + vel * (t_event - t_sample)
+        # Predict the state at t_event (constant acceleration, bounded by the
+        # relaxed limits): by the time the replan is ready the vehicle is
+        # there, so the splice is seamless.
+        tau = t_event - t_sample
+        amax = np.asarray(self.scenario.vehicle(r.name).replan_max_acceleration_mps2, dtype=float)
+        acc = np.clip(r.acc_enu_mps2, -amax, amax)
+        p_pred = pos + vel * tau + 0.5 * acc * tau * tau
+        v_pred = vel + acc * tau
         r.replanning = True
         r.last_replan_t = t_sample
-        self.event(
-            f"{r.name}: deviation {r.error_m:.2f} m > {self.scenario.replan.threshold_m:g} m at t={t_sample:.2f} s; "
-            f"replanning from t={t_event:.2f} s",
-            "WARN",
-        )
+        if r.holding:
+            self.event(f"{r.name}: holding since a failed replan; trying again from t={t_event:.2f} s", "WARN")
+        else:
+            self.event(
+                f"{r.name}: deviation {r.error_m:.2f} m > {self.scenario.replan.threshold_m:g} m at t={t_sample:.2f} s; "
+                f"replanning from t={t_event:.2f} s",
+                "WARN",
+            )
         assert self._pool is not None
         others = {n: o.reference for n, o in self.runs.items() if n != r.name}
         try:
-            self._pool.submit(self._replan_job, r, t_event, p_pred, vel.copy(), received_s, others)
+            self._pool.submit(self._replan_job, r, t_event, p_pred, v_pred, received_s, others)
         except RuntimeError:  # the pool is shutting down: the flight is ending
             r.replanning = False
 
@@ -688,6 +706,8 @@ class MissionExecutor:
                 except Exception:
                     log.exception("recording a replan failed")
             r.replans += 1
+            r.holding = False
+            r.retry_at_s = None
             r.last_replan_ms = compute_s * 1000.0
             lat = f", first new setpoint {latency * 1000:.0f} ms after the deviating sample" if latency is not None else ""
             self.event(f"{r.name}: replan accepted (compute {compute_s * 1000:.0f} ms{lat})")
@@ -695,14 +715,20 @@ class MissionExecutor:
             window = None
             status, message = "discarded", f"ready after the mission phase ended ({self.phase}); {message}"
         else:
-            # No safe replan: hold where it is and say so.
+            # No safe replan: hold where it is (inside the workspace) and say so;
+            # once it has stopped, try again from there.
             snap = r.link.telemetry()
-            if snap.local_position is not None and self._streamer is not None and self._t0 is not None:
+            t_now = self.mission_time()
+            if snap.local_position is not None and self._streamer is not None and self._t0 is not None and self.phase == "mission":
                 here, _ = snap.local_position.value.to_scenario(r.frame)
-                hold = _hold_trajectory(self.mission_time(), here, float(r.reference.sample(max(0.0, self.mission_time())).yaw_enu_rad), self.scenario.timing.horizon_s)
+                ws, margin = self.scenario.workspace, self.scenario.safety.robustness_margin
+                here = np.clip(here, np.asarray(ws.lo) + margin, np.asarray(ws.hi) - margin)
+                yaw = float(r.reference.sample(max(0.0, t_now)).yaw_enu_rad)
+                hold = _hold_trajectory(t_now, here, yaw, self.scenario.timing.horizon_s)
                 self._streamer.swap_trajectory(r.name, hold)
                 r.reference = hold
             r.holding = True
+            r.retry_at_s = t_now + 2.0 * self.options.replan_cooldown_s
             self.event(f"{r.name}: no safe replan ({status}: {message}); the vehicle holds where it is", "ERROR")
         record = ReplanRecord(r.name, t_event, status, compute_s, latency, message)
         with self._records_lock:

@@ -147,8 +147,8 @@ def run(args: argparse.Namespace) -> int:
 
     errors = consistency_errors(scenario, plan)
     if errors:
-        for e in errors:
-            print(f"gcs fly: {args.plan} does not match {args.scenario}: {e}", file=sys.stderr)
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        print(f"gcs fly: {args.plan} does not match {args.scenario}: {errors[0]}{more}", file=sys.stderr)
         return 2
     if not (args.rate > 2.0 and args.rate <= 100.0):
         print(f"gcs fly: --rate must be in (2, 100] Hz (PX4 needs more than 2 Hz), got {args.rate}", file=sys.stderr)

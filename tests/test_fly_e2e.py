@@ -1,0 +1,417 @@
+"""End-to-end flights on the in-process simulator: the executor, the replanner, the verdict.
+
+Each flight runs on a MonotonicClock a few times faster than real time on
+the small bundled scenarios. Assertions are about what was flown (telemetry
+in the flight log and the simulator's own state), not about the plan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gcs.console import FleetStatus
+from gcs.executor import FlightEnd, FlightOutcome, FlyOptions, MissionExecutor
+from gcs.flight_log import FlightData, FlightLog, read_flight_log
+from gcs.plan_file import write_plan
+from gcs.postflight import (
+    FlightFiles,
+    PostFlight,
+    analyse_flight,
+    record_robustness,
+    spliced_reference,
+)
+from gcs.recording import FlightRecorder, recorded_entities
+from gcs.scenario_file import load_scenario
+from mavlink_bridge.clock import MonotonicClock
+from mavlink_bridge.frames import enu_to_ned
+from mavlink_bridge.link import Dialect, VehicleLink
+from mavlink_bridge.sim.fleet import SimFleet
+from planning.pipeline import plan_mission
+from planning.plan import Plan
+from planning.replanner import Replanner
+from planning.scenario import Autopilot, Scenario
+from tests.sim_support import free_udp_base
+
+ROOT = Path(__file__).resolve().parents[1]
+GCS = str(ROOT / ".venv" / "bin" / "gcs")
+SPEED = 4.0
+#: Position error bound [m] of an undisturbed PX4 vehicle against its plan, at every sample.
+PX4_TRACKING_BOUND_M = 0.35
+#: The simulator's ground in the scenario frame (a vehicle boots below its home, on z = 0).
+GROUND_Z_M = 0.0
+
+
+@dataclasses.dataclass
+class Mission:
+    scenario: Scenario
+    plan: Plan
+    plan_path: Path
+    scenario_path: Path
+    replanners: dict[str, Replanner]
+
+
+def _mission(name: str, tmp: Path) -> Mission:
+    path = ROOT / "scenarios" / f"{name}.yaml"
+    scenario = load_scenario(path)
+    plan = plan_mission(scenario)
+    assert plan.robustness.exact > 0, f"{name}: the plan itself must satisfy the mission"
+    plan_path = write_plan(plan, tmp / f"{name}.plan.json")
+    replanners = {v: Replanner(scenario, plan, v) for v in scenario.vehicle_names}
+    return Mission(scenario, plan, plan_path, path, replanners)
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory: pytest.TempPathFactory) -> Mission:
+    return _mission("single_drone", tmp_path_factory.mktemp("single"))
+
+
+@pytest.fixture(scope="module")
+def two(tmp_path_factory: pytest.TempPathFactory) -> Mission:
+    return _mission("two_drones", tmp_path_factory.mktemp("two"))
+
+
+@dataclasses.dataclass
+class Flown:
+    outcome: FlightOutcome
+    data: FlightData
+    post: PostFlight
+    files: FlightFiles
+    modes: dict[str, list[str]]
+    armed_at_end: dict[str, bool]
+    counters: dict[str, dict[str, int]]
+    final_z: dict[str, float]
+
+
+def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, out: dict[str, list[str]]) -> None:
+    """The simulator's own mode of every vehicle, each change once (what the autopilot did)."""
+    while not stop.is_set():
+        for n in names:
+            m = fleet.mode_name(n)
+            if not out[n] or out[n][-1] != m:
+                out[n].append(m)
+        time.sleep(0.01)
+
+
+def fly(
+    tmp: Path,
+    m: Mission,
+    *,
+    gusts: Sequence[tuple[str, float, tuple[float, float, float], float]] = (),
+    blackouts: Sequence[tuple[str, float, float]] = (),
+    options: FlyOptions | None = None,
+    replan: bool = True,
+    sim_scenario: Scenario | None = None,
+    console: Any = None,
+    on_tick: Callable[[float], None] | None = None,
+    wait_disarmed_s: float = 0.0,
+    speed: float = SPEED,
+) -> Flown:
+    """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it."""
+    sc = m.scenario
+    clock = MonotonicClock(speed)
+    base = free_udp_base(len(sc.vehicles))
+    fleet = SimFleet(sim_scenario or sc, clock, base_port=base, gcs_port=None)
+    files = FlightFiles.for_path(tmp / "f.flight.rrd")
+    log = FlightLog(files.log, {"scenario": str(m.scenario_path), "plan": str(m.plan_path)})
+    recorder = FlightRecorder(files.recording, sc)
+    recorder.log_plan(m.plan.trajectories())
+    links: dict[str, VehicleLink] = {}
+    modes: dict[str, list[str]] = {n: [] for n in sc.vehicle_names}
+    stop = threading.Event()
+    watcher = threading.Thread(target=_watch_modes, args=(fleet, sc.vehicle_names, stop, modes), daemon=True)
+    executor: MissionExecutor | None = None
+    outcome: FlightOutcome | None = None
+    try:
+        fleet.start(background=True)
+        watcher.start()
+        for i, v in enumerate(sc.vehicles):
+            dialect = Dialect.ARDUPILOTMEGA if v.mavlink.autopilot is Autopilot.ARDUPILOT else Dialect.COMMON
+            links[v.name] = VehicleLink(
+                f"udpin:127.0.0.1:{base + i}", clock=clock, target_system=v.mavlink.system_id, name=v.name, dialect=dialect
+            ).start()
+
+        def on_start(t0: float) -> None:
+            now = clock.now()
+            for veh, t, acc_enu, dur in gusts:
+                fleet.gust(veh, enu_to_ned(np.asarray(acc_enu)).tolist(), dur, start_in_s=max(0.0, t0 + t - now))
+            for veh, t, dur in blackouts:
+                fleet.blackout(veh, dur, start_in_s=max(0.0, t0 + t - now))
+
+        executor = MissionExecutor(
+            sc, m.plan, links, clock, log, recorder=recorder, console=console,
+            replanners=m.replanners if replan else {}, options=options or FlyOptions(replan=replan),
+            on_mission_start=on_start, on_monitor_tick=on_tick,
+        )
+        outcome = executor.run()
+        deadline = clock.now() + wait_disarmed_s
+        while clock.now() < deadline and any(fleet.armed(n) for n in sc.vehicle_names):
+            time.sleep(0.02)
+        armed = {n: fleet.armed(n) for n in sc.vehicle_names}
+        counters = {n: dict(fleet.counters(n)) for n in sc.vehicle_names}
+        final_z = {n: float(fleet.position_enu_m(n)[2]) for n in sc.vehicle_names}
+    finally:
+        stop.set()
+        t_end = executor.mission_time() if executor is not None else 0.0
+        log.close(t_end if np.isfinite(t_end) else 0.0, outcome.message if outcome is not None else "test aborted")
+        for link in links.values():
+            link.close()
+        fleet.stop()
+    post = analyse_flight(files, sc, m.plan)
+    record_robustness(recorder, sc, post)
+    recorder.close()
+    assert outcome is not None
+    return Flown(outcome, read_flight_log(files.log), post, files, modes, armed, counters, final_z)
+
+
+def _errors_from_log(data: FlightData, reference: Mapping[str, Any], horizon_s: float) -> dict[str, np.ndarray]:
+    """Position error [m] at every logged sample in [0, horizon], recomputed from the flight log."""
+    out = {}
+    for name, tr in data.tracks.items():
+        keep = (tr.t_s >= 0.0) & (tr.t_s <= horizon_s)
+        ref = np.array([reference[name].sample(float(t)).position_enu_m for t in tr.t_s[keep]])
+        out[name] = np.linalg.norm(tr.position_enu_m[keep] - ref, axis=1)
+    return out
+
+
+# ---------------------------------------------------------------------------- (a)
+def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_path: Path, single: Mission) -> None:
+    f = fly(tmp_path, single)
+    sc = single.scenario
+    assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
+    verdict = f.post.verdict
+    assert verdict.satisfied, verdict.violated()
+    assert all(v > 0 for v in verdict.requirements.values())
+    assert not f.outcome.replans
+    track = f.data.tracks["uav1"]
+    in_mission = track.t_s[(track.t_s >= 0) & (track.t_s <= sc.timing.horizon_s)]
+    # Every telemetry sample was logged: no hole in the track longer than a few samples.
+    assert len(in_mission) >= 10 * sc.timing.horizon_s
+    assert np.max(np.diff(in_mission)) < 0.25
+    errors = _errors_from_log(f.data, single.plan.trajectories(), sc.timing.horizon_s)["uav1"]
+    assert errors.max() < PX4_TRACKING_BOUND_M, f"worst error {errors.max():.3f} m"
+    monitored = np.array([e for _, e in f.outcome.errors["uav1"]])
+    assert len(monitored) >= len(errors) - 2 and monitored.max() < PX4_TRACKING_BOUND_M
+    assert f.armed_at_end == {"uav1": False}
+    assert f.data.end_reason == "completed"
+    # The recording holds the scenario, the plan, the flight and each requirement's robustness over time.
+    entities = recorded_entities(f.files.recording)
+    for e in ("scenario/workspace", "plan/uav1", "vehicles/uav1/position", "setpoints/uav1", "events",
+              "robustness/workspace/uav1", "robustness/target/T1", "robustness/home/uav1"):
+        assert e in entities, f"{e} missing from {sorted(entities)}"
+
+
+# ---------------------------------------------------------------------------- (b)
+def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp_path: Path, two: Mission) -> None:
+    sc, plan = two.scenario, two.plan
+    # South-west, away from the pillar, just after uav1's first task (the MILP picks which one).
+    first = min(plan.vehicles["uav1"].tasks, key=lambda w: w.start_s)
+    # At twice real time the replan's lead (1.5 x its compute time on the mission clock) stays short.
+    f = fly(tmp_path, two, gusts=[("uav1", first.end_s + 0.2, (-3.0, -3.0, 0.0), 0.6)], speed=2.0)
+    assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
+    replans = f.data.replans
+    assert replans, "the gust should have pushed uav1 beyond eta"
+    assert {r.vehicle for r in replans} == {"uav1"}
+    assert all(r.status == "ok" for r in replans), [r.message for r in replans]
+    verdict = f.post.verdict
+    assert verdict.satisfied, verdict.violated()
+    # The splice: the window starts at the flown state at t_event, ends on the plan's state.
+    track = f.data.tracks["uav1"]
+    ref = plan.vehicles["uav1"].trajectory
+    for r, window in zip(replans, f.data.windows["uav1"], strict=True):
+        assert window.t0_s == pytest.approx(r.t_event_s, abs=1e-6)
+        flown_p = np.array([np.interp(r.t_event_s, track.t_s, track.position_enu_m[:, i]) for i in range(3)])
+        flown_v = np.array([np.interp(r.t_event_s, track.t_s, track.velocity_enu_mps[:, i]) for i in range(3)])
+        # The window starts at the state predicted for t_event; the vehicle got there.
+        assert np.linalg.norm(window.position_enu_m[0] - flown_p) < 0.15, (window.position_enu_m[0], flown_p)
+        assert np.linalg.norm(window.velocity_enu_mps[0] - flown_v) < 0.4, (window.velocity_enu_mps[0], flown_v)
+        end = ref.sample(window.t_end_s)
+        assert np.allclose(window.position_enu_m[-1], end.position_enu_m, atol=1e-3)
+        assert np.allclose(window.velocity_enu_mps[-1], end.velocity_enu_mps, atol=1e-3)
+        # Within the window, the velocity never jumps between knots beyond the relaxed acceleration.
+        acc = np.abs(np.diff(window.velocity_enu_mps, axis=0)) / np.diff(window.t_s)[:, None]
+        assert np.all(acc <= np.asarray(sc.vehicle("uav1").replan_max_acceleration_mps2) + 0.05)
+        assert r.compute_s > 0 and r.latency_s is not None and r.latency_s > 0
+    # After the last replan the vehicle is back on its (spliced) reference.
+    errs = _errors_from_log(f.data, spliced_reference(plan, f.data), sc.timing.horizon_s)["uav1"]
+    tail = track.t_s[(track.t_s >= 0) & (track.t_s <= sc.timing.horizon_s)] > replans[-1].t_event_s + 1.0
+    assert errs[tail].max() < sc.replan.threshold_m
+    assert "replan/uav1/0" in recorded_entities(f.files.recording)
+
+
+# ---------------------------------------------------------------------------- (c)
+def test_blackout_lets_the_vehicles_own_failsafe_act_and_lands_the_others(tmp_path: Path, two: Mission) -> None:
+    opts = FlyOptions(land_timeout_s=12.0, hold_before_land_s=0.5)
+    f = fly(tmp_path, two, blackouts=[("uav1", 2.0, 60.0)], options=opts, wait_disarmed_s=12.0)
+    assert f.outcome.end is FlightEnd.LINK_LOST
+    assert "uav1" in f.outcome.message
+    # uav1, cut off, held (AUTO.LOITER) on its own, then landed and disarmed on its own.
+    modes = f.modes["uav1"]
+    assert "OFFBOARD" in modes and "AUTO.LOITER" in modes[modes.index("OFFBOARD"):], modes
+    assert "AUTO.LAND" in modes[modes.index("AUTO.LOITER"):], modes
+    assert f.counters["uav1"]["failsafes"] >= 1
+    # uav2 was told to hold and land by the ground station and is on the ground, disarmed.
+    assert f.armed_at_end == {"uav1": False, "uav2": False}
+    assert f.counters["uav2"]["failsafes"] == 0
+    assert f.final_z["uav2"] < GROUND_Z_M + 0.1
+    texts = [t for _, _, t in f.data.events]
+    assert any("uav1: link lost" in t and "own failsafe" in t for t in texts), texts
+    assert f.data.end_reason and "link to uav1 lost" in f.data.end_reason
+    assert f.post.verdict.flight_end == f.data.end_reason and not f.post.verdict.satisfied
+
+
+# ---------------------------------------------------------------------------- (d)
+class _CtrlCConsole:
+    """A console that raises KeyboardInterrupt when the landing phase first refreshes it (a second Ctrl-C)."""
+
+    def __init__(self) -> None:
+        self.fired = False
+        self.events: list[str] = []
+
+    def event(self, t_s: float, text: str, level: str = "INFO") -> None:
+        self.events.append(text)
+
+    def update(self, status: FleetStatus) -> None:
+        if status.phase == "landing" and not self.fired:
+            self.fired = True
+            raise KeyboardInterrupt
+
+
+def test_ctrl_c_mid_flight_lands_everyone_and_a_second_one_stops_waiting(tmp_path: Path, single: Mission) -> None:
+    def interrupt(t: float) -> None:
+        if t > 2.0:
+            raise KeyboardInterrupt
+
+    console = _CtrlCConsole()
+    f = fly(tmp_path, single, on_tick=interrupt, console=console, wait_disarmed_s=15.0)
+    assert f.outcome.end is FlightEnd.INTERRUPTED
+    assert console.fired
+    assert "touchdown not awaited" in f.outcome.message
+    # LAND went out before the second Ctrl-C: the simulator lands and disarms by itself.
+    assert "AUTO.LAND" in f.modes["uav1"]
+    assert f.armed_at_end == {"uav1": False}
+    assert f.data.end_reason is not None and "interrupted" in f.data.end_reason
+    assert f.data.skipped_lines == 0
+    assert any("second Ctrl-C" in t for _, _, t in f.data.events)
+
+
+def test_sigint_to_gcs_fly_lands_and_keeps_the_log_and_verdict(tmp_path: Path, single: Mission) -> None:
+    rrd = tmp_path / "out" / "sd.flight.rrd"
+    proc = subprocess.Popen(
+        [GCS, "fly", str(single.scenario_path), str(single.plan_path), "--sim", "--speed", "3", "--record", str(rrd)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "COLUMNS": "120"},
+    )
+    files = FlightFiles.for_path(rrd)
+    try:
+        deadline = time.monotonic() + 60
+        started = False
+        while time.monotonic() < deadline and proc.poll() is None:
+            if files.log.exists() and '"mission starts' in files.log.read_text():
+                started = True
+                break
+            time.sleep(0.1)
+        assert started, "the flight never started"
+        time.sleep(0.5)  # ~1.5 s of mission time
+        proc.send_signal(signal.SIGINT)
+        _out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    data = read_flight_log(files.log)
+    assert data.skipped_lines == 0
+    assert data.end_reason is not None and data.end_reason.startswith("interrupted by the operator")
+    texts = [t for _, _, t in data.events]
+    assert any(t.startswith("Ctrl-C") for t in texts) and "every vehicle landed and disarmed" in texts
+    track = data.tracks["uav1"]
+    assert track.position_enu_m[-1, 2] < GROUND_Z_M + 0.1
+    doc = (files.stem.with_name(files.stem.name + ".verdict.json")).read_text()
+    assert '"flight_end": "interrupted by the operator' in doc
+    assert "Flight ended: interrupted by the operator" in files.stem.with_name(files.stem.name + ".verdict.md").read_text()
+
+
+# ---------------------------------------------------------------------------- (e)
+def _gcs(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([GCS, "fly", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def bad_inputs(single: Mission, tmp_path_factory: pytest.TempPathFactory) -> Iterator[list[list[str]]]:
+    tmp = tmp_path_factory.mktemp("bad")
+    broken = tmp / "broken.yaml"
+    broken.write_text("name: x\ntiming: {dt: 0.1\n")
+    sc, pl = str(single.scenario_path), str(single.plan_path)
+    yield [
+        [str(tmp / "missing.yaml"), pl, "--sim"],
+        [str(broken), pl, "--sim"],
+        [sc, str(tmp / "missing.plan.json"), "--sim"],
+        [str(ROOT / "scenarios" / "two_drones.yaml"), pl, "--sim"],  # plan of another scenario
+        [sc, pl],  # neither --sim nor --connect
+        [sc, pl, "--sim", "--speed", "0"],
+        [sc, pl, "--sim", "--gust", "uav9:1:1,0,0:1"],
+        [sc, pl, "--sim", "--gust", "uav1:1:1,0:1"],
+        [sc, pl, "--sim", "--packet-loss", "uav1:2,0"],
+        [sc, pl, "--connect", "uav1=udpin:127.0.0.1:1", "--gust", "uav1:1:1,0,0:1"],
+        [sc, pl, "--connect", "nobody=udpin:127.0.0.1:1"],
+        [sc, pl, "--sim", "--rate", "1"],
+    ]
+
+
+def test_bad_input_gives_one_line_and_exit_2(bad_inputs: list[list[str]], capsys: pytest.CaptureFixture[str]) -> None:
+    from gcs.cli import main
+
+    for args in bad_inputs:
+        code = main(["fly", *args])
+        err = capsys.readouterr().err
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 2, (args, err)
+        assert len(lines) == 1 and lines[0].startswith("gcs fly: "), (args, err)
+    # And through the console script, as the operator meets it.
+    res = _gcs(*bad_inputs[0])
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+
+
+# ---------------------------------------------------------------------------- (f)
+def test_preflight_refuses_a_vehicle_away_from_its_planned_home(tmp_path: Path, two: Mission) -> None:
+    sc = two.scenario
+    assert sc.origin is not None  # positions come from GPS, so the home check is real
+    moved = dataclasses.replace(
+        sc, vehicles=tuple(
+            dataclasses.replace(v, home_enu_m=(v.home_enu_m[0] + 2.5, v.home_enu_m[1], v.home_enu_m[2])) if v.name == "uav2" else v
+            for v in sc.vehicles
+        ),
+    )
+    f = fly(tmp_path, two, sim_scenario=moved, options=FlyOptions(warm_up_replanners=False))
+    assert f.outcome.end is FlightEnd.PREFLIGHT_FAILED
+    assert "uav2: is 2.5 m from its planned home" in f.outcome.message
+    assert "uav1" not in f.outcome.message
+    assert f.armed_at_end == {"uav1": False, "uav2": False}
+    assert f.modes["uav2"] == [f.modes["uav2"][0]]  # nothing was commanded
+    errors = [t for _, lvl, t in f.data.events if lvl == "ERROR"]
+    assert errors == ["pre-flight: uav2: is 2.5 m from its planned home (4.5, 4.5, 0.5) (from its global position)"]
+
+
+def test_preflight_refuses_a_link_where_nothing_answers(single: Mission, tmp_path: Path) -> None:
+    port = free_udp_base(1)
+    res = _gcs(str(single.scenario_path), str(single.plan_path), "--no-replan",
+               "--connect", f"uav1=udpin:127.0.0.1:{port}", "--record", str(tmp_path / "x.flight.rrd"))
+    assert res.returncode == 1, res.stderr
+    assert f"uav1: no HEARTBEAT within 5 s on udpin:127.0.0.1:{port}" in res.stderr
+    assert "refusing to fly" in res.stderr and "Traceback" not in res.stderr
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(pytest.main([__file__, "-q"]))
