@@ -51,7 +51,7 @@ import scipy.sparse as sp
 
 from planning.errors import InfeasibleError
 from planning.scenario import Scenario
-from planning.visits import BladeNodes, FlightModel, Visit, can_do, scenario_visits
+from planning.visits import BladeNodes, FlightModel, Visit, can_do
 
 _TOL = 1e-6
 
@@ -90,6 +90,7 @@ def solve_routing(
     node_names: Sequence[str],
     *,
     max_route_s: float | None = None,
+    route_limits_s: Mapping[str, float] | None = None,
     objective: Objective = Objective.BALANCED,
     total_time_weight: float = 0.05,
     max_iterations: int = 30,
@@ -106,6 +107,7 @@ def solve_routing(
             alternative variants; exactly one is done).
         node_names: name of every node (for error messages).
         max_route_s: upper bound on every vehicle's route cost [s] (the horizon), or None.
+        route_limits_s: tighter per-vehicle bounds [s] (vehicles not named: ``max_route_s`` only).
         objective: what to minimise.
         total_time_weight: weight of the total time next to the makespan (BALANCED).
         max_iterations: MILP solves before falling back to reconnection.
@@ -176,8 +178,9 @@ def solve_routing(
     base = [dep_out @ z == 1, dep_in @ z == 1, flow @ z == 0, once @ z == 1, route_t <= makespan]
     if two_cycle.shape[0]:
         base.append(two_cycle @ z <= 1)
-    if max_route_s is not None:
-        base.append(route_t <= max_route_s)
+    limits = _route_limits(vehicles, max_route_s, route_limits_s)
+    if limits is not None:
+        base.append(route_t <= limits)
     total = a_c @ z
     goal = (makespan + total_time_weight * total) if objective is Objective.BALANCED else total
 
@@ -223,10 +226,13 @@ def solve_routing(
         span = max(route_costs.values())
         tot = sum(route_costs.values())
         obj = span + total_time_weight * tot if objective is Objective.BALANCED else tot
-        if max_route_s is not None and span > max_route_s + _TOL:
-            raise InfeasibleError(
-                f"task assignment: reconnecting subtours made a route {span:.2f} s long, over {max_route_s:.2f} s"
-            )
+        if limits is not None:
+            for name, lim in zip(vehicles, limits, strict=True):
+                if route_costs[name] > lim + _TOL:
+                    raise InfeasibleError(
+                        f"task assignment: reconnecting subtours made {name}'s route {route_costs[name]:.2f} s "
+                        f"long, over {lim:.2f} s"
+                    )
     else:
         obj = float(prob.value)
     return RoutingSolution(
@@ -237,6 +243,19 @@ def solve_routing(
         iterations=iterations,
         reconnected=reconnected,
     )
+
+
+def _route_limits(
+    vehicles: Sequence[str], max_route_s: float | None, route_limits_s: Mapping[str, float] | None
+) -> np.ndarray | None:
+    """Each vehicle's route bound [s] (inf: none), or None when no vehicle has one."""
+    out = np.full(len(vehicles), np.inf if max_route_s is None else float(max_route_s))
+    for k, name in enumerate(vehicles):
+        if route_limits_s is not None and name in route_limits_s:
+            out[k] = min(out[k], float(route_limits_s[name]))
+    if not np.any(np.isfinite(out)):
+        return None
+    return np.where(np.isfinite(out), out, 1e9)
 
 
 def _check_each_node_doable(
@@ -322,11 +341,14 @@ class Assignment:
 
     Attributes:
         sequences: vehicle -> ordered task names (``target:T1``, ``blade:blade1_front``, ...).
-        visits: vehicle -> the visits (nodes with their chosen variant) in flying order.
-        route_times_s: vehicle -> minimum route duration home to home [s]
-            (grid-snapped flights plus the minimum task times).
-        objective: MILP objective [s].
-        solve_time_s: HiGHS solve time summed over subtour iterations [s].
+        visits: vehicle -> the visits (nodes with their chosen variant) in
+            flying order, with every hold point placed for that route
+            (:meth:`planning.visits.FlightModel.place`).
+        route_times_s: vehicle -> minimum route duration home to home [s] at
+            those hold points (grid-snapped rest-to-rest flights plus the
+            minimum task times): exactly the seed's minimum duration.
+        objective: MILP objective [s] (on the MILP's edge estimates).
+        solve_time_s: HiGHS solve time summed over all MILP solves [s].
         subtour_iterations: number of MILP solves.
         reconnected: whether leftover subtours were spliced in (paper's fallback).
     """
@@ -350,10 +372,12 @@ class RoutingInstance:
     """The explicit MILP data of a scenario (for the seed, tests and diagnostics).
 
     Attributes:
-        visits: every visit variant.
+        visits: every visit variant (hold points not yet placed).
         node_names: every node, in order; ``visit_node[v]`` indexes it.
         visit_node: node index of each visit.
-        costs: vehicle -> (1+V, 1+V) edge costs [s] (see :func:`solve_routing`).
+        costs: vehicle -> (1+V, 1+V) edge costs [s] (see :func:`solve_routing`):
+            the grid-snapped flight between the fastest pair of points of the
+            two hold areas, plus the destination's minimum task time.
     """
 
     visits: tuple[Visit, ...]
@@ -365,38 +389,43 @@ class RoutingInstance:
 def routing_instance(
     scenario: Scenario, model: FlightModel | None = None, blade_nodes: BladeNodes = BladeNodes.PER_BLADE
 ) -> RoutingInstance:
-    """Build the graph and each vehicle's edge costs from the scenario."""
+    """Build the graph and each vehicle's edge costs from the scenario.
+
+    The hold point of a task depends on its neighbours in the route, so the
+    edge costs are estimates: the fastest flight between the two hold areas
+    (:meth:`FlightModel.link`). They never exceed the cost of the same leg
+    once the points are placed, up to obstacles and grid rounding.
+    """
     model = model or FlightModel(scenario)
-    visits = scenario_visits(scenario, blade_nodes)
+    visits = model.visits(blade_nodes)
     node_names = tuple(dict.fromkeys(v.node for v in visits))
     index = {n: k for k, n in enumerate(node_names)}
     visit_node = tuple(index[v.node] for v in visits)
     dt = scenario.timing.dt_s
     costs: dict[str, np.ndarray] = {}
+    n = len(visits)
     for veh in scenario.vehicles:
-        n = len(visits)
         c = np.full((n + 1, n + 1), np.inf)
-        inner = [model.visit_segments(v, veh) if can_do(v, veh) else None for v in visits]
-        entry = [s[0].profile.p0_enu_m if s else None for s in inner]
-        exit_ = [s[-1].profile.p1_enu_m if s else None for s in inner]
-        do = [sum(x.n_steps for x in s) if s else 0 for s in inner]
+        able = [can_do(v, veh) for v in visits]
+        do = [model.estimate_visit_steps(v, veh) if ok else 0 for v, ok in zip(visits, able, strict=True)]
         home = veh.home_enu_m
         for a in range(n + 1):
-            if a > 0 and inner[a - 1] is None:
+            if a > 0 and not able[a - 1]:
                 continue
-            src = home if a == 0 else exit_[a - 1]
-            assert src is not None
+            src = home if a == 0 else model.exit(visits[a - 1])
             for b in range(n + 1):
-                if a == b or (b > 0 and inner[b - 1] is None):
+                if a == b or (b > 0 and not able[b - 1]):
                     continue
                 if a > 0 and b > 0 and visit_node[a - 1] == visit_node[b - 1]:
                     continue
-                dst = home if b == 0 else entry[b - 1]
-                assert dst is not None
-                steps = model.flight_steps(src, dst, veh) + (do[b - 1] if b > 0 else 0)
-                c[a, b] = steps * dt
+                dst = home if b == 0 else model.entry(visits[b - 1])
+                c[a, b] = (model.link_steps(src, dst, veh) + (do[b - 1] if b > 0 else 0)) * dt
         costs[veh.name] = c
     return RoutingInstance(visits, node_names, visit_node, MappingProxyType(costs))
+
+
+#: MILP re-solves with tightened per-vehicle bounds when placed routes overrun the horizon.
+MAX_PLACEMENT_ROUNDS = 6
 
 
 def assign_tasks(
@@ -409,10 +438,15 @@ def assign_tasks(
     blade_nodes: BladeNodes | None = None,
     enforce_horizon: bool = True,
 ) -> Assignment:
-    """Assign every task to a vehicle and order each vehicle's tasks (MILP (4)).
+    """Assign every task to a vehicle and order each vehicle's tasks (MILP (4)), then place the holds.
 
-    Every route must fit the horizon T_N, so the seed built from the
-    assignment (:func:`planning.seed.seed_plan`) always fits.
+    After each MILP solve the hold points of every route are placed
+    (:meth:`FlightModel.place`) and the route's true minimum duration is
+    computed. With ``enforce_horizon``, a vehicle whose true route overruns
+    T_N gets its MILP route bound lowered by the overrun and the MILP is
+    solved again (at most :data:`MAX_PLACEMENT_ROUNDS` times), so every
+    returned route fits and the seed built from the assignment
+    (:func:`planning.seed.seed_plan`) always fits.
 
     Args:
         blade_nodes: PER_BLADE (the paper: one vehicle covers a whole blade in
@@ -429,15 +463,16 @@ def assign_tasks(
             or saying that no assignment fits all tasks.
     """
     model = model or FlightModel(scenario)
+    horizon = scenario.timing.n_steps * scenario.timing.dt_s
     if blade_nodes is None:
         if not scenario.blades:
             blade_nodes = BladeNodes.PER_BLADE
         else:
-            horizon = scenario.timing.n_steps * scenario.timing.dt_s
             try:
                 # Cheap test first: a blade node that alone does not fit the horizon rules PER_BLADE out.
                 inst = routing_instance(scenario, model, BladeNodes.PER_BLADE)
-                _check_each_node_doable(inst.costs, np.asarray(inst.visit_node), inst.node_names, horizon)
+                if enforce_horizon:
+                    _check_each_node_doable(inst.costs, np.asarray(inst.visit_node), inst.node_names, horizon)
                 whole = assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight,
                                      model=model, max_iterations=max_iterations,
                                      blade_nodes=BladeNodes.PER_BLADE, enforce_horizon=enforce_horizon)
@@ -454,19 +489,38 @@ def assign_tasks(
             MappingProxyType(dict.fromkeys(scenario.vehicle_names, 0.0)),
             0.0, 0.0, 0,
         )
-    sol = solve_routing(
-        inst.costs, inst.visit_node, inst.node_names,
-        max_route_s=scenario.timing.n_steps * scenario.timing.dt_s if enforce_horizon else None,
-        objective=objective, total_time_weight=total_time_weight, max_iterations=max_iterations,
-    )
-    visits = {v: tuple(inst.visits[k] for k in sol.routes[v]) for v in scenario.vehicle_names}
+    dt = scenario.timing.dt_s
+    limits: dict[str, float] = {}
+    solve_time = 0.0
+    solves = 0
+    for _ in range(MAX_PLACEMENT_ROUNDS):
+        sol = solve_routing(
+            inst.costs, inst.visit_node, inst.node_names,
+            max_route_s=horizon if enforce_horizon else None, route_limits_s=limits,
+            objective=objective, total_time_weight=total_time_weight, max_iterations=max_iterations,
+        )
+        solve_time += sol.solve_time_s
+        solves += sol.iterations
+        visits = {v.name: model.place(v, [inst.visits[k] for k in sol.routes[v.name]]) for v in scenario.vehicles}
+        times = {v.name: model.route_steps(v, visits[v.name]) * dt for v in scenario.vehicles}
+        over = {name: t - horizon for name, t in times.items() if t > horizon + _TOL}
+        if not enforce_horizon or not over:
+            break
+        for name, excess in over.items():
+            limits[name] = min(limits.get(name, horizon), sol.route_costs[name]) - excess - dt / 2
+    else:
+        worst = max(over, key=lambda k: over[k])
+        raise InfeasibleError(
+            f"task assignment: after {MAX_PLACEMENT_ROUNDS} MILP solves {worst}'s route still needs "
+            f"{times[worst]:.2f} s, over the horizon of {horizon:.2f} s"
+        )
     sequences = {v: tuple(itertools.chain.from_iterable(x.tasks for x in vis)) for v, vis in visits.items()}
     return Assignment(
         sequences=MappingProxyType(sequences),
         visits=MappingProxyType(visits),
-        route_times_s=MappingProxyType(dict(sol.route_costs)),
+        route_times_s=MappingProxyType(times),
         objective=sol.objective,
-        solve_time_s=sol.solve_time_s,
-        subtour_iterations=sol.iterations,
+        solve_time_s=solve_time,
+        subtour_iterations=solves,
         reconnected=sol.reconnected,
     )

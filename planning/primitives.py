@@ -110,6 +110,33 @@ def straight_line_min_time(
     return min_time_1d(1.0, v_s, a_s)
 
 
+def straight_line_times(
+    p_enu_m: np.ndarray,
+    q_enu_m: np.ndarray,
+    max_velocity_mps: Sequence[float],
+    max_acceleration_mps2: Sequence[float],
+) -> np.ndarray:
+    """:func:`straight_line_min_time` from every point of ``p`` to every point of ``q`` [s].
+
+    Vectorised: with ``1/v_s = max_j |D_j|/V_j`` and ``1/a_s = max_j |D_j|/A_j``
+    the path-parameter trapezoid over s in [0, 1] takes ``2 sqrt(1/a_s)`` when
+    it never reaches ``v_s`` (``(1/v_s)^2 <= 1/a_s``), else ``1/v_s + v_s/a_s``.
+
+    Args:
+        p_enu_m: (n, 3) start points [m; ENU].
+        q_enu_m: (m, 3) end points [m; ENU].
+
+    Returns:
+        (n, m) rest-to-rest times [s].
+    """
+    d = np.abs(np.asarray(q_enu_m, dtype=float)[None, :, :] - np.asarray(p_enu_m, dtype=float)[:, None, :])
+    inv_v = np.max(d / np.asarray(max_velocity_mps, dtype=float), axis=2)
+    inv_a = np.max(d / np.asarray(max_acceleration_mps2, dtype=float), axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coast = inv_v + np.where(inv_v > _EPS, inv_a / inv_v, 0.0)
+    return np.where(inv_v * inv_v <= inv_a, 2.0 * np.sqrt(inv_a), coast)
+
+
 @dataclass(frozen=True)
 class GridProfile:
     """A rest-to-rest straight-line trapezoid whose switches fall on the sample grid.

@@ -2,8 +2,9 @@
 
 For every vehicle the timeline is home -> visit -> ... -> visit -> home, made
 of rest-to-rest grid-snapped straight legs (around obstacles through corner
-waypoints), hovers at target centres and sweeps along blade sides at the
-blade distance (see :mod:`planning.visits`). Because every leg starts and
+waypoints) and hovers at the hold points the assignment placed inside each
+task's shrunk box (and blade distance band), see :mod:`planning.visits`.
+Because every leg starts and
 ends at rest and its acceleration switches only at sample instants, the
 sampled seed obeys the vehicle's velocity and acceleration limits at every
 sample and satisfies the planner's discrete double-integrator model exactly.
@@ -72,15 +73,7 @@ def seed_plan(
 
 
 def _timeline(veh: Vehicle, assignment: Assignment, model: FlightModel) -> list[Segment]:
-    segs: list[Segment] = []
-    here = veh.home_enu_m
-    for visit in assignment.visits.get(veh.name, ()):
-        inner = model.visit_segments(visit, veh)
-        segs.extend(model.flight(here, inner[0].profile.p0_enu_m, veh))
-        segs.extend(inner)
-        here = inner[-1].profile.p1_enu_m
-    segs.extend(model.flight(here, veh.home_enu_m, veh))
-    return segs
+    return model.timeline(veh, assignment.visits.get(veh.name, ()))
 
 
 def _restep(seg: Segment, n_steps: int, veh: Vehicle) -> Segment:

@@ -1,22 +1,34 @@
 """Visits: how a vehicle does one node of the MILP graph, and how long everything takes.
 
-A *visit* is one way of doing one node of the paper's graph (section 4.2):
+A task is satisfied by *staying inside* its box (a pylon target) or inside its
+side box *and* within the blade's distance band (a blade side) for T_ins /
+T_bla; the vehicle need not reach the centre. So every task has an
+:class:`Area`: its box shrunk by a margin (:func:`visit_margin`, so the exact
+robustness of a hold there stays positive and the optimizer can raise it),
+for blade sides intersected with the distance band shrunk by the same margin,
+and kept clear of the obstacles. A vehicle does a task by a :class:`Hold`: it
+hovers at one point of the area for the task's time (plus slack).
 
-* a pylon target is one node, done by hovering at the centre of its box for
-  T_ins (a :class:`Hold`);
-* a blade is **one** node (the paper: "the four blade extreme points (two on
-  each side) are considered as a single node ... to guarantee seamless
-  coverage"): one vehicle covers all its sides in a row. Each side is swept
-  parallel to the blade at exactly the blade distance Gamma_bla, from one
-  extreme point towards the other (a :class:`Sweep`), then the vehicle turns
-  around the blade to the next side, which is swept back the other way. The
-  MILP picks one of several variants (side order and starting extreme point)
-  so that the node's entry and exit can match the route.
+Which point? The one that makes the vehicle's route fastest, which depends on
+the neighbours, i.e. on the order the MILP chooses. Hence two steps:
 
-:class:`FlightModel` turns visits and transfers into grid-snapped motion
-segments for one vehicle (see :mod:`planning.primitives`); the MILP's edge
-costs and the seed are built from the same segments, so the MILP's route time
-is exactly the seed's minimum duration.
+* MILP edge costs (:meth:`FlightModel.link`) use the *nearest pair* of
+  points between the two areas (minimum rest-to-rest flight time over a grid
+  of candidate points of each area), an optimistic estimate;
+* once the order is known, :meth:`FlightModel.place` picks every hold point
+  of a route at once: a shortest path through the layers of candidate points
+  (dynamic programming, exact on the candidate grids), preferring points near
+  the area centres among equally fast ones. The resulting timeline is the
+  route's true duration (:meth:`FlightModel.route_steps`), which the MILP
+  loop checks against the horizon (:func:`planning.milp.assign_tasks`).
+
+Graph nodes: a pylon target is one node; a blade is one node (the paper: "the
+four blade extreme points (two on each side) are considered as a single node
+... to guarantee seamless coverage": one vehicle covers all its sides in a
+row, in one of two side orders) or, as a relaxation, one node per side.
+
+:class:`FlightModel` turns visits and transfers into grid-snapped rest-to-rest
+motion segments for one vehicle (see :mod:`planning.primitives`).
 
 All positions [m; scenario ENU], durations in sampling intervals or [s].
 """
@@ -24,46 +36,164 @@ All positions [m; scenario ENU], durations in sampling intervals or [s].
 from __future__ import annotations
 
 import enum
+import functools
+import itertools
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planning.errors import InfeasibleError
-from planning.primitives import GridProfile, Router, grid_profile
-from planning.scenario import Blade, BladeSide, Scenario, Vehicle
+from planning.primitives import (
+    GridProfile,
+    Router,
+    grid_profile,
+    segments_hit_boxes,
+    straight_line_times,
+)
+from planning.scenario import Box, Scenario, Vehicle
 
 Vec3 = tuple[float, float, float]
+
+#: Largest margin [m] by which a task box is shrunk to get its hold area.
+MAX_VISIT_MARGIN_M = 0.25
+#: The margin never exceeds this fraction of the box's half-size on any axis.
+VISIT_MARGIN_FRACTION = 0.4
+#: Candidate grid points per axis of a target's area (boundaries included).
+TARGET_GRID = 5
+#: Candidate grid points per axis of a blade side's area (before the band filter).
+BLADE_GRID = 7
+#: Among equally fast hold points prefer the one nearer the area centre: cost [s/m].
+CENTRE_PREFERENCE_S_PER_M = 1e-3
+#: Extra cost [s] of a straight candidate leg through an (inflated) obstacle in placement.
+BLOCKED_LEG_PENALTY_S = 3.0
+
+
+@dataclass(frozen=True)
+class BladeBand:
+    """Distances [m] from the blade segment ``rotor_shaft -> leading_edge`` a hold must keep."""
+
+    rotor_shaft: Vec3
+    leading_edge: Vec3
+    min_m: float
+    max_m: float
+
+    def distance_m(self, p_enu_m: np.ndarray) -> np.ndarray:
+        """Distance [m] of each point of (n, 3) ``p_enu_m`` to the blade segment."""
+        a = np.asarray(self.rotor_shaft, dtype=float)
+        ab = np.asarray(self.leading_edge, dtype=float) - a
+        p = np.asarray(p_enu_m, dtype=float).reshape(-1, 3)
+        s = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+        return np.asarray(np.linalg.norm(p - (a + s[:, None] * ab), axis=1))
+
+    def slack_m(self, p_enu_m: np.ndarray) -> np.ndarray:
+        """How far inside the band each point is [m] (negative: outside)."""
+        d = self.distance_m(p_enu_m)
+        return np.minimum(d - self.min_m, self.max_m - d)
+
+    def facing_yaw(self, p_enu_m: Sequence[float]) -> float | None:
+        """Heading [rad; ENU] from ``p_enu_m`` towards the nearest blade point, None if nearly vertical."""
+        a = np.asarray(self.rotor_shaft, dtype=float)
+        ab = np.asarray(self.leading_edge, dtype=float) - a
+        p = np.asarray(p_enu_m, dtype=float)
+        s = min(max(float((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0), 1.0)
+        d = a + s * ab - p
+        return math.atan2(float(d[1]), float(d[0])) if float(np.hypot(d[0], d[1])) > 0.1 else None
+
+
+@dataclass(frozen=True)
+class Area:
+    """Where a vehicle may hold to do a task.
+
+    Attributes:
+        region: the task box shrunk by the visit margin [m; ENU].
+        band: for blade sides, the distance band shrunk by the margin; else None.
+        keep_out: obstacle boxes inflated by the obstacle margin, to stay out of
+            when possible [m; ENU].
+        grid: candidate points per axis.
+    """
+
+    region: Box
+    band: BladeBand | None = None
+    keep_out: tuple[Box, ...] = ()
+    grid: int = TARGET_GRID
+
+    def candidates(self) -> np.ndarray:
+        """(n, 3) candidate hold points [m; ENU] (cached; read-only), see :func:`area_candidates`."""
+        return area_candidates(self)
+
+
+@functools.lru_cache(maxsize=512)
+def area_candidates(area: Area) -> np.ndarray:
+    """Grid points of the area's box that lie in its band and outside its keep-out boxes.
+
+    When no grid point is in the band, the points deepest into it are kept
+    (the optimizer has to finish the job); when keep-out removes every point,
+    it is ignored. The result is read-only.
+    """
+    lo = np.asarray(area.region.lo, dtype=float)
+    hi = np.asarray(area.region.hi, dtype=float)
+    axes = [np.linspace(lo[j], hi[j], area.grid) if hi[j] > lo[j] else np.asarray([lo[j]]) for j in range(3)]
+    pts = np.array(np.meshgrid(*axes, indexing="ij")).reshape(3, -1).T
+    if area.band is not None:
+        slack = area.band.slack_m(pts)
+        keep = slack >= 0.0
+        if not np.any(keep):
+            keep = slack >= float(np.max(slack)) - 1e-6
+        pts = pts[keep]
+    if area.keep_out:
+        olo = np.asarray([b.lo for b in area.keep_out], dtype=float)
+        ohi = np.asarray([b.hi for b in area.keep_out], dtype=float)
+        inside = np.any(np.all((pts[:, None, :] > olo[None]) & (pts[:, None, :] < ohi[None]), axis=2), axis=1)
+        if not np.all(inside):
+            pts = pts[~inside]
+    pts = np.ascontiguousarray(pts)
+    pts.setflags(write=False)
+    return pts
+
+
+def visit_margin(box: Box) -> Vec3:
+    """Per-axis margin [m] by which a task box is shrunk: min(0.25, 0.4 * half-size)."""
+    h = box.half_size
+    return tuple(min(MAX_VISIT_MARGIN_M, VISIT_MARGIN_FRACTION * x) for x in h)  # type: ignore[return-value]
+
+
+def _shrunk(box: Box) -> Box:
+    m = visit_margin(box)
+    return Box(box.name, tuple(box.lo[j] + m[j] for j in range(3)),  # type: ignore[arg-type]
+               tuple(box.hi[j] - m[j] for j in range(3)))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
 class Hold:
     """Hover at ``point_enu_m`` for at least ``min_duration_s`` doing ``task``.
 
-    ``yaw_enu_rad`` None means keep the heading of arrival.
+    Attributes:
+        task: the task name.
+        point_enu_m: where to hover [m; ENU]. In the visits of
+            :func:`scenario_visits` it is the area's candidate nearest its
+            centre; :meth:`FlightModel.place` replaces it by the route's best point.
+        min_duration_s: T_ins or T_bla [s].
+        yaw_enu_rad: heading while holding [rad; ENU]; None means keep the
+            heading of arrival.
+        area: where the hold may be placed (None: only at ``point_enu_m``).
+        exit_enu_m: where the vehicle is when the task time is over [m; ENU]:
+            during the task it moves slowly in a straight line (rest to rest)
+            from ``point_enu_m`` to here, inside the area; None: it hovers
+            at ``point_enu_m``.
     """
 
     task: str
     point_enu_m: Vec3
     min_duration_s: float
     yaw_enu_rad: float | None
+    area: Area | None = None
+    exit_enu_m: Vec3 | None = None
 
-
-@dataclass(frozen=True)
-class Sweep:
-    """Fly along ``start_enu_m -> end_enu_m`` (at the blade distance) doing ``task``.
-
-    The segment is the whole usable coverage line inside the side's box, in
-    the direction of travel; each vehicle sweeps a centred part of it that it
-    covers gently in ``min_duration_s`` (see :meth:`FlightModel.sweep_segment`).
-    ``yaw_enu_rad`` faces the blade.
-    """
-
-    task: str
-    start_enu_m: Vec3
-    end_enu_m: Vec3
-    min_duration_s: float
-    yaw_enu_rad: float | None
+    @property
+    def end_enu_m(self) -> Vec3:
+        """Where the hold ends [m; ENU]."""
+        return self.point_enu_m if self.exit_enu_m is None else self.exit_enu_m
 
 
 @dataclass(frozen=True)
@@ -71,16 +201,16 @@ class Visit:
     """One way of doing one MILP node.
 
     Attributes:
-        node: the node's name (``target:T1`` or ``blade:blade1``).
+        node: the node's name (``target:T1``, ``blade:blade1`` or, per side, ``blade:blade1_front``).
         tasks: the task names done, in order.
-        pieces: what the vehicle does, in order.
+        pieces: the holds, in order.
         vehicles: who may do it.
         variant: a short label of the variant (``""`` for targets).
     """
 
     node: str
     tasks: tuple[str, ...]
-    pieces: tuple[Hold | Sweep, ...]
+    pieces: tuple[Hold, ...]
     vehicles: tuple[str, ...]
     variant: str = ""
 
@@ -116,59 +246,7 @@ class Segment:
         return self.profile.n_steps
 
 
-def _blade_line(blade: Blade, side: BladeSide) -> tuple[np.ndarray, np.ndarray, float | None]:
-    """Usable coverage line of one side: (point at the rotor-shaft end, point at the leading-edge end, yaw).
-
-    The line runs parallel to the blade at exactly Gamma_bla on the side of
-    the box's centre, clipped to the box shrunk by a small margin.
-    """
-    a = np.asarray(blade.rotor_shaft, dtype=float)
-    b = np.asarray(blade.leading_edge, dtype=float)
-    ab = b - a
-    length = float(np.linalg.norm(ab))
-    if length < 1e-9:
-        raise InfeasibleError(f"blade {blade.name!r}: rotor_shaft and leading_edge coincide")
-    u = ab / length
-    c = np.asarray(side.region.center, dtype=float)
-    off = (c - a) - float(np.dot(c - a, u)) * u
-    if float(np.linalg.norm(off)) < 1e-6:
-        raise InfeasibleError(
-            f"blade side {side.name!r}: its box is centred on the blade axis, so the side to cover is ambiguous"
-        )
-    n_hat = off / float(np.linalg.norm(off))
-    base = a + distance_offset(blade) * n_hat
-    lo = np.asarray(side.region.lo, dtype=float)
-    hi = np.asarray(side.region.hi, dtype=float)
-    shrink = np.minimum(0.25, 0.25 * (hi - lo))
-    lo, hi = lo + shrink, hi - shrink
-    s_lo, s_hi = 0.0, 1.0
-    for j in range(3):
-        if abs(ab[j]) < 1e-12:
-            if not lo[j] <= base[j] <= hi[j]:
-                s_lo, s_hi = 1.0, 0.0
-            continue
-        t1, t2 = (lo[j] - base[j]) / ab[j], (hi[j] - base[j]) / ab[j]
-        s_lo, s_hi = max(s_lo, min(t1, t2)), min(s_hi, max(t1, t2))
-    if s_lo > s_hi:
-        # The distance band line misses the shrunk box: cover from the point of
-        # the line nearest the box centre, clipped into the box (the optimizer
-        # restores the distance band).
-        s_c = min(max(float(np.dot(c - a, u)) / length, 0.0), 1.0)
-        p = np.clip(base + s_c * ab, lo, hi)
-        rs_end = le_end = p
-    else:
-        rs_end, le_end = base + s_lo * ab, base + s_hi * ab
-    horiz = -n_hat[:2]
-    yaw = math.atan2(float(horiz[1]), float(horiz[0])) if float(np.linalg.norm(horiz)) > 0.1 else None
-    return rs_end, le_end, yaw
-
-
-def distance_offset(blade: Blade) -> float:
-    """How far from the blade axis the seed sweeps [m]: the middle of the band, Gamma_bla."""
-    return blade.distance_m
-
-
-def _vec(a: np.ndarray) -> Vec3:
+def _vec(a: np.ndarray | Sequence[float]) -> Vec3:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
@@ -179,52 +257,118 @@ class BladeNodes(enum.Enum):
     PER_SIDE = "per_side"  # each side is its own node (any capable vehicle; a relaxation of PER_BLADE)
 
 
-def scenario_visits(scenario: Scenario, blade_nodes: BladeNodes = BladeNodes.PER_BLADE) -> tuple[Visit, ...]:
-    """Every visit variant of every node: one per target, several per blade (or per blade side)."""
+def default_obstacle_margin(scenario: Scenario) -> float:
+    """Clearance [m] the seed keeps from obstacles: max(0.3, robustness_margin + 0.1)."""
+    return max(0.3, scenario.safety.robustness_margin + 0.1)
+
+
+def _inflated(scenario: Scenario, margin_m: float) -> tuple[Box, ...]:
+    return tuple(
+        Box(o.name, tuple(x - margin_m for x in o.lo), tuple(x + margin_m for x in o.hi))  # type: ignore[arg-type]
+        for o in scenario.obstacles
+    )
+
+
+def _default_point(area: Area) -> Vec3:
+    c = area.candidates()
+    centre = np.asarray(area.region.center, dtype=float)
+    return _vec(c[int(np.argmin(np.linalg.norm(c - centre, axis=1)))])
+
+
+def scenario_visits(
+    scenario: Scenario,
+    blade_nodes: BladeNodes = BladeNodes.PER_BLADE,
+    obstacle_margin_m: float | None = None,
+) -> tuple[Visit, ...]:
+    """Every visit variant of every node: one per target, one per side order of a blade (or one per side).
+
+    Args:
+        obstacle_margin_m: clearance of hold points from obstacles [m];
+            default :func:`default_obstacle_margin`.
+    """
+    margin = default_obstacle_margin(scenario) if obstacle_margin_m is None else obstacle_margin_m
+    keep_out = _inflated(scenario, margin)
     visits: list[Visit] = []
     t_ins, t_bla = scenario.timing.inspect_time_s, scenario.timing.blade_time_s
     for t in scenario.targets:
         name = f"target:{t.name}"
-        visits.append(Visit(name, (name,), (Hold(name, t.region.center, t_ins, t.yaw_enu_rad),), t.vehicles))
+        area = Area(_shrunk(t.region), None, keep_out, TARGET_GRID)
+        visits.append(Visit(name, (name,), (Hold(name, _default_point(area), t_ins, t.yaw_enu_rad, area),),
+                            t.vehicles))
     for b in scenario.blades:
         if not b.sides:
             continue
-        lines = {s.name: _blade_line(b, s) for s in b.sides}
+        holds: dict[str, Hold] = {}
+        for side in b.sides:
+            region = _shrunk(side.region)
+            m = min(visit_margin(side.region))
+            band = BladeBand(b.rotor_shaft, b.leading_edge, b.distance_m - b.margin_m + m,
+                             b.distance_m + b.margin_m - m)
+            area = Area(region, band, keep_out, BLADE_GRID)
+            point = _default_point(area)
+            holds[side.name] = Hold(f"blade:{side.name}", point, t_bla, band.facing_yaw(point), area)
         if blade_nodes is BladeNodes.PER_SIDE:
-            groups: list[tuple[str, list[tuple[BladeSide, ...]]]] = [
-                (f"blade:{side.name}", [(side,)]) for side in b.sides
-            ]
-        else:
-            orders = [tuple(b.sides)]
-            if len(b.sides) > 1:
-                orders.append(tuple(reversed(b.sides)))
-            groups = [(f"blade:{b.name}", orders)]
-        for node, node_orders in groups:
-            for order in node_orders:
-                for start in ("leading_edge", "rotor_shaft"):
-                    pieces: list[Hold | Sweep] = []
-                    from_le = start == "leading_edge"
-                    for side in order:
-                        rs_end, le_end, yaw = lines[side.name]
-                        p0, p1 = (le_end, rs_end) if from_le else (rs_end, le_end)
-                        pieces.append(Sweep(f"blade:{side.name}", _vec(p0), _vec(p1), t_bla, yaw))
-                        from_le = not from_le
-                    if len(pieces) == 1 and isinstance(pieces[0], Sweep) and pieces[0].start_enu_m == pieces[0].end_enu_m and start == "rotor_shaft":
-                        continue  # a degenerate (point) sweep has one direction only
-                    visits.append(Visit(
-                        node,
-                        tuple(f"blade:{s.name}" for s in order),
-                        tuple(pieces),
-                        b.vehicles,
-                        f"{'>'.join(s.name for s in order)} from {start}",
-                    ))
+            for side in b.sides:
+                visits.append(Visit(f"blade:{side.name}", (f"blade:{side.name}",), (holds[side.name],), b.vehicles))
+            continue
+        orders = [tuple(b.sides)]
+        if len(b.sides) > 1:
+            orders.append(tuple(reversed(b.sides)))
+        for order in orders:
+            visits.append(Visit(
+                f"blade:{b.name}",
+                tuple(f"blade:{s.name}" for s in order),
+                tuple(holds[s.name] for s in order),
+                b.vehicles,
+                ">".join(s.name for s in order),
+            ))
     return tuple(visits)
 
 
 def entry_point(visit: Visit) -> Vec3:
-    """Where a visit starts [m; ENU] (for sweeps, of the whole line; see :meth:`FlightModel.visit_segments`)."""
-    first = visit.pieces[0]
-    return first.point_enu_m if isinstance(first, Hold) else first.start_enu_m
+    """Where a visit starts [m; ENU]: its first hold point."""
+    return visit.pieces[0].point_enu_m
+
+
+#: A place a flight starts or ends at: a fixed point (a home) or a hold area.
+Spot = Vec3 | Area
+
+
+def _spot_points(spot: Spot) -> np.ndarray:
+    if isinstance(spot, Area):
+        return spot.candidates()
+    return np.asarray([spot], dtype=float)
+
+
+def _spot_box(spot: Spot) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of a spot's box [m; ENU] (a point is a box of size 0)."""
+    if isinstance(spot, Area):
+        return np.asarray(spot.region.lo, dtype=float), np.asarray(spot.region.hi, dtype=float)
+    p = np.asarray(spot, dtype=float)
+    return p, p
+
+
+def _pair_times(p: np.ndarray, q: np.ndarray, vehicle: Vehicle) -> np.ndarray:
+    """Rest-to-rest straight flight time [s] from ``p[i]`` to ``q[i]`` for each row i."""
+    d = np.abs(np.asarray(q, dtype=float) - np.asarray(p, dtype=float))
+    inv_v = np.max(d / np.asarray(vehicle.max_velocity_mps, dtype=float), axis=1)
+    inv_a = np.max(d / np.asarray(vehicle.max_acceleration_mps2, dtype=float), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coast = inv_v + np.where(inv_v > 1e-12, inv_a / inv_v, 0.0)
+    return np.asarray(np.where(inv_v * inv_v <= inv_a, 2.0 * np.sqrt(inv_a), coast))
+
+
+def _hold_spot(hold: Hold) -> Spot:
+    return hold.area if hold.area is not None else hold.point_enu_m
+
+
+def _centre_cost(spot: Spot) -> np.ndarray:
+    """Tie-break cost [s] of each candidate of a spot: prefer points near the area centre."""
+    pts = _spot_points(spot)
+    if not isinstance(spot, Area):
+        return np.zeros(pts.shape[0])
+    c = np.asarray(spot.region.center, dtype=float)
+    return CENTRE_PREFERENCE_S_PER_M * np.linalg.norm(pts - c, axis=1)
 
 
 class FlightModel:
@@ -236,17 +380,22 @@ class FlightModel:
     Args:
         scenario: the mission.
         obstacle_margin_m: clearance kept from obstacles by the seed's paths
-            [m]; default: max(0.3, robustness_margin + 0.1).
+            and hold points [m]; default :func:`default_obstacle_margin`.
     """
 
     def __init__(self, scenario: Scenario, obstacle_margin_m: float | None = None) -> None:
         self.scenario = scenario
         self.dt_s = scenario.timing.dt_s
-        margin = (max(0.3, scenario.safety.robustness_margin + 0.1)
-                  if obstacle_margin_m is None else obstacle_margin_m)
-        self.router = Router(scenario.workspace, scenario.obstacles, margin)
+        self.obstacle_margin_m = default_obstacle_margin(scenario) if obstacle_margin_m is None else obstacle_margin_m
+        self.router = Router(scenario.workspace, scenario.obstacles, self.obstacle_margin_m)
+        self._keep_out = _inflated(scenario, self.obstacle_margin_m)
         self._flights: dict[tuple[str, Vec3, Vec3], tuple[Segment, ...]] = {}
         self._visits: dict[tuple[str, Visit], tuple[Segment, ...]] = {}
+        self._links: dict[tuple[str, Spot, Spot], tuple[Vec3, Vec3]] = {}
+
+    def visits(self, blade_nodes: BladeNodes = BladeNodes.PER_BLADE) -> tuple[Visit, ...]:
+        """:func:`scenario_visits` with this model's obstacle margin."""
+        return scenario_visits(self.scenario, blade_nodes, self.obstacle_margin_m)
 
     def steps(self, duration_s: float) -> int:
         """A duration [s] in whole sampling intervals (rounded up)."""
@@ -272,55 +421,195 @@ class FlightModel:
         """Duration of :meth:`flight` in sampling intervals."""
         return sum(s.n_steps for s in self.flight(a, b, vehicle))
 
-    def sweep_segment(self, sweep: Sweep, vehicle: Vehicle, n_steps: int | None = None) -> Segment:
-        """The vehicle's part of a sweep: centred on the line, long enough for a gentle pass.
+    # ------------------------------------------------------------------ placing holds
 
-        Its length is at most half of what the vehicle could fly rest-to-rest
-        in ``min_duration_s`` along that direction, so it takes exactly
-        ``steps(min_duration_s)`` intervals (or ``n_steps`` if given, for
-        slack).
+    def _leg_cost(self, p: np.ndarray, q: np.ndarray, vehicle: Vehicle) -> np.ndarray:
+        """(n, m) rest-to-rest straight flight times [s], penalised where the segment meets an obstacle."""
+        t = straight_line_times(p, q, vehicle.max_velocity_mps, vehicle.max_acceleration_mps2)
+        if not self.scenario.obstacles:
+            return t
+        lo = np.asarray([o.lo for o in self.scenario.obstacles], dtype=float)
+        hi = np.asarray([o.hi for o in self.scenario.obstacles], dtype=float)
+        both = np.vstack([p, q])
+        near = np.all((lo < both.max(axis=0)) & (hi > both.min(axis=0)), axis=1)
+        if not np.any(near):  # no obstacle meets the hull of both point sets
+            return t
+        a = np.repeat(p, q.shape[0], axis=0)
+        b = np.tile(q, (p.shape[0], 1))
+        hit = np.any(segments_hit_boxes(a, b, lo[near], hi[near]), axis=1).reshape(t.shape)
+        return t + BLOCKED_LEG_PENALTY_S * hit
+
+    def link(self, src: Spot, dst: Spot, vehicle: Vehicle) -> tuple[Vec3, Vec3]:
+        """The fastest pair of points (one of ``src``, one of ``dst``) to fly between (cached).
+
+        Between two boxes (a home is a point box) the nearest points per axis
+        (closed form, the overlap's middle where the boxes overlap on an axis);
+        a blade area is searched over its candidates, each against its nearest
+        point of the other spot. The MILP's edge cost is the grid-snapped
+        flight between them: a lower estimate of the leg once the hold points
+        are placed for the whole route (up to obstacles and grid rounding).
         """
-        n_min = self.steps(sweep.min_duration_s)
-        n = n_min if n_steps is None else max(n_steps, n_min)
-        p0 = np.asarray(sweep.start_enu_m)
-        p1 = np.asarray(sweep.end_enu_m)
-        d = p1 - p0
-        length = float(np.linalg.norm(d))
-        if length > 1e-9:
-            u = np.abs(d / length)
-            moving = u > 1e-12
-            v_u = float(np.min(np.asarray(vehicle.max_velocity_mps)[moving] / u[moving]))
-            a_u = float(np.min(np.asarray(vehicle.max_acceleration_mps2)[moving] / u[moving]))
-            t = n_min * self.dt_s
-            reach = a_u * t * t / 4.0 if t <= 2.0 * v_u / a_u else v_u * (t - v_u / a_u)
-            keep = min(length, 0.5 * reach)
-            mid = (p0 + p1) / 2.0
-            p0, p1 = mid - d / length * keep / 2.0, mid + d / length * keep / 2.0
-        prof = grid_profile(_vec(p0), _vec(p1), vehicle.max_velocity_mps, vehicle.max_acceleration_mps2,
-                            self.dt_s, min_steps=n)
-        return Segment(prof, SegmentKind.SWEEP, sweep.task, sweep.yaw_enu_rad)
+        key = (vehicle.name, src, dst)
+        hit = self._links.get(key)
+        if hit is not None:
+            return hit
+        banded_src = isinstance(src, Area) and src.band is not None
+        banded_dst = isinstance(dst, Area) and dst.band is not None
+        if banded_src and banded_dst:
+            p, q = _spot_points(src), _spot_points(dst)
+            cost = (straight_line_times(p, q, vehicle.max_velocity_mps, vehicle.max_acceleration_mps2)
+                    + _centre_cost(src)[:, None] + _centre_cost(dst)[None, :])
+            i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
+            out = (_vec(p[i]), _vec(q[j]))
+        elif banded_src or banded_dst:
+            band_spot, other = (src, dst) if banded_src else (dst, src)
+            pts = _spot_points(band_spot)
+            lo, hi = _spot_box(other)
+            proj = np.clip(pts, lo, hi)
+            t = _pair_times(pts, proj, vehicle) + _centre_cost(band_spot)
+            k = int(np.argmin(t))
+            out = (_vec(pts[k]), _vec(proj[k])) if banded_src else (_vec(proj[k]), _vec(pts[k]))
+        else:
+            (alo, ahi), (blo, bhi) = _spot_box(src), _spot_box(dst)
+            olo, ohi = np.maximum(alo, blo), np.minimum(ahi, bhi)
+            mid = (olo + ohi) / 2.0
+            a = np.where(olo <= ohi, mid, np.where(ahi < blo, ahi, alo))
+            b = np.where(olo <= ohi, mid, np.where(ahi < blo, blo, bhi))
+            out = (_vec(a), _vec(b))
+        self._links[key] = out
+        return out
+
+    def link_steps(self, src: Spot, dst: Spot, vehicle: Vehicle) -> int:
+        """Grid-snapped flight time [intervals] between the :meth:`link` points."""
+        a, b = self.link(src, dst, vehicle)
+        return self.flight_steps(a, b, vehicle)
+
+    @staticmethod
+    def entry(visit: Visit) -> Spot:
+        """Where a visit may start: its first hold's area."""
+        return _hold_spot(visit.pieces[0])
+
+    @staticmethod
+    def exit(visit: Visit) -> Spot:
+        """Where a visit may end: its last hold's area."""
+        return _hold_spot(visit.pieces[-1])
+
+    def estimate_visit_steps(self, visit: Visit, vehicle: Vehicle) -> int:
+        """Minimum time [intervals] inside a visit: its holds and the fastest flights between them."""
+        n = sum(self.steps(h.min_duration_s) for h in visit.pieces)
+        for h0, h1 in itertools.pairwise(visit.pieces):
+            n += self.link_steps(_hold_spot(h0), _hold_spot(h1), vehicle)
+        return n
+
+    def _move_ok(self, hold: Hold, pts: np.ndarray, vehicle: Vehicle) -> np.ndarray:
+        """(n, n) whether the vehicle can move from ``pts[i]`` to ``pts[j]`` while doing ``hold``.
+
+        The move is rest to rest in a straight line and must fit the task time
+        with two sampling intervals to spare (grid snapping); for a blade
+        side, points along it must also stay in the band.
+        """
+        budget = self.steps(hold.min_duration_s) * self.dt_s - 2.0 * self.dt_s
+        ok = straight_line_times(pts, pts, vehicle.max_velocity_mps, vehicle.max_acceleration_mps2) <= budget
+        np.fill_diagonal(ok, True)
+        band = hold.area.band if hold.area is not None else None
+        if band is not None:
+            for w in (0.25, 0.5, 0.75):
+                mid = ((1.0 - w) * pts[:, None, :] + w * pts[None, :, :]).reshape(-1, 3)
+                ok &= (band.slack_m(mid) >= 0.0).reshape(ok.shape)
+        return ok
+
+    def place(self, vehicle: Vehicle, visits: Sequence[Visit]) -> tuple[Visit, ...]:
+        """The visits of one route (home, visits, home) with every hold placed for speed.
+
+        Each hold has an entry and an exit point in its area; during the task
+        the vehicle moves slowly from one to the other (:meth:`_move_ok`), so
+        a hold also carries it towards the next task. Dynamic programming
+        over the layers of candidate points (entry and exit of every hold,
+        the home at both ends) minimises the sum of rest-to-rest straight
+        flight times (a leg through an obstacle is penalised; the seed routes
+        around it), preferring points near the area centres among equally fast
+        ones. Blade holds face the blade from their entry point.
+        """
+        holds = [h for v in visits for h in v.pieces]
+        if not holds:
+            return tuple(visits)
+        home = np.asarray([vehicle.home_enu_m], dtype=float)
+        layers: list[np.ndarray] = [home]
+        steps: list[np.ndarray] = []  # cost matrices between consecutive layers
+        for h in holds:
+            pts = _spot_points(_hold_spot(h))
+            pref = _centre_cost(_hold_spot(h))
+            steps.append(self._leg_cost(layers[-1], pts, vehicle) + pref[None, :])
+            layers.append(pts)
+            steps.append(np.where(self._move_ok(h, pts, vehicle), 0.0, np.inf) + pref[None, :])
+            layers.append(pts)
+        steps.append(self._leg_cost(layers[-1], home, vehicle))
+        layers.append(home)
+        acc = np.zeros(1)
+        back: list[np.ndarray] = []
+        for cost in steps:
+            total = acc[:, None] + cost
+            back.append(np.argmin(total, axis=0))
+            acc = np.min(total, axis=0)
+        idx = [0]
+        for k in range(len(steps) - 1, -1, -1):
+            idx.append(int(back[k][idx[-1]]))
+        idx.reverse()
+        chosen = [_vec(layers[k][idx[k]]) for k in range(len(layers))]
+        out: list[Visit] = []
+        k = 1
+        for v in visits:
+            pieces = []
+            for h in v.pieces:
+                p, x = chosen[k], chosen[k + 1]
+                k += 2
+                yaw = h.yaw_enu_rad
+                if h.area is not None and h.area.band is not None:
+                    yaw = h.area.band.facing_yaw(p)
+                pieces.append(replace(h, point_enu_m=p, yaw_enu_rad=yaw, exit_enu_m=None if x == p else x))
+            out.append(replace(v, pieces=tuple(pieces)))
+        return tuple(out)
+
+    # ------------------------------------------------------------------ timelines
 
     def visit_segments(self, visit: Visit, vehicle: Vehicle) -> tuple[Segment, ...]:
-        """The vehicle's timeline inside a visit (minimum durations)."""
+        """The vehicle's timeline inside a visit at its hold points (minimum durations)."""
         key = (vehicle.name, visit)
         cached = self._visits.get(key)
         if cached is not None:
             return cached
         segs: list[Segment] = []
         for piece in visit.pieces:
-            if isinstance(piece, Hold):
-                seg = Segment(
-                    GridProfile(piece.point_enu_m, piece.point_enu_m, self.steps(piece.min_duration_s), 0, self.dt_s),
-                    SegmentKind.HOLD, piece.task, piece.yaw_enu_rad,
-                )
+            n = self.steps(piece.min_duration_s)
+            if piece.exit_enu_m is None or piece.exit_enu_m == piece.point_enu_m:
+                prof = GridProfile(piece.point_enu_m, piece.point_enu_m, n, 0, self.dt_s)
             else:
-                seg = self.sweep_segment(piece, vehicle)
+                prof = grid_profile(piece.point_enu_m, piece.exit_enu_m, vehicle.max_velocity_mps,
+                                    vehicle.max_acceleration_mps2, self.dt_s, min_steps=n)
+            seg = Segment(prof, SegmentKind.HOLD, piece.task, piece.yaw_enu_rad)
             if segs:
                 segs.extend(self.flight(segs[-1].profile.p1_enu_m, seg.profile.p0_enu_m, vehicle))
             segs.append(seg)
         out = tuple(segs)
         self._visits[key] = out
         return out
+
+    def timeline(self, vehicle: Vehicle, visits: Sequence[Visit]) -> list[Segment]:
+        """Home -> visits at their hold points -> home, minimum durations."""
+        segs: list[Segment] = []
+        here = vehicle.home_enu_m
+        for visit in visits:
+            inner = self.visit_segments(visit, vehicle)
+            segs.extend(self.flight(here, inner[0].profile.p0_enu_m, vehicle))
+            segs.extend(inner)
+            here = inner[-1].profile.p1_enu_m
+        if visits:
+            segs.extend(self.flight(here, vehicle.home_enu_m, vehicle))
+        return segs
+
+    def route_steps(self, vehicle: Vehicle, visits: Sequence[Visit]) -> int:
+        """Minimum duration [intervals] of :meth:`timeline`."""
+        return sum(s.n_steps for s in self.timeline(vehicle, visits))
 
 
 def can_do(visit: Visit, vehicle: Vehicle) -> bool:
