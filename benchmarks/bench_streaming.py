@@ -218,15 +218,16 @@ def main(argv: list[str]) -> int:
         )
         return None if row is None else bool(row["median"]["lateness_p99_ms"] < TARGET_P99_MS)
 
-    doc = {
+    met_normal, met_fifo = target_met("normal"), target_met("SCHED_FIFO")
+    doc: dict[str, Any] = {
         "benchmark": "setpoint streaming",
         "how": __doc__,
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": mp.cpu_count()},
         "runs_per_config": runs,
         "duration_s": duration,
         "target_p99_ms_at_50x50": TARGET_P99_MS,
-        "target_met_normal_scheduling": target_met("normal"),
-        "target_met_sched_fifo": target_met("SCHED_FIFO"),
+        "target_met_normal_scheduling": met_normal,
+        "target_met_sched_fifo": met_fifo,
         "load_average_1_5_15min_at_end": list(os.getloadavg()),
         "results": results,
     }
@@ -234,8 +235,8 @@ def main(argv: list[str]) -> int:
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
     words = {None: "not measured", True: "met", False: "NOT met"}
     print(
-        f"wrote {args.out}; 50 x 50 Hz p99 < {TARGET_P99_MS} ms: normal {words[doc['target_met_normal_scheduling']]}, "
-        f"SCHED_FIFO {words[doc['target_met_sched_fifo']]}; load {os.getloadavg()}"
+        f"wrote {args.out}; 50 x 50 Hz p99 < {TARGET_P99_MS} ms: normal {words[met_normal]}, "
+        f"SCHED_FIFO {words[met_fifo]}; load {os.getloadavg()}"
     )
     return 0
 
