@@ -172,7 +172,14 @@ class ReplanProblem:
                 "print_level": 0,
                 "sb": "yes",
                 "max_cpu_time": max_cpu_time_s,
-                "max_iter": 80,
+                "max_iter": 50,
+                # Stop early on a good-enough point: the result is re-checked and its
+                # rejoin closed exactly afterwards (planning/replanner.py).
+                "acceptable_tol": 1e-4,
+                "acceptable_iter": 3,
+                "acceptable_constr_viol_tol": 1e-6,
+                "tol": 1e-6,
+                "constr_viol_tol": 1e-7,
                 # Linear constraints, quadratic objective: Jacobian and Hessian
                 # do not depend on x (they do on the parameters, fixed per solve).
                 "jac_c_constant": "yes",

@@ -542,12 +542,16 @@ class _Failure:
 
 
 def _bucket_sizes(n_total: int) -> tuple[int, ...]:
-    """Window sizes [steps]: 16, 32, 64, ... below the plan length, then the plan length + 1."""
+    """Window sizes [steps]: 16, 24, 32, 48, 64, 96, ... below the plan length, then the plan length + 1.
+
+    Steps of 1.5x and 1.33x alternately: a window pads at most 50% (on average
+    about 20%) while a whole mission needs only a dozen problems.
+    """
     out: list[int] = []
     b = 16
     while b < n_total + 1:
         out.append(b)
-        b *= 2
+        b = b * 3 // 2 if (b & (b - 1)) == 0 else b * 4 // 3
     out.append(n_total + 1)  # + 1: an off-grid t_event adds a knot
     return tuple(out)
 
