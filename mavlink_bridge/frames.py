@@ -103,9 +103,15 @@ class VehicleFrame:
         object.__setattr__(self, "offset_enu_m", off)
 
     @classmethod
-    def at_home(cls, vehicle: Vehicle, origin: Origin | None = None) -> VehicleFrame:
-        """The frame of a vehicle whose EKF origin is its scenario home."""
-        return cls(vehicle.home_enu_m, origin)
+    def at_home(cls, vehicle: Vehicle, origin: Origin | None = None, ground_z_m: float | None = None) -> VehicleFrame:
+        """The frame of a vehicle whose EKF origin is its scenario home.
+
+        A vehicle boots on the ground: pass ``ground_z_m`` (the workspace
+        floor [m; ENU]) to put the origin below the home, which is how the
+        simulator and ``gcs fly`` place it; without it the origin is the home itself.
+        """
+        hx, hy, hz = vehicle.home_enu_m
+        return cls((hx, hy, hz if ground_z_m is None else ground_z_m), origin)
 
     def scenario_to_local_ned(self, p_enu: ArrayLike) -> np.ndarray:
         """Position [m; scenario ENU] as position [m; vehicle-local NED] (3 or Nx3)."""

@@ -83,7 +83,8 @@ class VehicleSpec:
         name: vehicle name (the scenario's).
         system_id: MAVLink system id (1-255).
         pers: autopilot personality.
-        home_enu_m: home, which is also the local NED origin [m; scenario ENU].
+        home_enu_m: where the vehicle boots, on the ground below its scenario home;
+            also its local NED origin [m; scenario ENU].
         home_geo: WGS84 of the home.
         limits: airframe limits [NED axes].
         component_id: MAVLink component id of the autopilot.
