@@ -20,8 +20,8 @@ bound of the exact robustness of formula (2):
 
 Choosing from the seed (which ignores obstacles and other vehicles) is done
 so that the fixed choices are reachable: a run of samples where the seed
-passes through or close to an obstacle gets *one* face for the whole run, the
-face needing the least total push and leaving room inside the workspace.
+cuts through an obstacle gets *one* face for the whole run, the face needing
+the least total push and leaving room inside the workspace.
 """
 
 from __future__ import annotations
@@ -37,8 +37,10 @@ from planning.scenario import Blade, Box, Scenario
 from planning.tasks import Task, TaskKind, TaskWindow, scenario_tasks
 from planning.transcription import FleetTranscription
 
-#: Samples closer than this to an obstacle in the seed share one fixed face [m].
-FACE_RUN_DISTANCE_M = 0.6
+#: Seed samples less than this outside an obstacle (or inside it) share one fixed face [m].
+FACE_RUN_DISTANCE_M = 0.05
+#: A face is admissible for such a run if it leaves this much room to the workspace wall [m].
+FACE_ROOM_M = 0.6
 #: Regularises |p_i - p_j| at coincident seed points (bias below 1e-6 m).
 _SQRT_EPS = 1e-12
 
@@ -144,17 +146,20 @@ def fix_task_windows(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> tup
 def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> tuple[np.ndarray, np.ndarray]:
     """Per sample, the obstacle face to stay outside of: (axis (n,), sign (n,) +1 upper / -1 lower).
 
-    Far from the obstacle, the face the seed is farthest outside of. In a run
-    of samples closer than :data:`FACE_RUN_DISTANCE_M` (or inside), one face for
-    the whole run: the admissible face (with room between it and the
-    workspace boundary) needing the least total push.
+    Where the seed is outside, the face it is farthest outside of (a seed that
+    goes around the obstacle switches faces where two are equally far, so the
+    choice is continuous). In a run of samples where the seed cuts through or
+    grazes the obstacle (less than :data:`FACE_RUN_DISTANCE_M` outside), one
+    face for the whole run: the admissible face (with room between it and the
+    workspace boundary) needing the least total push, so consecutive samples
+    never have to jump between opposite faces.
     """
     lo = np.asarray(obstacle.lo)
     hi = np.asarray(obstacle.hi)
     faces = np.hstack([lo - seed_pos, seed_pos - hi])  # (n, 6): faces 0-2 lower, 3-5 upper
     best = np.argmax(faces, axis=1)
     room = np.concatenate([lo - np.asarray(workspace.lo), np.asarray(workspace.hi) - hi])
-    admissible = room > FACE_RUN_DISTANCE_M
+    admissible = room > FACE_ROOM_M
     close = faces.max(axis=1) < FACE_RUN_DISTANCE_M
     k = 0
     n = seed_pos.shape[0]
@@ -165,10 +170,10 @@ def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> t
         k_end = k
         while k_end + 1 < n and close[k_end + 1]:
             k_end += 1
-        push = np.maximum(0.0, FACE_RUN_DISTANCE_M - faces[k:k_end + 1]).sum(axis=0)
+        push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
         push[~admissible] = np.inf
         if np.all(np.isinf(push)):
-            push = np.maximum(0.0, FACE_RUN_DISTANCE_M - faces[k:k_end + 1]).sum(axis=0)
+            push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
         best[k:k_end + 1] = int(np.argmin(push))
         k = k_end + 1
     return best % 3, np.where(best >= 3, 1.0, -1.0)
@@ -298,6 +303,38 @@ def robustness_cap(scenario: Scenario) -> float:
     caps += [min(t.region.half_size) for t in scenario_tasks(scenario)]
     caps += [b.margin_m for b in scenario.blades if b.sides]
     return float(min(caps))
+
+
+def windows_from_trajectories(scenario: Scenario, positions: Mapping[str, np.ndarray]) -> dict[str, tuple[TaskWindow, ...]]:
+    """Per vehicle, the task windows a trajectory actually achieves, in time order.
+
+    For every task, the capable vehicle and start sample with the largest
+    exact robustness of "stay in the task for its duration" (the witness of
+    the task's ``eventually``/``or``). Used after the smooth stage, which may
+    have moved or reassigned visits.
+    """
+    dt = scenario.timing.dt_s
+    n = scenario.timing.n_steps
+    blades = {b.name: b for b in scenario.blades}
+    out: dict[str, list[TaskWindow]] = {v: [] for v in scenario.vehicle_names}
+    for task in scenario_tasks(scenario):
+        length = scenario.timing.steps(task.duration_s)
+        if length > n:
+            continue
+        blade = blades[task.blade] if task.kind is TaskKind.BLADE_SIDE and task.blade else None
+        best: tuple[float, str, int] | None = None
+        for v in task.vehicles:
+            if v not in positions:
+                continue
+            margin = _task_margin_numpy(positions[v], task, blade)
+            stay = np.lib.stride_tricks.sliding_window_view(margin, length + 1).min(axis=1)
+            k = int(np.argmax(stay))
+            if best is None or stay[k] > best[0]:
+                best = (float(stay[k]), v, k)
+        if best is not None:
+            _, v, k = best
+            out[v].append(TaskWindow(task.name, v, k * dt, (k + length) * dt))
+    return {v: tuple(sorted(ws, key=lambda w: w.start_s)) for v, ws in out.items()}
 
 
 def windows_from_choices(choices: tuple[FixedChoice, ...], vehicle: str, dt_s: float) -> tuple[TaskWindow, ...]:

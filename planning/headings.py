@@ -4,11 +4,12 @@
 - While covering a blade side: facing the closest point of the blade segment.
 - Otherwise: along the horizontal motion; when the vehicle is slow the last
   heading is held (and before it first moves, the heading of its first motion),
-  so hovering never spins the vehicle.
+  so hovering never spins the vehicle; the motion heading turns at most
+  ``YAW_RATE_RADPS``.
 
-Transitions into and out of fixed headings are blended with a moving average
-of unit heading vectors (angles never average across the +-pi wrap), then the
-fixed headings are re-imposed exactly inside their windows.
+Transitions into and out of fixed headings are blended over BLEND_S on each
+side by mixing unit heading vectors (angles never average across the +-pi
+wrap); inside their windows the fixed headings hold exactly.
 """
 
 from __future__ import annotations
@@ -23,8 +24,10 @@ from planning.tasks import TaskKind, TaskWindow, scenario_tasks
 
 #: Below this horizontal speed the heading is held [m/s].
 HOLD_SPEED_MPS = 0.15
-#: Length of the blending moving average [s].
+#: Blend length into each fixed-heading window [s].
 BLEND_S = 1.0
+#: Largest turn rate of the free (motion) heading [rad/s].
+YAW_RATE_RADPS = 2.0
 
 
 def plan_headings(scenario: Scenario, vehicle: str, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
@@ -68,14 +71,48 @@ def plan_headings(scenario: Scenario, vehicle: str, pos_enu_m: np.ndarray, vel_e
             yaw[k0:k1 + 1] = np.arctan2(d[:, 1], d[:, 0])
             fixed[k0:k1 + 1] = True
 
-    width = max(1, int(round(BLEND_S / dt)))
-    if width > 1 and np.any(fixed) and not np.all(fixed):
-        c = np.cos(yaw)
-        s = np.sin(yaw)
-        kernel = np.ones(width) / width
-        cs = np.convolve(np.pad(c, width, mode="edge"), kernel, mode="same")[width:-width]
-        ss = np.convolve(np.pad(s, width, mode="edge"), kernel, mode="same")[width:-width]
-        blended = np.arctan2(ss, cs)
-        ok = np.hypot(cs, ss) > 1e-3  # a reversal averages to ~0: keep the raw heading there
-        yaw = np.where(fixed | ~ok, yaw, blended)
+    yaw = _rate_limited(yaw, fixed, YAW_RATE_RADPS * dt)
+    yaw = _blend(yaw, fixed, max(1, int(round(BLEND_S / dt))))
     return (yaw + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _rate_limited(yaw: np.ndarray, fixed: np.ndarray, max_step_rad: float) -> np.ndarray:
+    """Free headings follow their target at most ``max_step_rad`` per sample; fixed ones are kept.
+
+    A forward pass, so a free segment leaves a fixed window continuously and
+    turns towards the motion direction (the entry into the next window is
+    made continuous by :func:`_blend`).
+    """
+    out = yaw.copy()
+    for k in range(1, yaw.size):
+        if not fixed[k]:
+            step = (yaw[k] - out[k - 1] + np.pi) % (2.0 * np.pi) - np.pi
+            out[k] = out[k - 1] + float(np.clip(step, -max_step_rad, max_step_rad))
+    return out
+
+
+def _blend(yaw: np.ndarray, fixed: np.ndarray, width: int) -> np.ndarray:
+    """Blend free headings into the fixed ones over ``width`` samples on each side.
+
+    A free sample moves towards the nearest fixed heading before and after it
+    by the wrapped angle difference times a weight falling linearly from 1 at
+    the fixed sample to 0 ``width`` samples away. Interpolating the angle (not
+    averaging unit vectors) keeps the turn rate at most |difference| / width
+    even for opposite headings.
+    """
+    n = yaw.size
+    if not np.any(fixed) or np.all(fixed):
+        return yaw
+    idx = np.arange(n)
+    last = np.maximum.accumulate(np.where(fixed, idx, -1))
+    nxt = np.flip(np.minimum.accumulate(np.flip(np.where(fixed, idx, n))))
+    w_left = np.where(last >= 0, np.clip(1.0 - (idx - last) / width, 0.0, 1.0), 0.0)
+    w_right = np.where(nxt < n, np.clip(1.0 - (nxt - idx) / width, 0.0, 1.0), 0.0)
+    left_yaw = yaw[np.clip(last, 0, n - 1)]
+    right_yaw = yaw[np.clip(nxt, 0, n - 1)]
+
+    def towards(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return a + w * ((b - a + np.pi) % (2.0 * np.pi) - np.pi)
+
+    blended = towards(towards(yaw, right_yaw, w_right), left_yaw, w_left)
+    return np.where(fixed, yaw, blended)

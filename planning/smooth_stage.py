@@ -35,6 +35,7 @@ from planning.optimizer import (
     _solve,
     _vehicle_plans,
 )
+from planning.epigraph import windows_from_trajectories
 from planning.plan import VehiclePlan
 from planning.scenario import Scenario
 from planning.transcription import FleetTranscription, build_fleet
@@ -88,7 +89,8 @@ def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], stage1
     x, stats, build_s, solve_s = _solve(name, nlp, x0, fleet.lbx, fleet.ubx, np.zeros(ng), np.zeros(ng), opts,
                                         progress, lambda _x, f: -f, timer)
     status = str(stats.get("return_status", "unknown"))
-    windows = {k: v.tasks for k, v in plans.items()}
+    # The smooth stage may move or reassign visits: read the windows off the result.
+    windows = windows_from_trajectories(scenario, {vv.name: fleet.unpack(x, vv.name)[0] for vv in fleet.vehicles})
     new_plans = _vehicle_plans(scenario, fleet, x, windows)
     before = evaluate(scenario, {k: v.trajectory for k, v in plans.items()}, weighted=weighted)
     after = evaluate(scenario, {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted)

@@ -28,7 +28,7 @@ from planning.scenario import (
     Vehicle,
 )
 from planning.seed import seed_plan
-from planning.tasks import TaskWindow
+from planning.tasks import TaskWindow, scenario_tasks
 from planning.trajectory import Trajectory
 from planning.transcription import dynamics_defect
 
@@ -161,6 +161,10 @@ def test_headings_hold_the_target_yaw_and_face_the_blade(solved) -> None:
     ks = np.arange(round(w.start_s / dt), round(w.end_s / dt) + 1)
     # The blade is due north (+y) of the side region.
     assert np.all(np.abs(tr.yaw_enu_rad[ks] - math.pi / 2) < 0.3)
+    # No heading jumps into or out of the windows (the blends are continuous).
+    for other in result.vehicles.values():
+        steps = np.abs(np.diff(np.unwrap(other.trajectory.yaw_enu_rad)))
+        assert steps.max() < math.pi / 4
 
 
 def test_task_out_of_reach_is_reported_not_raised() -> None:
@@ -251,3 +255,22 @@ def test_wind_turbine_plan_meets_the_margin() -> None:
     plan = plan_mission(scn)
     assert plan.robustness.exact > scn.safety.robustness_margin
     assert not plan.robustness.violated()
+
+
+@pytest.mark.slow
+def test_full_smooth_stage_improves_on_fixed_choices(solved) -> None:
+    scn, seed, stage1 = solved
+    both = optimize(scn, seed, full_smooth=True)
+    smooth = both.stages[1]
+    r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()})
+    r2 = evaluate(scn, {k: v.trajectory for k, v in both.vehicles.items()})
+    assert r2.exact >= r1.exact - 1e-9
+    if smooth.accepted:
+        # Task windows are re-read from the result: each one witnesses its requirement.
+        for name, vp in both.vehicles.items():
+            tr = vp.trajectory
+            for w in vp.tasks:
+                task = next(t for t in scenario_tasks(scn) if t.name == w.task)
+                ks = slice(round(w.start_s / scn.timing.dt_s), round(w.end_s / scn.timing.dt_s) + 1)
+                inside = np.minimum(tr.position_enu_m[ks] - task.region.lo, task.region.hi - tr.position_enu_m[ks])
+                assert inside.min() >= r2.requirements[w.task] - 1e-9 or task.blade is not None, (name, w.task)
