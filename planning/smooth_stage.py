@@ -26,6 +26,7 @@ from collections.abc import Callable, Mapping
 import casadi as ca
 import numpy as np
 
+from planning.epigraph import windows_from_trajectories
 from planning.mission import evaluate, mission_casadi, mission_requirements
 from planning.optimizer import (
     ACCEL_REGULARISATION,
@@ -35,7 +36,6 @@ from planning.optimizer import (
     _solve,
     _vehicle_plans,
 )
-from planning.epigraph import windows_from_trajectories
 from planning.plan import VehiclePlan
 from planning.scenario import Scenario
 from planning.transcription import FleetTranscription, build_fleet
