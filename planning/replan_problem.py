@@ -131,7 +131,7 @@ class ReplanProblem:
         n_obstacle_rows: int,
         n_others: int,
         weights: ProblemWeights,
-        max_cpu_time_s: float,
+        max_time_s: float,
     ) -> None:
         if n_steps < 1:
             raise ValueError(f"n_steps must be at least 1, got {n_steps}")
@@ -171,7 +171,8 @@ class ReplanProblem:
             "ipopt": {
                 "print_level": 0,
                 "sb": "yes",
-                "max_cpu_time": max_cpu_time_s,
+                "max_cpu_time": max_time_s,
+                "max_wall_time": max_time_s,
                 "max_iter": 50,
                 # Stop early on a good-enough point: the result is re-checked and its
                 # rejoin closed exactly afterwards (planning/replanner.py).

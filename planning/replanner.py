@@ -75,7 +75,10 @@ class ReplanOptions:
     """Tuning of the replanner.
 
     Attributes:
-        time_budget_s: IPOPT time for one call, over all rejoin attempts [s].
+        time_budget_s: IPOPT time for one call, over all rejoin attempts [s];
+            one solve may use half of it (IPOPT's max_cpu_time/max_wall_time),
+            and no new solve starts once half is spent, so a call stays
+            within the budget.
         max_rejoin_attempts: how many rejoin candidates to try, nearest first.
         min_window_steps: a rejoin candidate must be at least this many
             sampling intervals after ``t_event``.
@@ -262,7 +265,8 @@ class Replanner:
                 if isinstance(variant, str):
                     reasons.append(f"rejoin at t={t_rejoin:g} s: {variant}")
                     continue
-                if spent >= self.options.time_budget_s:
+                # A solve may take half the budget: start one only while it fits.
+                if spent > self.options.time_budget_s / 2:
                     return self._fail(ReplanStatus.TIMEOUT, t_event, last_t, spent, attempts,
                                       f"time budget {self.options.time_budget_s:g} s spent; " + "; ".join(reasons))
                 attempts += 1
@@ -284,7 +288,7 @@ class Replanner:
         if prob is None:
             prob = ReplanProblem(
                 n_steps, self._n_obstacle_rows, len(self._others), self._weights,
-                self.options.time_budget_s,
+                self.options.time_budget_s / 2,
             )
             self._problems[n_steps] = prob
             self.build_count += 1
@@ -380,13 +384,14 @@ class Replanner:
         obs_offset = np.full((n_rows, n + 1), -inf)
         if n_rows:
             faces = [_box_faces(ref_win, np.asarray(b.lo, float), np.asarray(b.hi, float)) for b in sc.obstacles]
+            all_normals = np.stack([f[0] for f in faces])  # (n_obs, k, 3)
+            all_offsets = np.stack([f[1] for f in faces])  # (n_obs, k)
             clearance = np.stack([_box_outside(ref_win, b) for b in sc.obstacles])  # (n_obs, k)
             nearest = np.argsort(clearance, axis=0)[:n_rows]  # (rows, k)
+            ks = np.arange(1, n_win)
             for r in range(n_rows):
-                for k in range(1, n_win):
-                    normals, offsets = faces[nearest[r, k]]
-                    obs_normal[r, k] = normals[k]
-                    obs_offset[r, k] = offsets[k]
+                obs_normal[r, ks] = all_normals[nearest[r, ks], ks]
+                obs_offset[r, ks] = all_offsets[nearest[r, ks], ks]
 
         gamma = sc.safety.min_separation_m
         sep_normal = np.zeros((len(self._others), n + 1, 3))
@@ -604,13 +609,11 @@ def _box_outside(points: np.ndarray, box: Box) -> np.ndarray:
 
 def _separating_normals(ref: np.ndarray, other: np.ndarray, plan: np.ndarray) -> np.ndarray:
     """Unit normals pointing from the other vehicle to the reference (plan, then up, as fallbacks)."""
-    out = np.empty_like(ref)
-    for k in range(ref.shape[0]):
-        for cand in (ref[k] - other[k], plan[k] - other[k], np.array([0.0, 0.0, 1.0])):
-            nrm = float(np.linalg.norm(cand))
-            if nrm > 1e-6:
-                out[k] = cand / nrm
-                break
+    out = np.tile(np.array([0.0, 0.0, 1.0]), (ref.shape[0], 1))
+    for cand in (plan - other, ref - other):  # later candidates win where usable
+        nrm = np.linalg.norm(cand, axis=1)
+        ok = nrm > 1e-6
+        out[ok] = cand[ok] / nrm[ok, None]
     return out
 
 
