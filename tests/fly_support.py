@@ -1,0 +1,152 @@
+"""Flying a planned mission on the in-process simulator from tests and benchmarks.
+
+:func:`fly` wires a :class:`~gcs.executor.MissionExecutor` to a fresh
+:class:`~mavlink_bridge.sim.fleet.SimFleet` the way ``gcs fly --sim`` does,
+injects gusts and blackouts on the mission clock, and returns what was flown
+(the flight log read back, the verdict) and what the simulator itself saw
+(modes, armed state, counters).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs.executor import FlightOutcome, FlyOptions, MissionExecutor
+from gcs.flight_log import FlightData, FlightLog, read_flight_log
+from gcs.plan_file import write_plan
+from gcs.postflight import FlightFiles, PostFlight, analyse_flight, record_robustness
+from gcs.recording import FlightRecorder
+from gcs.scenario_file import load_scenario
+from mavlink_bridge.clock import MonotonicClock
+from mavlink_bridge.frames import enu_to_ned
+from mavlink_bridge.link import Dialect, VehicleLink
+from mavlink_bridge.sim.fleet import SimFleet
+from planning.pipeline import plan_mission
+from planning.plan import Plan
+from planning.replanner import Replanner
+from planning.scenario import Autopilot, Scenario
+from tests.sim_support import free_udp_base
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Default clock speed of the simulated flights (times real time).
+SPEED = 4.0
+
+
+@dataclasses.dataclass
+class Mission:
+    scenario: Scenario
+    plan: Plan
+    plan_path: Path
+    scenario_path: Path
+    replanners: dict[str, Replanner]
+
+
+def mission(name: str, tmp: Path) -> Mission:
+    """Plan the bundled scenario ``name``, write the plan under ``tmp``, build the replanners."""
+    path = ROOT / "scenarios" / f"{name}.yaml"
+    scenario = load_scenario(path)
+    plan = plan_mission(scenario)
+    assert plan.robustness.exact > 0, f"{name}: the plan itself must satisfy the mission"
+    plan_path = write_plan(plan, tmp / f"{name}.plan.json")
+    replanners = {v: Replanner(scenario, plan, v) for v in scenario.vehicle_names}
+    return Mission(scenario, plan, plan_path, path, replanners)
+
+
+@dataclasses.dataclass
+class Flown:
+    outcome: FlightOutcome
+    data: FlightData
+    post: PostFlight
+    files: FlightFiles
+    modes: dict[str, list[str]]
+    armed_at_end: dict[str, bool]
+    counters: dict[str, dict[str, int]]
+    final_z: dict[str, float]
+
+
+def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, out: dict[str, list[str]]) -> None:
+    """The simulator's own mode of every vehicle, each change once (what the autopilot did)."""
+    while not stop.is_set():
+        for n in names:
+            m = fleet.mode_name(n)
+            if not out[n] or out[n][-1] != m:
+                out[n].append(m)
+        time.sleep(0.01)
+
+
+def fly(
+    tmp: Path,
+    m: Mission,
+    *,
+    gusts: Sequence[tuple[str, float, tuple[float, float, float], float]] = (),
+    blackouts: Sequence[tuple[str, float, float]] = (),
+    options: FlyOptions | None = None,
+    replan: bool = True,
+    sim_scenario: Scenario | None = None,
+    console: Any = None,
+    on_tick: Callable[[float], None] | None = None,
+    wait_disarmed_s: float = 0.0,
+    speed: float = SPEED,
+) -> Flown:
+    """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it."""
+    sc = m.scenario
+    clock = MonotonicClock(speed)
+    base = free_udp_base(len(sc.vehicles))
+    fleet = SimFleet(sim_scenario or sc, clock, base_port=base, gcs_port=None)
+    files = FlightFiles.for_path(tmp / "f.flight.rrd")
+    log = FlightLog(files.log, {"scenario": str(m.scenario_path), "plan": str(m.plan_path)})
+    recorder = FlightRecorder(files.recording, sc)
+    recorder.log_plan(m.plan.trajectories())
+    links: dict[str, VehicleLink] = {}
+    modes: dict[str, list[str]] = {n: [] for n in sc.vehicle_names}
+    stop = threading.Event()
+    watcher = threading.Thread(target=_watch_modes, args=(fleet, sc.vehicle_names, stop, modes), daemon=True)
+    executor: MissionExecutor | None = None
+    outcome: FlightOutcome | None = None
+    try:
+        fleet.start(background=True)
+        watcher.start()
+        for i, v in enumerate(sc.vehicles):
+            dialect = Dialect.ARDUPILOTMEGA if v.mavlink.autopilot is Autopilot.ARDUPILOT else Dialect.COMMON
+            links[v.name] = VehicleLink(
+                f"udpin:127.0.0.1:{base + i}", clock=clock, target_system=v.mavlink.system_id, name=v.name, dialect=dialect
+            ).start()
+
+        def on_start(t0: float) -> None:
+            now = clock.now()
+            for veh, t, acc_enu, dur in gusts:
+                fleet.gust(veh, enu_to_ned(np.asarray(acc_enu)).tolist(), dur, start_in_s=max(0.0, t0 + t - now))
+            for veh, t, dur in blackouts:
+                fleet.blackout(veh, dur, start_in_s=max(0.0, t0 + t - now))
+
+        executor = MissionExecutor(
+            sc, m.plan, links, clock, log, recorder=recorder, console=console,
+            replanners=m.replanners if replan else {}, options=options or FlyOptions(replan=replan),
+            on_mission_start=on_start, on_monitor_tick=on_tick,
+        )
+        outcome = executor.run()
+        deadline = clock.now() + wait_disarmed_s
+        while clock.now() < deadline and any(fleet.armed(n) for n in sc.vehicle_names):
+            time.sleep(0.02)
+        armed = {n: fleet.armed(n) for n in sc.vehicle_names}
+        counters = {n: dict(fleet.counters(n)) for n in sc.vehicle_names}
+        final_z = {n: float(fleet.position_enu_m(n)[2]) for n in sc.vehicle_names}
+    finally:
+        stop.set()
+        t_end = executor.mission_time() if executor is not None else 0.0
+        log.close(t_end if np.isfinite(t_end) else 0.0, outcome.message if outcome is not None else "test aborted")
+        for link in links.values():
+            link.close()
+        fleet.stop()
+    post = analyse_flight(files, sc, m.plan)
+    record_robustness(recorder, sc, post)
+    recorder.close()
+    assert outcome is not None
+    return Flown(outcome, read_flight_log(files.log), post, files, modes, armed, counters, final_z)
