@@ -46,7 +46,7 @@ from planning.mission import evaluate
 from planning.plan import VehiclePlan
 from planning.scenario import Scenario
 from planning.trajectory import Trajectory
-from planning.transcription import FleetTranscription, build_fleet, dynamics_defect
+from planning.transcription import FleetTranscription, build_fleet, dynamics_defect, dynamics_matrix
 
 #: progress(stage, info): stage names "optimize:epigraph", "optimize:smooth", "optimize:weighted".
 ProgressFn = Callable[[str, dict[str, Any]], None]
@@ -205,7 +205,7 @@ class _IterationReporter(ca.Callback):  # type: ignore[misc]
         return [0]
 
 
-def _solve(name: str, nlp: dict[str, ca.SX], x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray,
+def _solve(name: str, nlp: dict[str, Any], x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray,
            lbg: np.ndarray, ubg: np.ndarray, options: SolverOptions, progress: ProgressFn | None,
            objective_of: Callable[[np.ndarray, float], float],
            timer: Callable[[], float]) -> tuple[np.ndarray, dict[str, Any], float, float]:
@@ -317,6 +317,35 @@ def _separation_selection(scenario: Scenario, positions: Mapping[str, np.ndarray
     return out
 
 
+def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, idx: np.ndarray, sign: np.ndarray,
+                  const: np.ndarray, dt: float) -> tuple[dict[str, ca.MX], int, int]:
+    """The stage-1 NLP with every linear part as a constant sparse matrix.
+
+    Why: the dynamics and the single-variable margin rows are affine, so we
+    hand them to CasADi as ``A @ x + b`` with a numeric sparse ``A`` (an MX
+    matrix product): their Jacobian is ``A`` itself and they add nothing to
+    the Hessian, so ``nlpsol`` differentiates only the small SX function of
+    the nonlinear rows (separation, blade band). That removes most of the
+    build time compared with differentiating thousands of scalar SX rows.
+    Decision variable 0 is the epigraph variable ``t``.
+    """
+    nx = int(fleet.x.numel())
+    x = ca.MX.sym("x", nx)
+    a_dyn = dynamics_matrix(fleet)
+    n_lin = int(idx.size)
+    rows = np.concatenate([np.arange(n_lin), np.arange(n_lin)])
+    cols = np.concatenate([idx, np.zeros(n_lin, dtype=int)])
+    vals = np.concatenate([sign, -np.ones(n_lin)])
+    a_lin = ca.DM.triplet(rows.tolist(), cols.tolist(), vals.tolist(), n_lin, nx)
+    acc = np.concatenate([vv.offset + 6 * (fleet.n_steps + 1) + np.arange(3 * fleet.n_steps)
+                          for vv in fleet.vehicles])
+    energy = ca.sumsqr(x[acc.tolist()]) * dt
+    n_nl = int(nl_fn.numel_out(0))
+    g = ca.vertcat(ca.mtimes(a_dyn, x), ca.mtimes(a_lin, x) + ca.DM(const), nl_fn(x) - x[0])
+    return ({"x": x, "f": -x[0] + ACCEL_REGULARISATION * energy, "g": g},
+            int(a_dyn.shape[0]), n_lin + n_nl)
+
+
 def _skipped_separation_binds(scenario: Scenario, positions: Mapping[str, np.ndarray],
                                selection: Mapping[tuple[str, str], np.ndarray], t: float) -> bool:
     """Whether a sample without a separation row has a margin below ``t + SEPARATION_ACTIVE_M``.
@@ -364,26 +393,22 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
         lbx, ubx = fleet.lbx.copy(), fleet.ubx.copy()
         ubx[0] = cap
         x0 = fleet.pack([0.0], {k: v.trajectory for k, v in seed.items()}) if x_start is None else x_start
-        row_parts: list[ca.SX] = []
+        kept_idx: list[np.ndarray] = []
+        kept_sign: list[np.ndarray] = []
+        kept_const: list[np.ndarray] = []
         for lin in margins.linear:
             keep = _linear_to_bounds(lin, x0, lbx, ubx, cap)
-            if np.any(keep):
-                # One indexed selection of the decision vector for all kept rows.
-                row_parts.append(ca.DM(lin.sign[keep]) * fleet.x[lin.index[keep].tolist()] + ca.DM(lin.const[keep]))
-        row_parts += [m.rows for m in margins.nonlinear]
-        rows = ca.vertcat(*row_parts)
+            kept_idx.append(lin.index[keep])
+            kept_sign.append(lin.sign[keep])
+            kept_const.append(lin.const[keep])
         x0 = np.clip(x0, lbx, ubx)
-        t_var = fleet.extra[0]
-        energy = ca.sumsqr(ca.vertcat(*[ca.vec(vv.acc) for vv in fleet.vehicles])) * dt
-        nlp = {"x": fleet.x, "f": -t_var + ACCEL_REGULARISATION * energy,
-               "g": ca.vertcat(fleet.dynamics, rows - t_var)}
-        n_dyn = int(fleet.dynamics.numel())
-        n_rows = int(rows.numel())
+        nl_rows = ca.vertcat(*[m.rows for m in margins.nonlinear]) if margins.nonlinear else ca.SX(0, 1)
+        nl_fn = ca.Function("nonlinear_margins", [fleet.x], [nl_rows])
+        nlp, n_dyn, n_rows = _epigraph_nlp(fleet, nl_fn, np.concatenate(kept_idx), np.concatenate(kept_sign),
+                                           np.concatenate(kept_const), dt)
         lbg = np.zeros(n_dyn + n_rows)
         ubg = np.concatenate([np.zeros(n_dyn), np.full(n_rows, np.inf)])
         # Start with t = the start point's own bound, so every margin row holds at x0.
-        nl_rows = ca.vertcat(*[m.rows for m in margins.nonlinear]) if margins.nonlinear else ca.SX(0, 1)
-        nl_fn = ca.Function("nonlinear_margins", [fleet.x], [nl_rows])
         start_vals = [lin.values(x0) for lin in margins.linear] + [np.asarray(nl_fn(x0)).ravel()]
         x0[0] = min(cap, float(np.min(np.concatenate(start_vals))))
         pre_build_s = timer() - t0

@@ -102,6 +102,7 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
     robustness = evaluate(scenario, {k: v.trajectory for k, v in vehicles.items()}, weighted=weighted)
     stages["evaluate_s"] = timer() - t0
     stages["total_s"] = sum(v for k, v in stages.items() if k != "total_s")
+    solver["total_s"] = stages["total_s"]
     solver["meets_margin"] = bool(robustness.exact >= scenario.safety.robustness_margin)
     _emit(progress, "done", {"exact": robustness.exact, "smooth": robustness.smooth,
                              "violated": robustness.violated()})

@@ -208,3 +208,39 @@ def dynamics_defect(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt_s: flo
     dp = pos[1:] - pos[:-1] - dt_s * vel[:-1] - 0.5 * dt_s * dt_s * a
     dv = vel[1:] - vel[:-1] - dt_s * a
     return float(max(np.max(np.abs(dp)), np.max(np.abs(dv))))
+
+
+def dynamics_matrix(fleet: FleetTranscription) -> ca.DM:
+    """The dynamics defects as a constant sparse matrix: ``dynamics == A @ x`` (6 N rows per vehicle).
+
+    Built from index arithmetic on the block layout (no symbolic
+    differentiation), in the row order of :attr:`FleetTranscription.dynamics`.
+    """
+    n = fleet.n_steps
+    dt = fleet.dt_s
+    m = 3 * (n + 1)
+    k = np.repeat(np.arange(n), 3)
+    j = np.tile(np.arange(3), n)
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+    r0 = 0
+    nx = int(fleet.x.numel())
+    for vv in fleet.vehicles:
+        o = vv.offset
+        p_k, p_k1 = o + 3 * k + j, o + 3 * (k + 1) + j
+        v_k, v_k1 = o + m + 3 * k + j, o + m + 3 * (k + 1) + j
+        a_k = o + 2 * m + 3 * k + j
+        r = r0 + np.arange(3 * n)
+        # p[k+1] - p[k] - dt v[k] - dt^2/2 a[k]
+        rows += [r, r, r, r]
+        cols += [p_k1, p_k, v_k, a_k]
+        vals += [np.ones(3 * n), -np.ones(3 * n), np.full(3 * n, -dt), np.full(3 * n, -0.5 * dt * dt)]
+        r = r0 + 3 * n + np.arange(3 * n)
+        # v[k+1] - v[k] - dt a[k]
+        rows += [r, r, r]
+        cols += [v_k1, v_k, a_k]
+        vals += [np.ones(3 * n), -np.ones(3 * n), np.full(3 * n, -dt)]
+        r0 += 6 * n
+    return ca.DM.triplet(np.concatenate(rows).tolist(), np.concatenate(cols).tolist(),
+                         np.concatenate(vals).tolist(), r0, nx)

@@ -274,3 +274,16 @@ def test_full_smooth_stage_improves_on_fixed_choices(solved) -> None:
                 ks = slice(round(w.start_s / scn.timing.dt_s), round(w.end_s / scn.timing.dt_s) + 1)
                 inside = np.minimum(tr.position_enu_m[ks] - task.region.lo, task.region.hi - tr.position_enu_m[ks])
                 assert inside.min() >= r2.requirements[w.task] - 1e-9 or task.blade is not None, (name, w.task)
+
+
+def test_sparse_dynamics_matrix_matches_the_symbolic_defects() -> None:
+    import casadi as ca
+
+    from planning.transcription import build_fleet, dynamics_matrix
+
+    scn = small_scenario(horizon_s=2.0)
+    fleet = build_fleet(scn.vehicles, scn.timing.n_steps, scn.timing.dt_s, n_extra=1)
+    x = np.random.default_rng(3).normal(size=int(fleet.x.numel()))
+    symbolic = np.asarray(ca.Function("d", [fleet.x], [fleet.dynamics])(x)).ravel()
+    sparse = np.asarray(ca.mtimes(dynamics_matrix(fleet), ca.DM(x))).ravel()
+    np.testing.assert_allclose(sparse, symbolic, atol=1e-12)
