@@ -172,15 +172,21 @@ def solve_routing(
     two_cycle = rows(pair_sel, lo_n * n_nodes + hi_n, n_nodes * n_nodes)
     two_cycle = two_cycle[np.asarray(two_cycle.getnnz(axis=1) > 0).ravel()]
 
+    # Few, stacked constraint blocks: cvxpy's canonicalisation time grows with their number.
     z = cp.Variable(n_arcs, boolean=True)
     makespan = cp.Variable(nonneg=True)
-    route_t = route @ z
-    base = [dep_out @ z == 1, dep_in @ z == 1, flow @ z == 0, once @ z == 1, route_t <= makespan]
+    a_eq = sp.vstack([dep_out, dep_in, flow, once]).tocsr()
+    b_eq = np.concatenate([np.ones(n_veh), np.ones(n_veh), np.zeros(n_veh * n_visits), np.ones(n_nodes)])
+    ub_blocks: list[sp.csr_matrix] = []
+    ub_rhs: list[np.ndarray] = []
     if two_cycle.shape[0]:
-        base.append(two_cycle @ z <= 1)
+        ub_blocks.append(two_cycle)
+        ub_rhs.append(np.ones(two_cycle.shape[0]))
     limits = _route_limits(vehicles, max_route_s, route_limits_s)
     if limits is not None:
-        base.append(route_t <= limits)
+        ub_blocks.append(route)
+        ub_rhs.append(limits)
+    base = [a_eq @ z == b_eq, route @ z <= makespan]
     total = a_c @ z
     goal = (makespan + total_time_weight * total) if objective is Objective.BALANCED else total
 
@@ -193,10 +199,12 @@ def solve_routing(
     while True:
         iterations += 1
         cons = list(base)
-        if cut_rows:
-            cons.append(sp.csr_matrix(np.vstack(cut_rows)) @ z <= np.asarray(cut_rhs))
+        blocks = ub_blocks + ([sp.csr_matrix(np.vstack(cut_rows))] if cut_rows else [])
+        if blocks:
+            rhs = np.concatenate(ub_rhs + ([np.asarray(cut_rhs)] if cut_rows else []))
+            cons.append(sp.vstack(blocks).tocsr() @ z <= rhs)
         prob = cp.Problem(cp.Minimize(goal), cons)
-        prob.solve(solver=cp.HIGHS, verbose=False, mip_rel_gap=mip_rel_gap)
+        prob.solve(solver=cp.HIGHS, verbose=False, ignore_dpp=True, mip_rel_gap=mip_rel_gap)
         if prob.solver_stats is not None and prob.solver_stats.solve_time is not None:
             solve_time += float(prob.solver_stats.solve_time)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:

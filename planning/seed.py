@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -83,7 +84,7 @@ def _restep(seg: Segment, n_steps: int, veh: Vehicle) -> Segment:
     else:
         prof = grid_profile(p.p0_enu_m, p.p1_enu_m, veh.max_velocity_mps, veh.max_acceleration_mps2,
                             p.dt_s, min_steps=n_steps)
-    return Segment(prof, seg.kind, seg.task, seg.yaw_enu_rad)
+    return replace(seg, profile=prof)
 
 
 def _vehicle_seed(
@@ -116,7 +117,10 @@ def _vehicle_seed(
                 slack -= extra
     reserve = min(slack, timing.steps(home_hold_s) if home_hold_s > 0 else 0)
     slack -= reserve
-    fly = [k for k, s in enumerate(segs) if s.kind is SegmentKind.FLY and s.n_steps > 0]
+    # Legs braking into a task that counts their end (lead_steps) keep their timing: the
+    # samples inside the task's area were counted on it.
+    fly = [k for k, s in enumerate(segs) if s.kind is SegmentKind.FLY and s.n_steps > 0
+           and not (k + 1 < len(segs) and segs[k + 1].lead_steps > 0)]
     fly_steps = sum(segs[k].n_steps for k in fly)
     if fly_steps and slack:
         for k in fly:
@@ -155,6 +159,9 @@ def _sample(segs: Sequence[Segment], veh: Vehicle, dt: float, n_total: int) -> V
     k0 = 0
     for idx, s in enumerate(segs):
         n = s.n_steps
+        if s.task is not None:
+            windows.append(TaskWindow(s.task, veh.name, round((k0 - s.lead_steps) * dt, 9),
+                                      round((k0 + n) * dt, 9)))
         if n == 0:
             continue
         p, v, a = s.profile.sample()
@@ -163,14 +170,18 @@ def _sample(segs: Sequence[Segment], veh: Vehicle, dt: float, n_total: int) -> V
         acc.append(a[:n])
         y = np.full(n, heads[idx])
         nxt = heads[idx + 1] if idx + 1 < len(segs) else heads[idx]
+        lead = segs[idx + 1].lead_steps if idx + 1 < len(segs) else 0
         m = s.profile.accel_steps
         if s.kind is SegmentKind.FLY and m > 0:
-            # Turn towards the next heading while braking, so the heading is continuous.
-            w = np.arange(1, m + 1) / m
-            y[n - m:] = heads[idx] + w * wrap_angle(nxt - heads[idx])
+            # Turn towards the next heading while braking, so the heading is continuous; done
+            # by the time the next task's window starts (its lead samples belong to it).
+            stop = max(n - min(lead, n), 0)
+            start = max(stop - m, 0)
+            if stop > start:
+                w = np.arange(1, stop - start + 1) / (stop - start)
+                y[start:stop] = heads[idx] + w * wrap_angle(nxt - heads[idx])
+            y[stop:] = nxt
         yaw.append(y)
-        if s.task is not None:
-            windows.append(TaskWindow(s.task, veh.name, round(k0 * dt, 9), round((k0 + n) * dt, 9)))
         k0 += n
     last = segs[-1].profile.p1_enu_m if segs else veh.home_enu_m
     pos.append(np.asarray([last], dtype=float))

@@ -62,7 +62,7 @@ VISIT_MARGIN_FRACTION = 0.4
 #: Candidate grid points per axis of a target's area (boundaries included).
 TARGET_GRID = 5
 #: Candidate grid points per axis of a blade side's area (before the band filter).
-BLADE_GRID = 7
+BLADE_GRID = 5
 #: Among equally fast hold points prefer the one nearer the area centre: cost [s/m].
 CENTRE_PREFERENCE_S_PER_M = 1e-3
 #: Extra cost [s] of a straight candidate leg through an (inflated) obstacle in placement.
@@ -117,6 +117,14 @@ class Area:
     band: BladeBand | None = None
     keep_out: tuple[Box, ...] = ()
     grid: int = TARGET_GRID
+
+    def contains(self, p_enu_m: np.ndarray) -> np.ndarray:
+        """Whether each point of (n, 3) ``p_enu_m`` is in the region and the band (keep-out ignored)."""
+        p = np.asarray(p_enu_m, dtype=float).reshape(-1, 3)
+        ok = np.all((p >= np.asarray(self.region.lo) - 1e-9) & (p <= np.asarray(self.region.hi) + 1e-9), axis=1)
+        if self.band is not None:
+            ok &= self.band.slack_m(p) >= -1e-9
+        return np.asarray(ok)
 
     def candidates(self) -> np.ndarray:
         """(n, 3) candidate hold points [m; ENU] (cached; read-only), see :func:`area_candidates`."""
@@ -181,6 +189,9 @@ class Hold:
             during the task it moves slowly in a straight line (rest to rest)
             from ``point_enu_m`` to here, inside the area; None: it hovers
             at ``point_enu_m``.
+        arrive_credit: the end of the arrival leg that lies inside the area
+            counts towards the task time, so the vehicle hovers only for what
+            is missing (exclusive with ``exit_enu_m``).
     """
 
     task: str
@@ -189,6 +200,7 @@ class Hold:
     yaw_enu_rad: float | None
     area: Area | None = None
     exit_enu_m: Vec3 | None = None
+    arrive_credit: bool = False
 
     @property
     def end_enu_m(self) -> Vec3:
@@ -233,12 +245,17 @@ class Segment:
         task: the task done during it (None while flying).
         yaw_enu_rad: the heading to hold, or None for "along the motion"
             (or, when not moving, the previous heading).
+        lead_steps: for a task segment, how many intervals of the arrival
+            leg before it already count towards the task (the vehicle is
+            inside the task's area while braking into it); its window starts
+            that much earlier.
     """
 
     profile: GridProfile
     kind: SegmentKind
     task: str | None = None
     yaw_enu_rad: float | None = None
+    lead_steps: int = 0
 
     @property
     def n_steps(self) -> int:
@@ -358,6 +375,56 @@ def _pair_times(p: np.ndarray, q: np.ndarray, vehicle: Vehicle) -> np.ndarray:
     return np.asarray(np.where(inv_v * inv_v <= inv_a, 2.0 * np.sqrt(inv_a), coast))
 
 
+def _nearest_box_points(
+    alo: np.ndarray, ahi: np.ndarray, blo: np.ndarray, bhi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest points of two boxes, per axis (the overlap's middle where they overlap on an axis)."""
+    olo, ohi = np.maximum(alo, blo), np.minimum(ahi, bhi)
+    mid = (olo + ohi) / 2.0
+    a = np.where(olo <= ohi, mid, np.where(ahi < blo, ahi, alo))
+    b = np.where(olo <= ohi, mid, np.where(ahi < blo, blo, bhi))
+    return a, b
+
+
+def arrival_tail_times(
+    p_enu_m: np.ndarray, q_enu_m: np.ndarray, box: Box, vehicle: Vehicle
+) -> np.ndarray:
+    """(n, m) time [s] the rest-to-rest straight flight p[i] -> q[j] spends inside ``box`` before it stops.
+
+    ``q`` lies in the box (convex), so the flight is inside from where its
+    segment enters the box to its end. The path parameter's trapezoid
+    (limits ``v_s``, ``a_s`` as in :func:`planning.primitives.straight_line_times`)
+    covers the last fraction ``delta`` of the way in ``sqrt(2 delta / a_s)``
+    while braking, plus ``(delta - d_a) / v_peak`` at the peak speed, etc.
+    Continuous time; the seed counts the actual samples.
+    """
+    p = np.asarray(p_enu_m, dtype=float)[:, None, :]
+    q = np.asarray(q_enu_m, dtype=float)[None, :, :]
+    d = q - p
+    lo, hi = np.asarray(box.lo, dtype=float), np.asarray(box.hi, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        enter = np.where(p < lo, (lo - p) / d, np.where(p > hi, (hi - p) / d, 0.0))
+    sigma = np.clip(np.max(np.nan_to_num(enter, nan=0.0, posinf=1.0, neginf=0.0), axis=2), 0.0, 1.0)
+    delta = 1.0 - sigma
+    ad = np.abs(d)
+    inv_v = np.max(ad / np.asarray(vehicle.max_velocity_mps, dtype=float), axis=2)
+    inv_a = np.max(ad / np.asarray(vehicle.max_acceleration_mps2, dtype=float), axis=2)
+    moving = inv_a > 1e-12
+    a_s = np.where(moving, 1.0 / np.where(moving, inv_a, 1.0), 1.0)
+    v_s = np.where(inv_v > 1e-12, 1.0 / np.where(inv_v > 1e-12, inv_v, 1.0), np.inf)
+    v_peak = np.minimum(v_s, np.sqrt(a_s))
+    d_a = v_peak * v_peak / (2.0 * a_s)
+    t_a = v_peak / a_s
+    total = 2.0 * t_a + (1.0 - 2.0 * d_a) / v_peak
+    t = np.where(
+        delta <= d_a,
+        np.sqrt(2.0 * delta / a_s),
+        np.where(delta <= 1.0 - d_a, t_a + (delta - d_a) / v_peak,
+                 total - np.sqrt(np.maximum(2.0 * (1.0 - delta) / a_s, 0.0))),
+    )
+    return np.asarray(np.where(moving, t, 0.0))
+
+
 def _hold_spot(hold: Hold) -> Spot:
     return hold.area if hold.area is not None else hold.point_enu_m
 
@@ -392,6 +459,7 @@ class FlightModel:
         self._flights: dict[tuple[str, Vec3, Vec3], tuple[Segment, ...]] = {}
         self._visits: dict[tuple[str, Visit], tuple[Segment, ...]] = {}
         self._links: dict[tuple[str, Spot, Spot], tuple[Vec3, Vec3]] = {}
+        self._moves: dict[tuple[Vec3, Vec3, Spot, int], np.ndarray] = {}
 
     def visits(self, blade_nodes: BladeNodes = BladeNodes.PER_BLADE) -> tuple[Visit, ...]:
         """:func:`scenario_visits` with this model's obstacle margin."""
@@ -456,11 +524,12 @@ class FlightModel:
         banded_src = isinstance(src, Area) and src.band is not None
         banded_dst = isinstance(dst, Area) and dst.band is not None
         if banded_src and banded_dst:
+            # Two blade areas (sides of one blade): the boxes' nearest points, snapped to candidates.
+            (alo, ahi), (blo, bhi) = _spot_box(src), _spot_box(dst)
+            a, b = _nearest_box_points(alo, ahi, blo, bhi)
             p, q = _spot_points(src), _spot_points(dst)
-            cost = (straight_line_times(p, q, vehicle.max_velocity_mps, vehicle.max_acceleration_mps2)
-                    + _centre_cost(src)[:, None] + _centre_cost(dst)[None, :])
-            i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
-            out = (_vec(p[i]), _vec(q[j]))
+            out = (_vec(p[int(np.argmin(np.linalg.norm(p - a, axis=1)))]),
+                   _vec(q[int(np.argmin(np.linalg.norm(q - b, axis=1)))]))
         elif banded_src or banded_dst:
             band_spot, other = (src, dst) if banded_src else (dst, src)
             pts = _spot_points(band_spot)
@@ -471,10 +540,7 @@ class FlightModel:
             out = (_vec(pts[k]), _vec(proj[k])) if banded_src else (_vec(proj[k]), _vec(pts[k]))
         else:
             (alo, ahi), (blo, bhi) = _spot_box(src), _spot_box(dst)
-            olo, ohi = np.maximum(alo, blo), np.minimum(ahi, bhi)
-            mid = (olo + ohi) / 2.0
-            a = np.where(olo <= ohi, mid, np.where(ahi < blo, ahi, alo))
-            b = np.where(olo <= ohi, mid, np.where(ahi < blo, blo, bhi))
+            a, b = _nearest_box_points(alo, ahi, blo, bhi)
             out = (_vec(a), _vec(b))
         self._links[key] = out
         return out
@@ -502,46 +568,75 @@ class FlightModel:
         return n
 
     def _move_ok(self, hold: Hold, pts: np.ndarray, vehicle: Vehicle) -> np.ndarray:
-        """(n, n) whether the vehicle can move from ``pts[i]`` to ``pts[j]`` while doing ``hold``.
+        """(n, n) whether the vehicle can move from ``pts[i]`` to ``pts[j]`` while doing ``hold`` (cached).
 
         The move is rest to rest in a straight line and must fit the task time
         with two sampling intervals to spare (grid snapping); for a blade
         side, points along it must also stay in the band.
         """
-        budget = self.steps(hold.min_duration_s) * self.dt_s - 2.0 * self.dt_s
+        n_steps = self.steps(hold.min_duration_s)
+        key = (vehicle.max_velocity_mps, vehicle.max_acceleration_mps2, _hold_spot(hold), n_steps)
+        hit = self._moves.get(key)
+        if hit is not None:
+            return hit
+        budget = (n_steps - 2) * self.dt_s
         ok = straight_line_times(pts, pts, vehicle.max_velocity_mps, vehicle.max_acceleration_mps2) <= budget
         np.fill_diagonal(ok, True)
         band = hold.area.band if hold.area is not None else None
         if band is not None:
+            ii, jj = np.nonzero(ok)
+            good = np.ones(ii.shape[0], dtype=bool)
             for w in (0.25, 0.5, 0.75):
-                mid = ((1.0 - w) * pts[:, None, :] + w * pts[None, :, :]).reshape(-1, 3)
-                ok &= (band.slack_m(mid) >= 0.0).reshape(ok.shape)
+                good &= band.slack_m((1.0 - w) * pts[ii] + w * pts[jj]) >= 0.0
+            ok[ii[~good], jj[~good]] = False
+        self._moves[key] = ok
         return ok
 
     def place(self, vehicle: Vehicle, visits: Sequence[Visit]) -> tuple[Visit, ...]:
         """The visits of one route (home, visits, home) with every hold placed for speed.
 
-        Each hold has an entry and an exit point in its area; during the task
-        the vehicle moves slowly from one to the other (:meth:`_move_ok`), so
-        a hold also carries it towards the next task. Dynamic programming
-        over the layers of candidate points (entry and exit of every hold,
-        the home at both ends) minimises the sum of rest-to-rest straight
-        flight times (a leg through an obstacle is penalised; the seed routes
-        around it), preferring points near the area centres among equally fast
-        ones. Blade holds face the blade from their entry point.
+        A hold is done in one of two ways, whichever is faster in the route:
+
+        * *arrival credit*: the vehicle stops at a point of the area; the end
+          of its arrival leg inside the area counts towards the task time
+          (:func:`arrival_tail_times`) and it hovers only for the rest;
+        * *moving hold*: it stops at an entry point and, during the task,
+          moves slowly to an exit point of the area (:meth:`_move_ok`), which
+          carries it towards the next task.
+
+        Dynamic programming over layers of candidate points (entry, in both
+        ways, and exit of every hold; the home at both ends) minimises the
+        route time (rest-to-rest straight flights, where a leg through an
+        obstacle is penalised since the seed has to route around it, plus the
+        hover times), preferring points near the area centres among equally
+        fast ones. Blade holds face the blade from their entry point.
         """
         holds = [h for v in visits for h in v.pieces]
         if not holds:
             return tuple(visits)
         home = np.asarray([vehicle.home_enu_m], dtype=float)
         layers: list[np.ndarray] = [home]
-        steps: list[np.ndarray] = []  # cost matrices between consecutive layers
+        steps: list[np.ndarray] = []  # cost matrices [s] between consecutive layers
+        sizes: list[int] = []
         for h in holds:
-            pts = _spot_points(_hold_spot(h))
-            pref = _centre_cost(_hold_spot(h))
-            steps.append(self._leg_cost(layers[-1], pts, vehicle) + pref[None, :])
-            layers.append(pts)
-            steps.append(np.where(self._move_ok(h, pts, vehicle), 0.0, np.inf) + pref[None, :])
+            spot = _hold_spot(h)
+            pts = _spot_points(spot)
+            n = pts.shape[0]
+            sizes.append(n)
+            pref = _centre_cost(spot)
+            t_task = self.steps(h.min_duration_s) * self.dt_s
+            leg = self._leg_cost(layers[-1], pts, vehicle)
+            if isinstance(spot, Area):
+                tail = arrival_tail_times(layers[-1], pts, spot.region, vehicle)
+                credit = leg + np.maximum(t_task - tail + self.dt_s, 0.0)
+            else:
+                credit = leg + t_task
+            steps.append(np.hstack([credit, leg + t_task]) + np.concatenate([pref, pref])[None, :])
+            layers.append(np.vstack([pts, pts]))
+            stay = np.full((n, n), np.inf)
+            np.fill_diagonal(stay, 0.0)
+            move = np.where(self._move_ok(h, pts, vehicle), 0.0, np.inf)
+            steps.append(np.vstack([stay, move]))
             layers.append(pts)
         steps.append(self._leg_cost(layers[-1], home, vehicle))
         layers.append(home)
@@ -555,41 +650,61 @@ class FlightModel:
         for k in range(len(steps) - 1, -1, -1):
             idx.append(int(back[k][idx[-1]]))
         idx.reverse()
-        chosen = [_vec(layers[k][idx[k]]) for k in range(len(layers))]
         out: list[Visit] = []
         k = 1
+        h_no = 0
         for v in visits:
             pieces = []
             for h in v.pieces:
-                p, x = chosen[k], chosen[k + 1]
+                e_idx = idx[k]
+                credit_mode = e_idx < sizes[h_no]
+                p = _vec(layers[k][e_idx])
+                x = _vec(layers[k + 1][idx[k + 1]])
                 k += 2
+                h_no += 1
                 yaw = h.yaw_enu_rad
                 if h.area is not None and h.area.band is not None:
                     yaw = h.area.band.facing_yaw(p)
-                pieces.append(replace(h, point_enu_m=p, yaw_enu_rad=yaw, exit_enu_m=None if x == p else x))
+                pieces.append(replace(h, point_enu_m=p, yaw_enu_rad=yaw,
+                                      exit_enu_m=None if credit_mode or x == p else x,
+                                      arrive_credit=credit_mode and h.area is not None))
             out.append(replace(v, pieces=tuple(pieces)))
         return tuple(out)
 
     # ------------------------------------------------------------------ timelines
 
+    def _hold_segment(self, piece: Hold, vehicle: Vehicle, arrival: Segment | None) -> Segment:
+        """The task segment of a hold; ``arrival`` is the flight leg just before it, if any."""
+        n = self.steps(piece.min_duration_s)
+        if piece.exit_enu_m is not None and piece.exit_enu_m != piece.point_enu_m:
+            prof = grid_profile(piece.point_enu_m, piece.exit_enu_m, vehicle.max_velocity_mps,
+                                vehicle.max_acceleration_mps2, self.dt_s, min_steps=n)
+            return Segment(prof, SegmentKind.HOLD, piece.task, piece.yaw_enu_rad)
+        lead = 0
+        if (piece.arrive_credit and piece.area is not None and arrival is not None
+                and arrival.kind is SegmentKind.FLY and arrival.profile.p1_enu_m == piece.point_enu_m):
+            pos = arrival.profile.sample()[0]
+            inside = piece.area.contains(pos)[::-1]  # from the arrival backwards
+            run = int(np.argmin(inside)) if not np.all(inside) else inside.shape[0]
+            lead = min(max(run - 1, 0), n)  # intervals inside before the stop
+        prof = GridProfile(piece.point_enu_m, piece.point_enu_m, n - lead, 0, self.dt_s)
+        return Segment(prof, SegmentKind.HOLD, piece.task, piece.yaw_enu_rad, lead_steps=lead)
+
     def visit_segments(self, visit: Visit, vehicle: Vehicle) -> tuple[Segment, ...]:
-        """The vehicle's timeline inside a visit at its hold points (minimum durations)."""
+        """The vehicle's timeline inside a visit at its hold points (minimum durations).
+
+        The first hold gets no arrival credit here (its arrival is outside the
+        visit); :meth:`timeline` gives it.
+        """
         key = (vehicle.name, visit)
         cached = self._visits.get(key)
         if cached is not None:
             return cached
         segs: list[Segment] = []
         for piece in visit.pieces:
-            n = self.steps(piece.min_duration_s)
-            if piece.exit_enu_m is None or piece.exit_enu_m == piece.point_enu_m:
-                prof = GridProfile(piece.point_enu_m, piece.point_enu_m, n, 0, self.dt_s)
-            else:
-                prof = grid_profile(piece.point_enu_m, piece.exit_enu_m, vehicle.max_velocity_mps,
-                                    vehicle.max_acceleration_mps2, self.dt_s, min_steps=n)
-            seg = Segment(prof, SegmentKind.HOLD, piece.task, piece.yaw_enu_rad)
             if segs:
-                segs.extend(self.flight(segs[-1].profile.p1_enu_m, seg.profile.p0_enu_m, vehicle))
-            segs.append(seg)
+                segs.extend(self.flight(segs[-1].profile.p1_enu_m, piece.point_enu_m, vehicle))
+            segs.append(self._hold_segment(piece, vehicle, segs[-1] if segs else None))
         out = tuple(segs)
         self._visits[key] = out
         return out
@@ -599,10 +714,12 @@ class FlightModel:
         segs: list[Segment] = []
         here = vehicle.home_enu_m
         for visit in visits:
-            inner = self.visit_segments(visit, vehicle)
-            segs.extend(self.flight(here, inner[0].profile.p0_enu_m, vehicle))
-            segs.extend(inner)
-            here = inner[-1].profile.p1_enu_m
+            for piece in visit.pieces:
+                segs.extend(self.flight(here, piece.point_enu_m, vehicle))
+                arrival = segs[-1] if segs else None
+                seg = self._hold_segment(piece, vehicle, arrival)
+                segs.append(seg)
+                here = seg.profile.p1_enu_m
         if visits:
             segs.extend(self.flight(here, vehicle.home_enu_m, vehicle))
         return segs
