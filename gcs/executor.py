@@ -433,6 +433,7 @@ class MissionExecutor:
             return self._finish(FlightEnd.PREFLIGHT_FAILED, f"{len(exc.failures)} pre-flight check(s) failed: " + "; ".join(exc.failures))
         self.event("pre-flight checks passed for " + ", ".join(self.runs))
         if opts.replan and opts.warm_up_replanners and self.replanners:
+            self.phase = "warm-up"
             self.warm_up()
         self._start_streaming()
         self.phase = "take-off"
@@ -458,6 +459,8 @@ class MissionExecutor:
         return self._finish(end, why)
 
     def _abort(self, end: FlightEnd, why: str) -> FlightOutcome:
+        if self.phase in ("connecting", "pre-flight", "warm-up"):
+            return self._finish(end, f"{why} before take-off; nothing was armed")
         try:
             self._safe_land(why)
         except KeyboardInterrupt:

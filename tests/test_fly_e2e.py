@@ -123,6 +123,36 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     assert "replan/uav1/0" in recorded_entities(f.files.recording)
 
 
+class _BrokenReplanner:
+    """A replanner with a bug: it raises on every call after the warm-up."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def replan(self, t_event_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> Any:
+        self.calls += 1
+        if self.calls > 2:  # the two warm-up solves pass
+            raise ZeroDivisionError("replanner bug")
+        from planning.replanner import ReplanResult, ReplanStatus
+
+        return ReplanResult(ReplanStatus.INFEASIBLE, "uav1", t_event_s, float("nan"), None, None, 0.0, 0)
+
+
+def test_a_replanner_exception_does_not_crash_the_flight(tmp_path: Path, single: Mission) -> None:
+    broken = _BrokenReplanner()
+    m = dataclasses.replace(single, replanners={"uav1": broken})  # type: ignore[dict-item]
+    first = min(single.plan.vehicles["uav1"].tasks, key=lambda w: w.start_s)
+    f = fly(tmp_path, m, gusts=[("uav1", first.end_s + 0.1, (-4.0, 4.0, 0.0), 0.6)])
+    assert broken.calls > 2, "the gust should have triggered a replan"
+    assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
+    assert f.data.replans and f.data.replans[0].status == "error"
+    assert "ZeroDivisionError: replanner bug" in f.data.replans[0].message
+    texts = [t for _, _, t in f.data.events]
+    assert any("uav1: no safe replan (error: ZeroDivisionError" in t and "holds" in t for t in texts), texts
+    assert f.armed_at_end == {"uav1": False}
+    assert f.data.end_reason == "completed"
+
+
 # ---------------------------------------------------------------------------- (c)
 def test_blackout_lets_the_vehicles_own_failsafe_act_and_lands_the_others(tmp_path: Path, two: Mission) -> None:
     opts = FlyOptions(land_timeout_s=12.0, hold_before_land_s=0.5)
