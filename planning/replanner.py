@@ -86,6 +86,10 @@ class ReplanOptions:
         deviation_weight: weight of the deviation from the reference path
             sum h |p - ref|^2 (the plan, shifted by the fading offset).
         margin_weight: reward per metre of common safety margin [1/m].
+        knot_spacing_s: spacing of the optimisation knots [s], rounded to a
+            whole number m of plan steps; with m > 1 the acceleration is held
+            over m steps and the constraints between knots are covered by
+            tightening (every plan sample is still checked on the result).
         obstacle_rows: obstacles constrained per knot, the nearest to the
             reference path (the others are checked on the result).
         margin_cap_m: margin beyond which only effort counts [m]; None means
@@ -104,6 +108,7 @@ class ReplanOptions:
     margin_weight: float = 100.0
     margin_cap_m: float | None = None
     obstacle_rows: int = 3
+    knot_spacing_s: float = 0.1
     min_margin_m: float = 0.0
     prebuild: bool = True
 
@@ -189,7 +194,8 @@ class Replanner:
         self._regions = _task_regions(scenario)
         self._n_obstacle_rows = min(len(scenario.obstacles), self.options.obstacle_rows)
         n_total = self._traj.t_s.shape[0] - 1
-        self._buckets = _bucket_sizes(n_total)
+        self._block = max(1, int(round(self.options.knot_spacing_s / plan.dt_s)))
+        self._buckets = _bucket_sizes(-(-n_total // self._block))
         self._weights = ProblemWeights(
             self.options.effort_weight, self.options.deviation_weight, self.options.margin_weight
         )
@@ -318,8 +324,18 @@ class Replanner:
         k_rejoin = self._rejoin_index(t_rejoin)
         if k_rejoin < k_first:
             return _Failure("the rejoin sample is not after t_event", 0.0, False)
-        t_knots = np.concatenate([[t_event], t_grid[k_first : k_rejoin + 1]])
+        t_fine = np.concatenate([[t_event], t_grid[k_first : k_rejoin + 1]])
+        n_fine = t_fine.shape[0] - 1
+        # Optimisation knots: every m-th fine knot counted back from the rejoin
+        # (acceleration held over m plan steps), plus t_event.
+        m = self._block
+        cidx = np.concatenate([[0], np.arange(n_fine, 0, -m)[::-1]])
+        t_knots = t_fine[cidx]
         n_win = t_knots.shape[0] - 1
+        # Between optimisation knots a sample strays from the chord by at most
+        # |a|max tau^2 / 8: convex constraints are tightened by that much.
+        block_s = float(np.max(np.diff(t_knots)))
+        slack = float(np.linalg.norm(self._amax)) * block_s**2 / 8 if m > 1 else 0.0
         n = next((b for b in self._buckets if b >= n_win), None)
         if n is None:
             return _Failure(f"the window of {n_win} steps exceeds the plan", 0.0, False)
@@ -360,19 +376,22 @@ class Replanner:
         # Task requirements inside the window: stay in the task's box over its
         # (possibly delayed) window.
         for d in dwells:
-            inside = (t_knots >= d.start_s - 1e-9) & (t_knots <= d.end_s + 1e-9)
+            # Widened by one block: the samples of the dwell between knots then
+            # lie between two constrained knots.
+            widen = (m - 1) * self.plan.dt_s + 1e-9
+            inside = (t_knots >= d.start_s - widen) & (t_knots <= d.end_s + widen)
             inside[0] = inside[-1] = False
             idx = np.nonzero(inside)[0]
-            pos_lo[idx] = np.maximum(pos_lo[idx], d.lo + _TIGHTEN_M)
-            pos_hi[idx] = np.minimum(pos_hi[idx], d.hi - _TIGHTEN_M)
+            pos_lo[idx] = np.maximum(pos_lo[idx], d.lo + _TIGHTEN_M + slack)
+            pos_hi[idx] = np.minimum(pos_hi[idx], d.hi - _TIGHTEN_M - slack)
         if np.any(pos_lo > pos_hi):
             return _Failure("the task schedule asks for two regions at once", 0.0, False)
 
         inner = np.zeros(n + 1, dtype=bool)
         inner[1:n_win] = True
         ws = sc.workspace
-        ws_lo = np.asarray(ws.lo, dtype=float) + _TIGHTEN_M
-        ws_hi = np.asarray(ws.hi, dtype=float) - _TIGHTEN_M
+        ws_lo = np.asarray(ws.lo, dtype=float) + _TIGHTEN_M + slack
+        ws_hi = np.asarray(ws.hi, dtype=float) - _TIGHTEN_M - slack
         pos_lo[1:n] = np.maximum(pos_lo[1:n], ws_lo)
         pos_hi[1:n] = np.minimum(pos_hi[1:n], ws_hi)
         if np.any(pos_lo > pos_hi):
@@ -406,7 +425,7 @@ class Replanner:
             sep_offset[o, : n_win + 1] = np.where(inner[: n_win + 1], off, -inf)
 
         cap = opts.margin_cap_m if opts.margin_cap_m is not None else sc.safety.robustness_margin
-        floor = opts.min_margin_m + _TIGHTEN_M
+        floor = opts.min_margin_m + _TIGHTEN_M + slack
         cap = max(cap, floor)
         inputs = ProblemInputs(
             h_s=h, ref_enu_m=ref, guess_pos_enu_m=ref, guess_vel_enu_mps=guess_vel,
@@ -421,17 +440,23 @@ class Replanner:
             why = "IPOPT ran out of time" if sol.timed_out else _explain(sol.status)
             return _Failure(f"{why} ({sol.status}, {sol.iterations} iterations)", sol.solve_time_s, sol.timed_out)
 
-        acc = _exact_rejoin(sol.acc_enu_mps2[:n_win], h[:n_win], p0, v0, p_end, v_end)
-        pos, vel = _integrate(acc, h[:n_win], p0, v0)
+        # Back on the plan's grid: each fine step holds its block's acceleration.
+        h_fine = np.diff(t_fine)
+        block_of = np.searchsorted(cidx, np.arange(n_fine), side="right") - 1
+        acc = _exact_rejoin(sol.acc_enu_mps2[:n_win][block_of], h_fine, p0, v0, p_end, v_end)
+        pos, vel = _integrate(acc, h_fine, p0, v0)
         pos[-1], vel[-1] = p_end, v_end  # equal to round-off; make the splice bit-exact
+        if m > 1:
+            other_pos = {k: _states_at(other_trajs[k], t_fine)[0] for k in other_pos}
+            plan_yaw = _states_at(tr, t_fine)[2]
 
         problems = _check_limits(vel, acc, vmax, amax)
         margins = _margins(name, pos, ws.lo, ws.hi, sc.obstacles, other_pos, gamma)
         inner_margins = _margins(name, pos[1:-1], ws.lo, ws.hi, sc.obstacles,
-                                 {k: v[1:-1] for k, v in other_pos.items()}, gamma) if n_win > 1 else {}
-        for req, m in inner_margins.items():
-            if m < opts.min_margin_m - CHECK_TOLERANCE:
-                problems.append(f"{req} margin {m:.3g} m")
+                                 {k: v[1:-1] for k, v in other_pos.items()}, gamma) if n_fine > 1 else {}
+        for req, rho in inner_margins.items():
+            if rho < opts.min_margin_m - CHECK_TOLERANCE:
+                problems.append(f"{req} margin {rho:.3g} m")
         if problems:
             return _Failure("the solution fails the independent check: " + ", ".join(problems),
                             sol.solve_time_s, False)
@@ -439,12 +464,12 @@ class Replanner:
         acc_knots = np.vstack([acc, tr.acceleration_enu_mps2[k_rejoin][None, :]])
         yaw = plan_yaw.copy()
         yaw[-1] = tr.yaw_enu_rad[k_rejoin]
-        window = Trajectory(t_knots, pos, vel, acc_knots, yaw)
+        window = Trajectory(t_fine, pos, vel, acc_knots, yaw)
         spliced = _splice(tr, window)
-        msg = (f"{name}: rejoins the plan at t={t_knots[-1]:g} s after {n_win} steps "
+        msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
                f"from t={t_event:g} s; safety margin {sol.margin_m:.3g} m{_delay_text(dwells)}")
         return ReplanResult(
-            ReplanStatus.OK, name, t_event, float(t_knots[-1]), window, spliced, sol.solve_time_s, 1,
+            ReplanStatus.OK, name, t_event, float(t_fine[-1]), window, spliced, sol.solve_time_s, 1,
             margins, sol.margin_m, msg,
             task_windows=tuple(TaskWindow(d.task, name, d.start_s, d.end_s) for d in dwells),
             task_delays_s={d.task: d.delay_s for d in dwells},

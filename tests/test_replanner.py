@@ -31,6 +31,12 @@ VMAX_REPLAN = (2.0, 2.0, 1.5)
 AMAX_REPLAN = (4.0, 4.0, 3.0)
 #: Generous, so that a loaded test machine does not turn an answer into TIMEOUT.
 OPTS = ReplanOptions(time_budget_s=5.0, prebuild=False)
+#: Optimisation knots on every plan sample (m = 1) and every second one (m = 2).
+SPACINGS = pytest.mark.parametrize("spacing_s", [DT, 2 * DT])
+
+
+def _opts(spacing_s: float) -> ReplanOptions:
+    return ReplanOptions(time_budget_s=5.0, prebuild=False, knot_spacing_s=spacing_s)
 
 
 def _integrate(p0: np.ndarray, acc: np.ndarray, dt: float) -> Trajectory:
@@ -124,9 +130,10 @@ def _check_window(scenario: Scenario, plan: Plan, result, p0: np.ndarray, v0: np
                                   base.position_enu_m[base.t_s > result.rejoin_time_s + 1e-9])
 
 
-def test_displaced_state_rejoins_plan_exactly_within_relaxed_limits() -> None:
+@SPACINGS
+def test_displaced_state_rejoins_plan_exactly_within_relaxed_limits(spacing_s: float) -> None:
     scenario, plan = _world()
-    rp = Replanner(scenario, plan, "uav1", options=OPTS)
+    rp = Replanner(scenario, plan, "uav1", options=_opts(spacing_s))
     base = plan.vehicles["uav1"].trajectory
     t_event = 2.05  # between two samples: the first step is shorter than dt
     s = base.sample(t_event)
@@ -140,7 +147,8 @@ def test_displaced_state_rejoins_plan_exactly_within_relaxed_limits() -> None:
     assert r.solve_time_s > 0
 
 
-def test_keeps_out_of_an_obstacle_between_the_state_and_the_plan() -> None:
+@SPACINGS
+def test_keeps_out_of_an_obstacle_between_the_state_and_the_plan(spacing_s: float) -> None:
     # A wall across the direct way back (y from 2.0 to 2.6 over x 2.4..4.0, full height).
     wall = Box("wall", (2.4, 2.0, 0.0), (4.0, 2.6, 5.0))
     scenario, plan = _world(obstacles=(wall,))
@@ -149,7 +157,7 @@ def test_keeps_out_of_an_obstacle_between_the_state_and_the_plan() -> None:
     s = base.sample(t_event)
     p0 = np.array(s.position_enu_m) + np.array([0.5, -1.5, 0.0])  # (3.5, 1.5, 2): south of the wall
     v0 = np.array(s.velocity_enu_mps)
-    r = Replanner(scenario, plan, "uav1", options=OPTS).replan(t_event, p0, v0)
+    r = Replanner(scenario, plan, "uav1", options=_opts(spacing_s)).replan(t_event, p0, v0)
     _check_window(scenario, plan, r, p0, v0)
     assert r.margins["obstacles:uav1"] >= 0
     # Independent check: every knot outside the wall's box.
@@ -158,7 +166,8 @@ def test_keeps_out_of_an_obstacle_between_the_state_and_the_plan() -> None:
     assert np.all(outside >= -1e-9)
 
 
-def test_keeps_separation_from_another_vehicle_parked_on_the_way_back() -> None:
+@SPACINGS
+def test_keeps_separation_from_another_vehicle_parked_on_the_way_back(spacing_s: float) -> None:
     base = _line_plan()
     t_event = 2.0
     s = base.sample(t_event)
@@ -167,7 +176,7 @@ def test_keeps_separation_from_another_vehicle_parked_on_the_way_back() -> None:
     other = (float(s.position_enu_m[0]) + 1.0, 2.3, 2.0)
     scenario, plan = _world(other_at=other)
     v0 = np.array(s.velocity_enu_mps)
-    r = Replanner(scenario, plan, "uav1", options=OPTS).replan(t_event, p0, v0)
+    r = Replanner(scenario, plan, "uav1", options=_opts(spacing_s)).replan(t_event, p0, v0)
     _check_window(scenario, plan, r, p0, v0)
     d = np.linalg.norm(r.trajectory.position_enu_m - np.asarray(other), axis=1)
     assert d.min() >= GAMMA - 1e-9
@@ -204,13 +213,14 @@ def test_tiny_time_budget_times_out() -> None:
     assert "time" in r.message
 
 
-def test_late_task_is_done_late_when_its_window_cannot_be_met() -> None:
+@SPACINGS
+def test_late_task_is_done_late_when_its_window_cannot_be_met(spacing_s: float) -> None:
     scenario, plan = _world()
     base = plan.vehicles["uav1"].trajectory
     # Pushed far back 0.4 s before the T1 dwell: it cannot be in T1 at t=10.
     s = base.sample(9.6)
     p0 = np.array(s.position_enu_m) + np.array([-1.5, 0.0, 0.0])
-    r = Replanner(scenario, plan, "uav1", options=OPTS).replan(9.6, p0, np.zeros(3))
+    r = Replanner(scenario, plan, "uav1", options=_opts(spacing_s)).replan(9.6, p0, np.zeros(3))
     _check_window(scenario, plan, r, p0, np.zeros(3))
     assert r.rejoin_time_s == pytest.approx(HORIZON)
     assert r.task_delays_s["target:T1"] > 0
