@@ -44,6 +44,7 @@ from planning.errors import PlanningError
 from planning.headings import plan_headings
 from planning.mission import evaluate
 from planning.plan import VehiclePlan
+from planning.tasks import TaskWindow
 from planning.scenario import Scenario
 from planning.trajectory import Trajectory
 from planning.transcription import FleetTranscription, build_fleet, dynamics_defect, dynamics_matrix
@@ -62,6 +63,10 @@ FAR_MARGIN_M = 3.0
 SEPARATION_SCREEN_M = 2.0
 #: A sample without a separation row within this of binding triggers a re-solve [m].
 SEPARATION_ACTIVE_M = 0.1
+#: A stretched seed arrives home this long before the horizon [s].
+HOME_RESERVE_S = 0.5
+#: At most this time stretch of the seed.
+MAX_STRETCH = 2.0
 #: Re-solves allowed when skipped separation samples come close.
 MAX_SEPARATION_ROUNDS = 3
 
@@ -250,6 +255,44 @@ def _seed_is_admissible(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> 
                 or np.max(np.abs(tr.velocity_enu_mps[-1])) > 1e-9):
             return False
     return True
+
+
+def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[str, VehiclePlan]:
+    """The seed slowed down in time so that each vehicle's tour uses the whole horizon.
+
+    A seed that finishes early (its slack spent hovering at home) fixes task
+    windows right after the fastest possible arrivals, where the vehicle can
+    barely reach the inside of the task region; stage 1 then cannot do better
+    than the seed's own dwell margin. Stretching time by ``s >= 1`` (positions
+    resampled at ``t / s``, velocities divided by ``s``, accelerations by
+    ``s^2``, so the limits still hold) moves every window later by the same
+    factor and leaves time to fly into the middle of each task. The vehicle
+    is kept to arrive home :data:`HOME_RESERVE_S` before the end.
+    """
+    horizon = scenario.timing.horizon_s
+    out: dict[str, VehiclePlan] = {}
+    for veh in scenario.vehicles:
+        vp = seed[veh.name]
+        tr = vp.trajectory
+        home = np.asarray(veh.home_enu_m)
+        at_home = np.max(np.abs(tr.position_enu_m - home), axis=1) <= 0.5 * veh.home_radius_m
+        stays = np.flip(np.cumprod(np.flip(at_home)).astype(bool))
+        k_home = int(np.argmax(stays)) if np.any(stays) else tr.t_s.size - 1
+        t_home = float(tr.t_s[k_home])
+        factor = (horizon - HOME_RESERVE_S) / t_home if t_home > 0 else 1.0
+        if factor <= 1.0 + 1e-6:
+            out[veh.name] = vp
+            continue
+        factor = min(factor, MAX_STRETCH)
+        samples = [tr.sample(float(t) / factor) for t in tr.t_s]
+        pos = np.array([sm.position_enu_m for sm in samples])
+        vel = np.array([sm.velocity_enu_mps for sm in samples]) / factor
+        acc = np.array([sm.acceleration_enu_mps2 for sm in samples]) / factor**2
+        vel[-1] = 0.0
+        windows = tuple(TaskWindow(w.task, w.vehicle, w.start_s * factor, min(horizon, w.end_s * factor))
+                        for w in vp.tasks)
+        out[veh.name] = VehiclePlan(Trajectory(tr.t_s, pos, vel, acc, tr.yaw_enu_rad), windows)
+    return out
 
 
 def _check_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> None:
@@ -470,8 +513,8 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
     Raises:
         PlanningError: the seed does not cover every vehicle on the scenario grid.
     """
-    plans, report, bounds, x, fleet = optimize_epigraph(scenario, seed, options=options, progress=progress,
-                                                        timer=timer)
+    plans, report, bounds, x, fleet = optimize_epigraph(scenario, stretch_seed(scenario, seed), options=options,
+                                                        progress=progress, timer=timer)
     stages = [report]
     final_status = report.status
     final_objective = report.objective
