@@ -44,8 +44,8 @@ from planning.errors import PlanningError
 from planning.headings import plan_headings
 from planning.mission import evaluate
 from planning.plan import VehiclePlan
-from planning.tasks import TaskWindow
 from planning.scenario import Scenario
+from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
 from planning.transcription import FleetTranscription, build_fleet, dynamics_defect, dynamics_matrix
 
