@@ -29,6 +29,8 @@ class VehicleStatus:
     replans: int
     last_replan_ms: float | None
     battery_pct: float | None = None
+    #: Last replan: from the deviating sample to its first setpoint on the wire [ms].
+    last_latency_ms: float | None = None
 
 
 @dataclass(frozen=True)
@@ -99,7 +101,11 @@ class ConsoleView:
                 link = "LOST" if v.link_age_s > 1.5 else f"{v.link_age_s * 1000:.0f} ms"
                 err_style = "red" if v.error_m > self._threshold else "green"
                 err = f"[{err_style}]{v.error_m:.2f}[/{err_style}]" if math.isfinite(v.error_m) else "-"
-                rp = f"{v.replans}" + (f" ({v.last_replan_ms:.0f} ms)" if v.last_replan_ms is not None else "")
+                rp = f"{v.replans}"
+                if v.last_replan_ms is not None:
+                    lat = f", {v.last_latency_ms:.0f} ms to wire" if v.last_latency_ms is not None else ""
+                    rp += f" ({v.last_replan_ms:.0f} ms{lat})"
+
                 bat = f"{v.battery_pct:.0f}%" if v.battery_pct is not None else "-"
                 table.add_row(v.name, v.mode, "yes" if v.armed else "no", link, err, v.task or "-", rp, bat)
         return Group(table, Text("\n".join(events)))

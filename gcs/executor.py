@@ -146,6 +146,7 @@ class _VehicleRun:
     replans: int = 0
     last_replan_t: float = -math.inf
     last_replan_ms: float | None = None
+    last_latency_ms: float | None = None
     last_sample_s: float = -math.inf
     error_m: float = math.nan
     max_error_m: float = 0.0
@@ -605,6 +606,10 @@ class MissionExecutor:
                         "ERROR",
                     )
                     return FlightEnd.LINK_LOST, f"link to {name} lost"
+                bat = snap.battery.value.remaining_pct if snap.battery is not None else None
+                if bat is not None and 0 <= bat < opts.min_battery_pct / 2:
+                    self.event(f"{name}: battery {bat}% mid-mission (below {opts.min_battery_pct / 2:g}%)", "ERROR")
+                    return FlightEnd.CHECK_FAILED, f"{name} battery low ({bat}%)"
                 st = snap.status.value if snap.status is not None else None
                 if st is None or (st.armed and st.mode_name == r.offboard_mode_name) or t < 0.0:
                     r.out_of_mode_since_s = None
@@ -712,6 +717,7 @@ class MissionExecutor:
             r.holding = False
             r.retry_at_s = None
             r.last_replan_ms = compute_s * 1000.0
+            r.last_latency_ms = None if latency is None else latency * 1000.0
             lat = f", first new setpoint {latency * 1000:.0f} ms after the deviating sample" if latency is not None else ""
             self.event(f"{r.name}: replan accepted (compute {compute_s * 1000:.0f} ms{lat})")
         elif window is not None:
@@ -760,6 +766,7 @@ class MissionExecutor:
                 VehicleStatus(
                     name, st.mode_name if st else "?", bool(st and st.armed), snap.age_s("local_position"),
                     r.error_m, task, r.replans, r.last_replan_ms, float(bat) if bat is not None and bat >= 0 else None,
+                    r.last_latency_ms,
                 )
             )
         self.console.update(FleetStatus(t if math.isfinite(t) else 0.0, self.scenario.timing.horizon_s, self.phase, rows))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -94,12 +94,14 @@ def fly(
     on_tick: Callable[[float], None] | None = None,
     wait_disarmed_s: float = 0.0,
     speed: float = SPEED,
+    packet_loss: Mapping[str, tuple[float, float]] | None = None,
+    autopilot: Autopilot | None = None,
 ) -> Flown:
     """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it."""
     sc = m.scenario
     clock = MonotonicClock(speed)
     base = free_udp_base(len(sc.vehicles))
-    fleet = SimFleet(sim_scenario or sc, clock, base_port=base, gcs_port=None)
+    fleet = SimFleet(sim_scenario or sc, clock, autopilot=autopilot, base_port=base, gcs_port=None)
     files = FlightFiles.for_path(tmp / "f.flight.rrd")
     log = FlightLog(files.log, {"scenario": str(m.scenario_path), "plan": str(m.plan_path)})
     recorder = FlightRecorder(files.recording, sc)
@@ -112,9 +114,11 @@ def fly(
     outcome: FlightOutcome | None = None
     try:
         fleet.start(background=True)
+        for veh, (p_in, p_out) in (packet_loss or {}).items():
+            fleet.set_packet_loss(veh, p_in, p_out)
         watcher.start()
         for i, v in enumerate(sc.vehicles):
-            dialect = Dialect.ARDUPILOTMEGA if v.mavlink.autopilot is Autopilot.ARDUPILOT else Dialect.COMMON
+            dialect = Dialect.ARDUPILOTMEGA if (autopilot or v.mavlink.autopilot) is Autopilot.ARDUPILOT else Dialect.COMMON
             links[v.name] = VehicleLink(
                 f"udpin:127.0.0.1:{base + i}", clock=clock, target_system=v.mavlink.system_id, name=v.name, dialect=dialect
             ).start()

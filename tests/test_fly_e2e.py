@@ -28,6 +28,7 @@ from gcs.postflight import (
     spliced_reference,
 )
 from gcs.recording import recorded_entities
+from planning.scenario import Autopilot
 from tests.fly_support import ROOT, Mission, fly, mission
 from tests.sim_support import free_udp_base
 
@@ -83,6 +84,19 @@ def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_pa
     for e in ("scenario/workspace", "plan/uav1", "vehicles/uav1/position", "setpoints/uav1", "events",
               "robustness/workspace/uav1", "robustness/target/T1", "robustness/home/uav1"):
         assert e in entities, f"{e} missing from {sorted(entities)}"
+
+
+def test_ardupilot_with_packet_loss_flies_the_plan(tmp_path: Path, single: Mission) -> None:
+    # GUIDED + NAV_TAKEOFF instead of OFFBOARD, and a fifth of the packets lost both ways.
+    f = fly(tmp_path, single, autopilot=Autopilot.ARDUPILOT, packet_loss={"uav1": (0.2, 0.2)})
+    assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
+    assert "GUIDED" in f.modes["uav1"] and "LAND" in f.modes["uav1"]
+    assert f.post.verdict.satisfied, f.post.verdict.violated()
+    assert f.counters["uav1"]["lost_in"] > 0 and f.counters["uav1"]["lost_out"] > 0
+    # The simulated ArduCopter follows positions only (no velocity feedforward): it lags, within eta.
+    errors = _errors_from_log(f.data, single.plan.trajectories(), single.scenario.timing.horizon_s)["uav1"]
+    assert errors.max() < single.scenario.replan.threshold_m
+    assert f.armed_at_end == {"uav1": False}
 
 
 # ---------------------------------------------------------------------------- (b)
