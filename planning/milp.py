@@ -5,9 +5,12 @@ one node per pylon target and one node per blade (all its sides, done in a
 row by one vehicle; see :mod:`planning.visits`). Nodes are fully connected
 to each other and to every depot; depots are not connected to each other.
 Each vehicle has its own edge weights, because its limits differ: ``w[i, j | d]``
-is vehicle d's grid-snapped flight time from node i to node j (around the
-obstacles) plus the time it spends doing node j. A blade node comes in a few
-variants (side order, starting extreme point) of which exactly one is used.
+is vehicle d's grid-snapped flight time between the nearest points of the
+hold areas of nodes i and j (around the obstacles) plus the time it spends
+doing node j (see :mod:`planning.visits`: a task is done anywhere inside its
+shrunk box, so the true leg depends on the neighbours; the weights are
+estimates). A blade node comes in two variants (side order) of which exactly
+one is used.
 
 Binary ``z[i, j | d]`` selects edges. Constraints, as in (4b)-(4e):
 
@@ -33,8 +36,15 @@ for every vehicle -> re-solve (lazy constraints), up to ``max_iterations``;
 if subtours remain after that, they are spliced into their vehicle's route
 at the cheapest place (the paper's reconnection).
 
-The problem is built from sparse matrices (a handful of vector constraints),
-so cvxpy's canonicalisation stays in the milliseconds.
+Placement (:func:`assign_tasks`): after each solve the hold points of every
+route are placed for that route (:meth:`planning.visits.FlightModel.place`)
+and its true minimum duration computed; a vehicle whose true route overruns
+T_N gets its route bound lowered by the overrun and the MILP is solved again.
+
+The problem is built from sparse matrices stacked into three constraint
+blocks, so cvxpy's canonicalisation stays in the milliseconds. It is solved
+by HiGHS through SciPy (see :func:`_solver_args` for why not cvxpy's highspy
+interface).
 """
 
 from __future__ import annotations
@@ -44,6 +54,7 @@ import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import Any
 
 import cvxpy as cp
 import numpy as np
@@ -71,7 +82,7 @@ class RoutingSolution:
         routes: vehicle -> visit indices (0-based, i.e. matrix row - 1) in flying order.
         route_costs: vehicle -> route cost [s] (depot to depot).
         objective: the MILP objective value [s] (after reconnection: recomputed).
-        solve_time_s: HiGHS's own solve time, summed over iterations [s].
+        solve_time_s: the solver's time, summed over iterations [s] (see :func:`_solver_time`).
         iterations: number of MILP solves (1 = no subtour appeared).
         reconnected: whether leftover subtours were spliced in afterwards.
     """
@@ -204,9 +215,8 @@ def solve_routing(
             rhs = np.concatenate(ub_rhs + ([np.asarray(cut_rhs)] if cut_rows else []))
             cons.append(sp.vstack(blocks).tocsr() @ z <= rhs)
         prob = cp.Problem(cp.Minimize(goal), cons)
-        prob.solve(solver=cp.HIGHS, verbose=False, ignore_dpp=True, mip_rel_gap=mip_rel_gap)
-        if prob.solver_stats is not None and prob.solver_stats.solve_time is not None:
-            solve_time += float(prob.solver_stats.solve_time)
+        prob.solve(**_solver_args(mip_rel_gap))
+        solve_time += _solver_time(prob)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
             limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
             raise InfeasibleError(
@@ -251,6 +261,29 @@ def solve_routing(
         iterations=iterations,
         reconnected=reconnected,
     )
+
+
+def _solver_args(mip_rel_gap: float) -> dict[str, Any]:
+    """cvxpy solve arguments: HiGHS's MILP solver, through SciPy's build of it.
+
+    Why not ``solver=cp.HIGHS``? highspy prints a two-line banner to C-level
+    stdout from inside ``highspy.Highs()`` (the constructor registers its
+    callbacks, which logs the header) the first time a process creates one,
+    before cvxpy can pass ``output_flag``/``log_to_console``; no option or
+    environment variable prevents it. ``scipy.optimize.milp`` runs the same
+    HiGHS branch-and-cut with output off from the start.
+    """
+    return {"solver": cp.SCIPY, "ignore_dpp": True,
+            "scipy_options": {"method": "highs", "disp": False, "mip_rel_gap": mip_rel_gap}}
+
+
+def _solver_time(prob: cp.Problem) -> float:
+    """The solver's time [s] as cvxpy measured it (SciPy reports none itself: the call, with its interface)."""
+    stats = prob.solver_stats
+    if stats is not None and stats.solve_time is not None:
+        return float(stats.solve_time)
+    measured = getattr(prob, "_solve_time", None)
+    return float(measured) if measured is not None else 0.0
 
 
 def _route_limits(
@@ -356,7 +389,7 @@ class Assignment:
             those hold points (grid-snapped rest-to-rest flights plus the
             minimum task times): exactly the seed's minimum duration.
         objective: MILP objective [s] (on the MILP's edge estimates).
-        solve_time_s: HiGHS solve time summed over all MILP solves [s].
+        solve_time_s: solver time summed over all MILP solves [s].
         subtour_iterations: number of MILP solves.
         reconnected: whether leftover subtours were spliced in (paper's fallback).
     """

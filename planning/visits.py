@@ -60,9 +60,9 @@ MAX_VISIT_MARGIN_M = 0.25
 #: The margin never exceeds this fraction of the box's half-size on any axis.
 VISIT_MARGIN_FRACTION = 0.4
 #: Candidate grid points per axis of a target's area (boundaries included).
-TARGET_GRID = 5
+TARGET_GRID = 4
 #: Candidate grid points per axis of a blade side's area (before the band filter).
-BLADE_GRID = 5
+BLADE_GRID = 4
 #: Among equally fast hold points prefer the one nearer the area centre: cost [s/m].
 CENTRE_PREFERENCE_S_PER_M = 1e-3
 #: Extra cost [s] of a straight candidate leg through an (inflated) obstacle in placement.

@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from gcs.scenario_file import load_scenario
 from planning.errors import InfeasibleError
 from planning.milp import assign_tasks
+from planning.mission import requirement_robustness
+from planning.plan import VehiclePlan
 from planning.scenario import Scenario
 from planning.seed import seed_plan
 from planning.tasks import scenario_tasks
+from planning.visits import FlightModel
 from tests.milp_fixtures import blade_scenario, scenario, target, vehicle
 
 
@@ -23,10 +31,20 @@ def _two_drones() -> Scenario:
     )
 
 
+BUNDLED = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def _bundled(name: str) -> Scenario:
+    return load_scenario(BUNDLED / f"{name}.yaml")
+
+
 @pytest.mark.parametrize("make", [_two_drones, lambda: blade_scenario(40.0)])
 def test_seed_obeys_the_mission(make) -> None:  # type: ignore[no-untyped-def]
     sc = make()
-    plans = seed_plan(sc, assign_tasks(sc))
+    _check_seed(sc, seed_plan(sc, assign_tasks(sc)))
+
+
+def _check_seed(sc: Scenario, plans: dict[str, VehiclePlan]) -> None:
     n = sc.timing.n_steps
     dt = sc.timing.dt_s
     done: dict[str, float] = {}
@@ -57,13 +75,13 @@ def test_seed_obeys_the_mission(make) -> None:  # type: ignore[no-untyped-def]
             if task.kind.value == "target":
                 yaw = next(t.yaw_enu_rad for t in sc.targets if f"target:{t.name}" == w.task)
                 if yaw is not None:
-                    assert np.allclose(tr.yaw_enu_rad[k0:k1], yaw)
+                    assert np.allclose(np.angle(np.exp(1j * (tr.yaw_enu_rad[k0:k1] - yaw))), 0.0, atol=1e-9)
     # Every task done once, within the horizon.
     assert sorted(done) == sorted(t.name for t in scenario_tasks(sc))
     assert max(done.values()) <= sc.timing.horizon_s
 
 
-def test_blade_sweep_keeps_the_blade_distance() -> None:
+def test_blade_holds_keep_the_blade_distance() -> None:
     sc = blade_scenario(40.0)
     plans = seed_plan(sc, assign_tasks(sc))
     blade = sc.blades[0]
@@ -101,3 +119,44 @@ def test_too_long_route_names_the_vehicle() -> None:
     squeezed = seed_plan(short, a, compress=True)["uav1"]
     assert squeezed.trajectory.t_s.shape == (short.timing.n_steps + 1,)
     assert np.allclose(squeezed.trajectory.position_enu_m[-1], (1, 1, 1))
+
+
+def test_wind_turbine_fits_the_horizon_strictly_with_margin() -> None:
+    # Paper 5.1: 3 drones, 11 tasks in 13 s. Hovering at every box centre needs 14.6 / 13.1 / 14.1 s;
+    # holding anywhere in the shrunk boxes, with the braking end of each leg counted, fits with > 1.5 s to spare.
+    sc = _bundled("wind_turbine")
+    model = FlightModel(sc)
+    a = assign_tasks(sc, model=model)  # strict: the horizon is enforced
+    assert sorted(t for seq in a.sequences.values() for t in seq) == sorted(t.name for t in scenario_tasks(sc))
+    for veh in sc.vehicles:
+        assert a.route_times_s[veh.name] <= sc.timing.horizon_s - 1.5, (veh.name, a.route_times_s)
+        # The reported route time is the seed's minimum timeline.
+        steps = model.route_steps(veh, a.visits[veh.name])
+        assert a.route_times_s[veh.name] == pytest.approx(steps * sc.timing.dt_s)
+    plans = seed_plan(sc, a, model=model)  # no compression needed
+    _check_seed(sc, plans)
+
+
+@pytest.mark.parametrize("name", ["wind_turbine", "two_drones", "single_drone"])
+def test_seed_satisfies_every_requirement_of_the_bundled_scenarios(name: str) -> None:
+    sc = _bundled(name)
+    plans = seed_plan(sc, assign_tasks(sc))
+    _check_seed(sc, plans)
+    rho = requirement_robustness(sc, {v: p.trajectory for v, p in plans.items()})
+    # Tasks are held inside their boxes shrunk by min(0.25, 0.4 half-size) = 0.2 m (and inside the
+    # blade band by as much), so every task keeps that much; homes, workspace, obstacles, separation too.
+    for req, value in rho.items():
+        assert value > 0.0, (req, value)
+        if req.startswith(("target:", "blade:")):
+            assert value >= 0.2 - 1e-9, (req, value)
+
+
+def test_the_milp_prints_nothing() -> None:
+    # HiGHS's banner would go to C-level stdout, which capsys cannot see: use a child process.
+    code = (
+        "from gcs.scenario_file import load_scenario; from planning.milp import assign_tasks; "
+        f"assign_tasks(load_scenario({str(BUNDLED / 'single_drone.yaml')!r}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True,
+                         cwd=str(BUNDLED.parent))
+    assert out.stdout == ""
