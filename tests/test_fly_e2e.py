@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -105,7 +106,8 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     # South-west, away from the pillar, just after uav1's first task (the MILP picks which one).
     first = min(plan.vehicles["uav1"].tasks, key=lambda w: w.start_s)
     # At twice real time the replan's lead (1.5 x its compute time on the mission clock) stays short.
-    f = fly(tmp_path, two, gusts=[("uav1", first.end_s + 0.2, (-3.0, -3.0, 0.0), 0.6)], speed=2.0)
+    speed = 2.0
+    f = fly(tmp_path, two, gusts=[("uav1", first.end_s + 0.2, (-3.0, -3.0, 0.0), 0.6)], speed=speed)
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     replans = f.data.replans
     assert replans, "the gust should have pushed uav1 beyond eta"
@@ -129,7 +131,18 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
         # Within the window, the velocity never jumps between knots beyond the relaxed acceleration.
         acc = np.abs(np.diff(window.velocity_enu_mps, axis=0)) / np.diff(window.t_s)[:, None]
         assert np.all(acc <= np.asarray(sc.vehicle("uav1").replan_max_acceleration_mps2) + 0.05)
-        assert r.compute_s > 0 and r.latency_s is not None and r.latency_s > 0
+        assert r.compute_s > 0 and r.latency_s is not None
+    # Latency runs from the crossing sample to the first setpoint *sampled from the window*:
+    # never shorter than the lead from the crossing to t_event, never much longer than a tick after
+    # t_event once the replan was ready.
+    crossings = [re.search(r"at t=([0-9.]+) s; replanning from t=([0-9.]+) s", t) for _, _, t in f.data.events]
+    found = [(float(c.group(1)), float(c.group(2))) for c in crossings if c]
+    assert len(found) == len(replans)
+    for (t_cross, t_event), r in zip(found, replans, strict=True):
+        assert t_event == pytest.approx(r.t_event_s, abs=0.01)
+        assert r.latency_s is not None
+        assert r.latency_s >= t_event - t_cross - 0.02
+        assert r.latency_s <= max(t_event - t_cross, speed * r.compute_s) + 0.15
     # After the last replan the vehicle is back on its (spliced) reference.
     errs = _errors_from_log(f.data, spliced_reference(plan, f.data), sc.timing.horizon_s)["uav1"]
     tail = track.t_s[(track.t_s >= 0) & (track.t_s <= sc.timing.horizon_s)] > replans[-1].t_event_s + 1.0
