@@ -6,8 +6,9 @@ one), builds one :class:`planning.replanner.Replanner` per vehicle (build time
 reported apart: it happens before take-off), then replans ``--events`` random
 disturbances: a vehicle picked at random, an event time uniform over the
 horizon (leaving at least 1 s), the planned state displaced by ``--offset``
-metres in a random direction with the planned velocity plus up to 0.5 m/s of
-random velocity error.
+metres in a random direction (redrawn until the point is inside the
+workspace and outside the obstacles: a gust does not push a drone into the
+ground) with the planned velocity plus up to 0.5 m/s of random velocity error.
 
 Per replan: wall time of ``replan()`` (perf_counter), CPU time of this process
 (process_time; less disturbed by other load on a shared machine), IPOPT's own
@@ -35,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from gcs.scenario_file import load_scenario  # noqa: E402
 from planning.plan import Plan, plan_from_document  # noqa: E402
-from planning.replanner import Replanner, ReplanStatus  # noqa: E402
+from planning.replanner import Replanner, ReplanOptions, ReplanStatus  # noqa: E402
 
 TARGET_MEDIAN_MS = 100.0
 
@@ -56,6 +57,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--events", type=int, default=50)
     ap.add_argument("--offset", type=float, default=1.5, help="displacement from the plan [m]")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--knot-spacing", type=float, default=ReplanOptions().knot_spacing_s,
+                    help="optimisation knot spacing [s] (ReplanOptions.knot_spacing_s)")
     ap.add_argument("--quick", action="store_true", help="10 events (a smoke run)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "replanner.json"))
     args = ap.parse_args(argv)
@@ -79,7 +82,7 @@ def main(argv: list[str]) -> int:
     replanners: dict[str, Replanner] = {}
     for name in scenario.vehicle_names:
         t0 = time.perf_counter()
-        replanners[name] = Replanner(scenario, plan, name)
+        replanners[name] = Replanner(scenario, plan, name, options=ReplanOptions(knot_spacing_s=args.knot_spacing))
         build[name] = time.perf_counter() - t0
     print("build [s]: " + ", ".join(f"{k} {v:.2f} ({replanners[k].build_count} problems)" for k, v in build.items()))
 
@@ -91,8 +94,14 @@ def main(argv: list[str]) -> int:
         traj = plan.vehicles[name].trajectory
         t_event = float(rng.uniform(0.2, horizon - 1.0))
         s = traj.sample(t_event)
-        d = rng.normal(size=3)
-        d *= args.offset / np.linalg.norm(d)
+        # A gust pushes the vehicle somewhere it can physically be: inside the
+        # workspace, outside every obstacle (redraw the direction otherwise).
+        for _ in range(100):
+            d = rng.normal(size=3)
+            d *= args.offset / np.linalg.norm(d)
+            p = np.asarray(s.position_enu_m) + d
+            if scenario.workspace.contains(p) and not any(b.contains(p) for b in scenario.obstacles):
+                break
         dv = rng.normal(size=3)
         dv *= rng.uniform(0.0, 0.5) / np.linalg.norm(dv)
         pos = np.asarray(s.position_enu_m) + d
@@ -128,6 +137,7 @@ def main(argv: list[str]) -> int:
         "plan_time_s": plan_s,
         "events": n_events,
         "offset_m": args.offset,
+        "knot_spacing_s": args.knot_spacing,
         "seed": args.seed,
         "build_s": build,
         "buckets": {k: list(v.bucket_sizes) for k, v in replanners.items()},

@@ -286,7 +286,18 @@ class Replanner:
                 if outcome.timed_out:
                     return self._fail(ReplanStatus.TIMEOUT, t_event, t_rejoin, spent, attempts, "; ".join(reasons))
         return self._fail(ReplanStatus.INFEASIBLE, t_event, last_t, spent, attempts,
-                          f"no safe replan for {name}: " + "; ".join(reasons))
+                          f"no safe replan for {name}: " + "; ".join(self._start_problems(p0) + reasons))
+
+    def _start_problems(self, p0: np.ndarray) -> list[str]:
+        """What is already wrong with the start state (it is measured, so no replan can fix it)."""
+        out: list[str] = []
+        ws = self.scenario.workspace
+        if not ws.contains(p0):
+            out.append(f"the vehicle is outside the workspace at {np.round(p0, 2).tolist()}")
+        for box in self.scenario.obstacles:
+            if float(_box_outside(p0[None, :], box)[0]) < 0:
+                out.append(f"the vehicle is inside obstacle {box.name!r}")
+        return out
 
     # ------------------------------------------------------------------ internals
     def _problem(self, n_steps: int) -> ReplanProblem:

@@ -201,7 +201,7 @@ def test_infeasible_solver_case_returns_status_not_exception() -> None:
     r = Replanner(scenario, plan, "uav1", options=OPTS).replan(2.0, np.array([2.75, 1.75, 2.0]), np.zeros(3))
     assert r.status is ReplanStatus.INFEASIBLE
     assert r.attempts >= 1
-    assert "uav1" in r.message
+    assert "uav1" in r.message and "inside obstacle 'block'" in r.message
 
 
 def test_tiny_time_budget_times_out() -> None:
