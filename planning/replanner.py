@@ -261,8 +261,11 @@ class Replanner:
         for t_rejoin in candidates[: max(1, self.options.max_rejoin_attempts)]:
             last_t = t_rejoin
             k_rejoin = self._rejoin_index(t_rejoin)
+            # The closed form assumes |v0| within the limits; a gust may exceed
+            # them (the solver then decides alone).
             need = min_time_3d(p0, v0, self._traj.position_enu_m[k_rejoin],
-                               self._traj.velocity_enu_mps[k_rejoin], self._vmax, self._amax)
+                               self._traj.velocity_enu_mps[k_rejoin], self._vmax, self._amax
+                               ) if np.all(np.abs(v0) <= self._vmax) else 0.0
             if need > t_rejoin - t_event + 1e-9:
                 reasons.append(f"rejoin at t={t_rejoin:g} s: out of reach (needs at least {need:.2f} s "
                                f"under the relaxed limits, {t_rejoin - t_event:.2f} s left)")
@@ -518,7 +521,8 @@ class Replanner:
 
     def _schedule(self, interior: list[TaskWindow], t_event: float, t_rejoin: float,
                   p0: np.ndarray, v0: np.ndarray, shift_all: bool) -> tuple[_Dwell, ...] | str:
-        cur_t, cur_p, cur_v = t_event, p0, v0
+        # Estimates only: a gust may leave |v0| above the limits the closed form needs.
+        cur_t, cur_p, cur_v = t_event, p0, np.clip(v0, -self._vmax, self._vmax)
         dwells: list[_Dwell] = []
         for w in interior:
             lo, hi = (np.asarray(x, dtype=float) for x in self._regions[w.task])

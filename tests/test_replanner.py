@@ -204,6 +204,18 @@ def test_infeasible_solver_case_returns_status_not_exception() -> None:
     assert "uav1" in r.message and "inside obstacle 'block'" in r.message
 
 
+def test_faster_than_the_relaxed_limit_after_a_gust_still_replans() -> None:
+    scenario, plan = _world()
+    s = plan.vehicles["uav1"].trajectory.sample(3.0)
+    p0 = np.array(s.position_enu_m) + np.array([0.0, -1.0, 0.0])
+    v0 = np.array([2.3, -0.5, 0.0])  # 2.3 m/s east > 2 m/s: must brake at once
+    r = Replanner(scenario, plan, "uav1", options=OPTS).replan(3.0, p0, v0)
+    assert r.ok, r.message
+    v = r.trajectory.velocity_enu_mps
+    np.testing.assert_allclose(v[0], v0)
+    assert np.all(np.abs(v[1:]) <= np.asarray(VMAX_REPLAN) + 1e-6)
+
+
 def test_tiny_time_budget_times_out() -> None:
     scenario, plan = _world()
     rp = Replanner(scenario, plan, "uav1", options=ReplanOptions(time_budget_s=1e-6))
