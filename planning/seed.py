@@ -9,18 +9,24 @@ ends at rest and its acceleration switches only at sample instants, the
 sampled seed obeys the vehicle's velocity and acceleration limits at every
 sample and satisfies the planner's discrete double-integrator model exactly.
 
+A task window may start before its hover: when the assignment counts the
+braking end of the arrival leg (the samples already inside the task's shrunk
+area, ``Segment.lead_steps``), the window covers those samples and the hover
+only lasts what is missing.
+
 Fitting to the horizon T_N: the minimum timeline must fit (else
 :class:`InfeasibleError` naming the vehicle and the excess). The slack is
 spent, in this order, on (1) ``dwell_margin_s`` extra time in each task (so
 the optimizer can shift windows and still meet T_ins / T_bla), (2) up to
 ``home_hold_s`` at home at the end, (3) slower flights (each flight leg
-stretched in proportion to its duration: gentler accelerations), and (4)
-whatever rounding leaves, again at home.
+stretched in proportion to its duration: gentler accelerations; legs whose
+end counts towards a task keep their timing), and (4) whatever rounding
+leaves, again at home.
 
 Headings (section 5.1): along the horizontal motion while flying, turning
-towards the next heading during each leg's deceleration phase; the target's
-``yaw`` while inspecting (if none, the arrival heading); facing the blade
-while sweeping it.
+towards the next heading during each leg's deceleration phase (done by the
+time a task window starts); the target's ``yaw`` while inspecting (if none,
+the arrival heading); facing the blade while covering a side.
 """
 
 from __future__ import annotations
