@@ -24,6 +24,7 @@ exact robustness and how the smoothing parameter is used.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -67,6 +68,8 @@ SEPARATION_ACTIVE_M = 0.1
 HOME_RESERVE_S = 0.5
 #: At most this time stretch of the seed.
 MAX_STRETCH = 2.0
+#: How far a refine pass lets each task window move [s].
+REFINE_SHIFT_S = 0.5
 #: Re-solves allowed when skipped separation samples come close.
 MAX_SEPARATION_ROUNDS = 3
 
@@ -295,6 +298,11 @@ def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[st
     return out
 
 
+def _widened(windows: tuple[TaskWindow, ...], shift_s: float, horizon_s: float) -> tuple[TaskWindow, ...]:
+    return tuple(TaskWindow(w.task, w.vehicle, max(0.0, w.start_s - shift_s), min(horizon_s, w.end_s + shift_s))
+                 for w in windows)
+
+
 def _check_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> None:
     n = scenario.timing.n_steps
     for name in scenario.vehicle_names:
@@ -495,7 +503,7 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
 
 def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: bool = False,
              full_smooth: bool = False, progress: ProgressFn | None = None,
-             options: SolverOptions | None = None,
+             options: SolverOptions | None = None, refine_passes: int = 1,
              timer: Callable[[], float] = time.perf_counter) -> OptimizerResult:
     """Optimize the seed into a fleet plan maximising the robustness of formula (2).
 
@@ -508,6 +516,8 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         full_smooth: run the unweighted full smooth stage after the epigraph stage.
         progress: ``progress(stage, info)`` called per IPOPT iteration and stage.
         options: IPOPT settings of the epigraph stage.
+        refine_passes: epigraph re-solves with the choices re-fixed on the
+            previous result (stops at the first that does not improve).
         timer: monotonic time source [s] used only to report stage timings.
 
     Raises:
@@ -518,14 +528,32 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
     stages = [report]
     final_status = report.status
     final_objective = report.objective
+    bound = report.objective
+    best_exact = evaluate(scenario, {k: v.trajectory for k, v in plans.items()}).exact
     if _seed_is_admissible(scenario, seed):
         # Never hand back less than we started from: IPOPT stops ~tol short of
         # a bound the seed may already touch, and the seed obeys the limits.
         seed_exact = evaluate(scenario, {k: v.trajectory for k, v in seed.items()}).exact
-        opt_exact = evaluate(scenario, {k: v.trajectory for k, v in plans.items()}).exact
-        if seed_exact > opt_exact:
+        if seed_exact > best_exact:
             plans = {k: seed[k] for k in scenario.vehicle_names}
             final_status = f"{report.status}:seed_kept"
+            best_exact = seed_exact
+    for _ in range(refine_passes):
+        # Re-fix the choices on the best trajectory so far, each task window free
+        # to move by REFINE_SHIFT_S and the obstacle faces re-chosen: the seed's
+        # timing no longer caps stage 1 (for a seed that fills the horizon with
+        # minimal dwells this is where most of the gain comes from).
+        widened = {k: VehiclePlan(v.trajectory, _widened(v.tasks, REFINE_SHIFT_S, scenario.timing.horizon_s))
+                   for k, v in plans.items()}
+        r_plans, r_report, r_bounds, r_x, r_fleet = optimize_epigraph(scenario, widened, options=options,
+                                                                      progress=progress, timer=timer)
+        r_exact = evaluate(scenario, {k: v.trajectory for k, v in r_plans.items()}).exact
+        accepted = r_exact > best_exact + 1e-6
+        stages.append(dataclasses.replace(r_report, name="refine", accepted=accepted))
+        if not accepted:
+            break
+        plans, bounds, x, fleet, best_exact = r_plans, r_bounds, r_x, r_fleet, r_exact
+        final_status, final_objective, bound = r_report.status, r_report.objective, r_report.objective
     if weighted or full_smooth:
         from planning.smooth_stage import optimize_smooth
 
@@ -542,6 +570,6 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         iterations=sum(s.iterations for s in stages),
         status=final_status,
         objective=final_objective,
-        robustness_bound=report.objective,
+        robustness_bound=bound,
         requirement_bounds=bounds,
     )

@@ -241,11 +241,12 @@ def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop() -> None
     seed = seed_plan(scn, assign_tasks(scn))
     stage1 = optimize(scn, seed)
     both = optimize(scn, seed, weighted=True)
-    assert [s.name for s in both.stages] == ["epigraph", "weighted"]
+    assert [s.name for s in both.stages][0] == "epigraph"
+    assert [s.name for s in both.stages][-1] == "weighted"
     r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()}).exact
     r2 = evaluate(scn, {k: v.trajectory for k, v in both.vehicles.items()}).exact
     assert r2 >= r1 - 1e-9
-    if not both.stages[1].accepted:
+    if not both.stages[-1].accepted:
         assert r2 == pytest.approx(r1, abs=1e-12)
 
 
@@ -261,7 +262,7 @@ def test_wind_turbine_plan_meets_the_margin() -> None:
 def test_full_smooth_stage_improves_on_fixed_choices(solved) -> None:
     scn, seed, stage1 = solved
     both = optimize(scn, seed, full_smooth=True)
-    smooth = both.stages[1]
+    smooth = both.stages[-1]
     r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()})
     r2 = evaluate(scn, {k: v.trajectory for k, v in both.vehicles.items()})
     assert r2.exact >= r1.exact - 1e-9
