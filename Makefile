@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 # The main job on the bundled scenario: plan, check, fly it on the in-process
 # simulator in real time with a wind gust on uav2 mid-mission (it replans),
 # then the post-flight verdict. Every file lands in $(OUT)/.
-DEMO_GUST ?= uav2:5.0:0,3,0:1.0
+DEMO_GUST ?= uav2:5.0:0,-5,0:1.0
 demo: $(STAMP)
 	@mkdir -p $(OUT)
 	$(BIN)/gcs plan scenarios/wind_turbine.yaml -o $(OUT)/wind_turbine.plan.json

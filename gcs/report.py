@@ -44,8 +44,12 @@ def plot_flight(
 
     names = sorted(flown)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    rows = 4 + (1 if scenario.blades else 0)
-    fig, axes = plt.subplots(rows, 1, figsize=(10, 2.3 * rows), sharex=True)
+    pairs = list(itertools.combinations(names, 2))
+    sep_row = 3 if pairs else None
+    blade_row = (4 if pairs else 3) if scenario.blades else None
+    rows = 3 + (1 if pairs else 0) + (1 if scenario.blades else 0)
+    fig, axes = plt.subplots(rows, 1, figsize=(10, 2.3 * rows), sharex=True, squeeze=False)
+    axes = axes[:, 0]
     labels = [("position [m]", "position_enu_m"), ("velocity [m/s]", "velocity_enu_mps"), ("acceleration [m/s^2]", "acceleration_enu_mps2")]
     styles = ["-", "--", ":"]
     for ax, (ylabel, attr) in zip(axes[:3], labels, strict=False):
@@ -63,17 +67,19 @@ def plot_flight(
                 tr = planned[name]
                 for axis in range(3):
                     axes[0].plot(tr.t_s, tr.position_enu_m[:, axis], color=colors[i % len(colors)], lw=0.5, alpha=0.5)
-    axes[0].legend(ncol=max(1, len(names)), fontsize=6, loc="upper right")
-    ax = axes[3]
-    for a, b in itertools.combinations(names, 2):
-        d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
-        ax.plot(flown[a].t_s, d, lw=1.0, label=f"{a}-{b}")
-    ax.axhline(scenario.safety.min_separation_m, color="red", lw=1.0, ls="--", label="min separation")
-    ax.set_ylabel("distance [m]")
-    ax.legend(fontsize=6, loc="upper right")
-    ax.grid(alpha=0.3)
-    if scenario.blades:
-        ax = axes[4]
+    if names:
+        axes[0].legend(ncol=max(1, len(names)), fontsize=6, loc="upper right")
+    if sep_row is not None:
+        ax = axes[sep_row]
+        for a, b in pairs:
+            d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
+            ax.plot(flown[a].t_s, d, lw=1.0, label=f"{a}-{b}")
+        ax.axhline(scenario.safety.min_separation_m, color="red", lw=1.0, ls="--", label="min separation")
+        ax.set_ylabel("distance [m]")
+        ax.legend(fontsize=6, loc="upper right")
+        ax.grid(alpha=0.3)
+    if blade_row is not None:
+        ax = axes[blade_row]
         for blade in scenario.blades:
             for i, name in enumerate(names):
                 if name not in blade.vehicles:

@@ -75,7 +75,12 @@ def specs_from_scenario(scenario: Scenario, autopilot: Autopilot | None = None) 
                 pers=personality(autopilot or v.mavlink.autopilot),
                 home_enu_m=home,
                 home_geo=HomeGeo(float(lat), float(lon), float(alt)),
-                limits=Limits.from_enu(v.max_velocity_mps, v.max_acceleration_mps2),
+                # The airframe can do what the replanner may ask (the relaxed limits);
+                # the normal limits are the planner's choice, not the vehicle's.
+                limits=Limits.from_enu(
+                    _axis_max(v.max_velocity_mps, v.replan_max_velocity_mps),
+                    _axis_max(v.max_acceleration_mps2, v.replan_max_acceleration_mps2),
+                ),
                 component_id=v.mavlink.component_id,
             )
         )
@@ -83,6 +88,10 @@ def specs_from_scenario(scenario: Scenario, autopilot: Autopilot | None = None) 
 
 
 VehicleRef = int | str
+
+
+def _axis_max(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    return (max(a[0], b[0]), max(a[1], b[1]), max(a[2], b[2]))
 
 
 class SimFleet:
