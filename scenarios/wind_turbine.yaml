@@ -24,11 +24,10 @@
 #     rest-to-rest flight at the drones' limits (uav1: T8 T7 T9 front; uav2:
 #     T1 T2 T3; uav3: back T5 T4 T6), entering each box at its nearest point
 #     (0.25 m inside), takes 12.2, 10.4 and 12.5 s. Hovering at every box
-#     centre instead takes about 14.6, 13.1 and 14.1 s, so a seed built that
-#     way must be compressed in time: in that model four 1 m tasks (>= 3 s
-#     each) plus the legs from and to home exceed 13 s, and eleven tasks on
-#     three drones give one of them four or more. Boxes of different
-#     clusters are at least 1 m apart;
+#     centre instead would take about 14.6, 13.1 and 14.1 s (too long), which
+#     is why the seed enters each box at a point near its edge and counts the
+#     braking inside the box towards the dwell (routes 10.5, 9.5 and 10.8 s;
+#     docs/milp_seed.md). Boxes of different clusters are at least 1 m apart;
 #   - the blade sides: 1 m boxes beside the leading edge, upwind (front) and
 #     downwind beside the tower (back), inside the 2.5 +- 1 m band;
 #   - the homes (0.5 m above ground, near the turbine), the capabilities
