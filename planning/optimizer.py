@@ -545,8 +545,9 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         # minimal dwells this is where most of the gain comes from).
         widened = {k: VehiclePlan(v.trajectory, _widened(v.tasks, REFINE_SHIFT_S, scenario.timing.horizon_s))
                    for k, v in plans.items()}
-        r_plans, r_report, r_bounds, r_x, r_fleet = optimize_epigraph(scenario, widened, options=options,
-                                                                      progress=progress, timer=timer)
+        r_plans, r_report, r_bounds, r_x, r_fleet = optimize_epigraph(scenario, stretch_seed(scenario, widened),
+                                                                      options=options, progress=progress,
+                                                                      timer=timer)
         r_exact = evaluate(scenario, {k: v.trajectory for k, v in r_plans.items()}).exact
         accepted = r_exact > best_exact + 1e-6
         stages.append(dataclasses.replace(r_report, name="refine", accepted=accepted))
