@@ -10,6 +10,8 @@ Two stages, both CasADi SX + IPOPT on the multiple-shooting transcription of
    band) each touch at most six variables, so the *exact* Hessian is
    block-sparse and cheap, and IPOPT converges in a few tens of Newton steps.
    ``t`` at the optimum is a certified lower bound of the exact robustness.
+   A seed that finishes early is first stretched over the horizon, and one
+   refine pass re-fixes the choices on the result (windows may move 0.5 s).
 2. **Smooth / weighted** (optional, ``full_smooth=True`` or ``weighted=True``):
    maximise the smooth (or wSTL-weighted smooth) robustness of the whole
    formula (2) from :func:`planning.mission.mission_casadi`, which frees the
