@@ -146,9 +146,11 @@ def main() -> int:
             r = result["scenarios"][key]
             print(f"{key:34s} wall {r['wall_s_median']:.3f} s  exact {r['exact_median']:+.3f}  stages {r['stages_median_s']}", flush=True)
     families = {
-        "vehicles": [synthetic_fleet(n, 2, 8.0, 0.05) for n in (1, 2, 4, 6)],
-        "targets_per_vehicle": [synthetic_fleet(2, k, 4.0 + 2.5 * k, 0.05) for k in (1, 2, 3)],
-        "horizon_samples": [synthetic_fleet(2, 2, 8.0, dt) for dt in (0.1, 0.05, 0.025)],
+        # Horizons leave each vehicle about 40 % slack over its rest-to-rest route,
+        # so every size is feasible and the figures compare like with like.
+        "vehicles": [synthetic_fleet(n, 2, 12.0, 0.05) for n in (1, 2, 4, 6)],
+        "targets_per_vehicle": [synthetic_fleet(2, k, 4.0 + 4.5 * k, 0.05) for k in (1, 2, 3)],
+        "horizon_samples": [synthetic_fleet(2, 2, 12.0, dt) for dt in (0.1, 0.05, 0.025)],
     }
     for family, scs in families.items():
         rows = []
