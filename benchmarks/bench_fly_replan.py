@@ -45,12 +45,14 @@ TARGET_COMPUTE_MEDIAN_MS = 100.0
 TARGET_LATENCY_MS = 200.0
 #: Gusts [m/s^2; ENU] and durations [s], one per run (cycled).
 GUSTS: list[tuple[tuple[float, float, float], float]] = [
-    ((-3.0, -3.0, 0.0), 0.6),
-    ((-4.0, -2.0, 0.0), 0.5),
-    ((-2.0, -4.0, 0.0), 0.5),
-    ((-3.0, -3.0, 1.5), 0.6),
-    ((-4.5, -1.0, 0.0), 0.5),
-    ((-1.0, -4.5, 0.0), 0.5),
+    # Strong enough to push the simulated airframe (which can fly the relaxed
+    # replan limits) beyond eta, away from the pillar.
+    ((-4.0, -4.0, 0.0), 0.8),
+    ((-5.0, -3.0, 0.0), 0.8),
+    ((-3.0, -5.0, 0.0), 0.8),
+    ((-4.0, -4.0, 2.0), 0.8),
+    ((-5.5, -1.5, 0.0), 0.8),
+    ((-1.5, -5.5, 0.0), 0.8),
 ]
 
 

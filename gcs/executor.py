@@ -102,6 +102,8 @@ class PreflightError(Exception):
 class FlyOptions:
     """Tunables of a flight (times in clock seconds, distances in metres)."""
 
+    #: SCHED_FIFO priority of the setpoint thread (None: normal scheduling).
+    realtime_priority: int | None = 10
     rate_hz: float = 20.0
     monitor_hz: float = 20.0
     heartbeat_timeout_s: float = 5.0
@@ -481,9 +483,17 @@ class MissionExecutor:
         return self._finish(end, f"{why}; every vehicle told to land")
 
     def _start_streaming(self) -> None:
-        streamer = SetpointStreamer(self.clock, rate_hz=self.options.rate_hz)
+        # SCHED_FIFO when the OS grants it (p99 timing error 1 ms instead of tens
+        # of ms on a loaded machine, benchmarks/results/streaming.json); the
+        # streamer falls back to normal scheduling with a warning otherwise.
+        streamer = SetpointStreamer(self.clock, rate_hz=self.options.rate_hz, realtime_priority=self.options.realtime_priority)
         for name, r in self.runs.items():
-            limits = SetpointLimits.for_vehicle(self.scenario, name, allow_replan_limits=True)
+            # Relaxed (replan) limits: the vehicle's own envelope. The velocity slack
+            # lets a replan brake a vehicle a gust pushed beyond it; NaN, positions
+            # outside the workspace and absurd values are still refused.
+            limits = SetpointLimits.for_vehicle(
+                self.scenario, name, allow_replan_limits=True, velocity_tolerance_mps=1.5
+            )
             target = StreamTarget(name, _TimedSink(r, self.clock, self), r.frame, limits, r.link.target_system or 1, r.link.target_component)
             streamer.add_vehicle(target, r.reference)
             listener = functools.partial(self._on_message, r)

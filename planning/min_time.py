@@ -18,12 +18,13 @@ def min_time_1d(x0: float, v0: float, x1: float, v1: float, vmax: float, amax: f
     """Least time [s] to go from (x0 [m], v0 [m/s]) to (x1, v1) with |v| <= vmax, |a| <= amax.
 
     Bang-bang (accelerate, optionally cruise at the velocity limit, decelerate)
-    in the better of the two directions. ``inf`` when |v0| or |v1| exceeds vmax.
+    in the better of the two directions. A start or end faster than ``vmax``
+    (a vehicle a gust has pushed beyond the limit) widens the limit to that
+    speed: the result is then still a lower bound, never an impossible ``inf``.
     """
     if amax <= 0 or vmax <= 0:
         raise ValueError("min_time_1d: vmax and amax must be positive")
-    if abs(v0) > vmax * (1 + 1e-9) or abs(v1) > vmax * (1 + 1e-9):
-        return math.inf
+    vmax = max(vmax, abs(v0), abs(v1))
     best = math.inf
     for sign in (1.0, -1.0):
         # Mirror so that the first arc accelerates in +x.

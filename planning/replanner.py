@@ -261,11 +261,9 @@ class Replanner:
         for t_rejoin in candidates[: max(1, self.options.max_rejoin_attempts)]:
             last_t = t_rejoin
             k_rejoin = self._rejoin_index(t_rejoin)
-            # The closed form assumes |v0| within the limits; a gust may exceed
-            # them (the solver then decides alone).
+            # A lower bound even when a gust left |v0| above the limits (min_time widens them).
             need = min_time_3d(p0, v0, self._traj.position_enu_m[k_rejoin],
-                               self._traj.velocity_enu_mps[k_rejoin], self._vmax, self._amax
-                               ) if np.all(np.abs(v0) <= self._vmax) else 0.0
+                               self._traj.velocity_enu_mps[k_rejoin], self._vmax, self._amax)
             if need > t_rejoin - t_event + 1e-9:
                 reasons.append(f"rejoin at t={t_rejoin:g} s: out of reach (needs at least {need:.2f} s "
                                f"under the relaxed limits, {t_rejoin - t_event:.2f} s left)")
@@ -375,8 +373,12 @@ class Replanner:
         vmax, amax = self._vmax, self._amax
         pos_lo = np.full((n + 1, 3), -inf)
         pos_hi = np.full((n + 1, 3), inf)
-        vel_lo = np.tile(-vmax, (n + 1, 1))
-        vel_hi = np.tile(vmax, (n + 1, 1))
+        # A gust can leave the vehicle faster than the relaxed limit: then the
+        # bound is the braking envelope |v0| - amax t (never below vmax), so the
+        # problem asks for the hardest braking the airframe can do, not the impossible.
+        env = _pad(_velocity_envelope(v0, vmax, amax, t_knots - t_event), n + 1)
+        vel_lo = -env
+        vel_hi = env.copy()
         pos_lo[0] = pos_hi[0] = p0
         vel_lo[0] = vel_hi[0] = v0
         # Only the last knot is fixed: padding knots follow it through h = 0
@@ -464,7 +466,7 @@ class Replanner:
             other_pos = {k: _states_at(other_trajs[k], t_fine)[0] for k in other_pos}
             plan_yaw = _states_at(tr, t_fine)[2]
 
-        problems = _check_limits(vel, acc, vmax, amax)
+        problems = _check_limits(vel, acc, _velocity_envelope(v0, vmax, amax, t_fine - t_event), amax)
         margins = _margins(name, pos, ws.lo, ws.hi, sc.obstacles, other_pos, gamma)
         inner_margins = _margins(name, pos[1:-1], ws.lo, ws.hi, sc.obstacles,
                                  {k: v[1:-1] for k, v in other_pos.items()}, gamma) if n_fine > 1 else {}
@@ -689,9 +691,17 @@ def _exact_rejoin(acc: np.ndarray, h: np.ndarray, p0: np.ndarray, v0: np.ndarray
     return acc + corr
 
 
+def _velocity_envelope(v0: np.ndarray, vmax: np.ndarray, amax: np.ndarray, elapsed_s: np.ndarray) -> np.ndarray:
+    """Per-axis speed bound [m/s] at each elapsed time: vmax, or the braking line from |v0|."""
+    brake = np.abs(np.asarray(v0, dtype=float))[None, :] - np.asarray(amax)[None, :] * np.asarray(elapsed_s)[:, None]
+    return np.maximum(np.asarray(vmax, dtype=float)[None, :], brake + 1e-9)
+
+
 def _check_limits(vel: np.ndarray, acc: np.ndarray, vmax: np.ndarray, amax: np.ndarray) -> list[str]:
+    """Excess over the relaxed limits; ``vmax`` may be (3,) or one row per sample."""
     out: list[str] = []
-    v_excess = float(np.max(np.abs(vel[1:]) - vmax))
+    vmax_rows = np.broadcast_to(vmax, vel.shape)
+    v_excess = float(np.max(np.abs(vel[1:]) - vmax_rows[1:]))
     if v_excess > CHECK_TOLERANCE:
         out.append(f"velocity exceeds the relaxed limit by {v_excess:.3g} m/s")
     a_excess = float(np.max(np.abs(acc) - amax)) if acc.size else 0.0

@@ -216,6 +216,31 @@ def test_faster_than_the_relaxed_limit_after_a_gust_still_replans() -> None:
     assert np.all(np.abs(v[1:]) <= np.asarray(VMAX_REPLAN) + 1e-6)
 
 
+def test_far_beyond_the_relaxed_limit_brakes_along_the_envelope() -> None:
+    # 3.2 m/s east with 2 m/s allowed and 4 m/s^2 of braking: it cannot be back
+    # within the limit in one step; the replan brakes as hard as it may instead
+    # of declaring the (normal) aftermath of a strong gust infeasible.
+    scenario, plan = _world()
+    s = plan.vehicles["uav1"].trajectory.sample(3.0)
+    p0 = np.array(s.position_enu_m) + np.array([-0.5, -1.0, 0.0])
+    v0 = np.array([3.2, 0.0, 0.0])
+    r = Replanner(scenario, plan, "uav1", options=OPTS).replan(3.0, p0, v0)
+    assert r.ok, r.message
+    t = r.trajectory.t_s - r.trajectory.t_s[0]
+    v = r.trajectory.velocity_enu_mps
+    envelope = np.maximum(np.asarray(VMAX_REPLAN)[None, :], np.abs(v0)[None, :] - np.asarray(AMAX_REPLAN)[None, :] * t[:, None])
+    assert np.all(np.abs(v) <= envelope + 1e-6)
+    assert np.all(np.abs(r.trajectory.acceleration_enu_mps2[:-1]) <= np.asarray(AMAX_REPLAN) + 1e-6)
+    assert abs(v[-1] - plan.vehicles["uav1"].trajectory.sample(r.rejoin_time_s).velocity_enu_mps).max() < 1e-6
+
+
+def test_min_time_is_a_lower_bound_above_the_limit() -> None:
+    # Faster than vmax towards the goal: finite, and no more than at vmax.
+    fast = min_time_1d(0.0, 3.0, 10.0, 0.0, 2.0, 1.0)
+    assert np.isfinite(fast)
+    assert fast <= min_time_1d(0.0, 2.0, 10.0, 0.0, 2.0, 1.0) + 1e-9
+
+
 def test_tiny_time_budget_times_out() -> None:
     scenario, plan = _world()
     rp = Replanner(scenario, plan, "uav1", options=ReplanOptions(time_budget_s=1e-6))
