@@ -94,9 +94,9 @@ def test_ardupilot_with_packet_loss_flies_the_plan(tmp_path: Path, single: Missi
     assert "GUIDED" in f.modes["uav1"] and "LAND" in f.modes["uav1"]
     assert f.post.verdict.satisfied, f.post.verdict.violated()
     assert f.counters["uav1"]["lost_in"] > 0 and f.counters["uav1"]["lost_out"] > 0
-    # The simulated ArduCopter follows positions only (no velocity feedforward): it lags, within eta.
+    # GUIDED feeds velocity and acceleration forward like ArduCopter 4.x: worst 0.03-0.06 m measured.
     errors = _errors_from_log(f.data, single.plan.trajectories(), single.scenario.timing.horizon_s)["uav1"]
-    assert errors.max() < single.scenario.replan.threshold_m
+    assert errors.max() < 0.15, f"worst error {errors.max():.3f} m"
     assert f.armed_at_end == {"uav1": False}
 
 

@@ -10,8 +10,16 @@ The rules that matter to a ground station follow the real firmware:
   safe: it holds (AUTO.LOITER) for ``COM_FAIL_ACT_T`` seconds and then takes
   the ``COM_OBL_RC_ACT`` action (default here 4, land).
 * ArduCopter in GUIDED ignores position targets until it is armed and has
-  taken off with ``MAV_CMD_NAV_TAKEOFF``; velocity/acceleration targets time
-  out after ``GUID_TIMEOUT`` (the vehicle then stops and holds).
+  taken off with ``MAV_CMD_NAV_TAKEOFF``. Like ArduCopter 4.x it reads the
+  type_mask per group (a group with any ignore bit set is ignored): position
+  only, velocity (+ acceleration), acceleration only, or position + velocity
+  (+ acceleration) -- the trajectory-following case, where the position and
+  velocity targets are advanced with the velocity and acceleration between
+  messages and both are fed forward. Position + acceleration without velocity
+  is invalid and stops the vehicle where it is. Velocity and acceleration
+  targets time out after ``GUID_TIMEOUT``: a velocity target then stops the
+  vehicle where it is, a position + velocity target keeps the position it had
+  been advanced to and drops the feedforward.
 * Both disarm by themselves after landing, and after arming without taking off.
 """
 
@@ -239,6 +247,32 @@ class _Target:
     yaw_ned_rad: float | None = None
 
 
+def _whole(vec: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+    """A target vector if all three axes are given (ArduCopter ignores a group with any ignore bit)."""
+    if vec is None or any(math.isnan(x) for x in vec):
+        return None
+    return vec
+
+
+def _guided_target(sp: Setpoint, vel_now_ned_mps: tuple[float, float, float]) -> Setpoint | None:
+    """The target ArduCopter 4.x GUIDED makes of a SET_POSITION_TARGET_* (None: invalid, stop).
+
+    Position only; velocity (+ acceleration, zero if ignored); acceleration
+    only (the velocity target starts from ``vel_now_ned_mps`` [m/s; NED]);
+    position + velocity (+ acceleration, zero if ignored). Anything else
+    (position + acceleration without velocity, nothing) is invalid.
+    """
+    pos, vel, acc = _whole(sp.pos_ned_m), _whole(sp.vel_ned_mps), _whole(sp.acc_ned_mps2)
+    yaw = sp.yaw_ned_rad
+    if pos is not None and vel is None and acc is None:
+        return Setpoint(pos_ned_m=pos, yaw_ned_rad=yaw)
+    if vel is not None:
+        return Setpoint(pos_ned_m=pos, vel_ned_mps=vel, acc_ned_mps2=acc or (0.0, 0.0, 0.0), yaw_ned_rad=yaw)
+    if pos is None and acc is not None:
+        return Setpoint(vel_ned_mps=vel_now_ned_mps, acc_ned_mps2=acc, yaw_ned_rad=yaw)
+    return None
+
+
 class AutopilotLogic:
     """Flight logic of one vehicle: modes, arming, commands, failsafes, missions.
 
@@ -424,7 +458,16 @@ class AutopilotLogic:
             if self.mode.behaviour is not Behaviour.OFFBOARD or not (self.armed and self._guided_airborne):
                 self.counters["setpoints_ignored"] += 1
                 return
-            if sp.pos_ned_m is not None and not any(math.isnan(x) for x in sp.pos_ned_m):
+            v = self.body.state.vel_ned_mps
+            guided = _guided_target(sp, (float(v[0]), float(v[1]), float(v[2])))
+            if guided is None:
+                # ArduCopter: "input is not valid so stop" (GUIDED re-initialised where it is).
+                self.counters["setpoints_ignored"] += 1
+                self._last_sp = None
+                self._hold_here()
+                return
+            sp = guided
+            if sp.pos_ned_m is not None:
                 self._target = _Target(sp.pos_ned_m, sp.yaw_ned_rad)
         self._last_sp = sp
         self._last_sp_s = now_s
@@ -554,10 +597,20 @@ class AutopilotLogic:
                     self._failsafe_action(now_s)
         elif self.mode.behaviour is Behaviour.OFFBOARD and self._last_sp is not None:
             sp = self._last_sp
-            has_pos = sp.pos_ned_m is not None and not any(math.isnan(x) for x in sp.pos_ned_m)
-            if not has_pos and now_s - self._last_sp_s > self._p("GUID_TIMEOUT"):
+            timeout = self._p("GUID_TIMEOUT")
+            if sp.vel_ned_mps is None and sp.acc_ned_mps2 is None or now_s - self._last_sp_s <= timeout:
+                return
+            if sp.pos_ned_m is None:
+                # Velocity/acceleration target timed out: stop and hold here.
                 self._last_sp = None
                 self._hold_here()
+            else:
+                # Position + velocity target: the velocity and acceleration are zeroed and the
+                # position target stays where it had been advanced to.
+                held = self._advanced(sp, timeout)
+                self._last_sp = Setpoint(pos_ned_m=held.pos_ned_m, yaw_ned_rad=sp.yaw_ned_rad)
+                self._last_sp_s = now_s
+                self._target = _Target(held.pos_ned_m, sp.yaw_ned_rad)  # type: ignore[arg-type]
 
     def _failsafe_action(self, now_s: float) -> None:
         action = int(self._p("COM_OBL_RC_ACT"))
@@ -578,9 +631,9 @@ class AutopilotLogic:
             if not self._guided_airborne:
                 return Setpoint(pos_ned_m=self._pos()[:2] + (0.0,)) if self.landed else self._hold_sp()
             sp = self._last_sp
-            if sp is not None and (sp.pos_ned_m is None or any(math.isnan(x) for x in sp.pos_ned_m)):
-                return sp
-            return self._hold_sp()
+            if sp is None or sp.vel_ned_mps is None and sp.acc_ned_mps2 is None:
+                return self._hold_sp()  # position target (or none): fly there and hold
+            return self._advanced(sp, now_s - self._last_sp_s)
         if b is Behaviour.HOLD:
             if self.landed and self._target is not None and self._target.pos_ned_m[2] >= -_GROUND_ALT_M:
                 return Setpoint(pos_ned_m=self._target.pos_ned_m)
@@ -594,6 +647,23 @@ class AutopilotLogic:
         if b is Behaviour.RTL:
             return self._rtl_sp()
         return self._mission_sp(now_s)
+
+    @staticmethod
+    def _advanced(sp: Setpoint, age_s: float) -> Setpoint:
+        """An ArduCopter GUIDED velocity/position target ``age_s`` [s] after it arrived.
+
+        ArduCopter integrates its guided targets every loop: the velocity with
+        the acceleration, the position (if any) with both.
+        """
+        dt = max(0.0, age_s)
+        acc = sp.acc_ned_mps2 or (0.0, 0.0, 0.0)
+        vel0 = sp.vel_ned_mps or (0.0, 0.0, 0.0)
+        vel = tuple(vel0[i] + acc[i] * dt for i in range(3))
+        pos = None
+        if sp.pos_ned_m is not None:
+            pos = tuple(sp.pos_ned_m[i] + (vel0[i] + 0.5 * acc[i] * dt) * dt for i in range(3))
+        return Setpoint(pos_ned_m=pos, vel_ned_mps=vel, acc_ned_mps2=sp.acc_ned_mps2,  # type: ignore[arg-type]
+                        yaw_ned_rad=sp.yaw_ned_rad)
 
     def _hold_sp(self) -> Setpoint:
         if self._target is None:
