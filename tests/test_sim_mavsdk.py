@@ -16,6 +16,7 @@ import pytest
 
 from mavlink_bridge.clock import MonotonicClock
 from mavlink_bridge.sim.fleet import SimFleet
+from planning.scenario import Autopilot
 from tests.sim_support import free_udp_base, make_scenario
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
@@ -153,3 +154,71 @@ def test_mavsdk_discovers_flies_and_round_trips_missions() -> None:
         for i in range(N_VEHICLES):
             c = fleet.counters(i)
             assert c["bad_crc"] == 0 and c["bad_data"] == 0, c
+
+
+# ---------------------------------------------------------------------------- ArduPilot personality
+N_ARDUPILOT = 2
+ARDUPILOT_TIMEOUT_S = 30.0
+
+
+async def _ardupilot_one(fleet: SimFleet, index: int, system: object) -> None:
+    telemetry = TelemetryAsync(system)
+    mission = MissionRawAsync(system)
+    node = fleet.node(index)
+    assert node.spec.pers.kind is Autopilot.ARDUPILOT
+
+    # MAVSDK's position (GLOBAL_POSITION_INT) and local position (LOCAL_POSITION_NED) match the sim.
+    await asyncio.sleep(0.5)
+    pos = await telemetry.position()
+    geo = node.spec.home_geo
+    lat, lon, alt = geo.ned_to_geodetic(tuple(fleet.position_ned_m(index)))
+    assert abs(pos.latitude_deg - lat) < 2e-7 and abs(pos.longitude_deg - lon) < 2e-7
+    assert abs(pos.absolute_altitude_m - alt) < 0.05
+    assert abs(pos.relative_altitude_m) < 0.05
+    pv = await telemetry.position_velocity_ned()
+    p = fleet.position_ned_m(index)
+    assert math.dist((pv.position.north_m, pv.position.east_m, pv.position.down_m), tuple(p)) < 0.01
+
+    # ArduPilot mission: item 0 is home (absolute altitude), the plan starts at item 1.
+    home_lat, home_lon, home_alt = geo.ned_to_geodetic((0.0, 0.0, 0.0))
+    rows = [(0, 16, 0.0, 0.0, home_alt), (3, 22, 0.0, 0.0, 5.0), (3, 16, 8.0, 0.0, 5.0),
+            (3, 16, 8.0, 6.0, 6.0), (3, 21, 0.0, 0.0, 0.0)]
+    items = []
+    for seq, (frame, cmd, north, east, z) in enumerate(rows):
+        lat_i, lon_i, _ = geo.ned_to_geodetic((north, east, 0.0))
+        if seq == 0:
+            lat_i, lon_i = home_lat, home_lon
+        items.append(MissionItem(seq, frame, cmd, int(seq == 0), 1, 1.0 if cmd == 16 and seq else 0.0, 0.0, 0.0, 0.0,
+                                 int(round(lat_i * 1e7)), int(round(lon_i * 1e7)), z, 0))
+    await mission.upload_mission(items)
+    assert len(node.mission.items) == len(items)
+    back = await mission.download_mission()
+
+    def key(it: MissionItem) -> tuple:
+        return (it.seq, it.frame, it.command, it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                it.x, it.y, round(it.z, 3), it.mission_type)
+
+    assert [key(b) for b in back] == [key(i) for i in items]
+
+
+async def _ardupilot_scenario(fleet: SimFleet, ports: list[int]) -> None:
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as mav:
+        for port in ports:
+            await mav.add_any_connection(f"udpin://0.0.0.0:{port}")
+        systems = await _discover(mav, len(ports), 10.0)
+        assert sorted(systems) == list(range(1, len(ports) + 1))
+        await asyncio.gather(*(_ardupilot_one(fleet, i, systems[i + 1]) for i in range(len(ports))))
+
+
+@pytest.mark.timeout(60)
+def test_mavsdk_accepts_the_ardupilot_personality() -> None:
+    base = free_udp_base(N_ARDUPILOT)
+    ports = [base + i for i in range(N_ARDUPILOT)]
+    fleet = SimFleet(make_scenario(N_ARDUPILOT, Autopilot.ARDUPILOT), MonotonicClock(), base_port=base, gcs_port=None)
+    with fleet.start(background=True):
+        asyncio.run(asyncio.wait_for(_ardupilot_scenario(fleet, ports), ARDUPILOT_TIMEOUT_S))
+        for i in range(N_ARDUPILOT):
+            c = fleet.counters(i)
+            assert c["bad_crc"] == 0 and c["bad_data"] == 0, c
+            assert c["uploads"] == 1 and c["downloads"] == 1, c
