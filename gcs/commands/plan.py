@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gcs.plan_file import write_json_atomic
+from gcs.plan_file import check_writable, write_json_atomic
 from gcs.requirements_table import print_requirements, violation_lines
 from gcs.scenario_file import load_scenario
 from planning.errors import InfeasibleError, PlanningError, ScenarioError
@@ -64,6 +64,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"gcs plan: {exc.one_line()}", file=sys.stderr)
         return 2
     out = Path(args.output) if args.output else Path("out") / f"{scenario.name}.plan.json"
+    try:
+        check_writable(out)
+    except OSError as exc:
+        print(f"gcs plan: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     progress = _Progress(args.quiet)
     try:
         plan = plan_mission(

@@ -1,0 +1,82 @@
+"""Regression tests for problems found by the product review (one test per bug)."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import threading
+from pathlib import Path
+
+import pytest
+
+from gcs.cli import main
+from gcs.plan_file import write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+SINGLE = ROOT / "scenarios" / "single_drone.yaml"
+
+
+def _no_planning(monkeypatch: pytest.MonkeyPatch) -> None:
+    import planning.pipeline
+
+    def refuse(*_a: object, **_k: object) -> None:
+        raise AssertionError("planned although the output cannot be written")
+
+    monkeypatch.setattr(planning.pipeline, "plan_mission", refuse)
+
+
+def test_atomic_write_to_a_fifo_writes_through_and_keeps_the_fifo(tmp_path: Path) -> None:
+    # `-o /dev/stdout` or a device: renaming a temporary file over it (as root)
+    # replaced the device node with a regular file.
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got: list[str] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()), daemon=True)
+    reader.start()
+    write_json_atomic({"a": 1}, fifo)
+    reader.join(timeout=5)
+    assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
+    assert json.loads(got[0]) == {"a": 1}
+
+
+def test_atomic_write_through_a_symlink_keeps_the_link(tmp_path: Path) -> None:
+    target = tmp_path / "real.json"
+    target.write_text("{}")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_json_atomic({"b": 2}, link)
+    assert link.is_symlink()
+    assert json.loads(target.read_text()) == {"b": 2}
+
+
+def test_atomic_write_mode_follows_the_umask(tmp_path: Path) -> None:
+    # mkstemp made every plan and verdict file 0600.
+    old = os.umask(0o022)
+    try:
+        p = write_json_atomic({}, tmp_path / "p.json")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o644
+
+
+def test_plan_refuses_an_output_under_a_file_before_planning(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Was "File exists", and only after the whole optimisation had run.
+    _no_planning(monkeypatch)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert main(["plan", str(SINGLE), "-q", "-o", str(afile / "x.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot write" in err[0] and "Not a directory" in err[0]
+
+
+def test_plan_refuses_a_directory_output_before_planning(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _no_planning(monkeypatch)
+    assert main(["plan", str(SINGLE), "-q", "-o", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(tmp_path) in err[0] and "directory" in err[0]
+    assert list(tmp_path.iterdir()) == []  # no probe left behind
