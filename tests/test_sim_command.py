@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
+import signal
+import socket
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -12,7 +16,9 @@ import pytest
 from gcs.commands import sim
 from tests.sim_support import GcsSocket, free_udp_base
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+GCS = ROOT / ".venv" / "bin" / "gcs"
 
 
 def _args(**kw: object) -> argparse.Namespace:
@@ -55,3 +61,73 @@ def test_gcs_sim_bad_file_is_one_line_exit_2(tmp_path: Path, capsys: pytest.Capt
     assert sim.run(_args(scenario=bad)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gcs sim:")
+
+
+def _ports_free(base: int, n: int) -> bool:
+    socks = []
+    try:
+        for k in range(n):
+            sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(sk)
+            sk.bind(("127.0.0.1", base + k))
+        return True
+    except OSError:
+        return False
+    finally:
+        for sk in socks:
+            sk.close()
+
+
+@pytest.mark.skipif(not (SCENARIOS / "two_drones.yaml").exists(), reason="scenario file not present")
+def test_sigterm_in_process_closes_every_socket_and_returns_0(capsys: pytest.CaptureFixture[str]) -> None:
+    # run() in the main thread installs the handlers; a timer sends this process SIGTERM.
+    local = free_udp_base(2)
+    args = _args(scenario=SCENARIOS / "two_drones.yaml", base_port=free_udp_base(2), gcs_port=0, local_base_port=local)
+    bound_while_running: list[bool] = []
+
+    def terminate() -> None:
+        bound_while_running.append(not _ports_free(local, 2))
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    timer = threading.Timer(1.5, terminate)
+    timer.start()
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        code = sim.run(args)
+    finally:
+        timer.cancel()
+    assert code == 0
+    assert bound_while_running == [True]
+    assert _ports_free(local, 2), "sockets left open after SIGTERM"
+    assert signal.getsignal(signal.SIGTERM) == before  # handlers restored
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["gcs sim: stopped (SIGTERM)"]
+
+
+@pytest.mark.skipif(not (SCENARIOS / "two_drones.yaml").exists() or not GCS.exists(), reason="scenario or gcs missing")
+@pytest.mark.parametrize(("sig", "name"), [(signal.SIGTERM, "SIGTERM"), (signal.SIGINT, "Ctrl-C")])
+def test_gcs_sim_process_stops_cleanly_on_sigterm_and_ctrl_c(sig: signal.Signals, name: str) -> None:
+    local = free_udp_base(2)
+    proc = subprocess.Popen(
+        [str(GCS), "sim", str(SCENARIOS / "two_drones.yaml"), "--base-port", str(free_udp_base(2)),
+         "--gcs-port", "0", "--local-base-port", str(local)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 20.0
+        line = ""
+        while "running" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        assert "running" in line
+        assert not _ports_free(local, 2)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert err.strip().splitlines() == [f"gcs sim: stopped ({name})"]
+    assert _ports_free(local, 2)

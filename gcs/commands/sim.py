@@ -1,10 +1,17 @@
-"""``gcs sim SCENARIO.yaml``: run the simulated fleet in real time until Ctrl-C."""
+"""``gcs sim SCENARIO.yaml``: run the simulated fleet in real time until Ctrl-C or SIGTERM.
+
+Both stop it the same way: one line on stderr, every socket closed, exit 0.
+"""
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from types import FrameType
 
 from gcs.scenario_file import load_scenario
 from mavlink_bridge.clock import MonotonicClock
@@ -36,8 +43,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the fault model")
 
 
+_STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
+
+
+@contextmanager
+def _stop_on_signals(waiter: threading.Event, received: list[str]) -> Iterator[None]:
+    """While inside, SIGINT/SIGTERM set ``waiter`` (and name themselves in ``received``).
+
+    Signal handlers can only be installed from the main thread; elsewhere
+    (tests running the command in a thread) this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        if not received:
+            received.append(_STOP_SIGNALS.get(signal.Signals(signum), str(signum)))
+        waiter.set()
+
+    previous: dict[signal.Signals, Callable[[int, FrameType | None], object] | int | None] = {}
+    for sig in _STOP_SIGNALS:
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
 def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
-    """Run until Ctrl-C (or until ``stop`` is set, for tests)."""
+    """Run until Ctrl-C or SIGTERM (or until ``stop`` is set, for tests)."""
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
@@ -52,25 +88,29 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         scenario, MonotonicClock(), autopilot=autopilot, base_port=args.base_port,
         gcs_port=args.gcs_port or None, local_base_port=args.local_base_port, seed=args.seed,
     )
-    try:
-        fleet.start(background=True)
-    except SimError as exc:
-        print(f"gcs sim: {exc}", file=sys.stderr)
-        return 2
-    try:
-        for ep, spec in zip(fleet.endpoints(), fleet.specs, strict=True):
-            remote = ", ".join(f"127.0.0.1:{p}" for p in ep.remote_ports)
-            print(
-                f"{ep.name}: system id {ep.system_id} ({spec.pers.kind.value}), "
-                f"listening on 127.0.0.1:{ep.local_port}, sending to {remote}",
-                flush=True,
-            )
-        print("gcs sim: running; Ctrl-C to stop", flush=True)
-        waiter = stop or threading.Event()
-        while not waiter.wait(0.5):
-            pass
-    except KeyboardInterrupt:
-        print("gcs sim: stopped", file=sys.stderr)
-    finally:
-        fleet.stop()
+    waiter = stop or threading.Event()
+    received: list[str] = []
+    with _stop_on_signals(waiter, received):
+        try:
+            fleet.start(background=True)
+        except SimError as exc:
+            print(f"gcs sim: {exc}", file=sys.stderr)
+            return 2
+        try:
+            for ep, spec in zip(fleet.endpoints(), fleet.specs, strict=True):
+                remote = ", ".join(f"127.0.0.1:{p}" for p in ep.remote_ports)
+                print(
+                    f"{ep.name}: system id {ep.system_id} ({spec.pers.kind.value}), "
+                    f"listening on 127.0.0.1:{ep.local_port}, sending to {remote}",
+                    flush=True,
+                )
+            print("gcs sim: running; Ctrl-C or SIGTERM to stop", flush=True)
+            while not waiter.wait(0.5):
+                pass
+        except KeyboardInterrupt:  # a Ctrl-C outside the main thread's handler
+            received.append("Ctrl-C")
+        finally:
+            fleet.stop()
+    if received:
+        print(f"gcs sim: stopped ({received[0]})", file=sys.stderr, flush=True)
     return 0
