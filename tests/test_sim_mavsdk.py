@@ -3,7 +3,10 @@
 A three-vehicle PX4 fleet runs in real time on loopback. One MAVSDK instance
 listens with ``udpin`` on each vehicle's port and must discover all three,
 read positions matching the simulator's state, arm, take off, fly offboard
-position setpoints, stop offboard, land, and round-trip a mission.
+position setpoints, stop offboard, land, and round-trip a mission. A
+two-vehicle ArduPilot fleet must be discovered too, report matching
+positions, fly GUIDED (takeoff, offboard position, BRAKE, land) and round-trip
+a mission whose item 0 is home.
 """
 
 from __future__ import annotations
@@ -178,6 +181,34 @@ async def _ardupilot_one(fleet: SimFleet, index: int, system: object) -> None:
     pv = await telemetry.position_velocity_ned()
     p = fleet.position_ned_m(index)
     assert math.dist((pv.position.north_m, pv.position.east_m, pv.position.down_m), tuple(p)) < 0.01
+
+    # GUIDED flight the way MAVSDK does it for ArduPilot: arm, takeoff (GUIDED + NAV_TAKEOFF),
+    # offboard position targets (GUIDED), stop (BRAKE), land.
+    action = ActionAsync(system)
+    offboard = OffboardAsync(system)
+    await action.arm()
+    await _wait_for(telemetry.armed, 3.0, f"vehicle {index} armed")
+    await action.takeoff()
+    assert fleet.mode_name(index) == "GUIDED"
+    await _wait_for(lambda: _above(fleet, index, 1.7), 8.0, f"vehicle {index} to climb to the takeoff altitude")
+    target = (2.0, -1.0, -3.0)
+    await offboard.set_position_ned(PositionNedYaw(*target, 0.0))
+    await offboard.start()
+    for _ in range(20):  # keep streaming well inside GUID_TIMEOUT
+        await offboard.set_position_ned(PositionNedYaw(*target, 0.0))
+        await asyncio.sleep(0.2)
+        if math.dist(fleet.position_ned_m(index), target) < 0.25:
+            break
+    assert math.dist(fleet.position_ned_m(index), target) < 0.25
+    await offboard.stop()
+    assert fleet.mode_name(index) == "BRAKE"
+    await action.land()
+
+    async def disarmed() -> bool:
+        return not await telemetry.armed()
+
+    await _wait_for(disarmed, 12.0, f"vehicle {index} to land and disarm")
+    assert fleet.counters(index)["setpoints_ignored"] == 0
 
     # ArduPilot mission: item 0 is home (absolute altitude), the plan starts at item 1.
     home_lat, home_lon, home_alt = geo.ned_to_geodetic((0.0, 0.0, 0.0))
