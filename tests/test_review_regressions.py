@@ -80,3 +80,47 @@ def test_plan_refuses_a_directory_output_before_planning(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(tmp_path) in err[0] and "directory" in err[0]
     assert list(tmp_path.iterdir()) == []  # no probe left behind
+
+
+@pytest.fixture(scope="module")
+def single_plan(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("plan") / "single.plan.json"
+    assert main(["plan", str(SINGLE), "-o", str(out), "-q"]) == 0
+    return out
+
+
+def _one_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_fly_fault_with_a_non_number_names_the_option(
+    single_plan: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Was "gcs fly: could not convert string to float: 'x'".
+    assert main(["fly", str(SINGLE), str(single_plan), "--sim", "--gust", "uav1:x:3,0,0:1"]) == 2
+    assert "--gust" in _one_error(capsys)
+    assert main(["fly", str(SINGLE), str(single_plan), "--sim", "--wind", "1,a,0"]) == 2
+    assert "--wind" in _one_error(capsys)
+
+
+def test_fly_unwritable_record_is_refused_without_traceback(
+    single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Was a FileNotFoundError traceback from the flight log, exit 1.
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    rc = main(["fly", str(SINGLE), str(single_plan), "--sim", "--record", str(afile / "f.rrd")])
+    assert rc == 2
+    line = _one_error(capsys)
+    assert "cannot write the flight log" in line and str(afile) in line
+
+
+def test_fly_sim_with_connect_says_they_exclude_each_other(
+    single_plan: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Was "say where the vehicles are: --sim, or --connect ...", which is what the user did.
+    rc = main(["fly", str(SINGLE), str(single_plan), "--sim", "--connect", "uav1=udpin:127.0.0.1:30999"])
+    assert rc == 2
+    assert "cannot be combined" in _one_error(capsys)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gcs.plan_file import read_plan
+from gcs.plan_file import check_writable, read_plan
 from gcs.scenario_file import load_scenario
 from planning.errors import PlanFormatError, ScenarioError
 from planning.scenario import Autopilot, Scenario
@@ -65,11 +65,18 @@ class _Fault:
     duration_s: float = 0.0
 
 
+def _float(text: str, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{what}: expected a number, got {text!r}") from None
+
+
 def _vec3(text: str, what: str) -> tuple[float, float, float]:
     parts = text.split(",")
     if len(parts) != 3:
         raise ValueError(f"{what}: expected three numbers E,N,U, got {text!r}")
-    vals = tuple(float(p) for p in parts)
+    vals = tuple(_float(p, what) for p in parts)
     if not all(math.isfinite(v) for v in vals):
         raise ValueError(f"{what}: values must be finite, got {text!r}")
     return (vals[0], vals[1], vals[2])
@@ -89,22 +96,22 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
         p = g.split(":")
         if len(p) != 4:
             raise ValueError(f"--gust {g!r}: expected VEH:T:E,N,U:DUR")
-        out.append(_Fault("gust", vehicle(p[0], "--gust"), float(p[1]), _vec3(p[2], "--gust"), float(p[3])))
+        out.append(_Fault("gust", vehicle(p[0], "--gust"), _float(p[1], "--gust T"), _vec3(p[2], "--gust"), _float(p[3], "--gust DUR")))
     for g in args.impulse:
         p = g.split(":")
         if len(p) != 3:
             raise ValueError(f"--impulse {g!r}: expected VEH:T:E,N,U")
-        out.append(_Fault("impulse", vehicle(p[0], "--impulse"), float(p[1]), _vec3(p[2], "--impulse")))
+        out.append(_Fault("impulse", vehicle(p[0], "--impulse"), _float(p[1], "--impulse T"), _vec3(p[2], "--impulse")))
     for b in args.blackout:
         p = b.split(":")
         if len(p) != 3:
             raise ValueError(f"--blackout {b!r}: expected VEH:T:DUR")
-        out.append(_Fault("blackout", vehicle(p[0], "--blackout"), float(p[1]), duration_s=float(p[2])))
+        out.append(_Fault("blackout", vehicle(p[0], "--blackout"), _float(p[1], "--blackout T"), duration_s=_float(p[2], "--blackout DUR")))
     for pl in args.packet_loss:
         p = pl.split(":")
         if len(p) != 2 or len(p[1].split(",")) != 2:
             raise ValueError(f"--packet-loss {pl!r}: expected VEH:IN,OUT")
-        i, o = (float(x) for x in p[1].split(","))
+        i, o = (_float(x, "--packet-loss") for x in p[1].split(","))
         if not (0 <= i <= 1 and 0 <= o <= 1):
             raise ValueError(f"--packet-loss {pl!r}: probabilities must be in [0, 1]")
         out.append(_Fault("loss", vehicle(p[0], "--packet-loss"), 0.0, (i, o, 0.0)))
@@ -156,6 +163,9 @@ def run(args: argparse.Namespace) -> int:
     if not (args.speed > 0 and math.isfinite(args.speed)):
         print(f"gcs fly: --speed must be positive, got {args.speed}", file=sys.stderr)
         return 2
+    if args.sim and (args.connect or args.manifest):
+        print("gcs fly: --sim flies the simulator; it cannot be combined with --connect or --manifest", file=sys.stderr)
+        return 2
     if args.sim == bool(args.connect or args.manifest):
         print("gcs fly: say where the vehicles are: --sim, or --connect NAME=URL / --manifest FILE", file=sys.stderr)
         return 2
@@ -195,6 +205,11 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
 
     record = Path(args.record) if args.record else Path(args.plan).with_name(Path(args.plan).name.removesuffix(".json").removesuffix(".plan") + ".flight.rrd")
     files = FlightFiles.for_path(record)
+    try:  # refuse an unwritable destination before anything is built or flies
+        check_writable(files.log)
+    except OSError as exc:
+        print(f"gcs fly: cannot write the flight log {files.log}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     clock = MonotonicClock(args.speed if args.sim else 1.0)
     signing = None
     if args.signing_key:
