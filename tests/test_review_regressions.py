@@ -124,3 +124,61 @@ def test_fly_sim_with_connect_says_they_exclude_each_other(
     rc = main(["fly", str(SINGLE), str(single_plan), "--sim", "--connect", "uav1=udpin:127.0.0.1:30999"])
     assert rc == 2
     assert "cannot be combined" in _one_error(capsys)
+
+
+TWO = ROOT / "scenarios" / "two_drones.yaml"
+
+
+def test_view_unwritable_output_is_one_line_not_a_traceback(
+    single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # rerun raised RuntimeError("Failed to create file ...") straight at the user.
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert main(["view", "--no-spawn", str(single_plan), "-o", str(tmp_path)]) == 2
+    assert "cannot write" in _one_error(capsys)
+
+
+def test_view_refuses_a_scenario_the_plan_does_not_belong_to(
+    single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "v.rrd"
+    assert main(["view", "--no-spawn", str(single_plan), "--scenario", str(TWO), "-o", str(out)]) == 2
+    assert "does not match" in _one_error(capsys)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["export", "upload"])
+def test_mission_commands_refuse_a_plan_of_another_scenario(
+    command: str, single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # export wrote uav1.plan from single_drone's trajectory placed at two_drones' origin, exit 0.
+    args = ["-o", str(tmp_path / "e")] if command == "export" else [
+        "--connect", "uav1=udpin:127.0.0.1:30998", "--connect", "uav2=udpin:127.0.0.1:30999", "--timeout", "0.2"]
+    assert main([command, str(TWO), str(single_plan), *args]) == 2
+    line = _one_error(capsys)
+    assert "does not match" in line and str(single_plan) in line
+    assert not (tmp_path / "e").exists()
+
+
+def test_export_without_origin_names_the_scenario_file(
+    single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["export", str(SINGLE), str(single_plan), "-o", str(tmp_path / "e")]) == 2
+    line = _one_error(capsys)
+    assert str(SINGLE) in line and "origin" in line
+
+
+def test_report_refuses_another_scenario_and_keeps_the_verdict(
+    single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # `gcs report FLIGHT --scenario OTHER.yaml` recomputed and overwrote the flight's verdict files.
+    log = tmp_path / "f.jsonl"
+    header = {"scenario": str(TWO), "plan": str(tmp_path / "p.json"), "vehicles": ["uav1", "uav2"]}
+    log.write_text(json.dumps({"type": "header", **header}) + "\n")
+    verdict = tmp_path / "f.verdict.json"
+    verdict.write_text('{"keep": true}')
+    assert main(["report", str(log), "--scenario", str(SINGLE), "--plan", str(single_plan)]) == 2
+    line = _one_error(capsys)
+    assert "do not match this flight" in line and "uav2" in line
+    assert verdict.read_text() == '{"keep": true}'

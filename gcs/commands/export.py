@@ -49,6 +49,12 @@ def run(args: argparse.Namespace) -> int:
             if not formats:
                 return 0
         plan = read_plan(args.plan)
+        from planning.plan_checks import consistency_errors
+
+        # A mission may end before the horizon; other vehicles or another dt mean another scenario.
+        mismatch = [e for e in consistency_errors(scenario, plan) if e.startswith(("vehicles:", "dt:"))]
+        if mismatch:
+            raise ValueError(f"{args.plan} does not match {args.scenario}: {mismatch[0]}")
         missions = fleet_missions(scenario, plan, options=MissionOptions(
             tolerance_m=args.tolerance, end=MissionEnd(args.end)))
         out.mkdir(parents=True, exist_ok=True)
@@ -67,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
                   f"path within {f.path_bound_m:.3f} m of the plan (tolerance {f.tolerance_m} m), "
                   f"timing deviation <= {f.max_time_deviation_s:.2f} s -> {', '.join(written)}")
     except ScenarioError as exc:
+        if exc.source is None:  # raised after loading (e.g. no origin): name the file
+            exc = exc.with_source(args.scenario)
         print(f"gcs export: {exc.one_line()}", file=sys.stderr)
         return 2
     except (PlanFormatError, PlanningError, ValueError) as exc:

@@ -25,9 +25,26 @@ def run(args: argparse.Namespace) -> int:
     if not files.log.exists():
         print(f"gcs report: {files.log}: no flight log (expected next to the recording)", file=sys.stderr)
         return 2
+    from gcs.flight_log import read_flight_log
+    from planning.plan_checks import consistency_errors
+
     try:
-        scenario = load_scenario(args.scenario) if args.scenario else None
-        plan = read_plan(args.plan) if args.plan else None
+        header = read_flight_log(files.log).header
+        scenario = load_scenario(args.scenario or header["scenario"])
+        plan = read_plan(args.plan or header["plan"])
+        # A scenario or plan of another flight would overwrite this flight's verdict with nonsense.
+        errors = consistency_errors(scenario, plan)
+        flown = header.get("vehicles")
+        if isinstance(flown, list) and sorted(flown) != sorted(scenario.vehicle_names):
+            errors.insert(0, f"the flight flew {', '.join(flown)}, the scenario has {', '.join(scenario.vehicle_names)}")
+        if errors:
+            more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+            print(
+                f"gcs report: {files.log}: scenario {args.scenario or header['scenario']} and plan "
+                f"{args.plan or header['plan']} do not match this flight: {errors[0]}{more}",
+                file=sys.stderr,
+            )
+            return 2
         result = analyse_flight(files, scenario, plan)
     except ScenarioError as exc:
         print(f"gcs report: {exc.one_line()}", file=sys.stderr)

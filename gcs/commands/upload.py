@@ -100,10 +100,18 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--tolerance must be positive, got {args.tolerance}")
         scenario = load_scenario(args.scenario)
         plan = read_plan(args.plan)
+        from planning.plan_checks import consistency_errors
+
+        # A mission may end before the horizon; other vehicles or another dt mean another scenario.
+        mismatch = [e for e in consistency_errors(scenario, plan) if e.startswith(("vehicles:", "dt:"))]
+        if mismatch:
+            raise ValueError(f"{args.plan} does not match {args.scenario}: {mismatch[0]}")
         missions = fleet_missions(scenario, plan, options=MissionOptions(
             tolerance_m=args.tolerance, end=MissionEnd(args.end)))
         targets = _targets(args, scenario, missions)
     except ScenarioError as exc:
+        if exc.source is None:  # raised after loading (e.g. no origin): name the file
+            exc = exc.with_source(args.scenario)
         print(f"gcs upload: {exc.one_line()}", file=sys.stderr)
         return 2
     except (PlanFormatError, PlanningError, ValueError) as exc:

@@ -57,8 +57,19 @@ def run(args: argparse.Namespace) -> int:
         except ScenarioError as exc:
             print(f"gcs view: {exc.one_line()}", file=sys.stderr)
             return 2
+        from planning.plan_checks import consistency_errors
+
+        errors = consistency_errors(scenario, plan)
+        if errors:
+            print(f"gcs view: {path} does not match {scenario_path}: {errors[0]}", file=sys.stderr)
+            return 2
         rrd = Path(args.output) if args.output else path.with_suffix(".rrd")
-        record_plan(rrd, scenario, plan.trajectories())
+        try:
+            rrd.parent.mkdir(parents=True, exist_ok=True)
+            record_plan(rrd, scenario, plan.trajectories())
+        except (OSError, RuntimeError) as exc:  # rerun reports a file it cannot create as RuntimeError
+            print(f"gcs view: cannot write {rrd}: {exc}", file=sys.stderr)
+            return 2
         print(f"gcs view: wrote {rrd}", file=sys.stderr)
     viewer = None if args.no_spawn else _viewer()
     if viewer is None:
