@@ -182,3 +182,28 @@ def test_report_refuses_another_scenario_and_keeps_the_verdict(
     line = _one_error(capsys)
     assert "do not match this flight" in line and "uav2" in line
     assert verdict.read_text() == '{"keep": true}'
+
+
+def test_plan_ctrl_c_swallowed_by_the_solver_still_aborts_without_writing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # CasADi catches the KeyboardInterrupt inside IPOPT and returns the iterate:
+    # `gcs plan` then wrote that half-optimised plan over the old one, exit 0.
+    import signal
+
+    import planning.pipeline
+
+    def swallowing_solver(*_a: object, progress: object = None, **_k: object) -> object:
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            pass  # what CasADi does with it
+        return object()
+
+    monkeypatch.setattr(planning.pipeline, "plan_mission", swallowing_solver)
+    out = tmp_path / "p.json"
+    out.write_text("old")
+    assert main(["plan", str(SINGLE), "-q", "-o", str(out)]) == 130
+    assert "interrupted" in _one_error(capsys)
+    assert out.read_text() == "old"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -35,10 +37,19 @@ class _Progress:
 
     def __init__(self, quiet: bool) -> None:
         self.quiet = quiet
+        self.interrupted = False
         self.t0 = time.perf_counter()
         self._last_iter_print = 0.0
 
+    def on_sigint(self, _signum: int, _frame: object) -> None:
+        """Ctrl-C. CasADi catches a KeyboardInterrupt inside IPOPT and returns its iterate as a
+        result, so the request is remembered and raised again at every progress call."""
+        self.interrupted = True
+        raise KeyboardInterrupt
+
     def __call__(self, stage: str, info: dict[str, Any]) -> None:
+        if self.interrupted:
+            raise KeyboardInterrupt
         if self.quiet:
             return
         now = time.perf_counter()
@@ -70,16 +81,26 @@ def run(args: argparse.Namespace) -> int:
         print(f"gcs plan: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     progress = _Progress(args.quiet)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, progress.on_sigint) if in_main else None
     try:
         plan = plan_mission(
             scenario, seed_only=args.seed_only, weighted=args.weighted, progress=progress
         )
+        if progress.interrupted:
+            raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        print(f"gcs plan: interrupted; {out} not written", file=sys.stderr)
+        return 130
     except InfeasibleError as exc:
         print(f"gcs plan: {args.scenario}: no plan: {exc}", file=sys.stderr)
         return 2
     except PlanningError as exc:
         print(f"gcs plan: {args.scenario}: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     try:
         doc = plan_to_document(plan)
         # Where the plan came from, so that view/fly/report can find the scenario again.
