@@ -207,3 +207,40 @@ def test_plan_ctrl_c_swallowed_by_the_solver_still_aborts_without_writing(
     assert "interrupted" in _one_error(capsys)
     assert out.read_text() == "old"
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_report_says_when_the_flight_log_has_no_end_record(
+    single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A ground station killed mid-flight left a log without "end"; the report read like a finished flight.
+    log = tmp_path / "f.jsonl"
+    header = {"type": "header", "scenario": str(SINGLE), "plan": str(single_plan), "vehicles": ["uav1"]}
+    lines = [json.dumps(header)] + [
+        json.dumps({"type": "state", "vehicle": "uav1", "t": 0.1 * i, "pos": [1.0, 1.0, 0.5],
+                    "vel": [0.0, 0.0, 0.0], "yaw": 0.0, "mode": "OFFBOARD", "armed": True})
+        for i in range(10)
+    ]
+    log.write_text("\n".join(lines) + "\n")
+    assert main(["report", str(log)]) == 1
+    assert "INCOMPLETE flight log" in capsys.readouterr().out
+    with log.open("a") as fh:
+        fh.write(json.dumps({"type": "end", "t": 1.0, "reason": "completed"}) + "\n")
+    main(["report", str(log)])
+    assert "INCOMPLETE" not in capsys.readouterr().out
+
+
+def test_output_into_a_closed_pipe_is_no_traceback() -> None:
+    # `gcs check S P | head -1` ended in a BrokenPipeError traceback.
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from gcs.cli import main; sys.argv[0] = 'gcs'; "
+         "import gcs.commands.check as c; c.run = lambda a: print('x' * 100000) or 0; sys.exit(main(['check', 'a', 'b']))"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT,
+    )
+    assert proc.stdout is not None
+    proc.stdout.close()  # the reader is gone before anything is written
+    _, err = proc.communicate(timeout=60)
+    assert b"Traceback" not in err and b"BrokenPipe" not in err
+    assert proc.returncode == 141

@@ -64,6 +64,9 @@ def print_summary(result, stream) -> None:  # type: ignore[no-untyped-def]
     v = result.verdict
     word = "SATISFIED" if v.satisfied else "VIOLATED"
     print(f"post-flight verdict: {word} (exact robustness of the flown tracks {v.exact:+.3f} m)", file=stream)
+    if result.data.end_reason is None:
+        print("  INCOMPLETE flight log: no end record (the ground station stopped mid-flight); "
+              "judged on what was recorded", file=stream)
     for name, rho in v.violated().items():
         print(f"  VIOLATED {name}: {rho:+.3f} m", file=stream)
     done = sum(1 for t in v.tasks if t.vehicle is not None)
