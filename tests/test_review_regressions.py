@@ -244,3 +244,22 @@ def test_output_into_a_closed_pipe_is_no_traceback() -> None:
     _, err = proc.communicate(timeout=60)
     assert b"Traceback" not in err and b"BrokenPipe" not in err
     assert proc.returncode == 141
+
+
+def test_fly_ctrl_c_before_the_mission_writes_no_verdict(
+    single_plan: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Ctrl-C in pre-flight wrote a "VIOLATED (-inf m), tasks done: 0/0" verdict from zero samples.
+    from gcs.executor import MissionExecutor
+
+    def ctrl_c(self: MissionExecutor) -> object:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(MissionExecutor, "_run", ctrl_c)
+    record = tmp_path / "f.rrd"
+    rc = main(["fly", str(SINGLE), str(single_plan), "--sim", "--no-replan", "--record", str(record)])
+    assert rc == 130
+    assert "no verdict" in capsys.readouterr().err
+    assert not (tmp_path / "f.verdict.json").exists()
+    lines = [json.loads(x) for x in (tmp_path / "f.jsonl").read_text().splitlines()]
+    assert lines[-1]["type"] == "end" and "interrupted" in lines[-1]["reason"]

@@ -328,10 +328,19 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
             link.close()
         if fleet is not None:
             fleet.stop()
-        if outcome is None or outcome.end is FlightEnd.PREFLIGHT_FAILED:
+        # Ctrl-C before the mission started: there is nothing to judge, so no verdict
+        # (it used to write a VIOLATED -inf verdict from zero samples).
+        grounded = (
+            outcome is not None and outcome.end is FlightEnd.INTERRUPTED
+            and executor is not None and not math.isfinite(executor.mission_time())
+        )
+        if outcome is None or outcome.end is FlightEnd.PREFLIGHT_FAILED or grounded:
             if recorder is not None:
                 recorder.close()
     if outcome is None:
+        return 130
+    if grounded:
+        print(f"gcs fly: interrupted before the mission started; no verdict; flight log {files.log}", file=sys.stderr)
         return 130
     if outcome.end is FlightEnd.PREFLIGHT_FAILED:
         print(f"gcs fly: refusing to fly: {outcome.message}", file=sys.stderr)
