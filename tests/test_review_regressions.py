@@ -263,3 +263,13 @@ def test_fly_ctrl_c_before_the_mission_writes_no_verdict(
     assert not (tmp_path / "f.verdict.json").exists()
     lines = [json.loads(x) for x in (tmp_path / "f.jsonl").read_text().splitlines()]
     assert lines[-1]["type"] == "end" and "interrupted" in lines[-1]["reason"]
+
+
+@pytest.mark.parametrize("value", ["nan", "-1", "inf"])
+def test_upload_refuses_a_timeout_that_is_not_a_positive_number(
+    value: str, single_plan: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # --timeout nan was accepted (and -1 waited no time at all).
+    rc = main(["upload", str(TWO), str(single_plan), "--connect", "uav1=udpin:127.0.0.1:30997", "--timeout", value])
+    assert rc == 2
+    assert "--timeout" in _one_error(capsys)

@@ -98,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if not args.tolerance > 0:
             raise ValueError(f"--tolerance must be positive, got {args.tolerance}")
+        if not 0 < args.timeout < float("inf"):
+            raise ValueError(f"--timeout must be a positive number of seconds, got {args.timeout}")
         scenario = load_scenario(args.scenario)
         plan = read_plan(args.plan)
         from planning.plan_checks import consistency_errors
