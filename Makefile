@@ -21,6 +21,7 @@ demo: $(STAMP)
 	@mkdir -p $(OUT)
 	$(BIN)/gcs plan scenarios/wind_turbine.yaml -o $(OUT)/wind_turbine.plan.json
 	$(BIN)/gcs check scenarios/wind_turbine.yaml $(OUT)/wind_turbine.plan.json
+	@rm -f $(OUT)/wind_turbine.flight.*  # the demo's own previous flight (gcs fly never overwrites one)
 	$(BIN)/gcs fly scenarios/wind_turbine.yaml $(OUT)/wind_turbine.plan.json --sim --gust $(DEMO_GUST)
 	@echo "plan:      $(OUT)/wind_turbine.plan.json"
 	@echo "recording: $(OUT)/wind_turbine.flight.rrd   (gcs view $(OUT)/wind_turbine.flight.rrd)"

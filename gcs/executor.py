@@ -266,6 +266,10 @@ class MissionExecutor:
         self.options = options or FlyOptions()
         self.on_mission_start = on_mission_start
         self.on_monitor_tick = on_monitor_tick
+        #: True once the operator pressed Ctrl-C. CasADi swallows a KeyboardInterrupt
+        #: raised inside an IPOPT solve (the warm-up runs on this thread), so the
+        #: shell remembers the request and the executor re-raises it after each solve.
+        self.interrupt_pending: Callable[[], bool] = lambda: False
         self.runs: dict[str, _VehicleRun] = {}
         self.replan_records: list[ReplanRecord] = []
         self._records_lock = threading.Lock()
@@ -415,6 +419,8 @@ class MissionExecutor:
                 del self.replanners[name]
                 continue
             worst = max(worst, self.clock.now() - c0)
+            if self.interrupt_pending():
+                raise KeyboardInterrupt
         self._compute_clock_s = worst
         if self.replanners:
             self.event(f"replanners warm: a solve takes {worst:.3f} s of mission clock; replans start {self.replan_lead_s():.2f} s ahead")

@@ -273,3 +273,23 @@ def test_upload_refuses_a_timeout_that_is_not_a_positive_number(
     rc = main(["upload", str(TWO), str(single_plan), "--connect", "uav1=udpin:127.0.0.1:30997", "--timeout", value])
     assert rc == 2
     assert "--timeout" in _one_error(capsys)
+
+
+def test_a_second_flight_of_a_plan_never_overwrites_the_first(tmp_path: Path) -> None:
+    import argparse
+
+    from gcs.commands.fly import _flight_files
+
+    plan = tmp_path / "two.plan.json"
+    plan.write_text("{}")
+    args = argparse.Namespace(plan=str(plan), record=None)
+    first = _flight_files(args)
+    assert first.log == tmp_path / "two.flight.jsonl"
+    first.log.write_text("{}\n")
+    second = _flight_files(args)
+    assert second.log == tmp_path / "two.flight-2.jsonl"
+    # --record DIR puts the flight inside the directory, not beside it.
+    out = tmp_path / "flights"
+    out.mkdir()
+    inside = _flight_files(argparse.Namespace(plan=str(plan), record=str(out)))
+    assert inside.recording == out / "two.flight.rrd"

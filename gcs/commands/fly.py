@@ -189,22 +189,80 @@ def run(args: argparse.Namespace) -> int:
     return _fly(args, scenario, plan, faults, wind if args.wind else None)
 
 
+class _StickyInterrupt:
+    """Ctrl-C that is remembered: CasADi swallows a KeyboardInterrupt inside IPOPT."""
+
+    def __init__(self) -> None:
+        self.pending = False
+
+    def handler(self, _signum: int, _frame: object) -> None:
+        self.pending = True
+        raise KeyboardInterrupt
+
+
+_INTERRUPT = _StickyInterrupt()
+
+
+def _flight_files(args: argparse.Namespace) -> Any:
+    """Where this flight's files go; never over an earlier flight's.
+
+    Default: beside the plan, ``PLAN-stem.flight.*``. ``--record DIR`` puts
+    them inside DIR. If a flight is already recorded there, this one gets the
+    next free number (``.flight-2.*``, ...), so no earlier flight is lost.
+    """
+    from gcs.postflight import FlightFiles
+
+    plan_stem = Path(args.plan).name.removesuffix(".json").removesuffix(".plan")
+    if args.record:
+        record = Path(args.record)
+        if record.is_dir():
+            record = record / f"{plan_stem}.flight.rrd"
+    else:
+        record = Path(args.plan).with_name(f"{plan_stem}.flight.rrd")
+    files = FlightFiles.for_path(record)
+
+    def taken(f: FlightFiles) -> bool:
+        return f.log.exists() or f.recording.exists()
+
+    if taken(files):
+        k = 2
+        while taken(FlightFiles(files.stem.with_name(f"{files.stem.name}-{k}"))):
+            k += 1
+        newer = FlightFiles(files.stem.with_name(f"{files.stem.name}-{k}"))
+        print(f"gcs fly: {files.log} holds an earlier flight; this one is recorded as {newer.stem}.*", file=sys.stderr)
+        files = newer
+    return files
+
+
 def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_Fault], wind: tuple[float, float, float] | None) -> int:
+    import signal
+    import threading
+
+    in_main = threading.current_thread() is threading.main_thread()
+    _INTERRUPT.pending = False
+    previous = signal.signal(signal.SIGINT, _INTERRUPT.handler) if in_main else None
+    try:
+        return _fly_inner(args, scenario, plan, faults, wind)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_Fault], wind: tuple[float, float, float] | None) -> int:
     import numpy as np
 
     from gcs.commands.report import print_summary
     from gcs.console import ConsoleView
     from gcs.executor import FlightEnd, FlyOptions, MissionExecutor, ReplannerLike
     from gcs.flight_log import FlightLog
-    from gcs.postflight import FlightFiles, analyse_flight, record_robustness
+    from gcs.postflight import analyse_flight, record_robustness
     from gcs.recording import FlightRecorder
     from mavlink_bridge.clock import MonotonicClock
     from mavlink_bridge.frames import enu_to_ned
     from mavlink_bridge.link import Dialect, LinkError, VehicleLink
     from mavlink_bridge.signing import SigningConfig, SigningKeyError
 
-    record = Path(args.record) if args.record else Path(args.plan).with_name(Path(args.plan).name.removesuffix(".json").removesuffix(".plan") + ".flight.rrd")
-    files = FlightFiles.for_path(record)
+    files = _flight_files(args)
     try:  # refuse an unwritable destination before anything is built or flies
         check_writable(files.log)
     except OSError as exc:
@@ -257,7 +315,12 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
 
             for name in scenario.vehicle_names:
                 replanners[name] = Replanner(scenario, plan, name)
+                if _INTERRUPT.pending:
+                    raise KeyboardInterrupt
             print(f"gcs fly: replanners built in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
+        except KeyboardInterrupt:
+            print("gcs fly: interrupted before the flight started; nothing was armed", file=sys.stderr)
+            return 130
         except Exception as exc:  # no replanner is a degraded mode, not a reason to crash
             print(f"gcs fly: warning: replanning disabled ({type(exc).__name__}: {exc})", file=sys.stderr)
             replanners = {}
@@ -317,6 +380,7 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
                 replanners=replanners, options=FlyOptions(rate_hz=args.rate, replan=not args.no_replan),
                 on_mission_start=schedule_faults,
             )
+            executor.interrupt_pending = lambda: _INTERRUPT.pending
             outcome = executor.run()
         print(f"gcs fly: flight ended: {outcome.message}", file=sys.stderr)
     except KeyboardInterrupt:  # outside the executor (before take-off): nothing is flying yet
