@@ -160,6 +160,12 @@ def run(args: argparse.Namespace) -> int:
                 if bad is not None:
                     print(f"gcs upload: {name}: not started: command {bad.command} {bad.status.name}",
                           file=sys.stderr)
+                    # Nobody starts alone: disarm every vehicle armed so far (all still on the ground).
+                    for other, olink in links.items():
+                        res = olink.disarm()
+                        if not res.ok and other != name:
+                            print(f"gcs upload: {other}: could not disarm ({res.status.name}); check it", file=sys.stderr)
+                    print("gcs upload: no mission started; every vehicle told to disarm", file=sys.stderr)
                     return 2
             results = {name: link.command_long(MAV_CMD_MISSION_START, (0.0, 0.0))
                        for name, link in links.items()}
