@@ -165,14 +165,17 @@ def plan_from_document(doc: Any) -> Plan:
         if not isinstance(v, Mapping):
             raise PlanFormatError(f"vehicles.{name}: must be an object")
         t = _array(_get(v, "t", p), (), p + "t")
+        arrays = {
+            "position": _array(_get(v, "position", p), (3,), p + "position"),
+            "velocity": _array(_get(v, "velocity", p), (3,), p + "velocity"),
+            "acceleration": _array(_get(v, "acceleration", p), (3,), p + "acceleration"),
+            "yaw": _array(_get(v, "yaw", p), (), p + "yaw"),
+        }
+        for key, arr in arrays.items():
+            if arr.shape[0] != t.shape[0]:
+                raise PlanFormatError(f"{p}{key}: {arr.shape[0]} samples, but {p}t has {t.shape[0]}")
         try:
-            traj = Trajectory(
-                t,
-                _array(_get(v, "position", p), (3,), p + "position"),
-                _array(_get(v, "velocity", p), (3,), p + "velocity"),
-                _array(_get(v, "acceleration", p), (3,), p + "acceleration"),
-                _array(_get(v, "yaw", p), (), p + "yaw"),
-            )
+            traj = Trajectory(t, arrays["position"], arrays["velocity"], arrays["acceleration"], arrays["yaw"])
         except ValueError as exc:
             raise PlanFormatError(f"vehicles.{name}: {exc}") from None
         tasks_doc = v.get("tasks", [])

@@ -94,3 +94,10 @@ def test_unreadable_file_is_a_format_error(tmp_path: Path) -> None:
 def test_atomic_write_leaves_no_temporary(tmp_path: Path) -> None:
     write_plan(_plan(), tmp_path / "a" / "p.json")
     assert [p.name for p in (tmp_path / "a").iterdir()] == ["p.json"]
+
+
+def test_a_short_time_array_is_named_against_the_others() -> None:
+    doc = copy.deepcopy(plan_to_document(_plan()))
+    doc["vehicles"]["uav1"]["t"] = doc["vehicles"]["uav1"]["t"][:5]
+    with pytest.raises(PlanFormatError, match=r"vehicles\.uav1\.position: 21 samples, but vehicles\.uav1\.t has 5"):
+        plan_from_document(doc)
