@@ -293,3 +293,26 @@ def test_a_second_flight_of_a_plan_never_overwrites_the_first(tmp_path: Path) ->
     out.mkdir()
     inside = _flight_files(argparse.Namespace(plan=str(plan), record=str(out)))
     assert inside.recording == out / "two.flight.rrd"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["fly", "scenarios/two_drones.yaml", "{plan}", "--sim", "--gust", "uav1:99:1,0,0:1"],
+        ["fly", "scenarios/two_drones.yaml", "{plan}", "--connect", "uav1=udpin:127.0.0.1:1", "--connect", "uav1=udpin:127.0.0.1:2"],
+        ["plan", "scenarios/two_drones.yaml", "-o", ""],
+    ],
+    ids=["gust-after-horizon", "connect-twice", "empty-output"],
+)
+def test_more_bad_options_are_one_line(argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from gcs.cli import main
+
+    root = Path(__file__).resolve().parents[1]
+    plan = tmp_path / "two.plan.json"
+    if "{plan}" in argv:
+        assert main(["plan", str(root / "scenarios/two_drones.yaml"), "-o", str(plan), "-q"]) == 0
+        capsys.readouterr()
+    args = [str(plan) if a == "{plan}" else (str(root / a) if a.startswith("scenarios/") else a) for a in argv]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err

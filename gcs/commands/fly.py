@@ -118,6 +118,11 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
     for f in out:
         if not (math.isfinite(f.t_s) and f.t_s >= 0 and math.isfinite(f.duration_s) and f.duration_s >= 0):
             raise ValueError(f"--{f.kind}: time and duration must be finite and >= 0")
+        if f.kind != "loss" and f.t_s >= scenario.timing.horizon_s:
+            raise ValueError(
+                f"--{f.kind} {f.vehicle}: mission time {f.t_s:g} s is not before the end of the mission "
+                f"({scenario.timing.horizon_s:g} s); it would never happen"
+            )
     return out
 
 

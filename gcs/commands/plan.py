@@ -74,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"gcs plan: {exc.one_line()}", file=sys.stderr)
         return 2
+    if args.output is not None and not args.output.strip():
+        print("gcs plan: -o: empty file name", file=sys.stderr)
+        return 2
     out = Path(args.output) if args.output else Path("out") / f"{scenario.name}.plan.json"
     try:
         check_writable(out)

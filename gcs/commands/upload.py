@@ -63,6 +63,8 @@ def parse_connect(values: list[str], scenario: Scenario) -> dict[str, str]:
         if name not in scenario.vehicle_names:
             raise ValueError(f"--connect {name}: no such vehicle in {scenario.name} "
                              f"(vehicles: {', '.join(scenario.vehicle_names)})")
+        if name in out and out[name] != url:
+            raise ValueError(f"--connect {name}: given twice ({out[name]} and {url})")
         out[name] = url
     return out
 
