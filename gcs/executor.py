@@ -333,7 +333,15 @@ class MissionExecutor:
             try:
                 status = link.wait_heartbeat(opts.heartbeat_timeout_s)
             except HeartbeatTimeout:
-                failures.append(f"{name}: no HEARTBEAT within {opts.heartbeat_timeout_s:g} s on {link.connection}")
+                others = link.stats.other_system
+                hint = (
+                    f" ({others} messages from other MAVLink systems arrived there: is it another vehicle's URL?)"
+                    if others else ""
+                )
+                failures.append(
+                    f"{name}: no HEARTBEAT from system {self.scenario.vehicle(name).mavlink.system_id} within "
+                    f"{opts.heartbeat_timeout_s:g} s on {link.connection}{hint}"
+                )
                 continue
             except (LinkError, OSError) as exc:
                 failures.append(f"{name}: cannot open {link.connection}: {exc}")

@@ -339,7 +339,8 @@ def test_preflight_refuses_a_link_where_nothing_answers(single: Mission, tmp_pat
     res = _gcs(str(single.scenario_path), str(single.plan_path), "--no-replan",
                "--connect", f"uav1=udpin:127.0.0.1:{port}", "--record", str(tmp_path / "x.flight.rrd"))
     assert res.returncode == 1, res.stderr
-    assert f"uav1: no HEARTBEAT within 5 s on udpin:127.0.0.1:{port}" in res.stderr
+    assert f"uav1: no HEARTBEAT from system 1 within 5 s on udpin:127.0.0.1:{port}" in res.stderr
+    assert "another vehicle" not in res.stderr  # nothing at all answered there
     assert "refusing to fly" in res.stderr and "Traceback" not in res.stderr
 
 
