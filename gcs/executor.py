@@ -41,7 +41,6 @@ import numpy as np
 
 from gcs.console import ConsoleView, FleetStatus, VehicleStatus
 from gcs.flight_log import FlightLog
-from gcs.postflight import splice_window
 from gcs.recording import FlightRecorder
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu
@@ -57,7 +56,7 @@ from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTar
 from mavlink_bridge.telemetry import LandedState
 from planning.plan import Plan
 from planning.scenario import Autopilot, Scenario
-from planning.trajectory import Trajectory
+from planning.trajectory import Trajectory, splice_window
 from planning.verdict import ReplanRecord
 
 log = logging.getLogger(__name__)

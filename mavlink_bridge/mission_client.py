@@ -34,13 +34,10 @@ from typing import Any, Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavlink_bridge.mission_wire import FLOAT_TO_INT_FRAME as _FLOAT_TO_INT_FRAME
+from mavlink_bridge.mission_wire import MISSION_TYPE_MISSION, WireItem
 from planning.mission_items import MavCmd, MissionItem
 
-MISSION_TYPE_MISSION = 0
-_GLOBAL_INT_FRAMES = {5, 6, 11}  # GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT, GLOBAL_TERRAIN_ALT_INT
-_GLOBAL_FLOAT_FRAMES = {0, 3, 10}
-_INT_TO_FLOAT_FRAME = {5: 0, 6: 3, 11: 10}
-_FLOAT_TO_INT_FRAME = {v: k for k, v in _INT_TO_FLOAT_FRAME.items()}
 _POSITIONLESS = {int(MavCmd.CONDITION_YAW), int(MavCmd.DO_CHANGE_SPEED), int(MavCmd.NAV_RETURN_TO_LAUNCH)}
 
 
@@ -100,53 +97,6 @@ class MissionMismatch(MissionProtocolError):
             seq = int(self.differences[0].split()[1].rstrip(":"))
         super().__init__(system_id, "verify", seq,
                          f"{len(self.differences)} difference(s), first: {first}")
-
-
-@dataclass(frozen=True)
-class WireItem:
-    """A mission item as MISSION_ITEM_INT carries it (x/y int32 deg*1e7 in global frames)."""
-
-    seq: int
-    frame: int
-    command: int
-    current: int
-    autocontinue: int
-    param1: float
-    param2: float
-    param3: float
-    param4: float
-    x: int
-    y: int
-    z: float
-
-    @classmethod
-    def from_item(cls, seq: int, item: MissionItem, current: bool = False) -> WireItem:
-        """Encode: lat/lon [deg] -> int32 * 1e7, params and z -> float32."""
-        f32 = np.float32
-        return cls(seq, int(item.frame), int(item.command), int(current), int(item.autocontinue),
-                   float(f32(item.param1)), float(f32(item.param2)), float(f32(item.param3)),
-                   float(f32(item.param4)), int(round(item.lat_deg * 1e7)),
-                   int(round(item.lon_deg * 1e7)), float(f32(item.alt_m)))
-
-    @classmethod
-    def from_message(cls, msg: Any) -> WireItem:
-        """From MISSION_ITEM_INT or legacy MISSION_ITEM (float degrees)."""
-        if msg.get_type() == "MISSION_ITEM":
-            frame = int(msg.frame)
-            scale = 1e7 if frame in _GLOBAL_FLOAT_FRAMES else 1e4
-            return cls(int(msg.seq), _FLOAT_TO_INT_FRAME.get(frame, frame), int(msg.command),
-                       int(msg.current), int(msg.autocontinue), float(msg.param1), float(msg.param2),
-                       float(msg.param3), float(msg.param4), int(round(msg.x * scale)),
-                       int(round(msg.y * scale)), float(msg.z))
-        return cls(int(msg.seq), int(msg.frame), int(msg.command), int(msg.current),
-                   int(msg.autocontinue), float(msg.param1), float(msg.param2), float(msg.param3),
-                   float(msg.param4), int(msg.x), int(msg.y), float(msg.z))
-
-    def to_item(self) -> MissionItem:
-        """Decode back to degrees (global frames) -- local frames keep their raw x/y."""
-        scale = 1e-7 if self.frame in _GLOBAL_INT_FRAMES | _GLOBAL_FLOAT_FRAMES else 1e-4
-        return MissionItem(self.command, self.frame, self.param1, self.param2, self.param3,
-                           self.param4, self.x * scale, self.y * scale, self.z, bool(self.autocontinue))
 
 
 @dataclass(frozen=True)
@@ -400,15 +350,9 @@ class MissionClient:
             w = wire[seq]
             if kind == "MISSION_REQUEST":
                 legacy += 1
-                frame = _INT_TO_FLOAT_FRAME.get(w.frame, w.frame)
-                scale = 1e-7 if w.frame in _GLOBAL_INT_FRAMES | _GLOBAL_FLOAT_FRAMES else 1e-4
-                last_sent = self._msg("mission_item", ts, tc, w.seq, frame, w.command, w.current,
-                                      w.autocontinue, w.param1, w.param2, w.param3, w.param4,
-                                      w.x * scale, w.y * scale, w.z, MISSION_TYPE_MISSION)
+                last_sent = w.to_legacy_message(ts, tc)
             else:
-                last_sent = self._msg("mission_item_int", ts, tc, w.seq, w.frame, w.command,
-                                      w.current, w.autocontinue, w.param1, w.param2, w.param3,
-                                      w.param4, w.x, w.y, w.z, MISSION_TYPE_MISSION)
+                last_sent = w.to_int_message(ts, tc)
             last_seq = seq
             msg = self._exchange("upload", seq, last_sent, answers, deadline, counter)
 

@@ -53,7 +53,7 @@ from planning.plan import Plan
 from planning.replan_problem import ProblemInputs, ProblemWeights, ReplanProblem
 from planning.scenario import Box, Scenario
 from planning.tasks import TaskWindow
-from planning.trajectory import Trajectory
+from planning.trajectory import Trajectory, splice
 
 #: Slack [m/s, m/s^2, m] granted to solver round-off when checking a solution.
 CHECK_TOLERANCE = 1e-5
@@ -481,7 +481,7 @@ class Replanner:
         yaw = plan_yaw.copy()
         yaw[-1] = tr.yaw_enu_rad[k_rejoin]
         window = Trajectory(t_fine, pos, vel, acc_knots, yaw)
-        spliced = _splice(tr, window)
+        spliced = splice(tr, window)
         msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
                f"from t={t_event:g} s; safety margin {sol.margin_m:.3g} m{_delay_text(dwells)}")
         return ReplanResult(
@@ -725,20 +725,6 @@ def _margins(vehicle: str, pos: np.ndarray, ws_lo: tuple[float, float, float],
     for other, op in others.items():
         out[f"separation:{vehicle}-{other}"] = float(np.min(np.linalg.norm(pos - op, axis=1)) - gamma)
     return out
-
-
-def _splice(base: Trajectory, window: Trajectory) -> Trajectory:
-    t = base.t_s
-    before = t < window.t0_s - 1e-9
-    after = t > window.t_end_s + 1e-9
-    return Trajectory(
-        np.concatenate([t[before], window.t_s, t[after]]),
-        np.concatenate([base.position_enu_m[before], window.position_enu_m, base.position_enu_m[after]]),
-        np.concatenate([base.velocity_enu_mps[before], window.velocity_enu_mps, base.velocity_enu_mps[after]]),
-        np.concatenate([base.acceleration_enu_mps2[before], window.acceleration_enu_mps2,
-                        base.acceleration_enu_mps2[after]]),
-        np.concatenate([base.yaw_enu_rad[before], window.yaw_enu_rad, base.yaw_enu_rad[after]]),
-    )
 
 
 def _explain(status: str) -> str:

@@ -150,3 +150,57 @@ class Trajectory:
 
 def _vec(a: np.ndarray) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
+
+
+#: How long before a replan window's start the spliced reference still follows the old one [s].
+_EDGE_S = 1e-6
+
+
+def splice_window(current: Trajectory, window: Trajectory, plan: Trajectory) -> Trajectory:
+    """What a vehicle flies after a replan: ``current`` before ``window``, the window, then ``plan``.
+
+    A replan window rejoins the *original* plan (not an earlier replan that
+    may still run past the new window's end), so the part after it is the
+    plan's; before it, the reference in force until then.
+    """
+    before = current.t_s < window.t0_s - 1e-9
+    after = plan.t_s > window.t_end_s + 1e-9
+    t = [current.t_s[before]]
+    p = [current.position_enu_m[before]]
+    v = [current.velocity_enu_mps[before]]
+    a = [current.acceleration_enu_mps2[before]]
+    y = [current.yaw_enu_rad[before]]
+    edge = window.t0_s - 2 * _EDGE_S
+    if np.any(before) and current.t_s[before][-1] < edge - _EDGE_S:
+        # The old reference right up to the switch, then the window's start
+        # state from just before it: the step to where the vehicle is happens
+        # inside (t0 - 2 EDGE, t0 - EDGE), not spread over a sampling interval
+        # as a fake fast move, and a setpoint sampled a float rounding before
+        # t0 is already the window's.
+        s = current.sample(edge)
+        t.append(np.array([edge, window.t0_s - _EDGE_S]))
+        p.append(np.array([s.position_enu_m, window.position_enu_m[0]]))
+        v.append(np.array([s.velocity_enu_mps, window.velocity_enu_mps[0]]))
+        a.append(np.array([s.acceleration_enu_mps2, window.acceleration_enu_mps2[0]]))
+        y.append(np.array([s.yaw_enu_rad, window.yaw_enu_rad[0]]))
+    return Trajectory(
+        np.concatenate(t + [window.t_s, plan.t_s[after]]),
+        np.concatenate(p + [window.position_enu_m, plan.position_enu_m[after]]),
+        np.concatenate(v + [window.velocity_enu_mps, plan.velocity_enu_mps[after]]),
+        np.concatenate(a + [window.acceleration_enu_mps2, plan.acceleration_enu_mps2[after]]),
+        np.concatenate(y + [window.yaw_enu_rad, plan.yaw_enu_rad[after]]),
+    )
+
+
+def splice(base: Trajectory, window: Trajectory) -> Trajectory:
+    """``base`` with the samples inside ``window``'s time span replaced by ``window``'s."""
+    t = base.t_s
+    before = t < window.t0_s - 1e-9
+    after = t > window.t_end_s + 1e-9
+    return Trajectory(
+        np.concatenate([t[before], window.t_s, t[after]]),
+        np.concatenate([base.position_enu_m[before], window.position_enu_m, base.position_enu_m[after]]),
+        np.concatenate([base.velocity_enu_mps[before], window.velocity_enu_mps, base.velocity_enu_mps[after]]),
+        np.concatenate([base.acceleration_enu_mps2[before], window.acceleration_enu_mps2, base.acceleration_enu_mps2[after]]),
+        np.concatenate([base.yaw_enu_rad[before], window.yaw_enu_rad, base.yaw_enu_rad[after]]),
+    )

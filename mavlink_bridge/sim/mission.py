@@ -18,76 +18,10 @@ from typing import Any, TypeAlias
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.mission_wire import WireItem as MissionItem
+
 # pymavlink messages carry their fields as dynamic attributes.
 Message: TypeAlias = Any
-
-
-@dataclass(frozen=True)
-class MissionItem:
-    """One stored item, exactly as MISSION_ITEM_INT carries it.
-
-    ``x``/``y`` are latitude/longitude [deg * 1e7] in global frames (or local
-    metres * 1e4 in local frames), ``z`` the altitude [m] in ``frame``.
-    """
-
-    seq: int
-    frame: int
-    command: int
-    current: int
-    autocontinue: int
-    param1: float
-    param2: float
-    param3: float
-    param4: float
-    x: int
-    y: int
-    z: float
-
-    @classmethod
-    def from_message(cls, msg: Message) -> MissionItem:
-        """From MISSION_ITEM_INT or legacy MISSION_ITEM (float lat/lon [deg])."""
-        if msg.get_type() == "MISSION_ITEM":
-            global_frame = msg.frame in (
-                mavlink.MAV_FRAME_GLOBAL,
-                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
-            )
-            scale = 1e7 if global_frame else 1e4
-            x, y = int(round(msg.x * scale)), int(round(msg.y * scale))
-            frame = {
-                mavlink.MAV_FRAME_GLOBAL: mavlink.MAV_FRAME_GLOBAL_INT,
-                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT: mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
-            }.get(msg.frame, msg.frame)
-        else:
-            x, y, frame = int(msg.x), int(msg.y), msg.frame
-        return cls(
-            int(msg.seq), int(frame), int(msg.command), int(msg.current), int(msg.autocontinue),
-            float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4), x, y, float(msg.z),
-        )
-
-    def to_int_message(self, target_system: int, target_component: int) -> Message:
-        """As MISSION_ITEM_INT addressed to the requester."""
-        return mavlink.MAVLink_mission_item_int_message(
-            target_system, target_component, self.seq, self.frame, self.command, self.current,
-            self.autocontinue, self.param1, self.param2, self.param3, self.param4, self.x, self.y, self.z,
-            mavlink.MAV_MISSION_TYPE_MISSION,
-        )
-
-    def to_legacy_message(self, target_system: int, target_component: int) -> Message:
-        """As legacy MISSION_ITEM (float coordinates) for clients that asked with MISSION_REQUEST."""
-        global_int = {
-            mavlink.MAV_FRAME_GLOBAL_INT: mavlink.MAV_FRAME_GLOBAL,
-            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-            mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
-        }
-        frame = global_int.get(self.frame, self.frame)
-        scale = 1e-7 if self.frame in global_int else 1e-4
-        return mavlink.MAVLink_mission_item_message(
-            target_system, target_component, self.seq, frame, self.command, self.current,
-            self.autocontinue, self.param1, self.param2, self.param3, self.param4,
-            self.x * scale, self.y * scale, self.z, mavlink.MAV_MISSION_TYPE_MISSION,
-        )
 
 
 @dataclass
