@@ -190,16 +190,17 @@ class Not(Formula):
 
 
 @dataclass(frozen=True)
-class And(Formula):
-    """Conjunction of one or more formulas; optional wSTL weight per child."""
+class _NAry(Formula):
+    """A conjunction or disjunction of one or more formulas; optional wSTL weight per child."""
 
     args: tuple[Formula, ...]
     weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        kind = type(self).__name__
         if not self.args:
-            raise ValueError("And needs at least one operand")
-        _check_weights(self.weights, len(self.args), f"And {self.name or ''}".strip())
+            raise ValueError(f"{kind} needs at least one operand")
+        _check_weights(self.weights, len(self.args), f"{kind} {self.name or ''}".strip())
 
     @property
     def children(self) -> tuple[Formula, ...]:
@@ -211,24 +212,13 @@ class And(Formula):
 
 
 @dataclass(frozen=True)
-class Or(Formula):
-    """Disjunction of one or more formulas; optional wSTL weight per child."""
+class And(_NAry):
+    """Conjunction: min over the children."""
 
-    args: tuple[Formula, ...]
-    weights: tuple[float, ...] | None = None
 
-    def __post_init__(self) -> None:
-        if not self.args:
-            raise ValueError("Or needs at least one operand")
-        _check_weights(self.weights, len(self.args), f"Or {self.name or ''}".strip())
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return self.args
-
-    @cached_property
-    def horizon(self) -> int:
-        return max(c.horizon for c in self.args)
+@dataclass(frozen=True)
+class Or(_NAry):
+    """Disjunction: max over the children."""
 
 
 @dataclass(frozen=True)
@@ -248,15 +238,15 @@ class Implies(Formula):
 
 
 @dataclass(frozen=True)
-class Always(Formula):
-    """G_I child: min over t' in t + I; optional wSTL weight per step of I."""
+class _Window(Formula):
+    """A temporal operator over the window t + I; optional wSTL weight per step of I."""
 
     child: Formula
     interval: Interval
     time_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        _check_weights(self.time_weights, self.interval.width, "Always time_weights")
+        _check_weights(self.time_weights, self.interval.width, f"{type(self).__name__} time_weights")
 
     @property
     def children(self) -> tuple[Formula, ...]:
@@ -268,23 +258,13 @@ class Always(Formula):
 
 
 @dataclass(frozen=True)
-class Eventually(Formula):
-    """F_I child: max over t' in t + I; optional wSTL weight per step of I."""
+class Always(_Window):
+    """G_I child: min over t' in t + I."""
 
-    child: Formula
-    interval: Interval
-    time_weights: tuple[float, ...] | None = None
 
-    def __post_init__(self) -> None:
-        _check_weights(self.time_weights, self.interval.width, "Eventually time_weights")
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.child,)
-
-    @cached_property
-    def horizon(self) -> int:
-        return self.interval.b + self.child.horizon
+@dataclass(frozen=True)
+class Eventually(_Window):
+    """F_I child: max over t' in t + I."""
 
 
 @dataclass(frozen=True)
