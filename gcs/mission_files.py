@@ -19,11 +19,35 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from planning.mission_items import Dialect, MissionItem, VehicleMission
+from mavlink_bridge.mission_wire import INT_TO_FLOAT_FRAME as _INT_TO_FLOAT_FRAME
+from planning.mission_items import (
+    Dialect,
+    MissionEnd,
+    MissionItem,
+    MissionOptions,
+    VehicleMission,
+    fleet_missions,
+)
+from planning.plan import Plan
+from planning.plan_checks import consistency_errors
+from planning.scenario import Scenario
 
 QGC_FIRMWARE = {Dialect.PX4: 12, Dialect.ARDUPILOT: 3}  # MAV_AUTOPILOT_PX4 / _ARDUPILOTMEGA
 MAV_TYPE_QUADROTOR = 2
-_INT_TO_FLOAT_FRAME = {5: 0, 6: 3, 11: 10}
+
+
+def missions_for(
+    scenario: Scenario, plan: Plan, *, tolerance_m: float, end: MissionEnd, plan_name: str, scenario_name: str
+) -> dict[str, VehicleMission]:
+    """Every vehicle's mission for ``plan``; ValueError when the plan is another scenario's.
+
+    A mission may end before the horizon, so only other vehicles or another
+    ``dt`` count as a mismatch (named with both file names).
+    """
+    mismatch = [e for e in consistency_errors(scenario, plan) if e.startswith(("vehicles:", "dt:"))]
+    if mismatch:
+        raise ValueError(f"{plan_name} does not match {scenario_name}: {mismatch[0]}")
+    return fleet_missions(scenario, plan, options=MissionOptions(tolerance_m=tolerance_m, end=end))
 
 
 def _num(x: float) -> float | None:

@@ -12,11 +12,11 @@ import json
 import sys
 from pathlib import Path
 
-from gcs.mission_files import qgc_plan_document, wpl_text
+from gcs.mission_files import missions_for, qgc_plan_document, wpl_text
 from gcs.plan_file import read_plan
 from gcs.scenario_file import load_scenario
 from planning.errors import PlanFormatError, PlanningError, ScenarioError
-from planning.mission_items import MissionEnd, MissionOptions, fleet_missions
+from planning.mission_items import MissionEnd
 
 HELP = "Write the plan as QGroundControl .plan / QGC WPL 110 mission files (or a SITL fleet manifest)."
 
@@ -49,14 +49,8 @@ def run(args: argparse.Namespace) -> int:
             if not formats:
                 return 0
         plan = read_plan(args.plan)
-        from planning.plan_checks import consistency_errors
-
-        # A mission may end before the horizon; other vehicles or another dt mean another scenario.
-        mismatch = [e for e in consistency_errors(scenario, plan) if e.startswith(("vehicles:", "dt:"))]
-        if mismatch:
-            raise ValueError(f"{args.plan} does not match {args.scenario}: {mismatch[0]}")
-        missions = fleet_missions(scenario, plan, options=MissionOptions(
-            tolerance_m=args.tolerance, end=MissionEnd(args.end)))
+        missions = missions_for(scenario, plan, tolerance_m=args.tolerance, end=MissionEnd(args.end),
+                                plan_name=args.plan, scenario_name=args.scenario)
         out.mkdir(parents=True, exist_ok=True)
         for name, m in missions.items():
             written = []

@@ -15,15 +15,14 @@ import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from gcs.mission_files import missions_for
 from gcs.plan_file import read_plan
 from gcs.scenario_file import load_scenario
 from planning.errors import PlanFormatError, PlanningError, ScenarioError
 from planning.mission_items import (
     Dialect,
     MissionEnd,
-    MissionOptions,
     VehicleMission,
-    fleet_missions,
 )
 from planning.scenario import Scenario
 
@@ -104,14 +103,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--timeout must be a positive number of seconds, got {args.timeout}")
         scenario = load_scenario(args.scenario)
         plan = read_plan(args.plan)
-        from planning.plan_checks import consistency_errors
-
-        # A mission may end before the horizon; other vehicles or another dt mean another scenario.
-        mismatch = [e for e in consistency_errors(scenario, plan) if e.startswith(("vehicles:", "dt:"))]
-        if mismatch:
-            raise ValueError(f"{args.plan} does not match {args.scenario}: {mismatch[0]}")
-        missions = fleet_missions(scenario, plan, options=MissionOptions(
-            tolerance_m=args.tolerance, end=MissionEnd(args.end)))
+        missions = missions_for(scenario, plan, tolerance_m=args.tolerance, end=MissionEnd(args.end),
+                                plan_name=args.plan, scenario_name=args.scenario)
         targets = _targets(args, scenario, missions)
     except ScenarioError as exc:
         if exc.source is None:  # raised after loading (e.g. no origin): name the file
