@@ -43,7 +43,7 @@ from gcs.console import ConsoleView, FleetStatus, VehicleStatus
 from gcs.flight_log import FlightLog
 from gcs.recording import FlightRecorder
 from mavlink_bridge.clock import Clock
-from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu
+from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu, yaw_ned_to_enu
 from mavlink_bridge.link import (
     CommandResult,
     CommandStatus,
@@ -598,8 +598,7 @@ class MissionExecutor:
         pos, vel = lp.value.to_scenario(r.frame)
         st = snap.status.value if snap.status is not None else None
         att = snap.attitude
-        yaw = (math.pi / 2 - att.value.yaw_ned_rad) if att is not None else math.nan
-        yaw = (yaw + math.pi) % (2 * math.pi) - math.pi if math.isfinite(yaw) else yaw
+        yaw = yaw_ned_to_enu(att.value.yaw_ned_rad) if att is not None else math.nan
         self.log.state(r.name, t_sample, pos, vel, yaw, st.mode_name if st else "", bool(st and st.armed))
         if r.prev_vel is not None and t_sample - r.prev_vel[0] > 1e-3:
             acc = (vel - r.prev_vel[1]) / (t_sample - r.prev_vel[0])

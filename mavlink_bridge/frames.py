@@ -28,6 +28,7 @@ import numpy.typing as npt
 import pymap3d
 
 from planning.scenario import Origin, Vehicle
+from planning.trajectory import wrap_angle
 
 ArrayLike = npt.ArrayLike
 
@@ -67,19 +68,14 @@ def ned_to_enu_vec3(v_ned: tuple[float, float, float]) -> tuple[float, float, fl
     return (float(v_ned[1]), float(v_ned[0]), -float(v_ned[2]))
 
 
-def wrap_pi(angle_rad: float) -> float:
-    """An angle [rad] wrapped to [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
     """Heading [rad; ENU, 0 = east, CCW] as NED yaw [rad; 0 = north, CW], in [-pi, pi)."""
-    return wrap_pi(math.pi / 2.0 - yaw_enu_rad)
+    return wrap_angle(math.pi / 2.0 - yaw_enu_rad)
 
 
 def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
     """NED yaw [rad; 0 = north, CW] as ENU heading [rad; 0 = east, CCW], in [-pi, pi)."""
-    return wrap_pi(math.pi / 2.0 - yaw_ned_rad)
+    return wrap_angle(math.pi / 2.0 - yaw_ned_rad)
 
 
 @dataclass(frozen=True)

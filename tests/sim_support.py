@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import random
 import socket
 import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge import ports
 from planning.scenario import (
     Autopilot,
     Box,
@@ -49,22 +49,7 @@ def make_scenario(n: int = 3, autopilot: Autopilot = Autopilot.PX4, origin: Orig
 
 def free_udp_base(n: int) -> int:
     """A base port such that ``base .. base+n-1`` are free UDP ports on 127.0.0.1."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free UDP port range found")
+    return ports.free_udp_base(n)
 
 
 class GcsSocket:

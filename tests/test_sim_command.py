@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -14,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from gcs.commands import sim
+from mavlink_bridge.ports import udp_ports_free
 from tests.sim_support import GcsSocket, free_udp_base
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -64,18 +64,7 @@ def test_gcs_sim_bad_file_is_one_line_exit_2(tmp_path: Path, capsys: pytest.Capt
 
 
 def _ports_free(base: int, n: int) -> bool:
-    socks = []
-    try:
-        for k in range(n):
-            sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            socks.append(sk)
-            sk.bind(("127.0.0.1", base + k))
-        return True
-    except OSError:
-        return False
-    finally:
-        for sk in socks:
-            sk.close()
+    return udp_ports_free(base, n)
 
 
 @pytest.mark.skipif(not (SCENARIOS / "two_drones.yaml").exists(), reason="scenario file not present")

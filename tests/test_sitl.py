@@ -9,7 +9,6 @@ mission upload. Without them these tests are skipped with that reason.
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from gcs.cli import main
 from gcs.sitl_manifest import load_manifest, manifest_document, write_manifest
 from mavlink_bridge.clock import MonotonicClock
 from mavlink_bridge.mission_client import WireItem
+from mavlink_bridge.ports import free_udp_base
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.mission_items import fleet_missions
 from planning.scenario import Autopilot
@@ -29,24 +29,7 @@ REPO = Path(__file__).parents[1]
 
 
 def _free_base_port(n: int) -> int:
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = int(s.getsockname()[1])
-        if base + n < 65535:
-            try:
-                socks = []
-                for i in range(n):
-                    t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                    socks.append(t)
-                    t.bind(("127.0.0.1", base + i))
-                return base
-            except OSError:
-                continue
-            finally:
-                for t in socks:
-                    t.close()
-    raise RuntimeError("no free UDP port range")
+    return free_udp_base(n)
 
 
 @pytest.mark.parametrize("autopilot", [Autopilot.PX4, Autopilot.ARDUPILOT])

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import math
-import socket
 import sys
 import time
 from dataclasses import dataclass
@@ -124,24 +123,6 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
                 f"({scenario.timing.horizon_s:g} s); it would never happen"
             )
     return out
-
-
-def _free_udp_base(count: int, preferred: int = 14540) -> int:
-    """A base port such that base..base+count-1 are free UDP ports on loopback."""
-    for base in [preferred] + list(range(24540, 60000, 97)):
-        socks = []
-        try:
-            for i in range(count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise OSError("no free UDP port range for the simulated fleet")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -284,9 +265,10 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
     fleet = None
     urls: dict[str, str] = {}
     if args.sim:
+        from mavlink_bridge.ports import free_udp_base
         from mavlink_bridge.sim.fleet import SimFleet
 
-        base = _free_udp_base(len(scenario.vehicles))
+        base = free_udp_base(len(scenario.vehicles), preferred=14540)
         autopilot = Autopilot(args.autopilot) if args.autopilot else None
         fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed)
         urls = {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}

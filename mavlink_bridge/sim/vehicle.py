@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planning.trajectory import wrap_angle
+
 GRAVITY_MPS2 = 9.80665
 _MAX_SUBSTEP_S = 0.01
 
@@ -133,10 +135,6 @@ class State:
         return roll, pitch, self.yaw_ned_rad
 
 
-def _wrap_pi(angle_rad: float) -> float:
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
-
-
 class PointMass:
     """A multirotor: the state, the cascaded controller and the plant.
 
@@ -233,7 +231,7 @@ class PointMass:
                 if abs(a_raw) < amax[i]:
                     integ[i] = max(-amax[i], min(amax[i], integ[i] + ki[i] * err * h))
             if sp.yaw_ned_rad is not None and math.isfinite(sp.yaw_ned_rad):
-                yaw_err = _wrap_pi(sp.yaw_ned_rad - st.yaw_ned_rad)
+                yaw_err = wrap_angle(sp.yaw_ned_rad - st.yaw_ned_rad)
                 rmax = self.limits.max_yaw_rate_rps
                 st.yaw_rate_rps = max(-rmax, min(rmax, g.yaw_p * yaw_err))
             else:
@@ -254,7 +252,7 @@ class PointMass:
                 total += GRAVITY_MPS2
             vel[i] += total * h
             pos[i] += vel[i] * h
-        st.yaw_ned_rad = _wrap_pi(st.yaw_ned_rad + st.yaw_rate_rps * h)
+        st.yaw_ned_rad = wrap_angle(st.yaw_ned_rad + st.yaw_rate_rps * h)
         if pos[2] >= 0.0:
             # Ground contact: no sinking, and friction holds the vehicle still.
             pos[2] = 0.0
