@@ -7,10 +7,8 @@ import json
 import math
 import sys
 
-from gcs.plan_file import read_plan
+from gcs.inputs import InputError, load_inputs
 from gcs.requirements_table import print_requirements, violation_lines
-from gcs.scenario_file import load_scenario
-from planning.errors import PlanFormatError, ScenarioError
 
 HELP = "Recompute the exact robustness of every requirement of a plan; exit 1 if one is violated."
 
@@ -23,22 +21,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from planning.mission import evaluate
-    from planning.plan_checks import consistency_errors, limit_margins
+    from planning.plan_checks import limit_margins
 
     try:
-        scenario = load_scenario(args.scenario)
-        plan = read_plan(args.plan)
-    except ScenarioError as exc:
-        print(f"gcs check: {exc.one_line()}", file=sys.stderr)
-        return 2
-    except PlanFormatError as exc:
+        inputs = load_inputs(args.scenario, args.plan)
+    except InputError as exc:
         print(f"gcs check: {exc}", file=sys.stderr)
         return 2
-    errors = consistency_errors(scenario, plan)
-    if errors:
-        for e in errors:
-            print(f"gcs check: {args.plan}: does not match {args.scenario}: {e}", file=sys.stderr)
-        return 2
+    scenario, plan = inputs.scenario, inputs.plan
     rob = evaluate(scenario, plan.trajectories())
     limits = limit_margins(scenario, plan)
     stored = plan.robustness.exact

@@ -17,9 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gcs.plan_file import check_writable, read_plan
-from gcs.scenario_file import load_scenario
-from planning.errors import PlanFormatError, ScenarioError
+from gcs.inputs import InputError, load_inputs
+from gcs.plan_file import check_writable
 from planning.scenario import Autopilot, Scenario
 
 HELP = "Fly a plan (in-process simulator or real vehicles), replan on deviation, record, and judge the flight."
@@ -127,22 +126,13 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        scenario = load_scenario(args.scenario)
-        plan = read_plan(args.plan)
-    except ScenarioError as exc:
-        print(f"gcs fly: {exc.one_line()}", file=sys.stderr)
-        return 2
-    except PlanFormatError as exc:
+        inputs = load_inputs(args.scenario, args.plan)
+    except InputError as exc:
         print(f"gcs fly: {exc}", file=sys.stderr)
         return 2
+    scenario, plan = inputs.scenario, inputs.plan
     from planning.mission import evaluate
-    from planning.plan_checks import consistency_errors
 
-    errors = consistency_errors(scenario, plan)
-    if errors:
-        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        print(f"gcs fly: {args.plan} does not match {args.scenario}: {errors[0]}{more}", file=sys.stderr)
-        return 2
     if not (args.rate > 2.0 and args.rate <= 100.0):
         print(f"gcs fly: --rate must be in (2, 100] Hz (PX4 needs more than 2 Hz), got {args.rate}", file=sys.stderr)
         return 2
