@@ -26,7 +26,6 @@ first (flushed per line), so nothing is lost whatever ends the flight.
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import enum
 import functools
 import logging
@@ -46,7 +45,6 @@ from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu, yaw_ned_to_enu
 from mavlink_bridge.link import (
     CommandResult,
-    CommandStatus,
     HeartbeatTimeout,
     LinkError,
     VehicleLink,
@@ -518,29 +516,6 @@ class MissionExecutor:
         self._streamer = streamer
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(self.runs)), thread_name_prefix="replan")
 
-    def _takeoff_idempotent(self, r: _VehicleRun, climb_m: float) -> CommandResult:
-        """NAV_TAKEOFF, tolerant of a lost ACK.
-
-        ArduCopter refuses a second NAV_TAKEOFF once it has left the ground, so
-        when the first ACK is lost the retry comes back DENIED although the
-        vehicle is climbing. A refusal after a retry is therefore checked
-        against the telemetry before it is believed.
-        """
-        res = r.link.takeoff(climb_m)
-        if res.ok or res.attempts < 2:
-            return res
-        deadline = self.clock.now() + 1.5
-        while self.clock.now() < deadline:
-            snap = r.link.telemetry()
-            ls = snap.landed_state.value if snap.landed_state is not None else None
-            lp = snap.local_position
-            climbing = lp is not None and lp.value.pos_ned_m[2] < -0.1
-            if ls in (LandedState.TAKEOFF, LandedState.IN_AIR) or climbing:
-                self.event(f"{r.name}: take-off ACK was lost and the retry refused, but the vehicle is climbing", "WARN")
-                return dataclasses.replace(res, status=CommandStatus.ACCEPTED)
-            self.clock.sleep_until(self.clock.now() + 0.05)
-        return res
-
     def _take_off(self) -> bool:
         opts = self.options
         self.clock.sleep_until(self.clock.now() + opts.prestream_s)  # PX4: > 2 Hz for 1 s first
@@ -552,7 +527,7 @@ class MissionExecutor:
                 steps: list[tuple[str, Callable[[], CommandResult]]] = [
                     ("GUIDED", functools.partial(r.link.set_mode, FlightMode.OFFBOARD)),
                     ("arm", r.link.arm),
-                    (f"take-off to {climb:.1f} m", functools.partial(self._takeoff_idempotent, r, climb)),
+                    (f"take-off to {climb:.1f} m", functools.partial(r.link.takeoff, climb)),
                 ]
             else:
                 # PX4: OFFBOARD with setpoints already streaming, then arm: it climbs to the first setpoint.

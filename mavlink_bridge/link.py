@@ -33,6 +33,7 @@ as its sink.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import importlib
 import logging
@@ -51,6 +52,7 @@ from mavlink_bridge.clock import Clock
 from mavlink_bridge.modes import FlightMode, UnsupportedModeError, mode_request
 from mavlink_bridge.signing import SigningConfig, apply_signing, clear_signing
 from mavlink_bridge.telemetry import (
+    LandedState,
     TelemetrySnapshot,
     TelemetryStore,
     VehicleStatus,
@@ -650,11 +652,34 @@ class VehicleLink:
         if ap is None:
             raise LinkError(f"{self.name}: cannot take off before the first HEARTBEAT")
         if ap is Autopilot.ARDUPILOT:
-            return self.command_long(MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, altitude_m))
-        gp = self.telemetry().global_position
-        alt = math.nan if gp is None else gp.value.alt_msl_m - gp.value.rel_alt_m + altitude_m
-        nan = math.nan
-        return self.command_long(MAV_CMD_NAV_TAKEOFF, (nan, 0.0, 0.0, nan, nan, nan, alt))
+            res = self.command_long(MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, altitude_m))
+        else:
+            gp = self.telemetry().global_position
+            alt = math.nan if gp is None else gp.value.alt_msl_m - gp.value.rel_alt_m + altitude_m
+            nan = math.nan
+            res = self.command_long(MAV_CMD_NAV_TAKEOFF, (nan, 0.0, 0.0, nan, nan, nan, alt))
+        if res.ok or res.attempts < 2:
+            return res
+        return self._believe_takeoff_refusal(res)
+
+    def _believe_takeoff_refusal(self, res: CommandResult, wait_s: float = 1.5) -> CommandResult:
+        """A take-off refused *after a retry*, checked against the telemetry.
+
+        NAV_TAKEOFF is not idempotent: ArduCopter refuses a second one once it
+        has left the ground, so when the first ACK is lost the retry comes back
+        DENIED although the vehicle is climbing. If it is taking off (landed
+        state TAKEOFF/IN_AIR, or 0.1 m up) within ``wait_s``, the result is ACCEPTED.
+        """
+        deadline = self._clock.now() + wait_s
+        while self._clock.now() < deadline:
+            snap = self.telemetry()
+            ls = snap.landed_state.value if snap.landed_state is not None else None
+            lp = snap.local_position
+            if ls in (LandedState.TAKEOFF, LandedState.IN_AIR) or (lp is not None and lp.value.pos_ned_m[2] < -0.1):
+                log.warning("%s: take-off ACK lost and the retry refused, but the vehicle is climbing", self.name)
+                return dataclasses.replace(res, status=CommandStatus.ACCEPTED)
+            self._clock.sleep_until(self._clock.now() + 0.05)
+        return res
 
     def land(self) -> CommandResult:
         """MAV_CMD_NAV_LAND here (PX4: NaN position/yaw = current)."""

@@ -256,9 +256,9 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
     urls: dict[str, str] = {}
     if args.sim:
         from mavlink_bridge.ports import free_udp_base
-        from mavlink_bridge.sim.fleet import SimFleet
+        from mavlink_bridge.sim.fleet import DEFAULT_BASE_PORT, SimFleet
 
-        base = free_udp_base(len(scenario.vehicles), preferred=14540)
+        base = free_udp_base(len(scenario.vehicles), preferred=DEFAULT_BASE_PORT)
         autopilot = Autopilot(args.autopilot) if args.autopilot else None
         fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed)
         urls = {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
