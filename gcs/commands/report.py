@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TextIO
 
-from gcs.postflight import FlightFiles, analyse_flight
+from gcs.postflight import FlightFiles, PostFlight, analyse_flight
 from planning.errors import PlanFormatError, ScenarioError
 
 HELP = "Recompute the post-flight verdict of a recorded flight from its flight log."
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result.verdict.satisfied else 1
 
 
-def print_summary(result, stream) -> None:  # type: ignore[no-untyped-def]
+def print_summary(result: PostFlight, stream: TextIO) -> None:
     """A few lines for the operator: verdict, violations, tasks, where the files are."""
     v = result.verdict
     word = "SATISFIED" if v.satisfied else "VIOLATED"
