@@ -51,7 +51,7 @@ from mavlink_bridge.link import (
 )
 from mavlink_bridge.modes import FlightMode, UnsupportedModeError, mode_request
 from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTarget
-from mavlink_bridge.telemetry import LandedState
+from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot
 from planning.plan import Plan
 from planning.scenario import Autopilot, Scenario
 from planning.trajectory import Trajectory, splice_window
@@ -64,6 +64,9 @@ _LOCAL_POSITION_NED = 32
 _ATTITUDE = 30
 _EXTENDED_SYS_STATE = 245
 _GLOBAL_POSITION_INT = 33
+_GPS_RAW_INT = 24
+_EKF_STATUS_REPORT = 193  # ArduPilot
+_ESTIMATOR_STATUS = 230  # PX4
 
 
 class ReplannerLike(Protocol):
@@ -104,10 +107,30 @@ class FlyOptions:
     rate_hz: float = 20.0
     monitor_hz: float = 20.0
     heartbeat_timeout_s: float = 5.0
-    position_timeout_s: float = 3.0
+    #: How long pre-flight waits for a valid position estimate [s]. A real
+    #: ArduCopter's EKF uses GPS about 30-40 s after start, PX4 SIH's in a few s.
+    position_timeout_s: float = 60.0
+    #: Period of the "waiting for a position estimate" progress line [s].
+    progress_every_s: float = 5.0
     prestream_s: float = 1.2
+    #: Climb to at least this height above the ground before anything else [m]:
+    #: well above estimator noise (SIH GPS height noise is 0.5 m, 1 sigma), so
+    #: the autopilot's land detector lets go. Clipped to the workspace.
+    takeoff_height_m: float = 1.5
+    #: Bound on the climb to the take-off height [s].
     takeoff_timeout_s: float = 20.0
+    #: Bound on the transit from the take-off point to the plan's start and settling there [s].
+    transit_timeout_s: float = 30.0
+    #: Least start tolerance [m]; the used one is the larger of this and the
+    #: vehicle's reported 1-sigma position accuracy (3-D).
     start_tolerance_m: float = 0.15
+    #: Least speed tolerance at the start [m/s] (the larger of this and the reported speed accuracy).
+    start_speed_tolerance_mps: float = 0.25
+    #: Settled at the start = the mean position and velocity over this window are within tolerance [s].
+    settle_window_s: float = 1.0
+    #: The deviation that triggers a replan is at least this many times the
+    #: reported 1-sigma position accuracy (3-D), so noise alone does not replan.
+    threshold_sigmas: float = 1.0
     home_tolerance_m: float = 1.0
     min_battery_pct: float = 20.0
     link_timeout_s: float = 1.5
@@ -147,6 +170,12 @@ class _VehicleRun:
     plan_trajectory: Trajectory
     autopilot: Autopilot = Autopilot.PX4
     offboard_mode_name: str = ""
+    #: Whether the streamer's setpoints reach the vehicle. ArduCopter: not until
+    #: the take-off height is reached (a target while landed replaces the take-off).
+    send_targets: bool = True
+    #: Where the vehicle stood at pre-flight [m; scenario ENU].
+    ground_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    accuracy: EstimateAccuracy = field(default_factory=lambda: EstimateAccuracy(DEFAULT_ACCURACY_M, DEFAULT_ACCURACY_M, None, "default"))
     replanning: bool = False
     holding: bool = False
     replans: int = 0
@@ -197,6 +226,8 @@ class _TimedSink:
         self._executor = executor
 
     def send_message(self, msg: Any) -> None:
+        if not self._run.send_targets:
+            return  # ArduCopter still taking off: a position target now would cancel the take-off
         self._run.link.send_message(msg)
         p = self._run.pending
         t0 = self._executor._t0
@@ -206,6 +237,62 @@ class _TimedSink:
         if sample_t >= p.t_event_s - 1e-3:
             p.sent_s = self._clock.now()
             p.done.set()
+
+
+#: Position accuracy [m, 1 sigma] assumed when a vehicle reports none
+#: (no ESTIMATOR_STATUS accuracy, no GPS_RAW_INT h_acc/v_acc). Our in-process
+#: simulator reports none; its estimate is the true state.
+DEFAULT_ACCURACY_M = 0.05
+
+
+@dataclass(frozen=True)
+class EstimateAccuracy:
+    """The 1-sigma accuracy a vehicle reports for its position estimate.
+
+    Attributes:
+        horiz_m / vert_m: position accuracy [m].
+        speed_mps: speed accuracy [m/s] (None when not reported).
+        source: which message said so (``ESTIMATOR_STATUS``, ``GPS_RAW_INT``, ``default``).
+    """
+
+    horiz_m: float
+    vert_m: float
+    speed_mps: float | None
+    source: str
+
+    @property
+    def position_m(self) -> float:
+        """3-D position accuracy [m] (root sum of squares)."""
+        return math.hypot(self.horiz_m, self.vert_m)
+
+    def describe(self) -> str:
+        """e.g. ``0.30 m horizontal, 0.30 m vertical (GPS_RAW_INT)``."""
+        return f"{self.horiz_m:.2f} m horizontal, {self.vert_m:.2f} m vertical ({self.source})"
+
+
+def estimate_accuracy(snap: TelemetrySnapshot) -> EstimateAccuracy:
+    """The accuracy ``snap`` reports: the estimator's own, else the GPS's, else :data:`DEFAULT_ACCURACY_M`."""
+    est = snap.estimator.value if snap.estimator is not None else None
+    gps = snap.gps.value if snap.gps is not None else None
+    speed = gps.vel_acc_mps if gps is not None else None
+    if est is not None and est.horiz_accuracy_m is not None and est.vert_accuracy_m is not None:
+        return EstimateAccuracy(est.horiz_accuracy_m, est.vert_accuracy_m, speed, est.source)
+    if gps is not None and gps.h_acc_m is not None and gps.v_acc_m is not None:
+        return EstimateAccuracy(gps.h_acc_m, gps.v_acc_m, speed, "GPS_RAW_INT")
+    return EstimateAccuracy(DEFAULT_ACCURACY_M, DEFAULT_ACCURACY_M, speed, "default: the vehicle reports no accuracy")
+
+
+def estimate_problem(snap: TelemetrySnapshot, need_global: bool) -> str:
+    """Why ``snap``'s position estimate is not valid yet ('' when it is)."""
+    if not snap.is_fresh("local_position", 1.0):
+        return "no LOCAL_POSITION_NED"
+    if need_global and not snap.is_fresh("global_position", 2.0):
+        return "no GLOBAL_POSITION_INT"
+    if snap.gps is not None and snap.is_fresh("gps", 3.0) and snap.gps.value.fix_type < 3:
+        return f"GPS fix type {snap.gps.value.fix_type} (no 3-D fix)"
+    if snap.estimator is not None and snap.is_fresh("estimator", 3.0) and not snap.estimator.value.position_valid:
+        return f"{snap.estimator.value.source}: {snap.estimator.value.missing()} not valid"
+    return ""
 
 
 def _hold_trajectory(t_s: float, pos_enu_m: np.ndarray, yaw_enu_rad: float, horizon_s: float) -> Trajectory:
@@ -307,7 +394,7 @@ class MissionExecutor:
             self.event(f"{name}: {what} failed: {exc}", "ERROR")
             return False
         if not res.ok:
-            self.event(f"{name}: {what} refused: {res.status.name.lower()} after {res.attempts} attempt(s)", "ERROR")
+            self.event(f"{name}: {what} refused: {res.describe()}", "ERROR")
             return False
         return True
 
@@ -343,19 +430,21 @@ class MissionExecutor:
             except (LinkError, OSError) as exc:
                 failures.append(f"{name}: cannot open {link.connection}: {exc}")
                 continue
-            for msg_id, hz in ((_LOCAL_POSITION_NED, 30.0), (_ATTITUDE, 20.0), (_EXTENDED_SYS_STATE, 5.0), (_GLOBAL_POSITION_INT, 10.0)):
+            estimator_msg = _EKF_STATUS_REPORT if status.autopilot is Autopilot.ARDUPILOT else _ESTIMATOR_STATUS
+            for msg_id, hz in ((_LOCAL_POSITION_NED, 30.0), (_ATTITUDE, 20.0), (_EXTENDED_SYS_STATE, 5.0),
+                               (_GLOBAL_POSITION_INT, 10.0), (_GPS_RAW_INT, 2.0), (estimator_msg, 2.0)):
                 try:
                     link.request_message_interval(msg_id, hz)
                 except LinkError:
                     pass  # rates are a wish; the checks below are what matters
-            deadline = self.clock.now() + opts.position_timeout_s
-            snap = link.telemetry()
-            while not snap.is_fresh("local_position", 1.0) and self.clock.now() < deadline:
-                self.clock.sleep_until(self.clock.now() + 0.05)
-                snap = link.telemetry()
-            if not snap.is_fresh("local_position", 1.0) or snap.local_position is None:
-                failures.append(f"{name}: no position estimate (LOCAL_POSITION_NED) within {opts.position_timeout_s:g} s")
+            problem = self._wait_estimate(name, link)
+            if problem:
+                failures.append(
+                    f"{name}: no valid position estimate within {opts.position_timeout_s:g} s ({problem})"
+                    + self._texts_hint(link)
+                )
                 continue
+            snap = link.telemetry()
             if snap.battery is not None and snap.battery.value.remaining_pct is not None:
                 pct = snap.battery.value.remaining_pct
                 if 0 <= pct < opts.min_battery_pct:
@@ -379,9 +468,48 @@ class MissionExecutor:
                 offboard = mode_request(status.autopilot, FlightMode.OFFBOARD).name
             except UnsupportedModeError:
                 continue  # already listed above
-            self.runs[name] = _VehicleRun(name, link, frame, traj, traj, status.autopilot, offboard)
+            run = _VehicleRun(name, link, frame, traj, traj, status.autopilot, offboard,
+                              send_targets=status.autopilot is not Autopilot.ARDUPILOT,
+                              ground_enu_m=np.asarray(where, dtype=float),
+                              accuracy=estimate_accuracy(link.telemetry()))
+            self.runs[name] = run
+            self.event(f"{name}: position estimate valid; accuracy {run.accuracy.describe()}")
+            for warning in self._resolution_warnings(run):
+                self.event(f"pre-flight: {name}: {warning}", "WARN")
         if failures:
             raise PreflightError(failures)
+
+    def _wait_estimate(self, name: str, link: VehicleLink) -> str:
+        """Wait (at most ``position_timeout_s``) until ``link``'s position estimate is valid; '' or why not.
+
+        Valid: fresh LOCAL_POSITION_NED (and GLOBAL_POSITION_INT when the
+        scenario has an origin), a 3-D GPS fix if GPS_RAW_INT comes, and the
+        estimator's own flags (EKF_STATUS_REPORT / ESTIMATOR_STATUS) if it
+        reports them. A progress line goes out every ``progress_every_s``.
+        """
+        opts = self.options
+        need_global = self.scenario.origin is not None
+        t_start = self.clock.now()
+        deadline = t_start + opts.position_timeout_s
+        next_progress = t_start + opts.progress_every_s
+        problem = estimate_problem(link.telemetry(), need_global)
+        while problem and self.clock.now() < deadline:
+            if self.clock.now() >= next_progress:
+                self.event(
+                    f"{name}: waiting for a valid position estimate ({problem}); "
+                    f"{self.clock.now() - t_start:.0f} of {opts.position_timeout_s:g} s"
+                )
+                next_progress += opts.progress_every_s
+            self.clock.sleep_until(self.clock.now() + 0.1)
+            problem = estimate_problem(link.telemetry(), need_global)
+            if self.interrupt_pending():
+                raise KeyboardInterrupt
+        return problem
+
+    @staticmethod
+    def _texts_hint(link: VehicleLink, last: int = 3) -> str:
+        texts = [t.value.text for t in link.telemetry().status_texts[-last:]]
+        return f'; the autopilot said: "{"; ".join(texts)}"' if texts else ""
 
     def _vehicle_frame(self, name: str, link: VehicleLink) -> tuple[VehicleFrame, np.ndarray, str]:
         """The vehicle's local frame in the scenario, where it is, and how we know.
@@ -403,6 +531,44 @@ class MissionExecutor:
         ground = np.array([home[0], home[1], self.scenario.workspace.lo[2]])
         self.event(f"{name}: no global position or scenario origin; assuming it stands below its planned home", "WARN")
         return VehicleFrame(tuple(ground - local_enu), origin), ground, ""
+
+    def _resolution_warnings(self, r: _VehicleRun) -> list[str]:
+        """Where the scenario's geometry is finer than ``r``'s estimate can resolve."""
+        acc = r.accuracy
+        out: list[str] = []
+        start = r.plan_trajectory.position_enu_m[0]
+        above = float(start[2] - r.ground_enu_m[2])
+        if above < 3.0 * acc.vert_m:
+            out.append(
+                f"the plan starts {above:.2f} m above the ground, within 3 sigma ({3 * acc.vert_m:.2f} m) of the "
+                f"height estimate; it takes off to {self._takeoff_point(r)[2] - r.ground_enu_m[2]:.2f} m first"
+            )
+        margin = self.scenario.safety.robustness_margin
+        if margin < acc.position_m:
+            out.append(f"the robustness margin {margin:g} m is below the estimate's accuracy ({acc.position_m:.2f} m): "
+                       "a requirement met by less than that cannot be verified from telemetry")
+        for t in self.scenario.targets:
+            if r.name in t.vehicles:
+                half = min(t.region.half_size[:2])
+                if half < acc.horiz_m:
+                    out.append(f"target {t.name}: half its width ({half:.2f} m) is below the horizontal accuracy")
+        threshold = self.threshold_m(r)
+        if threshold > self.scenario.replan.threshold_m:
+            out.append(f"replan threshold raised from {self.scenario.replan.threshold_m:g} m to {threshold:.2f} m "
+                       f"({self.options.threshold_sigmas:g} x the 3-D accuracy), so noise alone does not replan")
+        return out
+
+    def threshold_m(self, r: _VehicleRun) -> float:
+        """The deviation [m] that triggers a replan for ``r``: eta, at least ``threshold_sigmas`` x its accuracy."""
+        return max(self.scenario.replan.threshold_m, self.options.threshold_sigmas * r.accuracy.position_m)
+
+    def _takeoff_point(self, r: _VehicleRun) -> np.ndarray:
+        """Straight above where ``r`` stands, ``takeoff_height_m`` up (or the start's height if higher) [m; ENU]."""
+        start = r.plan_trajectory.position_enu_m[0]
+        ws, margin = self.scenario.workspace, self.scenario.safety.robustness_margin
+        top = max(float(start[2]), float(r.ground_enu_m[2]) + self.options.takeoff_height_m)
+        top = min(top, ws.hi[2] - margin)
+        return np.array([r.ground_enu_m[0], r.ground_enu_m[1], top])
 
     def warm_up(self) -> None:
         """Solve one replan per vehicle before take-off: warms the solver and measures its time.
@@ -506,31 +672,41 @@ class MissionExecutor:
                 self.scenario, name, allow_replan_limits=True, velocity_tolerance_mps=1.5
             )
             target = StreamTarget(name, _TimedSink(r, self.clock, self), r.frame, limits, r.link.target_system or 1, r.link.target_component)
-            streamer.add_vehicle(target, r.reference)
+            # Until the climb is done every vehicle is held at its take-off point
+            # (PX4 climbs to it in OFFBOARD; ArduCopter gets nothing until airborne).
+            yaw0 = float(r.reference.sample(r.reference.t0_s).yaw_enu_rad)
+            streamer.add_vehicle(target, _hold_trajectory(-1e9, self._takeoff_point(r), yaw0, 0.0))
             listener = functools.partial(self._on_message, r)
             r.link.add_listener(listener)
             self._listeners[name] = listener
-        # Until the mission starts, every vehicle is held at its plan's first sample.
         self._stream_t0 = self.clock.now()
         streamer.start(first_deadline_s=self._stream_t0, mission_start_s=self._stream_t0 + 1e9)
         self._streamer = streamer
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(self.runs)), thread_name_prefix="replan")
 
     def _take_off(self) -> bool:
+        """Climb to each take-off point, then transit to the plan's start and settle there.
+
+        PX4: setpoints at the take-off point already stream; OFFBOARD, arm: it
+        climbs. ArduCopter: GUIDED, arm, NAV_TAKEOFF, and no position target
+        until the take-off height is reached (a target received while landed
+        replaces the take-off: ``ModeGuided::set_destination_posvelaccel``).
+        Once every vehicle is up, the plan's first sample is streamed (the
+        transit), and the mission clock starts only when every vehicle is
+        settled there.
+        """
         opts = self.options
-        self.clock.sleep_until(self.clock.now() + opts.prestream_s)  # PX4: > 2 Hz for 1 s first
+        self.clock.sleep_until(self.clock.now() + opts.prestream_s)  # streaming before OFFBOARD (advice to the sender)
         for name, r in self.runs.items():
-            start = r.reference.position_enu_m[0]
+            top = self._takeoff_point(r)
+            climb = max(float(top[2] - r.ground_enu_m[2]), 0.3)
             if r.autopilot is Autopilot.ARDUPILOT:
-                # ArduCopter: GUIDED, arm, NAV_TAKEOFF; position targets are followed once airborne.
-                climb = max(float(start[2] - r.frame.offset_enu_m[2]), 0.3)
                 steps: list[tuple[str, Callable[[], CommandResult]]] = [
                     ("GUIDED", functools.partial(r.link.set_mode, FlightMode.OFFBOARD)),
                     ("arm", r.link.arm),
                     (f"take-off to {climb:.1f} m", functools.partial(r.link.takeoff, climb)),
                 ]
             else:
-                # PX4: OFFBOARD with setpoints already streaming, then arm: it climbs to the first setpoint.
                 steps = [
                     ("OFFBOARD", functools.partial(r.link.set_mode, FlightMode.OFFBOARD)),
                     ("arm", r.link.arm),
@@ -538,25 +714,96 @@ class MissionExecutor:
             for what, fn in steps:
                 if not self._command(name, what, fn):
                     return False
+            self.event(f"{name}: taking off to {climb:.1f} m above the ground")
+        if not self._wait_heights():
+            return False
+        for name, r in self.runs.items():
+            self._streamer_swap(name, r.reference)  # the plan's first sample until the mission starts: the transit
+            r.send_targets = True
+        return self._wait_settled()
+
+    def _streamer_swap(self, name: str, traj: Trajectory) -> None:
+        if self._streamer is not None:
+            self._streamer.swap_trajectory(name, traj)
+
+    def _wait_heights(self) -> bool:
+        """Every vehicle within a little of its take-off height (bounded by ``takeoff_timeout_s``)."""
+        opts = self.options
         deadline = self.clock.now() + opts.takeoff_timeout_s
-        far: list[str] = []
+        low: list[str] = list(self.runs)
         while self.clock.now() < deadline:
-            far = []
+            low = []
             for name, r in self.runs.items():
                 snap = r.link.telemetry()
                 if snap.local_position is None:
+                    low.append(name)
+                    continue
+                pos, _ = snap.local_position.value.to_scenario(r.frame)
+                top = self._takeoff_point(r)
+                climb = float(top[2] - r.ground_enu_m[2])
+                if pos[2] < top[2] - max(0.2, 0.2 * climb, r.accuracy.vert_m):
+                    low.append(name)
+            self._refresh_console()
+            if not low:
+                self.event("every vehicle reached its take-off height; transit to the plan's start")
+                return True
+            self.clock.sleep_until(self.clock.now() + 0.1)
+            if self.interrupt_pending():
+                raise KeyboardInterrupt
+        self.event(f"take-off: {', '.join(low)} below the take-off height after {opts.takeoff_timeout_s:g} s"
+                   + "".join(self._texts_hint(self.runs[n].link) for n in low), "ERROR")
+        return False
+
+    def start_tolerances(self, r: _VehicleRun) -> tuple[float, float]:
+        """(position [m], speed [m/s]) within which ``r`` counts as settled at its start."""
+        opts = self.options
+        acc = r.accuracy
+        speed = max(opts.start_speed_tolerance_mps, acc.speed_mps or 0.0)
+        return max(opts.start_tolerance_m, acc.position_m), speed
+
+    def _wait_settled(self) -> bool:
+        """Every vehicle settled at its start: the mean position and velocity over the
+        last ``settle_window_s`` within :meth:`start_tolerances` (a single noisy
+        sample proves nothing either way). Bounded by ``transit_timeout_s``."""
+        opts = self.options
+        deadline = self.clock.now() + opts.transit_timeout_s
+        history: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {n: [] for n in self.runs}
+        far: list[str] = list(self.runs)
+        detail: dict[str, str] = {}
+        while self.clock.now() < deadline:
+            far = []
+            now = self.clock.now()
+            for name, r in self.runs.items():
+                snap = r.link.telemetry()
+                h = history[name]
+                if snap.local_position is not None and snap.is_fresh("local_position", 0.5):
+                    pos, vel = snap.local_position.value.to_scenario(r.frame)
+                    h.append((snap.local_position.received_s, pos, vel))
+                while h and h[0][0] < now - opts.settle_window_s:
+                    h.pop(0)
+                if len(h) < 3 or h[-1][0] - h[0][0] < 0.6 * opts.settle_window_s:
                     far.append(name)
                     continue
-                pos, vel = snap.local_position.value.to_scenario(r.frame)
-                # At the start position *and* settled there, not passing through it on the climb.
-                if np.linalg.norm(pos - r.reference.position_enu_m[0]) > opts.start_tolerance_m or np.linalg.norm(vel) > 0.25:
+                mean_pos = np.mean([x[1] for x in h], axis=0)
+                mean_vel = np.mean([x[2] for x in h], axis=0)
+                dist = float(np.linalg.norm(mean_pos - r.reference.position_enu_m[0]))
+                speed = float(np.linalg.norm(mean_vel))
+                tol_p, tol_v = self.start_tolerances(r)
+                detail[name] = f"{dist:.2f} m (tolerance {tol_p:.2f}) at {speed:.2f} m/s (tolerance {tol_v:.2f})"
+                if dist > tol_p or speed > tol_v:
                     far.append(name)
             self._refresh_console()
             if not far:
-                self.event("every vehicle is at its start position")
+                self.event("every vehicle is settled at its start position: " +
+                           "; ".join(f"{n} {d}" for n, d in detail.items()))
                 return True
             self.clock.sleep_until(self.clock.now() + 0.1)
-        self.event(f"take-off: {', '.join(far)} not at the start position after {opts.takeoff_timeout_s:g} s", "ERROR")
+            if self.interrupt_pending():
+                raise KeyboardInterrupt
+        self.event(
+            f"take-off: {', '.join(far)} not settled at the start position after {opts.transit_timeout_s:g} s ("
+            + "; ".join(f"{n}: {detail.get(n, 'no position')}" for n in far) + ")", "ERROR",
+        )
         return False
 
     # ------------------------------------------------------------------ telemetry (receive threads)
@@ -598,7 +845,7 @@ class MissionExecutor:
         retry = r.holding and r.retry_at_s is not None and t_sample >= r.retry_at_s
         if (
             opts.replan
-            and (r.error_m > self.scenario.replan.threshold_m or retry)
+            and (r.error_m > self.threshold_m(r) or retry)
             and 0.0 <= t_sample < horizon - 1.0
             and not r.replanning
             and (not r.holding or retry)
@@ -672,7 +919,7 @@ class MissionExecutor:
             self.event(f"{r.name}: holding since a failed replan; trying again from t={t_event:.2f} s", "WARN")
         else:
             self.event(
-                f"{r.name}: deviation {r.error_m:.2f} m > {self.scenario.replan.threshold_m:g} m at t={t_sample:.2f} s; "
+                f"{r.name}: deviation {r.error_m:.2f} m > {self.threshold_m(r):.2f} m at t={t_sample:.2f} s; "
                 f"replanning from t={t_event:.2f} s",
                 "WARN",
             )

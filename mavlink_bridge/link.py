@@ -145,6 +145,8 @@ class CommandResult:
         progress: last IN_PROGRESS percentage reported, if any.
         result_param2: the ack's result_param2 (autopilot-specific detail).
         vehicle: the link's name, for messages.
+        texts: STATUSTEXTs the vehicle sent while the command was pending
+            (and shortly after a refusal): the autopilot's own reason.
     """
 
     command: int
@@ -154,6 +156,17 @@ class CommandResult:
     progress: int | None = None
     result_param2: int = 0
     vehicle: str = ""
+    texts: tuple[str, ...] = ()
+
+    @property
+    def reason(self) -> str:
+        """The autopilot's own words for the outcome (its STATUSTEXTs joined), or ''."""
+        return "; ".join(dict.fromkeys(self.texts))
+
+    def describe(self) -> str:
+        """``status after N attempt(s)`` plus the autopilot's STATUSTEXT when it sent one."""
+        why = f': "{self.reason}"' if self.texts else ""
+        return f"{self.status.name.lower()} after {self.attempts} attempt(s){why}"
 
     @property
     def ok(self) -> bool:
@@ -171,9 +184,10 @@ class CommandError(LinkError):
     """A command was not accepted; ``result`` says how."""
 
     def __init__(self, result: CommandResult) -> None:
+        why = f' ("{result.reason}")' if result.texts else ""
         super().__init__(
             f"{result.vehicle}: command {result.command} {result.status.name} "
-            f"after {result.attempts} attempt(s), {result.elapsed_s:.2f} s"
+            f"after {result.attempts} attempt(s), {result.elapsed_s:.2f} s{why}"
         )
         self.result = result
 
@@ -574,12 +588,24 @@ class VehicleLink:
                     if in_progress_until is None:
                         in_progress_until = self._clock.now() + pol.in_progress_timeout_s
                     continue
-                return CommandResult(
+                res = CommandResult(
                     command, status, attempts, self._clock.now() - start, progress, int(ack.result_param2), self.name
                 )
+                return self._with_texts(res, start)
         finally:
             with self._pending_lock:
                 self._pending.pop(command, None)
+
+    def _with_texts(self, res: CommandResult, since_s: float, wait_s: float = 0.3) -> CommandResult:
+        """Attach the STATUSTEXTs that came with a refusal (they may trail the ACK by a few ms)."""
+        if res.ok:
+            return res
+        deadline = self._clock.now() + wait_s
+        texts = self.telemetry().texts_since(since_s)
+        while not texts and self._clock.now() < deadline and not self._closed:
+            time.sleep(0.01)
+            texts = self.telemetry().texts_since(since_s)
+        return dataclasses.replace(res, texts=tuple(texts)) if texts else res
 
     def _wait_ack(self, pending: _Pending, until_s: float) -> Any:
         # Poll in short real-time slices: the deadline is on the injected clock.

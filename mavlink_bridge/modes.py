@@ -83,8 +83,12 @@ class FlightMode(enum.Enum):
     """What the ground station asks for, independent of the autopilot.
 
     OFFBOARD is "follow external setpoints": PX4 OFFBOARD, ArduCopter GUIDED.
-    HOLD is PX4 AUTO.LOITER, ArduCopter LOITER. BRAKE exists on ArduCopter
-    only (what MAVSDK's offboard stop asks for); TAKEOFF on PX4 only.
+    HOLD is PX4 AUTO.LOITER, ArduCopter BRAKE: ArduCopter's LOITER holds
+    height by the throttle stick, and with no RC (SITL, a companion-only
+    vehicle) the throttle reads low and it descends (seen on real SITL: from
+    1.1 m to the ground in 1.2 s). BRAKE holds position and height with no
+    pilot input. BRAKE exists on ArduCopter only (what MAVSDK's offboard stop
+    asks for); TAKEOFF on PX4 only.
     """
 
     OFFBOARD = "offboard"
@@ -123,7 +127,7 @@ _PX4: dict[FlightMode, tuple[int, int]] = {
 }
 _ARDUCOPTER: dict[FlightMode, int] = {
     FlightMode.OFFBOARD: 4,
-    FlightMode.HOLD: 5,
+    FlightMode.HOLD: 17,  # BRAKE, not LOITER (5): see FlightMode
     FlightMode.LAND: 9,
     FlightMode.RTL: 6,
     FlightMode.MISSION: 3,

@@ -9,6 +9,7 @@ ground station.
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 import threading
@@ -126,6 +127,76 @@ class Battery:
     remaining_pct: int | None
 
 
+#: EKF_STATUS_REPORT / ESTIMATOR_STATUS flag bits (ESTIMATOR_STATUS_FLAGS, same values in both).
+EKF_ATTITUDE = 1
+EKF_VELOCITY_HORIZ = 2
+EKF_VELOCITY_VERT = 4
+EKF_POS_HORIZ_ABS = 16
+EKF_POS_VERT_ABS = 32
+EKF_CONST_POS_MODE = 128
+EKF_UNINITIALIZED = 1024
+EKF_GPS_GLITCH = 32768
+#: What a position-controlled flight needs of the estimate.
+EKF_NEEDED = EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_VELOCITY_VERT | EKF_POS_HORIZ_ABS | EKF_POS_VERT_ABS
+
+
+@dataclass(frozen=True)
+class EstimatorHealth:
+    """The estimator's own verdict: EKF_STATUS_REPORT (ArduPilot) or ESTIMATOR_STATUS (PX4).
+
+    Attributes:
+        flags: the ESTIMATOR_STATUS_FLAGS bit field.
+        source: the message it came from.
+        horiz_accuracy_m / vert_accuracy_m: 1-sigma position accuracy [m]
+            (ESTIMATOR_STATUS only; EKF_STATUS_REPORT's variances are
+            normalised test ratios, not metres: None).
+    """
+
+    flags: int
+    source: str
+    horiz_accuracy_m: float | None = None
+    vert_accuracy_m: float | None = None
+
+    @property
+    def position_valid(self) -> bool:
+        """Attitude, velocity and absolute position all valid, no GPS glitch, not in constant-position mode."""
+        bad = EKF_UNINITIALIZED | EKF_GPS_GLITCH | EKF_CONST_POS_MODE
+        return (self.flags & EKF_NEEDED) == EKF_NEEDED and not self.flags & bad
+
+    def missing(self) -> str:
+        """What is not valid yet, in words (empty when :attr:`position_valid`)."""
+        names = {EKF_ATTITUDE: "attitude", EKF_VELOCITY_HORIZ: "horizontal velocity",
+                 EKF_VELOCITY_VERT: "vertical velocity", EKF_POS_HORIZ_ABS: "absolute horizontal position",
+                 EKF_POS_VERT_ABS: "absolute vertical position"}
+        out = [n for bit, n in names.items() if not self.flags & bit]
+        out += [n for bit, n in ((EKF_UNINITIALIZED, "uninitialised"), (EKF_GPS_GLITCH, "GPS glitch"),
+                                 (EKF_CONST_POS_MODE, "constant-position mode")) if self.flags & bit]
+        return ", ".join(out)
+
+
+@dataclass(frozen=True)
+class GpsFix:
+    """GPS_RAW_INT: fix type and the receiver's reported 1-sigma accuracy (None when not reported).
+
+    Attributes:
+        fix_type: GPS_FIX_TYPE (3 = 3D, 4 DGPS, 5 RTK float, 6 RTK fixed).
+        h_acc_m / v_acc_m: position accuracy [m]; vel_acc_mps: speed accuracy [m/s].
+    """
+
+    fix_type: int
+    h_acc_m: float | None
+    v_acc_m: float | None
+    vel_acc_mps: float | None
+
+
+@dataclass(frozen=True)
+class StatusText:
+    """One STATUSTEXT: MAV_SEVERITY (0 emergency .. 7 debug) and the text."""
+
+    severity: int
+    text: str
+
+
 @dataclass(frozen=True)
 class TelemetrySnapshot:
     """A consistent copy of a vehicle's telemetry at clock time ``now_s``.
@@ -140,6 +211,14 @@ class TelemetrySnapshot:
     attitude: Stamped[Attitude] | None
     battery: Stamped[Battery] | None
     landed_state: Stamped[LandedState] | None
+    estimator: Stamped[EstimatorHealth] | None = None
+    gps: Stamped[GpsFix] | None = None
+    #: The last STATUSTEXTs (oldest first, at most 20), each stamped with its arrival.
+    status_texts: tuple[Stamped[StatusText], ...] = ()
+
+    def texts_since(self, since_s: float) -> list[str]:
+        """STATUSTEXTs received at or after clock time ``since_s`` (oldest first)."""
+        return [st.value.text for st in self.status_texts if st.received_s >= since_s]
 
     def age_s(self, field_name: str) -> float:
         """Age [s] of one field (``math.inf`` if never received)."""
@@ -171,6 +250,9 @@ class TelemetryStore:
         self._attitude: Stamped[Attitude] | None = None
         self._battery: Stamped[Battery] | None = None
         self._landed: Stamped[LandedState] | None = None
+        self._estimator: Stamped[EstimatorHealth] | None = None
+        self._gps: Stamped[GpsFix] | None = None
+        self._texts: collections.deque[Stamped[StatusText]] = collections.deque(maxlen=20)
 
     def update(self, msg: Any, now_s: float) -> bool:
         """Record ``msg`` (a pymavlink message) if it is one we track; True if it was."""
@@ -242,11 +324,40 @@ class TelemetryStore:
             with self._lock:
                 self._landed = Stamped(landed, now_s)
             return True
+        if mtype in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            if mtype == "ESTIMATOR_STATUS":
+                est = EstimatorHealth(int(m.flags), mtype, _finite_or_none(m.pos_horiz_accuracy),
+                                      _finite_or_none(m.pos_vert_accuracy))
+            else:
+                est = EstimatorHealth(int(m.flags), mtype)
+            with self._lock:
+                self._estimator = Stamped(est, now_s)
+            return True
+        if mtype == "GPS_RAW_INT":
+            # h_acc/v_acc [mm] and vel_acc [mm/s] are MAVLink 2 extensions; 0 means "not reported".
+            def acc(name: str) -> float | None:
+                v = getattr(m, name, 0) or 0
+                return v / 1000.0 if v > 0 else None
+
+            fix = GpsFix(int(m.fix_type), acc("h_acc"), acc("v_acc"), acc("vel_acc"))
+            with self._lock:
+                self._gps = Stamped(fix, now_s)
+            return True
+        if mtype == "STATUSTEXT":
+            text = m.text.decode("utf-8", "replace") if isinstance(m.text, bytes) else str(m.text)
+            with self._lock:
+                self._texts.append(Stamped(StatusText(int(m.severity), text.rstrip("\x00")), now_s))
+            return True
         return False
 
     def snapshot(self, now_s: float) -> TelemetrySnapshot:
         """A consistent copy of everything at clock time ``now_s``."""
         with self._lock:
             return TelemetrySnapshot(
-                now_s, self._status, self._local, self._global, self._attitude, self._battery, self._landed
+                now_s, self._status, self._local, self._global, self._attitude, self._battery, self._landed,
+                self._estimator, self._gps, tuple(self._texts),
             )
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) and v > 0 else None
