@@ -1,12 +1,17 @@
 """GCS side of the MAVLink mission protocol over a pymavlink connection.
 
 Upload (https://mavlink.io/en/services/mission.html): we send MISSION_COUNT;
-the vehicle asks for every item with MISSION_REQUEST_INT (or, from older
-firmware, legacy MISSION_REQUEST, answered with a float-coordinate
-MISSION_ITEM); we answer each request with that item; the vehicle ends with
-MISSION_ACK. ACCEPTED means the new mission is stored; any other result
-cancels the transfer and the vehicle keeps its previous mission -- we never
-clear before uploading. A message we sent that gets no answer within
+the vehicle asks for every item with MISSION_REQUEST_INT or, like ArduPilot
+4.x, the legacy MISSION_REQUEST; we answer *both* with MISSION_ITEM_INT
+(int32 degrees * 1e7: a float32 MISSION_ITEM loses up to ~0.3 m of position
+near 47 deg; ArduPilot and PX4 accept MISSION_ITEM_INT in reply to either).
+The vehicle ends with MISSION_ACK. ACCEPTED means the new mission is stored;
+any other result cancels the transfer. Whether the vehicle then keeps its
+previous mission depends on the firmware: PX4 uploads are atomic, ArduPilot
+writes items as they arrive (:attr:`StorageConvention.atomic_upload`). A
+transient MAV_MISSION_NO_SPACE (ArduPilot right after boot, while its
+storage initialises) is retried after a pause. We never clear before
+uploading. A message we sent that gets no answer within
 ``item_timeout_s`` is sent again, at most ``max_retries`` times; the whole
 transfer is also bounded by ``overall_timeout_s``.
 
@@ -106,14 +111,59 @@ class TransferReport:
     Attributes:
         count: items transferred.
         resends: messages we had to send again after a timeout.
-        legacy_requests: requests answered with legacy MISSION_ITEM.
+        legacy_requests: legacy MISSION_REQUESTs the vehicle sent (each answered with MISSION_ITEM_INT).
         duration_s: wall time [s].
+        no_space_retries: uploads started again after a transient NO_SPACE.
     """
 
     count: int
     resends: int
     legacy_requests: int
     duration_s: float
+    no_space_retries: int = 0
+
+
+@dataclass(frozen=True)
+class StorageConvention:
+    """How a firmware stores a mission, so a read-back can be compared fairly.
+
+    Attributes:
+        name: for messages.
+        altitude_resolution_m: altitudes come back rounded to this [m]
+            (ArduPilot stores whole centimetres; 0: float32 as sent).
+        home_is_item0: item 0 is the vehicle's home, overwritten by the
+            vehicle (ArduPilot): not compared.
+        ignored_params: (command, param index 1-4) pairs the firmware does not
+            store and returns with its own value (ArduCopter returns NAV_LAND
+            param4 as 1 whatever was sent).
+        atomic_upload: a rejected upload leaves the previous mission intact
+            (PX4); ArduPilot stores items as they arrive.
+    """
+
+    name: str
+    altitude_resolution_m: float = 0.0
+    home_is_item0: bool = False
+    ignored_params: frozenset[tuple[int, int]] = frozenset()
+    atomic_upload: bool = True
+
+
+#: PX4: float32 altitudes and params as sent, atomic uploads.
+PX4_STORAGE = StorageConvention("PX4")
+#: ArduCopter 4.x (AP_Mission): centimetre altitudes, item 0 = home, NAV_LAND
+#: param4 returned as 1, items written as they arrive.
+ARDUPILOT_STORAGE = StorageConvention(
+    "ArduPilot", altitude_resolution_m=0.01, home_is_item0=True,
+    ignored_params=frozenset({(int(MavCmd.NAV_LAND), 4)}), atomic_upload=False,
+)
+#: Exact float32 comparison, no skipped item (our own tests' reference).
+EXACT_STORAGE = StorageConvention("exact")
+
+
+def _alt_equal(a: float, b: float, resolution_m: float) -> bool:
+    if resolution_m > 0 and math.isfinite(a) and math.isfinite(b):
+        # Rounded (or truncated) to the resolution, plus float32 of the way back.
+        return abs(a - b) <= resolution_m + 1e-5 * max(1.0, abs(a))
+    return _f32_equal(a, b)
 
 
 def _f32_equal(a: float, b: float) -> bool:
@@ -129,7 +179,8 @@ def _f32_pos_equal(a: float, b: float) -> bool:
 
 
 def compare_items(sent: Sequence[MissionItem], received: Sequence[MissionItem], *,
-                  skip_home: bool = False, float32_positions: bool = False) -> list[str]:
+                  skip_home: bool = False, float32_positions: bool = False,
+                  storage: StorageConvention = EXACT_STORAGE) -> list[str]:
     """Differences between an uploaded and a downloaded mission, one line each.
 
     Positions compare at the wire's resolution (int32 degrees * 1e7, i.e. one
@@ -140,8 +191,10 @@ def compare_items(sent: Sequence[MissionItem], received: Sequence[MissionItem], 
     (ArduPilot's home, which the vehicle overwrites) is not compared. With
     ``float32_positions`` (a legacy MISSION_ITEM transfer, whose lat/lon are
     float32 degrees: ~4e-6 deg, about 0.4 m, near 47 deg) positions compare at
-    float32 resolution instead.
+    float32 resolution instead. ``storage`` adds the firmware's conventions
+    (altitude resolution, home as item 0, parameters it does not store).
     """
+    skip_home = skip_home or storage.home_is_item0
     out: list[str] = []
     if len(sent) != len(received):
         out.append(f"count: uploaded {len(sent)} items, vehicle has {len(received)}")
@@ -164,9 +217,11 @@ def compare_items(sent: Sequence[MissionItem], received: Sequence[MissionItem], 
             if bad:
                 out.append(f"item {seq}: position {a.lat_deg:.7f},{a.lon_deg:.7f} != "
                            f"{b.lat_deg:.7f},{b.lon_deg:.7f}")
-            if not _f32_equal(wa.z, wb.z):
+            if not _alt_equal(wa.z, wb.z, storage.altitude_resolution_m):
                 out.append(f"item {seq}: altitude {wa.z} != {wb.z}")
         for k, (pa, pb) in enumerate(zip(a.params, b.params, strict=True), start=1):
+            if (wa.command, k) in storage.ignored_params:
+                continue
             if not _f32_equal(pa, pb):
                 out.append(f"item {seq}: param{k} {pa} != {pb}")
         if wa.autocontinue != wb.autocontinue:
@@ -309,8 +364,29 @@ class MissionClient:
 
     # ------------------------------------------------------------ operations
 
-    def upload(self, items: Sequence[MissionItem]) -> TransferReport:
-        """Upload ``items`` (index = seq); the vehicle keeps its old mission on failure.
+    def upload(self, items: Sequence[MissionItem], *, no_space_retries: int = 3,
+               no_space_wait_s: float = 1.0) -> TransferReport:
+        """Upload ``items`` (index = seq); a transient MAV_MISSION_NO_SPACE is retried.
+
+        ArduPilot answers NO_SPACE for a while after boot (seen 1.8 s after
+        start) while its mission storage initialises: the upload is started
+        again up to ``no_space_retries`` times, ``no_space_wait_s`` apart.
+        Other rejections are raised at once.
+        """
+        retries = 0
+        while True:
+            try:
+                report = self._upload_once(items)
+            except MissionRejected as exc:
+                if exc.result != mavlink2.MAV_MISSION_NO_SPACE or retries >= no_space_retries:
+                    raise
+                retries += 1
+                time.sleep(no_space_wait_s)
+                continue
+            return TransferReport(report.count, report.resends, report.legacy_requests, report.duration_s, retries)
+
+    def _upload_once(self, items: Sequence[MissionItem]) -> TransferReport:
+        """One upload attempt (see :meth:`upload`).
 
         Raises:
             MissionRejected: an error ACK (its MAV_MISSION_RESULT and the item it came after).
@@ -347,12 +423,9 @@ class MissionClient:
             if not 0 <= seq < len(wire):
                 raise MissionProtocolError(ts, "upload", seq,
                                            f"vehicle requested item {seq} of a {len(wire)}-item mission")
-            w = wire[seq]
             if kind == "MISSION_REQUEST":
-                legacy += 1
-                last_sent = w.to_legacy_message(ts, tc)
-            else:
-                last_sent = w.to_int_message(ts, tc)
+                legacy += 1  # answered with MISSION_ITEM_INT all the same (see the module docstring)
+            last_sent = wire[seq].to_int_message(ts, tc)
             last_seq = seq
             msg = self._exchange("upload", seq, last_sent, answers, deadline, counter)
 
@@ -417,13 +490,13 @@ class MissionClient:
                 return
         raise MissionTimeout(ts, "set_current", seq, "MISSION_CURRENT never reported the new item")
 
-    def upload_and_verify(self, items: Sequence[MissionItem], *, skip_home: bool = False
+    def upload_and_verify(self, items: Sequence[MissionItem], *, skip_home: bool = False,
+                          storage: StorageConvention = EXACT_STORAGE,
                           ) -> tuple[TransferReport, tuple[MissionItem, ...]]:
-        """Upload, download back and compare; :class:`MissionMismatch` on any difference."""
+        """Upload, download back and compare under ``storage``'s conventions; :class:`MissionMismatch` on any difference."""
         report = self.upload(items)
         back = self.download()
-        diffs = compare_items(items, back, skip_home=skip_home,
-                              float32_positions=report.legacy_requests > 0)
+        diffs = compare_items(items, back, skip_home=skip_home, storage=storage)
         if diffs:
             raise MissionMismatch(self.target_system, diffs)
         return report, back

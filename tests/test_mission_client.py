@@ -12,6 +12,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from mavlink_bridge.mission_client import (
+    ARDUPILOT_STORAGE,
+    PX4_STORAGE,
     MissionClient,
     MissionMismatch,
     MissionRejected,
@@ -39,15 +41,19 @@ class FakeVehicle(threading.Thread):
         reject_at: answer the item with this seq with an error ACK ``reject_result``.
         ignore_first: drop this many incoming MISSION_COUNT/ITEM messages (forces resends).
         silent: never answer anything except heartbeats.
+        no_space_first: answer the first this many MISSION_COUNTs with NO_SPACE (ArduPilot just after boot).
+        ardupilot_storage: store like ArduCopter 4.x: altitudes in whole centimetres,
+            NAV_LAND param4 as 1, item 0 replaced by the vehicle's own home.
     """
 
     def __init__(self, port: int, *, legacy: bool = False, reject_at: int | None = None,
                  reject_result: int = mav.MAV_MISSION_INVALID_PARAM4, ignore_first: int = 0,
-                 silent: bool = False) -> None:
+                 silent: bool = False, no_space_first: int = 0, ardupilot_storage: bool = False) -> None:
         super().__init__(daemon=True)
         self.conn = connect(f"udpout:127.0.0.1:{port}", source_system=SYSID, source_component=1)
         self.legacy, self.reject_at, self.reject_result = legacy, reject_at, reject_result
         self.ignore_left, self.silent = ignore_first, silent
+        self.no_space_left, self.ardupilot_storage = no_space_first, ardupilot_storage
         self.mission: list[Any] = []
         self.pending: list[Any] | None = None
         self.expected = 0
@@ -65,6 +71,15 @@ class FakeVehicle(threading.Thread):
         else:
             self.conn.mav.send(mav.MAVLink_mission_request_int_message(peer[0], peer[1], seq, 0))
 
+    @staticmethod
+    def _stored(m: Any) -> Any:
+        """What AP_Mission keeps of an item: centimetre altitude, NAV_LAND p4 = 1, its own home as item 0."""
+        x, y = (m.x + 12345, m.y - 6789) if m.seq == 0 else (m.x, m.y)
+        p4 = 1.0 if m.command == mav.MAV_CMD_NAV_LAND else m.param4
+        return mav.MAVLink_mission_item_int_message(
+            m.target_system, m.target_component, m.seq, m.frame, m.command, m.current, m.autocontinue,
+            m.param1, m.param2, m.param3, p4, x, y, round(m.z * 100) / 100, 0)
+
     def run(self) -> None:
         next_hb = 0.0
         while not self._halt.is_set():
@@ -80,6 +95,10 @@ class FakeVehicle(threading.Thread):
             if kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM") and self.ignore_left > 0:
                 self.ignore_left -= 1
                 continue
+            if kind == "MISSION_COUNT" and self.no_space_left > 0:
+                self.no_space_left -= 1
+                self.conn.mav.send(mav.MAVLink_mission_ack_message(peer[0], peer[1], mav.MAV_MISSION_NO_SPACE, 0))
+                continue
             if kind == "MISSION_COUNT":
                 self.pending, self.expected = [], int(msg.count)
                 self._req(peer, 0)
@@ -92,7 +111,7 @@ class FakeVehicle(threading.Thread):
                     self.pending = None
                     self.conn.mav.send(mav.MAVLink_mission_ack_message(peer[0], peer[1], self.reject_result, 0))
                     continue
-                self.pending.append(msg)
+                self.pending.append(self._stored(msg) if self.ardupilot_storage else msg)
                 if len(self.pending) < self.expected:
                     self._req(peer, len(self.pending))
                 else:
@@ -149,17 +168,45 @@ def test_upload_download_roundtrip(normal: tuple[MissionClient, FakeVehicle],
     assert compare_items(items, back) == []
 
 
-def test_legacy_mission_request_gets_mission_item(items: tuple[MissionItem, ...]) -> None:
+def test_legacy_mission_request_gets_mission_item_int(items: tuple[MissionItem, ...]) -> None:
+    """ArduPilot asks with legacy MISSION_REQUEST: answered with MISSION_ITEM_INT, positions exact."""
     for client, veh in _pair(legacy=True):
         report, back = client.upload_and_verify(items)
         assert report.legacy_requests == len(items)
-        assert set(veh.requests_seen) == {"MISSION_ITEM"}
-        assert veh.mission[0].frame == mav.MAV_FRAME_GLOBAL  # float frames on the legacy path
-        dwell = next(i for i, it in enumerate(items) if it.note.startswith("dwell"))
-        assert veh.mission[dwell].frame == mav.MAV_FRAME_GLOBAL_RELATIVE_ALT
-        # float32 degrees lose ~0.4 m: equal at float32 resolution, not at int32 1e-7.
-        assert compare_items(items, back, float32_positions=True) == []
-        assert compare_items(items, back) != []
+        assert set(veh.requests_seen) == {"MISSION_ITEM_INT"}
+        for seq, it in enumerate(items):
+            if it.lat_deg:
+                assert veh.mission[seq].x == round(it.lat_deg * 1e7), seq
+        assert compare_items(items, back) == []
+
+
+def test_transient_no_space_is_retried(items: tuple[MissionItem, ...]) -> None:
+    for client, veh in _pair(no_space_first=2):
+        report = client.upload(items, no_space_wait_s=0.05)
+        assert report.no_space_retries == 2 and len(veh.mission) == len(items)
+    for client, _veh in _pair(no_space_first=5):
+        with pytest.raises(MissionRejected) as exc:
+            client.upload(items, no_space_retries=2, no_space_wait_s=0.05)
+        assert exc.value.result == mav.MAV_MISSION_NO_SPACE
+
+
+def test_ardupilot_storage_conventions(items: tuple[MissionItem, ...]) -> None:
+    """Centimetre altitudes, NAV_LAND param4 = 1 and item 0 = home verify under ArduPilot's conventions only."""
+    from dataclasses import replace
+
+    assert any(abs(it.alt_m * 100 - round(it.alt_m * 100)) > 1e-3 for it in items)  # not whole cm already
+    for client, _veh in _pair(ardupilot_storage=True):
+        client.upload(items)
+        back = client.download()
+        assert compare_items(items, back, storage=ARDUPILOT_STORAGE) == []
+        diffs = compare_items(items, back, storage=PX4_STORAGE)
+        assert any("altitude" in d for d in diffs) and any("param4" in d for d in diffs)
+        assert any(d.startswith("item 0") for d in diffs)
+        # A real difference is still one: 2 cm of altitude, a waypoint moved.
+        wp = next(i for i, it in enumerate(items) if it.note.startswith("dwell"))
+        off = list(back)
+        off[wp] = replace(off[wp], alt_m=off[wp].alt_m + 0.02)
+        assert [d.split(":")[0] for d in compare_items(items, off, storage=ARDUPILOT_STORAGE)] == [f"item {wp}"]
 
 
 def test_error_ack_names_item_and_result_and_old_mission_kept(items: tuple[MissionItem, ...]) -> None:

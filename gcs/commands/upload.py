@@ -1,8 +1,12 @@
 """``gcs upload SCENARIO.yaml PLAN.json --connect NAME=URL ... [--manifest M] [--start]``.
 
-Per vehicle: connect, upload its mission (the vehicle keeps its old mission
-if it rejects the new one), download it back, compare item by item, and say
-what was uploaded and how close the waypoint path is to the plan. With
+Per vehicle: connect, upload its mission, download it back, compare item by
+item under the firmware's storage conventions (ArduCopter: whole-centimetre
+altitudes, item 0 = home, NAV_LAND param4 returned as 1), and say what was
+uploaded and how close the waypoint path is to the plan. A failure says what
+the vehicle now holds: PX4 keeps its previous mission when an upload is
+rejected, ArduPilot may hold part of the new one; a mission that was accepted
+but reads back different is stored and would be flown. With
 ``--start`` every vehicle is first switched to its mission mode and armed; only
 when all are ready is ``MAV_CMD_MISSION_START`` sent to each, back to back --
 the common start signal.
@@ -90,10 +94,29 @@ def _describe(name: str, m: VehicleMission) -> str:
             f"(stop-and-go {f.stop_and_go_duration_s:.1f} s)")
 
 
+def _what_it_holds(stage: str, atomic: bool) -> str:
+    """What the vehicle holds after a failure at ``stage`` (never a comforting guess)."""
+    if stage == "upload":
+        if atomic:
+            return "the upload was not accepted; the vehicle keeps its previous mission"
+        return ("the upload was not accepted, but this firmware stores items as they arrive: "
+                "the vehicle may hold part of the new mission; do not start it, upload again")
+    return ("the vehicle accepted and stored the new mission, but what it holds differs from what was sent "
+            "(above); it would fly what it holds: fix and upload again before starting")
+
+
 def run(args: argparse.Namespace) -> int:
     from mavlink_bridge.clock import MonotonicClock
     from mavlink_bridge.link import LinkError, VehicleLink
-    from mavlink_bridge.mission_client import LinkTransport, MissionClient, MissionProtocolError
+    from mavlink_bridge.mission_client import (
+        ARDUPILOT_STORAGE,
+        PX4_STORAGE,
+        LinkTransport,
+        MissionClient,
+        MissionMismatch,
+        MissionProtocolError,
+        compare_items,
+    )
     from mavlink_bridge.modes import FlightMode
 
     try:
@@ -125,19 +148,30 @@ def run(args: argparse.Namespace) -> int:
                 link = VehicleLink(t.url, clock=clock, target_system=t.system_id, name=t.name).start()
                 links[t.name] = link
                 link.wait_heartbeat(args.timeout)
+                storage = ARDUPILOT_STORAGE if m.dialect is Dialect.ARDUPILOT else PX4_STORAGE
                 with LinkTransport(link) as transport:
                     client = MissionClient(transport, t.system_id, link.target_component)
-                    report, _ = client.upload_and_verify(m.items, skip_home=m.dialect is Dialect.ARDUPILOT)
+                    stage = "upload"
+                    report = client.upload(m.items)
+                    stage = "read-back"
+                    back = client.download()
+                    diffs = compare_items(m.items, back, storage=storage)
+                    if diffs:
+                        raise MissionMismatch(t.system_id, diffs)
             except MissionProtocolError as exc:
-                print(f"gcs upload: {t.name}: {exc} -- the vehicle keeps its previous mission", file=sys.stderr)
+                print(f"gcs upload: {t.name}: {exc} -- {_what_it_holds(stage, storage.atomic_upload)}",
+                      file=sys.stderr)
                 failed = True
                 continue
             except (LinkError, OSError) as exc:
                 print(f"gcs upload: {t.name}: cannot reach {t.url}: {exc}", file=sys.stderr)
                 failed = True
                 continue
-            print(_describe(t.name, m) + f"; uploaded and verified in {report.duration_s:.2f} s"
-                  + (f" ({report.resends} resends)" if report.resends else ""))
+            extra = [f"{report.resends} resends"] if report.resends else []
+            if report.no_space_retries:
+                extra.append(f"{report.no_space_retries} retries after a transient NO_SPACE")
+            print(_describe(t.name, m) + f"; uploaded and verified ({storage.name} storage) in "
+                  f"{report.duration_s:.2f} s" + (f" ({', '.join(extra)})" if extra else ""))
         if failed:
             return 2
         if args.start:
