@@ -1,26 +1,42 @@
-"""Mission execution: fly a fleet plan over MAVLink links, replan on deviation.
+"""The fleet coordinator: fly a fleet plan over MAVLink links, replan on deviation, land and confirm it.
+
+The flight logic is split into units a reader can find:
+
+- this module, the **fleet coordinator** (:class:`MissionExecutor`):
+  pre-flight, take-off, the mission clock, the monitor loop, and the
+  decisions that involve the whole fleet;
+- :mod:`gcs.vehicle_state`, the **per-vehicle state machine**
+  (:class:`~gcs.vehicle_state.VehicleMachine`: preflight, taking off,
+  mission, replanning, holding, failsafe, landing, landed) under one lock,
+  with the one ``set_reference()`` that swaps what the streamer flies;
+- :mod:`gcs.failsafe`, the **failsafe policy**: when an odd HEARTBEAT or
+  SYS_STATUS counts (confirmed over two heartbeat periods), and the
+  confirmed landing (re-sent LAND, fallbacks, disarm, timeout);
+- :mod:`gcs.replanning`, fleet-aware replanning (checked against the whole
+  fleet at swap time, serialised, late windows discarded, holds that tell
+  the others); :mod:`gcs.plausibility`, which telemetry samples are trusted;
+  :mod:`gcs.commanding`, commands resolved against the telemetry that follows.
 
 Threads and who owns what:
 
 - each :class:`~mavlink_bridge.link.VehicleLink` has its own receive thread;
-  a listener on it handles every LOCAL_POSITION_NED as it arrives: it writes
-  the sample to the flight log and the recording, measures the error against
-  the vehicle's current reference and, when the error exceeds the scenario's
-  ``replan.threshold`` (eta), hands a replan to the worker pool (it never
-  waits for it);
+  a listener on it judges every LOCAL_POSITION_NED
+  (:class:`~gcs.plausibility.TelemetryGate`), writes it to the flight log
+  (marked when untrusted), measures the error of trusted samples against the
+  vehicle's reference and, beyond the replan threshold, hands a replan to the
+  worker pool (it never waits for it); HEARTBEAT and SYS_STATUS feed the
+  vehicle's :class:`~gcs.failsafe.StatusWatch`;
 - one :class:`~mavlink_bridge.setpoints.SetpointStreamer` thread sends every
-  vehicle's setpoints on fixed deadlines; it never waits for anything else;
-- replans run on a worker pool, one worker per vehicle; a finished replan is
-  swapped into the streamer atomically. The new window starts at the state
-  the vehicle is predicted to have at ``t_event`` (a little ahead of the
-  deviating sample, so that the result is ready before the vehicle gets
-  there) and ends exactly on the original plan's state, so the spliced
-  reference is continuous in position and velocity where it rejoins;
+  vehicle's setpoints on fixed deadlines; it never waits for anything else,
+  and exists from take-off to the end of the landing (never None under a worker);
+- replans run on a worker pool, one worker per vehicle (:mod:`gcs.replanning`);
 - the calling thread runs the monitor loop on fixed deadlines: link health,
-  mode checks, console, the end of the mission, and every failsafe.
+  telemetry trust, confirmed status checks, console, the end of the mission,
+  and every failsafe; landings are supervised on one thread per vehicle.
 
 Everything the flight sees is written to the :class:`~gcs.flight_log.FlightLog`
-first (flushed per line), so nothing is lost whatever ends the flight.
+first (flushed per line), so nothing is lost whatever ends the flight; a
+failing log or console never stops a landing (:meth:`MissionExecutor.safe_event`).
 """
 
 from __future__ import annotations
@@ -31,16 +47,26 @@ import functools
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from gcs.commanding import Expectation, expect_armed, expect_landed_state, expect_mode, send_checked
 from gcs.console import ConsoleView, FleetStatus, VehicleStatus
+from gcs.failsafe import (
+    LandingPolicy,
+    LandingReport,
+    StatusWatch,
+    heartbeat_confirm_s,
+    land_vehicle,
+)
 from gcs.flight_log import FlightLog
+from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.recording import FlightRecorder
+from gcs.replanning import ReplanCoordinator, ReplannerLike, _Job, hold_trajectory
+from gcs.vehicle_state import TransitionError, VehicleMachine, VehicleState
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu, yaw_ned_to_enu
 from mavlink_bridge.link import (
@@ -49,12 +75,13 @@ from mavlink_bridge.link import (
     LinkError,
     VehicleLink,
 )
-from mavlink_bridge.modes import FlightMode, UnsupportedModeError, mode_request
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError, decode_mode, mode_request
 from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTarget
-from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot
+from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot, autopilot_from_heartbeat
+from planning.fleet_check import safe_hold_point
 from planning.plan import Plan
 from planning.scenario import Autopilot, Scenario
-from planning.trajectory import Trajectory, splice_window
+from planning.trajectory import Trajectory
 from planning.verdict import ReplanRecord
 
 log = logging.getLogger(__name__)
@@ -67,15 +94,20 @@ _GLOBAL_POSITION_INT = 33
 _GPS_RAW_INT = 24
 _EKF_STATUS_REPORT = 193  # ArduPilot
 _ESTIMATOR_STATUS = 230  # PX4
+_MAV_MODE_FLAG_SAFETY_ARMED = 128
 
-
-class ReplannerLike(Protocol):
-    """What the executor needs of a replanner (:class:`planning.replanner.Replanner`)."""
-
-    def replan(self, t_event_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> Any:
-        """A result with ``status`` (``OK`` when usable), ``trajectory`` (the new window,
-        None unless OK), ``message`` and optionally ``solve_time_s``."""
-        ...
+__all__ = [
+    "DEFAULT_ACCURACY_M",
+    "EstimateAccuracy",
+    "FlightEnd",
+    "FlightOutcome",
+    "FlyOptions",
+    "MissionExecutor",
+    "PreflightError",
+    "ReplannerLike",
+    "estimate_accuracy",
+    "estimate_problem",
+]
 
 
 class FlightEnd(enum.Enum):
@@ -134,11 +166,20 @@ class FlyOptions:
     home_tolerance_m: float = 1.0
     min_battery_pct: float = 20.0
     link_timeout_s: float = 1.5
-    #: A vehicle out of its offboard mode (or disarmed) this long mid-mission fails the flight [s].
-    mode_grace_s: float = 0.6
+    #: The vehicles' HEARTBEAT period [s] (MAVLink: 1 Hz). An odd HEARTBEAT or
+    #: SYS_STATUS (disarmed, out of the offboard mode, battery low) fails the
+    #: flight only when confirmed over two of these periods.
+    heartbeat_period_s: float = 1.0
+    #: Untrusted telemetry for this long raises "telemetry inconsistent" and the autopilot holds the vehicle [s].
+    untrusted_alarm_s: float = 0.3
+    #: After a command, how long a lost ACK may be resolved by the telemetry that follows [s].
+    confirm_s: float = 2.5
     hold_at_end_s: float = 1.0
     hold_before_land_s: float = 1.0
+    #: Bound on confirming every landing (landed and disarmed) [s].
     land_timeout_s: float = 25.0
+    #: Re-send LAND this often while a vehicle is not in its land mode [s].
+    land_resend_s: float = 2.0
     replan: bool = True
     #: Least lead of a replan: it starts from the state predicted this far
     #: after the deviating sample [s], rounded up to a streamer tick. The
@@ -147,53 +188,10 @@ class FlyOptions:
     replan_lead_s: float = 0.05
     replan_max_lead_s: float = 0.6
     replan_cooldown_s: float = 0.5
+    #: Solves per replan (a late window or a fleet conflict at swap time is retried) before holding.
+    replan_attempts: int = 3
     #: Solve a replan once before take-off (warms the solver, measures its time).
     warm_up_replanners: bool = True
-
-
-@dataclass
-class _PendingSwap:
-    """A swapped-in replan whose first new setpoint has not been sent yet."""
-
-    t_event_s: float
-    received_s: float
-    sent_s: float | None = None
-    done: threading.Event = field(default_factory=threading.Event)
-
-
-@dataclass
-class _VehicleRun:
-    name: str
-    link: VehicleLink
-    frame: VehicleFrame
-    reference: Trajectory
-    plan_trajectory: Trajectory
-    autopilot: Autopilot = Autopilot.PX4
-    offboard_mode_name: str = ""
-    #: Whether the streamer's setpoints reach the vehicle. ArduCopter: not until
-    #: the take-off height is reached (a target while landed replaces the take-off).
-    send_targets: bool = True
-    #: Where the vehicle stood at pre-flight [m; scenario ENU].
-    ground_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    accuracy: EstimateAccuracy = field(default_factory=lambda: EstimateAccuracy(DEFAULT_ACCURACY_M, DEFAULT_ACCURACY_M, None, "default"))
-    replanning: bool = False
-    holding: bool = False
-    replans: int = 0
-    last_replan_t: float = -math.inf
-    last_replan_ms: float | None = None
-    last_latency_ms: float | None = None
-    last_sample_s: float = -math.inf
-    error_m: float = math.nan
-    max_error_m: float = 0.0
-    lost: bool = False
-    out_of_mode_since_s: float | None = None
-    pending: _PendingSwap | None = None
-    #: After a failed replan the vehicle holds; from this mission time on it tries again [s].
-    retry_at_s: float | None = None
-    #: Previous sample (mission time [s], velocity [m/s; ENU]), for the acceleration estimate.
-    prev_vel: tuple[float, np.ndarray] | None = None
-    acc_enu_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    errors: list[tuple[float, float]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -202,6 +200,7 @@ class FlightOutcome:
 
     ``errors`` holds, per vehicle, every (mission time [s], position error
     against the reference being flown [m]) the monitor saw during the mission.
+    ``landing`` holds, per vehicle that took off, how its landing ended.
     """
 
     end: FlightEnd
@@ -209,34 +208,11 @@ class FlightOutcome:
     replans: tuple[ReplanRecord, ...] = field(default_factory=tuple)
     max_error_m: Mapping[str, float] = field(default_factory=dict)
     errors: Mapping[str, tuple[tuple[float, float], ...]] = field(default_factory=dict)
+    landing: Mapping[str, LandingReport] = field(default_factory=dict)
 
-
-class _TimedSink:
-    """The streamer's sink for one vehicle: sends, and notes the first new setpoint after a swap.
-
-    A setpoint is *new* when it was sampled (its ``time_boot_ms``, which the
-    streamer derives from its deadline on the shared clock) at or after the
-    replan's ``t_event``: earlier samples of the spliced reference are the old
-    trajectory's.
-    """
-
-    def __init__(self, run: _VehicleRun, clock: Clock, executor: MissionExecutor) -> None:
-        self._run = run
-        self._clock = clock
-        self._executor = executor
-
-    def send_message(self, msg: Any) -> None:
-        if not self._run.send_targets:
-            return  # ArduCopter still taking off: a position target now would cancel the take-off
-        self._run.link.send_message(msg)
-        p = self._run.pending
-        t0 = self._executor._t0
-        if p is None or p.sent_s is not None or t0 is None:
-            return
-        sample_t = getattr(msg, "time_boot_ms", 0) / 1000.0 - t0
-        if sample_t >= p.t_event_s - 1e-3:
-            p.sent_s = self._clock.now()
-            p.done.set()
+    def unconfirmed_landings(self) -> list[LandingReport]:
+        """Vehicles that took off and are not confirmed landed and disarmed."""
+        return [rep for rep in self.landing.values() if not rep.confirmed]
 
 
 #: Position accuracy [m, 1 sigma] assumed when a vehicle reports none
@@ -295,15 +271,75 @@ def estimate_problem(snap: TelemetrySnapshot, need_global: bool) -> str:
     return ""
 
 
+class _VehicleRun(VehicleMachine):
+    """A vehicle of this flight: the state machine plus what the coordinator knows of it."""
+
+    def __init__(
+        self,
+        name: str,
+        link: VehicleLink,
+        frame: VehicleFrame,
+        plan_trajectory: Trajectory,
+        *,
+        autopilot: Autopilot,
+        offboard_mode_name: str,
+        send_targets: bool,
+        ground_enu_m: np.ndarray,
+        accuracy: EstimateAccuracy,
+        gate: TelemetryGate,
+        confirm_s: float,
+        on_transition: Callable[[str, VehicleState, VehicleState, str], None] | None = None,
+    ) -> None:
+        super().__init__(name, link, frame, plan_trajectory, autopilot=autopilot,
+                         offboard_mode_name=offboard_mode_name, on_transition=on_transition)
+        self.send_targets = send_targets
+        self.ground_enu_m = ground_enu_m
+        self.accuracy = accuracy
+        self.gate = gate
+        #: HEARTBEAT: armed and in the offboard mode, confirmed over two periods.
+        self.status_watch = StatusWatch(confirm_s)
+        #: SYS_STATUS: battery below half the minimum, confirmed the same way.
+        self.battery_watch = StatusWatch(confirm_s)
+        #: Clock time of the last mode/arm command: the state is judged only from messages newer than this.
+        self.commanded_s = -math.inf
+        #: The autopilot holds it (its own HOLD/BRAKE): no setpoints, no replans.
+        self.autopilot_hold = False
+        #: Another vehicle asked it to replan (why), e.g. a hold in its path.
+        self.replan_requested = ""
+        self.alarmed = False
+
+
+class _TimedSink:
+    """The streamer's sink for one vehicle: sends, and notes the first new setpoint after a swap.
+
+    A setpoint is *new* when it was sampled (its ``time_boot_ms``, which the
+    streamer derives from its deadline on the shared clock) at or after the
+    replan's ``t_event``: earlier samples of the spliced reference are the old
+    trajectory's.
+    """
+
+    def __init__(self, run: _VehicleRun, clock: Clock, executor: MissionExecutor) -> None:
+        self._run = run
+        self._clock = clock
+        self._executor = executor
+
+    def send_message(self, msg: Any) -> None:
+        if not self._run.send_targets:
+            return  # ArduCopter taking off, or the autopilot holds / lands it: no position target
+        self._run.link.send_message(msg)
+        p = self._run.pending
+        t0 = self._executor._t0
+        if p is None or p.sent_s is not None or t0 is None:
+            return
+        sample_t = getattr(msg, "time_boot_ms", 0) / 1000.0 - t0
+        if sample_t >= p.t_event_s - 1e-3:
+            p.sent_s = self._clock.now()
+            p.done.set()
+
+
 def _hold_trajectory(t_s: float, pos_enu_m: np.ndarray, yaw_enu_rad: float, horizon_s: float) -> Trajectory:
     """Stay at ``pos_enu_m`` from mission time ``t_s`` on (zero velocity)."""
-    t = np.array([t_s, max(horizon_s, t_s) + 1.0])
-    p = np.tile(pos_enu_m, (2, 1))
-    return Trajectory(t, p, np.zeros((2, 3)), np.zeros((2, 3)), np.full(2, yaw_enu_rad))
-
-
-def _status_text(status: Any) -> str:
-    return str(getattr(status, "value", getattr(status, "name", status))).lower()
+    return hold_trajectory(t_s, pos_enu_m, yaw_enu_rad, horizon_s)
 
 
 class MissionExecutor:
@@ -356,20 +392,31 @@ class MissionExecutor:
         self.interrupt_pending: Callable[[], bool] = lambda: False
         self.runs: dict[str, _VehicleRun] = {}
         self.replan_records: list[ReplanRecord] = []
+        self.landing_reports: dict[str, LandingReport] = {}
         self._records_lock = threading.Lock()
+        #: Serialises the fleet check and swap of every replan and hold.
+        self.swap_lock = threading.RLock()
         self._streamer: SetpointStreamer | None = None
+        self.streaming = False
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._command_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._listeners: dict[str, Callable[[Any], None]] = {}
         self._t0: float | None = None
         self._compute_clock_s = 0.0
         self._stream_t0 = 0.0
-        self._landing_commanded: set[str] = set()
+        self._landing_stop = threading.Event()
+        self._took_off = False
+        self.replanning = ReplanCoordinator(self, attempts=max(1, self.options.replan_attempts))
         self.phase = "connecting"
 
     # ------------------------------------------------------------------ helpers
     def mission_time(self) -> float:
         """Mission time now [s] (-inf before the start is fixed)."""
         return -math.inf if self._t0 is None else self.clock.now() - self._t0
+
+    def t0_or_now(self) -> float:
+        """Clock time of mission time 0, or now before it is fixed."""
+        return self._t0 if self._t0 is not None else self.clock.now()
 
     def _t_for_log(self) -> float:
         t = self.mission_time()
@@ -387,14 +434,37 @@ class MissionExecutor:
         if self.console is not None:
             self.console.event(t, text, level)
 
-    def _command(self, name: str, what: str, fn: Callable[[], CommandResult]) -> bool:
+    def safe_event(self, text: str, level: str = "INFO") -> None:
+        """:meth:`event` that never raises: a failing log or console must not stop a landing or a worker."""
         try:
-            res = fn()
+            self.event(text, level)
+        except Exception:  # noqa: BLE001 - reported to the Python log, the flight goes on
+            log.exception("reporting an event failed: %s", text)
+
+    def _on_transition(self, name: str, old: VehicleState, new: VehicleState, why: str) -> None:
+        self.safe_event(f"{name}: {old.value} -> {new.value}" + (f" ({why})" if why else ""))
+
+    def note_compute(self, clock_s: float) -> None:
+        """A replan's compute time on the mission clock [s] (smoothed; sets the lead)."""
+        self._compute_clock_s = 0.7 * self._compute_clock_s + 0.3 * clock_s
+
+    def _command(self, name: str, what: str, fn: Callable[[], CommandResult], expect: Expectation | None = None) -> bool:
+        """Send a command; with ``expect``, a missing or refused ACK is resolved by newer telemetry."""
+        r = self.runs.get(name)
+        if expect is not None and r is not None:
+            res = send_checked(r.link, self.clock, fn, expect, confirm_s=self.options.confirm_s)
+            if res.ok and res.note:
+                self.safe_event(f"{name}: {what}: {res.note}", "WARN")
+            elif not res.ok:
+                self.safe_event(f"{name}: {what} refused: {res.error}" + self._texts_hint(r.link), "ERROR")
+            return res.ok
+        try:
+            out = fn()
         except (LinkError, UnsupportedModeError, OSError) as exc:
-            self.event(f"{name}: {what} failed: {exc}", "ERROR")
+            self.safe_event(f"{name}: {what} failed: {exc}", "ERROR")
             return False
-        if not res.ok:
-            self.event(f"{name}: {what} refused: {res.describe()}", "ERROR")
+        if not out.ok:
+            self.safe_event(f"{name}: {what} refused: {out.describe()}", "ERROR")
             return False
         return True
 
@@ -468,10 +538,13 @@ class MissionExecutor:
                 offboard = mode_request(status.autopilot, FlightMode.OFFBOARD).name
             except UnsupportedModeError:
                 continue  # already listed above
-            run = _VehicleRun(name, link, frame, traj, traj, status.autopilot, offboard,
+            accuracy = estimate_accuracy(link.telemetry())
+            run = _VehicleRun(name, link, frame, traj, autopilot=status.autopilot, offboard_mode_name=offboard,
                               send_targets=status.autopilot is not Autopilot.ARDUPILOT,
-                              ground_enu_m=np.asarray(where, dtype=float),
-                              accuracy=estimate_accuracy(link.telemetry()))
+                              ground_enu_m=np.asarray(where, dtype=float), accuracy=accuracy,
+                              gate=self._gate(name, accuracy),
+                              confirm_s=heartbeat_confirm_s(opts.heartbeat_period_s),
+                              on_transition=self._on_transition)
             self.runs[name] = run
             self.event(f"{name}: position estimate valid; accuracy {run.accuracy.describe()}")
             for warning in self._resolution_warnings(run):
@@ -596,17 +669,22 @@ class MissionExecutor:
         if self.replanners:
             self.event(f"replanners warm: a solve takes {worst:.3f} s of mission clock; replans start {self.replan_lead_s():.2f} s ahead")
 
+    def _gate(self, name: str, accuracy: EstimateAccuracy) -> TelemetryGate:
+        v = self.scenario.vehicle(name)
+        return TelemetryGate(name, PlausibilityLimits.for_vehicle(
+            v.replan_max_acceleration_mps2, v.replan_max_velocity_mps, accuracy.position_m, accuracy.speed_mps))
+
     # ------------------------------------------------------------------ flight
     def run(self) -> FlightOutcome:
         """Pre-flight, take-off, mission, landing. Ctrl-C lands everyone (a second one stops waiting)."""
         try:
             return self._run()
         except KeyboardInterrupt:
-            self.event("Ctrl-C: every vehicle holds, then lands (Ctrl-C again: land at once, stop waiting)", "WARN")
+            self.safe_event("Ctrl-C: every vehicle holds, then lands (Ctrl-C again: land at once, stop waiting)", "WARN")
             return self._abort(FlightEnd.INTERRUPTED, "interrupted by the operator")
         except Exception as exc:  # a bug of ours must still bring the fleet down safely
             log.exception("flight failed")
-            self.event(f"internal error: {type(exc).__name__}: {exc}", "ERROR")
+            self.safe_event(f"internal error: {type(exc).__name__}: {exc}", "ERROR")
             return self._abort(FlightEnd.ERROR, f"internal error ({type(exc).__name__}: {exc})")
 
     def _run(self) -> FlightOutcome:
@@ -632,6 +710,9 @@ class MissionExecutor:
         self._t0 = self._stream_t0 + math.ceil((self.clock.now() + 0.5 - self._stream_t0) / period) * period
         assert self._streamer is not None
         self._streamer.mission_start_s = self._t0
+        for r in self.runs.values():
+            r.commanded_s = max(r.commanded_s, self.clock.now())
+            r.transition(VehicleState.MISSION, "mission starts")
         if self.on_mission_start is not None:
             self.on_mission_start(self._t0)
         self.event(f"mission starts: {self.scenario.timing.horizon_s:g} s on one clock for {len(self.runs)} vehicles")
@@ -651,9 +732,10 @@ class MissionExecutor:
         try:
             self._safe_land(why)
         except KeyboardInterrupt:
-            self.event("second Ctrl-C: LAND to every vehicle now; not waiting for touchdown", "WARN")
+            self._landing_stop.set()
+            self.safe_event("second Ctrl-C: LAND to every vehicle now; not waiting for touchdown", "WARN")
             try:
-                self._command_land(skip_lost=False)
+                self._command_land_now()
             except KeyboardInterrupt:
                 pass
             return self._finish(end, f"{why}; LAND sent to every vehicle, touchdown not awaited")
@@ -675,14 +757,21 @@ class MissionExecutor:
             # Until the climb is done every vehicle is held at its take-off point
             # (PX4 climbs to it in OFFBOARD; ArduCopter gets nothing until airborne).
             yaw0 = float(r.reference.sample(r.reference.t0_s).yaw_enu_rad)
-            streamer.add_vehicle(target, _hold_trajectory(-1e9, self._takeoff_point(r), yaw0, 0.0))
+            takeoff_hold = _hold_trajectory(-1e9, self._takeoff_point(r), yaw0, 0.0)
+            streamer.add_vehicle(target, takeoff_hold)
+            r.force_reference(takeoff_hold)
             listener = functools.partial(self._on_message, r)
             r.link.add_listener(listener)
             self._listeners[name] = listener
         self._stream_t0 = self.clock.now()
+        for r in self.runs.values():
+            r.attach(streamer)
         streamer.start(first_deadline_s=self._stream_t0, mission_start_s=self._stream_t0 + 1e9)
         self._streamer = streamer
+        self.streaming = True
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(self.runs)), thread_name_prefix="replan")
+        self._command_pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(self.runs)),
+                                                                   thread_name_prefix="command")
 
     def _take_off(self) -> bool:
         """Climb to each take-off point, then transit to the plan's start and settle there.
@@ -700,31 +789,34 @@ class MissionExecutor:
         for name, r in self.runs.items():
             top = self._takeoff_point(r)
             climb = max(float(top[2] - r.ground_enu_m[2]), 0.3)
+            r.transition(VehicleState.TAKING_OFF, "take-off")
+            self._took_off = True
+            # Each command is resolved against the telemetry that follows it: a lost
+            # ACK with the vehicle armed / switched (HEARTBEAT newer than the command) is a success.
+            offboard = expect_mode(r.link, FlightMode.OFFBOARD)
             if r.autopilot is Autopilot.ARDUPILOT:
-                steps: list[tuple[str, Callable[[], CommandResult]]] = [
-                    ("GUIDED", functools.partial(r.link.set_mode, FlightMode.OFFBOARD)),
-                    ("arm", r.link.arm),
-                    (f"take-off to {climb:.1f} m", functools.partial(r.link.takeoff, climb)),
+                steps: list[tuple[str, Callable[[], CommandResult], Expectation]] = [
+                    ("GUIDED", functools.partial(r.link.set_mode, FlightMode.OFFBOARD), offboard),
+                    ("arm", r.link.arm, expect_armed(True)),
+                    (f"take-off to {climb:.1f} m", functools.partial(r.link.takeoff, climb),
+                     expect_landed_state(LandedState.TAKEOFF, LandedState.IN_AIR)),
                 ]
             else:
                 steps = [
-                    ("OFFBOARD", functools.partial(r.link.set_mode, FlightMode.OFFBOARD)),
-                    ("arm", r.link.arm),
+                    ("OFFBOARD", functools.partial(r.link.set_mode, FlightMode.OFFBOARD), offboard),
+                    ("arm", r.link.arm, expect_armed(True)),
                 ]
-            for what, fn in steps:
-                if not self._command(name, what, fn):
+            for what, fn, expect in steps:
+                if not self._command(name, what, fn, expect):
                     return False
+                r.commanded_s = self.clock.now()
             self.event(f"{name}: taking off to {climb:.1f} m above the ground")
         if not self._wait_heights():
             return False
-        for name, r in self.runs.items():
-            self._streamer_swap(name, r.reference)  # the plan's first sample until the mission starts: the transit
+        for r in self.runs.values():
+            r.force_reference(r.plan_trajectory)  # the plan's first sample until the mission starts: the transit
             r.send_targets = True
         return self._wait_settled()
-
-    def _streamer_swap(self, name: str, traj: Trajectory) -> None:
-        if self._streamer is not None:
-            self._streamer.swap_trajectory(name, traj)
 
     def _wait_heights(self) -> bool:
         """Every vehicle within a little of its take-off height (bounded by ``takeoff_timeout_s``)."""
@@ -808,53 +900,160 @@ class MissionExecutor:
 
     # ------------------------------------------------------------------ telemetry (receive threads)
     def _on_message(self, r: _VehicleRun, msg: Any) -> None:
-        """Every message of ``r``'s link, on its receive thread: log positions, detect deviations."""
-        if msg.get_type() != "LOCAL_POSITION_NED" or self._t0 is None:
+        """Every message of ``r``'s link, on its receive thread."""
+        mtype = msg.get_type()
+        if mtype == "LOCAL_POSITION_NED":
+            self._on_position(r)
+        elif mtype == "HEARTBEAT":
+            self._on_heartbeat(r, msg)
+        elif mtype == "SYS_STATUS":
+            rem = int(getattr(msg, "battery_remaining", -1))
+            low = 0 <= rem < self.options.min_battery_pct / 2
+            r.battery_watch.observe(low, self.clock.now(), f"battery {rem}% (below {self.options.min_battery_pct / 2:g}%)")
+        elif mtype == "GLOBAL_POSITION_INT" and self.scenario.origin is not None and r.frame.origin is not None:
+            try:
+                enu = geodetic_to_enu(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, self.scenario.origin)
+            except (ValueError, OverflowError):
+                return
+            r.gate.note_global(self.clock.now(), np.asarray(enu, dtype=float))
+
+    def _on_heartbeat(self, r: _VehicleRun, msg: Any) -> None:
+        ap = autopilot_from_heartbeat(int(getattr(msg, "autopilot", 0)))
+        if ap is None or msg.get_srcComponent() != r.link.target_component:
+            return  # a GCS or another component: not the autopilot's state
+        now = self.clock.now()
+        if now <= r.commanded_s or not r.in_states(VehicleState.MISSION, VehicleState.REPLANNING, VehicleState.HOLDING):
+            return  # only messages newer than the last command, and only in flight
+        if r.autopilot_hold:
+            r.status_watch.reset()
             return
+        armed = bool(int(msg.base_mode) & _MAV_MODE_FLAG_SAFETY_ARMED)
+        mode = decode_mode(ap, int(msg.custom_mode))
+        odd = not (armed and mode == r.offboard_mode_name)
+        what = "disarmed" if not armed else f"left {r.offboard_mode_name} (now {mode})"
+        r.status_watch.observe(odd, now, what)
+
+    def _on_position(self, r: _VehicleRun) -> None:
         snap = r.link.telemetry()
         lp = snap.local_position
         if lp is None or lp.received_s <= r.last_sample_s:
             return
         r.last_sample_s = lp.received_s
-        t_sample = lp.received_s - self._t0
         pos, vel = lp.value.to_scenario(r.frame)
+        check = r.gate.check(lp.received_s, pos, vel)
+        if self._t0 is None:
+            return
+        t_sample = lp.received_s - self._t0
         st = snap.status.value if snap.status is not None else None
         att = snap.attitude
         yaw = yaw_ned_to_enu(att.value.yaw_ned_rad) if att is not None else math.nan
-        self.log.state(r.name, t_sample, pos, vel, yaw, st.mode_name if st else "", bool(st and st.armed))
-        if r.prev_vel is not None and t_sample - r.prev_vel[0] > 1e-3:
-            acc = (vel - r.prev_vel[1]) / (t_sample - r.prev_vel[0])
-            r.acc_enu_mps2 = 0.5 * r.acc_enu_mps2 + 0.5 * acc  # a little smoothing of a differenced signal
-        r.prev_vel = (t_sample, vel)
+        try:
+            self.log.state(r.name, t_sample, pos, vel, yaw, st.mode_name if st else "", bool(st and st.armed),
+                           trusted=check.trusted, why=check.reason)
+        except Exception:
+            log.exception("logging a state failed")
+        r.note_sample(t_sample, pos, vel, check.trusted)
+        if not check.trusted:
+            if not r.alarmed and r.gate.rejected == 1 or (r.gate.untrusted_since == lp.received_s):
+                self.safe_event(f"{r.name}: telemetry sample rejected at t={t_sample:.2f} s ({check.reason}); "
+                                "not steering on it", "WARN")
+            return
         if self.phase != "mission":
             return
         horizon = self.scenario.timing.horizon_s
         ref = r.reference.sample(max(0.0, t_sample))
         ref_pos = np.asarray(ref.position_enu_m)
-        r.error_m = float(np.linalg.norm(pos - ref_pos))
-        if 0.0 <= t_sample <= horizon:
-            r.max_error_m = max(r.max_error_m, r.error_m)
-            r.errors.append((t_sample, r.error_m))
+        error = float(np.linalg.norm(pos - ref_pos))
+        r.note_error(t_sample, error, 0.0 <= t_sample <= horizon)
         if self.recorder is not None:
             try:
                 self.recorder.log_state(t_sample, r.name, pos, yaw)
                 self.recorder.log_setpoint(t_sample, r.name, ref_pos)
             except Exception:
                 log.exception("recording a state failed")
+        self._maybe_replan(r, t_sample, lp.received_s, pos, vel)
+
+    def _maybe_replan(self, r: _VehicleRun, t_sample: float, received_s: float, pos: np.ndarray, vel: np.ndarray) -> None:
         opts = self.options
-        retry = r.holding and r.retry_at_s is not None and t_sample >= r.retry_at_s
-        if (
-            opts.replan
-            and (r.error_m > self.threshold_m(r) or retry)
-            and 0.0 <= t_sample < horizon - 1.0
-            and not r.replanning
-            and (not r.holding or retry)
-            and not r.lost
-            and t_sample - r.last_replan_t >= opts.replan_cooldown_s
-            and r.name in self.replanners
-            and self._pool is not None
-        ):
-            self._start_replan(r, t_sample, lp.received_s, pos, vel)
+        horizon = self.scenario.timing.horizon_s
+        if not (opts.replan and r.name in self.replanners and self._pool is not None) or r.autopilot_hold or r.lost:
+            return
+        holding = r.in_states(VehicleState.HOLDING)
+        retry = holding and r.retry_at_s is not None and t_sample >= r.retry_at_s
+        asked = bool(r.replan_requested)
+        deviating = r.error_m > self.threshold_m(r) and not holding
+        if not (deviating or retry or asked) or not (0.0 <= t_sample < horizon - 1.0):
+            return
+        if t_sample - r.last_replan_t < opts.replan_cooldown_s and not asked:
+            return
+        if not r.try_transition(VehicleState.REPLANNING, "deviation" if deviating else ("asked" if asked else "retry"),
+                                only_from=[VehicleState.MISSION, VehicleState.HOLDING]):
+            return
+        why, r.replan_requested = r.replan_requested, ""
+        job = self._job(r, t_sample, received_s, pos, vel)
+        r.note_replan_started(t_sample)
+        if asked:
+            self.safe_event(f"{r.name}: replanning from t={job.t_event_s:.2f} s because {why}", "WARN")
+        elif retry:
+            self.safe_event(f"{r.name}: holding since a failed replan; trying again from t={job.t_event_s:.2f} s", "WARN")
+        else:
+            self.safe_event(
+                f"{r.name}: deviation {r.error_m:.2f} m > {self.threshold_m(r):.2f} m at t={t_sample:.2f} s; "
+                f"replanning from t={job.t_event_s:.2f} s",
+                "WARN",
+            )
+        try:
+            self._pool.submit(self.replanning.run, r, job)
+        except RuntimeError:  # the pool is shutting down: the flight is ending
+            r.try_transition(VehicleState.MISSION, "flight ending", only_from=[VehicleState.REPLANNING])
+
+    def _job(self, r: _VehicleRun, t_sample: float, received_s: float, pos: np.ndarray, vel: np.ndarray) -> _Job:
+        """A replan from the state predicted a lead ahead of the sample at ``t_sample``."""
+        dt = self.scenario.timing.dt_s
+        period = 1.0 / self.options.rate_hz
+        # On a streamer tick: the first new setpoint goes out exactly at t_event.
+        t_event = math.ceil((t_sample + self.replan_lead_s()) / period - 1e-9) * period
+        k = math.ceil(t_event / dt - 1e-9)
+        if 1e-9 < k * dt - t_event < 0.25 * dt:  # no sliver of a first interval for the solver
+            t_event = k * dt
+        # Predict the state at t_event (constant acceleration, bounded by the
+        # relaxed limits): by the time the replan is ready the vehicle is there.
+        tau = t_event - t_sample
+        amax = np.asarray(self.scenario.vehicle(r.name).replan_max_acceleration_mps2, dtype=float)
+        acc = np.clip(r.acc_enu_mps2, -amax, amax)
+        return _Job(t_event, pos + vel * tau + 0.5 * acc * tau * tau, vel + acc * tau, received_s)
+
+    def next_job(self, r: VehicleMachine) -> _Job | None:
+        """A fresh replan job for ``r`` from its newest trusted sample (a retry after a refused swap)."""
+        with r.lock:
+            trusted = r.trusted
+        if trusted is None or self._t0 is None:
+            return None
+        t_s, pos, vel = trusted
+        t_now = self.mission_time()
+        # The sample is old by now: predict from it to a lead past *now*.
+        job = self._job(self.runs[r.name], max(t_s, t_now), self._t0 + t_s, pos, vel)
+        tau = job.t_event_s - t_s
+        amax = np.asarray(self.scenario.vehicle(r.name).replan_max_acceleration_mps2, dtype=float)
+        acc = np.clip(r.acc_enu_mps2, -amax, amax)
+        return _Job(job.t_event_s, pos + vel * tau + 0.5 * acc * tau * tau, vel + acc * tau, job.received_s)
+
+    def request_replan(self, r: VehicleMachine, why: str) -> None:
+        """Ask ``r`` to replan on its next trusted sample (another vehicle holds in its path)."""
+        run = self.runs.get(r.name)
+        if run is None:
+            return
+        if not self.options.replan or run.name not in self.replanners:
+            self._hold_in_place(run, f"{why}, and it cannot replan")
+            return
+        run.replan_requested = why
+
+    def _hold_in_place(self, r: _VehicleRun, why: str) -> None:
+        if self._command_pool is not None:
+            try:
+                self._command_pool.submit(self.replanning.hold, r, why)
+            except RuntimeError:
+                pass
 
     # ------------------------------------------------------------------ monitor (calling thread)
     def _monitor_until(self, t_end: float) -> tuple[FlightEnd, str]:
@@ -874,270 +1073,218 @@ class MissionExecutor:
                 snap = r.link.telemetry()
                 if snap.local_position is None or snap.age_s("local_position") > opts.link_timeout_s:
                     r.lost = True
-                    self.event(
+                    self.safe_event(
                         f"{name}: link lost (no position for {opts.link_timeout_s:g} s); its own failsafe acts "
                         f"(hold, then land); the others are landed from here",
                         "ERROR",
                     )
                     return FlightEnd.LINK_LOST, f"link to {name} lost"
-                bat = snap.battery.value.remaining_pct if snap.battery is not None else None
-                if bat is not None and 0 <= bat < opts.min_battery_pct / 2:
-                    self.event(f"{name}: battery {bat}% mid-mission (below {opts.min_battery_pct / 2:g}%)", "ERROR")
-                    return FlightEnd.CHECK_FAILED, f"{name} battery low ({bat}%)"
-                st = snap.status.value if snap.status is not None else None
-                if st is None or (st.armed and st.mode_name == r.offboard_mode_name) or t < 0.0:
-                    r.out_of_mode_since_s = None
+                since = r.gate.untrusted_since
+                if since is not None and now - since > opts.untrusted_alarm_s and not r.autopilot_hold:
+                    self._telemetry_inconsistent(r, r.gate.last_reason)
                     continue
-                if r.out_of_mode_since_s is None:
-                    r.out_of_mode_since_s = now
-                elif now - r.out_of_mode_since_s > opts.mode_grace_s:
-                    what = "disarmed" if not st.armed else f"left {r.offboard_mode_name} (now {st.mode_name})"
-                    self.event(f"{name}: {what} mid-mission; the flight cannot go on", "ERROR")
-                    return FlightEnd.CHECK_FAILED, f"{name} {what}"
+                low = r.battery_watch.confirmed()
+                if low:
+                    self.safe_event(f"{name}: {low} mid-mission, confirmed over "
+                                    f"{r.battery_watch.confirm_s:g} s of SYS_STATUS", "ERROR")
+                    return FlightEnd.CHECK_FAILED, f"{name} {low}"
+                if t < 0.0 or r.autopilot_hold:
+                    continue
+                odd = r.status_watch.confirmed()
+                if odd:
+                    self.safe_event(f"{name}: {odd} mid-mission (confirmed over {r.status_watch.confirm_s:g} s "
+                                    "of HEARTBEATs); the flight cannot go on", "ERROR")
+                    return FlightEnd.CHECK_FAILED, f"{name} {odd}"
             self._refresh_console()
 
-    # ------------------------------------------------------------------ replanning
-    def _start_replan(self, r: _VehicleRun, t_sample: float, received_s: float, pos: np.ndarray, vel: np.ndarray) -> None:
-        dt = self.scenario.timing.dt_s
-        period = 1.0 / self.options.rate_hz
-        # On a streamer tick: the first new setpoint goes out exactly at t_event.
-        t_event = math.ceil((t_sample + self.replan_lead_s()) / period - 1e-9) * period
-        k = math.ceil(t_event / dt - 1e-9)
-        if 1e-9 < k * dt - t_event < 0.25 * dt:  # no sliver of a first interval for the solver
-            t_event = k * dt
-        # Predict the state at t_event (constant acceleration, bounded by the
-        # relaxed limits): by the time the replan is ready the vehicle is
-        # there, so the splice is seamless.
-        tau = t_event - t_sample
-        amax = np.asarray(self.scenario.vehicle(r.name).replan_max_acceleration_mps2, dtype=float)
-        acc = np.clip(r.acc_enu_mps2, -amax, amax)
-        p_pred = pos + vel * tau + 0.5 * acc * tau * tau
-        v_pred = vel + acc * tau
-        r.replanning = True
-        r.last_replan_t = t_sample
-        if r.holding:
-            self.event(f"{r.name}: holding since a failed replan; trying again from t={t_event:.2f} s", "WARN")
-        else:
-            self.event(
-                f"{r.name}: deviation {r.error_m:.2f} m > {self.threshold_m(r):.2f} m at t={t_sample:.2f} s; "
-                f"replanning from t={t_event:.2f} s",
-                "WARN",
-            )
-        assert self._pool is not None
-        others = {n: o.reference for n, o in self.runs.items() if n != r.name}
+    def _telemetry_inconsistent(self, r: _VehicleRun, reason: str) -> None:
+        """Alarm; the autopilot holds ``r`` (HOLD/BRAKE), the fleet keeps clear of where it was last trusted."""
+        r.autopilot_hold = True
+        r.alarmed = True
+        r.send_targets = False  # never steered towards a telemetry point
+        with r.lock:
+            trusted = r.trusted
+        t_now = self.mission_time()
+        where = ""
+        if trusted is not None and math.isfinite(t_now):
+            point = np.asarray(trusted[1], dtype=float)
+            where = " at (" + ", ".join(f"{x:.2f}" for x in point) + ") m, where it was last trusted"
+            yaw = float(r.reference.sample(max(0.0, t_now)).yaw_enu_rad)
+            hold = _hold_trajectory(t_now, point, yaw, self.scenario.timing.horizon_s)
+            with self.swap_lock:
+                r.force_reference(hold)  # what the fleet keeps clear of; not streamed (send_targets off)
+            with r.lock:
+                r.hold_point_enu_m = point
+                r.hold_reason = "telemetry inconsistent"
+            self.replanning.tell_others(r, hold, t_now)
         try:
-            self._pool.submit(self._replan_job, r, t_event, p_pred, v_pred, received_s, others)
-        except RuntimeError:  # the pool is shutting down: the flight is ending
-            r.replanning = False
-
-    def _solve(self, r: _VehicleRun, t_event: float, pos: np.ndarray, vel: np.ndarray, others: Mapping[str, Trajectory]) -> Any:
-        replanner = self.replanners[r.name]
-        try:
-            return replanner.replan(t_event, pos, vel, others=others)  # type: ignore[call-arg]
-        except TypeError as exc:
-            if "others" not in str(exc):
-                raise
-            return replanner.replan(t_event, pos, vel)
-
-    def _replan_job(
-        self, r: _VehicleRun, t_event: float, pos: np.ndarray, vel: np.ndarray, received_s: float,
-        others: Mapping[str, Trajectory],
-    ) -> None:
-        try:
-            self._replan_once(r, t_event, pos, vel, received_s, others)
-        except Exception as exc:  # a bug here must never take the flight (or the worker) down
-            log.exception("replan job failed")
-            r.holding = True
-            self.event(f"{r.name}: replan handling failed ({type(exc).__name__}: {exc}); the vehicle keeps its plan", "ERROR")
-        finally:
-            r.pending = None
-            r.replanning = False
-
-    def _replan_once(
-        self, r: _VehicleRun, t_event: float, pos: np.ndarray, vel: np.ndarray, received_s: float,
-        others: Mapping[str, Trajectory],
-    ) -> None:
-        t_start = time.perf_counter()
-        c_start = self.clock.now()
-        try:
-            result = self._solve(r, t_event, pos, vel, others)
-            status = _status_text(result.status)
-            window: Trajectory | None = result.trajectory if status == "ok" else None
-            message = str(getattr(result, "message", ""))
-        except Exception as exc:  # a replanner bug must never take the flight down
-            log.exception("replanner raised")
-            window, status, message = None, "error", f"{type(exc).__name__}: {exc}"
-        compute_s = time.perf_counter() - t_start
-        self._compute_clock_s = 0.7 * self._compute_clock_s + 0.3 * (self.clock.now() - c_start)
-        latency: float | None = None
-        if window is not None and self._streamer is not None and self.phase == "mission":
-            new_ref = splice_window(r.reference, window, r.plan_trajectory)
-            pending = _PendingSwap(t_event, received_s)
-            self._streamer.swap_trajectory(r.name, new_ref)
-            r.reference = new_ref
-            r.pending = pending
-            # The latency the operator cares about ends at the first new setpoint on the wire.
-            until = max(self.clock.now(), self._t0_or_now() + t_event) + 3.0 / self.options.rate_hz
-            while not pending.done.is_set() and self.clock.now() < until and self._streamer is not None:
-                pending.done.wait(0.002)
-            if pending.sent_s is not None:
-                latency = pending.sent_s - received_s
-            if self.recorder is not None:
-                try:
-                    self.recorder.log_replan(t_event, r.name, window)
-                except Exception:
-                    log.exception("recording a replan failed")
-            r.replans += 1
-            r.holding = False
-            r.retry_at_s = None
-            r.last_replan_ms = compute_s * 1000.0
-            r.last_latency_ms = None if latency is None else latency * 1000.0
-            lat = f", first new setpoint {latency * 1000:.0f} ms after the deviating sample" if latency is not None else ""
-            self.event(f"{r.name}: replan accepted (compute {compute_s * 1000:.0f} ms{lat})")
-        elif window is not None:
-            window = None
-            status, message = "discarded", f"ready after the mission phase ended ({self.phase}); {message}"
-        else:
-            # No safe replan: hold where it is (inside the workspace) and say so;
-            # once it has stopped, try again from there.
-            snap = r.link.telemetry()
-            t_now = self.mission_time()
-            if snap.local_position is not None and self._streamer is not None and self._t0 is not None and self.phase == "mission":
-                here, _ = snap.local_position.value.to_scenario(r.frame)
-                ws, margin = self.scenario.workspace, self.scenario.safety.robustness_margin
-                here = np.clip(here, np.asarray(ws.lo) + margin, np.asarray(ws.hi) - margin)
-                yaw = float(r.reference.sample(max(0.0, t_now)).yaw_enu_rad)
-                hold = _hold_trajectory(t_now, here, yaw, self.scenario.timing.horizon_s)
-                self._streamer.swap_trajectory(r.name, hold)
-                r.reference = hold
-            r.holding = True
-            r.retry_at_s = t_now + 2.0 * self.options.replan_cooldown_s
-            self.event(f"{r.name}: no safe replan ({status}: {message}); the vehicle holds where it is", "ERROR")
-        record = ReplanRecord(r.name, t_event, status, compute_s, latency, message)
-        with self._records_lock:
-            self.replan_records.append(record)
-        self.log.replan(record, window)
-
-    def _t0_or_now(self) -> float:
-        return self._t0 if self._t0 is not None else self.clock.now()
+            r.transition(VehicleState.HOLDING, f"telemetry inconsistent: {reason}")
+        except TransitionError:
+            pass
+        self.safe_event(f"{r.name}: ALARM telemetry inconsistent ({reason}); the autopilot holds it{where}; "
+                        "no setpoint or replan is based on its telemetry", "ERROR")
+        mode = FlightMode.HOLD
+        if self._command_pool is not None:
+            try:
+                self._command_pool.submit(self._command, r.name, "HOLD", functools.partial(r.link.set_mode, mode),
+                                          expect_mode(r.link, mode))
+            except RuntimeError:
+                pass
 
     # ------------------------------------------------------------------ ending
     def _refresh_console(self) -> None:
         if self.console is None:
             return
-        rows = []
-        t = self.mission_time()
-        for name, r in self.runs.items():
-            snap = r.link.telemetry()
-            st = snap.status.value if snap.status is not None else None
-            bat = snap.battery.value.remaining_pct if snap.battery is not None else None
-            task = ""
-            if math.isfinite(t):
-                for w in self.plan.vehicles[name].tasks:
-                    if w.start_s <= t <= w.end_s:
-                        task = w.task
-            rows.append(
-                VehicleStatus(
-                    name, st.mode_name if st else "?", bool(st and st.armed), snap.age_s("local_position"),
-                    r.error_m, task, r.replans, r.last_replan_ms, float(bat) if bat is not None and bat >= 0 else None,
-                    r.last_latency_ms,
+        try:
+            rows = []
+            t = self.mission_time()
+            for name, r in self.runs.items():
+                snap = r.link.telemetry()
+                st = snap.status.value if snap.status is not None else None
+                bat = snap.battery.value.remaining_pct if snap.battery is not None else None
+                task = ""
+                if math.isfinite(t):
+                    for w in self.plan.vehicles[name].tasks:
+                        if w.start_s <= t <= w.end_s:
+                            task = w.task
+                rows.append(
+                    VehicleStatus(
+                        name, st.mode_name if st else "?", bool(st and st.armed), snap.age_s("local_position"),
+                        r.error_m, task, r.replans, r.last_replan_ms, float(bat) if bat is not None and bat >= 0 else None,
+                        r.last_latency_ms,
+                    )
                 )
-            )
-        self.console.update(FleetStatus(t if math.isfinite(t) else 0.0, self.scenario.timing.horizon_s, self.phase, rows))
+            self.console.update(FleetStatus(t if math.isfinite(t) else 0.0, self.scenario.timing.horizon_s, self.phase, rows))
+        except KeyboardInterrupt:
+            raise
+        except Exception:  # the console is a view: it must not stop a landing
+            log.exception("console update failed")
 
     def _hold_all_here(self) -> None:
-        if self._streamer is None:
-            return
         t = self._t_for_log()
-        for name, r in self.runs.items():
-            snap = r.link.telemetry()
-            if snap.local_position is None:
-                continue
-            here, _ = snap.local_position.value.to_scenario(r.frame)
-            yaw = float(r.reference.sample(max(0.0, t)).yaw_enu_rad)
-            try:
-                self._streamer.swap_trajectory(name, _hold_trajectory(t, here, yaw, t))
-            except KeyError:
-                pass
-            r.reference = _hold_trajectory(t, here, yaw, t)
-            r.holding = True
+        with self.swap_lock:
+            for r in self.runs.values():
+                with r.lock:
+                    trusted = r.trusted
+                if trusted is not None:
+                    here = np.asarray(trusted[1], dtype=float)
+                else:
+                    snap = r.link.telemetry()
+                    if snap.local_position is None:
+                        continue
+                    here, _ = snap.local_position.value.to_scenario(r.frame)
+                    if not np.all(np.isfinite(here)):
+                        continue
+                point, _moved = safe_hold_point(self.scenario, here)
+                yaw = float(r.reference.sample(max(0.0, t)).yaw_enu_rad)
+                r.force_reference(_hold_trajectory(t, point, yaw, t))
+
+    def _enter(self, r: VehicleMachine, state: VehicleState, why: str) -> None:
+        try:
+            r.transition(state, why)
+        except TransitionError:
+            pass
 
     def _safe_land(self, why: str) -> None:
-        """Every vehicle with a live link holds where it is, then lands."""
+        """Every vehicle with a live link holds where it is, then lands (and the landing is confirmed)."""
         self.phase = "failsafe"
-        self.event(f"safe state ({why}): hold, then land", "WARN")
+        self.safe_event(f"safe state ({why}): hold, then land", "WARN")
+        for r in self.runs.values():
+            if r.airborne_state:
+                self._enter(r, VehicleState.FAILSAFE, why)
         self._hold_all_here()
         for name, r in self.runs.items():
-            if r.lost:
+            if r.lost or not self._took_off:
                 continue
-            self._command(name, "HOLD", functools.partial(r.link.set_mode, FlightMode.HOLD))
+            self._command(name, "HOLD", functools.partial(r.link.set_mode, FlightMode.HOLD),
+                          expect_mode(r.link, FlightMode.HOLD))
         self.clock.sleep_until(self.clock.now() + self.options.hold_before_land_s)
-        self._land_all(skip_lost=True)
+        self._land_all()
 
-    def _command_land(self, skip_lost: bool) -> None:
+    def _command_land_now(self) -> None:
+        """LAND to every vehicle once, no waiting (a second Ctrl-C)."""
         for name, r in self.runs.items():
-            if (skip_lost and r.lost) or name in self._landing_commanded:
+            if not self._took_off or name in self.landing_reports and self.landing_reports[name].confirmed:
                 continue
-            if self._command(name, "LAND", functools.partial(r.link.set_mode, FlightMode.LAND)) or self._command(
-                name, "NAV_LAND", r.link.land
-            ):
-                self._landing_commanded.add(name)
+            self._command(name, "LAND", functools.partial(r.link.set_mode, FlightMode.LAND))
 
-    def _land_all(self, skip_lost: bool = False) -> None:
+    def _land_all(self) -> None:
+        """Land every vehicle that took off and confirm it (one supervisor thread per vehicle)."""
         opts = self.options
         self.phase = "landing"
-        self._command_land(skip_lost)
+        for r in self.runs.values():
+            if not r.in_states(VehicleState.LANDING, VehicleState.LANDED):
+                self._enter(r, VehicleState.LANDING, "landing")
+        if not self._took_off:
+            return
+        self._hold_all_here()  # the streamed hold until LAND is accepted
+        policy = LandingPolicy(timeout_s=opts.land_timeout_s, resend_s=opts.land_resend_s,
+                               link_timeout_s=opts.link_timeout_s)
+        pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(self.runs)), thread_name_prefix="landing")
+        futures = {name: pool.submit(land_vehicle, r, self.clock, policy, self.safe_event, self._landing_stop)
+                   for name, r in self.runs.items()}
+        try:
+            while not all(fut.done() for fut in futures.values()):
+                self._refresh_console()
+                self.clock.sleep_until(self.clock.now() + 0.1)
+        finally:
+            self._landing_stop.set()
+            pool.shutdown(wait=False)
+        for name, fut in futures.items():
+            try:
+                report = fut.result(timeout=0)
+            except Exception as exc:  # noqa: BLE001 - a supervisor bug is an unconfirmed landing, said so
+                r = self.runs[name]
+                report = LandingReport(name, False, None, "", None, f"landing supervisor failed: {type(exc).__name__}: {exc}")
+            self._landing_done(report)
+        self._stop_streaming()
+        bad = [rep for rep in self.landing_reports.values() if not rep.confirmed]
+        if not bad:
+            self.safe_event("every vehicle landed and disarmed")
+        lost = [rep.vehicle for rep in bad if self.runs[rep.vehicle].lost]
+        if lost:
+            self.safe_event(f"{', '.join(lost)}: link still lost; its own failsafe (hold, then land) is in charge", "ERROR")
+
+    def _landing_done(self, report: LandingReport) -> None:
+        self.landing_reports[report.vehicle] = report
+        r = self.runs[report.vehicle]
+        if report.confirmed:
+            self._enter(r, VehicleState.LANDED, "landed and disarmed")
+        try:
+            self.log.landing(report.vehicle, report.confirmed, report.position_enu_m, report.mode, report.armed,
+                             report.detail)
+        except Exception:
+            log.exception("logging a landing failed")
+        self.safe_event(report.describe(), "INFO" if report.confirmed else "ERROR")
+
+    def _stop_streaming(self) -> None:
+        """Stop sending setpoints (the streamer object stays: workers may still hold it)."""
+        self.streaming = False
         if self._streamer is not None:
             self._streamer.stop()
-            self._streamer = None
-        deadline = self.clock.now() + opts.land_timeout_s
-        pending = set(self.runs)
-        while pending and self.clock.now() < deadline:
-            for name in list(pending):
-                r = self.runs[name]
-                snap = r.link.telemetry()
-                fresh = snap.local_position is not None and snap.age_s("local_position") <= opts.link_timeout_s
-                if r.lost and fresh and name not in self._landing_commanded:
-                    r.lost = False
-                    self.event(f"{name}: link back; commanding it to land")
-                    self._command_land(skip_lost=True)
-                if snap.status is not None and not snap.status.value.armed and fresh:
-                    pending.discard(name)
-                    continue
-                ls = snap.landed_state
-                if fresh and ls is not None and ls.value is LandedState.ON_GROUND and name in self._landing_commanded:
-                    self._command(name, "disarm", r.link.disarm)
-                    pending.discard(name)
-            self._refresh_console()
-            self.clock.sleep_until(self.clock.now() + 0.1)
-        lost = sorted(n for n in pending if self.runs[n].lost)
-        stuck = sorted(n for n in pending if not self.runs[n].lost)
-        if lost:
-            self.event(f"{', '.join(lost)}: link still lost; its own failsafe (hold, then land) is in charge", "ERROR")
-        if stuck:
-            self.event(f"{', '.join(stuck)}: not landed after {opts.land_timeout_s:g} s", "ERROR")
-        if not pending:
-            self.event("every vehicle landed and disarmed")
 
     def _finish(self, end: FlightEnd, message: str) -> FlightOutcome:
-        if self._streamer is not None:
-            self._streamer.stop()
-            self._streamer = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        self._stop_streaming()
+        for pool in (self._pool, self._command_pool):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+        self._pool = self._command_pool = None
         for name, listener in self._listeners.items():
             try:
                 self.runs[name].link.remove_listener(listener)
             except ValueError:
                 pass
         self._listeners.clear()
+        if self._took_off:
+            for name in self.runs:
+                if name not in self.landing_reports:
+                    self._landing_done(LandingReport(name, False, None, "", None, "landing not awaited"))
         self.phase = end.value
         self._refresh_console()
         with self._records_lock:
             records = tuple(self.replan_records)
-        self.event(f"flight ended: {message}", "INFO" if end is FlightEnd.COMPLETED else "WARN")
+        self.safe_event(f"flight ended: {message}", "INFO" if end is FlightEnd.COMPLETED else "WARN")
         return FlightOutcome(
             end, message, records, {n: r.max_error_m for n, r in self.runs.items()},
-            {n: tuple(r.errors) for n, r in self.runs.items()},
+            {n: tuple(r.errors) for n, r in self.runs.items()}, dict(self.landing_reports),
         )

@@ -10,7 +10,9 @@ Line types (``"type"`` key), all positions in scenario ENU metres and times
 in mission seconds:
 
 - ``header``: scenario and plan paths, vehicle names, start wall time.
-- ``state``: ``vehicle, t, pos, vel, yaw, mode, armed`` (one telemetry sample).
+- ``state``: ``vehicle, t, pos, vel, yaw, mode, armed`` (one telemetry sample);
+  ``trusted: false, why`` when the plausibility gate rejected it (not used as truth).
+- ``landing``: ``vehicle, confirmed, pos, mode, armed, detail``: how its landing ended.
 - ``replan``: ``vehicle, t_event, status, compute_s, latency_s, message`` and,
   when accepted, the new window's samples ``window: {t, position, velocity,
   acceleration, yaw}``.
@@ -90,20 +92,45 @@ class FlightLog:
         yaw_enu_rad: float,
         mode: str = "",
         armed: bool = False,
+        *,
+        trusted: bool = True,
+        why: str = "",
     ) -> None:
-        """One telemetry sample of ``vehicle`` (non-finite values are written as null)."""
-        self._write(
-            {
-                "type": "state",
-                "vehicle": vehicle,
-                "t": round(float(t_s), 4),
-                "pos": _finite_list(pos_enu_m),
-                "vel": _finite_list(vel_enu_mps),
-                "yaw": _finite_list([yaw_enu_rad])[0],
-                "mode": mode,
-                "armed": bool(armed),
-            }
-        )
+        """One telemetry sample of ``vehicle`` (non-finite values are written as null).
+
+        A sample the plausibility gate did not trust is written with
+        ``trusted: false`` and the reason: kept for the record, never used as truth.
+        """
+        rec: dict[str, Any] = {
+            "type": "state",
+            "vehicle": vehicle,
+            "t": round(float(t_s), 4),
+            "pos": _finite_list(pos_enu_m),
+            "vel": _finite_list(vel_enu_mps),
+            "yaw": _finite_list([yaw_enu_rad])[0],
+            "mode": mode,
+            "armed": bool(armed),
+        }
+        if not trusted:
+            rec["trusted"] = False
+            rec["why"] = why
+        self._write(rec)
+
+    def landing(
+        self,
+        vehicle: str,
+        confirmed: bool,
+        pos_enu_m: Iterable[float] | None,
+        mode: str,
+        armed: bool | None,
+        detail: str,
+    ) -> None:
+        """How ``vehicle``'s landing ended: confirmed landed and disarmed, or where it was left."""
+        self._write({
+            "type": "landing", "vehicle": vehicle, "confirmed": bool(confirmed),
+            "pos": _finite_list(pos_enu_m) if pos_enu_m is not None else None,
+            "mode": mode, "armed": armed, "detail": detail,
+        })
 
     def replan(self, record: ReplanRecord, window: Trajectory | None) -> None:
         """A replan attempt, with the accepted window if any."""
@@ -145,6 +172,12 @@ class FlightData:
     end_reason: str | None = None
     skipped_lines: int = 0
     modes: Mapping[str, tuple[tuple[float, str], ...]] = field(default_factory=dict)
+    #: Per vehicle, the samples the plausibility gate rejected (not in ``tracks``).
+    untrusted: Mapping[str, int] = field(default_factory=dict)
+    #: Per vehicle that took off, whether its landing was confirmed (landed and disarmed).
+    landings: Mapping[str, bool] = field(default_factory=dict)
+    #: Per vehicle, the landing record's detail ("where, what mode") when not confirmed.
+    landing_details: Mapping[str, str] = field(default_factory=dict)
 
 
 def read_flight_log(path: str | Path) -> FlightData:
@@ -157,6 +190,9 @@ def read_flight_log(path: str | Path) -> FlightData:
     events: list[tuple[float, str, str]] = []
     end_reason: str | None = None
     skipped = 0
+    untrusted: dict[str, int] = {}
+    landings: dict[str, bool] = {}
+    landing_details: dict[str, str] = {}
     with Path(path).open(encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, 1):
             try:
@@ -166,7 +202,8 @@ def read_flight_log(path: str | Path) -> FlightData:
                     header = rec
                 elif kind == "state":
                     pos, vel = rec["pos"], rec["vel"]
-                    if None in pos or None in vel:
+                    if rec.get("trusted", True) is False or None in pos or None in vel:
+                        untrusted[rec["vehicle"]] = untrusted.get(rec["vehicle"], 0) + 1
                         continue
                     yaw = rec["yaw"] if rec["yaw"] is not None else math.nan
                     samples.setdefault(rec["vehicle"], []).append((float(rec["t"]), pos, vel, yaw))
@@ -184,6 +221,14 @@ def read_flight_log(path: str | Path) -> FlightData:
                         windows.setdefault(rec["vehicle"], []).append(trajectory_from_doc(rec["window"]))
                 elif kind == "event":
                     events.append((float(rec["t"]), str(rec["level"]), str(rec["text"])))
+                elif kind == "landing":
+                    landings[rec["vehicle"]] = bool(rec["confirmed"])
+                    if not rec["confirmed"]:
+                        pos = rec.get("pos")
+                        where = ("at (" + ", ".join(f"{x:.2f}" for x in pos) + ") m"
+                                 if pos and None not in pos else "position unknown")
+                        landing_details[rec["vehicle"]] = (
+                            f"{where}, mode {rec.get('mode') or '?'}, armed {rec.get('armed')}: {rec.get('detail', '')}")
                 elif kind == "end":
                     end_reason = str(rec.get("reason", ""))
             except (ValueError, KeyError, TypeError) as exc:
@@ -215,4 +260,7 @@ def read_flight_log(path: str | Path) -> FlightData:
         end_reason=end_reason,
         skipped_lines=skipped,
         modes={k: tuple(v) for k, v in modes.items()},
+        untrusted=untrusted,
+        landings=landings,
+        landing_details=landing_details,
     )

@@ -227,6 +227,7 @@ class Replanner:
         vel_enu_mps: np.ndarray | tuple[float, float, float],
         *,
         others: Mapping[str, Trajectory] | None = None,
+        separation_margin_m: float = 0.0,
     ) -> ReplanResult:
         """A new trajectory from the state at ``t_event_s`` back onto the plan.
 
@@ -237,7 +238,10 @@ class Replanner:
             pos_enu_m: position at ``t_event_s`` [m; ENU].
             vel_enu_mps: velocity at ``t_event_s`` [m/s; ENU].
             others: trajectories to keep apart from, by vehicle name, when they
-                differ from the plan (e.g. another vehicle's accepted replan).
+                differ from the plan (e.g. another vehicle's accepted replan or its hold).
+            separation_margin_m: kept from the others' trajectories beyond the
+                scenario's minimum separation [m] (their tracking error: they do
+                not fly their references exactly).
 
         Never raises for a normal infeasibility: the status says what happened.
         """
@@ -245,6 +249,8 @@ class Replanner:
         v0 = np.asarray(vel_enu_mps, dtype=float).reshape(3)
         t_event = float(t_event_s)
         name = self.vehicle
+        if not (math.isfinite(separation_margin_m) and separation_margin_m >= 0):
+            raise PlanningError(f"replanner: separation_margin_m must be finite and >= 0, got {separation_margin_m}")
         if not (np.all(np.isfinite(p0)) and np.all(np.isfinite(v0)) and math.isfinite(t_event)):
             return self._fail(ReplanStatus.INFEASIBLE, t_event, math.nan, 0.0, 0,
                               "the current state or event time is not finite")
@@ -277,7 +283,7 @@ class Replanner:
                     return self._fail(ReplanStatus.TIMEOUT, t_event, last_t, spent, attempts,
                                       f"time budget {self.options.time_budget_s:g} s spent; " + "; ".join(reasons))
                 attempts += 1
-                outcome = self._attempt(t_event, t_rejoin, p0, v0, other_trajs, variant)
+                outcome = self._attempt(t_event, t_rejoin, p0, v0, other_trajs, variant, separation_margin_m)
                 spent += outcome.solve_time_s
                 if isinstance(outcome, ReplanResult):
                     earlier = f" (nearer rejoin points or schedules failed: {'; '.join(reasons)})" if reasons else ""
@@ -325,6 +331,7 @@ class Replanner:
         v0: np.ndarray,
         other_trajs: Mapping[str, Trajectory],
         dwells: tuple[_Dwell, ...],
+        separation_margin_m: float = 0.0,
     ) -> ReplanResult | _Failure:
         sc, opts, name = self.scenario, self.options, self.vehicle
         tr = self._traj
@@ -428,7 +435,7 @@ class Replanner:
                 obs_normal[r, ks] = all_normals[nearest[r, ks], ks]
                 obs_offset[r, ks] = all_offsets[nearest[r, ks], ks]
 
-        gamma = sc.safety.min_separation_m
+        gamma = sc.safety.min_separation_m + separation_margin_m
         sep_normal = np.zeros((len(self._others), n + 1, 3))
         sep_offset = np.full((len(self._others), n + 1), -inf)
         other_pos: dict[str, np.ndarray] = {}

@@ -101,11 +101,41 @@ class Verdict:
     replans: tuple[ReplanRecord, ...] = field(default_factory=tuple)
     #: How the flight ended, from the flight log (None when not known).
     flight_end: str | None = None
+    #: Vehicles whose landing was not confirmed (landed and disarmed): the flight is never SATISFIED then.
+    landing_unconfirmed: tuple[str, ...] = ()
+    #: Per vehicle, telemetry samples the ground station did not trust (left out of the tracks).
+    untrusted_samples: Mapping[str, int] = field(default_factory=dict)
+    #: Per vehicle, telemetry gaps longer than :data:`MAX_GAP_S` inside the mission, as (start, end) [s]:
+    #: no task is credited across one.
+    telemetry_gaps: Mapping[str, tuple[tuple[float, float], ...]] = field(default_factory=dict)
 
     def violated(self) -> dict[str, float]:
         """Requirements not satisfied on the flown tracks, worst first."""
         bad = {k: v for k, v in self.requirements.items() if not v > 0}
         return dict(sorted(bad.items(), key=lambda kv: kv[1]))
+
+
+#: A hole between two trusted telemetry samples longer than this is a gap [s]:
+#: what the vehicle did inside it is not known, so no task is credited there.
+MAX_GAP_S = 0.5
+
+
+def telemetry_gaps(track: FlownTrack, horizon_s: float, max_gap_s: float = MAX_GAP_S) -> tuple[tuple[float, float], ...]:
+    """Intervals [s] of [0, horizon] with no trusted sample for more than ``max_gap_s``."""
+    t = np.concatenate([[min(0.0, float(track.t_s[0]))], track.t_s, [max(horizon_s, float(track.t_s[-1]))]])
+    t = np.clip(t, 0.0, horizon_s)
+    out = []
+    for a, b in zip(t[:-1], t[1:], strict=True):
+        if b - a > max_gap_s:
+            out.append((float(a), float(b)))
+    return tuple(out)
+
+
+def _gap_mask(t_grid: np.ndarray, gaps: Sequence[tuple[float, float]]) -> np.ndarray:
+    mask = np.zeros(t_grid.shape[0], dtype=bool)
+    for a, b in gaps:
+        mask |= (t_grid > a) & (t_grid < b)
+    return mask
 
 
 def resample_track(track: FlownTrack, dt_s: float, horizon_s: float) -> Trajectory:
@@ -179,17 +209,50 @@ def flight_verdict(
     reference: Mapping[str, Trajectory],
     replans: Sequence[ReplanRecord] = (),
     flight_end: str | None = None,
+    *,
+    landings: Mapping[str, bool] | None = None,
+    untrusted: Mapping[str, int] | None = None,
 ) -> Verdict:
-    """The verdict of a flight from its tracks, against the final reference plans."""
+    """The verdict of a flight from its (trusted) tracks, against the final reference plans.
+
+    Args:
+        landings: per vehicle, whether its landing was confirmed; None when not
+            known (e.g. a plan check without a flight). Given, a vehicle missing
+            from it or False makes the verdict VIOLATED whatever the robustness.
+        untrusted: per vehicle, samples left out because the ground station did not trust them.
+
+    Tasks are not credited across telemetry gaps (:data:`MAX_GAP_S`): the
+    task requirements are evaluated with the vehicle taken as absent during a gap.
+    """
     dt, horizon = scenario.timing.dt_s, scenario.timing.horizon_s
     flown = {name: resample_track(tr, dt, horizon) for name, tr in tracks.items()}
+    unconfirmed = tuple(v for v in scenario.vehicle_names if landings is not None and not landings.get(v, False))
+    untrusted_doc = {k: int(v) for k, v in (untrusted or {}).items() if v}
     missing = [v for v in scenario.vehicle_names if v not in flown]
     if missing:
         # A vehicle with no telemetry at all cannot have satisfied anything: it is
         # reported as a violated requirement rather than silently skipped.
         reqs = {f"telemetry:{v}": -math.inf for v in missing}
-        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end)
+        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end,
+                       unconfirmed, untrusted_doc)
+    gaps = {n: telemetry_gaps(tr, horizon) for n, tr in tracks.items()}
     reqs = dict(requirement_robustness(scenario, flown))
+    if any(gaps.values()):
+        # Task requirements again with each vehicle "nowhere" inside its gaps: only
+        # what telemetry showed can do a task.
+        absent = {}
+        for n, traj in flown.items():
+            mask = _gap_mask(traj.t_s, gaps[n])
+            pos = traj.position_enu_m.copy()
+            pos[mask] = np.asarray(scenario.workspace.hi, dtype=float) + 1e3
+            absent[n] = Trajectory(traj.t_s, pos, traj.velocity_enu_mps, traj.acceleration_enu_mps2, traj.yaw_enu_rad)
+        gapped = requirement_robustness(scenario, absent)
+        for req, rho in gapped.items():
+            if req.startswith(("target:", "blade:")):
+                reqs[req] = min(reqs[req], rho)
+        task_tracks = absent
+    else:
+        task_tracks = flown
     exact = min(reqs.values()) if reqs else math.nan
     best_d, pair, t_min = math.inf, None, None
     for a, b in itertools.combinations(sorted(flown), 2):
@@ -205,16 +268,19 @@ def flight_verdict(
         ref_pos = np.array([ref.sample(float(t)).position_enu_m for t in traj.t_s])
         errors[name] = float(np.max(np.linalg.norm(traj.position_enu_m - ref_pos, axis=1)))
     return Verdict(
-        satisfied=bool(exact > 0),
+        satisfied=bool(exact > 0) and not unconfirmed,
         exact=float(exact),
         requirements=reqs,
-        tasks=task_completions(scenario, flown),
+        tasks=task_completions(scenario, task_tracks),
         min_separation_m=best_d,
         min_separation_pair=pair,
         min_separation_t_s=t_min,
         max_tracking_error_m=errors,
         replans=tuple(replans),
         flight_end=flight_end,
+        landing_unconfirmed=unconfirmed,
+        untrusted_samples=untrusted_doc,
+        telemetry_gaps={k: v for k, v in gaps.items() if v},
     )
 
 
@@ -248,6 +314,9 @@ def verdict_to_document(verdict: Verdict) -> dict[str, Any]:
     return {
         "satisfied": verdict.satisfied,
         "flight_end": verdict.flight_end,
+        "landing_unconfirmed": list(verdict.landing_unconfirmed),
+        "untrusted_samples": dict(verdict.untrusted_samples),
+        "telemetry_gaps": {k: [list(g) for g in v] for k, v in verdict.telemetry_gaps.items()},
         "exact": _num(verdict.exact),
         "requirements": {k: _num(v) for k, v in verdict.requirements.items()},
         "violated": {k: _num(v) for k, v in verdict.violated().items()},
@@ -282,6 +351,14 @@ def verdict_markdown(verdict: Verdict, scenario_name: str) -> str:
     lines.append(f"**{word}**: exact robustness of the mission formula {verdict.exact:+.3f} m (flown tracks).")
     if verdict.flight_end is not None:
         lines += ["", f"Flight ended: {verdict.flight_end}."]
+    if verdict.landing_unconfirmed:
+        lines += ["", "**Landing not confirmed** (landed and disarmed) for " + ", ".join(verdict.landing_unconfirmed)
+                  + ": the flight cannot be SATISFIED."]
+    for k, n in sorted(verdict.untrusted_samples.items()):
+        lines.append(f"- {k}: {n} telemetry sample(s) not trusted (left out of the track)")
+    for k, gaps in sorted(verdict.telemetry_gaps.items()):
+        spans = ", ".join(f"{a:.2f}-{b:.2f} s" for a, b in gaps)
+        lines.append(f"- {k}: telemetry gaps {spans} (no task credited there; safety not verified there)")
     lines += ["", "| requirement | robustness [m] |", "|---|---:|"]
     for k, v in sorted(verdict.requirements.items(), key=lambda kv: kv[1]):
         mark = "" if v > 0 else " **violated**"

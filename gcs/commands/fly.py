@@ -402,6 +402,11 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
     if recorder is not None:
         print(f"gcs fly: recording {files.recording} (open it with: gcs view {files.recording})", file=sys.stderr)
     print(f"gcs fly: flight log {files.log}", file=sys.stderr)
+    unconfirmed = outcome.unconfirmed_landings()
+    for rep in unconfirmed:
+        print(f"gcs fly: {rep.describe()}", file=sys.stderr)
     if outcome.end is FlightEnd.INTERRUPTED:
         return 130
+    if unconfirmed:
+        return 1
     return 0 if (result.verdict.satisfied and outcome.end is FlightEnd.COMPLETED) else 1

@@ -70,6 +70,11 @@ def print_summary(result: PostFlight, stream: TextIO) -> None:
               "judged on what was recorded", file=stream)
     for name, rho in v.violated().items():
         print(f"  VIOLATED {name}: {rho:+.3f} m", file=stream)
+    for name in v.landing_unconfirmed:
+        detail = result.data.landing_details.get(name, "no landing record in the log")
+        print(f"  NOT CONFIRMED landed and disarmed: {name} ({detail})", file=stream)
+    for name, n in sorted(v.untrusted_samples.items()):
+        print(f"  {name}: {n} telemetry sample(s) not trusted, left out of the verdict", file=stream)
     done = sum(1 for t in v.tasks if t.vehicle is not None)
     print(f"  tasks done: {done}/{len(v.tasks)}", file=stream)
     if v.min_separation_pair:
