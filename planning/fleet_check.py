@@ -43,8 +43,10 @@ class OtherVehicle:
     max_accel_mps2: float = 5.0
 
 
-#: How far ahead [s] the measured state of another vehicle is propagated.
+#: How long [s] another vehicle measured off its reference keeps a wider tube.
 MEASURED_HORIZON_S = 1.0
+#: How far ahead [s] its measured state is propagated straight (position + velocity, spread by its acceleration).
+PREDICTED_HORIZON_S = 0.3
 
 
 def _positions(traj: Trajectory, t_s: np.ndarray) -> np.ndarray:
@@ -63,8 +65,11 @@ def window_conflicts(
     """Every other vehicle ``candidate`` (``vehicle``'s new reference) comes too close to over [t_from, t_to].
 
     Against references: distance >= min_separation + the other's tracking margin.
-    Against the measured state: over the first :data:`MEASURED_HORIZON_S` after
-    the measurement, distance minus the spread of the prediction >= min_separation.
+    Against the measured state: a vehicle measured further off its reference
+    than its margin gets that offset as its margin for :data:`MEASURED_HORIZON_S`;
+    over the first :data:`PREDICTED_HORIZON_S`, the distance to its measured
+    state propagated with its velocity, minus the spread its acceleration can
+    add, must be at least min_separation.
     """
     if t_to_s <= t_from_s:
         return []
@@ -83,17 +88,29 @@ def window_conflicts(
         if o.measured is None:
             continue
         tm, pm, vm = o.measured
-        near = (t >= tm) & (t <= tm + MEASURED_HORIZON_S)
+        near = (t >= tm - 1e-9) & (t <= tm + MEASURED_HORIZON_S)
         if not np.any(near):
             continue
-        tau = t[near] - tm
+        # Measured off its reference by more than the margin: its tube is that much wider for a while.
+        off = float(np.linalg.norm(pm - o.reference.sample(tm).position_enu_m))
+        if off > o.tracking_margin_m:
+            j = int(np.argmin(d[near]))
+            if d[near][j] < min_separation_m + off:
+                out.append(f"{vehicle}-{name}: {d[near][j]:.2f} m from {name}'s reference at t={t[near][j]:.2f} s, "
+                           f"and {name} was measured {off:.2f} m off it (needs {min_separation_m:g} m + {off:.2f} m)")
+                continue
+        # Straight from the measured state over the next instants.
+        soon = near & (t <= tm + PREDICTED_HORIZON_S)
+        if not np.any(soon):
+            continue
+        tau = t[soon] - tm
         predicted = pm[None, :] + vm[None, :] * tau[:, None]
         spread = 0.5 * o.max_accel_mps2 * tau * tau
-        dm = np.linalg.norm(mine[near] - predicted, axis=1) - spread
+        dm = np.linalg.norm(mine[soon] - predicted, axis=1) - spread
         j = int(np.argmin(dm))
         if dm[j] < min_separation_m:
-            out.append(f"{vehicle}-{name}: {dm[j]:.2f} m from where {name} was measured, at t={t[near][j]:.2f} s "
-                       f"(needs {min_separation_m:g} m)")
+            out.append(f"{vehicle}-{name}: {dm[j]:.2f} m from where {name} is heading from its last measurement, "
+                       f"at t={t[soon][j]:.2f} s (needs {min_separation_m:g} m)")
     return out
 
 

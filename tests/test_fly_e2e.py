@@ -156,7 +156,7 @@ class _BrokenReplanner:
     def __init__(self) -> None:
         self.calls = 0
 
-    def replan(self, t_event_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> Any:
+    def replan(self, t_event_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, **_fleet: Any) -> Any:
         self.calls += 1
         if self.calls > 2:  # the two warm-up solves pass
             raise ZeroDivisionError("replanner bug")
