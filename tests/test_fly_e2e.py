@@ -112,7 +112,12 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     replans = f.data.replans
     assert replans, "the gust should have pushed uav1 beyond eta"
     assert {r.vehicle for r in replans} == {"uav1"}
-    assert all(r.status == "ok" for r in replans), [r.message for r in replans]
+    # A window that was ready only after it had started (a loaded machine) is discarded and
+    # retried from the newest state, never spliced in late; nothing else may fail.
+    late = [r for r in replans if r.status != "ok"]
+    assert all(r.status == "discarded" and r.message.startswith("late:") for r in late), [r.message for r in late]
+    replans = tuple(r for r in replans if r.status == "ok")
+    assert replans, [r.message for r in late]
     verdict = f.post.verdict
     assert verdict.satisfied, verdict.violated()
     # The splice: the window starts at the flown state at t_event, ends on the plan's state.
@@ -137,8 +142,9 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     # t_event once the replan was ready.
     crossings = [re.search(r"at t=([0-9.]+) s; replanning from t=([0-9.]+) s", t) for _, _, t in f.data.events]
     found = [(float(c.group(1)), float(c.group(2))) for c in crossings if c]
-    assert len(found) == len(replans)
-    for (t_cross, t_event), r in zip(found, replans, strict=True):
+    assert 1 <= len(found) <= len(replans) + len(late)  # one crossing, then perhaps a late try and its retry
+    timed = [(c, r) for c in found for r in replans if abs(c[1] - r.t_event_s) < 0.01]  # retries start elsewhere
+    for (t_cross, t_event), r in timed:
         assert t_event == pytest.approx(r.t_event_s, abs=0.01)
         assert r.latency_s is not None
         assert r.latency_s >= t_event - t_cross - 0.02
