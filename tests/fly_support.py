@@ -69,15 +69,25 @@ class Flown:
     armed_at_end: dict[str, bool]
     counters: dict[str, dict[str, int]]
     final_z: dict[str, float]
+    #: The simulator's ground truth: per vehicle, rows (clock time [s], east, north, up [m; ENU]).
+    truth: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    #: Clock time of mission time 0 (None if the mission never started).
+    t0_clock: float | None = None
 
 
-def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, out: dict[str, list[str]]) -> None:
-    """The simulator's own mode of every vehicle, each change once (what the autopilot did)."""
+def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, out: dict[str, list[str]],
+                 truth: dict[str, list[tuple[float, float, float, float]]] | None = None) -> None:
+    """The simulator's own mode of every vehicle, each change once (what the autopilot did),
+    and its true position every 10 ms (ground truth, not telemetry)."""
     while not stop.is_set():
+        now = fleet.clock.now()
         for n in names:
             m = fleet.mode_name(n)
             if not out[n] or out[n][-1] != m:
                 out[n].append(m)
+            if truth is not None:
+                p = fleet.position_enu_m(n)
+                truth[n].append((now, float(p[0]), float(p[1]), float(p[2])))
         time.sleep(0.01)
 
 
@@ -96,8 +106,15 @@ def fly(
     speed: float = SPEED,
     packet_loss: Mapping[str, tuple[float, float]] | None = None,
     autopilot: Autopilot | None = None,
+    link_hook: Callable[[dict[str, VehicleLink]], None] | None = None,
+    at_mission_start: Callable[[dict[str, VehicleLink], float], None] | None = None,
 ) -> Flown:
-    """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it."""
+    """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it.
+
+    ``link_hook`` sees the links once opened (tests make them lose ACKs);
+    ``at_mission_start`` is called with the links and the clock time of
+    mission time 0 (tests start forging telemetry from there).
+    """
     sc = m.scenario
     clock = MonotonicClock(speed)
     base = free_udp_base(len(sc.vehicles))
@@ -109,7 +126,9 @@ def fly(
     links: dict[str, VehicleLink] = {}
     modes: dict[str, list[str]] = {n: [] for n in sc.vehicle_names}
     stop = threading.Event()
-    watcher = threading.Thread(target=_watch_modes, args=(fleet, sc.vehicle_names, stop, modes), daemon=True)
+    truth: dict[str, list[tuple[float, float, float, float]]] = {n: [] for n in sc.vehicle_names}
+    watcher = threading.Thread(target=_watch_modes, args=(fleet, sc.vehicle_names, stop, modes, truth), daemon=True)
+    started: list[float] = []
     executor: MissionExecutor | None = None
     outcome: FlightOutcome | None = None
     try:
@@ -123,7 +142,13 @@ def fly(
                 f"udpin:127.0.0.1:{base + i}", clock=clock, target_system=v.mavlink.system_id, name=v.name, dialect=dialect
             ).start()
 
+        if link_hook is not None:
+            link_hook(links)
+
         def on_start(t0: float) -> None:
+            started.append(t0)
+            if at_mission_start is not None:
+                at_mission_start(links, t0)
             now = clock.now()
             for veh, t, acc_enu, dur in gusts:
                 fleet.gust(veh, enu_to_ned(np.asarray(acc_enu)).tolist(), dur, start_in_s=max(0.0, t0 + t - now))
@@ -153,4 +178,6 @@ def fly(
     record_robustness(recorder, sc, post)
     recorder.close()
     assert outcome is not None
-    return Flown(outcome, read_flight_log(files.log), post, files, modes, armed, counters, final_z)
+    return Flown(outcome, read_flight_log(files.log), post, files, modes, armed, counters, final_z,
+                 {n: np.asarray(v, dtype=float).reshape(-1, 4) for n, v in truth.items()},
+                 started[0] if started else None)

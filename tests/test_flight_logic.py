@@ -1,0 +1,286 @@
+"""Unit tests of the flight logic without a simulator: the state machine, the plausibility gate,
+the status watch, the command cross-check, the fleet checks and holds (issue 10)."""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gcs.commanding import expect_armed, send_checked
+from gcs.failsafe import StatusWatch
+from gcs.plausibility import PlausibilityLimits, TelemetryGate
+from gcs.vehicle_state import SwapRefused, TransitionError, VehicleMachine, VehicleState
+from mavlink_bridge.clock import ManualClock
+from mavlink_bridge.link import CommandResult, CommandStatus
+from mavlink_bridge.telemetry import Stamped, TelemetrySnapshot, VehicleStatus
+from planning.fleet_check import OtherVehicle, hold_point_problems, safe_hold_point, window_conflicts
+from planning.scenario import Autopilot
+from planning.scenario_schema import parse_scenario
+from planning.trajectory import Trajectory
+
+
+def _line(t0: float, t1: float, p0: tuple[float, float, float], p1: tuple[float, float, float], n: int = 21) -> Trajectory:
+    t = np.linspace(t0, t1, n)
+    s = ((t - t0) / (t1 - t0))[:, None]
+    p = np.asarray(p0) + s * (np.asarray(p1) - np.asarray(p0))
+    v = np.tile((np.asarray(p1) - np.asarray(p0)) / (t1 - t0), (n, 1))
+    return Trajectory(t, p, v, np.zeros((n, 3)), np.zeros(n))
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.swaps: list[tuple[str, Trajectory]] = []
+
+    def swap_trajectory(self, name: str, trajectory: Trajectory) -> None:
+        self.swaps.append((name, trajectory))
+
+
+def _machine(events: list[str] | None = None) -> VehicleMachine:
+    plan = _line(0.0, 10.0, (0, 0, 1), (5, 0, 1))
+
+    def hook(name: str, old: VehicleState, new: VehicleState, why: str) -> None:
+        if events is not None:
+            events.append(f"{name}: {old.value} -> {new.value}")
+
+    m = VehicleMachine("uav1", None, None, plan, on_transition=hook)  # type: ignore[arg-type]
+    m.attach(_Sink())
+    return m
+
+
+# ---------------------------------------------------------------------------- state machine
+def test_transitions_are_checked_and_every_one_is_reported() -> None:
+    events: list[str] = []
+    m = _machine(events)
+    with pytest.raises(TransitionError, match="uav1: no transition from preflight to mission"):
+        m.transition(VehicleState.MISSION, "skipping the take-off")
+    for s in (VehicleState.TAKING_OFF, VehicleState.MISSION, VehicleState.REPLANNING, VehicleState.HOLDING,
+              VehicleState.FAILSAFE, VehicleState.LANDING, VehicleState.LANDED):
+        m.transition(s, "")
+    assert events[-1] == "uav1: landing -> landed"
+    assert len(events) == 7
+    with pytest.raises(TransitionError):
+        m.transition(VehicleState.MISSION, "after landing")
+
+
+def test_a_failing_transition_report_does_not_change_the_flight() -> None:
+    def boom(*_: Any) -> None:
+        raise OSError("disk full")
+
+    m = VehicleMachine("uav1", None, None, _line(0, 1, (0, 0, 0), (1, 0, 0)), on_transition=boom)  # type: ignore[arg-type]
+    assert m.transition(VehicleState.TAKING_OFF, "x")
+    assert m.state is VehicleState.TAKING_OFF
+
+
+def test_set_reference_refuses_a_window_that_already_started_and_a_wrong_state() -> None:
+    m = _machine()
+    for s in (VehicleState.TAKING_OFF, VehicleState.MISSION, VehicleState.REPLANNING):
+        m.transition(s, "")
+    new = _line(3.0, 10.0, (1, 1, 1), (5, 0, 1))
+    with pytest.raises(SwapRefused, match="late: the window starts at t=3.00 s, already past"):
+        m.set_reference(new, allowed=[VehicleState.REPLANNING], mission_now_s=3.2, window_start_s=3.0)
+    assert m.reference is m.plan_trajectory  # nothing swapped
+    with pytest.raises(SwapRefused, match="fleet says no"):
+        m.set_reference(new, allowed=[VehicleState.REPLANNING], mission_now_s=2.9, window_start_s=3.0,
+                        check=lambda: "fleet says no")
+    m.set_reference(new, allowed=[VehicleState.REPLANNING], mission_now_s=2.9, window_start_s=3.0,
+                    then=VehicleState.MISSION)
+    assert m.reference is new and m.state is VehicleState.MISSION
+    with pytest.raises(SwapRefused, match="the vehicle is mission"):
+        m.set_reference(new, allowed=[VehicleState.REPLANNING], mission_now_s=2.9)
+
+
+def test_only_one_thread_wins_a_transition() -> None:
+    m = _machine()
+    m.transition(VehicleState.TAKING_OFF, "")
+    m.transition(VehicleState.MISSION, "")
+    wins: list[bool] = []
+    barrier = threading.Barrier(8)
+
+    def race() -> None:
+        barrier.wait()
+        wins.append(m.try_transition(VehicleState.REPLANNING, "deviation", only_from=[VehicleState.MISSION]))
+
+    threads = [threading.Thread(target=race) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert wins.count(True) == 1
+
+
+# ---------------------------------------------------------------------------- plausibility
+def _gate() -> TelemetryGate:
+    return TelemetryGate("uav1", PlausibilityLimits.for_vehicle((4.0, 4.0, 4.0), (2.0, 2.0, 2.0), 0.05))
+
+
+def _fly_straight(gate: TelemetryGate, t0: float, n: int, p0: np.ndarray, v: np.ndarray, dt: float = 1 / 30) -> float:
+    t = t0
+    for k in range(n):
+        t = t0 + k * dt
+        assert gate.check(t, p0 + v * (t - t0), v).trusted, gate.last_reason
+    return t
+
+
+def test_gate_rejects_non_finite_samples_and_keeps_the_last_trusted_state() -> None:
+    g = _gate()
+    t = _fly_straight(g, 0.0, 30, np.zeros(3), np.array([1.0, 0, 0]))
+    last = g.last_trusted
+    for bad in ([math.nan, 0, 0], [0, math.inf, 0]):
+        res = g.check(t + 0.03, np.asarray(bad, dtype=float), np.zeros(3))
+        assert not res.trusted and "non-finite" in res.reason
+    assert g.last_trusted is last
+
+
+def test_gate_rejects_a_jump_beyond_what_the_vehicle_could_fly() -> None:
+    g = _gate()
+    t = _fly_straight(g, 0.0, 30, np.zeros(3), np.array([1.0, 0, 0]))
+    res = g.check(t + 1 / 30, np.array([4.0, 0, 0]), np.array([1.0, 0, 0]))
+    assert not res.trusted and "position jumped" in res.reason
+    # A hard but real gust (12 m/s^2 for a tick) is not a jump.
+    g2 = _gate()
+    t = _fly_straight(g2, 0.0, 30, np.zeros(3), np.array([1.0, 0, 0]))
+    p_last = g2.last_trusted[1]  # type: ignore[index]
+    dt = 1 / 30
+    v_new = np.array([1.0 + 12 * dt, 0, 0])
+    assert g2.check(t + dt, p_last + 0.5 * (np.array([1.0, 0, 0]) + v_new) * dt, v_new).trusted
+
+
+def test_an_interleaved_forged_stream_never_earns_trust_and_the_real_one_recovers() -> None:
+    g = _gate()
+    v = np.array([0.5, 0, 0])
+    t = _fly_straight(g, 0.0, 30, np.zeros(3), v)
+    forged = np.array([3.0, 2.0, 1.0])
+    dt = 1 / 60
+    for k in range(120):  # 2 s: real and forged samples alternate
+        tk = t + (k + 1) * dt
+        sample = (forged, np.zeros(3)) if k % 2 == 0 else (v * tk, v)
+        assert not g.check(tk, *sample).trusted
+    # Forgery over: the real stream is trusted again after recover_s of consistent samples.
+    t_end = t + 121 * dt
+    trusted_at = None
+    for k in range(60):
+        tk = t_end + k / 30
+        if g.check(tk, v * tk, v).trusted:
+            trusted_at = tk
+            break
+    assert trusted_at is not None and trusted_at - t_end >= g.limits.recover_s - 1e-9
+
+
+def test_gate_cross_checks_the_global_position() -> None:
+    g = _gate()
+    t = _fly_straight(g, 0.0, 10, np.zeros(3), np.zeros(3))
+    g.note_global(t, np.array([2.0, 0.0, 0.0]))
+    res = g.check(t + 0.03, np.zeros(3), np.zeros(3))
+    assert not res.trusted and "GLOBAL_POSITION_INT" in res.reason
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-1.5, 1.5), st.floats(0.2, 3.0))
+def test_gate_trusts_any_flight_within_the_airframes_limits(vx: float, vy: float, vz: float, acc: float) -> None:
+    """Property: a smooth flight (constant acceleration within the relaxed limits) is never rejected."""
+    g = _gate()
+    v0 = np.array([vx, vy, vz]) * 0.5
+    a = np.array([acc, -acc, 0.5 * acc]) / math.sqrt(2.25)
+    for k in range(60):
+        t = k / 30
+        assert g.check(t, v0 * t + 0.5 * a * t * t, v0 + a * t).trusted, g.last_reason
+
+
+# ---------------------------------------------------------------------------- status watch
+def test_a_single_odd_heartbeat_is_not_confirmed_a_lasting_one_is() -> None:
+    w = StatusWatch(confirm_s=2.0)
+    w.observe(False, 0.0)
+    w.observe(True, 0.5, "disarmed")  # forged
+    w.observe(False, 1.0)
+    w.observe(True, 1.1, "disarmed")
+    w.observe(False, 2.0)
+    assert w.confirmed() == ""
+    for t in (3.0, 4.0):
+        w.observe(True, t, "disarmed")
+        assert w.confirmed() == ""  # 1 s apart: not yet two periods
+    w.observe(True, 5.0, "disarmed")
+    assert w.confirmed() == "disarmed"
+
+
+# ---------------------------------------------------------------------------- commands vs telemetry
+class _FakeLink:
+    """A link whose telemetry is set by the test."""
+
+    def __init__(self, clock: ManualClock) -> None:
+        self.clock = clock
+        self.status: Stamped[VehicleStatus] | None = None
+
+    def telemetry(self) -> TelemetrySnapshot:
+        return TelemetrySnapshot(self.clock.now(), self.status, None, None, None, None, None)
+
+
+def _status(armed: bool, at: float) -> Stamped[VehicleStatus]:
+    return Stamped(VehicleStatus(Autopilot.PX4, 2, armed, 129 if armed else 1, 0, "OFFBOARD", 4), at)
+
+
+def test_a_lost_ack_is_resolved_by_a_newer_heartbeat_never_an_older_one() -> None:
+    clock = ManualClock()
+    link = _FakeLink(clock)
+    clock.advance(10.0)
+    link.status = _status(True, 9.0)  # armed, but from *before* the command: proves nothing
+
+    def lost() -> CommandResult:
+        clock.advance(2.0)
+        return CommandResult(400, CommandStatus.TIMEOUT, 4, 2.0)
+
+    res = send_checked(link, clock, lost, expect_armed(True), confirm_s=1.0)  # type: ignore[arg-type]
+    assert not res.ok and "timeout" in res.error
+    sent = clock.now()
+
+    def lost_then_armed() -> CommandResult:
+        clock.advance(2.0)
+        link.status = _status(True, sent + 1.0)
+        return CommandResult(400, CommandStatus.TIMEOUT, 4, 2.0)
+
+    res = send_checked(link, clock, lost_then_armed, expect_armed(True), confirm_s=1.0)  # type: ignore[arg-type]
+    assert res.ok and "the vehicle reports armed" in res.note
+
+
+# ---------------------------------------------------------------------------- fleet checks
+_SCENARIO = parse_scenario({
+    "name": "t", "timing": {"dt": 0.1, "horizon": 10.0, "inspect_time": 1.0},
+    "workspace": {"min": [0, 0, 0], "max": [10, 10, 4]},
+    "obstacles": [{"name": "pillar", "min": [4, 4, 0], "max": [5, 5, 3]}],
+    "targets": [{"name": "T1", "min": [1, 1, 1], "max": [2, 2, 2]}],
+    "safety": {"min_separation": 1.0, "robustness_margin": 0.1},
+    "vehicles": [
+        {"name": "uav1", "home": [1, 1, 0.5], "max_velocity": 1.0, "max_acceleration": 1.5,
+         "mavlink": {"system_id": 1, "autopilot": "px4"}},
+        {"name": "uav2", "home": [8, 8, 0.5], "max_velocity": 1.0, "max_acceleration": 1.5,
+         "mavlink": {"system_id": 2, "autopilot": "px4"}},
+    ],
+}, "test")
+
+
+def test_window_conflicts_see_the_others_reference_margin_and_measurement() -> None:
+    mine = _line(0.0, 4.0, (0, 0, 1), (4, 0, 1))
+    theirs = _line(0.0, 4.0, (4, 1.2, 1), (0, 1.2, 1))  # crosses 1.2 m away at t=2
+    assert window_conflicts("uav1", mine, {"uav2": OtherVehicle(theirs, 0.0)}, 1.0, 0.0, 4.0) == []
+    problems = window_conflicts("uav1", mine, {"uav2": OtherVehicle(theirs, 0.3)}, 1.0, 0.0, 4.0)
+    assert len(problems) == 1 and problems[0].startswith("uav1-uav2: 1.20 m from uav2's reference at t=2.00 s")
+    # Measured 0.5 m off its reference towards mine: the tube widens for a while.
+    measured = (1.9, np.array([2.1, 0.7, 1.0]), np.array([-1.0, 0.0, 0.0]))
+    problems = window_conflicts("uav1", mine, {"uav2": OtherVehicle(theirs, 0.1, measured)}, 1.0, 0.0, 4.0)
+    assert problems and "measured 0.50 m off it" in problems[0]
+
+
+def test_a_hold_point_inside_an_obstacle_is_moved_out_and_kept_in_the_workspace() -> None:
+    margin = _SCENARIO.safety.robustness_margin
+    p, why = safe_hold_point(_SCENARIO, np.array([4.1, 4.5, 1.0]))
+    assert "out of obstacle 'pillar'" in why
+    assert hold_point_problems(_SCENARIO, p) == []
+    assert p[0] == pytest.approx(4.0 - margin)
+    p, why = safe_hold_point(_SCENARIO, np.array([-0.5, 5.0, 1.0]))
+    assert "workspace" in why and p[0] == pytest.approx(margin)
+    assert hold_point_problems(_SCENARIO, np.array([4.5, 4.5, 1.0])) == ["inside obstacle 'pillar' by 0.50 m"]
