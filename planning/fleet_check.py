@@ -49,8 +49,14 @@ MEASURED_HORIZON_S = 1.0
 PREDICTED_HORIZON_S = 0.3
 
 
+#: Between two knots a trajectory strays from the chord by at most a dt^2 / 8 (a few mm for
+#: these vehicles); the checks interpolate positions linearly and allow this much [m].
+INTERPOLATION_SLACK_M = 0.02
+
+
 def _positions(traj: Trajectory, t_s: np.ndarray) -> np.ndarray:
-    return np.array([traj.sample(float(t)).position_enu_m for t in t_s])
+    """Positions [m; ENU] at ``t_s``, linear between knots, held before the first and after the last."""
+    return np.column_stack([np.interp(t_s, traj.t_s, traj.position_enu_m[:, i]) for i in range(3)])
 
 
 def window_conflicts(
@@ -79,6 +85,7 @@ def window_conflicts(
     for name, o in sorted(others.items()):
         theirs = _positions(o.reference, t)
         d = np.linalg.norm(mine - theirs, axis=1)
+        d = d - INTERPOLATION_SLACK_M
         need = min_separation_m + o.tracking_margin_m
         k = int(np.argmin(d))
         if d[k] < need:
@@ -92,7 +99,7 @@ def window_conflicts(
         if not np.any(near):
             continue
         # Measured off its reference by more than the margin: its tube is that much wider for a while.
-        off = float(np.linalg.norm(pm - o.reference.sample(tm).position_enu_m))
+        off = float(np.linalg.norm(pm - _positions(o.reference, np.array([tm]))[0]))
         if off > o.tracking_margin_m:
             j = int(np.argmin(d[near]))
             if d[near][j] < min_separation_m + off:

@@ -50,7 +50,12 @@ class Mission:
 
 def mission(name: str, tmp: Path) -> Mission:
     """Plan the bundled scenario ``name``, write the plan under ``tmp``, build the replanners."""
-    path = ROOT / "scenarios" / f"{name}.yaml"
+    return mission_from(ROOT / "scenarios" / f"{name}.yaml", tmp)
+
+
+def mission_from(path: Path, tmp: Path) -> Mission:
+    """Plan the scenario file ``path``, write the plan under ``tmp``, build the replanners."""
+    name = path.stem
     scenario = load_scenario(path)
     plan = plan_mission(scenario)
     assert plan.robustness.exact > 0, f"{name}: the plan itself must satisfy the mission"
@@ -108,6 +113,7 @@ def fly(
     autopilot: Autopilot | None = None,
     link_hook: Callable[[dict[str, VehicleLink]], None] | None = None,
     at_mission_start: Callable[[dict[str, VehicleLink], float], None] | None = None,
+    on_executor: Callable[[MissionExecutor], None] | None = None,
 ) -> Flown:
     """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it.
 
@@ -160,6 +166,8 @@ def fly(
             replanners=m.replanners if replan else {}, options=options or FlyOptions(replan=replan),
             on_mission_start=on_start, on_monitor_tick=on_tick,
         )
+        if on_executor is not None:
+            on_executor(executor)
         outcome = executor.run()
         deadline = clock.now() + wait_disarmed_s
         while clock.now() < deadline and any(fleet.armed(n) for n in sc.vehicle_names):

@@ -19,7 +19,12 @@ from gcs.vehicle_state import SwapRefused, TransitionError, VehicleMachine, Vehi
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.link import CommandResult, CommandStatus
 from mavlink_bridge.telemetry import Stamped, TelemetrySnapshot, VehicleStatus
-from planning.fleet_check import OtherVehicle, hold_point_problems, safe_hold_point, window_conflicts
+from planning.fleet_check import (
+    OtherVehicle,
+    hold_point_problems,
+    safe_hold_point,
+    window_conflicts,
+)
 from planning.scenario import Autopilot
 from planning.scenario_schema import parse_scenario
 from planning.trajectory import Trajectory
@@ -268,7 +273,7 @@ def test_window_conflicts_see_the_others_reference_margin_and_measurement() -> N
     theirs = _line(0.0, 4.0, (4, 1.2, 1), (0, 1.2, 1))  # crosses 1.2 m away at t=2
     assert window_conflicts("uav1", mine, {"uav2": OtherVehicle(theirs, 0.0)}, 1.0, 0.0, 4.0) == []
     problems = window_conflicts("uav1", mine, {"uav2": OtherVehicle(theirs, 0.3)}, 1.0, 0.0, 4.0)
-    assert len(problems) == 1 and problems[0].startswith("uav1-uav2: 1.20 m from uav2's reference at t=2.00 s")
+    assert len(problems) == 1 and problems[0].startswith("uav1-uav2: 1.18 m from uav2's reference at t=2.00 s")
     # Measured 0.5 m off its reference towards mine: the tube widens for a while.
     measured = (1.9, np.array([2.1, 0.7, 1.0]), np.array([-1.0, 0.0, 0.0]))
     problems = window_conflicts("uav1", mine, {"uav2": OtherVehicle(theirs, 0.1, measured)}, 1.0, 0.0, 4.0)
