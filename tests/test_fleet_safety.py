@@ -145,12 +145,16 @@ def test_a_forged_position_stream_does_not_steer_the_vehicle(tmp_path: Path, two
     sep, clear = _truth_safety(f, two)
     assert sep >= two.scenario.safety.min_separation_m and clear >= 0.0, (sep, clear)
     assert all(rep.confirmed for rep in f.outcome.landing.values())
-    # The logged track has no forged sample in it (they are kept, marked, out of the verdict).
+    # The logged track has no forged sample in it (they are kept, marked, out of the verdict),
+    # and the real vehicle never went towards the forged point.
     track = f.data.tracks["uav1"]
-    ref = two.plan.vehicles["uav1"].trajectory
-    err = [np.linalg.norm(p - np.asarray(ref.sample(float(t)).position_enu_m)) for t, p in zip(track.t_s, track.position_enu_m, strict=True)
-           if 0 <= t <= 2.0]
-    assert max(err) < 0.5
+    k = int(np.searchsorted(track.t_s, 2.0))
+    forged_enu = track.position_enu_m[k] + np.array([3.0, 3.0, 0.0])  # NED +3 N, +3 E
+    assert np.min(np.linalg.norm(track.position_enu_m - forged_enu, axis=1)) > 2.0
+    assert f.t0_clock is not None
+    truth = f.truth["uav1"]
+    during = truth[(truth[:, 0] >= f.t0_clock + 2.0) & (truth[:, 0] <= f.t0_clock + 4.5)]
+    assert np.max(np.linalg.norm(during[:, 1:] - during[0, 1:], axis=1)) < 1.0
 
 
 def test_nan_telemetry_is_never_flown_on(tmp_path: Path, single: Mission) -> None:
