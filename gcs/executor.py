@@ -758,7 +758,9 @@ class MissionExecutor:
         """(position [m], speed [m/s]) within which ``r`` counts as settled at its start."""
         opts = self.options
         acc = r.accuracy
-        speed = max(opts.start_speed_tolerance_mps, acc.speed_mps or 0.0)
+        # The mean velocity over the settle window averages the noise away; half
+        # the reported speed accuracy still allows for its correlated part.
+        speed = max(opts.start_speed_tolerance_mps, 0.5 * (acc.speed_mps or 0.0))
         return max(opts.start_tolerance_m, acc.position_m), speed
 
     def _wait_settled(self) -> bool:

@@ -159,8 +159,12 @@ class EstimatorHealth:
 
     @property
     def position_valid(self) -> bool:
-        """Attitude, velocity and absolute position all valid, no GPS glitch, not in constant-position mode."""
-        bad = EKF_UNINITIALIZED | EKF_GPS_GLITCH | EKF_CONST_POS_MODE
+        """Attitude, velocity and absolute position all valid, no GPS glitch, initialised.
+
+        CONST_POS_MODE is not looked at: PX4 reports every flag bit 0-9 set
+        (flags 1023) with a valid GPS-aided estimate.
+        """
+        bad = EKF_UNINITIALIZED | EKF_GPS_GLITCH
         return (self.flags & EKF_NEEDED) == EKF_NEEDED and not self.flags & bad
 
     def missing(self) -> str:
@@ -169,8 +173,8 @@ class EstimatorHealth:
                  EKF_VELOCITY_VERT: "vertical velocity", EKF_POS_HORIZ_ABS: "absolute horizontal position",
                  EKF_POS_VERT_ABS: "absolute vertical position"}
         out = [n for bit, n in names.items() if not self.flags & bit]
-        out += [n for bit, n in ((EKF_UNINITIALIZED, "uninitialised"), (EKF_GPS_GLITCH, "GPS glitch"),
-                                 (EKF_CONST_POS_MODE, "constant-position mode")) if self.flags & bit]
+        out += [n for bit, n in ((EKF_UNINITIALIZED, "uninitialised"), (EKF_GPS_GLITCH, "GPS glitch"))
+                if self.flags & bit]
         return ", ".join(out)
 
 
