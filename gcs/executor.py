@@ -474,6 +474,7 @@ class MissionExecutor:
                               accuracy=estimate_accuracy(link.telemetry()))
             self.runs[name] = run
             self.event(f"{name}: position estimate valid; accuracy {run.accuracy.describe()}")
+            self.log.accuracy(name, run.accuracy.horiz_m, run.accuracy.vert_m, run.accuracy.source)
             for warning in self._resolution_warnings(run):
                 self.event(f"pre-flight: {name}: {warning}", "WARN")
         if failures:

@@ -15,6 +15,8 @@ in mission seconds:
   when accepted, the new window's samples ``window: {t, position, velocity,
   acceleration, yaw}``.
 - ``event``: ``t, level, text``.
+- ``accuracy``: ``vehicle, horiz_m, vert_m, source``: the 1-sigma position
+  accuracy the vehicle reported at pre-flight (the verdict's resolution).
 - ``end``: ``t, reason``.
 """
 
@@ -120,6 +122,11 @@ class FlightLog:
             doc["window"] = trajectory_doc(window)
         self._write(doc)
 
+    def accuracy(self, vehicle: str, horiz_m: float, vert_m: float, source: str) -> None:
+        """The 1-sigma position accuracy [m] ``vehicle`` reported at pre-flight, and which message said so."""
+        self._write({"type": "accuracy", "vehicle": vehicle, "horiz_m": round(float(horiz_m), 4),
+                     "vert_m": round(float(vert_m), 4), "source": source})
+
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
         """An operator-visible event."""
         self._write({"type": "event", "t": round(float(t_s), 4), "level": level, "text": text})
@@ -145,6 +152,8 @@ class FlightData:
     end_reason: str | None = None
     skipped_lines: int = 0
     modes: Mapping[str, tuple[tuple[float, str], ...]] = field(default_factory=dict)
+    #: Per vehicle: 3-D 1-sigma position accuracy of its estimate [m] (root sum of squares).
+    accuracy_m: Mapping[str, float] = field(default_factory=dict)
 
 
 def read_flight_log(path: str | Path) -> FlightData:
@@ -156,6 +165,7 @@ def read_flight_log(path: str | Path) -> FlightData:
     windows: dict[str, list[Trajectory]] = {}
     events: list[tuple[float, str, str]] = []
     end_reason: str | None = None
+    accuracy: dict[str, float] = {}
     skipped = 0
     with Path(path).open(encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, 1):
@@ -184,6 +194,8 @@ def read_flight_log(path: str | Path) -> FlightData:
                         windows.setdefault(rec["vehicle"], []).append(trajectory_from_doc(rec["window"]))
                 elif kind == "event":
                     events.append((float(rec["t"]), str(rec["level"]), str(rec["text"])))
+                elif kind == "accuracy":
+                    accuracy[str(rec["vehicle"])] = math.hypot(float(rec["horiz_m"]), float(rec["vert_m"]))
                 elif kind == "end":
                     end_reason = str(rec.get("reason", ""))
             except (ValueError, KeyError, TypeError) as exc:
@@ -215,4 +227,5 @@ def read_flight_log(path: str | Path) -> FlightData:
         end_reason=end_reason,
         skipped_lines=skipped,
         modes={k: tuple(v) for k, v in modes.items()},
+        accuracy_m=accuracy,
     )

@@ -98,7 +98,7 @@ def plot_flight(
             ax.axvspan(task.start_s, task.end_s, color=colors[i % len(colors)], alpha=0.08)
         axes[0].text(task.start_s, axes[0].get_ylim()[1], task.task.split(":", 1)[-1], fontsize=6, va="top")
     axes[-1].set_xlabel("mission time [s]")
-    word = "satisfied" if verdict.satisfied else "VIOLATED"
+    word = verdict.status.lower() if verdict.status != "VIOLATED" else "VIOLATED"
     fig.suptitle(f"{scenario.name}: flown trajectories, formula {word} (robustness {verdict.exact:+.3f} m)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -88,6 +88,12 @@ class Verdict:
         max_tracking_error_m: per vehicle, largest distance from the reference plan [m].
         replans: every replan of the flight.
         flight_end: how the flight ended (completed, interrupted, link lost...).
+        accuracy_m: per vehicle, the 3-D 1-sigma accuracy of the position
+            estimate the tracks come from [m] (empty: not known).
+        not_verified: requirements met on the tracks by less than the
+            estimate's accuracy (the largest of the fleet's): the telemetry
+            cannot tell them from a violation. The flight is then not
+            SATISFIED but NOT VERIFIED.
     """
 
     satisfied: bool
@@ -101,6 +107,15 @@ class Verdict:
     replans: tuple[ReplanRecord, ...] = field(default_factory=tuple)
     #: How the flight ended, from the flight log (None when not known).
     flight_end: str | None = None
+    accuracy_m: Mapping[str, float] = field(default_factory=dict)
+    not_verified: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def status(self) -> str:
+        """``SATISFIED``, ``NOT VERIFIED`` (every margin positive, some below the accuracy) or ``VIOLATED``."""
+        if self.satisfied:
+            return "SATISFIED"
+        return "NOT VERIFIED" if self.exact > 0 and self.not_verified else "VIOLATED"
 
     def violated(self) -> dict[str, float]:
         """Requirements not satisfied on the flown tracks, worst first."""
@@ -179,8 +194,15 @@ def flight_verdict(
     reference: Mapping[str, Trajectory],
     replans: Sequence[ReplanRecord] = (),
     flight_end: str | None = None,
+    accuracy_m: Mapping[str, float] | None = None,
 ) -> Verdict:
-    """The verdict of a flight from its tracks, against the final reference plans."""
+    """The verdict of a flight from its tracks, against the final reference plans.
+
+    With ``accuracy_m`` (per vehicle, 3-D 1-sigma [m]) a requirement whose
+    robustness is positive but below the fleet's largest accuracy is "not
+    verified", and the flight is not SATISFIED.
+    """
+    acc = dict(accuracy_m or {})
     dt, horizon = scenario.timing.dt_s, scenario.timing.horizon_s
     flown = {name: resample_track(tr, dt, horizon) for name, tr in tracks.items()}
     missing = [v for v in scenario.vehicle_names if v not in flown]
@@ -188,9 +210,11 @@ def flight_verdict(
         # A vehicle with no telemetry at all cannot have satisfied anything: it is
         # reported as a violated requirement rather than silently skipped.
         reqs = {f"telemetry:{v}": -math.inf for v in missing}
-        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end)
+        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end, acc)
     reqs = dict(requirement_robustness(scenario, flown))
     exact = min(reqs.values()) if reqs else math.nan
+    resolution = max(acc.values(), default=0.0)
+    not_verified = {k: v for k, v in reqs.items() if 0 < v < resolution}
     best_d, pair, t_min = math.inf, None, None
     for a, b in itertools.combinations(sorted(flown), 2):
         d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
@@ -205,7 +229,7 @@ def flight_verdict(
         ref_pos = np.array([ref.sample(float(t)).position_enu_m for t in traj.t_s])
         errors[name] = float(np.max(np.linalg.norm(traj.position_enu_m - ref_pos, axis=1)))
     return Verdict(
-        satisfied=bool(exact > 0),
+        satisfied=bool(exact > 0) and not not_verified,
         exact=float(exact),
         requirements=reqs,
         tasks=task_completions(scenario, flown),
@@ -215,6 +239,8 @@ def flight_verdict(
         max_tracking_error_m=errors,
         replans=tuple(replans),
         flight_end=flight_end,
+        accuracy_m=acc,
+        not_verified=not_verified,
     )
 
 
@@ -247,7 +273,10 @@ def verdict_to_document(verdict: Verdict) -> dict[str, Any]:
     """JSON-ready form of a verdict (non-finite numbers become null)."""
     return {
         "satisfied": verdict.satisfied,
+        "status": verdict.status,
         "flight_end": verdict.flight_end,
+        "accuracy_m": {k: _num(v) for k, v in verdict.accuracy_m.items()},
+        "not_verified": {k: _num(v) for k, v in verdict.not_verified.items()},
         "exact": _num(verdict.exact),
         "requirements": {k: _num(v) for k, v in verdict.requirements.items()},
         "violated": {k: _num(v) for k, v in verdict.violated().items()},
@@ -278,13 +307,17 @@ def verdict_to_document(verdict: Verdict) -> dict[str, Any]:
 def verdict_markdown(verdict: Verdict, scenario_name: str) -> str:
     """A short Markdown report of the verdict."""
     lines = [f"# Post-flight verdict: {scenario_name}", ""]
-    word = "SATISFIED" if verdict.satisfied else "VIOLATED"
+    word = verdict.status
     lines.append(f"**{word}**: exact robustness of the mission formula {verdict.exact:+.3f} m (flown tracks).")
+    if verdict.accuracy_m:
+        accs = ", ".join(f"{k} {v:.2f} m" for k, v in sorted(verdict.accuracy_m.items()))
+        lines += ["", f"Position estimate accuracy (3-D, 1 sigma, as the vehicles reported it): {accs}. "
+                  "A requirement met by less than the largest is not verified."]
     if verdict.flight_end is not None:
         lines += ["", f"Flight ended: {verdict.flight_end}."]
     lines += ["", "| requirement | robustness [m] |", "|---|---:|"]
     for k, v in sorted(verdict.requirements.items(), key=lambda kv: kv[1]):
-        mark = "" if v > 0 else " **violated**"
+        mark = " **not verified**" if k in verdict.not_verified else ("" if v > 0 else " **violated**")
         lines.append(f"| {k} | {v:+.3f}{mark} |")
     lines += ["", "| task | vehicle | start [s] | end [s] |", "|---|---|---:|---:|"]
     for t in verdict.tasks:

@@ -63,8 +63,12 @@ def run(args: argparse.Namespace) -> int:
 def print_summary(result: PostFlight, stream: TextIO) -> None:
     """A few lines for the operator: verdict, violations, tasks, where the files are."""
     v = result.verdict
-    word = "SATISFIED" if v.satisfied else "VIOLATED"
-    print(f"post-flight verdict: {word} (exact robustness of the flown tracks {v.exact:+.3f} m)", file=stream)
+    print(f"post-flight verdict: {v.status} (exact robustness of the flown tracks {v.exact:+.3f} m)", file=stream)
+    if v.accuracy_m:
+        accs = ", ".join(f"{k} {a:.2f} m" for k, a in sorted(v.accuracy_m.items()))
+        print(f"  position estimate accuracy (3-D, 1 sigma): {accs}", file=stream)
+    for name, rho in v.not_verified.items():
+        print(f"  NOT VERIFIED {name}: {rho:+.3f} m, below the estimate's accuracy", file=stream)
     if result.data.end_reason is None:
         print("  INCOMPLETE flight log: no end record (the ground station stopped mid-flight); "
               "judged on what was recorded", file=stream)
