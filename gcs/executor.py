@@ -283,16 +283,9 @@ def estimate_accuracy(snap: TelemetrySnapshot) -> EstimateAccuracy:
 
 
 def estimate_problem(snap: TelemetrySnapshot, need_global: bool) -> str:
-    """Why ``snap``'s position estimate is not valid yet ('' when it is)."""
-    if not snap.is_fresh("local_position", 1.0):
-        return "no LOCAL_POSITION_NED"
-    if need_global and not snap.is_fresh("global_position", 2.0):
-        return "no GLOBAL_POSITION_INT"
-    if snap.gps is not None and snap.is_fresh("gps", 3.0) and snap.gps.value.fix_type < 3:
-        return f"GPS fix type {snap.gps.value.fix_type} (no 3-D fix)"
-    if snap.estimator is not None and snap.is_fresh("estimator", 3.0) and not snap.estimator.value.position_valid:
-        return f"{snap.estimator.value.source}: {snap.estimator.value.missing()} not valid"
-    return ""
+    """Why ``snap``'s position estimate is not valid yet ('' when it is); see
+    :meth:`~mavlink_bridge.telemetry.TelemetrySnapshot.estimate_problem`."""
+    return snap.estimate_problem(need_global)
 
 
 def _hold_trajectory(t_s: float, pos_enu_m: np.ndarray, yaw_enu_rad: float, horizon_s: float) -> Trajectory:

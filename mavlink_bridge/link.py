@@ -41,6 +41,7 @@ import math
 import os
 import queue
 import select
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -68,6 +69,7 @@ MAV_STATE_ACTIVE = 4
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
+MAV_PARAM_TYPE_REAL32 = 9
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
@@ -725,6 +727,43 @@ class VehicleLink:
         else:
             interval_us = 0.0
         return self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (float(message_id), interval_us))
+
+    def read_param(self, name: str, timeout_s: float = 3.0, attempts: int = 3) -> float | None:
+        """PARAM_REQUEST_READ ``name`` -> its value (float), or None if the vehicle never answers.
+
+        A parameter the firmware does not have gets no PARAM_VALUE at all
+        (ArduPilot, PX4), so None also means "no such parameter". PX4 sends
+        integer parameters byte-wise (the int32's bits in the float field),
+        ArduPilot as a C cast: both are decoded to the number.
+        """
+        bytewise = self._known_autopilot() is Autopilot.PX4
+        if self._target_system is None:
+            raise LinkError(f"{self.name}: no target system yet (call wait_heartbeat first)")
+        got: queue.SimpleQueue[float] = queue.SimpleQueue()
+
+        def on_msg(msg: Any) -> None:
+            if msg.get_type() == "PARAM_VALUE":
+                pid = msg.param_id.decode("ascii", "replace") if isinstance(msg.param_id, bytes) else str(msg.param_id)
+                if pid.rstrip("\x00") == name:
+                    value = float(msg.param_value)
+                    if bytewise and int(msg.param_type) != MAV_PARAM_TYPE_REAL32:
+                        value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+                    got.put(value)
+
+        self.add_listener(on_msg)
+        try:
+            for _ in range(attempts):
+                self.send_message(self._mod.MAVLink_param_request_read_message(
+                    self._target_system, self.target_component, name.encode("ascii"), -1))
+                deadline = self._clock.now() + timeout_s / attempts
+                while self._clock.now() < deadline:
+                    try:
+                        return got.get(timeout=0.02)
+                    except queue.Empty:
+                        pass
+            return None
+        finally:
+            self.remove_listener(on_msg)
 
     def request_message(self, message_id: int) -> CommandResult:
         """MAV_CMD_REQUEST_MESSAGE: ask for one message now (e.g. HOME_POSITION 242)."""

@@ -220,6 +220,26 @@ class TelemetrySnapshot:
     #: The last STATUSTEXTs (oldest first, at most 20), each stamped with its arrival.
     status_texts: tuple[Stamped[StatusText], ...] = ()
 
+    def estimate_problem(self, need_global: bool) -> str:
+        """Why the position estimate is not valid yet ('' when it is).
+
+        Valid: fresh LOCAL_POSITION_NED (and GLOBAL_POSITION_INT when
+        ``need_global``), a 3-D GPS fix if GPS_RAW_INT comes, and the
+        estimator's own flags (EKF_STATUS_REPORT / ESTIMATOR_STATUS) if it
+        reports them. A real ArduCopter sends LOCAL_POSITION_NED from the
+        moment its EKF origin is set (~20 s after boot) but uses GPS only
+        ~20 s later: the flags tell.
+        """
+        if not self.is_fresh("local_position", 1.0):
+            return "no LOCAL_POSITION_NED"
+        if need_global and not self.is_fresh("global_position", 2.0):
+            return "no GLOBAL_POSITION_INT"
+        if self.gps is not None and self.is_fresh("gps", 3.0) and self.gps.value.fix_type < 3:
+            return f"GPS fix type {self.gps.value.fix_type} (no 3-D fix)"
+        if self.estimator is not None and self.is_fresh("estimator", 3.0) and not self.estimator.value.position_valid:
+            return f"{self.estimator.value.source}: {self.estimator.value.missing()} not valid"
+        return ""
+
     def texts_since(self, since_s: float) -> list[str]:
         """STATUSTEXTs received at or after clock time ``since_s`` (oldest first)."""
         return [st.value.text for st in self.status_texts if st.received_s >= since_s]

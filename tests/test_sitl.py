@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -35,17 +36,32 @@ def _free_base_port(n: int) -> int:
 @pytest.mark.parametrize("autopilot", [Autopilot.PX4, Autopilot.ARDUPILOT])
 def test_upload_and_start_against_simulator(tmp_path: Path, autopilot: Autopilot,
                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """Verified upload, a common start, and (the simulator has no GCS-failsafe parameters to
+    read) the ground station stays connected until every vehicle has landed, and says so."""
     sc = scenario(autopilots=(autopilot, autopilot))
     s_path, p_path = write_inputs(tmp_path, sc)
     base = _free_base_port(2)
     fleet = SimFleet(sc, MonotonicClock(), base_port=base, gcs_port=None)
     fleet.start(background=True)
+    result: list[int] = []
+    cli = threading.Thread(target=lambda: result.append(main([
+        "upload", s_path, p_path, "--connect", f"uav1=udpin:127.0.0.1:{base}",
+        "--connect", f"uav2=udpin:127.0.0.1:{base + 1}", "--start"])), daemon=True)
     try:
-        code = main(["upload", s_path, p_path, "--connect", f"uav1=udpin:127.0.0.1:{base}",
-                     "--connect", f"uav2=udpin:127.0.0.1:{base + 1}", "--start"])
-        out = capsys.readouterr()
-        assert code == 0, out.err
+        cli.start()
         missions = fleet_missions(sc, inspection_plan(sc))
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and not all(
+                fleet.armed(n) and "AUTO" in fleet.mode_name(n) and "LOITER" not in fleet.mode_name(n) for n in missions):
+            time.sleep(0.05)
+        time.sleep(1.5)
+        for name in missions:
+            assert fleet.armed(name)
+            assert "MISSION" in fleet.mode_name(name).upper() or fleet.mode_name(name) == "AUTO"
+            assert fleet.position_enu_m(name)[2] > sc.vehicle(name).home_enu_m[2] - 0.9  # climbing
+        cli.join(90.0)
+        assert not cli.is_alive() and result == [0]
+        out = capsys.readouterr()
         for name, m in missions.items():
             stored = fleet.node(name).mission.items
             assert len(stored) == len(m.items)
@@ -54,12 +70,10 @@ def test_upload_and_start_against_simulator(tmp_path: Path, autopilot: Autopilot
                 want = WireItem.from_item(seq, m.items[seq])
                 assert (stored[seq].command, stored[seq].x, stored[seq].y) == (want.command, want.x, want.y)
             assert f"{name} ({autopilot.value}): {len(m.items)} items" in out.out
-            assert "mission start ACCEPTED" in out.out
-        time.sleep(1.5)
-        for name in missions:
-            assert fleet.armed(name)
-            assert "MISSION" in fleet.mode_name(name).upper() or fleet.mode_name(name) == "AUTO"
-            assert fleet.position_enu_m(name)[2] > sc.vehicle(name).home_enu_m[2] - 0.9  # climbing
+            assert not fleet.armed(name), out.out + out.err
+        assert out.out.count("mission start ACCEPTED") == 2
+        assert "staying connected until every vehicle has landed" in out.out
+        assert "every vehicle landed and disarmed" in out.out
     finally:
         fleet.stop()
 

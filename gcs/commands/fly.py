@@ -50,6 +50,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-record", action="store_true", help="no rerun recording (the flight log is always kept)")
     parser.add_argument("--no-replan", action="store_true", help="never replan (follow the plan whatever happens)")
     parser.add_argument("--rate", type=float, default=20.0, help="setpoint rate [Hz] (default 20)")
+    parser.add_argument("--takeoff-height", type=float, default=1.5, metavar="M",
+                        help="climb to at least this height above the ground before flying to the plan's start "
+                             "[m] (default 1.5: well above GPS height noise)")
+    parser.add_argument("--threshold-sigmas", type=float, default=1.0, metavar="K",
+                        help="replan threshold at least K x the vehicle's reported position accuracy "
+                             "(default 1; 0: the scenario's replan.threshold as given)")
+    parser.add_argument("--estimate-timeout", type=float, default=60.0, metavar="S",
+                        help="pre-flight wait for a valid position estimate [s] (default 60; "
+                             "a real ArduCopter needs 30-40 s after boot)")
     parser.add_argument("--accept-violations", action="store_true",
                         help="fly a plan whose own robustness is not positive (each violation is still listed)")
 
@@ -139,6 +148,11 @@ def run(args: argparse.Namespace) -> int:
     if not (args.speed > 0 and math.isfinite(args.speed)):
         print(f"gcs fly: --speed must be positive, got {args.speed}", file=sys.stderr)
         return 2
+    for opt, val, lo in (("--takeoff-height", args.takeoff_height, 0.3), ("--threshold-sigmas", args.threshold_sigmas, 0.0),
+                         ("--estimate-timeout", args.estimate_timeout, 0.1)):
+        if not (math.isfinite(val) and val >= lo):
+            print(f"gcs fly: {opt} must be a number >= {lo:g}, got {val}", file=sys.stderr)
+            return 2
     if args.sim and (args.connect or args.manifest):
         print("gcs fly: --sim flies the simulator; it cannot be combined with --connect or --manifest", file=sys.stderr)
         return 2
@@ -354,7 +368,10 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
         with ConsoleView(sys.stderr, threshold_m=scenario.replan.threshold_m) as console:
             executor = MissionExecutor(
                 scenario, plan, links, clock, log, recorder=recorder, console=console,
-                replanners=replanners, options=FlyOptions(rate_hz=args.rate, replan=not args.no_replan),
+                replanners=replanners, options=FlyOptions(
+                    rate_hz=args.rate, replan=not args.no_replan, takeoff_height_m=args.takeoff_height,
+                    threshold_sigmas=args.threshold_sigmas, position_timeout_s=args.estimate_timeout,
+                ),
                 on_mission_start=schedule_faults,
             )
             executor.interrupt_pending = lambda: _INTERRUPT.pending

@@ -18,6 +18,7 @@ import argparse
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from gcs.mission_files import missions_for
 from gcs.plan_file import read_plan
@@ -47,6 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--end", choices=[e.value for e in MissionEnd], default="land",
                         help="land at home (default) or return to launch")
     parser.add_argument("--timeout", type=float, default=10.0, help="heartbeat wait per vehicle [s]")
+    parser.add_argument("--estimate-timeout", type=float, default=60.0, metavar="S",
+                        help="with --start: wait for a valid position estimate per vehicle [s] (default 60; "
+                             "a real ArduCopter needs 30-40 s after boot)")
+    parser.add_argument("--arm-timeout", type=float, default=15.0, metavar="S",
+                        help="with --start: keep retrying an arm TEMPORARILY_REJECTED for this long [s] "
+                             "(PX4 refuses until its link check has seen our heartbeat)")
 
 
 @dataclass(frozen=True)
@@ -105,8 +112,131 @@ def _what_it_holds(stage: str, atomic: bool) -> str:
             "(above); it would fly what it holds: fix and upload again before starting")
 
 
+def _flies_alone(link: Any, dialect: Dialect) -> tuple[bool | None, str]:
+    """Whether the vehicle's GCS failsafe lets an AUTO mission fly on once our heartbeats stop.
+
+    PX4: NAV_DLL_ACT 0 (no data-link-loss action). ArduCopter: FS_GCS_ENABLE 0,
+    or FS_OPTIONS bit 1 (continue in AUTO on GCS failsafe). None: could not read.
+    """
+    if dialect is Dialect.PX4:
+        v = link.read_param("NAV_DLL_ACT")
+        if v is None:
+            return None, "NAV_DLL_ACT unreadable"
+        return int(v) == 0, f"NAV_DLL_ACT {int(v)}"
+    enable, options = link.read_param("FS_GCS_ENABLE"), link.read_param("FS_OPTIONS")
+    if enable is None or options is None:
+        return None, "FS_GCS_ENABLE/FS_OPTIONS unreadable"
+    return int(enable) == 0 or bool(int(options) & 2), f"FS_GCS_ENABLE {int(enable)}, FS_OPTIONS {int(options)}"
+
+
+def _wait_estimates(links: Mapping[str, Any], timeout_s: float) -> list[str]:
+    """Wait until every vehicle's position estimate is valid; the ones that are not, with why."""
+    import time
+
+    for link in links.values():
+        for msg_id, hz in ((32, 5.0), (33, 5.0), (24, 2.0), (193, 2.0) if link.autopilot.value == "ardupilot" else (230, 2.0)):
+            try:
+                link.request_message_interval(msg_id, hz)
+            except Exception:  # rates are a wish
+                pass
+    t0 = time.monotonic()
+    next_line = t0 + 5.0
+    while True:
+        waiting = {n: link.telemetry().estimate_problem(need_global=True) for n, link in links.items()}
+        waiting = {n: p for n, p in waiting.items() if p}
+        now = time.monotonic()
+        if not waiting or now - t0 >= timeout_s:
+            return [f"{n}: no valid position estimate within {timeout_s:g} s ({p})" for n, p in waiting.items()]
+        if now >= next_line:
+            print("waiting for a valid position estimate: " + "; ".join(f"{n} ({p})" for n, p in waiting.items())
+                  + f"; {now - t0:.0f} of {timeout_s:g} s", flush=True)
+            next_line += 5.0
+        time.sleep(0.2)
+
+
+def _arm(link: Any, timeout_s: float) -> Any:
+    """Arm, retrying TEMPORARILY_REJECTED (PX4 before its link check saw us) for up to ``timeout_s``."""
+    import time
+
+    from mavlink_bridge.link import CommandStatus
+
+    t0 = time.monotonic()
+    while True:
+        res = link.arm()
+        if res.status is not CommandStatus.TEMPORARILY_REJECTED or time.monotonic() - t0 >= timeout_s:
+            return res
+        time.sleep(0.5)
+
+
+def _start_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Mapping[str, VehicleMission]) -> int:
+    """Get every vehicle ready (valid estimate, mission mode, armed), then MISSION_START to all together.
+
+    PX4: arm in HOLD; MISSION_START switches to AUTO.MISSION and goes.
+    ArduCopter refuses to arm in AUTO (unless AUTO_OPTIONS allows it): arm in
+    GUIDED, switch to AUTO on the ground, then MISSION_START. If a vehicle's
+    GCS failsafe would end its mission once we are gone, we stay connected
+    (heartbeating) until every vehicle has landed, and say so.
+    """
+    import time
+
+    from mavlink_bridge.modes import FlightMode
+
+    problems = _wait_estimates(links, args.estimate_timeout)
+    if problems:
+        for p in problems:
+            print(f"gcs upload: {p}", file=sys.stderr)
+        print("gcs upload: no mission started", file=sys.stderr)
+        return 2
+    # Read before arming: an armed vehicle waiting on the ground may auto-disarm (PX4 COM_DISARM_PRFLT).
+    alone = {name: _flies_alone(link, missions[name].dialect) for name, link in links.items()}
+    for name, link in links.items():
+        ap = missions[name].dialect
+        results_ready = [link.set_mode(FlightMode.HOLD if ap is Dialect.PX4 else FlightMode.OFFBOARD)]
+        if results_ready[-1].ok:
+            results_ready.append(_arm(link, args.arm_timeout))
+        if ap is Dialect.ARDUPILOT and results_ready[-1].ok:
+            results_ready.append(link.set_mode(FlightMode.MISSION))
+        bad = next((r for r in results_ready if not r.ok), None)
+        if bad is not None:
+            print(f"gcs upload: {name}: not started: command {bad.command} {bad.describe()}", file=sys.stderr)
+            # Nobody starts alone: disarm every vehicle armed so far (all still on the ground).
+            for other, olink in links.items():
+                res = olink.disarm()
+                if not res.ok and other != name:
+                    print(f"gcs upload: {other}: could not disarm ({res.status.name}); check it", file=sys.stderr)
+            print("gcs upload: no mission started; every vehicle told to disarm", file=sys.stderr)
+            return 2
+    results = {name: link.command_long(MAV_CMD_MISSION_START, (0.0, 0.0)) for name, link in links.items()}
+    for name, res in results.items():
+        print(f"{name}: mission start {res.status.name}" + (f" ({res.reason})" if res.texts else ""))
+    if not all(r.ok for r in results.values()):
+        return 2
+    stay = {n: why for n, (ok, why) in alone.items() if ok is not True}
+    if not stay:
+        print("every vehicle flies its mission on its own (" + "; ".join(f"{n}: {w}" for n, (_, w) in alone.items())
+              + "); the ground station may go")
+        return 0
+    print("staying connected until every vehicle has landed: without our heartbeat the GCS failsafe would "
+          "end the mission (" + "; ".join(f"{n}: {w}" for n, w in stay.items()) + ")", flush=True)
+    bound = max(m.fidelity.mission_duration_s for m in missions.values()) * 3 + 60.0
+    t0 = time.monotonic()
+    for link in links.values():  # the ACKs came before the HEARTBEATs that show it
+        link.wait_for_armed(True, timeout_s=3.0)
+    flying = list(links)
+    while time.monotonic() - t0 < bound:
+        flying = [n for n, link in links.items()
+                  if (snap := link.telemetry()).status is None or snap.status.value.armed or not snap.is_fresh("status", 3.0)]
+        if not flying:
+            print(f"every vehicle landed and disarmed after {time.monotonic() - t0:.0f} s")
+            return 0
+        time.sleep(0.5)
+    print(f"gcs upload: still armed after {bound:.0f} s: {', '.join(flying)}; check them", file=sys.stderr)
+    return 2
+
+
 def run(args: argparse.Namespace) -> int:
     from mavlink_bridge.clock import MonotonicClock
+    from mavlink_bridge.link import Dialect as LinkDialect
     from mavlink_bridge.link import LinkError, VehicleLink
     from mavlink_bridge.mission_client import (
         ARDUPILOT_STORAGE,
@@ -117,13 +247,14 @@ def run(args: argparse.Namespace) -> int:
         MissionProtocolError,
         compare_items,
     )
-    from mavlink_bridge.modes import FlightMode
 
     try:
         if not args.tolerance > 0:
             raise ValueError(f"--tolerance must be positive, got {args.tolerance}")
-        if not 0 < args.timeout < float("inf"):
-            raise ValueError(f"--timeout must be a positive number of seconds, got {args.timeout}")
+        for opt, val in (("--timeout", args.timeout), ("--estimate-timeout", args.estimate_timeout),
+                         ("--arm-timeout", args.arm_timeout)):
+            if not 0 < val < float("inf"):
+                raise ValueError(f"{opt} must be a positive number of seconds, got {val}")
         scenario = load_scenario(args.scenario)
         plan = read_plan(args.plan)
         missions = missions_for(scenario, plan, tolerance_m=args.tolerance, end=MissionEnd(args.end),
@@ -145,7 +276,9 @@ def run(args: argparse.Namespace) -> int:
         for t in targets:
             m = missions[t.name]
             try:
-                link = VehicleLink(t.url, clock=clock, target_system=t.system_id, name=t.name).start()
+                dialect = LinkDialect.ARDUPILOTMEGA if m.dialect is Dialect.ARDUPILOT else LinkDialect.COMMON
+                link = VehicleLink(t.url, clock=clock, target_system=t.system_id, name=t.name,
+                                   dialect=dialect).start()
                 links[t.name] = link
                 link.wait_heartbeat(args.timeout)
                 storage = ARDUPILOT_STORAGE if m.dialect is Dialect.ARDUPILOT else PX4_STORAGE
@@ -175,33 +308,7 @@ def run(args: argparse.Namespace) -> int:
         if failed:
             return 2
         if args.start:
-            # Get every vehicle armed and ready first, then start them together.
-            # PX4: arm in HOLD; MISSION_START switches to AUTO.MISSION and goes.
-            # ArduCopter refuses to arm in AUTO (unless AUTO_OPTIONS allows it):
-            # arm in GUIDED, switch to AUTO on the ground, then MISSION_START.
-            for name, link in links.items():
-                ap = missions[name].dialect
-                steps = ([FlightMode.HOLD] if ap is Dialect.PX4 else [FlightMode.OFFBOARD])
-                results_ready = [link.set_mode(mode) for mode in steps] + [link.arm()]
-                if ap is Dialect.ARDUPILOT:
-                    results_ready.append(link.set_mode(FlightMode.MISSION))
-                bad = next((r for r in results_ready if not r.ok), None)
-                if bad is not None:
-                    print(f"gcs upload: {name}: not started: command {bad.command} {bad.status.name}",
-                          file=sys.stderr)
-                    # Nobody starts alone: disarm every vehicle armed so far (all still on the ground).
-                    for other, olink in links.items():
-                        res = olink.disarm()
-                        if not res.ok and other != name:
-                            print(f"gcs upload: {other}: could not disarm ({res.status.name}); check it", file=sys.stderr)
-                    print("gcs upload: no mission started; every vehicle told to disarm", file=sys.stderr)
-                    return 2
-            results = {name: link.command_long(MAV_CMD_MISSION_START, (0.0, 0.0))
-                       for name, link in links.items()}
-            for name, res in results.items():
-                print(f"{name}: mission start {res.status.name}")
-            if not all(r.ok for r in results.values()):
-                return 2
+            return _start_all(args, links, missions)
     finally:
         for link in links.values():
             link.close()
