@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Start N ArduCopter SITL instances: launch_ardupilot.sh N [MANIFEST]
 #
-# Instance i = FIRST + k (FIRST from ARDUPILOT_FIRST_INSTANCE, default 0) runs
+# The k-th ArduCopter of MANIFEST (its `instance` k) runs as instance i = FIRST + k
+# (FIRST from ARDUPILOT_FIRST_INSTANCE, default 0), i.e.
 # with -I i (every port + 10*i: SERIAL0 on TCP 5760+10i, the GCS connects with
 # `--connect NAME=tcp:127.0.0.1:57i0`), --sysid from the manifest (default
 # i+1; it sets MAV_SYSID) and --home lat,lon,alt,heading from the manifest.
@@ -44,7 +45,7 @@ trap 'exit 130' INT TERM
 for ((k = 0; k < N; k++)); do
   i=$((FIRST + k))
   sysid=$((i + 1)); home="47.397742,8.545594,488,0"
-  if read -r s h < <(info "$i"); then sysid=$s; home=$h; fi
+  if read -r s h < <(info "$k"); then sysid=$s; home=$h; fi
   work="$WORK/ardupilot_instance_$i"
   mkdir -p "$work"
   ( cd "$work" && exec "$BIN" --model quad --speedup 1 -I "$i" --sysid "$sysid" \

@@ -1,30 +1,62 @@
-"""The upload flow against autopilot SITL (marker ``sitl``) and, always, our simulator.
+"""The product's flows against real autopilot SITL (marker ``sitl``) and, always, the upload
+flow against our simulator.
 
-Real SITL: set ``PX4_SITL_BIN`` (the ``px4`` binary of an SIH build) or
-``ARDUPILOT_SITL_BIN`` (``arducopter``); the launch scripts in sitl_configs/
-start one instance and ``gcs upload --manifest`` flies the fixture scenario's
-mission upload. Without them these tests are skipped with that reason.
+Real SITL (``make sitl``): ``ARDUPILOT_SITL_BIN`` (``arducopter``) and
+``PX4_SITL_BIN`` (``px4`` of a SIH build), defaulting to ``../shared/sitl/``;
+skipped with where to get a build when missing. The launch scripts in
+sitl_configs/ start the instances (free ones, in temporary work dirs) and
+every flow runs the real CLI: ``gcs fly`` on 1 and 2 vehicles (take-off,
+streaming, replans forced by a low threshold, landing, verdict SATISFIED,
+tracking error bounds; PX4 also judged from SIH's ground truth), ``gcs upload
+--start`` flying to completion with the ground station gone, Ctrl-C
+mid-mission, and link loss (the ground station killed mid-mission).
 """
 
 from __future__ import annotations
 
-import os
+import contextlib
+import json
+import math
+import signal
 import subprocess
 import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
+import yaml
 
 from gcs.cli import main
+from gcs.flight_log import read_flight_log
+from gcs.plan_file import read_plan
+from gcs.postflight import spliced_reference
+from gcs.scenario_file import load_scenario
 from gcs.sitl_manifest import load_manifest, manifest_document, write_manifest
 from mavlink_bridge.clock import MonotonicClock
+from mavlink_bridge.frames import geodetic_to_enu
+from mavlink_bridge.link import Dialect as LinkDialect
+from mavlink_bridge.link import VehicleLink
 from mavlink_bridge.mission_client import WireItem
 from mavlink_bridge.ports import free_udp_base
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.mission_items import fleet_missions
-from planning.scenario import Autopilot
+from planning.scenario import Autopilot, Scenario
+from planning.verdict import FlownTrack, flight_verdict
 from tests.mission_fixtures import inspection_plan, scenario, write_inputs
+from tests.sitl_support import (
+    GCS,
+    GroundTruth,
+    Launched,
+    align_truth,
+    claim_instances,
+    run_gcs,
+    sitl_binary,
+    wait_for_line,
+)
 
 REPO = Path(__file__).parents[1]
 
@@ -100,32 +132,324 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
         assert load_manifest(REPO / "sitl_configs" / "manifests" / f"{name}.fleet.yaml")
 
 
-def _sitl(env_var: str, script: str, autopilot: Autopilot, tmp_path: Path) -> None:
-    binary = os.environ.get(env_var)
-    if not binary or not Path(binary).exists():
-        pytest.skip(f"{env_var} does not name a SITL binary")
-    sc = scenario(autopilots=(autopilot,))
-    s_path, p_path = write_inputs(tmp_path, sc)
-    manifest = write_manifest(manifest_document(sc), tmp_path / "fleet.yaml")
-    proc = subprocess.Popen(["bash", str(REPO / "sitl_configs" / script), "1", str(manifest)],
-                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+# ----------------------------------------------------------------------------- real SITL
+# Everything below flies real ArduCopter / PX4 SIH binaries (marker ``sitl``,
+# skipped without them; see tests/sitl_support.py). One rig (the instances
+# plus a scenario planned for them) per firmware and fleet size, shared by the
+# tests of its class in order: each flow ends with the vehicles landed.
+
+
+@dataclass
+class Rig:
+    """Running SITL instances and a scenario + plan for them."""
+
+    kind: str
+    work: Path
+    scenario: Scenario
+    scenario_path: Path
+    plan_path: Path
+    instances: list[int]
+    connect: dict[str, str]
+    launched: Any
+    truth: dict[str, Any]
+
+    @property
+    def connect_args(self) -> list[str]:
+        return [a for n, url in self.connect.items() for a in ("--connect", f"{n}={url}")]
+
+
+def _rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Scenario]:
+    doc = yaml.safe_load((REPO / "sitl_configs" / "scenarios" / "sitl_pair.yaml").read_text())
+    doc["vehicles"] = doc["vehicles"][: len(instances)]
+    names = {v["name"] for v in doc["vehicles"]}
+    doc["targets"] = [t for t in doc["targets"] if set(t["vehicles"]) <= names]
+    for v, inst in zip(doc["vehicles"], instances, strict=True):
+        v["mavlink"] = {"system_id": inst + 1 if kind == "px4" else 50 + inst, "autopilot": kind}
+    doc["replan"] = {"threshold": 0.3}  # low: with --threshold-sigmas 0 real tracking errors replan
+    path = work / f"sitl_{kind}_{len(instances)}.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path, load_scenario(path)
+
+
+@contextlib.contextmanager
+def _rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
+    binary = sitl_binary(kind)
+    with claim_instances(kind, n) as instances:
+        s_path, sc = _rig_scenario(kind, instances, tmp)
+        plan_path = tmp / f"{s_path.stem}.plan.json"
+        assert main(["plan", str(s_path), "-o", str(plan_path)]) == 0
+        manifest = write_manifest(manifest_document(sc), tmp / "fleet.yaml")
+        truth: dict[str, Any] = {}
+        if kind == "px4":
+            env = {"PX4_SITL_BIN": str(binary), "PX4_FIRST_INSTANCE": str(instances[0])}
+            connect = {v.name: f"udpin:0.0.0.0:{14540 + i}" for v, i in zip(sc.vehicles, instances, strict=True)}
+            truth = {v.name: GroundTruth(i).start() for v, i in zip(sc.vehicles, instances, strict=True)}
+            script, ready = "launch_px4_sih.sh", "started: MAV_SYS_ID"
+        else:
+            env = {"ARDUPILOT_SITL_BIN": str(binary), "ARDUPILOT_FIRST_INSTANCE": str(instances[0])}
+            connect = {v.name: f"tcp:127.0.0.1:{5760 + 10 * i}" for v, i in zip(sc.vehicles, instances, strict=True)}
+            script, ready = "launch_ardupilot.sh", "listening on tcp"
+        launched = None
+        try:
+            launched = Launched(script, n, manifest, tmp, env, ready, timeout_s=60.0)
+            yield Rig(kind, tmp, sc, s_path, plan_path, instances, connect, launched, truth)
+        finally:
+            if launched is not None:
+                launched.stop()
+            for t in truth.values():
+                t.stop()
+
+
+def _fly(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple[int, dict[str, Any], Path, str]:
+    """``gcs fly`` on the rig to the end: (exit code, verdict document, flight log, output)."""
+    record = rig.work / f"{name}.flight.rrd"
+    res = run_gcs(["fly", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--no-record",
+                   "--record", str(record), "--threshold-sigmas", "0", *extra],
+                  rig.work / f"{name}.out", timeout_s)
+    verdict_path = rig.work / f"{name}.flight.verdict.json"
+    verdict = json.loads(verdict_path.read_text()) if verdict_path.exists() else {}
+    return res.returncode, verdict, rig.work / f"{name}.flight.jsonl", res.stdout
+
+
+def _truth_track(rig: Rig, name: str, log: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(mission time [s], true position [m; scenario ENU]) of ``name`` over the flight in ``log``."""
+    data = read_flight_log(log)
+    est = data.tracks[name]
+    samples = rig.truth[name].samples
+    assert len(samples) > 100, "no SIH ground truth received"
+    origin = rig.scenario.origin
+    assert origin is not None
+    tt = np.array([s.t_s for s in samples])
+    pt = np.array([geodetic_to_enu(s.lat_deg, s.lon_deg, s.alt_m, origin) for s in samples])
+    off = align_truth(tt, pt, est.t_s, est.position_enu_m)
+    return tt - off, pt
+
+
+def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, float]:
+    """Judge a PX4 flight from SIH's ground truth: the true track against the reference
+    flown, and the whole formula on the true tracks. Returns each vehicle's median
+    true tracking error [m]."""
+    data = read_flight_log(log)
+    reference = spliced_reference(read_plan(rig.plan_path), data)
+    horizon = rig.scenario.timing.horizon_s
+    tracks: dict[str, FlownTrack] = {}
+    medians: dict[str, float] = {}
+    for name in rig.scenario.vehicle_names:
+        t, p = _truth_track(rig, name, log)
+        keep = (t >= -1.0) & (t <= horizon + 1.0)
+        t, p = t[keep], p[keep]
+        ref = np.array([reference[name].sample(float(x)).position_enu_m for x in np.clip(t, 0.0, horizon)])
+        err = np.linalg.norm(p - ref, axis=1)
+        inside = (t >= 0) & (t <= horizon)
+        assert err[inside].max() < bound_m, f"{name}: true tracking error {err[inside].max():.2f} m"
+        medians[name] = float(np.median(err[inside]))
+        vel = np.gradient(p, t, axis=0)
+        tracks[name] = FlownTrack(name, t, p, vel, np.zeros(len(t)))
+    by_truth = flight_verdict(rig.scenario, tracks, reference)
+    assert by_truth.exact > 0, f"by SIH ground truth: {by_truth.violated()}"
+    assert all(tc.vehicle is not None for tc in by_truth.tasks), by_truth.tasks
+    return medians
+
+
+def _watch(rig: Rig, until: Any, timeout_s: float) -> dict[str, list[tuple[float, Any]]]:
+    """Our own silent links (no heartbeat) to every vehicle: telemetry until ``until(snapshots)`` or the timeout."""
+    links = {n: VehicleLink(url, clock=MonotonicClock(), heartbeat_rate_hz=0.0, name=n,
+                            target_system=rig.scenario.vehicle(n).mavlink.system_id,
+                            dialect=LinkDialect.ARDUPILOTMEGA if rig.kind == "ardupilot" else LinkDialect.COMMON).start()
+             for n, url in rig.connect.items()}
+    seen: dict[str, list[tuple[float, Any]]] = {n: [] for n in links}
     try:
-        deadline = time.monotonic() + 90
-        code = 2
-        while time.monotonic() < deadline and code != 0:
-            code = main(["upload", s_path, p_path, "--manifest", str(manifest), "--timeout", "10"])
-        assert code == 0
+        for link in links.values():
+            link.wait_heartbeat(15.0)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            snaps = {n: link.telemetry() for n, link in links.items()}
+            for n, s in snaps.items():
+                seen[n].append((time.monotonic(), s))
+            if until(snaps):
+                break
+            time.sleep(0.2)
     finally:
-        os.killpg(proc.pid, 15)
-        proc.wait(20)
+        for link in links.values():
+            link.close()
+    return seen
+
+
+def _disarmed(snaps: dict[str, Any]) -> bool:
+    return all(s.status is not None and not s.status.value.armed and s.is_fresh("status", 3.0) for s in snaps.values())
+
+
+def _modes(seen: list[tuple[float, Any]]) -> list[str]:
+    out: list[str] = []
+    for _, s in seen:
+        if s.status is not None and (not out or out[-1] != s.status.value.mode_name):
+            out.append(s.status.value.mode_name)
+    return out
+
+
+def _params_file(kind: str) -> list[tuple[str, float]]:
+    name = "px4_sih.params" if kind == "px4" else "ardupilot_copter.parm"
+    out = []
+    for line in (REPO / "sitl_configs" / name).read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            key, value = line.split()[:2]
+            out.append((key, float(value)))
+    return out
+
+
+class _OneVehicle:
+    """1 vehicle: parameters read back, a flight with replans, Ctrl-C mid-mission."""
+
+    kind = ""
+
+    @pytest.fixture(scope="class")
+    def rig(self, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+        with _rig(self.kind, 1, tmp_path_factory.mktemp(f"sitl_{self.kind}_1")) as r:
+            yield r
+
+    def test_parameters_read_back(self, rig: Rig) -> None:
+        """Every name and value of the shipped parameter file exists in the built firmware."""
+        (name, url), = rig.connect.items()
+        link = VehicleLink(url, clock=MonotonicClock(), name=name,
+                           target_system=rig.scenario.vehicle(name).mavlink.system_id).start()
+        try:
+            link.wait_heartbeat(15.0)
+            wrong = []
+            for key, value in _params_file(rig.kind):
+                got = link.read_param(key, timeout_s=4.0)
+                if got is None or not math.isclose(got, value, rel_tol=1e-5, abs_tol=1e-5):
+                    wrong.append(f"{key}: file {value:g}, firmware {got}")
+            assert not wrong, wrong
+        finally:
+            link.close()
+
+    def test_fly_replans_and_is_satisfied(self, rig: Rig) -> None:
+        code, verdict, log, out = _fly(rig, "fly1")
+        assert code == 0, out[-3000:]
+        assert verdict["status"] == "SATISFIED", out[-3000:]
+        assert "every vehicle reached its take-off height" in out
+        assert max(verdict["max_tracking_error_m"].values()) < 1.0
+        ok = [r for r in verdict["replans"] if r["status"] == "ok"]
+        assert ok, "a 0.3 m threshold must replan on a real vehicle"
+        assert all(r["latency_s"] is not None and r["latency_s"] < 0.5 for r in ok)
+        if rig.kind == "px4":
+            _check_truth(rig, log, bound_m=1.5)
+
+    def test_ctrl_c_holds_lands_gently_and_disarms(self, rig: Rig) -> None:
+        record = rig.work / "ctrlc.flight.rrd"
+        out_path = rig.work / "ctrlc.out"
+        with out_path.open("w") as fh:
+            proc = subprocess.Popen([*GCS, "fly", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args,
+                                     "--no-record", "--record", str(record), "--no-replan"],
+                                    cwd=REPO, stdout=fh, stderr=subprocess.STDOUT)
+        try:
+            assert wait_for_line(out_path, "mission starts", proc, 150.0), out_path.read_text()[-2000:]
+            time.sleep(6.0)  # mid-transit to the first target
+            proc.send_signal(signal.SIGINT)
+            code = proc.wait(90)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+        out = out_path.read_text()
+        assert code == 130, out[-2000:]
+        assert "every vehicle landed and disarmed" in out, out[-2000:]
+        data = read_flight_log(rig.work / "ctrlc.flight.jsonl")
+        t_c = next(t for t, _lvl, text in data.events if text.startswith("Ctrl-C"))
+        t_land = next(t for t, _lvl, text in data.events if text.startswith("safe state"))
+        (name,) = rig.scenario.vehicle_names
+        tr = data.tracks[name]
+        at = int(np.searchsorted(tr.t_s, t_c))
+        p0 = tr.position_enu_m[at]
+        hold = (tr.t_s >= t_c) & (tr.t_s <= t_land + 1.0)
+        drift = np.linalg.norm(tr.position_enu_m[hold, :2] - p0[:2], axis=1)
+        assert drift.max() < 1.5, f"held in place: drifted {drift.max():.2f} m"
+        assert tr.position_enu_m[hold, 2].min() > p0[2] - 0.4, "held its height until LAND"
+        assert (-tr.velocity_enu_mps[tr.t_s > t_land, 2]).max() < 1.2, "descended gently"
+        if rig.kind == "px4":
+            t, p = _truth_track(rig, name, rig.work / "ctrlc.flight.jsonl")
+            samples = rig.truth[name].samples
+            vz = np.array([s.vel_ned_mps[2] for s in samples])
+            ts = np.array([s.t_s for s in samples]) - (np.array([s.t_s for s in samples])[0] - t[0])
+            after = ts > t_land
+            assert vz[after].max() < 1.2, f"true descent {vz[after].max():.2f} m/s"
+
+
+class _TwoVehicles:
+    """2 vehicles: a flight, an uploaded mission flown without the ground station, link loss."""
+
+    kind = ""
+
+    @pytest.fixture(scope="class")
+    def rig(self, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+        with _rig(self.kind, 2, tmp_path_factory.mktemp(f"sitl_{self.kind}_2")) as r:
+            yield r
+
+    def test_fly_two_is_satisfied(self, rig: Rig) -> None:
+        code, verdict, log, out = _fly(rig, "fly2")
+        assert code == 0, out[-3000:]
+        assert verdict["status"] == "SATISFIED", out[-3000:]
+        assert max(verdict["max_tracking_error_m"].values()) < 1.0
+        assert verdict["min_separation"]["distance_m"] > rig.scenario.safety.min_separation_m
+        if rig.kind == "px4":
+            _check_truth(rig, log, bound_m=1.5)
+
+    def test_upload_start_flies_without_the_ground_station(self, rig: Rig) -> None:
+        res = run_gcs(["upload", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--start"],
+                      rig.work / "upload.out", 200.0)
+        assert res.returncode == 0, res.stdout[-3000:]
+        assert res.stdout.count("uploaded and verified") == 2
+        assert "flies its mission on its own" in res.stdout, res.stdout[-2000:]
+        seen = _watch(rig, _disarmed, timeout_s=150.0)
+        for name, samples in seen.items():
+            modes = _modes(samples)
+            assert any("AUTO" in m for m in modes), modes
+            assert not any("RTL" in m for m in modes), f"{name} fell back to RTL: {modes}"
+            last = samples[-1][1]
+            assert last.status is not None and not last.status.value.armed, f"{name} still armed: {modes}"
+            gp = last.global_position.value
+            assert rig.scenario.origin is not None
+            here = geodetic_to_enu(gp.lat_deg, gp.lon_deg, gp.alt_msl_m, rig.scenario.origin)
+            home = rig.scenario.vehicle(name).home_enu_m
+            assert math.dist(here[:2], home[:2]) < 1.5, f"{name} landed {math.dist(here[:2], home[:2]):.2f} m from home"
+
+    def test_link_loss_lands_every_vehicle_on_its_own(self, rig: Rig) -> None:
+        """The ground station dies mid-mission (SIGKILL: no goodbye): each autopilot's own failsafe lands it."""
+        out_path = rig.work / "linkloss.out"
+        with out_path.open("w") as fh:
+            proc = subprocess.Popen([*GCS, "fly", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args,
+                                     "--no-record", "--record", str(rig.work / "linkloss.flight.rrd"), "--no-replan"],
+                                    cwd=REPO, stdout=fh, stderr=subprocess.STDOUT)
+        try:
+            assert wait_for_line(out_path, "mission starts", proc, 150.0), out_path.read_text()[-2000:]
+            time.sleep(5.0)
+        finally:
+            proc.kill()
+            proc.wait(10)
+        seen = _watch(rig, _disarmed, timeout_s=90.0)
+        for name, samples in seen.items():
+            modes = _modes(samples)
+            assert any("LAND" in m for m in modes), f"{name}: {modes}"
+            last = samples[-1][1]
+            assert last.status is not None and not last.status.value.armed, f"{name} still armed: {modes}"
 
 
 @pytest.mark.sitl
-def test_upload_px4_sih(tmp_path: Path) -> None:
-    _sitl("PX4_SITL_BIN", "launch_px4_sih.sh", Autopilot.PX4, tmp_path)
+class TestArduCopterOne(_OneVehicle):
+    kind = "ardupilot"
 
 
 @pytest.mark.sitl
-def test_upload_ardupilot(tmp_path: Path) -> None:
-    _sitl("ARDUPILOT_SITL_BIN", "launch_ardupilot.sh", Autopilot.ARDUPILOT, tmp_path)
+class TestPx4One(_OneVehicle):
+    kind = "px4"
+
+
+@pytest.mark.sitl
+class TestArduCopterTwo(_TwoVehicles):
+    kind = "ardupilot"
+
+
+@pytest.mark.sitl
+class TestPx4Two(_TwoVehicles):
+    kind = "px4"

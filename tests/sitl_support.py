@@ -1,0 +1,246 @@
+"""Real autopilot SITL for the ``sitl`` tests: find the binaries, claim free
+instances, start them with the project's own launch scripts, record PX4 SIH's
+ground truth, and stop every process on the way out.
+
+Binaries: ``ARDUPILOT_SITL_BIN`` (``arducopter``) and ``PX4_SITL_BIN`` (``px4``
+of a SIH build, next to its ``etc/``), defaulting to ``../shared/sitl/``
+relative to the repository (or to the main checkout of a git worktree). A test
+whose binary is missing is skipped with where to get one.
+
+Instances: PX4 instance I uses fixed UDP ports 14540+I, 14580+I, 18570+I,
+19410+I and 19450+I; ArduCopter instance N TCP 5760+10N (and 5762/5763+10N).
+Other test runs may fly SITL at the same time on this machine, so an instance
+counts as free only when every one of its ports can be bound *and* a lock
+file for it (``$TMPDIR/stl-fleet-sitl/``) can be taken; the lock is held until
+the instance is stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPTS = REPO / "sitl_configs"
+_CANDIDATE_DIRS = (REPO.parent / "shared" / "sitl", REPO.parents[1] / "shared" / "sitl")
+_WHERE = {
+    "ardupilot": "ArduPilot publishes SITL builds (firmware.ardupilot.org), or build one: "
+                 "./waf configure --board sitl && ./waf copter",
+    "px4": "build PX4-Autopilot with `make px4_sitl_default` (SIH is part of it)",
+}
+GCS = [sys.executable, "-m", "gcs.cli"]
+
+
+def sitl_binary(kind: str) -> Path:
+    """The SITL binary of ``kind`` (``ardupilot`` or ``px4``), or skip saying where to get one."""
+    env, rel = ("ARDUPILOT_SITL_BIN", "arducopter") if kind == "ardupilot" else ("PX4_SITL_BIN", "px4/bin/px4")
+    given = os.environ.get(env)
+    if given:
+        if Path(given).is_file() and os.access(given, os.X_OK):
+            return Path(given)
+        pytest.skip(f"{env}={given} is not an executable file; {_WHERE[kind]}")
+    for d in _CANDIDATE_DIRS:
+        if (d / rel).is_file():
+            return d / rel
+    pytest.skip(f"no {kind} SITL binary: set {env} (looked in {', '.join(str(d) for d in _CANDIDATE_DIRS)}); "
+                f"{_WHERE[kind]}")
+
+
+def px4_ports(instance: int) -> list[tuple[str, int]]:
+    """Every port a PX4 SIH instance and its ground station use (UDP)."""
+    return [("udp", p + instance) for p in (14540, 14580, 18570, 19410, 19450)]
+
+
+def ardupilot_ports(instance: int) -> list[tuple[str, int]]:
+    """SERIAL0..2 of an ArduCopter SITL instance (TCP)."""
+    return [("tcp", p + 10 * instance) for p in (5760, 5762, 5763)]
+
+
+def _bindable(proto: str, port: int) -> bool:
+    kind = socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+@contextlib.contextmanager
+def claim_instances(kind: str, n: int, *, first: int = 1, last: int = 30) -> Iterator[list[int]]:
+    """``n`` consecutive free instance numbers of ``kind``, locked until the block ends."""
+    lock_dir = Path(tempfile.gettempdir()) / "stl-fleet-sitl"
+    lock_dir.mkdir(exist_ok=True)
+    ports = px4_ports if kind == "px4" else ardupilot_ports
+    for start in range(first, last - n + 2):
+        handles: list[IO[str]] = []
+        ok = True
+        for inst in range(start, start + n):
+            fh = (lock_dir / f"{kind}-{inst}.lock").open("w")
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fh.close()
+                ok = False
+                break
+            handles.append(fh)
+            if not all(_bindable(p, port) for p, port in ports(inst)):
+                ok = False
+                break
+        if ok:
+            try:
+                yield list(range(start, start + n))
+            finally:
+                for fh in handles:
+                    fh.close()
+            return
+        for fh in handles:
+            fh.close()
+    pytest.skip(f"no {n} free {kind} SITL instances between {first} and {last}")
+
+
+class Launched:
+    """One launch script running N instances in its own process group."""
+
+    def __init__(self, script: str, n: int, manifest: Path, work: Path, env: dict[str, str],
+                 ready_line: str, timeout_s: float) -> None:
+        self.out_path = work / f"{Path(script).stem}.out"
+        self._out = self.out_path.open("w")
+        self.proc = subprocess.Popen(
+            ["bash", str(SCRIPTS / script), str(n), str(manifest)], cwd=work, env={**os.environ, **env, "WORK": str(work)},
+            stdout=self._out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+        )
+        deadline = time.monotonic() + timeout_s
+        while True:
+            text = self.out_path.read_text()
+            if text.count(ready_line) >= n:
+                return
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"{script} did not start {n} instance(s) (exit {self.proc.returncode}): {text.strip()}")
+            time.sleep(0.2)
+
+    def stop(self) -> None:
+        """SIGTERM to the whole group (the script stops its instances), SIGKILL after 15 s."""
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)  # stragglers of the group
+        self._out.close()
+
+
+@dataclass
+class TruthSample:
+    """One HIL_STATE_QUATERNION: receive time [s, time.monotonic], WGS84 position, NED velocity [m/s]."""
+
+    t_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    vel_ned_mps: tuple[float, float, float]
+
+
+@dataclass
+class GroundTruth:
+    """PX4 SIH's true state, received on UDP 19410+I in a thread of its own."""
+
+    instance: int
+    samples: list[TruthSample] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: threading.Thread | None = None
+
+    def start(self) -> GroundTruth:
+        from pymavlink import mavutil
+
+        self._conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{19410 + self.instance}", dialect="common")
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self._conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=0.2)
+            if msg is not None:
+                self.samples.append(TruthSample(time.monotonic(), msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0,
+                                                (msg.vx / 100.0, msg.vy / 100.0, msg.vz / 100.0)))
+
+    def between(self, t0: float, t1: float) -> list[TruthSample]:
+        return [s for s in list(self.samples) if t0 <= s.t_s <= t1]
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self._conn.close()
+
+
+def align_truth(truth_t: Sequence[float], truth_enu: Any, est_t: Sequence[float], est_enu: Any) -> float:
+    """The offset [s] with truth time = mission time + offset that best matches the estimate.
+
+    The flight log is on mission time, the truth on this process's monotonic
+    clock; the estimate is the truth plus noise, so the offset that minimises
+    the median distance between them (over a moving flight) is the clock offset.
+    """
+    import numpy as np
+
+    tt = np.asarray(truth_t)
+    te = np.asarray(est_t)
+    pe = np.asarray(est_enu)
+    pt = np.asarray(truth_enu)
+
+    def cost(off: float) -> float:
+        q = te + off
+        keep = (q >= tt[0]) & (q <= tt[-1])
+        if keep.sum() < 10:
+            return math.inf
+        interp = np.column_stack([np.interp(q[keep], tt, pt[:, i]) for i in range(3)])
+        return float(np.median(np.linalg.norm(interp - pe[keep], axis=1)))
+
+    centre = tt[0] - te[0]
+    span = (tt[-1] - tt[0]) + (te[-1] - te[0])
+    grid = np.arange(centre - span, centre + span, 0.25)
+    best = min(grid, key=cost)
+    fine = np.arange(best - 0.3, best + 0.3, 0.01)
+    return float(min(fine, key=cost))
+
+
+def run_gcs(args: Sequence[str], log: Path, timeout_s: float) -> subprocess.CompletedProcess[str]:
+    """``gcs ARGS`` to completion (bounded), output kept in ``log``."""
+    with log.open("w") as fh:
+        proc = subprocess.run([*GCS, *args], cwd=REPO, stdout=fh, stderr=subprocess.STDOUT, text=True,
+                              timeout=timeout_s, check=False)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, log.read_text(), "")
+
+
+def wait_for_line(path: Path, text: str, proc: subprocess.Popen[Any], timeout_s: float) -> bool:
+    """Wait (0.1 s polls, bounded) until ``text`` appears in the file ``path``; False if ``proc`` ended first."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.1)
+    return False
