@@ -37,7 +37,7 @@ from gcs.postflight import spliced_reference
 from gcs.scenario_file import load_scenario
 from gcs.sitl_manifest import load_manifest, manifest_document, write_manifest
 from mavlink_bridge.clock import MonotonicClock
-from mavlink_bridge.frames import geodetic_to_enu
+from mavlink_bridge.frames import geodetic_to_enu, ned_to_enu
 from mavlink_bridge.link import Dialect as LinkDialect
 from mavlink_bridge.link import VehicleLink
 from mavlink_bridge.mission_client import WireItem
@@ -165,7 +165,8 @@ def _rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Sc
     doc["targets"] = [t for t in doc["targets"] if set(t["vehicles"]) <= names]
     for v, inst in zip(doc["vehicles"], instances, strict=True):
         v["mavlink"] = {"system_id": inst + 1 if kind == "px4" else 50 + inst, "autopilot": kind}
-    doc["replan"] = {"threshold": 0.3}  # low: with --threshold-sigmas 0 real tracking errors replan
+    # Low (about 1 sigma of the estimates): with --threshold-sigmas 0 real tracking errors replan.
+    doc["replan"] = {"threshold": 0.45}
     path = work / f"sitl_{kind}_{len(instances)}.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path, load_scenario(path)
@@ -211,18 +212,20 @@ def _fly(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple[in
     return res.returncode, verdict, rig.work / f"{name}.flight.jsonl", res.stdout
 
 
-def _truth_track(rig: Rig, name: str, log: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(mission time [s], true position [m; scenario ENU]) of ``name`` over the flight in ``log``."""
+def _truth_track(rig: Rig, name: str, log: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mission time [s], true position [m; scenario ENU], true velocity [m/s; ENU]) of ``name``
+    over the flight in ``log``."""
     data = read_flight_log(log)
     est = data.tracks[name]
-    samples = rig.truth[name].samples
+    samples = list(rig.truth[name].samples)  # a snapshot: the receiver thread keeps appending
     assert len(samples) > 100, "no SIH ground truth received"
     origin = rig.scenario.origin
     assert origin is not None
     tt = np.array([s.t_s for s in samples])
     pt = np.array([geodetic_to_enu(s.lat_deg, s.lon_deg, s.alt_m, origin) for s in samples])
     off = align_truth(tt, pt, est.t_s, est.position_enu_m)
-    return tt - off, pt
+    vel = np.array([ned_to_enu(np.asarray(s.vel_ned_mps)) for s in samples])
+    return tt - off, pt, vel
 
 
 def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, float]:
@@ -235,7 +238,7 @@ def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, float]:
     tracks: dict[str, FlownTrack] = {}
     medians: dict[str, float] = {}
     for name in rig.scenario.vehicle_names:
-        t, p = _truth_track(rig, name, log)
+        t, p, _ = _truth_track(rig, name, log)
         keep = (t >= -1.0) & (t <= horizon + 1.0)
         t, p = t[keep], p[keep]
         ref = np.array([reference[name].sample(float(x)).position_enu_m for x in np.clip(t, 0.0, horizon)])
@@ -331,8 +334,9 @@ class _OneVehicle:
         assert "every vehicle reached its take-off height" in out
         assert max(verdict["max_tracking_error_m"].values()) < 1.0
         ok = [r for r in verdict["replans"] if r["status"] == "ok"]
-        assert ok, "a 0.3 m threshold must replan on a real vehicle"
-        assert all(r["latency_s"] is not None and r["latency_s"] < 0.5 for r in ok)
+        assert ok, "a 0.45 m threshold must replan on a real vehicle"
+        # Sample -> first new setpoint includes the deliberate lead (at most replan_max_lead_s 0.6 s).
+        assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         if rig.kind == "px4":
             _check_truth(rig, log, bound_m=1.5)
 
@@ -368,12 +372,12 @@ class _OneVehicle:
         assert tr.position_enu_m[hold, 2].min() > p0[2] - 0.4, "held its height until LAND"
         assert (-tr.velocity_enu_mps[tr.t_s > t_land, 2]).max() < 1.2, "descended gently"
         if rig.kind == "px4":
-            t, p = _truth_track(rig, name, rig.work / "ctrlc.flight.jsonl")
-            samples = rig.truth[name].samples
-            vz = np.array([s.vel_ned_mps[2] for s in samples])
-            ts = np.array([s.t_s for s in samples]) - (np.array([s.t_s for s in samples])[0] - t[0])
-            after = ts > t_land
-            assert vz[after].max() < 1.2, f"true descent {vz[after].max():.2f} m/s"
+            t, p, v = _truth_track(rig, name, rig.work / "ctrlc.flight.jsonl")
+            after = t > t_land
+            assert (-v[after, 2]).max() < 1.2, f"true descent {(-v[after, 2]).max():.2f} m/s"
+            held = (t >= t_c) & (t <= t_land + 1.0)
+            k = int(np.searchsorted(t, t_c))
+            assert np.linalg.norm(p[held, :2] - p[k, :2], axis=1).max() < 1.5, "truly held in place"
 
 
 class _TwoVehicles:
