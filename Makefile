@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: demo test lint typecheck unit slow bench clean
+.PHONY: demo test lint typecheck unit slow bench clean sitl
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -38,6 +38,13 @@ unit: $(STAMP)
 
 test: lint typecheck $(STAMP)
 	$(BIN)/pytest -q -m "not sitl"
+
+# Real autopilots: the product's flows against ArduCopter and PX4 SIH SITL
+# (tests/test_sitl.py, marker sitl; about 15 min). Binaries from
+# ARDUPILOT_SITL_BIN / PX4_SITL_BIN, default ../shared/sitl/; tests without
+# their binary are skipped with where to get one.
+sitl: $(STAMP)
+	$(BIN)/pytest -q -m sitl tests/test_sitl.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py

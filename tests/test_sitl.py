@@ -129,7 +129,11 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
     assert vehicles["uav2"].connect == "tcp:127.0.0.1:5760" and vehicles["uav2"].system_id == 2
     assert vehicles["uav1"].home_lat_deg == pytest.approx(sc.origin.lat_deg, abs=1e-6)  # type: ignore[union-attr]
     for name in ("two_drones", "wind_turbine"):
-        assert load_manifest(REPO / "sitl_configs" / "manifests" / f"{name}.fleet.yaml")
+        committed = REPO / "sitl_configs" / "manifests" / f"{name}.fleet.yaml"
+        assert load_manifest(committed)
+        # The committed manifest is what a fresh export of the bundled scenario writes (no stale home).
+        fresh = manifest_document(load_scenario(REPO / "scenarios" / f"{name}.yaml"))
+        assert yaml.safe_load(committed.read_text())["vehicles"] == fresh["vehicles"], name
 
 
 # ----------------------------------------------------------------------------- real SITL
@@ -165,8 +169,9 @@ def _rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Sc
     doc["targets"] = [t for t in doc["targets"] if set(t["vehicles"]) <= names]
     for v, inst in zip(doc["vehicles"], instances, strict=True):
         v["mavlink"] = {"system_id": inst + 1 if kind == "px4" else 50 + inst, "autopilot": kind}
-    # Low (about 1 sigma of the estimates): with --threshold-sigmas 0 real tracking errors replan.
-    doc["replan"] = {"threshold": 0.45}
+    # Low, with --threshold-sigmas 0, so that real tracking errors replan: PX4 SIH tracks its noisy
+    # estimate within ~0.3-0.5 m, ArduCopter SITL (noise-free GPS) within ~0.15 m.
+    doc["replan"] = {"threshold": 0.45 if kind == "px4" else 0.1}
     path = work / f"sitl_{kind}_{len(instances)}.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path, load_scenario(path)
@@ -334,7 +339,7 @@ class _OneVehicle:
         assert "every vehicle reached its take-off height" in out
         assert max(verdict["max_tracking_error_m"].values()) < 1.0
         ok = [r for r in verdict["replans"] if r["status"] == "ok"]
-        assert ok, "a 0.45 m threshold must replan on a real vehicle"
+        assert ok, f"a {rig.scenario.replan.threshold_m} m threshold must replan on a real vehicle"
         # Sample -> first new setpoint includes the deliberate lead (at most replan_max_lead_s 0.6 s).
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         if rig.kind == "px4":

@@ -12,8 +12,8 @@ vehicles:
     system_id: 1
     connect: udpin:0.0.0.0:14540
     home:
-      lat: 47.39771439
-      lon: 8.54562119
+      lat: 47.39771799
+      lon: 8.54562649
       alt: 488.0
       heading: 0.0
     params: px4_sih.params
