@@ -259,16 +259,9 @@ def estimate_accuracy(snap: TelemetrySnapshot) -> EstimateAccuracy:
 
 
 def estimate_problem(snap: TelemetrySnapshot, need_global: bool) -> str:
-    """Why ``snap``'s position estimate is not valid yet ('' when it is)."""
-    if not snap.is_fresh("local_position", 1.0):
-        return "no LOCAL_POSITION_NED"
-    if need_global and not snap.is_fresh("global_position", 2.0):
-        return "no GLOBAL_POSITION_INT"
-    if snap.gps is not None and snap.is_fresh("gps", 3.0) and snap.gps.value.fix_type < 3:
-        return f"GPS fix type {snap.gps.value.fix_type} (no 3-D fix)"
-    if snap.estimator is not None and snap.is_fresh("estimator", 3.0) and not snap.estimator.value.position_valid:
-        return f"{snap.estimator.value.source}: {snap.estimator.value.missing()} not valid"
-    return ""
+    """Why ``snap``'s position estimate is not valid yet ('' when it is); see
+    :meth:`~mavlink_bridge.telemetry.TelemetrySnapshot.estimate_problem`."""
+    return snap.estimate_problem(need_global)
 
 
 class _VehicleRun(VehicleMachine):
@@ -547,6 +540,7 @@ class MissionExecutor:
                               on_transition=self._on_transition)
             self.runs[name] = run
             self.event(f"{name}: position estimate valid; accuracy {run.accuracy.describe()}")
+            self.log.accuracy(name, run.accuracy.horiz_m, run.accuracy.vert_m, run.accuracy.source)
             for warning in self._resolution_warnings(run):
                 self.event(f"pre-flight: {name}: {warning}", "WARN")
         if failures:
@@ -850,7 +844,9 @@ class MissionExecutor:
         """(position [m], speed [m/s]) within which ``r`` counts as settled at its start."""
         opts = self.options
         acc = r.accuracy
-        speed = max(opts.start_speed_tolerance_mps, acc.speed_mps or 0.0)
+        # The mean velocity over the settle window averages the noise away; half
+        # the reported speed accuracy still allows for its correlated part.
+        speed = max(opts.start_speed_tolerance_mps, 0.5 * (acc.speed_mps or 0.0))
         return max(opts.start_tolerance_m, acc.position_m), speed
 
     def _wait_settled(self) -> bool:

@@ -17,6 +17,8 @@ in mission seconds:
   when accepted, the new window's samples ``window: {t, position, velocity,
   acceleration, yaw}``.
 - ``event``: ``t, level, text``.
+- ``accuracy``: ``vehicle, horiz_m, vert_m, source``: the 1-sigma position
+  accuracy the vehicle reported at pre-flight (the verdict's resolution).
 - ``end``: ``t, reason``.
 """
 
@@ -147,6 +149,11 @@ class FlightLog:
             doc["window"] = trajectory_doc(window)
         self._write(doc)
 
+    def accuracy(self, vehicle: str, horiz_m: float, vert_m: float, source: str) -> None:
+        """The 1-sigma position accuracy [m] ``vehicle`` reported at pre-flight, and which message said so."""
+        self._write({"type": "accuracy", "vehicle": vehicle, "horiz_m": round(float(horiz_m), 4),
+                     "vert_m": round(float(vert_m), 4), "source": source})
+
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
         """An operator-visible event."""
         self._write({"type": "event", "t": round(float(t_s), 4), "level": level, "text": text})
@@ -178,6 +185,8 @@ class FlightData:
     landings: Mapping[str, bool] = field(default_factory=dict)
     #: Per vehicle, the landing record's detail ("where, what mode") when not confirmed.
     landing_details: Mapping[str, str] = field(default_factory=dict)
+    #: Per vehicle: 3-D 1-sigma position accuracy of its estimate [m] (root sum of squares).
+    accuracy_m: Mapping[str, float] = field(default_factory=dict)
 
 
 def read_flight_log(path: str | Path) -> FlightData:
@@ -189,6 +198,7 @@ def read_flight_log(path: str | Path) -> FlightData:
     windows: dict[str, list[Trajectory]] = {}
     events: list[tuple[float, str, str]] = []
     end_reason: str | None = None
+    accuracy: dict[str, float] = {}
     skipped = 0
     untrusted: dict[str, int] = {}
     landings: dict[str, bool] = {}
@@ -229,6 +239,8 @@ def read_flight_log(path: str | Path) -> FlightData:
                                  if pos and None not in pos else "position unknown")
                         landing_details[rec["vehicle"]] = (
                             f"{where}, mode {rec.get('mode') or '?'}, armed {rec.get('armed')}: {rec.get('detail', '')}")
+                elif kind == "accuracy":
+                    accuracy[str(rec["vehicle"])] = math.hypot(float(rec["horiz_m"]), float(rec["vert_m"]))
                 elif kind == "end":
                     end_reason = str(rec.get("reason", ""))
             except (ValueError, KeyError, TypeError) as exc:
@@ -263,4 +275,5 @@ def read_flight_log(path: str | Path) -> FlightData:
         untrusted=untrusted,
         landings=landings,
         landing_details=landing_details,
+        accuracy_m=accuracy,
     )
