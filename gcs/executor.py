@@ -1045,11 +1045,14 @@ class MissionExecutor:
         run.replan_requested = why
 
     def _hold_in_place(self, r: _VehicleRun, why: str) -> None:
+        """``r`` holds (it cannot replan around what blocks it); on a worker when there is one."""
         if self._command_pool is not None:
             try:
                 self._command_pool.submit(self.replanning.hold, r, why)
+                return
             except RuntimeError:
                 pass
+        self.replanning.hold(r, why)
 
     # ------------------------------------------------------------------ monitor (calling thread)
     def _monitor_until(self, t_end: float) -> tuple[FlightEnd, str]:

@@ -289,3 +289,71 @@ def test_a_hold_point_inside_an_obstacle_is_moved_out_and_kept_in_the_workspace(
     p, why = safe_hold_point(_SCENARIO, np.array([-0.5, 5.0, 1.0]))
     assert "workspace" in why and p[0] == pytest.approx(margin)
     assert hold_point_problems(_SCENARIO, np.array([4.5, 4.5, 1.0])) == ["inside obstacle 'pillar' by 0.50 m"]
+
+
+# ---------------------------------------------------------------------------- holds and the fleet
+def _fleet(tmp_path: Any, replanners: dict[str, Any]) -> Any:
+    from gcs.executor import EstimateAccuracy, MissionExecutor, _VehicleRun
+    from gcs.flight_log import FlightLog
+
+    clock = ManualClock(100.0)
+    log = FlightLog(tmp_path / "f.jsonl", {})
+    ex = MissionExecutor(_SCENARIO, None, {}, clock, log, replanners=replanners)  # type: ignore[arg-type]
+    plans = {
+        "uav1": _line(0.0, 10.0, (1.5, 1.5, 1.5), (1.5, 1.5, 1.5)),
+        "uav2": _line(0.0, 10.0, (8.0, 2.0, 1.5), (2.0, 2.0, 1.5)),  # flies west along y = 2 at 0.6 m/s
+    }
+    for name, plan in plans.items():
+        r = _VehicleRun(name, None, None, plan, autopilot=Autopilot.PX4, offboard_mode_name="OFFBOARD",  # type: ignore[arg-type]
+                        send_targets=True, ground_enu_m=np.zeros(3),
+                        accuracy=EstimateAccuracy(0.05, 0.05, None, "test"), gate=_gate(), confirm_s=2.0,
+                        on_transition=ex._on_transition)
+        r.attach(_Sink())
+        r.transition(VehicleState.TAKING_OFF, "")
+        r.transition(VehicleState.MISSION, "")
+        ex.runs[name] = r
+    ex._t0 = clock.now() - 2.0  # mission time 2 s
+    ex.phase = "mission"
+    return ex, log
+
+
+def _events(path: Any) -> list[str]:
+    import json
+
+    return [json.loads(ln)["text"] for ln in path.read_text().splitlines() if '"event"' in ln]
+
+
+def test_a_hold_in_another_vehicles_path_makes_it_replan_around(tmp_path: Any) -> None:
+    ex, log = _fleet(tmp_path, {"uav1": object(), "uav2": object()})
+    r1, r2 = ex.runs["uav1"], ex.runs["uav2"]
+    r1.try_transition(VehicleState.REPLANNING, "deviation", only_from=[VehicleState.MISSION])
+    r1.trusted = (2.0, np.array([3.0, 2.1, 1.5]), np.zeros(3))  # on uav2's way, reached at t ~ 10 s
+    ex.replanning.hold(r1, "no safe replan (test)")
+    assert r1.state is VehicleState.HOLDING
+    assert np.allclose(r1.reference.sample(5.0).position_enu_m, (3.0, 2.1, 1.5))
+    assert r2.replan_requested == "uav1 holds in its path"
+    texts = _events(tmp_path / "f.jsonl")
+    assert any(t.startswith("uav2: its path passes uav1's hold (uav2-uav1:") for t in texts), texts
+    # And a hold elsewhere tells nobody.
+    (tmp_path / "b").mkdir()
+    ex2, _ = _fleet(tmp_path / "b", {"uav1": object(), "uav2": object()})
+    q1 = ex2.runs["uav1"]
+    q1.trusted = (2.0, np.array([1.5, 5.5, 1.5]), np.zeros(3))
+    ex2.replanning.hold(q1, "no safe replan (test)")
+    assert ex2.runs["uav2"].replan_requested == ""
+
+
+def test_a_vehicle_that_cannot_replan_holds_out_of_the_way_and_a_hold_point_leaves_the_obstacle(tmp_path: Any) -> None:
+    ex, _ = _fleet(tmp_path, {"uav1": object()})  # uav2 has no replanner
+    r1, r2 = ex.runs["uav1"], ex.runs["uav2"]
+    r1.trusted = (2.0, np.array([3.0, 2.1, 1.5]), np.zeros(3))
+    r2.trusted = (2.0, np.array([6.8, 2.0, 1.5]), np.zeros(3))
+    ex.replanning.hold(r1, "no safe replan (test)")
+    assert r2.state is VehicleState.HOLDING  # told, and it could not replan: it holds where it is
+    assert np.allclose(r2.reference.sample(9.0).position_enu_m, (6.8, 2.0, 1.5))
+    # A vehicle last trusted inside the pillar holds outside it, by the margin.
+    r1.trusted = (2.0, np.array([4.5, 4.1, 1.0]), np.zeros(3))
+    ex.replanning.hold(r1, "no safe replan (test)")
+    held = np.asarray(r1.reference.sample(5.0).position_enu_m)
+    assert hold_point_problems(_SCENARIO, held) == []
+    assert held[1] == pytest.approx(4.0 - _SCENARIO.safety.robustness_margin)
