@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: demo test lint typecheck unit slow bench clean sitl
+.PHONY: demo test lint typecheck unit slow bench campaign clean sitl
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -48,6 +48,12 @@ sitl: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py
+
+# Fault campaign (issue 10): seeded flights with random gusts, impulses, blackouts,
+# loss and wind, judged from the simulator's ground truth; benchmarks/results/campaign.json.
+CAMPAIGN_ARGS ?= --flights 100 --beyond 20
+campaign: $(STAMP)
+	$(BIN)/python benchmarks/bench_campaign.py $(CAMPAIGN_ARGS)
 
 clean:
 	rm -rf $(VENV) $(OUT)

@@ -174,6 +174,9 @@ class FlyOptions:
     untrusted_alarm_s: float = 0.3
     #: After a command, how long a lost ACK may be resolved by the telemetry that follows [s].
     confirm_s: float = 2.5
+    #: Take-off mode and arm commands refused are tried this many times in all, this far apart [s].
+    command_attempts: int = 3
+    command_retry_s: float = 0.5
     hold_at_end_s: float = 1.0
     hold_before_land_s: float = 1.0
     #: Bound on confirming every landing (landed and disarmed) [s].
@@ -801,8 +804,17 @@ class MissionExecutor:
                     ("arm", r.link.arm, expect_armed(True)),
                 ]
             for what, fn, expect in steps:
-                if not self._command(name, what, fn, expect):
-                    return False
+                # A refusal of the mode or arm command is retried a little later: on a lossy
+                # link PX4 denies OFFBOARD until setpoints have come through again. NAV_TAKEOFF
+                # is not idempotent and is sent once (the link resolves a lost ACK).
+                tries = 1 if what.startswith("take-off") else opts.command_attempts
+                for attempt in range(1, tries + 1):
+                    if self._command(name, what, fn, expect):
+                        break
+                    if attempt == tries:
+                        return False
+                    self.safe_event(f"{name}: {what}: trying again ({attempt + 1} of {tries})", "WARN")
+                    self.clock.sleep_until(self.clock.now() + opts.command_retry_s)
                 r.commanded_s = self.clock.now()
             self.event(f"{name}: taking off to {climb:.1f} m above the ground")
         if not self._wait_heights():

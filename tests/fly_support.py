@@ -102,6 +102,9 @@ def fly(
     *,
     gusts: Sequence[tuple[str, float, tuple[float, float, float], float]] = (),
     blackouts: Sequence[tuple[str, float, float]] = (),
+    impulses: Sequence[tuple[str, float, tuple[float, float, float]]] = (),
+    wind_enu_mps: tuple[float, float, float] | None = None,
+    seed: int = 0,
     options: FlyOptions | None = None,
     replan: bool = True,
     sim_scenario: Scenario | None = None,
@@ -124,7 +127,7 @@ def fly(
     sc = m.scenario
     clock = MonotonicClock(speed)
     base = free_udp_base(len(sc.vehicles))
-    fleet = SimFleet(sim_scenario or sc, clock, autopilot=autopilot, base_port=base, gcs_port=None)
+    fleet = SimFleet(sim_scenario or sc, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=seed)
     files = FlightFiles.for_path(tmp / "f.flight.rrd")
     log = FlightLog(files.log, {"scenario": str(m.scenario_path), "plan": str(m.plan_path)})
     recorder = FlightRecorder(files.recording, sc)
@@ -141,6 +144,8 @@ def fly(
         fleet.start(background=True)
         for veh, (p_in, p_out) in (packet_loss or {}).items():
             fleet.set_packet_loss(veh, p_in, p_out)
+        if wind_enu_mps is not None:
+            fleet.set_wind_enu(None, wind_enu_mps)
         watcher.start()
         for i, v in enumerate(sc.vehicles):
             dialect = Dialect.ARDUPILOTMEGA if (autopilot or v.mavlink.autopilot) is Autopilot.ARDUPILOT else Dialect.COMMON
@@ -160,6 +165,8 @@ def fly(
                 fleet.gust(veh, enu_to_ned(np.asarray(acc_enu)).tolist(), dur, start_in_s=max(0.0, t0 + t - now))
             for veh, t, dur in blackouts:
                 fleet.blackout(veh, dur, start_in_s=max(0.0, t0 + t - now))
+            for veh, t, dv_enu in impulses:
+                fleet.velocity_impulse(veh, enu_to_ned(np.asarray(dv_enu)).tolist(), start_in_s=max(0.0, t0 + t - now))
 
         executor = MissionExecutor(
             sc, m.plan, links, clock, log, recorder=recorder, console=console,
