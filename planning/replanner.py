@@ -29,7 +29,9 @@ Linearisations (so the problem is a convex QP and solves in tens of ms):
 
 * each obstacle is kept out of by one face per knot: the face the reference
   path (the plan, shifted by the current offset that fades out towards the
-  rejoin) is furthest outside of;
+  rejoin) is furthest outside of; when that path runs through an obstacle
+  (the vehicle was pushed past the face the plan used) and the solve fails,
+  the faces come from a detour path around the obstacle instead;
 * separation from another vehicle is the half-space through the point at
   ``Gamma_dis`` from its planned position, facing the reference; the half-space
   lies inside the true constraint ``|p - o| >= Gamma_dis``, so it is safe.
@@ -98,6 +100,9 @@ class ReplanOptions:
             safety requirements hold with robustness >= 0 at every knot).
         prebuild: build every window size's problem in the constructor, so
             no build ever happens during a flight.
+        max_detours: when the reference path runs through an obstacle and the
+            solve fails, this many detours around it are tried (each one's
+            obstacle faces lead around the box, not through it).
     """
 
     time_budget_s: float = 0.5
@@ -111,6 +116,7 @@ class ReplanOptions:
     knot_spacing_s: float = 0.1
     min_margin_m: float = 0.0
     prebuild: bool = True
+    max_detours: int = 2
 
 
 @dataclass(frozen=True)
@@ -261,6 +267,7 @@ class Replanner:
                               f"[{self._traj.t0_s:g}, {self._traj.t_end_s:g}] s")
         other_trajs = {n: (others or {}).get(n, self.plan.vehicles[n].trajectory) for n in self._others}
         spent = 0.0
+        blocked_seen: list[tuple[float, tuple[_Dwell, ...], tuple[Box, ...]]] = []
         reasons: list[str] = []
         attempts = 0
         last_t = math.nan
@@ -285,6 +292,8 @@ class Replanner:
                 attempts += 1
                 outcome = self._attempt(t_event, t_rejoin, p0, v0, other_trajs, variant, separation_margin_m)
                 spent += outcome.solve_time_s
+                if isinstance(outcome, _Failure) and outcome.blocked and not outcome.timed_out:
+                    blocked_seen.append((t_rejoin, variant, outcome.blocked))
                 if isinstance(outcome, ReplanResult):
                     earlier = f" (nearer rejoin points or schedules failed: {'; '.join(reasons)})" if reasons else ""
                     return replace(outcome, solve_time_s=spent, attempts=attempts,
@@ -292,6 +301,21 @@ class Replanner:
                 reasons.append(f"rejoin at t={t_rejoin:g} s{_delay_text(variant)}: {outcome.reason}")
                 if outcome.timed_out:
                     return self._fail(ReplanStatus.TIMEOUT, t_event, t_rejoin, spent, attempts, "; ".join(reasons))
+        # Every candidate failed and some reference ran through an obstacle (the vehicle
+        # was pushed past the face the plan used): detours around it, nearest first,
+        # with what is left of the budget.
+        for t_rejoin, variant, blocked in reversed(blocked_seen):
+            k_rejoin = self._rejoin_index(t_rejoin)
+            for way in self._detours(p0, self._traj.position_enu_m[k_rejoin], blocked)[: self.options.max_detours]:
+                if spent > self.options.time_budget_s / 2:
+                    break
+                attempts += 1
+                outcome = self._attempt(t_event, t_rejoin, p0, v0, other_trajs, variant, separation_margin_m, way)
+                spent += outcome.solve_time_s
+                if isinstance(outcome, ReplanResult):
+                    return replace(outcome, solve_time_s=spent, attempts=attempts,
+                                   message=outcome.message + f" (without the detour: {'; '.join(reasons)})")
+                reasons.append(f"rejoin at t={t_rejoin:g} s via a detour: {outcome.reason}")
         return self._fail(ReplanStatus.INFEASIBLE, t_event, last_t, spent, attempts,
                           f"no safe replan for {name}: " + "; ".join(self._start_problems(p0) + reasons))
 
@@ -332,6 +356,7 @@ class Replanner:
         other_trajs: Mapping[str, Trajectory],
         dwells: tuple[_Dwell, ...],
         separation_margin_m: float = 0.0,
+        detour: np.ndarray | None = None,
     ) -> ReplanResult | _Failure:
         sc, opts, name = self.scenario, self.options, self.vehicle
         tr = self._traj
@@ -371,7 +396,10 @@ class Replanner:
         tau = (t_knots - t_event) / max(t_knots[-1] - t_event, 1e-9)
         fade = 1.0 - (3 * tau**2 - 2 * tau**3)
         ref_win = plan_pos + fade[:, None] * (p0 - plan_pos[0])
+        if detour is not None:
+            ref_win = _detour_reference(tau, p0, np.asarray(detour, dtype=float), plan_pos)
         ref_win[-1] = p_end
+        blocked = tuple(b for b in sc.obstacles if float(np.min(_box_outside(ref_win[1:-1], b), initial=np.inf)) < 0)
         ref = _pad(ref_win, n + 1)
         guess_vel = _pad(plan_vel + fade[:, None] * (v0 - plan_vel[0]), n + 1)
         guess_vel[n_win:] = v_end
@@ -461,7 +489,8 @@ class Replanner:
         sol = prob.solve(inputs)
         if not sol.solved:
             why = "IPOPT ran out of time" if sol.timed_out else _explain(sol.status)
-            return _Failure(f"{why} ({sol.status}, {sol.iterations} iterations)", sol.solve_time_s, sol.timed_out)
+            return _Failure(f"{why} ({sol.status}, {sol.iterations} iterations)", sol.solve_time_s, sol.timed_out,
+                            blocked)
 
         # Back on the plan's grid: each fine step holds its block's acceleration.
         h_fine = np.diff(t_fine)
@@ -482,21 +511,52 @@ class Replanner:
                 problems.append(f"{req} margin {rho:.3g} m")
         if problems:
             return _Failure("the solution fails the independent check: " + ", ".join(problems),
-                            sol.solve_time_s, False)
+                            sol.solve_time_s, False, blocked)
 
         acc_knots = np.vstack([acc, tr.acceleration_enu_mps2[k_rejoin][None, :]])
         yaw = plan_yaw.copy()
         yaw[-1] = tr.yaw_enu_rad[k_rejoin]
         window = Trajectory(t_fine, pos, vel, acc_knots, yaw)
         spliced = splice(tr, window)
+        via = (" via a detour around " + ", ".join(repr(b.name) for b in self._detour_of(detour))
+               if detour is not None else "")
         msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
-               f"from t={t_event:g} s; safety margin {sol.margin_m:.3g} m{_delay_text(dwells)}")
+               f"from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{_delay_text(dwells)}")
         return ReplanResult(
             ReplanStatus.OK, name, t_event, float(t_fine[-1]), window, spliced, sol.solve_time_s, 1,
             margins, sol.margin_m, msg,
             task_windows=tuple(TaskWindow(d.task, name, d.start_s, d.end_s) for d in dwells),
             task_delays_s={d.task: d.delay_s for d in dwells},
         )
+
+    def _detours(self, p0: np.ndarray, p_end: np.ndarray, blocked: tuple[Box, ...]) -> list[np.ndarray]:
+        """Waypoints around each obstacle in ``blocked``, shortest path p0 -> waypoint -> p_end first.
+
+        Around a box: beside each of its vertical edges, and over its top when the
+        workspace leaves room, each by the robustness margin plus a little.
+        """
+        sc = self.scenario
+        clear = sc.safety.robustness_margin + 0.3
+        ws_lo, ws_hi = np.asarray(sc.workspace.lo, float), np.asarray(sc.workspace.hi, float)
+        out: list[tuple[float, np.ndarray]] = []
+        for box in blocked:
+            lo, hi = np.asarray(box.lo, float), np.asarray(box.hi, float)
+            z = float(np.clip(0.5 * (p0[2] + p_end[2]), ws_lo[2] + clear, ws_hi[2] - clear))
+            cands = [np.array([x, y, z]) for x in (lo[0] - clear, hi[0] + clear) for y in (lo[1] - clear, hi[1] + clear)]
+            if hi[2] + clear < ws_hi[2] - sc.safety.robustness_margin:
+                cands.append(np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), hi[2] + clear]))
+            for w in cands:
+                if np.all(w >= ws_lo) and np.all(w <= ws_hi) and all(
+                        float(_box_outside(w[None, :], b)[0]) > 0 for b in sc.obstacles):
+                    out.append((float(np.linalg.norm(w - p0) + np.linalg.norm(p_end - w)), w))
+        out.sort(key=lambda c: c[0])
+        return [w for _, w in out]
+
+    def _detour_of(self, way: np.ndarray | None) -> list[Box]:
+        """The obstacles a detour waypoint goes around (the nearest one)."""
+        if way is None or not self.scenario.obstacles:
+            return []
+        return [min(self.scenario.obstacles, key=lambda b: float(_box_outside(way[None, :], b)[0]))]
 
     def _rejoin_index(self, t_rejoin: float) -> int:
         t_grid = self._traj.t_s
@@ -593,6 +653,8 @@ class _Failure:
     reason: str
     solve_time_s: float
     timed_out: bool
+    #: Obstacles the reference path ran through (a detour around them may work).
+    blocked: tuple[Box, ...] = ()
 
 
 def _bucket_sizes(n_total: int) -> tuple[int, ...]:
@@ -621,6 +683,20 @@ def _states_at(traj: Trajectory, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarra
         smp = traj.sample(float(t_s[i]))
         pos[i], vel[i], yaw[i] = smp.position_enu_m, smp.velocity_enu_mps, smp.yaw_enu_rad
     return pos, vel, yaw
+
+
+def _detour_reference(tau: np.ndarray, p0: np.ndarray, way: np.ndarray, plan_pos: np.ndarray) -> np.ndarray:
+    """A reference path from ``p0`` to the waypoint ``way`` (first 40 % of the window), then onto the plan.
+
+    ``tau`` is each knot's fraction of the window [0, 1]; the obstacle faces are
+    chosen along this path, so they lead around the obstacle instead of through it.
+    """
+    split = 0.4
+    first = np.clip(tau / split, 0.0, 1.0)[:, None]
+    s = np.clip((tau - split) / (1.0 - split), 0.0, 1.0)
+    blend = (3 * s**2 - 2 * s**3)[:, None]
+    towards = p0 + first * (way - p0)
+    return np.where((tau <= split)[:, None], towards, way * (1.0 - blend) + plan_pos * blend)
 
 
 def _pad(a: np.ndarray, rows: int) -> np.ndarray:

@@ -357,3 +357,28 @@ def test_a_vehicle_that_cannot_replan_holds_out_of_the_way_and_a_hold_point_leav
     held = np.asarray(r1.reference.sample(5.0).position_enu_m)
     assert hold_point_problems(_SCENARIO, held) == []
     assert held[1] == pytest.approx(4.0 - _SCENARIO.safety.robustness_margin)
+
+
+class _NoOthers:
+    """A replanner that does not know ``others``: TypeError mentioning it (the old retry trigger)."""
+
+    def __init__(self) -> None:
+        self.calls: list[dict[str, Any]] = []
+
+    def replan(self, t_event_s: float, pos: Any, vel: Any, **kw: Any) -> Any:
+        self.calls.append(kw)
+        raise TypeError("replan() got an unexpected keyword argument 'others'")
+
+
+def test_a_replanner_error_is_never_retried_without_separation(tmp_path: Any) -> None:
+    fake = _NoOthers()
+    ex, _ = _fleet(tmp_path, {"uav1": fake, "uav2": object()})
+    r1 = ex.runs["uav1"]
+    r1.trusted = (2.0, np.array([1.5, 1.5, 1.5]), np.zeros(3))
+    r1.try_transition(VehicleState.REPLANNING, "deviation", only_from=[VehicleState.MISSION])
+    job = ex._job(r1, 2.0, ex.clock.now(), np.array([1.5, 1.5, 1.5]), np.zeros(3))
+    ex.replanning.run(r1, job)
+    assert fake.calls and all("others" in kw for kw in fake.calls)
+    assert r1.state is VehicleState.HOLDING
+    assert [rec.status for rec in ex.replan_records] == ["error"]
+    assert "TypeError" in ex.replan_records[0].message
