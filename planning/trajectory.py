@@ -177,9 +177,12 @@ def splice_window(current: Trajectory, window: Trajectory, plan: Trajectory) -> 
         # inside (t0 - 2 EDGE, t0 - EDGE), not spread over a sampling interval
         # as a fake fast move, and a setpoint sampled a float rounding before
         # t0 is already the window's.
+        # The knot just before t0 lies on the window's own motion (p0 - v0 EDGE): a
+        # setpoint sampled a float rounding before t0 (deadline minus mission start on
+        # a large clock) then reads the window's state, not a 1e6 m/s^2 Hermite spike.
         s = current.sample(edge)
         t.append(np.array([edge, window.t0_s - _EDGE_S]))
-        p.append(np.array([s.position_enu_m, window.position_enu_m[0]]))
+        p.append(np.array([s.position_enu_m, window.position_enu_m[0] - window.velocity_enu_mps[0] * _EDGE_S]))
         v.append(np.array([s.velocity_enu_mps, window.velocity_enu_mps[0]]))
         a.append(np.array([s.acceleration_enu_mps2, window.acceleration_enu_mps2[0]]))
         y.append(np.array([s.yaw_enu_rad, window.yaw_enu_rad[0]]))

@@ -382,3 +382,16 @@ def test_a_replanner_error_is_never_retried_without_separation(tmp_path: Any) ->
     assert r1.state is VehicleState.HOLDING
     assert [rec.status for rec in ex.replan_records] == ["error"]
     assert "TypeError" in ex.replan_records[0].message
+
+
+def test_a_splice_sampled_a_rounding_before_the_switch_has_no_acceleration_spike() -> None:
+    """Seen in the fault campaign: 'setpoint refused (acceleration_limit): ax=-1.1e6 m/s^2' at a swap."""
+    from planning.trajectory import splice_window
+
+    plan = _line(0.0, 10.0, (0, 0, 1), (5, 0, 1))
+    window = _line(4.7, 6.0, (2.5, 0.5, 1.0), (3.0, 0.0, 1.0), n=14)
+    spliced = splice_window(plan, window, plan)
+    for dt in (1e-12, 1e-10, 3e-7, 0.0):
+        smp = spliced.sample(4.7 - dt)
+        assert max(abs(a) for a in smp.acceleration_enu_mps2) < 10.0, (dt, smp.acceleration_enu_mps2)
+        assert np.allclose(smp.position_enu_m, (2.5, 0.5, 1.0), atol=1e-5)
