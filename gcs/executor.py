@@ -131,6 +131,8 @@ class FlyOptions:
     #: The deviation that triggers a replan is at least this many times the
     #: reported 1-sigma position accuracy (3-D), so noise alone does not replan.
     threshold_sigmas: float = 1.0
+    #: Replaces the scenario's ``replan.threshold`` (eta) [m] when set.
+    replan_threshold_m: float | None = None
     home_tolerance_m: float = 1.0
     min_battery_pct: float = 20.0
     link_timeout_s: float = 1.5
@@ -547,14 +549,17 @@ class MissionExecutor:
                 if half < acc.horiz_m:
                     out.append(f"target {t.name}: half its width ({half:.2f} m) is below the horizontal accuracy")
         threshold = self.threshold_m(r)
-        if threshold > self.scenario.replan.threshold_m:
-            out.append(f"replan threshold raised from {self.scenario.replan.threshold_m:g} m to {threshold:.2f} m "
+        eta = self.scenario.replan.threshold_m if self.options.replan_threshold_m is None else self.options.replan_threshold_m
+        if threshold > eta:
+            out.append(f"replan threshold raised from {eta:g} m to {threshold:.2f} m "
                        f"({self.options.threshold_sigmas:g} x the 3-D accuracy), so noise alone does not replan")
         return out
 
     def threshold_m(self, r: _VehicleRun) -> float:
         """The deviation [m] that triggers a replan for ``r``: eta, at least ``threshold_sigmas`` x its accuracy."""
-        return max(self.scenario.replan.threshold_m, self.options.threshold_sigmas * r.accuracy.position_m)
+        eta = self.options.replan_threshold_m
+        eta = self.scenario.replan.threshold_m if eta is None else eta
+        return max(eta, self.options.threshold_sigmas * r.accuracy.position_m)
 
     def _takeoff_point(self, r: _VehicleRun) -> np.ndarray:
         """Straight above where ``r`` stands, ``takeoff_height_m`` up (or the start's height if higher) [m; ENU]."""

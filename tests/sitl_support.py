@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import math
 import os
 import signal
@@ -34,6 +35,12 @@ from pathlib import Path
 from typing import IO, Any
 
 import pytest
+import yaml
+
+from gcs.cli import main
+from gcs.scenario_file import load_scenario
+from gcs.sitl_manifest import manifest_document, write_manifest
+from planning.scenario import Scenario
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = REPO / "sitl_configs"
@@ -244,3 +251,86 @@ def wait_for_line(path: Path, text: str, proc: subprocess.Popen[Any], timeout_s:
             return False
         time.sleep(0.1)
     return False
+
+
+@dataclass
+class Rig:
+    """Running SITL instances and a scenario + plan for them."""
+
+    kind: str
+    work: Path
+    scenario: Scenario
+    scenario_path: Path
+    plan_path: Path
+    instances: list[int]
+    connect: dict[str, str]
+    launched: Any
+    truth: dict[str, Any]
+
+    @property
+    def connect_args(self) -> list[str]:
+        return [a for n, url in self.connect.items() for a in ("--connect", f"{n}={url}")]
+
+
+def rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Scenario]:
+    doc = yaml.safe_load((SCRIPTS / "scenarios" / "sitl_pair.yaml").read_text())
+    doc["vehicles"] = doc["vehicles"][: len(instances)]
+    names = {v["name"] for v in doc["vehicles"]}
+    doc["targets"] = [t for t in doc["targets"] if set(t["vehicles"]) <= names]
+    for v, inst in zip(doc["vehicles"], instances, strict=True):
+        v["mavlink"] = {"system_id": inst + 1 if kind == "px4" else 50 + inst, "autopilot": kind}
+    path = work / f"sitl_{kind}_{len(instances)}.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path, load_scenario(path)
+
+
+@contextlib.contextmanager
+def sitl_rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
+    binary = sitl_binary(kind)
+    with claim_instances(kind, n) as instances:
+        s_path, sc = rig_scenario(kind, instances, tmp)
+        plan_path = tmp / f"{s_path.stem}.plan.json"
+        assert main(["plan", str(s_path), "-o", str(plan_path)]) == 0, "the SITL scenario must plan"
+        manifest = write_manifest(manifest_document(sc), tmp / "fleet.yaml")
+        truth: dict[str, Any] = {}
+        if kind == "px4":
+            env = {"PX4_SITL_BIN": str(binary), "PX4_FIRST_INSTANCE": str(instances[0])}
+            connect = {v.name: f"udpin:0.0.0.0:{14540 + i}" for v, i in zip(sc.vehicles, instances, strict=True)}
+            truth = {v.name: GroundTruth(i).start() for v, i in zip(sc.vehicles, instances, strict=True)}
+            script, ready = "launch_px4_sih.sh", "started: MAV_SYS_ID"
+        else:
+            env = {"ARDUPILOT_SITL_BIN": str(binary), "ARDUPILOT_FIRST_INSTANCE": str(instances[0])}
+            connect = {v.name: f"tcp:127.0.0.1:{5760 + 10 * i}" for v, i in zip(sc.vehicles, instances, strict=True)}
+            script, ready = "launch_ardupilot.sh", "listening on tcp"
+        launched = None
+        try:
+            launched = Launched(script, n, manifest, tmp, env, ready, timeout_s=60.0)
+            yield Rig(kind, tmp, sc, s_path, plan_path, instances, connect, launched, truth)
+        finally:
+            if launched is not None:
+                launched.stop()
+            for t in truth.values():
+                t.stop()
+
+
+#: A replan threshold low enough that real tracking errors replan (with --threshold-sigmas 0):
+#: PX4 SIH tracks its noisy estimate within ~0.3-0.5 m, ArduCopter SITL (noise-free GPS) ~0.15 m.
+FORCING_THRESHOLD_M = {"px4": 0.45, "ardupilot": 0.1}
+
+
+def forced_replans(kind: str) -> list[str]:
+    """``gcs fly`` options that force replans on a real vehicle of ``kind``."""
+    return ["--replan-threshold", str(FORCING_THRESHOLD_M[kind]), "--threshold-sigmas", "0"]
+
+
+def fly_rig(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple[int, dict[str, Any], Path, str]:
+    """``gcs fly`` on the rig to the end: (exit code, verdict document, flight log, output)."""
+    record = rig.work / f"{name}.flight.rrd"
+    res = run_gcs(["fly", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--no-record",
+                   "--record", str(record), *extra],
+                  rig.work / f"{name}.out", timeout_s)
+    verdict_path = rig.work / f"{name}.flight.verdict.json"
+    verdict = json.loads(verdict_path.read_text()) if verdict_path.exists() else {}
+    return res.returncode, verdict, rig.work / f"{name}.flight.jsonl", res.stdout
+
+

@@ -14,15 +14,12 @@ mid-mission, and link loss (the ground station killed mid-mission).
 
 from __future__ import annotations
 
-import contextlib
-import json
 import math
 import signal
 import subprocess
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,17 +41,18 @@ from mavlink_bridge.mission_client import WireItem
 from mavlink_bridge.ports import free_udp_base
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.mission_items import fleet_missions
-from planning.scenario import Autopilot, Scenario
+from planning.scenario import Autopilot
 from planning.verdict import FlownTrack, flight_verdict
 from tests.mission_fixtures import inspection_plan, scenario, write_inputs
 from tests.sitl_support import (
+    FORCING_THRESHOLD_M,
     GCS,
-    GroundTruth,
-    Launched,
+    Rig,
     align_truth,
-    claim_instances,
+    fly_rig,
+    forced_replans,
     run_gcs,
-    sitl_binary,
+    sitl_rig,
     wait_for_line,
 )
 
@@ -141,80 +139,6 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
 # skipped without them; see tests/sitl_support.py). One rig (the instances
 # plus a scenario planned for them) per firmware and fleet size, shared by the
 # tests of its class in order: each flow ends with the vehicles landed.
-
-
-@dataclass
-class Rig:
-    """Running SITL instances and a scenario + plan for them."""
-
-    kind: str
-    work: Path
-    scenario: Scenario
-    scenario_path: Path
-    plan_path: Path
-    instances: list[int]
-    connect: dict[str, str]
-    launched: Any
-    truth: dict[str, Any]
-
-    @property
-    def connect_args(self) -> list[str]:
-        return [a for n, url in self.connect.items() for a in ("--connect", f"{n}={url}")]
-
-
-def _rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Scenario]:
-    doc = yaml.safe_load((REPO / "sitl_configs" / "scenarios" / "sitl_pair.yaml").read_text())
-    doc["vehicles"] = doc["vehicles"][: len(instances)]
-    names = {v["name"] for v in doc["vehicles"]}
-    doc["targets"] = [t for t in doc["targets"] if set(t["vehicles"]) <= names]
-    for v, inst in zip(doc["vehicles"], instances, strict=True):
-        v["mavlink"] = {"system_id": inst + 1 if kind == "px4" else 50 + inst, "autopilot": kind}
-    # Low, with --threshold-sigmas 0, so that real tracking errors replan: PX4 SIH tracks its noisy
-    # estimate within ~0.3-0.5 m, ArduCopter SITL (noise-free GPS) within ~0.15 m.
-    doc["replan"] = {"threshold": 0.45 if kind == "px4" else 0.1}
-    path = work / f"sitl_{kind}_{len(instances)}.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path, load_scenario(path)
-
-
-@contextlib.contextmanager
-def _rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
-    binary = sitl_binary(kind)
-    with claim_instances(kind, n) as instances:
-        s_path, sc = _rig_scenario(kind, instances, tmp)
-        plan_path = tmp / f"{s_path.stem}.plan.json"
-        assert main(["plan", str(s_path), "-o", str(plan_path)]) == 0
-        manifest = write_manifest(manifest_document(sc), tmp / "fleet.yaml")
-        truth: dict[str, Any] = {}
-        if kind == "px4":
-            env = {"PX4_SITL_BIN": str(binary), "PX4_FIRST_INSTANCE": str(instances[0])}
-            connect = {v.name: f"udpin:0.0.0.0:{14540 + i}" for v, i in zip(sc.vehicles, instances, strict=True)}
-            truth = {v.name: GroundTruth(i).start() for v, i in zip(sc.vehicles, instances, strict=True)}
-            script, ready = "launch_px4_sih.sh", "started: MAV_SYS_ID"
-        else:
-            env = {"ARDUPILOT_SITL_BIN": str(binary), "ARDUPILOT_FIRST_INSTANCE": str(instances[0])}
-            connect = {v.name: f"tcp:127.0.0.1:{5760 + 10 * i}" for v, i in zip(sc.vehicles, instances, strict=True)}
-            script, ready = "launch_ardupilot.sh", "listening on tcp"
-        launched = None
-        try:
-            launched = Launched(script, n, manifest, tmp, env, ready, timeout_s=60.0)
-            yield Rig(kind, tmp, sc, s_path, plan_path, instances, connect, launched, truth)
-        finally:
-            if launched is not None:
-                launched.stop()
-            for t in truth.values():
-                t.stop()
-
-
-def _fly(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple[int, dict[str, Any], Path, str]:
-    """``gcs fly`` on the rig to the end: (exit code, verdict document, flight log, output)."""
-    record = rig.work / f"{name}.flight.rrd"
-    res = run_gcs(["fly", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--no-record",
-                   "--record", str(record), "--threshold-sigmas", "0", *extra],
-                  rig.work / f"{name}.out", timeout_s)
-    verdict_path = rig.work / f"{name}.flight.verdict.json"
-    verdict = json.loads(verdict_path.read_text()) if verdict_path.exists() else {}
-    return res.returncode, verdict, rig.work / f"{name}.flight.jsonl", res.stdout
 
 
 def _truth_track(rig: Rig, name: str, log: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -313,7 +237,7 @@ class _OneVehicle:
 
     @pytest.fixture(scope="class")
     def rig(self, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
-        with _rig(self.kind, 1, tmp_path_factory.mktemp(f"sitl_{self.kind}_1")) as r:
+        with sitl_rig(self.kind, 1, tmp_path_factory.mktemp(f"sitl_{self.kind}_1")) as r:
             yield r
 
     def test_parameters_read_back(self, rig: Rig) -> None:
@@ -333,13 +257,13 @@ class _OneVehicle:
             link.close()
 
     def test_fly_replans_and_is_satisfied(self, rig: Rig) -> None:
-        code, verdict, log, out = _fly(rig, "fly1")
+        code, verdict, log, out = fly_rig(rig, "fly1", *forced_replans(rig.kind))
         assert code == 0, out[-3000:]
         assert verdict["status"] == "SATISFIED", out[-3000:]
         assert "every vehicle reached its take-off height" in out
         assert max(verdict["max_tracking_error_m"].values()) < 1.0
         ok = [r for r in verdict["replans"] if r["status"] == "ok"]
-        assert ok, f"a {rig.scenario.replan.threshold_m} m threshold must replan on a real vehicle"
+        assert ok, f"a {FORCING_THRESHOLD_M[rig.kind]} m threshold must replan on a real vehicle"
         # Sample -> first new setpoint includes the deliberate lead (at most replan_max_lead_s 0.6 s).
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         if rig.kind == "px4":
@@ -392,11 +316,12 @@ class _TwoVehicles:
 
     @pytest.fixture(scope="class")
     def rig(self, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
-        with _rig(self.kind, 2, tmp_path_factory.mktemp(f"sitl_{self.kind}_2")) as r:
+        with sitl_rig(self.kind, 2, tmp_path_factory.mktemp(f"sitl_{self.kind}_2")) as r:
             yield r
 
     def test_fly_two_is_satisfied(self, rig: Rig) -> None:
-        code, verdict, log, out = _fly(rig, "fly2")
+        """The operator's defaults: the scenario's threshold, raised to the estimates' accuracy."""
+        code, verdict, log, out = fly_rig(rig, "fly2")
         assert code == 0, out[-3000:]
         assert verdict["status"] == "SATISFIED", out[-3000:]
         assert max(verdict["max_tracking_error_m"].values()) < 1.0

@@ -53,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--takeoff-height", type=float, default=1.5, metavar="M",
                         help="climb to at least this height above the ground before flying to the plan's start "
                              "[m] (default 1.5: well above GPS height noise)")
+    parser.add_argument("--replan-threshold", type=float, metavar="M",
+                        help="replan when a vehicle is this far from its reference [m] (default: the scenario's "
+                             "replan.threshold)")
     parser.add_argument("--threshold-sigmas", type=float, default=1.0, metavar="K",
                         help="replan threshold at least K x the vehicle's reported position accuracy "
                              "(default 1; 0: the scenario's replan.threshold as given)")
@@ -153,6 +156,10 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(val) and val >= lo):
             print(f"gcs fly: {opt} must be a number >= {lo:g}, got {val}", file=sys.stderr)
             return 2
+    if args.replan_threshold is not None and not (math.isfinite(args.replan_threshold) and args.replan_threshold > 0):
+        print(f"gcs fly: --replan-threshold must be a positive number of metres, got {args.replan_threshold}",
+              file=sys.stderr)
+        return 2
     if args.sim and (args.connect or args.manifest):
         print("gcs fly: --sim flies the simulator; it cannot be combined with --connect or --manifest", file=sys.stderr)
         return 2
@@ -371,6 +378,7 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
                 replanners=replanners, options=FlyOptions(
                     rate_hz=args.rate, replan=not args.no_replan, takeoff_height_m=args.takeoff_height,
                     threshold_sigmas=args.threshold_sigmas, position_timeout_s=args.estimate_timeout,
+                    replan_threshold_m=args.replan_threshold,
                 ),
                 on_mission_start=schedule_faults,
             )
