@@ -713,7 +713,8 @@ class MissionExecutor:
         assert self._streamer is not None
         self._streamer.mission_start_s = self._t0
         for r in self.runs.values():
-            r.commanded_s = max(r.commanded_s, self.clock.now())
+            with r.lock:
+                r.commanded_s = max(r.commanded_s, self.clock.now())
             r.transition(VehicleState.MISSION, "mission starts")
         if self.on_mission_start is not None:
             self.on_mission_start(self._t0)
@@ -820,13 +821,15 @@ class MissionExecutor:
                         return False
                     self.safe_event(f"{name}: {what}: trying again ({attempt + 1} of {tries})", "WARN")
                     self.clock.sleep_until(self.clock.now() + opts.command_retry_s)
-                r.commanded_s = self.clock.now()
+                with r.lock:
+                    r.commanded_s = self.clock.now()
             self.event(f"{name}: taking off to {climb:.1f} m above the ground")
         if not self._wait_heights():
             return False
         for r in self.runs.values():
             r.force_reference(r.plan_trajectory)  # the plan's first sample until the mission starts: the transit
-            r.send_targets = True
+            with r.lock:
+                r.send_targets = True
         return self._wait_settled()
 
     def _wait_heights(self) -> bool:
@@ -1002,7 +1005,8 @@ class MissionExecutor:
         if not r.try_transition(VehicleState.REPLANNING, "deviation" if deviating else ("asked" if asked else "retry"),
                                 only_from=[VehicleState.MISSION, VehicleState.HOLDING]):
             return
-        why, r.replan_requested = r.replan_requested, ""
+        with r.lock:
+            why, r.replan_requested = r.replan_requested, ""
         job = self._job(r, t_sample, received_s, pos, vel)
         r.note_replan_started(t_sample)
         if asked:
@@ -1059,7 +1063,8 @@ class MissionExecutor:
         if not self.options.replan or run.name not in self.replanners:
             self._hold_in_place(run, f"{why}, and it cannot replan")
             return
-        run.replan_requested = why
+        with run.lock:
+            run.replan_requested = why
 
     def _hold_in_place(self, r: _VehicleRun, why: str) -> None:
         """``r`` holds (it cannot replan around what blocks it); on a worker when there is one."""
@@ -1088,7 +1093,8 @@ class MissionExecutor:
             for name, r in self.runs.items():
                 snap = r.link.telemetry()
                 if snap.local_position is None or snap.age_s("local_position") > opts.link_timeout_s:
-                    r.lost = True
+                    with r.lock:
+                        r.lost = True
                     self.safe_event(
                         f"{name}: link lost (no position for {opts.link_timeout_s:g} s); its own failsafe acts "
                         f"(hold, then land); the others are landed from here",
@@ -1115,9 +1121,10 @@ class MissionExecutor:
 
     def _telemetry_inconsistent(self, r: _VehicleRun, reason: str) -> None:
         """Alarm; the autopilot holds ``r`` (HOLD/BRAKE), the fleet keeps clear of where it was last trusted."""
-        r.autopilot_hold = True
-        r.alarmed = True
-        r.send_targets = False  # never steered towards a telemetry point
+        with r.lock:
+            r.autopilot_hold = True
+            r.alarmed = True
+            r.send_targets = False  # never steered towards a telemetry point
         with r.lock:
             trusted = r.trusted
         t_now = self.mission_time()

@@ -191,7 +191,8 @@ def land_vehicle(
                 if ok:
                     accepted_s = clock.now()
                     land_name = how
-                    m.send_targets = False  # the autopilot lands it; no more position targets
+                    with m.lock:
+                        m.send_targets = False  # the autopilot lands it; no more position targets
         if _on_ground(m, policy, start) and fresh_status and st is not None and st.value.armed:
             if on_ground_since is None:
                 on_ground_since = now

@@ -395,3 +395,36 @@ def test_a_splice_sampled_a_rounding_before_the_switch_has_no_acceleration_spike
         smp = spliced.sample(4.7 - dt)
         assert max(abs(a) for a in smp.acceleration_enu_mps2) < 10.0, (dt, smp.acceleration_enu_mps2)
         assert np.allclose(smp.position_enu_m, (2.5, 0.5, 1.0), atol=1e-5)
+
+
+# ---------------------------------------------------------------------------- the verdict
+def test_the_verdict_credits_no_task_across_a_telemetry_gap_and_needs_confirmed_landings() -> None:
+    from planning.verdict import FlownTrack, flight_verdict
+
+    sc = _SCENARIO
+    dt = sc.timing.dt_s
+    t = np.arange(0.0, sc.timing.horizon_s + 1e-9, dt / 2)
+    # uav1 sits in T1 from t = 3 to 6 s (the task needs 1 s), else beside it; uav2 far away.
+    inside = (t >= 3.0) & (t <= 6.0)
+    p1 = np.where(inside[:, None], np.array([1.5, 1.5, 1.5]), np.array([3.0, 1.5, 1.5]))
+    p2 = np.tile([8.0, 8.0, 1.5], (t.shape[0], 1))
+
+    def track(name: str, pos: np.ndarray, keep: np.ndarray) -> FlownTrack:
+        return FlownTrack(name, t[keep], pos[keep], np.zeros((int(keep.sum()), 3)), np.zeros(int(keep.sum())))
+
+    every = np.ones(t.shape[0], dtype=bool)
+    ref = {"uav1": _line(0, 10, (3, 1.5, 1.5), (3, 1.5, 1.5)), "uav2": _line(0, 10, (8, 8, 1.5), (8, 8, 1.5))}
+    full = flight_verdict(sc, {"uav1": track("uav1", p1, every), "uav2": track("uav2", p2, every)}, ref)
+    assert full.requirements["target:T1"] > 0
+    assert next(c for c in full.tasks if c.task == "target:T1").vehicle == "uav1"
+    # Telemetry every 0.9 s inside the task window only: interpolation would "stay in" the box.
+    sparse = every & ~(inside & (np.round(t / 0.05) % 18 != 0))
+    gapped = flight_verdict(sc, {"uav1": track("uav1", p1, sparse), "uav2": track("uav2", p2, every)}, ref)
+    assert gapped.telemetry_gaps["uav1"]
+    assert not gapped.requirements["target:T1"] > 0
+    assert next(c for c in gapped.tasks if c.task == "target:T1").vehicle is None
+    # The same good flight with one landing not confirmed is never SATISFIED.
+    ok = {"uav1": track("uav1", p1, every), "uav2": track("uav2", p2, every)}
+    assert flight_verdict(sc, ok, ref, landings={"uav1": True, "uav2": True}).satisfied == full.satisfied
+    bad = flight_verdict(sc, ok, ref, landings={"uav1": True, "uav2": False})
+    assert not bad.satisfied and bad.landing_unconfirmed == ("uav2",) and bad.status == "VIOLATED"
