@@ -428,3 +428,81 @@ def test_the_verdict_credits_no_task_across_a_telemetry_gap_and_needs_confirmed_
     assert flight_verdict(sc, ok, ref, landings={"uav1": True, "uav2": True}).satisfied == full.satisfied
     bad = flight_verdict(sc, ok, ref, landings={"uav1": True, "uav2": False})
     assert not bad.satisfied and bad.landing_unconfirmed == ("uav2",) and bad.status == "VIOLATED"
+
+
+# ---------------------------------------------------------------------------- confirmed landing
+class _LandingLink:
+    """A vehicle that lands on LAND; its disarm is refused ``refuse_disarm`` times."""
+
+    def __init__(self, clock: ManualClock, refuse_disarm: int, land_ok: bool = True) -> None:
+        from mavlink_bridge.telemetry import LandedState, LocalPosition
+
+        self.clock, self.refuse_disarm, self.land_ok = clock, refuse_disarm, land_ok
+        self.mode, self.armed, self.landed = "OFFBOARD", True, LandedState.IN_AIR
+        self.disarms = 0
+        self._local = LocalPosition
+        self._states = LandedState
+
+    def telemetry(self) -> TelemetrySnapshot:
+        now = self.clock.now()
+        if self.mode == "AUTO.LAND":
+            self.landed = self._states.ON_GROUND
+        status = Stamped(VehicleStatus(Autopilot.PX4, 2, self.armed, 129 if self.armed else 1, 0, self.mode, 4), now)
+        z = 0.0 if self.landed is self._states.ON_GROUND else -2.0
+        lp = Stamped(self._local(0, (0.0, 0.0, z), (0.0, 0.0, 0.0)), now)
+        return TelemetrySnapshot(now, status, lp, None, None, None, Stamped(self.landed, now))
+
+    def set_mode(self, mode: Any) -> CommandResult:
+        from mavlink_bridge.modes import FlightMode
+
+        self.clock.advance(0.05)
+        if mode is FlightMode.LAND and self.land_ok:
+            self.mode = "AUTO.LAND"
+            return CommandResult(176, CommandStatus.ACCEPTED, 1, 0.05)
+        return CommandResult(176, CommandStatus.DENIED, 1, 0.05)
+
+    def land(self) -> CommandResult:
+        self.clock.advance(0.05)
+        return CommandResult(21, CommandStatus.DENIED, 1, 0.05)
+
+    def disarm(self) -> CommandResult:
+        self.clock.advance(0.05)
+        self.disarms += 1
+        if self.disarms <= self.refuse_disarm:
+            return CommandResult(400, CommandStatus.DENIED, 1, 0.05)
+        self.armed = False
+        return CommandResult(400, CommandStatus.ACCEPTED, 1, 0.05)
+
+
+def _land(link: _LandingLink, clock: ManualClock, timeout_s: float = 20.0) -> tuple[Any, list[str]]:
+    from gcs.failsafe import LandingPolicy, land_vehicle
+    from mavlink_bridge.frames import VehicleFrame
+
+    events: list[str] = []
+    m = VehicleMachine("uav1", link, VehicleFrame((0.0, 0.0, 0.0)), _line(0, 1, (0, 0, 0), (1, 0, 0)))  # type: ignore[arg-type]
+    rep = land_vehicle(m, clock, LandingPolicy(timeout_s=timeout_s), lambda text, level: events.append(text))
+    return rep, events
+
+
+def test_a_refused_disarm_is_not_ignored_and_the_landing_is_not_confirmed() -> None:
+    clock = ManualClock(100.0)
+    rep, events = _land(_LandingLink(clock, refuse_disarm=1000), clock)
+    assert not rep.confirmed and "disarm refused" in rep.detail
+    assert any("disarm was refused" in e for e in events)
+    assert "NOT confirmed landed and disarmed" in rep.describe() and "mode AUTO.LAND" in rep.describe()
+
+
+def test_a_disarm_refused_once_is_retried_until_confirmed() -> None:
+    clock = ManualClock(100.0)
+    link = _LandingLink(clock, refuse_disarm=1)
+    rep, events = _land(link, clock)
+    assert rep.confirmed and link.disarms == 2 and not link.armed
+    assert rep.describe().startswith("uav1: landed and disarmed at (0.00, 0.00, 0.00) m")
+
+
+def test_land_refused_falls_back_and_times_out_naming_where_and_the_mode() -> None:
+    clock = ManualClock(100.0)
+    rep, events = _land(_LandingLink(clock, refuse_disarm=0, land_ok=False), clock, timeout_s=20.0)
+    assert not rep.confirmed and "LAND never accepted" in rep.detail
+    assert any("NAV_LAND" in e and "RTL" in e for e in events), events  # the fallbacks were tried
+    assert "at (0.00, 0.00, 2.00) m, mode OFFBOARD, armed" in rep.describe()
