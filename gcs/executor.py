@@ -931,7 +931,7 @@ class MissionExecutor:
                 enu = geodetic_to_enu(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, self.scenario.origin)
             except (ValueError, OverflowError):
                 return
-            r.gate.note_global(self.clock.now(), np.asarray(enu, dtype=float))
+            r.gate.note_global(int(msg.time_boot_ms) / 1000.0, np.asarray(enu, dtype=float))
 
     def _on_heartbeat(self, r: _VehicleRun, msg: Any) -> None:
         ap = autopilot_from_heartbeat(int(getattr(msg, "autopilot", 0)))
@@ -956,7 +956,7 @@ class MissionExecutor:
             return
         r.last_sample_s = lp.received_s
         pos, vel = lp.value.to_scenario(r.frame)
-        check = r.gate.check(lp.received_s, pos, vel)
+        check = r.gate.check(lp.value.time_boot_ms / 1000.0, pos, vel, received_s=lp.received_s)
         if self._t0 is None:
             return
         t_sample = lp.received_s - self._t0

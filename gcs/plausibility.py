@@ -36,6 +36,9 @@ class PlausibilityLimits:
         speed_noise_mps: velocity noise allowed [m/s].
         global_tolerance_m: largest local-vs-global position disagreement [m].
         recover_s: consistent samples needed for this long before trusting again [s].
+        stall_s: how much longer than their arrival spacing two samples may be apart by
+            the vehicle's own timestamps [s]: the receive thread may stall and then read a
+            burst of queued samples, but a sample cannot claim more time than that.
     """
 
     max_accel_mps2: float = 30.0
@@ -44,6 +47,7 @@ class PlausibilityLimits:
     speed_noise_mps: float = 0.5
     global_tolerance_m: float = 1.0
     recover_s: float = 1.0
+    stall_s: float = 0.25
 
     @classmethod
     def for_vehicle(cls, replan_max_acceleration_mps2: tuple[float, float, float],
@@ -75,7 +79,11 @@ _OK = SampleCheck(True)
 class TelemetryGate:
     """Per-vehicle plausibility state (thread-safe: fed by the link's receive thread).
 
-    Times are mission (or clock) seconds on one time base; positions [m] and
+    Each sample carries two times: the vehicle's own (``time_boot_ms``), which
+    spaces samples as they were measured, and its arrival on the ground
+    station's clock. The spacing used is the vehicle's, capped at the arrival
+    spacing plus ``stall_s`` (a burst read after a stall of the receive thread
+    is not a jump; a forged timestamp cannot buy time). Positions [m] and
     velocities [m/s] in scenario ENU.
     """
 
@@ -83,8 +91,9 @@ class TelemetryGate:
         self.vehicle = vehicle
         self.limits = limits
         self._lock = threading.Lock()
-        self._trusted: tuple[float, np.ndarray, np.ndarray] | None = None
-        self._prev: tuple[float, np.ndarray, np.ndarray] | None = None
+        #: (vehicle time [s], arrival [s], position, velocity).
+        self._trusted: tuple[float, float, np.ndarray, np.ndarray] | None = None
+        self._prev: tuple[float, float, np.ndarray, np.ndarray] | None = None
         self._global: tuple[float, np.ndarray] | None = None
         #: Since when the samples are consistent again while untrusted (None: trusted, or still jumping).
         self._consistent_since: float | None = None
@@ -94,41 +103,51 @@ class TelemetryGate:
 
     @property
     def untrusted_since(self) -> float | None:
-        """When the current untrusted spell began (None while trusted)."""
+        """Arrival time of the first sample of the current untrusted spell (None while trusted)."""
         return self._untrusted_since
 
     @property
     def last_trusted(self) -> tuple[float, np.ndarray, np.ndarray] | None:
-        """(time [s], position [m], velocity [m/s]) of the last trusted sample."""
-        return self._trusted
+        """(vehicle time [s], position [m], velocity [m/s]) of the last trusted sample."""
+        if self._trusted is None:
+            return None
+        t, _recv, p, v = self._trusted
+        return t, p, v
 
     def note_global(self, t_s: float, pos_enu_m: np.ndarray) -> None:
-        """A GLOBAL_POSITION_INT converted to scenario ENU [m], received at ``t_s``."""
+        """A GLOBAL_POSITION_INT converted to scenario ENU [m], at vehicle time ``t_s`` (its time_boot_ms)."""
         p = np.asarray(pos_enu_m, dtype=float)
         if np.all(np.isfinite(p)):
             with self._lock:
                 self._global = (t_s, p)
 
-    def check(self, t_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> SampleCheck:
-        """Judge one LOCAL_POSITION_NED sample (already in scenario ENU)."""
+    def check(self, t_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
+              received_s: float | None = None) -> SampleCheck:
+        """Judge one LOCAL_POSITION_NED sample (already in scenario ENU).
+
+        Args:
+            t_s: the vehicle's time of the sample [s] (time_boot_ms / 1000).
+            received_s: when it arrived [s, ground-station clock]; ``t_s`` when not given.
+        """
         pos = np.asarray(pos_enu_m, dtype=float)
         vel = np.asarray(vel_enu_mps, dtype=float)
+        recv = t_s if received_s is None else received_s
         with self._lock:
-            verdict = self._judge(t_s, pos, vel)
+            verdict = self._judge(t_s, recv, pos, vel)
             if verdict.trusted:
-                self._trusted = (t_s, pos, vel)
+                self._trusted = (t_s, recv, pos, vel)
                 self._untrusted_since = None
             else:
                 self.rejected += 1
                 self.last_reason = verdict.reason
                 if self._untrusted_since is None:
-                    self._untrusted_since = t_s
+                    self._untrusted_since = recv
             if np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)):
-                self._prev = (t_s, pos, vel)
+                self._prev = (t_s, recv, pos, vel)
             return verdict
 
     # ------------------------------------------------------------------ internals
-    def _judge(self, t: float, pos: np.ndarray, vel: np.ndarray) -> SampleCheck:
+    def _judge(self, t: float, recv: float, pos: np.ndarray, vel: np.ndarray) -> SampleCheck:
         lim = self.limits
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and math.isfinite(t)):
             self._consistent_since = None
@@ -139,7 +158,7 @@ class TelemetryGate:
             return SampleCheck(False, f"speed {speed:.1f} m/s above the possible {lim.max_speed_mps:.1f} m/s")
         global_problem = self._global_problem(t, pos, vel)
         if self._untrusted_since is None and self._trusted is not None:
-            why = _jump(self._trusted, t, pos, vel, lim) or global_problem
+            why = _jump(self._trusted, t, recv, pos, vel, lim) or global_problem
             if why:
                 self._consistent_since = None
                 return SampleCheck(False, why)
@@ -149,14 +168,15 @@ class TelemetryGate:
                 return SampleCheck(False, global_problem)
             return _OK
         # Untrusted: consistent with the previous sample and the global position for recover_s?
-        why = (_jump(self._prev, t, pos, vel, lim) if self._prev is not None else "") or global_problem
+        why = (_jump(self._prev, t, recv, pos, vel, lim) if self._prev is not None else "") or global_problem
         if why:
             self._consistent_since = None
             return SampleCheck(False, why)
         if self._consistent_since is None:
-            self._consistent_since = t
-        if t - self._consistent_since < lim.recover_s:
-            return SampleCheck(False, f"recovering: consistent for {t - self._consistent_since:.2f} of {lim.recover_s:g} s")
+            self._consistent_since = recv
+        if recv - self._consistent_since < lim.recover_s:
+            return SampleCheck(False, f"recovering: consistent for {recv - self._consistent_since:.2f} of "
+                                      f"{lim.recover_s:g} s")
         self._consistent_since = None
         return _OK
 
@@ -171,11 +191,11 @@ class TelemetryGate:
         return ""
 
 
-def _jump(ref: tuple[float, np.ndarray, np.ndarray], t: float, pos: np.ndarray, vel: np.ndarray,
-          lim: PlausibilityLimits) -> str:
-    """Why (pos, vel) at ``t`` cannot follow ``ref`` ('' when it can)."""
-    t0, p0, v0 = ref
-    dt = max(t - t0, 0.0)
+def _jump(ref: tuple[float, float, np.ndarray, np.ndarray], t: float, recv: float, pos: np.ndarray,
+          vel: np.ndarray, lim: PlausibilityLimits) -> str:
+    """Why (pos, vel) at vehicle time ``t``, arrived at ``recv``, cannot follow ``ref`` ('' when it can)."""
+    t0, r0, p0, v0 = ref
+    dt = min(max(t - t0, 0.0), max(recv - r0, 0.0) + lim.stall_s)
     predicted = p0 + 0.5 * (v0 + vel) * dt  # trapezoid: position agrees with the velocities reported
     allowed = lim.noise_m + 0.5 * lim.max_accel_mps2 * dt * dt
     d = float(np.linalg.norm(pos - predicted))

@@ -136,10 +136,27 @@ def test_gate_rejects_non_finite_samples_and_keeps_the_last_trusted_state() -> N
     g = _gate()
     t = _fly_straight(g, 0.0, 30, np.zeros(3), np.array([1.0, 0, 0]))
     last = g.last_trusted
+    assert last is not None
     for bad in ([math.nan, 0, 0], [0, math.inf, 0]):
         res = g.check(t + 0.03, np.asarray(bad, dtype=float), np.zeros(3))
         assert not res.trusted and "non-finite" in res.reason
-    assert g.last_trusted is last
+    now = g.last_trusted
+    assert now is not None and now[0] == last[0] and np.array_equal(now[1], last[1])
+
+
+def test_a_burst_after_a_receive_stall_is_no_jump_but_a_forged_timestamp_buys_no_time() -> None:
+    g = _gate()
+    v = np.array([1.0, 0, 0])
+    t = _fly_straight(g, 0.0, 30, np.zeros(3), v)
+    # The receive thread stalled 0.3 s: ten queued samples arrive within 1 ms, spaced 1/30 s by the vehicle.
+    recv = t + 0.3
+    for k in range(1, 11):
+        tk = t + k / 30
+        assert g.check(tk, v * tk, v, received_s=recv + k * 1e-4).trusted, g.last_reason
+    # A sample claiming to be 10 s later (arriving now) may not jump 10 s worth of flight.
+    t_last = t + 10 / 30
+    far = g.check(t_last + 10.0, v * t_last + np.array([0.0, 20.0, 0.0]), v, received_s=recv + 0.01)
+    assert not far.trusted and "position jumped" in far.reason
 
 
 def test_gate_rejects_a_jump_beyond_what_the_vehicle_could_fly() -> None:
