@@ -1246,20 +1246,25 @@ class MissionExecutor:
         pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(self.runs)), thread_name_prefix="landing")
         futures = {name: pool.submit(land_vehicle, r, self.clock, policy, self.safe_event, self._landing_stop)
                    for name, r in self.runs.items()}
+        pending = dict(futures)
         try:
-            while not all(fut.done() for fut in futures.values()):
+            while pending:
+                for name, fut in list(pending.items()):
+                    if not fut.done():
+                        continue
+                    del pending[name]
+                    try:
+                        report = fut.result(timeout=0)
+                    except Exception as exc:  # noqa: BLE001 - a supervisor bug is an unconfirmed landing, said so
+                        report = LandingReport(name, False, None, "", None,
+                                               f"landing supervisor failed: {type(exc).__name__}: {exc}")
+                    self._landing_done(report)  # as each one ends, not all at the end
                 self._refresh_console()
-                self.clock.sleep_until(self.clock.now() + 0.1)
+                if pending:
+                    self.clock.sleep_until(self.clock.now() + 0.1)
         finally:
             self._landing_stop.set()
             pool.shutdown(wait=False)
-        for name, fut in futures.items():
-            try:
-                report = fut.result(timeout=0)
-            except Exception as exc:  # noqa: BLE001 - a supervisor bug is an unconfirmed landing, said so
-                r = self.runs[name]
-                report = LandingReport(name, False, None, "", None, f"landing supervisor failed: {type(exc).__name__}: {exc}")
-            self._landing_done(report)
         self._stop_streaming()
         bad = [rep for rep in self.landing_reports.values() if not rep.confirmed]
         if not bad:
