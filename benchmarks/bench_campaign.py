@@ -19,7 +19,9 @@ armed state and height at the end), not from the flight log:
   position inside an obstacle (or outside the workspace) while airborne;
 - ``not_landed``: armed or off the ground at the end;
 - ``self_aborts``: the ground station ended the flight early (check failed,
-  take-off failed, internal error, or a link loss the faults cannot explain);
+  take-off failed, internal error, link lost) when the faults do not explain
+  it (a blackout longer than the link timeout explains a link loss; one of
+  at least 0.8 s explains a vehicle leaving OFFBOARD for its own failsafe);
 - ``unconfirmed``: the ground station could not confirm a landing that the
   truth shows happened (its bookkeeping, not the vehicle);
 - ``crashes``: an exception escaped; ``hangs``: a flight over its wall-time bound.
@@ -58,6 +60,9 @@ from tests.fly_support import Flown, Mission, fly, mission  # noqa: E402
 
 #: Wall-time bound of one flight [s] (a flight over it is a hang).
 FLIGHT_BOUND_S = 180.0
+#: A blackout at least this long [s] may trip the simulated PX4's offboard-loss failsafe
+#: (COM_OF_LOSS_T 1 s, less the setpoints packet loss takes before and after it).
+OFFBOARD_LOSS_S = 0.8
 
 
 @dataclass(frozen=True)
@@ -140,9 +145,14 @@ def judge(f: Flown, m: Mission, faults: Faults, seed: int, cls: str, wall: float
             clear = min(clear, float(min(box_clearance(p, box) for p in air[:: 2])))
     safety_lost = sep < sc.safety.min_separation_m or clear < 0.0 or ws_margin < 0.0
     truly_landed = all(not f.armed_at_end[v] and f.final_z[v] < 0.1 for v in names)
-    explained = faults.blackout is not None and faults.blackout[2] >= FlyOptions().link_timeout_s
-    self_abort = f.outcome.end in (FlightEnd.CHECK_FAILED, FlightEnd.TAKEOFF_FAILED, FlightEnd.ERROR) or (
-        f.outcome.end is FlightEnd.LINK_LOST and not explained)
+    # A blackout explains a link loss when it outlasts the link timeout, and a vehicle leaving
+    # OFFBOARD for its own failsafe when it outlasts most of PX4's COM_OF_LOSS_T (1 s in the simulator).
+    blackout = faults.blackout[2] if faults.blackout is not None else 0.0
+    msg = f.outcome.message
+    explained = (f.outcome.end is FlightEnd.LINK_LOST and blackout >= FlyOptions().link_timeout_s - 0.1) or (
+        f.outcome.end is FlightEnd.CHECK_FAILED and blackout >= OFFBOARD_LOSS_S and "left" in msg)
+    self_abort = f.outcome.end in (FlightEnd.CHECK_FAILED, FlightEnd.TAKEOFF_FAILED, FlightEnd.ERROR,
+                                   FlightEnd.LINK_LOST) and not explained
     unconfirmed = bool(f.outcome.unconfirmed_landings()) and truly_landed
     held = any("holds at" in t for _, _, t in f.data.events)
     return Judged(
@@ -193,6 +203,7 @@ def summary(rows: list[Judged]) -> dict[str, Any]:
         "separation_lost": sum(r.min_separation_m < 1.0 for r in rows),
         "not_landed": sum(r.not_landed for r in rows),
         "self_aborts": sum(r.self_abort for r in rows),
+        "aborts_caused_by_the_fault": sum(r.end not in ("completed", "crash", "hang") and not r.self_abort for r in rows),
         "unconfirmed_but_landed": sum(r.unconfirmed for r in rows),
         "crashes": sum(r.end == "crash" for r in rows),
         "hangs": sum(r.end == "hang" for r in rows),

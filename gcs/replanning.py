@@ -129,12 +129,8 @@ class ReplanCoordinator:
                 self.hold(r, f"replan handling failed: {type(exc).__name__}")
             except Exception:
                 log.exception("holding after a failed replan failed")
-        finally:
-            with r.lock:
-                r.pending = None
-            if r.in_states(VehicleState.REPLANNING):  # whatever happened, never stuck replanning
-                r.try_transition(VehicleState.HOLDING, "replan ended without a swap",
-                                 only_from=[VehicleState.REPLANNING])
+        # No cleanup of the state here: once this job swapped (MISSION) the receive thread
+        # may already have started the next replan (REPLANNING again), which is not ours.
 
     def _run(self, r: VehicleMachine, job: _Job) -> None:
         f = self.fleet
@@ -202,7 +198,7 @@ class ReplanCoordinator:
                 f.recorder.log_replan(job.t_event_s, r.name, window)
             except Exception:
                 log.exception("recording a replan failed")
-        r.note_replan_done(True, compute_s * 1000.0, None if latency is None else latency * 1000.0, None)
+        r.note_replan_done(True, compute_s * 1000.0, None if latency is None else latency * 1000.0, None, pending)
         with r.lock:
             r.hold_reason = ""
             r.hold_point_enu_m = None
@@ -231,7 +227,10 @@ class ReplanCoordinator:
             return
         with r.lock:
             trusted = r.trusted
-        if trusted is None:
+        if trusted is None:  # nothing trusted to hold at: the reference stays, never stuck replanning
+            r.try_transition(VehicleState.HOLDING, f"{why}; no trusted position to hold at",
+                             only_from=[VehicleState.REPLANNING])
+            f.safe_event(f"{r.name}: {why}; no trusted position to hold at: it keeps its reference", "ERROR")
             return
         here = np.asarray(trusted[1], dtype=float)
         point, moved = safe_hold_point(self.scenario, here)
@@ -243,6 +242,7 @@ class ReplanCoordinator:
                             mission_now_s=t_now, then=VehicleState.HOLDING, why=why)
         except SwapRefused as exc:
             f.safe_event(f"{r.name}: cannot hold ({exc.reason})", "ERROR")
+            r.try_transition(VehicleState.HOLDING, why, only_from=[VehicleState.REPLANNING])
             return
         r.note_replan_done(False, 0.0, None, t_now + 2.0 * f.options.replan_cooldown_s)
         with r.lock:

@@ -306,15 +306,18 @@ class VehicleMachine:
         with self.lock:
             self.last_replan_t = t_sample_s
 
-    def note_replan_done(self, accepted: bool, compute_ms: float, latency_ms: float | None, retry_at_s: float | None) -> None:
-        """A replan finished: counters, and when to try again if it failed."""
+    def note_replan_done(self, accepted: bool, compute_ms: float, latency_ms: float | None, retry_at_s: float | None,
+                         pending: PendingSwap | None = None) -> None:
+        """A replan finished: counters, when to try again if it failed, and its own
+        first-setpoint measurement cleared (never a later replan's)."""
         with self.lock:
             if accepted:
                 self.replans += 1
                 self.last_replan_ms = compute_ms
                 self.last_latency_ms = latency_ms
             self.retry_at_s = retry_at_s
-            self.pending = None
+            if pending is not None and self.pending is pending:
+                self.pending = None
 
 
 __all__ = [
