@@ -970,7 +970,7 @@ class MissionExecutor:
             log.exception("logging a state failed")
         r.note_sample(t_sample, pos, vel, check.trusted)
         if not check.trusted:
-            if not r.alarmed and r.gate.rejected == 1 or (r.gate.untrusted_since == lp.received_s):
+            if r.gate.untrusted_since == lp.received_s:  # once per untrusted spell
                 self.safe_event(f"{r.name}: telemetry sample rejected at t={t_sample:.2f} s ({check.reason}); "
                                 "not steering on it", "WARN")
             return
