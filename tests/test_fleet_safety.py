@@ -139,8 +139,9 @@ def test_a_forged_position_stream_does_not_steer_the_vehicle(tmp_path: Path, two
     assert "AUTO.LOITER" in f.modes["uav1"]  # held by the autopilot, not by a setpoint towards a telemetry point
     assert f.data.untrusted.get("uav1", 0) > 10
     assert f.post.verdict.untrusted_samples.get("uav1", 0) > 10
-    # No replan was computed from the forged state.
-    assert not [r for r in f.data.replans if r.vehicle == "uav1" and 2.0 <= r.t_event_s <= 4.5]
+    # Nothing was swapped in for uav1 while its telemetry was forged (no replan can start from an
+    # untrusted sample; one started just before from a real sample is discarded: the autopilot holds it).
+    assert not [r for r in f.data.replans if r.vehicle == "uav1" and r.status == "ok" and 2.0 <= r.t_event_s <= 4.5]
     # Ground truth: no obstacle entered, no separation lost, and uav1 stayed near where it was.
     sep, clear = _truth_safety(f, two)
     assert sep >= two.scenario.safety.min_separation_m and clear >= 0.0, (sep, clear)
