@@ -175,8 +175,7 @@ def test_a_replanner_exception_does_not_crash_the_flight(tmp_path: Path, single:
     broken = _BrokenReplanner()
     m = dataclasses.replace(single, replanners={"uav1": broken})  # type: ignore[dict-item]
     first = min(single.plan.vehicles["uav1"].tasks, key=lambda w: w.start_s)
-    # Strong enough to leave no doubt: (-4, 4) for 0.6 s pushed it 1.03 m against eta = 1 m.
-    f = fly(tmp_path, m, gusts=[("uav1", first.end_s + 0.1, (-5.0, 5.0, 0.0), 0.7)])
+    f = fly(tmp_path, m, gusts=[("uav1", first.end_s + 0.1, (-4.0, 4.0, 0.0), 0.6)])
     assert broken.calls > 2, "the gust should have triggered a replan"
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     assert f.data.replans and f.data.replans[0].status == "error"
