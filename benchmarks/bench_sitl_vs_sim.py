@@ -1,6 +1,6 @@
 """Real SITL next to our simulator: tracking error and replans of the same mission.
 
-Flies ``sitl_configs/scenarios/sitl_pair.yaml`` (2 vehicles) ``--runs`` times
+Flies ``sitl_configs/scenarios/sitl_pair.yaml`` (``--vehicles`` 1 or 2) ``--runs`` times
 on real SITL (ArduCopter and/or PX4 SIH, started by the project's launch
 scripts exactly as ``make sitl`` does) and the same number of times on the
 in-process simulator in the same autopilot personality, all through the real
@@ -24,6 +24,7 @@ import datetime
 import json
 import os
 import platform
+import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -88,17 +89,25 @@ def _summary(flights: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--kind", action="append", choices=["px4", "ardupilot"])
+    ap.add_argument("--vehicles", type=int, choices=[1, 2], default=2)
     args = ap.parse_args()
+    # SIGTERM unwinds like Ctrl-C, so the SITL instances are stopped on the way out.
+    signal.signal(signal.SIGTERM, _interrupt)
+    n = args.vehicles
     kinds = args.kind or ["ardupilot", "px4"]
     results: dict[str, Any] = {}
     for kind in kinds:
         tmp = Path(tempfile.mkdtemp(prefix=f"sitl_vs_sim_{kind}_"))
         # Our simulator, the same scenario and autopilot personality, real time.
-        s_path, _ = rig_scenario(kind, [1, 2], tmp)
+        s_path, _ = rig_scenario(kind, [1, 2][:n], tmp)
         plan = tmp / f"{s_path.stem}.plan.json"
         assert run_gcs(["plan", str(s_path), "-o", str(plan)], tmp / "plan.out", 300).returncode == 0
         sim_flights = []
@@ -110,7 +119,8 @@ def main() -> int:
             print(f"{kind} sim flight {k}: exit {res.returncode}, {sim_flights[-1]['status']}", flush=True)
         sitl_flights = []
         try:
-            with sitl_rig(kind, 2, tmp / "sitl") as rig:
+            (tmp / "sitl").mkdir(exist_ok=True)
+            with sitl_rig(kind, n, tmp / "sitl") as rig:
                 for k in range(args.runs):
                     code, verdict, log, _out = fly_rig(rig, f"sitl{k}", *forced_replans(kind))
                     sitl_flights.append(_flight(verdict, log, rig.plan_path))
@@ -122,7 +132,7 @@ def main() -> int:
         "benchmark": "sitl_vs_sim",
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load": os.getloadavg()},
-        "scenario": "sitl_configs/scenarios/sitl_pair.yaml (2 vehicles)",
+        "scenario": f"sitl_configs/scenarios/sitl_pair.yaml ({n} vehicle(s))",
         "runs": args.runs,
         "results": results,
     }
