@@ -44,6 +44,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``gcs`` console script."""
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv:
+        # A command may rewrite its own arguments first (fly: `--wind -2,0,0`, a value with a minus sign).
+        prepare = getattr(_available().get(argv[0]), "prepare_argv", None)
+        if prepare is not None:
+            argv = [argv[0], *prepare(argv[1:])]
     args = parser.parse_args(argv)
     try:
         code = int(args._run(args))

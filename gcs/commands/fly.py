@@ -37,14 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--speed", type=float, default=1.0, help="fly this many times faster than real time (default 1)")
     sim.add_argument("--autopilot", choices=["px4", "ardupilot"], help="simulate every vehicle as this autopilot")
     sim.add_argument("--gust", action="append", default=[], metavar="VEH:T:E,N,U:DUR",
-                     help="a gust on VEH at mission time T [s]: extra acceleration E,N,U [m/s^2] for DUR [s]")
+                     help=f"a gust on VEH at mission time T [s]: extra acceleration E,N,U [m/s^2, at most {MAX_GUST_MPS2:g}] for DUR [s]")
     sim.add_argument("--impulse", action="append", default=[], metavar="VEH:T:E,N,U",
-                     help="a sharp gust: velocity change E,N,U [m/s] on VEH at mission time T")
+                     help=f"a sharp gust: velocity change E,N,U [m/s, at most {MAX_IMPULSE_MPS:g}] on VEH at mission time T")
     sim.add_argument("--blackout", action="append", default=[], metavar="VEH:T:DUR",
                      help="no packets to or from VEH for DUR [s] from mission time T")
     sim.add_argument("--packet-loss", action="append", default=[], metavar="VEH:IN,OUT",
                      help="probability of losing each packet to (IN) and from (OUT) VEH")
-    sim.add_argument("--wind", metavar="E,N,U", help="steady wind [m/s; ENU] on every vehicle")
+    sim.add_argument("--wind", metavar="E,N,U", help=f"steady wind [m/s; ENU, at most {MAX_WIND_MPS:g}] on every vehicle (--wind -2,0,0 or --wind=-2,0,0)")
     sim.add_argument("--seed", type=int, default=0, help="seed of the simulator's random faults")
     parser.add_argument("--record", help="recording FLIGHT.rrd (default: next to the plan, PLAN-stem.flight.rrd)")
     parser.add_argument("--no-record", action="store_true", help="no rerun recording (the flight log is always kept)")
@@ -63,26 +63,68 @@ class _Fault:
     duration_s: float = 0.0
 
 
+MAX_GUST_MPS2 = 50.0
+"""Largest gust acceleration magnitude accepted [m/s^2] (5 g: beyond any multirotor's authority)."""
+MAX_IMPULSE_MPS = 30.0
+"""Largest velocity impulse magnitude accepted [m/s]."""
+MAX_WIND_MPS = 30.0
+"""Largest steady wind speed accepted [m/s] (a storm; multirotors are rated for about 10-15)."""
+MAX_FAULT_DURATION_S = 3600.0
+"""Longest gust or blackout accepted [s]."""
+
+_FAULT_OPTIONS = ("--gust", "--impulse", "--blackout", "--packet-loss", "--wind")
+
+
+def prepare_argv(argv: list[str]) -> list[str]:
+    """Join a fault option with a value that starts with a minus sign (``--wind -2,0,0``).
+
+    argparse takes ``-2,0,0`` for an option name and refuses ``--wind -2,0,0``
+    ("expected one argument"); as ``--wind=-2,0,0`` it is a value.
+    """
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        nxt = argv[i + 1] if i + 1 < len(argv) else ""
+        if arg in _FAULT_OPTIONS and len(nxt) > 1 and nxt[0] == "-" and (nxt[1].isdigit() or nxt[1] == "."):
+            out.append(f"{arg}={nxt}")
+            i += 2
+            continue
+        out.append(arg)
+        i += 1
+    return out
+
+
 def _float(text: str, what: str) -> float:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise ValueError(f"{what}: expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{what}: expected a finite number, got {text!r}")
+    return value
 
 
-def _vec3(text: str, what: str) -> tuple[float, float, float]:
+def _vec3(text: str, what: str, max_norm: float | None = None, unit: str = "") -> tuple[float, float, float]:
     parts = text.split(",")
     if len(parts) != 3:
         raise ValueError(f"{what}: expected three numbers E,N,U, got {text!r}")
     vals = tuple(_float(p, what) for p in parts)
-    if not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"{what}: values must be finite, got {text!r}")
-    return (vals[0], vals[1], vals[2])
+    vec = (vals[0], vals[1], vals[2])
+    if max_norm is not None and math.hypot(*vec) > max_norm:
+        raise ValueError(f"{what}: magnitude {math.hypot(*vec):.3g} {unit} is above the accepted {max_norm:g} {unit}, got {text!r}")
+    return vec
+
+
+def parse_wind(text: str) -> tuple[float, float, float]:
+    """``--wind E,N,U`` [m/s; ENU], finite and at most :data:`MAX_WIND_MPS`; ValueError naming the option."""
+    return _vec3(text, "--wind", MAX_WIND_MPS, "m/s")
 
 
 def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
-    """The fault options as data; ValueError naming the bad option."""
+    """The fault options as data, range-checked; ValueError naming the bad option."""
     names = set(scenario.vehicle_names)
+    horizon = scenario.timing.horizon_s
     out: list[_Fault] = []
 
     def vehicle(v: str, opt: str) -> str:
@@ -90,21 +132,36 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
             raise ValueError(f"{opt}: no vehicle {v!r} in the scenario (vehicles: {', '.join(scenario.vehicle_names)})")
         return v
 
+    def when(text: str, opt: str) -> float:
+        t = _float(text, f"{opt} T")
+        if not 0 <= t < horizon:
+            raise ValueError(f"{opt} T: mission time {t:g} s is not in [0, {horizon:g}) s (the mission's horizon); it would never happen")
+        return t
+
+    def duration(text: str, opt: str, most: float) -> float:
+        d = _float(text, f"{opt} DUR")
+        if not 0 < d <= most:
+            raise ValueError(f"{opt} DUR: {d:g} s is not in (0, {most:g}] s")
+        return d
+
     for g in args.gust:
         p = g.split(":")
         if len(p) != 4:
             raise ValueError(f"--gust {g!r}: expected VEH:T:E,N,U:DUR")
-        out.append(_Fault("gust", vehicle(p[0], "--gust"), _float(p[1], "--gust T"), _vec3(p[2], "--gust"), _float(p[3], "--gust DUR")))
+        out.append(_Fault("gust", vehicle(p[0], "--gust"), when(p[1], "--gust"),
+                          _vec3(p[2], "--gust E,N,U", MAX_GUST_MPS2, "m/s^2"), duration(p[3], "--gust", MAX_FAULT_DURATION_S)))
     for g in args.impulse:
         p = g.split(":")
         if len(p) != 3:
             raise ValueError(f"--impulse {g!r}: expected VEH:T:E,N,U")
-        out.append(_Fault("impulse", vehicle(p[0], "--impulse"), _float(p[1], "--impulse T"), _vec3(p[2], "--impulse")))
+        out.append(_Fault("impulse", vehicle(p[0], "--impulse"), when(p[1], "--impulse"),
+                          _vec3(p[2], "--impulse E,N,U", MAX_IMPULSE_MPS, "m/s")))
     for b in args.blackout:
         p = b.split(":")
         if len(p) != 3:
             raise ValueError(f"--blackout {b!r}: expected VEH:T:DUR")
-        out.append(_Fault("blackout", vehicle(p[0], "--blackout"), _float(p[1], "--blackout T"), duration_s=_float(p[2], "--blackout DUR")))
+        out.append(_Fault("blackout", vehicle(p[0], "--blackout"), when(p[1], "--blackout"),
+                          duration_s=duration(p[2], "--blackout", MAX_FAULT_DURATION_S)))
     for pl in args.packet_loss:
         p = pl.split(":")
         if len(p) != 2 or len(p[1].split(",")) != 2:
@@ -113,14 +170,6 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
         if not (0 <= i <= 1 and 0 <= o <= 1):
             raise ValueError(f"--packet-loss {pl!r}: probabilities must be in [0, 1]")
         out.append(_Fault("loss", vehicle(p[0], "--packet-loss"), 0.0, (i, o, 0.0)))
-    for f in out:
-        if not (math.isfinite(f.t_s) and f.t_s >= 0 and math.isfinite(f.duration_s) and f.duration_s >= 0):
-            raise ValueError(f"--{f.kind}: time and duration must be finite and >= 0")
-        if f.kind != "loss" and f.t_s >= scenario.timing.horizon_s:
-            raise ValueError(
-                f"--{f.kind} {f.vehicle}: mission time {f.t_s:g} s is not before the end of the mission "
-                f"({scenario.timing.horizon_s:g} s); it would never happen"
-            )
     return out
 
 
@@ -148,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         faults = parse_faults(args, scenario)
         if args.wind:
-            wind = _vec3(args.wind, "--wind")
+            wind = parse_wind(args.wind)
     except ValueError as exc:
         print(f"gcs fly: {exc}", file=sys.stderr)
         return 2

@@ -14,6 +14,8 @@ our own GCS.
 
 from __future__ import annotations
 
+import logging
+import math
 import socket
 import threading
 from collections.abc import Sequence
@@ -30,6 +32,8 @@ from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.node import VehicleNode, VehicleSpec
 from mavlink_bridge.sim.vehicle import Limits
 from planning.scenario import Autopilot, Origin, Scenario
+
+log = logging.getLogger(__name__)
 
 DEFAULT_ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
 """Used when a scenario has no origin (PX4 SITL's default home, Zurich)."""
@@ -51,6 +55,22 @@ class Endpoint:
     system_id: int
     local_port: int
     remote_ports: tuple[int, ...]
+
+
+def _finite_vec3(values: Sequence[float], what: str) -> tuple[float, float, float]:
+    """Three finite floats, or ValueError naming ``what``."""
+    vec = tuple(float(x) for x in values)
+    if len(vec) != 3 or not all(math.isfinite(x) for x in vec):
+        raise ValueError(f"{what} must be three finite numbers, got {tuple(values)!r}")
+    return (vec[0], vec[1], vec[2])
+
+
+def _finite_time(value: float, what: str) -> float:
+    """A finite, non-negative time [s], or ValueError naming ``what``."""
+    v = float(value)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{what} must be a finite time >= 0 s, got {value!r}")
+    return v
 
 
 def specs_from_scenario(scenario: Scenario, autopilot: Autopilot | None = None) -> list[VehicleSpec]:
@@ -207,7 +227,12 @@ class SimFleet:
         while not self._stop.is_set():
             deadline += self.physics_dt_s
             self.clock.sleep_until(deadline)
-            self.tick()
+            try:
+                self.tick()
+            except OSError as exc:  # sockets closed under us by stop(): end quietly
+                if self._stop.is_set():
+                    return
+                log.warning("sim fleet: tick failed: %s", exc)
 
     # ----------------------------------------------------------------- stepping
     def tick(self) -> None:
@@ -217,8 +242,14 @@ class SimFleet:
             dt = 0.0 if self._last_tick_s is None else now - self._last_tick_s
             self._last_tick_s = now
             for n in self.nodes:
-                n.poll(now)
-                n.step(now, dt)
+                try:
+                    n.poll(now)
+                    n.step(now, dt)
+                except Exception as exc:  # noqa: BLE001 - one vehicle's fault must not stop the fleet
+                    n.counters["step_errors"] += 1
+                    if n.counters["step_errors"] == 1:
+                        log.error("sim vehicle %s: step failed (%s: %s); the fleet keeps running",
+                                  n.spec.name, type(exc).__name__, exc)
             self.ticks += 1
 
     def step(self, duration_s: float) -> None:
@@ -291,24 +322,27 @@ class SimFleet:
         self, vehicle: VehicleRef | None, acc_ned_mps2: Sequence[float], duration_s: float, start_in_s: float = 0.0
     ) -> None:
         """A force gust: extra acceleration [m/s^2; NED] for ``duration_s`` [s], ``start_in_s`` from now."""
+        acc = _finite_vec3(acc_ned_mps2, "gust acceleration")
+        duration_s = _finite_time(duration_s, "gust duration")
+        start_in_s = _finite_time(start_in_s, "gust start")
         with self._lock:
             t0 = self.clock.now() + start_in_s
-            acc = (float(acc_ned_mps2[0]), float(acc_ned_mps2[1]), float(acc_ned_mps2[2]))
             for n in self._faulted(vehicle):
                 n.faults.gusts.append(Gust(t0, duration_s, acc))
 
     def velocity_impulse(self, vehicle: VehicleRef | None, dv_ned_mps: Sequence[float], start_in_s: float = 0.0) -> None:
         """A sharp gust: add ``dv_ned_mps`` [m/s; NED] to the velocity at once (or ``start_in_s`` from now)."""
+        dv = _finite_vec3(dv_ned_mps, "velocity impulse")
+        start_in_s = _finite_time(start_in_s, "impulse start")
         with self._lock:
             t0 = self.clock.now() + start_in_s
-            dv = (float(dv_ned_mps[0]), float(dv_ned_mps[1]), float(dv_ned_mps[2]))
             for n in self._faulted(vehicle):
                 n.faults.impulses.append((t0, dv))
 
     def set_wind(self, vehicle: VehicleRef | None, wind_ned_mps: Sequence[float]) -> None:
         """Steady wind [m/s; NED] (the air's velocity)."""
+        w = _finite_vec3(wind_ned_mps, "wind")
         with self._lock:
-            w = (float(wind_ned_mps[0]), float(wind_ned_mps[1]), float(wind_ned_mps[2]))
             for n in self._faulted(vehicle):
                 n.faults.wind_ned_mps = w
 
@@ -327,7 +361,7 @@ class SimFleet:
 
     def set_latency(self, vehicle: VehicleRef | None, latency_s: float) -> None:
         """Delay [s] added to every packet in both directions."""
-        if latency_s < 0:
+        if not (math.isfinite(latency_s) and latency_s >= 0):
             raise ValueError(f"latency must be >= 0, got {latency_s}")
         with self._lock:
             for n in self._faulted(vehicle):
@@ -335,6 +369,8 @@ class SimFleet:
 
     def blackout(self, vehicle: VehicleRef | None, duration_s: float, start_in_s: float = 0.0) -> None:
         """No packets either way for ``duration_s`` [s], starting ``start_in_s`` from now."""
+        duration_s = _finite_time(duration_s, "blackout duration")
+        start_in_s = _finite_time(start_in_s, "blackout start")
         with self._lock:
             t0 = self.clock.now() + start_in_s
             for n in self._faulted(vehicle):

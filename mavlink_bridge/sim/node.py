@@ -160,6 +160,7 @@ class VehicleNode:
         self.counters: dict[str, int] = {
             "datagrams_in": 0, "messages_in": 0, "messages_out": 0, "bad_crc": 0, "bad_data": 0,
             "truncated": 0, "other_system": 0, "other_component": 0, "unhandled": 0, "reboots": 0,
+            "step_errors": 0,
         }
         self._parsers: dict[Address, mavlink.MAVLink] = {}
         self._in_queue: list[tuple[float, int, bytes, Address]] = []

@@ -28,6 +28,17 @@ from planning.trajectory import wrap_angle
 GRAVITY_MPS2 = 9.80665
 _MAX_SUBSTEP_S = 0.01
 
+MAX_SPEED_MPS = 100.0
+"""Physical bound on each velocity component [m/s]: no multirotor goes faster, so
+an absurd impulse or gust saturates here instead of overflowing the telemetry."""
+
+MAX_EXTERNAL_ACC_MPS2 = 100.0
+"""Physical bound on each component of an external (gust) acceleration [m/s^2]."""
+
+STATIC_FRICTION_MPS2 = 0.6 * GRAVITY_MPS2
+"""Horizontal acceleration [m/s^2] that static friction (coefficient 0.6) holds on
+the ground: a parked vehicle does not slide in wind below about 20 m/s."""
+
 
 @dataclass(frozen=True)
 class Limits:
@@ -245,12 +256,19 @@ class PointMass:
         wind = self.wind_ned_mps
         ext = self.external_acc_ned_mps2
         falling = not armed and pos[2] < -1e-3
+        grounded = pos[2] >= 0.0 and vel[2] >= 0.0
+        total = [0.0, 0.0, 0.0]
         for i in range(3):
             acc[i] += alpha * (a_cmd[i] - acc[i])
-            total = acc[i] - drag * (vel[i] - float(wind[i])) + float(ext[i])
+            ext_i = max(-MAX_EXTERNAL_ACC_MPS2, min(MAX_EXTERNAL_ACC_MPS2, float(ext[i])))
+            total[i] = acc[i] - drag * (vel[i] - float(wind[i])) + ext_i
             if falling and i == 2:
-                total += GRAVITY_MPS2
-            vel[i] += total * h
+                total[i] += GRAVITY_MPS2
+        if grounded and vel[0] == 0.0 and vel[1] == 0.0 and math.hypot(total[0], total[1]) <= STATIC_FRICTION_MPS2:
+            # Static friction: standing on the ground, a horizontal push below mu*g moves nothing.
+            total[0] = total[1] = 0.0
+        for i in range(3):
+            vel[i] = max(-MAX_SPEED_MPS, min(MAX_SPEED_MPS, vel[i] + total[i] * h))
             pos[i] += vel[i] * h
         st.yaw_ned_rad = wrap_angle(st.yaw_ned_rad + st.yaw_rate_rps * h)
         if pos[2] >= 0.0:
