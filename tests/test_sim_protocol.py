@@ -76,16 +76,22 @@ def takeoff_px4(fleet: SimFleet, gcs: GcsSocket) -> None:
     assert fleet.position_ned_m(0)[2] < -2.0
 
 
-def test_px4_offboard_denied_without_stream_accepted_after_a_second_above_2hz(px4) -> None:  # type: ignore[no-untyped-def]
+def test_px4_offboard_accepted_once_a_setpoint_arrived_within_com_of_loss_t(px4) -> None:  # type: ignore[no-untyped-def]
+    # Real PX4 (offboardCheck.cpp): one setpoint younger than COM_OF_LOSS_T is enough; there
+    # is no "streamed for a whole second" rule (that was the old simulator, issue 9).
     fleet, gcs = px4
     takeoff_px4(fleet, gcs)
-    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
-    stream(fleet, gcs, 1.5, 1.5, (0.0, 0.0, -3.0))  # 1.5 Hz is too slow
-    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
-    stream(fleet, gcs, 0.6, 10.0, (0.0, 0.0, -3.0))  # fast but not for a whole second
-    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
-    stream(fleet, gcs, 1.1, 10.0, (0.0, 0.0, -3.0))
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED  # no setpoint ever
     setpoint(gcs, 0.0, 0.0, -3.0)
+    pump(fleet, gcs, 1.2)  # older than COM_OF_LOSS_T (1 s)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
+    gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 3.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    pump(fleet, gcs, 0.1)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED  # 1.3-1.8 s old < 3 s
+    assert command(fleet, gcs, 176, 1, 4, 3) == mavlink.MAV_RESULT_ACCEPTED  # back to hold
+    gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    pump(fleet, gcs, 0.1)
+    setpoint(gcs, 0.0, 0.0, -3.0)  # MAVSDK's set_position_ned, then at once start()
     assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
     stream(fleet, gcs, 5.0, 20.0, (2.0, 1.0, -3.0))
     assert fleet.mode_name(0) == "OFFBOARD"

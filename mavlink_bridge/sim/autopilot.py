@@ -4,11 +4,16 @@ The :class:`AutopilotLogic` decides, every physics step, which
 :class:`~mavlink_bridge.sim.vehicle.Setpoint` the vehicle's controller tracks.
 The rules that matter to a ground station follow the real firmware:
 
-* PX4 enters OFFBOARD only if setpoints have streamed above 2 Hz for the whole
-  last second (a gap of 0.5 s or more anywhere in that second refuses the
-  switch). If setpoints then stop for longer than ``COM_OF_LOSS_T`` it fails
-  safe: it holds (AUTO.LOITER) for ``COM_FAIL_ACT_T`` seconds and then takes
-  the ``COM_OBL_RC_ACT`` action (default here 4, land).
+* PX4 enters OFFBOARD as soon as a setpoint arrived less than
+  ``COM_OF_LOSS_T`` ago (``HealthAndArmingChecks/checks/offboardCheck.cpp``):
+  MAVSDK's ``set_position_ned`` then at once ``offboard.start()`` is accepted.
+  If setpoints then stop for longer than ``COM_OF_LOSS_T`` it fails safe: it
+  holds (AUTO.LOITER) for ``COM_FAIL_ACT_T`` seconds and then takes the
+  ``COM_OBL_RC_ACT`` action (default here 4, land). Non-finite setpoint fields
+  are "not controlled" (``mavlink_receiver``); a setpoint that leaves an axis
+  with no finite target, or gives only one of x/y, is invalid and PX4's
+  position controller stops and waits (``PositionControl::_inputValid``,
+  ``generateFailsafeSetpoint``): zero velocity where it is.
 * ArduCopter in GUIDED ignores position targets until it is armed and has
   taken off with ``MAV_CMD_NAV_TAKEOFF``. Like ArduCopter 4.x it reads the
   type_mask per group (a group with any ignore bit set is ignored): position
@@ -20,6 +25,14 @@ The rules that matter to a ground station follow the real firmware:
   targets time out after ``GUID_TIMEOUT``: a velocity target then stops the
   vehicle where it is, a position + velocity target keeps the position it had
   been advanced to and drops the feedforward.
+* ArduCopter's GCS failsafe (``failsafe_gcs_check``/``failsafe_gcs_on_event``
+  in ``ArduCopter/events.cpp``): once a heartbeat from ``MAV_GCS_SYSID`` was
+  seen, ``FS_GCS_TIMEOUT`` seconds without one trigger ``FS_GCS_ENABLE``'s
+  action (1, 2, 3, 4, 6: RTL; 5: LAND; 7: BRAKE) unless landed (disarm),
+  landing with ``FS_OPTIONS`` bit 3, in AUTO with bit 1, or in a pilot mode
+  with bit 4.
+* ArduCopter refuses to arm with ``FRAME_CLASS`` 0 (COMMAND_ACK FAILED,
+  STATUSTEXT "Arm: Motors: Check frame class and type").
 * Both disarm by themselves after landing, and after arming without taking off.
 """
 
@@ -27,7 +40,6 @@ from __future__ import annotations
 
 import enum
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any, TypeAlias
 
@@ -46,8 +58,6 @@ Message: TypeAlias = Any
 FORCE_ARM_MAGIC = 21196
 """param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in flight."""
 
-_STREAM_WINDOW_S = 1.0
-_STREAM_MAX_GAP_S = 0.5  # "above 2 Hz"
 _REACHED_ALT_M = 0.3
 _GROUND_ALT_M = 0.05
 
@@ -90,6 +100,15 @@ _PX4_MODES = (
     _px4_mode("OFFBOARD", 6, 0, Behaviour.OFFBOARD),
     _px4_mode("STABILIZED", 7, 0, Behaviour.HOLD),
 )
+
+_ARDUCOPTER_PILOT_MODES = frozenset({"STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD"})
+"""ArduCopter modes flown by the pilot's sticks (``!flightmode->is_autopilot()``)."""
+
+FS_OPTIONS_GCS_CONTINUE_IF_AUTO = 1 << 1
+FS_OPTIONS_CONTINUE_IF_LANDING = 1 << 3
+FS_OPTIONS_GCS_CONTINUE_IF_PILOT_CONTROL = 1 << 4
+
+FRAME_CHECK_TEXT = "Arm: Motors: Check frame class and type"
 
 _ARDUCOPTER_MODES = (
     Mode("STABILIZE", 0, Behaviour.HOLD),
@@ -226,6 +245,14 @@ def param_specs(kind: Autopilot, limits: Limits, system_id: int) -> list[ParamSp
         ]
     return [
         ParamSpec("SYSID_THISMAV", system_id, is_int=True, lo=1, hi=255),
+        ParamSpec("MAV_GCS_SYSID", 255, is_int=True, lo=1, hi=255),
+        # The project's SITL parameters (sitl_configs/ardupilot_copter.parm): a configured
+        # quad X with the GCS failsafe on (the firmware's own defaults are 0 for all three).
+        ParamSpec("FRAME_CLASS", 1, is_int=True, lo=0, hi=17),
+        ParamSpec("FRAME_TYPE", 1, is_int=True, lo=0, hi=19),
+        ParamSpec("FS_GCS_ENABLE", 1, is_int=True, lo=0, hi=7),
+        ParamSpec("FS_GCS_TIMEOUT", 5.0, lo=2.0, hi=120.0),
+        ParamSpec("FS_OPTIONS", 0, is_int=True, lo=0, hi=63),
         ParamSpec("GUID_TIMEOUT", 3.0, lo=0.1, hi=5.0),
         ParamSpec("DISARM_DELAY", 10, is_int=True, lo=0, hi=127),
         ParamSpec("WPNAV_SPEED", round(min(5.0, vxy) * 100), lo=20, hi=2000),
@@ -302,7 +329,7 @@ class AutopilotLogic:
         self.physical_limits = physical_limits
         self.outbox: list[Message] = []
         """Messages the logic wants sent (MISSION_ITEM_REACHED, STATUSTEXT); drained by the node."""
-        self.counters = {"setpoints": 0, "setpoints_ignored": 0, "failsafes": 0}
+        self.counters = {"setpoints": 0, "setpoints_ignored": 0, "setpoints_invalid": 0, "failsafes": 0, "gcs_failsafes": 0}
         mission.on_change = self._mission_changed
         self.reset(0.0)
 
@@ -312,7 +339,8 @@ class AutopilotLogic:
         self.armed = False
         self.mode = self.pers.mode(self.pers.boot_mode)
         self.failsafe_since_s: float | None = None
-        self._sp_times: deque[float] = deque()
+        self._gcs_seen_s: float | None = None
+        self._gcs_failsafe = False
         self._last_sp: Setpoint | None = None
         self._last_sp_s = -math.inf
         self._target: _Target | None = None
@@ -441,19 +469,16 @@ class AutopilotLogic:
 
     # ----------------------------------------------------------------- setpoints
     def setpoint_stream_ok(self, now_s: float) -> bool:
-        """Whether setpoints have streamed above 2 Hz for the whole last second."""
-        times = [t for t in self._sp_times if t > now_s - _STREAM_WINDOW_S - _STREAM_MAX_GAP_S]
-        if not times or times[0] > now_s - _STREAM_WINDOW_S:
-            return False
-        points = times + [now_s]
-        return all(b - a < _STREAM_MAX_GAP_S for a, b in zip(points, points[1:], strict=False))
+        """Whether an offboard setpoint arrived less than ``COM_OF_LOSS_T`` ago (PX4's offboard check)."""
+        return now_s - self._last_sp_s <= self._p("COM_OF_LOSS_T")
 
     def on_setpoint(self, sp: Setpoint, now_s: float) -> None:
         """A SET_POSITION_TARGET_* arrived (already converted to local NED)."""
         self.counters["setpoints"] += 1
-        self._sp_times.append(now_s)
-        while self._sp_times and self._sp_times[0] < now_s - 3.0:
-            self._sp_times.popleft()
+        if self.pers.kind is Autopilot.PX4 and not _px4_valid(sp):
+            # PX4's position controller: invalid input -> "Failsafe: stop and wait" (zero velocity).
+            self.counters["setpoints_invalid"] += 1
+            sp = Setpoint(vel_ned_mps=(0.0, 0.0, 0.0), yaw_ned_rad=sp.yaw_ned_rad)
         if self.pers.kind is Autopilot.ARDUPILOT:
             if self.mode.behaviour is not Behaviour.OFFBOARD or not (self.armed and self._guided_airborne):
                 self.counters["setpoints_ignored"] += 1
@@ -478,6 +503,9 @@ class AutopilotLogic:
         if arm:
             if self.armed:
                 return mavlink.MAV_RESULT_ACCEPTED
+            if self.pers.kind is Autopilot.ARDUPILOT and int(self._p("FRAME_CLASS")) == 0 and not force:
+                self.outbox.append(_statustext(FRAME_CHECK_TEXT, mavlink.MAV_SEVERITY_CRITICAL))
+                return mavlink.MAV_RESULT_FAILED
             if self.mode.name in self.pers.no_arm_modes and not force:
                 return mavlink.MAV_RESULT_DENIED
             if self.pers.kind is Autopilot.PX4 and self.mode.behaviour is Behaviour.MISSION and not self._mission_items():
@@ -559,6 +587,8 @@ class AutopilotLogic:
     # ----------------------------------------------------------------- step
     def step(self, now_s: float) -> Setpoint | None:
         """Apply failsafes and auto-disarm; return what the controller should track."""
+        if self.pers.kind is Autopilot.ARDUPILOT:
+            self._check_gcs_failsafe(now_s)
         if not self.armed:
             self.landed = self.body.state.on_ground
             return None
@@ -611,6 +641,52 @@ class AutopilotLogic:
                 self._last_sp = Setpoint(pos_ned_m=held.pos_ned_m, yaw_ned_rad=sp.yaw_ned_rad)
                 self._last_sp_s = now_s
                 self._target = _Target(held.pos_ned_m, sp.yaw_ned_rad)  # type: ignore[arg-type]
+
+    def on_heartbeat(self, system_id: int, now_s: float) -> None:
+        """A HEARTBEAT from ``system_id`` arrived (ArduCopter's GCS failsafe watches ``MAV_GCS_SYSID``)."""
+        if self.pers.kind is Autopilot.ARDUPILOT and system_id == int(self._p("MAV_GCS_SYSID")):
+            self._gcs_seen_s = now_s
+
+    def _check_gcs_failsafe(self, now_s: float) -> None:
+        action = int(self._p("FS_GCS_ENABLE"))
+        if action == 0 or self._gcs_seen_s is None:
+            return
+        lost = now_s - self._gcs_seen_s > self._p("FS_GCS_TIMEOUT")
+        if not lost:
+            if self._gcs_failsafe:
+                self._gcs_failsafe = False
+                self.outbox.append(_statustext("GCS Failsafe Cleared"))
+            return
+        if self._gcs_failsafe:
+            return
+        self._gcs_failsafe = True
+        self.counters["gcs_failsafes"] += 1
+        options = int(self._p("FS_OPTIONS"))
+        name = self.mode.name
+        if not self.armed:
+            self.outbox.append(_statustext("GCS Failsafe"))
+            return
+        if self.landed:
+            self._disarm()
+            self.outbox.append(_statustext("GCS Failsafe - Disarming"))
+            return
+        if self.mode.behaviour is Behaviour.LAND and options & FS_OPTIONS_CONTINUE_IF_LANDING:
+            self.outbox.append(_statustext("GCS Failsafe - Continuing Landing"))
+            return
+        if name == self.pers.mission_mode and options & FS_OPTIONS_GCS_CONTINUE_IF_AUTO:
+            self.outbox.append(_statustext("GCS Failsafe - Continuing Auto Mode"))
+            return
+        if name in _ARDUCOPTER_PILOT_MODES and options & FS_OPTIONS_GCS_CONTINUE_IF_PILOT_CONTROL:
+            self.outbox.append(_statustext("GCS Failsafe - Continuing Pilot Control"))
+            return
+        self.outbox.append(_statustext("GCS Failsafe"))
+        if action == 5:
+            target = self.pers.land_mode
+        elif action == 7:
+            target = "BRAKE"
+        else:  # 1, 2 (old "continue mission", now RTL), 3/4 (SmartRTL: not simulated -> RTL), 6
+            target = self.pers.rtl_mode
+        self._enter(self.pers.mode(target), now_s)
 
     def _failsafe_action(self, now_s: float) -> None:
         action = int(self._p("COM_OBL_RC_ACT"))
@@ -808,5 +884,15 @@ class AutopilotLogic:
         return self._p("WPNAV_RADIUS") / 100.0
 
 
-def _statustext(text: str) -> Message:
-    return mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING, text.encode("ascii")[:50])
+def _px4_valid(sp: Setpoint) -> bool:
+    """PX4 ``PositionControl::_inputValid``: every axis has a finite target; x and y positions come in pairs."""
+    def finite(vec: tuple[float, float, float] | None, i: int) -> bool:
+        return vec is not None and math.isfinite(vec[i])
+
+    if not all(finite(sp.pos_ned_m, i) or finite(sp.vel_ned_mps, i) or finite(sp.acc_ned_mps2, i) for i in range(3)):
+        return False
+    return finite(sp.pos_ned_m, 0) == finite(sp.pos_ned_m, 1)
+
+
+def _statustext(text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> Message:
+    return mavlink.MAVLink_statustext_message(severity, text.encode("ascii")[:50])

@@ -26,6 +26,7 @@ import numpy as np
 
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import enu_to_geodetic, enu_to_ned, ned_to_enu
+from mavlink_bridge.signing import SigningConfig
 from mavlink_bridge.sim.autopilot import personality
 from mavlink_bridge.sim.faults import Blackout, FaultState, Gust
 from mavlink_bridge.sim.geo import HomeGeo
@@ -127,6 +128,8 @@ class SimFleet:
         host: loopback address to use.
         seed: seed of every random fault decision.
         physics_dt_s: physics/network tick [s].
+        signing: MAVLink 2 signing for every vehicle: frames are signed, and
+            incoming frames without a valid signature are dropped (counted ``bad_signature``).
 
     Use as a context manager, or call :meth:`start` and :meth:`stop`.
     All public methods are thread-safe.
@@ -144,6 +147,7 @@ class SimFleet:
         host: str = "127.0.0.1",
         seed: int = 0,
         physics_dt_s: float = 0.01,
+        signing: SigningConfig | None = None,
     ) -> None:
         if isinstance(vehicles, Scenario):
             self.specs = specs_from_scenario(vehicles, autopilot)
@@ -161,6 +165,7 @@ class SimFleet:
         self.host = host
         self.seed = seed
         self.physics_dt_s = physics_dt_s
+        self.signing = signing
         self.nodes: list[VehicleNode] = []
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -189,7 +194,7 @@ class SimFleet:
                     if self.gcs_port is not None:
                         remotes.append((self.host, self.gcs_port))
                     faults = FaultState(seed=self.seed * 1000 + spec.system_id)
-                    self.nodes.append(VehicleNode(spec, sock, remotes, faults, now))
+                    self.nodes.append(VehicleNode(spec, sock, remotes, faults, now, signing=self.signing))
             except BaseException:
                 self._close_sockets()
                 raise

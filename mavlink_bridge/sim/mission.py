@@ -8,6 +8,11 @@ item is dropped and the expected one re-requested. A request unanswered for
 upload is cancelled and the previous mission kept (uploads are atomic, as in
 PX4). Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then one item per
 request. MISSION_CLEAR_ALL clears; MISSION_SET_CURRENT moves the current item.
+
+One transfer partner at a time (PX4 ``mavlink_mission.cpp``: "IGN MISSION_COUNT:
+Busy"): while a (system, component) uploads, mission messages from anyone
+else are ignored (counted ``other_partner``) until the upload ends, is
+cancelled, or times out.
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ class MissionServer:
         self.max_retries = max_retries
         self.on_change = on_change
         self._upload: _Upload | None = None
-        self.counters = {"uploads": 0, "downloads": 0, "cancelled": 0, "out_of_sequence": 0}
+        self.counters = {"uploads": 0, "downloads": 0, "cancelled": 0, "out_of_sequence": 0, "other_partner": 0}
 
     @property
     def uploading(self) -> bool:
@@ -86,6 +91,9 @@ class MissionServer:
         kind = msg.get_type()
         peer = (msg.get_srcSystem(), msg.get_srcComponent())
         mission_type = getattr(msg, "mission_type", 0)
+        if self._upload is not None and peer != self._upload.peer and kind != "MISSION_ACK":
+            self.counters["other_partner"] += 1
+            return []
         if kind in ("MISSION_COUNT", "MISSION_REQUEST_LIST", "MISSION_CLEAR_ALL") and mission_type != 0:
             # Geofence and rally points are not simulated.
             if kind == "MISSION_REQUEST_LIST":

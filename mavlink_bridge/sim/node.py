@@ -18,6 +18,7 @@ from typing import Any, TypeAlias
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.signing import SigningConfig, apply_signing
 from mavlink_bridge.sim.autopilot import FORCE_ARM_MAGIC, AutopilotLogic, Personality, param_specs
 from mavlink_bridge.sim.faults import FaultState
 from mavlink_bridge.sim.geo import HomeGeo
@@ -31,6 +32,11 @@ Address = tuple[str, int]
 
 _MAX_DATAGRAM = 65535
 
+PEER_TIMEOUT_S = 5.0
+"""A sender is sent telemetry for this long [s] after its last valid message (then forgotten)."""
+MAX_PEERS = 8
+"""At most this many senders get telemetry at once; the one heard longest ago makes room."""
+
 # Default telemetry intervals [s] (PX4's onboard-link rates, trimmed).
 DEFAULT_INTERVALS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -43,6 +49,8 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 0.25,
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 0.5,
+    mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.0,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 0.0,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0,
@@ -75,6 +83,17 @@ _SENSORS = (
 )
 
 
+_EKF_GOOD_FLAGS = (
+    mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT | mavlink.EKF_POS_HORIZ_REL
+    | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS
+)
+"""EKF_STATUS_REPORT / ESTIMATOR_STATUS flags of a healthy estimate with GPS (the bit values are shared)."""
+
+DEFAULT_ACCURACY_M = (0.1, 0.15)
+"""Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]: its
+state is exact, so this is a stated tolerance (an RTK-grade fix), not an error it makes."""
+
+
 @dataclass(frozen=True)
 class VehicleSpec:
     """What the fleet needs to build one simulated vehicle.
@@ -88,6 +107,8 @@ class VehicleSpec:
         home_geo: WGS84 of the home.
         limits: airframe limits [NED axes].
         component_id: MAVLink component id of the autopilot.
+        accuracy_m: horizontal and vertical position accuracy reported in GPS_RAW_INT
+            (h_acc, v_acc) and ESTIMATOR_STATUS [m, 1 sigma].
     """
 
     name: str
@@ -97,6 +118,7 @@ class VehicleSpec:
     home_geo: HomeGeo
     limits: Limits
     component_id: int = 1
+    accuracy_m: tuple[float, float] = DEFAULT_ACCURACY_M
 
 
 class _Outbox:
@@ -122,17 +144,22 @@ def _setpoint_from_mask(
     acc: tuple[float, float, float],
     yaw: float,
 ) -> Setpoint:
-    """Turn a POSITION_TARGET_TYPEMASK (bits mean *ignore*) into a Setpoint."""
+    """Turn a POSITION_TARGET_TYPEMASK (bits mean *ignore*) into a Setpoint.
+
+    A non-finite field (NaN, +-inf) counts as not given, as PX4's receiver and
+    position controller treat it (``PX4_ISFINITE``).
+    """
 
     def pick(values: tuple[float, float, float], bits: tuple[int, int, int]) -> tuple[float, float, float] | None:
         if all(type_mask & b for b in bits):
             return None
-        return tuple(math.nan if type_mask & b else float(v) for v, b in zip(values, bits, strict=True))  # type: ignore[return-value]
+        out = tuple(math.nan if type_mask & b or not math.isfinite(v) else float(v) for v, b in zip(values, bits, strict=True))
+        return None if all(math.isnan(x) for x in out) else out  # type: ignore[return-value]
 
     p = pick(pos, (1, 2, 4))
     v = pick(vel, (8, 16, 32))
     a = None if type_mask & 512 else pick(acc, (64, 128, 256))
-    y = None if type_mask & 1024 else float(yaw)
+    y = None if type_mask & 1024 or not math.isfinite(yaw) else float(yaw)
     return Setpoint(pos_ned_m=p, vel_ned_mps=v, acc_ned_mps2=a, yaw_ned_rad=y)
 
 
@@ -143,15 +170,22 @@ class VehicleNode:
         spec: the vehicle.
         sock: a bound, non-blocking UDP socket of its own.
         remotes: where telemetry goes regardless of traffic (e.g. 14540+i, 14550).
+        signing: sign every frame and drop incoming frames without a valid signature.
+        accuracy_m: horizontal and vertical position accuracy it reports [m, 1 sigma].
         faults: its fault state.
         now_s: clock time at construction (boot time).
     """
 
-    def __init__(self, spec: VehicleSpec, sock: socket.socket, remotes: list[Address], faults: FaultState, now_s: float) -> None:
+    def __init__(
+        self, spec: VehicleSpec, sock: socket.socket, remotes: list[Address], faults: FaultState, now_s: float,
+        signing: SigningConfig | None = None,
+    ) -> None:
         self.spec = spec
         self.sock = sock
         self.remotes = list(remotes)
-        self.peers: list[Address] = []
+        self.signing = signing
+        self.peers: dict[Address, float] = {}
+        """Senders of valid messages and when they were last heard [clock s]; telemetry goes to them too."""
         self.faults = faults
         self.body = PointMass(spec.limits)
         self.params = ParamStore(param_specs(spec.pers.kind, spec.limits, spec.system_id), spec.pers.encoding)
@@ -160,7 +194,7 @@ class VehicleNode:
         self.counters: dict[str, int] = {
             "datagrams_in": 0, "messages_in": 0, "messages_out": 0, "bad_crc": 0, "bad_data": 0,
             "truncated": 0, "other_system": 0, "other_component": 0, "unhandled": 0, "reboots": 0,
-            "step_errors": 0,
+            "step_errors": 0, "peers_expired": 0, "bad_signature": 0,
         }
         self._parsers: dict[Address, mavlink.MAVLink] = {}
         self._in_queue: list[tuple[float, int, bytes, Address]] = []
@@ -173,6 +207,9 @@ class VehicleNode:
         self.boot_s = now_s
         self._outbox = _Outbox()
         self.mav = mavlink.MAVLink(self._outbox, srcSystem=self.spec.system_id, srcComponent=self.spec.component_id)
+        if self.signing is not None:
+            apply_signing(self.mav, self.signing)
+        self._parsers.clear()
         self.intervals_s = dict(DEFAULT_INTERVALS_S)
         self._next_due = {mid: now_s for mid, iv in self.intervals_s.items() if iv > 0}
         self.autopilot.reset(now_s)
@@ -218,32 +255,56 @@ class VehicleNode:
             _, _, data, addr = heapq.heappop(self._in_queue)
             self._receive(data, addr, now_s)
 
+    def _new_parser(self) -> mavlink.MAVLink:
+        parser = _new_parser()
+        if self.signing is not None:
+            apply_signing(parser, self.signing)
+        return parser
+
     def _receive(self, data: bytes, addr: Address, now_s: float) -> None:
-        if addr not in self.peers and addr not in self.remotes:
-            self.peers.append(addr)
         parser = self._parsers.get(addr)
         if parser is None:
-            parser = self._parsers[addr] = _new_parser()
+            if len(self._parsers) >= 4 * MAX_PEERS:
+                self._parsers.clear()  # garbage from many addresses: forget their partial state
+            parser = self._parsers[addr] = self._new_parser()
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - garbage must never take the vehicle down
             self.counters["bad_data"] += 1
-            self._parsers[addr] = _new_parser()
+            self._parsers[addr] = self._new_parser()
             return
         if parser.buf_len() > 0:
             # A datagram carries whole frames; leftovers are a truncated frame.
             self.counters["truncated"] += 1
-            self._parsers[addr] = _new_parser()
+            self._parsers[addr] = self._new_parser()
         for msg in msgs:
             if isinstance(msg, mavlink.MAVLink_bad_data):
                 reason = str(getattr(msg, "reason", "")).lower()
-                self.counters["bad_crc" if "crc" in reason else "bad_data"] += 1
+                key = "bad_signature" if "signature" in reason else "bad_crc" if "crc" in reason else "bad_data"
+                self.counters[key] += 1
                 continue
             self.counters["messages_in"] += 1
+            self._heard(addr, now_s)
             try:
                 self._dispatch(msg, now_s)
             except Exception:  # noqa: BLE001 - a malformed field must not crash the fleet
                 self.counters["bad_data"] += 1
+
+    def _heard(self, addr: Address, now_s: float) -> None:
+        """``addr`` sent a valid message: it gets telemetry for the next :data:`PEER_TIMEOUT_S`."""
+        if addr in self.remotes:
+            return
+        if addr not in self.peers and len(self.peers) >= MAX_PEERS:
+            oldest = min(self.peers, key=self.peers.__getitem__)
+            del self.peers[oldest]
+            self.counters["peers_expired"] += 1
+        self.peers[addr] = now_s
+
+    def _expire_peers(self, now_s: float) -> None:
+        for addr in [a for a, t in self.peers.items() if now_s - t > PEER_TIMEOUT_S]:
+            del self.peers[addr]
+            self._parsers.pop(addr, None)
+            self.counters["peers_expired"] += 1
 
     def _addressed_to_us(self, msg: Message) -> bool:
         ts = getattr(msg, "target_system", None)
@@ -260,7 +321,10 @@ class VehicleNode:
         if not self._addressed_to_us(msg):
             return
         kind = msg.get_type()
-        if kind in ("HEARTBEAT", "MISSION_ACK"):
+        if kind == "HEARTBEAT":
+            self.autopilot.on_heartbeat(msg.get_srcSystem(), now_s)
+            return
+        if kind == "MISSION_ACK":
             return
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg, now_s)
@@ -319,7 +383,11 @@ class VehicleNode:
             p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         cmd = int(msg.command)
         after: list[Message] = []
-        result = self._run_command(cmd, p, now_s, after)
+        try:
+            result = self._run_command(cmd, p, now_s, after)
+        except (ValueError, OverflowError):  # e.g. int(NaN): a bad parameter is refused, never unanswered
+            after.clear()
+            result = mavlink.MAV_RESULT_DENIED
         self.send(
             mavlink.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()), now_s
         )
@@ -332,9 +400,13 @@ class VehicleNode:
     def _run_command(self, cmd: int, p: tuple[float, ...], now_s: float, after: list[Message]) -> int:
         ap = self.autopilot
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] not in (0.0, 1.0):
+                return mavlink.MAV_RESULT_DENIED
             return ap.arm(p[0] == 1, int(p[1]) == FORCE_ARM_MAGIC if math.isfinite(p[1]) else False, now_s)
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            if not math.isfinite(p[0]) or not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return mavlink.MAV_RESULT_DENIED
+            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return mavlink.MAV_RESULT_UNSUPPORTED
             mode = self.spec.pers.mode_from_set_mode(p[1], p[2])
             if mode is None:
@@ -407,7 +479,7 @@ class VehicleNode:
                 self._sendto_all(frame)
 
     def _sendto_all(self, frame: bytes) -> None:
-        for addr in self.remotes + self.peers:
+        for addr in [*self.remotes, *self.peers]:
             try:
                 self.sock.sendto(frame, addr)
             except OSError:
@@ -447,6 +519,8 @@ class VehicleNode:
         ap.outbox.clear()
         for m in self.mission.tick(now_s):
             self.send(m, now_s)
+        if self.peers:
+            self._expire_peers(now_s)
         self._telemetry(now_s)
         self.flush(now_s)
 
@@ -501,9 +575,23 @@ class VehicleNode:
             v = st.vel_ned_mps
             gs = math.hypot(v[0], v[1])
             cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100)) % 36000 if gs > 0.1 else 65535
+            h_acc, v_acc = self.spec.accuracy_m
             return mavlink.MAVLink_gps_raw_int_message(
                 int(now_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
                 int(round(alt * 1000)), 80, 120, int(round(gs * 100)), cog, 14,
+                int(round(alt * 1000)), int(round(h_acc * 1000)), int(round(v_acc * 1000)), 100, 0, 0,
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+            if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+                return None
+            # Variances are ArduPilot's normalised innovation test ratios (< 0.5 good, > 1 failing).
+            return mavlink.MAVLink_ekf_status_report_message(_EKF_GOOD_FLAGS, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
+        if msg_id == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
+            if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_PX4:
+                return None
+            h_acc, v_acc = self.spec.accuracy_m
+            return mavlink.MAVLink_estimator_status_message(
+                int(now_s * 1e6), _EKF_GOOD_FLAGS, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0, h_acc, v_acc,
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             return mavlink.MAVLink_sys_status_message(
