@@ -58,6 +58,7 @@ from mavlink_bridge.telemetry import (
     VehicleStatus,
     autopilot_from_heartbeat,
 )
+from mavlink_bridge.transport import UDP_SCHEMES, UdpTransport, open_udp
 from planning.scenario import Autopilot
 
 log = logging.getLogger(__name__)
@@ -216,6 +217,12 @@ MessageListener = Callable[[Any], None]
 
 
 def _open_transport(connection: str, source_system: int, source_component: int, baud: int) -> Any:
+    if connection.startswith(UDP_SCHEMES):
+        # Our own UDP transport: one peer address, never whoever sent the last datagram.
+        try:
+            return open_udp(connection)
+        except (OSError, ValueError) as exc:
+            raise LinkError(str(exc)) from None
     # mavutil selects a global dialect and sets MAVLINK_DIALECT when first
     # imported; import it only here and leave the environment as we found it.
     had_env = "MAVLINK_DIALECT" in os.environ
@@ -295,6 +302,8 @@ class VehicleLink:
         self._conn.mav = mav
         self._conn.WIRE_PROTOCOL_VERSION = "2.0"
         self._conn.first_byte = False  # no pymavlink auto-switching of the wire protocol
+        if isinstance(self._conn, UdpTransport):
+            self._conn.accept_peer = self._is_vehicle_heartbeat
         self._mav = mav
         self._send_lock = threading.Lock()
         self._pending_lock = threading.Lock()
@@ -360,6 +369,17 @@ class VehicleLink:
         """pymavlink's signing counters: good, bad, accepted-unsigned, rejected."""
         s = self._mav.signing
         return {"good": s.goodsig_count, "bad": s.badsig_count, "unsigned": s.unsigned_count, "rejected": s.reject_count}
+
+    @property
+    def transport_counters(self) -> dict[str, int]:
+        """UDP transport counters (datagrams, ``foreign`` = from another address after the lock,
+        ``unlocked`` = before it, ``unsent``); empty for TCP and serial links."""
+        return dict(getattr(self._conn, "counters", {}))
+
+    @property
+    def peer_address(self) -> tuple[str, int] | None:
+        """The vehicle's (host, port) a UDP link talks to; None before a ``udpin`` link locked on."""
+        return getattr(self._conn, "peer", None)
 
     # -- identity ---------------------------------------------------------------------
     @property
@@ -507,6 +527,15 @@ class VehicleLink:
                 listener(msg)
             except Exception:  # a listener's bug must not kill the link
                 log.exception("%s: message listener failed on %s", self.name, mtype)
+
+    def _is_vehicle_heartbeat(self, msg: Any) -> bool:
+        """Whether ``msg`` proves its sender is this link's vehicle (locks a ``udpin`` transport's peer)."""
+        return bool(
+            msg.get_type() == "HEARTBEAT"
+            and msg.get_srcComponent() == self.target_component
+            and autopilot_from_heartbeat(msg.autopilot) is not None
+            and (self._target_system is None or msg.get_srcSystem() == self._target_system)
+        )
 
     def _on_ack(self, msg: Any) -> None:
         if msg.target_system not in (0, self.source_system):

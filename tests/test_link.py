@@ -144,7 +144,9 @@ def test_other_systems_and_garbage_ignored() -> None:
             junk.sendto(b"\xfd\x09\x00\x00\x00\x01\x01\x00\x00\x00" + b"\x00" * 11, link.local_address)  # bad CRC
             junk.close()
             status = link.wait_heartbeat(2.0)
-            assert wait_until(lambda: link.stats.other_system > 0 and link.stats.bad_data > 0)
+            # Another system's and the junk sender's datagrams never reach the parser: the link
+            # talks to the first address that proved to be system 1 (mavlink_bridge/transport.py).
+            assert wait_until(lambda: link.transport_counters["unlocked"] + link.transport_counters["foreign"] >= 6)
             assert status.mode_name == "OFFBOARD"
             time.sleep(0.2)
             assert link.telemetry().status.value.mode_name == "OFFBOARD"  # type: ignore[union-attr]

@@ -309,7 +309,10 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
 
         base = free_udp_base(len(scenario.vehicles), preferred=DEFAULT_BASE_PORT)
         autopilot = Autopilot(args.autopilot) if args.autopilot else None
-        fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed)
+        # With --signing-key the simulated vehicles sign too and drop unsigned frames, as a
+        # vehicle configured with the same key does (it used to fail pre-flight: no heartbeat).
+        fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed,
+                         signing=signing)
         urls = {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
     else:
         from gcs.commands.upload import parse_connect

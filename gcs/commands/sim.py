@@ -15,6 +15,7 @@ from types import FrameType
 
 from gcs.scenario_file import load_scenario
 from mavlink_bridge.clock import MonotonicClock
+from mavlink_bridge.signing import SigningConfig, SigningKeyError
 from mavlink_bridge.sim.fleet import (
     DEFAULT_BASE_PORT,
     DEFAULT_GCS_PORT,
@@ -41,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--local-base-port", type=int, default=DEFAULT_LOCAL_BASE_PORT,
                         help=f"vehicle i binds UDP local-base-port+i (default {DEFAULT_LOCAL_BASE_PORT})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the fault model")
+    parser.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, raw or hex): sign every frame, drop unsigned ones")
 
 
 _STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
@@ -84,9 +86,16 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
             print(f"gcs sim: {name} {port} is not a usable UDP port", file=sys.stderr)
             return 2
     autopilot = Autopilot(args.autopilot) if args.autopilot else None
+    signing = None
+    if args.signing_key:
+        try:
+            signing = SigningConfig.from_key_file(args.signing_key)
+        except SigningKeyError as exc:
+            print(f"gcs sim: --signing-key: {exc}", file=sys.stderr)
+            return 2
     fleet = SimFleet(
         scenario, MonotonicClock(), autopilot=autopilot, base_port=args.base_port,
-        gcs_port=args.gcs_port or None, local_base_port=args.local_base_port, seed=args.seed,
+        gcs_port=args.gcs_port or None, local_base_port=args.local_base_port, seed=args.seed, signing=signing,
     )
     waiter = stop or threading.Event()
     received: list[str] = []
