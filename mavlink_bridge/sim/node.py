@@ -89,9 +89,10 @@ _EKF_GOOD_FLAGS = (
 )
 """EKF_STATUS_REPORT / ESTIMATOR_STATUS flags of a healthy estimate with GPS (the bit values are shared)."""
 
-DEFAULT_ACCURACY_M = (0.1, 0.15)
-"""Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]: its
-state is exact, so this is a stated tolerance (an RTK-grade fix), not an error it makes."""
+DEFAULT_ACCURACY_M = (0.02, 0.03)
+"""Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]. The
+simulated estimate is the true state, so this is the accuracy of an RTK-grade fix, not an
+error it makes; a VehicleSpec can state another (real SIH: about 0.5 m vertical)."""
 
 
 @dataclass(frozen=True)
