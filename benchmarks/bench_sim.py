@@ -36,6 +36,7 @@ def one_run(duration_s: float) -> dict[str, float]:
     """Step a fresh fleet ``duration_s`` simulated seconds; returns the measurements."""
     fleet = SimFleet(make_scenario(N_VEHICLES), ManualClock(), base_port=free_udp_base(N_VEHICLES), gcs_port=None)
     with fleet.start():
+        fleet.step(fleet.ekf_startup_s + 0.1)  # wait for the simulated estimate, as a ground station does
         for n in fleet.nodes:
             n.autopilot.arm(True, False, fleet.clock.now())
             n.autopilot.takeoff(math.nan, fleet.clock.now())

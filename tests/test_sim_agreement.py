@@ -14,10 +14,11 @@ from collections.abc import Iterator
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim import node as sim_node
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
-from tests.sim_support import GcsSocket, pump
+from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
 from tests.test_sim_protocol import (
     NAN,
     OFFBOARD,
@@ -280,3 +281,108 @@ def test_accuracy_fields_ardupilot(ardupilot) -> None:  # type: ignore[no-untype
     assert ekf.flags & mavlink.EKF_POS_HORIZ_ABS and ekf.flags & mavlink.EKF_POS_VERT_ABS
     assert not ekf.flags & mavlink.EKF_UNINITIALIZED
     assert not any(m.get_type() == "ESTIMATOR_STATUS" for m in gcs.received)
+
+
+# --------------------------------------------------------------------------- ArduCopter take-off
+def test_ardupilot_position_target_while_landed_replaces_the_takeoff(ardupilot) -> None:  # type: ignore[no-untyped-def]
+    # ArduCopter 4.7 SITL: a target right after the accepted NAV_TAKEOFF, while still landed,
+    # replaces the take-off; the vehicle stays on the ground and auto-disarms (DISARM_DELAY 10 s).
+    fleet, gcs = ardupilot
+    assert command(fleet, gcs, 176, 1, 4) == mavlink.MAV_RESULT_ACCEPTED
+    assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
+    assert command(fleet, gcs, 22, 0, 0, 0, 0, 0, 0, 3.0) == mavlink.MAV_RESULT_ACCEPTED
+    stream(fleet, gcs, 4.0, 10.0, (0.0, 0.0, -3.0))
+    assert fleet.position_ned_m(0)[2] == 0.0
+    assert fleet.counters(0)["takeoffs_replaced"] == 1
+    stream(fleet, gcs, 7.0, 10.0, (0.0, 0.0, -3.0))
+    assert not fleet.armed(0)
+
+
+def test_ardupilot_targets_after_reaching_the_takeoff_height_are_flown(ardupilot) -> None:  # type: ignore[no-untyped-def]
+    fleet, gcs = ardupilot
+    assert command(fleet, gcs, 176, 1, 4) == mavlink.MAV_RESULT_ACCEPTED
+    assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
+    assert command(fleet, gcs, 22, 0, 0, 0, 0, 0, 0, 3.0) == mavlink.MAV_RESULT_ACCEPTED
+    pump(fleet, gcs, 4.0)
+    stream(fleet, gcs, 4.0, 10.0, (1.0, 0.0, -3.0))
+    assert math.dist(fleet.position_ned_m(0), (1.0, 0.0, -3.0)) < 0.2
+    assert fleet.counters(0)["takeoffs_replaced"] == 0
+
+
+# --------------------------------------------------------------------------- ArduCopter LOITER
+def test_ardupilot_loiter_without_rc_descends_fast_and_brake_holds(ardupilot) -> None:  # type: ignore[no-untyped-def]
+    # SITL: LOITER with no RC took the vehicle from 1.1 m to the ground in 1.2 s.
+    fleet, gcs = ardupilot
+    _guided_airborne(fleet, gcs)
+    assert command(fleet, gcs, 176, 1, 17) == mavlink.MAV_RESULT_ACCEPTED  # BRAKE
+    z0 = fleet.position_ned_m(0)[2]
+    pump(fleet, gcs, 2.0)
+    assert abs(fleet.position_ned_m(0)[2] - z0) < 0.05
+    assert command(fleet, gcs, 176, 1, 5) == mavlink.MAV_RESULT_ACCEPTED  # LOITER
+    pump(fleet, gcs, 1.0)
+    assert fleet.velocity_ned_mps(0)[2] > 1.5  # descending at about PILOT_SPEED_UP 2.5 m/s
+    pump(fleet, gcs, 1.5)
+    assert fleet.position_ned_m(0)[2] == 0.0
+
+
+# --------------------------------------------------------------------------- ArduPilot missions
+def test_ardupilot_mission_legacy_request_int_reply_cm_altitudes_and_land_param4(ardupilot) -> None:  # type: ignore[no-untyped-def]
+    fleet, gcs = ardupilot
+    f = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    geo = fleet.node(0).spec.home_geo
+    lat, lon = int(round(geo.lat_deg * 1e7)), int(round(geo.lon_deg * 1e7))
+    items = [
+        (0, 0, 16, 0, 1, 0, 0, 0, 0, lat, lon, 0.0, 0),
+        (1, f, 16, 0, 1, 0, 0, 0, NAN, lat + 30, lon, 1.23456, 0),
+        (2, f, 21, 0, 1, 0, 0, 0, 0, lat, lon, 0.0, 0),
+    ]
+    gcs.send(mavlink.MAVLink_mission_count_message(1, 1, len(items), 0))
+    kinds = []
+    while True:
+        m = pump(fleet, gcs, 1.0, lambda m: m.get_type() in ("MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK"))
+        assert m is not None
+        kinds.append(m.get_type())
+        if m.get_type() == "MISSION_ACK":
+            assert m.type == mavlink.MAV_MISSION_ACCEPTED
+            break
+        gcs.send(mavlink.MAVLink_mission_item_int_message(1, 1, *items[m.seq]))
+    assert kinds == ["MISSION_REQUEST"] * 3 + ["MISSION_ACK"]
+    stored = fleet.node(0).mission.items
+    assert stored[1].z == pytest.approx(1.23, abs=1e-9) and stored[1].x == lat + 30
+    assert stored[2].param4 == 1.0
+
+
+# --------------------------------------------------------------------------- EKF start-up
+@pytest.mark.parametrize("kind", [Autopilot.PX4, Autopilot.ARDUPILOT])
+def test_no_position_and_no_arming_until_the_estimate_is_ready(kind: Autopilot) -> None:
+    base = free_udp_base(1)
+    gcs = GcsSocket(base)
+    fleet = SimFleet(make_scenario(1, kind), ManualClock(), base_port=base, gcs_port=None, ekf_startup_s=4.0)
+    try:
+        with fleet.start():
+            assert pump(fleet, gcs, 1.0, lambda m: m.get_type() == "HEARTBEAT") is not None
+            pump(fleet, gcs, 1.0)
+            seen = {m.get_type() for m in gcs.received}
+            assert not seen & {"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"}
+            assert last(gcs, "GPS_RAW_INT").fix_type < 3
+            if kind is Autopilot.ARDUPILOT:
+                assert not last(gcs, "EKF_STATUS_REPORT").flags & mavlink.EKF_POS_HORIZ_ABS
+                assert command(fleet, gcs, 176, 1, 4) == mavlink.MAV_RESULT_FAILED  # GUIDED needs a position
+                assert command(fleet, gcs, 176, 1, 17) == mavlink.MAV_RESULT_FAILED  # so does BRAKE
+                assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED  # STABILIZE does not
+                assert command(fleet, gcs, 400, 0) == mavlink.MAV_RESULT_ACCEPTED
+            else:
+                assert not last(gcs, "ESTIMATOR_STATUS").flags & mavlink.EKF_POS_HORIZ_ABS
+                assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+                pump(fleet, gcs, 0.1)
+                assert any(m.get_type() == "STATUSTEXT" and m.text.startswith("Preflight Fail") for m in gcs.received)
+            assert not fleet.armed(0)
+            assert pump(fleet, gcs, 4.0, lambda m: m.get_type() == "GLOBAL_POSITION_INT") is not None
+            assert fleet.clock.now() >= 4.0
+            pump(fleet, gcs, 0.6)
+            assert last(gcs, "GPS_RAW_INT").fix_type == 3
+            if kind is Autopilot.ARDUPILOT:
+                assert command(fleet, gcs, 176, 1, 4) == mavlink.MAV_RESULT_ACCEPTED
+            assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
+    finally:
+        gcs.close()

@@ -34,6 +34,8 @@ def guided() -> Iterator[tuple[SimFleet, GcsSocket]]:
     fleet = SimFleet(make_scenario(1, Autopilot.ARDUPILOT), ManualClock(), base_port=base, gcs_port=None)
     with fleet.start():
         assert pump(fleet, gcs, 1.1, lambda m: m.get_type() == "HEARTBEAT") is not None
+        # Pre-flight as a ground station does it: wait until the estimate is valid (EKF start-up).
+        assert pump(fleet, gcs, 10.0, lambda m: m.get_type() == "GLOBAL_POSITION_INT") is not None
         assert _command(fleet, gcs, 176, 1, 4) == mavlink.MAV_RESULT_ACCEPTED
         assert _command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
         assert _command(fleet, gcs, 22, 0, 0, 0, 0, 0, 0, ALT_M) == mavlink.MAV_RESULT_ACCEPTED

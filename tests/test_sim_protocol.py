@@ -39,6 +39,8 @@ def _fleet(kind: Autopilot) -> Iterator[tuple[SimFleet, GcsSocket]]:
     fleet = SimFleet(make_scenario(1, kind), ManualClock(), base_port=base, gcs_port=None)
     with fleet.start():
         assert pump(fleet, gcs, 1.1, lambda m: m.get_type() == "HEARTBEAT") is not None
+        # Pre-flight as a ground station does it: wait until the estimate is valid (EKF start-up).
+        assert pump(fleet, gcs, 10.0, lambda m: m.get_type() == "GLOBAL_POSITION_INT") is not None
         yield fleet, gcs
     gcs.close()
 
@@ -303,6 +305,7 @@ def _fault_run(seed: int) -> tuple[dict[str, int], list[float]]:
     gcs = GcsSocket(base)
     fleet = SimFleet(make_scenario(1), ManualClock(), base_port=base, gcs_port=None, seed=seed)
     with fleet.start():
+        fleet.step(fleet.ekf_startup_s + 0.1)  # the estimate is valid: arming is allowed
         fleet.set_packet_loss(0, outgoing=0.3)
         fleet.gust(0, (2.0, -1.0, 0.0), duration_s=0.5, start_in_s=1.0)
         fleet.blackout(0, duration_s=0.5, start_in_s=2.0)

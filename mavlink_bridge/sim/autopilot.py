@@ -15,7 +15,12 @@ The rules that matter to a ground station follow the real firmware:
   position controller stops and waits (``PositionControl::_inputValid``,
   ``generateFailsafeSetpoint``): zero velocity where it is.
 * ArduCopter in GUIDED ignores position targets until it is armed and has
-  taken off with ``MAV_CMD_NAV_TAKEOFF``. Like ArduCopter 4.x it reads the
+  taken off with ``MAV_CMD_NAV_TAKEOFF``; the motors spool up for
+  ``TAKEOFF_SPOOL_S`` before it leaves the ground, and a target that arrives
+  while it is still landed *replaces* the take-off
+  (``ModeGuided::set_destination_posvelaccel``): the position controller only
+  idles the motors on the ground and the vehicle auto-disarms after
+  ``DISARM_DELAY`` (measured on ArduCopter 4.7 SITL). Like ArduCopter 4.x it reads the
   type_mask per group (a group with any ignore bit set is ignored): position
   only, velocity (+ acceleration), acceleration only, or position + velocity
   (+ acceleration) -- the trajectory-following case, where the position and
@@ -33,6 +38,16 @@ The rules that matter to a ground station follow the real firmware:
   with bit 4.
 * ArduCopter refuses to arm with ``FRAME_CLASS`` 0 (COMMAND_ACK FAILED,
   STATUSTEXT "Arm: Motors: Check frame class and type").
+* ArduCopter's pilot modes (STABILIZE, ACRO, ALT_HOLD, LOITER, POSHOLD) take
+  the climb rate from the throttle stick; there is no RC, so the stick is low
+  and an airborne vehicle descends at ``PILOT_SPEED_DN`` (0: ``PILOT_SPEED_UP``,
+  2.5 m/s) to the ground (SITL: "Hit ground at 2.01 m/s"). BRAKE holds.
+* The estimate is not valid for ``ekf_startup_s`` after boot (real ArduCopter:
+  30-40 s, PX4 SIH: a few s): no LOCAL_POSITION_NED / GLOBAL_POSITION_INT /
+  HOME_POSITION, estimator flags without absolute position, GPS without a
+  fix; arming in a mode that needs a position is refused (ArduCopter FAILED
+  "Arm: Need Position Estimate", PX4 TEMPORARILY_REJECTED "Preflight Fail:
+  ..."), and so are GUIDED / OFFBOARD / AUTO.
 * Both disarm by themselves after landing, and after arming without taking off.
 """
 
@@ -62,10 +77,23 @@ _REACHED_ALT_M = 0.3
 _GROUND_ALT_M = 0.05
 
 
+TAKEOFF_SPOOL_S = 0.5
+"""ArduCopter: motor spool-up after NAV_TAKEOFF before the climb (MOT_SPOOL_TIME default) [s]."""
+
+DEFAULT_EKF_STARTUP_S = 3.0
+"""Seconds after boot until the simulated estimate is valid: shorter than a real ArduCopter's
+30-40 s so tests and demos stay quick; ``SimFleet(ekf_startup_s=35)`` for the real delay."""
+
+NEED_POSITION_TEXT = "Arm: Need Position Estimate"
+PX4_NO_POSITION_TEXT = "Preflight Fail: No valid global position estimate"
+
+
 class Behaviour(enum.Enum):
     """What the vehicle does in a mode."""
 
     HOLD = "hold"
+    PILOT = "pilot"
+    """Pilot-controlled altitude with no RC: the throttle stick is low, it descends."""
     TAKEOFF = "takeoff"
     LAND = "land"
     RTL = "rtl"
@@ -111,15 +139,15 @@ FS_OPTIONS_GCS_CONTINUE_IF_PILOT_CONTROL = 1 << 4
 FRAME_CHECK_TEXT = "Arm: Motors: Check frame class and type"
 
 _ARDUCOPTER_MODES = (
-    Mode("STABILIZE", 0, Behaviour.HOLD),
-    Mode("ACRO", 1, Behaviour.HOLD),
-    Mode("ALT_HOLD", 2, Behaviour.HOLD),
+    Mode("STABILIZE", 0, Behaviour.PILOT),
+    Mode("ACRO", 1, Behaviour.PILOT),
+    Mode("ALT_HOLD", 2, Behaviour.PILOT),
     Mode("AUTO", 3, Behaviour.MISSION),
     Mode("GUIDED", 4, Behaviour.OFFBOARD),
-    Mode("LOITER", 5, Behaviour.HOLD),
+    Mode("LOITER", 5, Behaviour.PILOT),
     Mode("RTL", 6, Behaviour.RTL),
     Mode("LAND", 9, Behaviour.LAND),
-    Mode("POSHOLD", 16, Behaviour.HOLD),
+    Mode("POSHOLD", 16, Behaviour.PILOT),
     Mode("BRAKE", 17, Behaviour.HOLD),
 )
 
@@ -198,7 +226,7 @@ ARDUPILOT = Personality(
     mav_autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
     modes=_ARDUCOPTER_MODES,
     boot_mode="STABILIZE",
-    hold_mode="LOITER",
+    hold_mode="BRAKE",
     takeoff_mode="GUIDED",
     land_mode="LAND",
     rtl_mode="RTL",
@@ -263,6 +291,8 @@ def param_specs(kind: Autopilot, limits: Limits, system_id: int) -> list[ParamSp
         ParamSpec("LAND_SPEED", round(min(0.5, vz) * 100), lo=30, hi=200),
         ParamSpec("RTL_ALT", 1000, is_int=True, lo=200, hi=300000),
         ParamSpec("PILOT_TKOFF_ALT", 0, lo=0, hi=1000),
+        ParamSpec("PILOT_SPEED_UP", 250, lo=50, hi=500),
+        ParamSpec("PILOT_SPEED_DN", 0, lo=0, hi=500),
     ]
 
 
@@ -310,6 +340,7 @@ class AutopilotLogic:
         body: the point mass it flies.
         geo: WGS84 position of the local origin.
         physical_limits: the airframe's own limits (parameters can only lower them).
+        ekf_startup_s: seconds after (re)boot until the position estimate is valid.
     """
 
     def __init__(
@@ -320,8 +351,10 @@ class AutopilotLogic:
         body: PointMass,
         geo: HomeGeo,
         physical_limits: Limits,
+        ekf_startup_s: float = DEFAULT_EKF_STARTUP_S,
     ) -> None:
         self.pers = pers
+        self.ekf_startup_s = ekf_startup_s
         self.params = params
         self.mission = mission
         self.body = body
@@ -329,7 +362,8 @@ class AutopilotLogic:
         self.physical_limits = physical_limits
         self.outbox: list[Message] = []
         """Messages the logic wants sent (MISSION_ITEM_REACHED, STATUSTEXT); drained by the node."""
-        self.counters = {"setpoints": 0, "setpoints_ignored": 0, "setpoints_invalid": 0, "failsafes": 0, "gcs_failsafes": 0}
+        self.counters = {"setpoints": 0, "setpoints_ignored": 0, "setpoints_invalid": 0, "failsafes": 0,
+                         "gcs_failsafes": 0, "takeoffs_replaced": 0}
         mission.on_change = self._mission_changed
         self.reset(0.0)
 
@@ -345,6 +379,9 @@ class AutopilotLogic:
         self._last_sp_s = -math.inf
         self._target: _Target | None = None
         self._guided_airborne = False
+        self._guided_takeoff_s = -math.inf
+        self._guided_grounded = False
+        self._estimate_at_s = now_s + self.ekf_startup_s
         self._landed_since_s: float | None = now_s
         self._has_flown = False
         self._armed_at_s = now_s
@@ -354,6 +391,10 @@ class AutopilotLogic:
         self._rtl_phase = "climb"
         self._rtl_alt_d = 0.0
         self.landed = True
+
+    def estimate_valid(self, now_s: float) -> bool:
+        """Whether the position estimate is valid (``ekf_startup_s`` after boot)."""
+        return now_s >= self._estimate_at_s
 
     @property
     def system_status(self) -> int:
@@ -429,7 +470,7 @@ class AutopilotLogic:
         previous = self.mode
         self.mode = mode
         self._mission_phase_s = None
-        if mode.behaviour in (Behaviour.HOLD, Behaviour.RTL) or (
+        if mode.behaviour in (Behaviour.HOLD, Behaviour.PILOT, Behaviour.RTL) or (
             mode.behaviour is Behaviour.OFFBOARD and self.pers.kind is Autopilot.ARDUPILOT
         ):
             if previous is not mode or self._target is None:
@@ -444,6 +485,11 @@ class AutopilotLogic:
     def set_mode(self, mode: Mode, now_s: float) -> int:
         """A mode change requested by a ground station; returns MAV_RESULT_*."""
         b = mode.behaviour
+        if not self.estimate_valid(now_s) and self._needs_position(mode):
+            if self.pers.kind is Autopilot.ARDUPILOT:
+                self.outbox.append(_statustext(f"Mode change to {mode.name} failed: requires position"))
+                return mavlink.MAV_RESULT_FAILED
+            return mavlink.MAV_RESULT_DENIED
         if b is Behaviour.OFFBOARD and self.pers.kind is Autopilot.PX4 and not self.setpoint_stream_ok(now_s):
             return mavlink.MAV_RESULT_DENIED
         if b is Behaviour.MISSION and not self._mission_items():
@@ -456,6 +502,12 @@ class AutopilotLogic:
             return mavlink.MAV_RESULT_ACCEPTED
         self._enter(mode, now_s)
         return mavlink.MAV_RESULT_ACCEPTED
+
+    def _needs_position(self, mode: Mode) -> bool:
+        """Whether ``mode`` needs a position estimate (PX4 manual modes and ArduCopter pilot ones do not)."""
+        if self.pers.kind is Autopilot.PX4:
+            return mode.name not in ("MANUAL", "ALTCTL", "ACRO", "STABILIZED")
+        return mode.behaviour is not Behaviour.PILOT and mode.name != "LAND"
 
     def _mission_items(self) -> tuple[MissionItem, ...]:
         items = self.mission.items
@@ -483,6 +535,13 @@ class AutopilotLogic:
             if self.mode.behaviour is not Behaviour.OFFBOARD or not (self.armed and self._guided_airborne):
                 self.counters["setpoints_ignored"] += 1
                 return
+            if self._guided_grounded or self.landed:
+                # The take-off is replaced by this target; landed, ArduCopter only idles the motors.
+                if not self._guided_grounded:
+                    self.counters["takeoffs_replaced"] += 1
+                self._guided_grounded = True
+                self.counters["setpoints_ignored"] += 1
+                return
             v = self.body.state.vel_ned_mps
             guided = _guided_target(sp, (float(v[0]), float(v[1]), float(v[2])))
             if guided is None:
@@ -506,6 +565,12 @@ class AutopilotLogic:
             if self.pers.kind is Autopilot.ARDUPILOT and int(self._p("FRAME_CLASS")) == 0 and not force:
                 self.outbox.append(_statustext(FRAME_CHECK_TEXT, mavlink.MAV_SEVERITY_CRITICAL))
                 return mavlink.MAV_RESULT_FAILED
+            if not self.estimate_valid(now_s) and self._needs_position(self.mode) and not force:
+                if self.pers.kind is Autopilot.ARDUPILOT:
+                    self.outbox.append(_statustext(NEED_POSITION_TEXT, mavlink.MAV_SEVERITY_CRITICAL))
+                    return mavlink.MAV_RESULT_FAILED
+                self.outbox.append(_statustext(PX4_NO_POSITION_TEXT, mavlink.MAV_SEVERITY_CRITICAL))
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             if self.mode.name in self.pers.no_arm_modes and not force:
                 return mavlink.MAV_RESULT_DENIED
             if self.pers.kind is Autopilot.PX4 and self.mode.behaviour is Behaviour.MISSION and not self._mission_items():
@@ -517,6 +582,7 @@ class AutopilotLogic:
             self._landed_since_s = now_s
             self._has_flown = False
             self._guided_airborne = False
+            self._guided_grounded = False
             self._hold_here()
             return mavlink.MAV_RESULT_ACCEPTED
         if not self.armed:
@@ -558,6 +624,8 @@ class AutopilotLogic:
         else:
             rel = alt_param_m
             self._guided_airborne = True
+            self._guided_grounded = False
+            self._guided_takeoff_s = now_s
         self._target = _Target((n, e, -max(rel, 0.5)), yaw)
 
     def land(self, now_s: float) -> int:
@@ -704,12 +772,15 @@ class AutopilotLogic:
         if b is Behaviour.OFFBOARD:
             if self.pers.kind is Autopilot.PX4:
                 return self._last_sp
-            if not self._guided_airborne:
+            spooling = now_s - self._guided_takeoff_s < TAKEOFF_SPOOL_S
+            if not self._guided_airborne or self._guided_grounded or (spooling and self.landed):
                 return Setpoint(pos_ned_m=self._pos()[:2] + (0.0,)) if self.landed else self._hold_sp()
             sp = self._last_sp
             if sp is None or sp.vel_ned_mps is None and sp.acc_ned_mps2 is None:
                 return self._hold_sp()  # position target (or none): fly there and hold
             return self._advanced(sp, now_s - self._last_sp_s)
+        if b is Behaviour.PILOT:
+            return self._pilot_sp()
         if b is Behaviour.HOLD:
             if self.landed and self._target is not None and self._target.pos_ned_m[2] >= -_GROUND_ALT_M:
                 return Setpoint(pos_ned_m=self._target.pos_ned_m)
@@ -747,6 +818,16 @@ class AutopilotLogic:
         assert self._target is not None
         return Setpoint(pos_ned_m=self._target.pos_ned_m, yaw_ned_rad=self._target.yaw_ned_rad,
                         max_speed_xy_mps=self._cruise_speed())
+
+    def _pilot_sp(self) -> Setpoint:
+        """ArduCopter pilot mode with no RC: horizontal position held, descending at the pilot rate."""
+        if self._target is None:
+            self._hold_here()
+        assert self._target is not None
+        down = self._p("PILOT_SPEED_DN") or self._p("PILOT_SPEED_UP")
+        n, e, _ = self._target.pos_ned_m
+        return Setpoint(pos_ned_m=(n, e, math.nan), vel_ned_mps=(0.0, 0.0, down / 100.0),
+                        yaw_ned_rad=self._target.yaw_ned_rad)
 
     def _land_sp(self, north_east: tuple[float, float] | None = None) -> Setpoint:
         if north_east is None:

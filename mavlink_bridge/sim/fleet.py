@@ -27,7 +27,7 @@ import numpy as np
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import enu_to_geodetic, enu_to_ned, ned_to_enu
 from mavlink_bridge.signing import SigningConfig
-from mavlink_bridge.sim.autopilot import personality
+from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S, personality
 from mavlink_bridge.sim.faults import Blackout, FaultState, Gust
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.node import VehicleNode, VehicleSpec
@@ -130,6 +130,9 @@ class SimFleet:
         physics_dt_s: physics/network tick [s].
         signing: MAVLink 2 signing for every vehicle: frames are signed, and
             incoming frames without a valid signature are dropped (counted ``bad_signature``).
+        ekf_startup_s: seconds after each boot until a vehicle's position estimate is
+            valid (default :data:`~mavlink_bridge.sim.autopilot.DEFAULT_EKF_STARTUP_S`;
+            a real ArduCopter takes 30-40 s).
 
     Use as a context manager, or call :meth:`start` and :meth:`stop`.
     All public methods are thread-safe.
@@ -148,6 +151,7 @@ class SimFleet:
         seed: int = 0,
         physics_dt_s: float = 0.01,
         signing: SigningConfig | None = None,
+        ekf_startup_s: float = DEFAULT_EKF_STARTUP_S,
     ) -> None:
         if isinstance(vehicles, Scenario):
             self.specs = specs_from_scenario(vehicles, autopilot)
@@ -166,6 +170,9 @@ class SimFleet:
         self.seed = seed
         self.physics_dt_s = physics_dt_s
         self.signing = signing
+        if not (math.isfinite(ekf_startup_s) and ekf_startup_s >= 0):
+            raise SimError(f"ekf_startup_s must be a finite time >= 0 s, got {ekf_startup_s}")
+        self.ekf_startup_s = ekf_startup_s
         self.nodes: list[VehicleNode] = []
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -194,7 +201,8 @@ class SimFleet:
                     if self.gcs_port is not None:
                         remotes.append((self.host, self.gcs_port))
                     faults = FaultState(seed=self.seed * 1000 + spec.system_id)
-                    self.nodes.append(VehicleNode(spec, sock, remotes, faults, now, signing=self.signing))
+                    self.nodes.append(VehicleNode(spec, sock, remotes, faults, now, signing=self.signing,
+                                                  ekf_startup_s=self.ekf_startup_s))
             except BaseException:
                 self._close_sockets()
                 raise

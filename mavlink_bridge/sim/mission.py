@@ -9,6 +9,12 @@ upload is cancelled and the previous mission kept (uploads are atomic, as in
 PX4). Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then one item per
 request. MISSION_CLEAR_ALL clears; MISSION_SET_CURRENT moves the current item.
 
+ArduPilot's conventions (``ardupilot=True``, measured on ArduCopter 4.7 SITL):
+it asks for every item with the legacy MISSION_REQUEST whatever the client
+speaks, and accepts MISSION_ITEM_INT (or MISSION_ITEM) in reply; it stores
+altitudes in whole centimetres (``Location.alt`` is an int32 [cm]) and
+returns NAV_LAND's param4 as 1.
+
 One transfer partner at a time (PX4 ``mavlink_mission.cpp``: "IGN MISSION_COUNT:
 Busy"): while a (system, component) uploads, mission messages from anyone
 else are ignored (counted ``other_partner``) until the upload ends, is
@@ -17,6 +23,7 @@ cancelled, or times out.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, TypeAlias
@@ -46,6 +53,7 @@ class MissionServer:
         item_timeout_s: how long to wait for a requested item before asking again [s].
         max_retries: re-requests of one item before the upload is cancelled.
         on_change: called after the stored mission was replaced or cleared.
+        ardupilot: follow ArduPilot's requests and storage (see the module docstring).
     """
 
     def __init__(
@@ -53,7 +61,9 @@ class MissionServer:
         item_timeout_s: float = 0.25,
         max_retries: int = 5,
         on_change: Callable[[], None] | None = None,
+        ardupilot: bool = False,
     ) -> None:
+        self.ardupilot = ardupilot
         self.items: tuple[MissionItem, ...] = ()
         self.current_seq = 0
         self.item_timeout_s = item_timeout_s
@@ -104,19 +114,19 @@ class MissionServer:
                 self._upload = None
                 self._replace(())
                 return [self._ack(peer, mavlink.MAV_MISSION_ACCEPTED)]
-            self._upload = _Upload(int(msg.count), [], peer, legacy=False, last_request_s=now_s)
+            self._upload = _Upload(int(msg.count), [], peer, legacy=self.ardupilot, last_request_s=now_s)
             return [self._request(self._upload, 0)]
         if kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             up = self._upload
             if up is None or mission_type != 0:
                 return []
-            up.legacy = kind == "MISSION_ITEM"
+            up.legacy = self.ardupilot or kind == "MISSION_ITEM"
             expected = len(up.items)
             if msg.seq != expected:
                 self.counters["out_of_sequence"] += 1
                 up.last_request_s = now_s
                 return [self._request(up, expected)]
-            up.items.append(MissionItem.from_message(msg))
+            up.items.append(self._stored(MissionItem.from_message(msg)))
             up.retries = 0
             up.last_request_s = now_s
             if len(up.items) < up.count:
@@ -146,6 +156,14 @@ class MissionServer:
                 return [self.current_message()]
             return [self._ack(peer, mavlink.MAV_MISSION_INVALID_SEQUENCE)]
         return []
+
+    def _stored(self, item: MissionItem) -> MissionItem:
+        """The item as the firmware keeps it (ArduPilot: altitude in whole cm, NAV_LAND param4 1)."""
+        if not self.ardupilot:
+            return item
+        z = round(item.z * 100.0) / 100.0 if math.isfinite(item.z) else item.z
+        param4 = 1.0 if item.command == mavlink.MAV_CMD_NAV_LAND else item.param4
+        return replace(item, z=z, param4=param4)
 
     def set_current(self, seq: int) -> bool:
         """Make ``seq`` the current item; False if there is no such item."""

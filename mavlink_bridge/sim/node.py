@@ -19,7 +19,14 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge.signing import SigningConfig, apply_signing
-from mavlink_bridge.sim.autopilot import FORCE_ARM_MAGIC, AutopilotLogic, Personality, param_specs
+from mavlink_bridge.sim.autopilot import (
+    DEFAULT_EKF_STARTUP_S,
+    FORCE_ARM_MAGIC,
+    AutopilotLogic,
+    Behaviour,
+    Personality,
+    param_specs,
+)
 from mavlink_bridge.sim.faults import FaultState
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.mission import MissionServer
@@ -88,6 +95,16 @@ _EKF_GOOD_FLAGS = (
     | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS
 )
 """EKF_STATUS_REPORT / ESTIMATOR_STATUS flags of a healthy estimate with GPS (the bit values are shared)."""
+
+_EKF_STARTING_FLAGS = mavlink.EKF_ATTITUDE | mavlink.EKF_CONST_POS_MODE
+"""Flags while the estimator waits for GPS: attitude only, constant-position mode."""
+
+_NEEDS_ESTIMATE = frozenset({
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+})
+"""Messages a vehicle does not send before its position estimate is valid."""
 
 DEFAULT_ACCURACY_M = (0.02, 0.03)
 """Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]. The
@@ -172,6 +189,7 @@ class VehicleNode:
         sock: a bound, non-blocking UDP socket of its own.
         remotes: where telemetry goes regardless of traffic (e.g. 14540+i, 14550).
         signing: sign every frame and drop incoming frames without a valid signature.
+        ekf_startup_s: seconds after each boot until the position estimate is valid.
         accuracy_m: horizontal and vertical position accuracy it reports [m, 1 sigma].
         faults: its fault state.
         now_s: clock time at construction (boot time).
@@ -180,6 +198,7 @@ class VehicleNode:
     def __init__(
         self, spec: VehicleSpec, sock: socket.socket, remotes: list[Address], faults: FaultState, now_s: float,
         signing: SigningConfig | None = None,
+        ekf_startup_s: float = DEFAULT_EKF_STARTUP_S,
     ) -> None:
         self.spec = spec
         self.sock = sock
@@ -190,8 +209,9 @@ class VehicleNode:
         self.faults = faults
         self.body = PointMass(spec.limits)
         self.params = ParamStore(param_specs(spec.pers.kind, spec.limits, spec.system_id), spec.pers.encoding)
-        self.mission = MissionServer()
-        self.autopilot = AutopilotLogic(spec.pers, self.params, self.mission, self.body, spec.home_geo, spec.limits)
+        self.mission = MissionServer(ardupilot=spec.pers.mav_autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        self.autopilot = AutopilotLogic(spec.pers, self.params, self.mission, self.body, spec.home_geo, spec.limits,
+                                        ekf_startup_s=ekf_startup_s)
         self.counters: dict[str, int] = {
             "datagrams_in": 0, "messages_in": 0, "messages_out": 0, "bad_crc": 0, "bad_data": 0,
             "truncated": 0, "other_system": 0, "other_component": 0, "unhandled": 0, "reboots": 0,
@@ -437,6 +457,8 @@ class VehicleNode:
             after.append(self._autopilot_version())
             return mavlink.MAV_RESULT_ACCEPTED
         if cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
+            if not ap.estimate_valid(now_s):
+                return mavlink.MAV_RESULT_DENIED  # no home before the estimate
             after.append(self._home_position(now_s))
             return mavlink.MAV_RESULT_ACCEPTED
         if cmd == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
@@ -543,9 +565,12 @@ class VehicleNode:
         st = self.body.state
         ap = self.autopilot
         t_ms = self.time_boot_ms(now_s)
+        estimate = ap.estimate_valid(now_s)
+        if not estimate and msg_id in _NEEDS_ESTIMATE:
+            return None
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if ap.mode.behaviour.value != "hold":
+            if ap.mode.behaviour not in (Behaviour.HOLD, Behaviour.PILOT):
                 base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
             if ap.armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -577,6 +602,11 @@ class VehicleNode:
             gs = math.hypot(v[0], v[1])
             cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100)) % 36000 if gs > 0.1 else 65535
             h_acc, v_acc = self.spec.accuracy_m
+            if not estimate:  # still acquiring: no fix, accuracy unknown (99.999 m)
+                return mavlink.MAVLink_gps_raw_int_message(
+                    int(now_s * 1e6), mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 0, 65535, 3,
+                    0, 99999, 99999, 99999, 0, 0,
+                )
             return mavlink.MAVLink_gps_raw_int_message(
                 int(now_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
                 int(round(alt * 1000)), 80, 120, int(round(gs * 100)), cog, 14,
@@ -586,17 +616,20 @@ class VehicleNode:
             if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
                 return None
             # Variances are ArduPilot's normalised innovation test ratios (< 0.5 good, > 1 failing).
-            return mavlink.MAVLink_ekf_status_report_message(_EKF_GOOD_FLAGS, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
+            flags = _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS
+            return mavlink.MAVLink_ekf_status_report_message(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
         if msg_id == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
             if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_PX4:
                 return None
-            h_acc, v_acc = self.spec.accuracy_m
+            h_acc, v_acc = self.spec.accuracy_m if estimate else (99.999, 99.999)
             return mavlink.MAVLink_estimator_status_message(
-                int(now_s * 1e6), _EKF_GOOD_FLAGS, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0, h_acc, v_acc,
+                int(now_s * 1e6), _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS,
+                0.02, 0.02, 0.02, 0.02, 0.0, 0.0, h_acc, v_acc,
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            healthy = _SENSORS if estimate else _SENSORS & ~(mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
             return mavlink.MAVLink_sys_status_message(
-                _SENSORS, _SENSORS, _SENSORS, 250 if ap.armed else 50, 15800, 1200 if ap.armed else 50,
+                _SENSORS, _SENSORS, healthy, 250 if ap.armed else 50, 15800, 1200 if ap.armed else 50,
                 int(self.battery_pct), 0, 0, 0, 0, 0, 0,
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
