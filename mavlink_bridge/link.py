@@ -483,7 +483,9 @@ class VehicleLink:
             wait_s = min(self._poll_s, max(0.0, next_hb - now) / self._clock_speed)
             try:
                 self._wait_readable(wait_s)
-                while not self._stop.is_set():
+                # Drain what is pending, but never past the heartbeat deadline: a busy
+                # link (fast clock, many vehicles) must not starve our GCS heartbeat.
+                while not self._stop.is_set() and self._clock.now() < next_hb:
                     msg = self._conn.recv_msg()
                     if msg is None:
                         break

@@ -144,6 +144,7 @@ def test_signing_sim_drops_unsigned_frames_and_talks_to_a_signed_link() -> None:
         link.wait_heartbeat(3.0)
         assert link.signing_counters["good"] > 0 and link.stats.bad_signature == 0
         assert link.peer_address is not None
+        assert _wait(lambda: link.telemetry().global_position is not None, 6.0)  # the estimate is valid
         # An unsigned ground station on the vehicle's port: its arm command is dropped unread.
         rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         rogue.bind(("127.0.0.1", 0))

@@ -59,12 +59,19 @@ async def _wait_for(predicate, timeout_s: float, what: str) -> None:  # type: ig
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+async def _has_position(telemetry: TelemetryAsync) -> bool:
+    pos = await telemetry.position()
+    return math.isfinite(pos.latitude_deg)
+
+
 async def _fly_one(fleet: SimFleet, index: int, system: object) -> None:
     action = ActionAsync(system)
     offboard = OffboardAsync(system)
     telemetry = TelemetryAsync(system)
 
     # Positions MAVSDK reports match the simulator's state.
+    # Like a ground station: wait until the estimate is valid (the simulated EKF start-up).
+    await _wait_for(lambda: _has_position(telemetry), 15.0, f"vehicle {index} position estimate")
     await asyncio.sleep(0.5)
     pos = await telemetry.position()
     node = fleet.node(index)
@@ -79,11 +86,10 @@ async def _fly_one(fleet: SimFleet, index: int, system: object) -> None:
     await _wait_for(lambda: _above(fleet, index, 2.0), 10.0, f"vehicle {index} to climb above 2 m")
     assert await telemetry.in_air()
 
-    # Offboard: PX4 needs the setpoint stream first (> 2 Hz for a second).
+    # Offboard, MAVSDK's canonical sequence: one set_position_ned, then at once start(). Real PX4
+    # accepts it (a setpoint within COM_OF_LOSS_T, offboardCheck.cpp); the old simulator DENIED it.
     target = PositionNedYaw(3.0, -2.0, -4.0, 90.0)
-    for _ in range(13):
-        await offboard.set_position_ned(target)
-        await asyncio.sleep(0.1)
+    await offboard.set_position_ned(target)
     await offboard.start()
     await _wait_for(offboard.is_active, 3.0, f"vehicle {index} offboard active")
     assert fleet.mode_name(index) == "OFFBOARD"
@@ -171,6 +177,8 @@ async def _ardupilot_one(fleet: SimFleet, index: int, system: object) -> None:
     assert node.spec.pers.kind is Autopilot.ARDUPILOT
 
     # MAVSDK's position (GLOBAL_POSITION_INT) and local position (LOCAL_POSITION_NED) match the sim.
+    # Like a ground station: wait until the estimate is valid (the simulated EKF start-up).
+    await _wait_for(lambda: _has_position(telemetry), 15.0, f"vehicle {index} position estimate")
     await asyncio.sleep(0.5)
     pos = await telemetry.position()
     geo = node.spec.home_geo
@@ -229,7 +237,12 @@ async def _ardupilot_one(fleet: SimFleet, index: int, system: object) -> None:
         return (it.seq, it.frame, it.command, it.autocontinue, it.param1, it.param2, it.param3, it.param4,
                 it.x, it.y, round(it.z, 3), it.mission_type)
 
-    assert [key(b) for b in back] == [key(i) for i in items]
+    # As ArduCopter stores them: altitudes in whole centimetres, NAV_LAND param4 returned as 1.
+    def stored(it: MissionItem) -> tuple:
+        k = key(it)
+        return (*k[:7], 1.0 if it.command == 21 else k[7], *k[8:10], round(round(it.z * 100) / 100, 3), k[11])
+
+    assert [key(b) for b in back] == [stored(i) for i in items]
 
 
 async def _ardupilot_scenario(fleet: SimFleet, ports: list[int]) -> None:
