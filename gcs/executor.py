@@ -474,6 +474,7 @@ class MissionExecutor:
                               accuracy=estimate_accuracy(link.telemetry()))
             self.runs[name] = run
             self.event(f"{name}: position estimate valid; accuracy {run.accuracy.describe()}")
+            self.log.accuracy(name, run.accuracy.horiz_m, run.accuracy.vert_m, run.accuracy.source)
             for warning in self._resolution_warnings(run):
                 self.event(f"pre-flight: {name}: {warning}", "WARN")
         if failures:
@@ -758,7 +759,9 @@ class MissionExecutor:
         """(position [m], speed [m/s]) within which ``r`` counts as settled at its start."""
         opts = self.options
         acc = r.accuracy
-        speed = max(opts.start_speed_tolerance_mps, acc.speed_mps or 0.0)
+        # The mean velocity over the settle window averages the noise away; half
+        # the reported speed accuracy still allows for its correlated part.
+        speed = max(opts.start_speed_tolerance_mps, 0.5 * (acc.speed_mps or 0.0))
         return max(opts.start_tolerance_m, acc.position_m), speed
 
     def _wait_settled(self) -> bool:
