@@ -120,3 +120,38 @@ def test_gcs_sim_process_stops_cleanly_on_sigterm_and_ctrl_c(sig: signal.Signals
     assert proc.returncode == 0, err
     assert err.strip().splitlines() == [f"gcs sim: stopped ({name})"]
     assert _ports_free(local, 2)
+
+
+def test_gcs_sim_bad_signing_key_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    key = tmp_path / "short.key"
+    key.write_text("abcd\n")
+    assert sim.run(_args(scenario=SCENARIOS / "two_drones.yaml", signing_key=str(key))) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--signing-key" in err[0] and str(key) in err[0]
+
+
+@pytest.mark.skipif(not (SCENARIOS / "two_drones.yaml").exists(), reason="scenario file not present")
+def test_gcs_sim_with_a_signing_key_signs_every_frame(tmp_path: Path) -> None:
+    from mavlink_bridge.signing import SigningConfig, apply_signing
+
+    key = bytes(range(1, 33))
+    path = tmp_path / "fleet.key"
+    path.write_text(key.hex())
+    base = free_udp_base(2)
+    gcs = GcsSocket(base)
+    apply_signing(gcs.parser, SigningConfig(key))
+    stop = threading.Event()
+    args = _args(scenario=SCENARIOS / "two_drones.yaml", base_port=base, gcs_port=0,
+                 local_base_port=free_udp_base(2), signing_key=str(path))
+    t = threading.Thread(target=lambda: sim.run(args, stop))
+    t.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while len(gcs.received) < 10 and time.monotonic() < deadline:
+            gcs.drain()
+            time.sleep(0.05)
+        assert len(gcs.received) >= 10 and all(m.get_signed() for m in gcs.received)
+    finally:
+        stop.set()
+        t.join(5.0)
+        gcs.close()

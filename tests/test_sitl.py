@@ -41,6 +41,9 @@ def test_upload_and_start_against_simulator(tmp_path: Path, autopilot: Autopilot
     fleet = SimFleet(sc, MonotonicClock(), base_port=base, gcs_port=None)
     fleet.start(background=True)
     try:
+        # `gcs upload --start` does not wait for the estimate (the simulator, like a real
+        # vehicle, refuses GUIDED/AUTO before its EKF start-up is over): start after it.
+        time.sleep(fleet.ekf_startup_s + 0.2)
         code = main(["upload", s_path, p_path, "--connect", f"uav1=udpin:127.0.0.1:{base}",
                      "--connect", f"uav2=udpin:127.0.0.1:{base + 1}", "--start"])
         out = capsys.readouterr()

@@ -206,6 +206,8 @@ class VehicleNode:
         self.signing = signing
         self.peers: dict[Address, float] = {}
         """Senders of valid messages and when they were last heard [clock s]; telemetry goes to them too."""
+        self._dests: list[Address] = list(self.remotes)
+        self._expired_at_s = now_s
         self.faults = faults
         self.body = PointMass(spec.limits)
         self.params = ParamStore(param_specs(spec.pers.kind, spec.limits, spec.system_id), spec.pers.encoding)
@@ -315,17 +317,24 @@ class VehicleNode:
         """``addr`` sent a valid message: it gets telemetry for the next :data:`PEER_TIMEOUT_S`."""
         if addr in self.remotes:
             return
-        if addr not in self.peers and len(self.peers) >= MAX_PEERS:
-            oldest = min(self.peers, key=self.peers.__getitem__)
-            del self.peers[oldest]
-            self.counters["peers_expired"] += 1
-        self.peers[addr] = now_s
+        if addr not in self.peers:
+            if len(self.peers) >= MAX_PEERS:
+                oldest = min(self.peers, key=self.peers.__getitem__)
+                del self.peers[oldest]
+                self.counters["peers_expired"] += 1
+            self.peers[addr] = now_s
+            self._dests = [*self.remotes, *self.peers]
+        else:
+            self.peers[addr] = now_s
 
     def _expire_peers(self, now_s: float) -> None:
-        for addr in [a for a, t in self.peers.items() if now_s - t > PEER_TIMEOUT_S]:
+        stale = [a for a, t in self.peers.items() if now_s - t > PEER_TIMEOUT_S]
+        for addr in stale:
             del self.peers[addr]
             self._parsers.pop(addr, None)
             self.counters["peers_expired"] += 1
+        if stale:
+            self._dests = [*self.remotes, *self.peers]
 
     def _addressed_to_us(self, msg: Message) -> bool:
         ts = getattr(msg, "target_system", None)
@@ -502,7 +511,7 @@ class VehicleNode:
                 self._sendto_all(frame)
 
     def _sendto_all(self, frame: bytes) -> None:
-        for addr in [*self.remotes, *self.peers]:
+        for addr in self._dests:
             try:
                 self.sock.sendto(frame, addr)
             except OSError:
@@ -542,7 +551,8 @@ class VehicleNode:
         ap.outbox.clear()
         for m in self.mission.tick(now_s):
             self.send(m, now_s)
-        if self.peers:
+        if self.peers and now_s - self._expired_at_s >= 0.5:
+            self._expired_at_s = now_s
             self._expire_peers(now_s)
         self._telemetry(now_s)
         self.flush(now_s)
