@@ -47,6 +47,7 @@ def one_run(duration_s: float) -> dict[str, float]:
         airborne = all(fleet.position_ned_m(i)[2] < -2.0 for i in range(N_VEHICLES))
     return {
         "sim_s": duration_s, "wall_s": wall, "real_time_factor": duration_s / wall,
+        "sim_s_per_cpu_s": duration_s / cpu if cpu > 0 else math.inf,
         "cpu_fraction": cpu / wall, "messages_sent": sent, "ticks": fleet.ticks, "airborne": airborne,
     }
 
@@ -69,13 +70,16 @@ def main(argv: list[str] | None = None) -> int:
         "runs": results,
         "median_real_time_factor": rtf,
         "median_cpu_fraction": statistics.median(r["cpu_fraction"] for r in results),
+        # Simulated seconds per CPU second: less sensitive than wall time to other jobs on the machine.
+        "median_sim_s_per_cpu_s": statistics.median(r["sim_s_per_cpu_s"] for r in results),
         "python": platform.python_version(),
         "machine": platform.machine(),
     }
     out = ROOT / "benchmarks" / "results" / "sim.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2) + "\n")
-    print(f"sim: {N_VEHICLES} vehicles, median real-time factor {rtf:.1f} over {runs} runs of {duration} s -> {out}")
+    print(f"sim: {N_VEHICLES} vehicles, median real-time factor {rtf:.1f} "
+          f"({doc['median_sim_s_per_cpu_s']:.1f} sim s per CPU s) over {runs} runs of {duration} s -> {out}")
     return 0 if all(r["airborne"] for r in results) else 1
 
 

@@ -255,21 +255,25 @@ class PointMass:
         drag = self.airframe.drag_per_s
         wind = self.wind_ned_mps
         ext = self.external_acc_ned_mps2
-        falling = not armed and pos[2] < -1e-3
-        grounded = pos[2] >= 0.0 and vel[2] >= 0.0
         total = [0.0, 0.0, 0.0]
         for i in range(3):
             acc[i] += alpha * (a_cmd[i] - acc[i])
-            ext_i = max(-MAX_EXTERNAL_ACC_MPS2, min(MAX_EXTERNAL_ACC_MPS2, float(ext[i])))
+            ext_i = float(ext[i])
+            if not -MAX_EXTERNAL_ACC_MPS2 <= ext_i <= MAX_EXTERNAL_ACC_MPS2:
+                ext_i = math.copysign(MAX_EXTERNAL_ACC_MPS2, ext_i)
             total[i] = acc[i] - drag * (vel[i] - float(wind[i])) + ext_i
-            if falling and i == 2:
-                total[i] += GRAVITY_MPS2
-        if grounded and vel[0] == 0.0 and vel[1] == 0.0 and math.hypot(total[0], total[1]) <= STATIC_FRICTION_MPS2:
+        if not armed and pos[2] < -1e-3:
+            total[2] += GRAVITY_MPS2  # a disarmed vehicle in the air falls
+        if pos[2] >= 0.0 and vel[2] >= 0.0 and vel[0] == 0.0 and vel[1] == 0.0 \
+                and total[0] * total[0] + total[1] * total[1] <= STATIC_FRICTION_MPS2 * STATIC_FRICTION_MPS2:
             # Static friction: standing on the ground, a horizontal push below mu*g moves nothing.
             total[0] = total[1] = 0.0
         for i in range(3):
-            vel[i] = max(-MAX_SPEED_MPS, min(MAX_SPEED_MPS, vel[i] + total[i] * h))
-            pos[i] += vel[i] * h
+            v = vel[i] + total[i] * h
+            if not -MAX_SPEED_MPS <= v <= MAX_SPEED_MPS:
+                v = math.copysign(MAX_SPEED_MPS, v)
+            vel[i] = v
+            pos[i] += v * h
         st.yaw_ned_rad = wrap_angle(st.yaw_ned_rad + st.yaw_rate_rps * h)
         if pos[2] >= 0.0:
             # Ground contact: no sinking, and friction holds the vehicle still.
