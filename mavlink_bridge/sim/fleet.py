@@ -2,7 +2,8 @@
 
 PX4 SITL conventions: vehicle ``i`` (0-based) sends to ``127.0.0.1:base_port+i``
 (14540+i, where MAVSDK and our GCS listen with ``udpin``) and to ``gcs_port``
-(14550), and answers whoever sends to it. Its own socket is bound to
+(14550), and answers whoever sent it a valid message in the last few seconds
+(peers expire; see ``node.PEER_TIMEOUT_S``). Its own socket is bound to
 ``local_base_port+i`` (PX4 uses 14580+i) or to an ephemeral port.
 
 The fleet runs on an injected clock. With a :class:`ManualClock` and
