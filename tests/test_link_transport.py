@@ -185,3 +185,35 @@ def test_gcs_fly_sim_with_signing_key_flies(tmp_path: Path, capsys: pytest.Captu
     err = capsys.readouterr().err
     assert code == 0, err
     assert "SATISFIED" in err
+
+
+def test_a_flood_of_telemetry_does_not_starve_the_gcs_heartbeat() -> None:
+    # At 4x speed the in-process flight's heartbeats had gaps of 3 s (clock) because the receive
+    # loop drained the socket until it was empty; ArduCopter's GCS failsafe (5 s) then fired.
+    link = VehicleLink("udpin:127.0.0.1:0", clock=MonotonicClock(speed=4.0), target_system=1)
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.setblocking(False)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    try:
+        assert link.local_address is not None
+        link.start()
+        vehicle.sendto(mavlink2.MAVLink_heartbeat_message(2, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 4, 3).pack(mav),
+                       link.local_address)
+        link.wait_heartbeat(2.0)
+        frame = mavlink2.MAVLink_local_position_ned_message(0, 1.0, 2.0, -3.0, 0, 0, 0).pack(mav)
+        heartbeats = 0
+        end = time.monotonic() + 2.0  # 8 s on the link's clock: 8 heartbeats due
+        while time.monotonic() < end:
+            for _ in range(50):
+                vehicle.sendto(frame, link.local_address)
+            while True:
+                try:
+                    data, _ = vehicle.recvfrom(65535)
+                except BlockingIOError:
+                    break
+                heartbeats += data.count(b"\xfd\x09") and 1
+        assert heartbeats >= 6, f"only {heartbeats} GCS heartbeats in 8 s of clock under a flood"
+    finally:
+        link.close()
+        vehicle.close()
