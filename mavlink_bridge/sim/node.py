@@ -106,10 +106,12 @@ _NEEDS_ESTIMATE = frozenset({
 })
 """Messages a vehicle does not send before its position estimate is valid."""
 
-DEFAULT_ACCURACY_M = (0.02, 0.03)
+DEFAULT_ACCURACY_M = (0.005, 0.005)
 """Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]. The
-simulated estimate is the true state, so this is the accuracy of an RTK-grade fix, not an
-error it makes; a VehicleSpec can state another (real SIH: about 0.5 m vertical)."""
+simulated estimate is the true state, exact to the telemetry's encoding (float32 metres,
+GLOBAL_POSITION_INT millimetres), so 5 mm is stated, not an error it makes; a VehicleSpec
+can state another (real SIH: about 0.5 m vertical). A larger default would mark small
+but real margins NOT VERIFIED in the product's verdict."""
 
 
 @dataclass(frozen=True)
