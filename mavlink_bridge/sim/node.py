@@ -18,7 +18,15 @@ from typing import Any, TypeAlias
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from mavlink_bridge.sim.autopilot import FORCE_ARM_MAGIC, AutopilotLogic, Personality, param_specs
+from mavlink_bridge.signing import SigningConfig, apply_signing
+from mavlink_bridge.sim.autopilot import (
+    DEFAULT_EKF_STARTUP_S,
+    FORCE_ARM_MAGIC,
+    AutopilotLogic,
+    Behaviour,
+    Personality,
+    param_specs,
+)
 from mavlink_bridge.sim.faults import FaultState
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.mission import MissionServer
@@ -30,6 +38,11 @@ Message: TypeAlias = Any
 Address = tuple[str, int]
 
 _MAX_DATAGRAM = 65535
+
+PEER_TIMEOUT_S = 5.0
+"""A sender is sent telemetry for this long [s] after its last valid message (then forgotten)."""
+MAX_PEERS = 8
+"""At most this many senders get telemetry at once; the one heard longest ago makes room."""
 
 # Default telemetry intervals [s] (PX4's onboard-link rates, trimmed).
 DEFAULT_INTERVALS_S: dict[int, float] = {
@@ -43,6 +56,8 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 0.25,
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 0.5,
+    mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.0,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 0.0,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0,
@@ -75,6 +90,30 @@ _SENSORS = (
 )
 
 
+_EKF_GOOD_FLAGS = (
+    mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT | mavlink.EKF_POS_HORIZ_REL
+    | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS
+)
+"""EKF_STATUS_REPORT / ESTIMATOR_STATUS flags of a healthy estimate with GPS (the bit values are shared)."""
+
+_EKF_STARTING_FLAGS = mavlink.EKF_ATTITUDE | mavlink.EKF_CONST_POS_MODE
+"""Flags while the estimator waits for GPS: attitude only, constant-position mode."""
+
+_NEEDS_ESTIMATE = frozenset({
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+})
+"""Messages a vehicle does not send before its position estimate is valid."""
+
+DEFAULT_ACCURACY_M = (0.005, 0.005)
+"""Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]. The
+simulated estimate is the true state, exact to the telemetry's encoding (float32 metres,
+GLOBAL_POSITION_INT millimetres), so 5 mm is stated, not an error it makes; a VehicleSpec
+can state another (real SIH: about 0.5 m vertical). A larger default would mark small
+but real margins NOT VERIFIED in the product's verdict."""
+
+
 @dataclass(frozen=True)
 class VehicleSpec:
     """What the fleet needs to build one simulated vehicle.
@@ -88,6 +127,8 @@ class VehicleSpec:
         home_geo: WGS84 of the home.
         limits: airframe limits [NED axes].
         component_id: MAVLink component id of the autopilot.
+        accuracy_m: horizontal and vertical position accuracy reported in GPS_RAW_INT
+            (h_acc, v_acc) and ESTIMATOR_STATUS [m, 1 sigma].
     """
 
     name: str
@@ -97,6 +138,7 @@ class VehicleSpec:
     home_geo: HomeGeo
     limits: Limits
     component_id: int = 1
+    accuracy_m: tuple[float, float] = DEFAULT_ACCURACY_M
 
 
 class _Outbox:
@@ -122,17 +164,22 @@ def _setpoint_from_mask(
     acc: tuple[float, float, float],
     yaw: float,
 ) -> Setpoint:
-    """Turn a POSITION_TARGET_TYPEMASK (bits mean *ignore*) into a Setpoint."""
+    """Turn a POSITION_TARGET_TYPEMASK (bits mean *ignore*) into a Setpoint.
+
+    A non-finite field (NaN, +-inf) counts as not given, as PX4's receiver and
+    position controller treat it (``PX4_ISFINITE``).
+    """
 
     def pick(values: tuple[float, float, float], bits: tuple[int, int, int]) -> tuple[float, float, float] | None:
         if all(type_mask & b for b in bits):
             return None
-        return tuple(math.nan if type_mask & b else float(v) for v, b in zip(values, bits, strict=True))  # type: ignore[return-value]
+        out = tuple(math.nan if type_mask & b or not math.isfinite(v) else float(v) for v, b in zip(values, bits, strict=True))
+        return None if all(math.isnan(x) for x in out) else out  # type: ignore[return-value]
 
     p = pick(pos, (1, 2, 4))
     v = pick(vel, (8, 16, 32))
     a = None if type_mask & 512 else pick(acc, (64, 128, 256))
-    y = None if type_mask & 1024 else float(yaw)
+    y = None if type_mask & 1024 or not math.isfinite(yaw) else float(yaw)
     return Setpoint(pos_ned_m=p, vel_ned_mps=v, acc_ned_mps2=a, yaw_ned_rad=y)
 
 
@@ -143,23 +190,36 @@ class VehicleNode:
         spec: the vehicle.
         sock: a bound, non-blocking UDP socket of its own.
         remotes: where telemetry goes regardless of traffic (e.g. 14540+i, 14550).
+        signing: sign every frame and drop incoming frames without a valid signature.
+        ekf_startup_s: seconds after each boot until the position estimate is valid.
+        accuracy_m: horizontal and vertical position accuracy it reports [m, 1 sigma].
         faults: its fault state.
         now_s: clock time at construction (boot time).
     """
 
-    def __init__(self, spec: VehicleSpec, sock: socket.socket, remotes: list[Address], faults: FaultState, now_s: float) -> None:
+    def __init__(
+        self, spec: VehicleSpec, sock: socket.socket, remotes: list[Address], faults: FaultState, now_s: float,
+        signing: SigningConfig | None = None,
+        ekf_startup_s: float = DEFAULT_EKF_STARTUP_S,
+    ) -> None:
         self.spec = spec
         self.sock = sock
         self.remotes = list(remotes)
-        self.peers: list[Address] = []
+        self.signing = signing
+        self.peers: dict[Address, float] = {}
+        """Senders of valid messages and when they were last heard [clock s]; telemetry goes to them too."""
+        self._dests: list[Address] = list(self.remotes)
+        self._expired_at_s = now_s
         self.faults = faults
         self.body = PointMass(spec.limits)
         self.params = ParamStore(param_specs(spec.pers.kind, spec.limits, spec.system_id), spec.pers.encoding)
-        self.mission = MissionServer()
-        self.autopilot = AutopilotLogic(spec.pers, self.params, self.mission, self.body, spec.home_geo, spec.limits)
+        self.mission = MissionServer(ardupilot=spec.pers.mav_autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        self.autopilot = AutopilotLogic(spec.pers, self.params, self.mission, self.body, spec.home_geo, spec.limits,
+                                        ekf_startup_s=ekf_startup_s)
         self.counters: dict[str, int] = {
             "datagrams_in": 0, "messages_in": 0, "messages_out": 0, "bad_crc": 0, "bad_data": 0,
             "truncated": 0, "other_system": 0, "other_component": 0, "unhandled": 0, "reboots": 0,
+            "step_errors": 0, "peers_expired": 0, "bad_signature": 0,
         }
         self._parsers: dict[Address, mavlink.MAVLink] = {}
         self._in_queue: list[tuple[float, int, bytes, Address]] = []
@@ -172,6 +232,9 @@ class VehicleNode:
         self.boot_s = now_s
         self._outbox = _Outbox()
         self.mav = mavlink.MAVLink(self._outbox, srcSystem=self.spec.system_id, srcComponent=self.spec.component_id)
+        if self.signing is not None:
+            apply_signing(self.mav, self.signing)
+        self._parsers.clear()
         self.intervals_s = dict(DEFAULT_INTERVALS_S)
         self._next_due = {mid: now_s for mid, iv in self.intervals_s.items() if iv > 0}
         self.autopilot.reset(now_s)
@@ -217,32 +280,63 @@ class VehicleNode:
             _, _, data, addr = heapq.heappop(self._in_queue)
             self._receive(data, addr, now_s)
 
+    def _new_parser(self) -> mavlink.MAVLink:
+        parser = _new_parser()
+        if self.signing is not None:
+            apply_signing(parser, self.signing)
+        return parser
+
     def _receive(self, data: bytes, addr: Address, now_s: float) -> None:
-        if addr not in self.peers and addr not in self.remotes:
-            self.peers.append(addr)
         parser = self._parsers.get(addr)
         if parser is None:
-            parser = self._parsers[addr] = _new_parser()
+            if len(self._parsers) >= 4 * MAX_PEERS:
+                self._parsers.clear()  # garbage from many addresses: forget their partial state
+            parser = self._parsers[addr] = self._new_parser()
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - garbage must never take the vehicle down
             self.counters["bad_data"] += 1
-            self._parsers[addr] = _new_parser()
+            self._parsers[addr] = self._new_parser()
             return
         if parser.buf_len() > 0:
             # A datagram carries whole frames; leftovers are a truncated frame.
             self.counters["truncated"] += 1
-            self._parsers[addr] = _new_parser()
+            self._parsers[addr] = self._new_parser()
         for msg in msgs:
             if isinstance(msg, mavlink.MAVLink_bad_data):
                 reason = str(getattr(msg, "reason", "")).lower()
-                self.counters["bad_crc" if "crc" in reason else "bad_data"] += 1
+                key = "bad_signature" if "signature" in reason else "bad_crc" if "crc" in reason else "bad_data"
+                self.counters[key] += 1
                 continue
             self.counters["messages_in"] += 1
+            self._heard(addr, now_s)
             try:
                 self._dispatch(msg, now_s)
             except Exception:  # noqa: BLE001 - a malformed field must not crash the fleet
                 self.counters["bad_data"] += 1
+
+    def _heard(self, addr: Address, now_s: float) -> None:
+        """``addr`` sent a valid message: it gets telemetry for the next :data:`PEER_TIMEOUT_S`."""
+        if addr in self.remotes:
+            return
+        if addr not in self.peers:
+            if len(self.peers) >= MAX_PEERS:
+                oldest = min(self.peers, key=self.peers.__getitem__)
+                del self.peers[oldest]
+                self.counters["peers_expired"] += 1
+            self.peers[addr] = now_s
+            self._dests = [*self.remotes, *self.peers]
+        else:
+            self.peers[addr] = now_s
+
+    def _expire_peers(self, now_s: float) -> None:
+        stale = [a for a, t in self.peers.items() if now_s - t > PEER_TIMEOUT_S]
+        for addr in stale:
+            del self.peers[addr]
+            self._parsers.pop(addr, None)
+            self.counters["peers_expired"] += 1
+        if stale:
+            self._dests = [*self.remotes, *self.peers]
 
     def _addressed_to_us(self, msg: Message) -> bool:
         ts = getattr(msg, "target_system", None)
@@ -259,7 +353,10 @@ class VehicleNode:
         if not self._addressed_to_us(msg):
             return
         kind = msg.get_type()
-        if kind in ("HEARTBEAT", "MISSION_ACK"):
+        if kind == "HEARTBEAT":
+            self.autopilot.on_heartbeat(msg.get_srcSystem(), now_s)
+            return
+        if kind == "MISSION_ACK":
             return
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg, now_s)
@@ -318,7 +415,11 @@ class VehicleNode:
             p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         cmd = int(msg.command)
         after: list[Message] = []
-        result = self._run_command(cmd, p, now_s, after)
+        try:
+            result = self._run_command(cmd, p, now_s, after)
+        except (ValueError, OverflowError):  # e.g. int(NaN): a bad parameter is refused, never unanswered
+            after.clear()
+            result = mavlink.MAV_RESULT_DENIED
         self.send(
             mavlink.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()), now_s
         )
@@ -331,9 +432,13 @@ class VehicleNode:
     def _run_command(self, cmd: int, p: tuple[float, ...], now_s: float, after: list[Message]) -> int:
         ap = self.autopilot
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] not in (0.0, 1.0):
+                return mavlink.MAV_RESULT_DENIED
             return ap.arm(p[0] == 1, int(p[1]) == FORCE_ARM_MAGIC if math.isfinite(p[1]) else False, now_s)
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            if not math.isfinite(p[0]) or not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return mavlink.MAV_RESULT_DENIED
+            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return mavlink.MAV_RESULT_UNSUPPORTED
             mode = self.spec.pers.mode_from_set_mode(p[1], p[2])
             if mode is None:
@@ -363,6 +468,8 @@ class VehicleNode:
             after.append(self._autopilot_version())
             return mavlink.MAV_RESULT_ACCEPTED
         if cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
+            if not ap.estimate_valid(now_s):
+                return mavlink.MAV_RESULT_DENIED  # no home before the estimate
             after.append(self._home_position(now_s))
             return mavlink.MAV_RESULT_ACCEPTED
         if cmd == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
@@ -406,7 +513,7 @@ class VehicleNode:
                 self._sendto_all(frame)
 
     def _sendto_all(self, frame: bytes) -> None:
-        for addr in self.remotes + self.peers:
+        for addr in self._dests:
             try:
                 self.sock.sendto(frame, addr)
             except OSError:
@@ -446,6 +553,9 @@ class VehicleNode:
         ap.outbox.clear()
         for m in self.mission.tick(now_s):
             self.send(m, now_s)
+        if self.peers and now_s - self._expired_at_s >= 0.5:
+            self._expired_at_s = now_s
+            self._expire_peers(now_s)
         self._telemetry(now_s)
         self.flush(now_s)
 
@@ -467,9 +577,12 @@ class VehicleNode:
         st = self.body.state
         ap = self.autopilot
         t_ms = self.time_boot_ms(now_s)
+        estimate = ap.estimate_valid(now_s)
+        if not estimate and msg_id in _NEEDS_ESTIMATE:
+            return None
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if ap.mode.behaviour.value != "hold":
+            if ap.mode.behaviour not in (Behaviour.HOLD, Behaviour.PILOT):
                 base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
             if ap.armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -500,13 +613,35 @@ class VehicleNode:
             v = st.vel_ned_mps
             gs = math.hypot(v[0], v[1])
             cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100)) % 36000 if gs > 0.1 else 65535
+            h_acc, v_acc = self.spec.accuracy_m
+            if not estimate:  # still acquiring: no fix, accuracy unknown (99.999 m)
+                return mavlink.MAVLink_gps_raw_int_message(
+                    int(now_s * 1e6), mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 0, 65535, 3,
+                    0, 99999, 99999, 99999, 0, 0,
+                )
             return mavlink.MAVLink_gps_raw_int_message(
                 int(now_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
                 int(round(alt * 1000)), 80, 120, int(round(gs * 100)), cog, 14,
+                int(round(alt * 1000)), int(round(h_acc * 1000)), int(round(v_acc * 1000)), 100, 0, 0,
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+            if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+                return None
+            # Variances are ArduPilot's normalised innovation test ratios (< 0.5 good, > 1 failing).
+            flags = _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS
+            return mavlink.MAVLink_ekf_status_report_message(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
+        if msg_id == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
+            if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_PX4:
+                return None
+            h_acc, v_acc = self.spec.accuracy_m if estimate else (99.999, 99.999)
+            return mavlink.MAVLink_estimator_status_message(
+                int(now_s * 1e6), _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS,
+                0.02, 0.02, 0.02, 0.02, 0.0, 0.0, h_acc, v_acc,
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            healthy = _SENSORS if estimate else _SENSORS & ~(mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
             return mavlink.MAVLink_sys_status_message(
-                _SENSORS, _SENSORS, _SENSORS, 250 if ap.armed else 50, 15800, 1200 if ap.armed else 50,
+                _SENSORS, _SENSORS, healthy, 250 if ap.armed else 50, 15800, 1200 if ap.armed else 50,
                 int(self.battery_pct), 0, 0, 0, 0, 0, 0,
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
