@@ -39,6 +39,8 @@ def _fleet(kind: Autopilot) -> Iterator[tuple[SimFleet, GcsSocket]]:
     fleet = SimFleet(make_scenario(1, kind), ManualClock(), base_port=base, gcs_port=None)
     with fleet.start():
         assert pump(fleet, gcs, 1.1, lambda m: m.get_type() == "HEARTBEAT") is not None
+        # Pre-flight as a ground station does it: wait until the estimate is valid (EKF start-up).
+        assert pump(fleet, gcs, 10.0, lambda m: m.get_type() == "GLOBAL_POSITION_INT") is not None
         yield fleet, gcs
     gcs.close()
 
@@ -76,16 +78,22 @@ def takeoff_px4(fleet: SimFleet, gcs: GcsSocket) -> None:
     assert fleet.position_ned_m(0)[2] < -2.0
 
 
-def test_px4_offboard_denied_without_stream_accepted_after_a_second_above_2hz(px4) -> None:  # type: ignore[no-untyped-def]
+def test_px4_offboard_accepted_once_a_setpoint_arrived_within_com_of_loss_t(px4) -> None:  # type: ignore[no-untyped-def]
+    # Real PX4 (offboardCheck.cpp): one setpoint younger than COM_OF_LOSS_T is enough; there
+    # is no "streamed for a whole second" rule (that was the old simulator, issue 9).
     fleet, gcs = px4
     takeoff_px4(fleet, gcs)
-    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
-    stream(fleet, gcs, 1.5, 1.5, (0.0, 0.0, -3.0))  # 1.5 Hz is too slow
-    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
-    stream(fleet, gcs, 0.6, 10.0, (0.0, 0.0, -3.0))  # fast but not for a whole second
-    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
-    stream(fleet, gcs, 1.1, 10.0, (0.0, 0.0, -3.0))
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED  # no setpoint ever
     setpoint(gcs, 0.0, 0.0, -3.0)
+    pump(fleet, gcs, 1.2)  # older than COM_OF_LOSS_T (1 s)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_DENIED
+    gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 3.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    pump(fleet, gcs, 0.1)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED  # 1.3-1.8 s old < 3 s
+    assert command(fleet, gcs, 176, 1, 4, 3) == mavlink.MAV_RESULT_ACCEPTED  # back to hold
+    gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    pump(fleet, gcs, 0.1)
+    setpoint(gcs, 0.0, 0.0, -3.0)  # MAVSDK's set_position_ned, then at once start()
     assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
     stream(fleet, gcs, 5.0, 20.0, (2.0, 1.0, -3.0))
     assert fleet.mode_name(0) == "OFFBOARD"
@@ -297,6 +305,7 @@ def _fault_run(seed: int) -> tuple[dict[str, int], list[float]]:
     gcs = GcsSocket(base)
     fleet = SimFleet(make_scenario(1), ManualClock(), base_port=base, gcs_port=None, seed=seed)
     with fleet.start():
+        fleet.step(fleet.ekf_startup_s + 0.1)  # the estimate is valid: arming is allowed
         fleet.set_packet_loss(0, outgoing=0.3)
         fleet.gust(0, (2.0, -1.0, 0.0), duration_s=0.5, start_in_s=1.0)
         fleet.blackout(0, duration_s=0.5, start_in_s=2.0)
