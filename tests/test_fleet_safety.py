@@ -104,6 +104,7 @@ def test_a_landing_not_confirmed_exits_1_naming_the_vehicle_where_and_mode(two: 
 def _forger(vehicle: str, t_from: float, duration: float, sample: Any, rate_hz: float = 30.0):  # type: ignore[no-untyped-def]
     """At mission start, a thread that forges LOCAL_POSITION_NED on ``vehicle`` from mission time t_from."""
     threads: list[threading.Thread] = []
+    started_at: list[float] = []  # mission time of the first forged sample (a loaded machine starts late)
 
     def start(links: dict[str, VehicleLink], t0: float) -> None:
         link = links[vehicle]
@@ -116,6 +117,7 @@ def _forger(vehicle: str, t_from: float, duration: float, sample: Any, rate_hz: 
             base = np.asarray(real.value.pos_ned_m)
             end = t0 + t_from + duration
             k = 0
+            started_at.append(clock.now() - t0)
             while clock.now() < end:
                 pos, vel = sample(base)
                 ms = real.value.time_boot_ms + k
@@ -127,6 +129,7 @@ def _forger(vehicle: str, t_from: float, duration: float, sample: Any, rate_hz: 
         th.start()
         threads.append(th)
 
+    start.started_at = started_at  # type: ignore[attr-defined]
     return start
 
 
@@ -139,9 +142,12 @@ def test_a_forged_position_stream_does_not_steer_the_vehicle(tmp_path: Path, two
     assert "AUTO.LOITER" in f.modes["uav1"]  # held by the autopilot, not by a setpoint towards a telemetry point
     assert f.data.untrusted.get("uav1", 0) > 10
     assert f.post.verdict.untrusted_samples.get("uav1", 0) > 10
-    # Nothing was swapped in for uav1 while its telemetry was forged (no replan can start from an
-    # untrusted sample; one started just before from a real sample is discarded: the autopilot holds it).
-    assert not [r for r in f.data.replans if r.vehicle == "uav1" and r.status == "ok" and 2.0 <= r.t_event_s <= 4.5]
+    # Nothing was planned for uav1 from its forged telemetry: no replan can start from an untrusted
+    # sample (one started from a real sample just before the forgery, at most a lead ahead, may be).
+    t_forged = far.started_at[0]  # type: ignore[attr-defined]
+    lead = FlyOptions().replan_max_lead_s
+    assert not [r for r in f.data.replans if r.vehicle == "uav1" and r.status == "ok"
+                and t_forged + lead + 0.1 <= r.t_event_s <= t_forged + 2.0]
     # Ground truth: no obstacle entered, no separation lost, and uav1 stayed near where it was.
     sep, clear = _truth_safety(f, two)
     assert sep >= two.scenario.safety.min_separation_m and clear >= 0.0, (sep, clear)
