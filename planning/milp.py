@@ -49,10 +49,11 @@ interface).
 
 from __future__ import annotations
 
-import enum
 import itertools
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from types import MappingProxyType
 from typing import Any
 
@@ -61,17 +62,22 @@ import numpy as np
 import scipy.sparse as sp
 
 from planning.errors import InfeasibleError
-from planning.scenario import Scenario
+from planning.routing import (
+    DroppedNode,
+    Objective,
+    RouteResult,
+    RoutingProblem,
+    RoutingProgress,
+    cheapest_insertion,
+    lower_bound,
+    screen_nodes,
+    solve_ortools,
+)
+from planning.routing_exact import EXACT_MAX_NODES, solve_exact
+from planning.scenario import AssignmentSolver, Scenario
 from planning.visits import BladeNodes, FlightModel, Visit, can_do
 
 _TOL = 1e-6
-
-
-class Objective(enum.Enum):
-    """What the MILP minimises."""
-
-    BALANCED = "balanced"  # makespan + total_time_weight * total flight time
-    TOTAL_TIME = "total_time"  # the paper's (4a)
 
 
 @dataclass(frozen=True)
@@ -106,6 +112,7 @@ def solve_routing(
     total_time_weight: float = 0.05,
     max_iterations: int = 30,
     mip_rel_gap: float = 1e-4,
+    time_limit_s: float | None = None,
 ) -> RoutingSolution:
     """Solve the multi-vehicle routing MILP on explicit edge costs.
 
@@ -123,6 +130,9 @@ def solve_routing(
         total_time_weight: weight of the total time next to the makespan (BALANCED).
         max_iterations: MILP solves before falling back to reconnection.
         mip_rel_gap: HiGHS's relative optimality gap of each solve.
+        time_limit_s: HiGHS's time limit for each solve [s] (None: none). A
+            solve stopped by it without a solution raises InfeasibleError
+            saying so (SciPy's HiGHS interface takes no starting incumbent).
 
     Raises:
         InfeasibleError: a node no vehicle can do (within ``max_route_s``),
@@ -215,10 +225,13 @@ def solve_routing(
             rhs = np.concatenate(ub_rhs + ([np.asarray(cut_rhs)] if cut_rows else []))
             cons.append(sp.vstack(blocks).tocsr() @ z <= rhs)
         prob = cp.Problem(cp.Minimize(goal), cons)
-        prob.solve(**_solver_args(mip_rel_gap))
+        prob.solve(**_solver_args(mip_rel_gap, time_limit_s))
         solve_time += _solver_time(prob)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
             limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
+            if time_limit_s is not None and solve_time >= 0.9 * time_limit_s:
+                raise InfeasibleError(f"task assignment: the MILP found no assignment within its time limit "
+                                      f"of {time_limit_s:g} s (status {prob.status})")
             raise InfeasibleError(
                 f"task assignment: no assignment of all tasks to {', '.join(vehicles)} fits{limit} "
                 f"(MILP status {prob.status}); lengthen the horizon or allow more vehicles per task"
@@ -263,7 +276,7 @@ def solve_routing(
     )
 
 
-def _solver_args(mip_rel_gap: float) -> dict[str, Any]:
+def _solver_args(mip_rel_gap: float, time_limit_s: float | None = None) -> dict[str, Any]:
     """cvxpy solve arguments: HiGHS's MILP solver, through SciPy's build of it.
 
     Why not ``solver=cp.HIGHS``? highspy prints a two-line banner to C-level
@@ -273,8 +286,10 @@ def _solver_args(mip_rel_gap: float) -> dict[str, Any]:
     environment variable prevents it. ``scipy.optimize.milp`` runs the same
     HiGHS branch-and-cut with output off from the start.
     """
-    return {"solver": cp.SCIPY, "ignore_dpp": True,
-            "scipy_options": {"method": "highs", "disp": False, "mip_rel_gap": mip_rel_gap}}
+    options: dict[str, Any] = {"method": "highs", "disp": False, "mip_rel_gap": mip_rel_gap}
+    if time_limit_s is not None:
+        options["time_limit"] = float(time_limit_s)
+    return {"solver": cp.SCIPY, "ignore_dpp": True, "scipy_options": options}
 
 
 def _solver_time(prob: cp.Problem) -> float:
@@ -389,9 +404,16 @@ class Assignment:
             those hold points (grid-snapped rest-to-rest flights plus the
             minimum task times): exactly the seed's minimum duration.
         objective: MILP objective [s] (on the MILP's edge estimates).
-        solve_time_s: solver time summed over all MILP solves [s].
-        subtour_iterations: number of MILP solves.
+        solve_time_s: solver time summed over all solves [s].
+        subtour_iterations: number of solves (MILP solves with subtour cuts, or routing solves).
         reconnected: whether leftover subtours were spliced in (paper's fallback).
+        lower_bound_s: a valid lower bound on ``objective`` for the tasks done [s]
+            (see :func:`planning.routing.lower_bound`; equal to it when proven optimal).
+        optimal: whether ``objective`` is proven optimal (for the tasks done, on the edge estimates).
+        solver: who found the routes: "ortools", "exact", "milp" (or "milp+ortools" when the MILP
+            gave no answer in time and the routing incumbent was kept).
+        time_limit_s: the time limit the solver ran under [s].
+        dropped: tasks left out, each with the reason in numbers (empty: every task is done).
     """
 
     sequences: Mapping[str, tuple[str, ...]]
@@ -401,6 +423,18 @@ class Assignment:
     solve_time_s: float
     subtour_iterations: int
     reconnected: bool = False
+    lower_bound_s: float = 0.0
+    optimal: bool = False
+    solver: str = "milp"
+    time_limit_s: float = math.inf
+    dropped: tuple[DroppedNode, ...] = ()
+
+    @property
+    def gap(self) -> float:
+        """Relative optimality gap (objective - lower bound) / objective; 0 when proven optimal."""
+        if self.optimal or self.objective <= 0:
+            return 0.0
+        return max(0.0, (self.objective - self.lower_bound_s) / self.objective)
 
     @property
     def makespan_s(self) -> float:
@@ -465,8 +499,84 @@ def routing_instance(
     return RoutingInstance(visits, node_names, visit_node, MappingProxyType(costs))
 
 
-#: MILP re-solves with tightened per-vehicle bounds when placed routes overrun the horizon.
+#: Re-solves with tightened per-vehicle bounds when placed routes overrun the horizon.
 MAX_PLACEMENT_ROUNDS = 6
+
+
+#: The assignment solvers (an alias: the enum lives with the scenario, whose ``assignment.solver`` key names it).
+Assigner = AssignmentSolver
+
+
+#: Default assignment time limit: this many seconds per node and vehicle ...
+DEFAULT_TIME_PER_NODE_VEHICLE_S = 0.008
+#: ... but at least / at most this long [s].
+DEFAULT_TIME_LIMIT_RANGE_S = (0.3, 8.0)
+
+
+def default_time_limit_s(n_nodes: int, n_vehicles: int) -> float:
+    """The default assignment time limit [s]: 8 ms per node and vehicle, within 0.3..8 s."""
+    lo, hi = DEFAULT_TIME_LIMIT_RANGE_S
+    return float(min(hi, max(lo, DEFAULT_TIME_PER_NODE_VEHICLE_S * n_nodes * n_vehicles)))
+
+
+def check_time_limit(value: float, key: str) -> float:
+    """``value`` if it is a positive finite number of seconds, else ValueError naming ``key``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{key}: the assignment time limit must be a positive, finite number of seconds, "
+                         f"got {value!r}")
+    return float(value)
+
+
+def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, time_limit_s: float,
+           progress: RoutingProgress | None, clock: Callable[[], float], max_iterations: int) -> RouteResult:
+    """One routing solve of ``nodes`` under ``problem``'s limits with the chosen solver."""
+    t0 = clock()
+    bound = lower_bound(problem, nodes)
+    if assigner is Assigner.ROUTING and len(nodes) <= EXACT_MAX_NODES:
+        exact = solve_exact(problem, nodes)
+        if not exact.dropped_nodes:
+            return replace(exact, solve_time_s=clock() - t0)
+    heur = solve_ortools(problem, nodes, time_limit_s=time_limit_s, progress=progress, bound_s=bound)
+    if assigner is Assigner.ROUTING or heur.dropped_nodes:
+        return replace(heur, solve_time_s=clock() - t0)
+    left = max(0.05, time_limit_s - (clock() - t0))
+    sub = _restrict(problem, nodes)
+    try:
+        sol = solve_routing(sub.costs, sub.visit_node, sub.node_names, route_limits_s=problem.limits_s,
+                            max_route_s=None, objective=problem.objective,
+                            total_time_weight=problem.total_time_weight, max_iterations=max_iterations,
+                            time_limit_s=left)
+    except InfeasibleError:
+        return replace(heur, solver="milp+ortools", solve_time_s=clock() - t0)
+    visits = sub.visits
+    routes = {d: tuple(visits[k] for k in r) for d, r in sol.routes.items()}
+    costs = {d: problem.route_cost(d, r) for d, r in routes.items()}
+    value = problem.value(costs)
+    if value > heur.objective + 1e-9:
+        return replace(heur, solver="milp+ortools", solve_time_s=clock() - t0)
+    proven = sol.solve_time_s < 0.9 * left and not sol.reconnected
+    return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value,
+                       value if proven else min(bound, value), (), proven, "milp", clock() - t0,
+                       "optimal" if proven else "time_limit")
+
+
+@dataclass(frozen=True)
+class _Sub:
+    costs: Mapping[str, np.ndarray]
+    visit_node: tuple[int, ...]
+    node_names: tuple[str, ...]
+    visits: tuple[int, ...]  # original visit index of each row
+
+
+def _restrict(problem: RoutingProblem, nodes: Sequence[int]) -> _Sub:
+    """The problem cut down to ``nodes`` (for the MILP, which must do every node it is given)."""
+    node_arr = np.asarray(problem.visit_node, dtype=int)
+    keep = [int(v) for v in np.nonzero(np.isin(node_arr, list(nodes)))[0]]
+    new_node = {g: k for k, g in enumerate(sorted(set(int(node_arr[v]) for v in keep)))}
+    idx = [0] + [v + 1 for v in keep]
+    costs = {d: np.asarray(c, dtype=float)[np.ix_(idx, idx)] for d, c in problem.costs.items()}
+    return _Sub(MappingProxyType(costs), tuple(new_node[int(node_arr[v])] for v in keep),
+                tuple(problem.node_names[g] for g in sorted(new_node)), tuple(keep))
 
 
 def assign_tasks(
@@ -478,83 +588,113 @@ def assign_tasks(
     max_iterations: int = 30,
     blade_nodes: BladeNodes | None = None,
     enforce_horizon: bool = True,
+    assigner: Assigner = Assigner.ROUTING,
+    time_limit_s: float | None = None,
+    progress: RoutingProgress | None = None,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> Assignment:
-    """Assign every task to a vehicle and order each vehicle's tasks (MILP (4)), then place the holds.
+    """Assign the tasks to the vehicles and order each vehicle's tasks, then place the holds.
 
-    After each MILP solve the hold points of every route are placed
+    Always answers: tasks no capable vehicle can do alone within the horizon
+    are dropped first (:func:`planning.routing.screen_nodes`), the rest is
+    routed with as many tasks as fit (then the least objective), and every
+    task left out is in :attr:`Assignment.dropped` with its reason in numbers.
+
+    After each solve the hold points of every route are placed
     (:meth:`FlightModel.place`) and the route's true minimum duration is
     computed. With ``enforce_horizon``, a vehicle whose true route overruns
-    T_N gets its MILP route bound lowered by the overrun and the MILP is
-    solved again (at most :data:`MAX_PLACEMENT_ROUNDS` times), so every
-    returned route fits and the seed built from the assignment
-    (:func:`planning.seed.seed_plan`) always fits.
+    T_N gets its route bound lowered by the overrun and the routing is
+    solved again (at most :data:`MAX_PLACEMENT_ROUNDS` times; the last resort
+    drops the overrunning vehicle's last task), so every returned route fits
+    and the seed built from the assignment (:func:`planning.seed.seed_plan`)
+    always fits.
 
     Args:
         blade_nodes: PER_BLADE (the paper: one vehicle covers a whole blade in
             a row), PER_SIDE (each side its own node), or None (default): the
-            paper's PER_BLADE, falling back to PER_SIDE when that does not fit
-            the horizon (PER_SIDE is a relaxation, so it is never worse).
-        enforce_horizon: bound every route by T_N (default). Without it the
-            MILP always answers (if every task has a capable vehicle) and
-            ``route_times_s`` say how much too long the routes are; seed with
-            ``seed_plan(..., compress=True)`` then.
+            paper's PER_BLADE, falling back to PER_SIDE when that drops a task.
+        enforce_horizon: bound every route by T_N (default).
+        assigner: ROUTING (default: OR-Tools; the exact DP for at most
+            :data:`planning.routing_exact.EXACT_MAX_NODES` nodes) or MILP (the paper's).
+        time_limit_s: the solver's time limit per solve [s]; default
+            :func:`default_time_limit_s`.
+        progress: called with ``{"solver", "incumbent_s", "bound_s", "gap", "tasks_routed"}``
+            at each improving incumbent.
+        clock: monotonic time source [s] for the reported solve times.
 
     Raises:
-        InfeasibleError: naming the task no vehicle can do within the horizon,
-            or saying that no assignment fits all tasks.
+        ValueError: ``time_limit_s`` not positive and finite.
     """
+    if time_limit_s is not None:
+        check_time_limit(time_limit_s, "time_limit_s")
     model = model or FlightModel(scenario)
     horizon = scenario.timing.n_steps * scenario.timing.dt_s
     if blade_nodes is None:
-        if not scenario.blades:
-            blade_nodes = BladeNodes.PER_BLADE
-        else:
-            try:
-                # Cheap test first: a blade node that alone does not fit the horizon rules PER_BLADE out.
-                inst = routing_instance(scenario, model, BladeNodes.PER_BLADE)
-                if enforce_horizon:
-                    _check_each_node_doable(inst.costs, np.asarray(inst.visit_node), inst.node_names, horizon)
-                whole = assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight,
-                                     model=model, max_iterations=max_iterations,
-                                     blade_nodes=BladeNodes.PER_BLADE, enforce_horizon=enforce_horizon)
-                if whole.makespan_s <= horizon + _TOL:
-                    return whole
-            except InfeasibleError:
-                pass
-            blade_nodes = BladeNodes.PER_SIDE
+        blade_nodes = BladeNodes.PER_BLADE
+        if scenario.blades:
+            whole = assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight, model=model,
+                                 max_iterations=max_iterations, blade_nodes=BladeNodes.PER_BLADE,
+                                 enforce_horizon=enforce_horizon, assigner=assigner, time_limit_s=time_limit_s,
+                                 progress=progress, clock=clock)
+            if not whole.dropped:
+                return whole
+            sides = assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight, model=model,
+                                 max_iterations=max_iterations, blade_nodes=BladeNodes.PER_SIDE,
+                                 enforce_horizon=enforce_horizon, assigner=assigner, time_limit_s=time_limit_s,
+                                 progress=progress, clock=clock)
+            n_whole = sum(len(s) for s in whole.sequences.values())
+            n_sides = sum(len(s) for s in sides.sequences.values())
+            return sides if n_sides > n_whole else whole
     inst = routing_instance(scenario, model, blade_nodes)
+    names = scenario.vehicle_names
     if not inst.visits:
         return Assignment(
-            MappingProxyType({v: () for v in scenario.vehicle_names}),
-            MappingProxyType({v: () for v in scenario.vehicle_names}),
-            MappingProxyType(dict.fromkeys(scenario.vehicle_names, 0.0)),
-            0.0, 0.0, 0,
+            MappingProxyType({v: () for v in names}), MappingProxyType({v: () for v in names}),
+            MappingProxyType(dict.fromkeys(names, 0.0)), 0.0, 0.0, 0, optimal=True, solver=assigner.value,
+            time_limit_s=0.0,
         )
+    limit = horizon if enforce_horizon else math.inf
+    problem = RoutingProblem(inst.costs, inst.visit_node, inst.node_names, MappingProxyType(dict.fromkeys(names, limit)),
+                             objective, total_time_weight)
+    screening = screen_nodes(problem)
+    nodes = list(screening.kept)
+    budget = time_limit_s if time_limit_s is not None else default_time_limit_s(len(nodes), len(names))
     dt = scenario.timing.dt_s
-    limits: dict[str, float] = {}
+    limits: dict[str, float] = dict.fromkeys(names, limit)
     solve_time = 0.0
     solves = 0
-    for _ in range(MAX_PLACEMENT_ROUNDS):
-        sol = solve_routing(
-            inst.costs, inst.visit_node, inst.node_names,
-            max_route_s=horizon if enforce_horizon else None, route_limits_s=limits,
-            objective=objective, total_time_weight=total_time_weight, max_iterations=max_iterations,
-        )
+    dropped: list[DroppedNode] = list(screening.dropped)
+    for _ in range(MAX_PLACEMENT_ROUNDS + 1):
+        sol = _solve(problem, nodes, assigner, budget, progress, clock, max_iterations)
         solve_time += sol.solve_time_s
-        solves += sol.iterations
+        solves += 1
         visits = {v.name: model.place(v, [inst.visits[k] for k in sol.routes[v.name]]) for v in scenario.vehicles}
         times = {v.name: model.route_steps(v, visits[v.name]) * dt for v in scenario.vehicles}
-        over = {name: t - horizon for name, t in times.items() if t > horizon + _TOL}
-        if not enforce_horizon or not over:
+        over = {name: t - limits[name] for name, t in times.items() if t > limits[name] + _TOL}
+        if not over:
             break
         for name, excess in over.items():
-            limits[name] = min(limits.get(name, horizon), sol.route_costs[name]) - excess - dt / 2
+            limits[name] = min(limits[name], sol.route_costs[name]) - excess - dt / 2
+        problem = replace(problem, limits_s=MappingProxyType(dict(limits)))
     else:
-        worst = max(over, key=lambda k: over[k])
-        raise InfeasibleError(
-            f"task assignment: after {MAX_PLACEMENT_ROUNDS} MILP solves {worst}'s route still needs "
-            f"{times[worst]:.2f} s, over the horizon of {horizon:.2f} s"
-        )
+        # Still overrunning after every round: leave out each overrunning vehicle's last task and stop.
+        for name in over:
+            last = sol.routes[name][-1]
+            g = inst.visit_node[last]
+            nodes.remove(g)
+            dropped.append(DroppedNode(inst.node_names[g], f"{name}'s placed route needed {times[name]:.1f} s with "
+                                       f"it, horizon {horizon:.1f} s", False))
+        sol = _solve(problem, nodes, assigner, budget, progress, clock, max_iterations)
+        visits = {v.name: model.place(v, [inst.visits[k] for k in sol.routes[v.name]]) for v in scenario.vehicles}
+        times = {v.name: model.route_steps(v, visits[v.name]) * dt for v in scenario.vehicles}
+    for g in sol.dropped_nodes:
+        fit = cheapest_insertion(problem, sol.routes, g)
+        if fit is None:
+            reason = "no capable vehicle can add it to its route"
+        else:
+            reason = (f"does not fit with the other tasks: the cheapest place, in {fit[0]}'s route, makes it "
+                      f"{fit[1]:.1f} s, horizon {problem.limits_s[fit[0]]:.1f} s")
+        dropped.append(DroppedNode(inst.node_names[g], reason, False))
     sequences = {v: tuple(itertools.chain.from_iterable(x.tasks for x in vis)) for v, vis in visits.items()}
     return Assignment(
         sequences=MappingProxyType(sequences),
@@ -563,5 +703,9 @@ def assign_tasks(
         objective=sol.objective,
         solve_time_s=solve_time,
         subtour_iterations=solves,
-        reconnected=sol.reconnected,
+        lower_bound_s=sol.lower_bound,
+        optimal=sol.optimal,
+        solver=sol.solver,
+        time_limit_s=budget,
+        dropped=tuple(dropped),
     )

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 from planning.errors import InfeasibleError
-from planning.milp import assign_tasks
+from planning.milp import Assigner, assign_tasks
 from planning.mission import evaluate
 from planning.optimizer import ProgressFn, optimize
 from planning.plan import Plan
@@ -28,42 +28,56 @@ def _emit(progress: ProgressFn | None, stage: str, info: dict[str, Any]) -> None
 
 def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool = False,
                  full_smooth: bool = False, progress: ProgressFn | None = None,
-                 timer: Callable[[], float] = time.perf_counter) -> Plan:
+                 timer: Callable[[], float] = time.perf_counter, time_limit_s: float | None = None,
+                 assigner: Assigner | None = None) -> Plan:
     """Plan ``scenario``: assign tasks (MILP), seed, optimize, evaluate.
 
     Args:
         seed_only: skip the optimizer; the plan is the seed.
         weighted: add the wSTL-weighted smooth stage (section 4.4).
         full_smooth: add the unweighted full smooth stage.
-        progress: ``progress(stage, info)``; stages "milp", "seed",
+        progress: ``progress(stage, info)``; stages "assign", "seed",
             "optimize:epigraph", "optimize:smooth"/"optimize:weighted", "evaluate",
             "done". Optimizer stages report per IPOPT iteration
             ``{"iteration", "objective", "best"}``.
         timer: monotonic time source [s], used only for the reported timings.
+        time_limit_s: the assignment's time limit [s] (default: the scenario's
+            ``assignment.time_limit``, else :func:`planning.milp.default_time_limit_s`).
+        assigner: the assignment solver (default: the scenario's ``assignment.solver``).
 
-    When no assignment fits the horizon, the routes are planned without the
-    horizon bound and the seed is squeezed into it; the optimizer then
-    enforces the limits and the plan comes back with negative robustness on
-    the requirements it cannot meet (``solver["seed"] == "compressed"``),
-    instead of failing.
-
-    Raises:
-        InfeasibleError: a task no vehicle is allowed to do.
+    The assignment always answers: tasks that cannot be done in time (alone,
+    or together with the others) are dropped from the routes and listed in
+    ``solver["dropped_tasks"]`` with the reason in numbers; the routes of the
+    rest fit the horizon. Progress stage "assign" reports the incumbent, the
+    lower bound and the gap.
     """
     stages: dict[str, float] = {}
     solver: dict[str, Any] = {"stages": stages}
-    _emit(progress, "milp", {})
+    _emit(progress, "assign", {})
     t0 = timer()
     compressed = False
-    try:
-        assignment = assign_tasks(scenario)
-    except InfeasibleError:
-        assignment = assign_tasks(scenario, enforce_horizon=False)
-        compressed = True
+    limit = time_limit_s if time_limit_s is not None else scenario.assignment.time_limit_s
+    assignment = assign_tasks(scenario, assigner=assigner or scenario.assignment.solver, time_limit_s=limit,
+                              progress=lambda info: _emit(progress, "assign", info), clock=timer)
     stages["milp_s"] = timer() - t0
     solver["assignment"] = {v: list(seq) for v, seq in assignment.sequences.items()}
     solver["milp_objective_s"] = float(assignment.objective)
-    _emit(progress, "milp", {"done": True, "elapsed_s": stages["milp_s"], "objective": assignment.objective})
+    solver["assignment_search"] = {
+        "solver": assignment.solver,
+        "objective_s": float(assignment.objective),
+        "lower_bound_s": float(assignment.lower_bound_s),
+        "gap": float(assignment.gap),
+        "optimal": bool(assignment.optimal),
+        "time_limit_s": float(assignment.time_limit_s),
+        "solve_s": float(assignment.solve_time_s),
+        "makespan_s": float(assignment.makespan_s),
+    }
+    solver["dropped_tasks"] = [{"task": d.node, "reason": d.reason, "alone": d.alone} for d in assignment.dropped]
+    _emit(progress, "assign", {"done": True, "elapsed_s": stages["milp_s"], "solver": assignment.solver,
+                               "objective": assignment.objective, "bound": assignment.lower_bound_s,
+                               "gap": round(assignment.gap, 4), "dropped": len(assignment.dropped)})
+    for d in assignment.dropped:
+        _emit(progress, "assign", {"dropped": d.node, "reason": d.reason})
 
     _emit(progress, "seed", {})
     t0 = timer()

@@ -42,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
 from planning.scenario import Box
@@ -308,9 +309,10 @@ class Router:
         ii, jj = np.triu_indices(n, k=1)
         free = ~self._blocked(self._corners[ii], self._corners[jj])
         length = np.linalg.norm(self._corners[jj] - self._corners[ii], axis=1)
-        graph = np.zeros((n + 2, n + 2))
-        graph[ii[free], jj[free]] = np.maximum(length[free], 1e-9)
-        self._graph = graph + graph.T
+        # The corner graph as edge lists (both directions); each query adds its two endpoints.
+        w = np.maximum(length[free], 1e-9)
+        self._edges = (np.concatenate([ii[free], jj[free]]), np.concatenate([jj[free], ii[free]]),
+                       np.concatenate([w, w]))
         self._cache: dict[tuple[tuple[float, ...], tuple[float, ...]], tuple[tuple[float, float, float], ...]] = {}
 
     def _candidates(self, workspace: Box, pad: float) -> np.ndarray:
@@ -361,13 +363,16 @@ class Router:
         if np.allclose(a, b) or self.is_free(a, b) or self._corners.shape[0] == 0:
             return direct
         n = self._corners.shape[0]
-        graph = self._graph.copy()
+        rows, cols, vals = [self._edges[0]], [self._edges[1]], [self._edges[2]]
         for col, p in ((n, a), (n + 1, b)):
             rep = np.repeat(p[None, :], n, axis=0)
-            free = ~self._blocked(rep, self._corners)
-            dist = np.linalg.norm(self._corners - p[None, :], axis=1)
-            graph[col, :n] = np.where(free, np.maximum(dist, 1e-9), 0.0)
-            graph[:n, col] = graph[col, :n]
+            free = np.nonzero(~self._blocked(rep, self._corners))[0]
+            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9)
+            rows += [np.full(free.shape, col), free]
+            cols += [free, np.full(free.shape, col)]
+            vals += [dist, dist]
+        graph = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(n + 2, n + 2))
         dist_from_a, pred = shortest_path(graph, method="D", directed=False, return_predecessors=True,
                                           indices=n)
         if not math.isfinite(float(dist_from_a[n + 1])):

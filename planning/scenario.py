@@ -221,6 +221,27 @@ class ReplanConfig:
     threshold_m: float
 
 
+class AssignmentSolver(enum.Enum):
+    """Which solver assigns and orders the tasks (:func:`planning.milp.assign_tasks`)."""
+
+    ROUTING = "routing"  # OR-Tools routing + guided local search (exact DP for tiny missions); default
+    MILP = "milp"  # the paper's MILP (4) in cvxpy/HiGHS, under the time limit
+
+
+@dataclass(frozen=True)
+class AssignmentConfig:
+    """Task assignment settings.
+
+    Attributes:
+        time_limit_s: the solver's time limit [s], or None for the size-based default
+            (:func:`planning.milp.default_time_limit_s`).
+        solver: which solver.
+    """
+
+    time_limit_s: float | None = None
+    solver: AssignmentSolver = AssignmentSolver.ROUTING
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One fleet mission, validated.
@@ -241,6 +262,7 @@ class Scenario:
     blades: tuple[Blade, ...] = ()
     origin: Origin | None = None
     description: str = ""
+    assignment: AssignmentConfig = field(default_factory=AssignmentConfig)
 
     def vehicle(self, name: str) -> Vehicle:
         """The vehicle called ``name`` (KeyError naming it otherwise)."""

@@ -31,6 +31,8 @@ from typing import Any, TypeVar
 
 from planning.errors import ScenarioError
 from planning.scenario import (
+    AssignmentConfig,
+    AssignmentSolver,
     Autopilot,
     Blade,
     BladeSide,
@@ -226,7 +228,7 @@ def _opt(fields: Mapping[str, _Reader], key: str, read: Callable[[_Reader], _T],
 
 _TOP_REQUIRED = ("name", "timing", "workspace", "vehicles", "safety")
 _TOP_OPTIONAL = ("description", "origin", "obstacles", "targets", "blades",
-                 "smoothing", "weights", "replan")
+                 "smoothing", "weights", "replan", "assignment")
 
 
 def _minmax(r: _Reader, f: Mapping[str, _Reader], name: str) -> Box:
@@ -295,6 +297,19 @@ def _weights(r: _Reader) -> Weights:
     keys = ("workspace", "obstacles", "separation", "targets", "blades", "home")
     f = r.mapping((), keys)
     return Weights(**{k: f[k].number(positive=True) for k in keys if k in f})
+
+
+def _assignment(r: _Reader) -> AssignmentConfig:
+    f = r.mapping((), ("time_limit", "solver"))
+    limit = _opt(f, "time_limit", lambda x: x.number(positive=True), None)
+    solver = AssignmentSolver.ROUTING
+    if "solver" in f:
+        text = f["solver"].text()
+        known = [s.value for s in AssignmentSolver]
+        if text not in known:
+            raise f["solver"].error(f"must be one of {', '.join(known)}, got {text!r}")
+        solver = AssignmentSolver(text)
+    return AssignmentConfig(time_limit_s=limit, solver=solver)
 
 
 def _replan(r: _Reader) -> ReplanConfig:
@@ -577,6 +592,7 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
         blades=blades,
         origin=origin,
         description=description,
+        assignment=_opt(f, "assignment", _assignment, AssignmentConfig()),
     )
 
 
@@ -633,4 +649,8 @@ def scenario_to_mapping(scenario: Scenario) -> dict[str, Any]:
     out["weights"] = {"workspace": w.workspace, "obstacles": w.obstacles, "separation": w.separation,
                       "targets": w.targets, "blades": w.blades, "home": w.home}
     out["replan"] = {"threshold": s.replan.threshold_m}
+    assignment: dict[str, Any] = {"solver": s.assignment.solver.value}
+    if s.assignment.time_limit_s is not None:
+        assignment["time_limit"] = s.assignment.time_limit_s
+    out["assignment"] = assignment
     return out

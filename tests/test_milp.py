@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import itertools
 
 import numpy as np
@@ -152,16 +154,28 @@ def test_balanced_objective_shares_the_work() -> None:
     assert all(balanced.sequences.values())  # both vehicles work
 
 
-def test_task_out_of_reach_is_named() -> None:
+def test_task_out_of_reach_is_dropped_and_named_with_numbers() -> None:
     sc = scenario((vehicle("uav1", (1, 1, 1)),), (target("near", (2, 2, 2), ("uav1",)),
                                                   target("far", (18, 18, 12), ("uav1",))), horizon=8.0)
-    with pytest.raises(InfeasibleError, match="target:far"):
-        assign_tasks(sc)
+    a = assign_tasks(sc)
+    assert a.sequences["uav1"] == ("target:near",)  # the rest is still planned
+    assert [d.node for d in a.dropped] == ["target:far"]
+    reason = a.dropped[0].reason
+    # Per-axis limits: the x (and y) leg of 16.25 m (to the hold area, 0.25 m inside the box) at
+    # 1 m/s and 1 m/s^2 takes 16.25 + 1 s each way, plus the 1 s dwell: 35.5 s (grid rounding adds < 1 s).
+    m = re.search(r"uav1 needs ([0-9.]+) s from home and back, horizon ([0-9.]+) s", reason)
+    assert m is not None, reason
+    assert 35.5 - 0.05 <= float(m.group(1)) <= 35.5 + 1.0
+    assert "horizon 8.0 s" in reason and a.dropped[0].alone
+    assert a.route_times_s["uav1"] <= 8.0 + 1e-9
 
 
-def test_no_assignment_fits_the_horizon() -> None:
-    # Each target alone fits, both together do not.
-    sc = scenario((vehicle("uav1", (10, 10, 1)),), (target("a", (14, 10, 1), ("uav1",)),
+def test_jointly_infeasible_tasks_keep_the_most_then_the_shortest() -> None:
+    # Each target alone fits, both together do not: one is done (the nearer, shorter mission), one dropped.
+    sc = scenario((vehicle("uav1", (10, 10, 1)),), (target("a", (15, 10, 1), ("uav1",)),
                                                     target("b", (6, 10, 1), ("uav1",))), horizon=14.0)
-    with pytest.raises(InfeasibleError, match="no assignment"):
-        assign_tasks(sc)
+    a = assign_tasks(sc)
+    assert a.sequences["uav1"] == ("target:b",)
+    assert [d.node for d in a.dropped] == ["target:a"] and not a.dropped[0].alone
+    m = re.search(r"makes it ([0-9.]+) s, horizon ([0-9.]+) s", a.dropped[0].reason)
+    assert m is not None and float(m.group(1)) > float(m.group(2)) == 14.0

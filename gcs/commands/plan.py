@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -29,7 +30,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--weighted", action="store_true",
         help="attrition-aware planner: maximise the weighted robustness (wSTL, paper 4.4)",
     )
+    parser.add_argument(
+        "--time-limit", metavar="SECONDS", type=_time_limit, default=None,
+        help="task assignment time limit (default: the scenario's assignment.time_limit, else "
+             "8 ms per task and vehicle within 0.3..8 s)",
+    )
+    parser.add_argument(
+        "--assigner", choices=["routing", "milp"], default=None,
+        help="task assignment solver: routing (OR-Tools, default) or milp (the paper's MILP, HiGHS)",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only the result")
+
+
+def _time_limit(text: str) -> float:
+    """--time-limit: a positive, finite number of seconds (argparse prints the message on one line)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds, got {text!r}")
+    return value
 
 
 class _Progress:
@@ -87,8 +108,12 @@ def run(args: argparse.Namespace) -> int:
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, progress.on_sigint) if in_main else None
     try:
+        from planning.scenario import AssignmentSolver
+
         plan = plan_mission(
-            scenario, seed_only=args.seed_only, weighted=args.weighted, progress=progress
+            scenario, seed_only=args.seed_only, weighted=args.weighted, progress=progress,
+            time_limit_s=args.time_limit,
+            assigner=AssignmentSolver(args.assigner) if args.assigner else None,
         )
         if progress.interrupted:
             raise KeyboardInterrupt
@@ -123,10 +148,13 @@ def run(args: argparse.Namespace) -> int:
         f"smooth {rob.smooth:+.3f} (margin {margin:g} m)",
         file=sys.stderr,
     )
+    dropped = plan.solver.get("dropped_tasks") or []
+    for d in dropped:
+        print(f"gcs plan: dropped task {d['task']}: {d['reason']}", file=sys.stderr)
     lines = violation_lines(rob.requirements)
     for line in lines:
         print(f"gcs plan: {line}", file=sys.stderr)
-    if lines or not rob.exact > 0:
+    if dropped or lines or not rob.exact > 0:
         if not lines:
             print(f"gcs plan: VIOLATED mission: robustness {rob.exact:+.3f} m", file=sys.stderr)
         return 1
