@@ -74,6 +74,7 @@ from planning.routing import (
     solve_ortools,
 )
 from planning.routing_exact import EXACT_MAX_NODES, solve_exact
+from planning.routing_search import construct, search
 from planning.scenario import AssignmentSolver, Scenario
 from planning.visits import BladeNodes, FlightModel, Visit, can_do
 
@@ -507,6 +508,9 @@ MAX_PLACEMENT_ROUNDS = 6
 Assigner = AssignmentSolver
 
 
+#: Share of the time limit given to OR-Tools before the ruin-and-recreate search takes over.
+ORTOOLS_SHARE = 0.3
+
 #: Default assignment time limit: this many seconds per node and vehicle ...
 DEFAULT_TIME_PER_NODE_VEHICLE_S = 0.008
 #: ... but at least / at most this long [s].
@@ -536,9 +540,25 @@ def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, ti
         exact = solve_exact(problem, nodes)
         if not exact.dropped_nodes:
             return replace(exact, solve_time_s=clock() - t0)
-    heur = solve_ortools(problem, nodes, time_limit_s=time_limit_s, progress=progress, bound_s=bound)
+    # OR-Tools (cheapest insertion + guided local search) for a share of the budget, then the
+    # ruin-and-recreate search from the regret construction, or from OR-Tools' answer when that does
+    # more tasks; the better answer is kept (see docs/milp_seed.md for the measured choice).
+    first = solve_ortools(problem, nodes, time_limit_s=ORTOOLS_SHARE * time_limit_s, progress=progress,
+                          bound_s=bound)
+    heur = first
+    if not first.optimal:
+        left = max(0.0, time_limit_s - (clock() - t0))
+        built = construct(problem, nodes)
+        start = first.routes if len(first.dropped_nodes) < len(built.dropped_nodes) else built.routes
+        found = search(problem, nodes, time_limit_s=left, clock=clock, bound_s=bound, start=start,
+                       progress=progress)
+        if (len(found.dropped_nodes), found.objective) < (len(first.dropped_nodes), first.objective):
+            heur = found
+    if heur.dropped_nodes:
+        done = sorted(set(nodes) - set(heur.dropped_nodes))
+        heur = replace(heur, lower_bound=min(heur.objective, lower_bound(problem, done)))
     if assigner is Assigner.ROUTING or heur.dropped_nodes:
-        return replace(heur, solve_time_s=clock() - t0)
+        return replace(heur, solver="routing" if heur is not first else "ortools", solve_time_s=clock() - t0)
     left = max(0.05, time_limit_s - (clock() - t0))
     sub = _restrict(problem, nodes)
     try:
@@ -664,8 +684,11 @@ def assign_tasks(
     solve_time = 0.0
     solves = 0
     dropped: list[DroppedNode] = list(screening.dropped)
+    started = clock()
     for _ in range(MAX_PLACEMENT_ROUNDS + 1):
-        sol = _solve(problem, nodes, assigner, budget, progress, clock, max_iterations)
+        # The rounds share the time limit (each gets at least a fifth of it).
+        left = max(0.2 * budget, budget - (clock() - started))
+        sol = _solve(problem, nodes, assigner, left, progress, clock, max_iterations)
         solve_time += sol.solve_time_s
         solves += 1
         visits = {v.name: model.place(v, [inst.visits[k] for k in sol.routes[v.name]]) for v in scenario.vehicles}
@@ -684,7 +707,7 @@ def assign_tasks(
             nodes.remove(g)
             dropped.append(DroppedNode(inst.node_names[g], f"{name}'s placed route needed {times[name]:.1f} s with "
                                        f"it, horizon {horizon:.1f} s", False))
-        sol = _solve(problem, nodes, assigner, budget, progress, clock, max_iterations)
+        sol = _solve(problem, nodes, assigner, 0.2 * budget, progress, clock, max_iterations)
         visits = {v.name: model.place(v, [inst.visits[k] for k in sol.routes[v.name]]) for v in scenario.vehicles}
         times = {v.name: model.route_steps(v, visits[v.name]) * dt for v in scenario.vehicles}
     for g in sol.dropped_nodes:

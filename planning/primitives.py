@@ -314,6 +314,7 @@ class Router:
         self._edges = (np.concatenate([ii[free], jj[free]]), np.concatenate([jj[free], ii[free]]),
                        np.concatenate([w, w]))
         self._cache: dict[tuple[tuple[float, ...], tuple[float, ...]], tuple[tuple[float, float, float], ...]] = {}
+        self._seen: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
 
     def _candidates(self, workspace: Box, pad: float) -> np.ndarray:
         if self._lo.shape[0] == 0:
@@ -365,9 +366,7 @@ class Router:
         n = self._corners.shape[0]
         rows, cols, vals = [self._edges[0]], [self._edges[1]], [self._edges[2]]
         for col, p in ((n, a), (n + 1, b)):
-            rep = np.repeat(p[None, :], n, axis=0)
-            free = np.nonzero(~self._blocked(rep, self._corners))[0]
-            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9)
+            free, dist = self._visible(p)
             rows += [np.full(free.shape, col), free]
             cols += [free, np.full(free.shape, col)]
             vals += [dist, dist]
@@ -382,6 +381,18 @@ class Router:
             chain.append(int(pred[chain[-1]]))
         nodes = np.vstack([self._corners, a[None, :], b[None, :]])
         return tuple(_vec(nodes[k]) for k in reversed(chain))
+
+    def _visible(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The corners visible from ``p`` and their distances [m] (cached: endpoints recur across queries)."""
+        key = _vec(p)
+        hit = self._seen.get(key)
+        if hit is None:
+            n = self._corners.shape[0]
+            rep = np.repeat(p[None, :], n, axis=0)
+            free = np.nonzero(~self._blocked(rep, self._corners))[0]
+            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9)
+            hit = self._seen[key] = (free, dist)
+        return hit
 
     def is_free(self, a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> bool:
         """Whether the straight segment a -> b avoids every inflated obstacle."""

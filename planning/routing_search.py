@@ -1,0 +1,299 @@
+"""Construction heuristic and ruin-and-recreate search for the task routing (:mod:`planning.routing`).
+
+Made for this problem's objective, ``makespan + w * total`` (or the total),
+which generic routing local search handles poorly (the makespan only moves
+when the longest route changes):
+
+* :func:`construct`: regret-2 insertion. Repeatedly insert the node whose
+  best insertion (any vehicle allowed to do it, any variant, any position,
+  route within its limit) is most ahead of its second best, at its best
+  place; a node that fits nowhere is left out. A feasible incumbent at once.
+* :func:`search`: ruin and recreate (Schrimpf et al. 2000; Christiaens and
+  Vanden Berghe's SISR 2020 in spirit). Each step removes a few nodes (at
+  random, a string of one route, or from the longest route), reinserts them
+  with randomised greedy insertion, and keeps the result if it does more
+  nodes or has a lower objective, or with a small simulated-annealing
+  probability; the best solution is kept. Stops at the time limit, or when
+  the objective meets the lower bound (proven optimal).
+
+Deterministic for a given ``seed`` and iteration count (the time limit only
+decides how many iterations run). Objective values [s].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+
+from planning.routing import Objective, RouteResult, RoutingProblem, RoutingProgress
+
+_EPS = 1e-9
+
+
+@dataclass
+class _State:
+    """Mutable search state (private): routes as visit lists, and their costs."""
+
+    routes: list[list[int]]
+    costs: list[float]
+    undone: set[int]
+
+
+class _Model:
+    """The problem in the arrays the search needs."""
+
+    def __init__(self, problem: RoutingProblem, nodes: Sequence[int]) -> None:
+        self.problem = problem
+        self.names = problem.vehicles
+        self.c = [np.array(problem.costs[d], dtype=float) for d in self.names]
+        self.limit = [float(problem.limits_s[d]) for d in self.names]
+        node_arr = np.asarray(problem.visit_node, dtype=int)
+        self.nodes = list(nodes)
+        self.variants = {g: [int(v) for v in np.nonzero(node_arr == g)[0]] for g in self.nodes}
+        self.node_of = {v: g for g, vs in self.variants.items() for v in vs}
+        self.w = problem.total_time_weight
+        self.balanced = problem.objective is Objective.BALANCED
+        # Who may do which variant at all.
+        self.able = {
+            g: [(d, v) for d in range(len(self.names)) for v in vs
+                if math.isfinite(self.c[d][0, v + 1]) and math.isfinite(self.c[d][v + 1, 0])]
+            for g, vs in self.variants.items()
+        }
+
+    def value(self, costs: Sequence[float]) -> float:
+        total = float(sum(costs))
+        return (max(costs, default=0.0) + self.w * total) if self.balanced else total
+
+    def route_cost(self, d: int, route: Sequence[int]) -> float:
+        if not route:
+            return 0.0
+        c = self.c[d]
+        seq = [0, *(v + 1 for v in route), 0]
+        return float(c[seq[:-1], seq[1:]].sum())
+
+    def best_insertions(self, state: _State, g: int) -> list[tuple[float, int, int, int, float]]:
+        """Per vehicle the cheapest feasible insertion of node g: (objective after, d, pos, visit, new cost)."""
+        out: list[tuple[float, int, int, int, float]] = []
+        costs = state.costs
+        total = sum(costs)
+        order = sorted(range(len(costs)), key=lambda k: -costs[k])
+        for d in range(len(self.names)):
+            best: tuple[float, int, int, int, float] | None = None
+            seq = np.asarray([0, *(v + 1 for v in state.routes[d]), 0])
+            c = self.c[d]
+            base = c[seq[:-1], seq[1:]] if len(seq) > 2 else np.zeros(1)
+            other_max = next((costs[k] for k in order if k != d), 0.0)
+            for dd, v in self.able[g]:
+                if dd != d:
+                    continue
+                if len(seq) == 2:
+                    delta = np.asarray([c[0, v + 1] + c[v + 1, 0]])
+                else:
+                    delta = c[seq[:-1], v + 1] + c[v + 1, seq[1:]] - base
+                k = int(np.argmin(delta))
+                new = costs[d] + float(delta[k])
+                if not math.isfinite(new) or new > self.limit[d] + _EPS:
+                    continue
+                obj = (max(other_max, new) + self.w * (total + float(delta[k]))) if self.balanced \
+                    else total + float(delta[k])
+                if best is None or obj < best[0] - _EPS:
+                    best = (obj, d, k, v, new)
+            if best is not None:
+                out.append(best)
+        out.sort()
+        return out
+
+    def insert(self, state: _State, g: int, choice: tuple[float, int, int, int, float]) -> None:
+        _, d, pos, v, new = choice
+        state.routes[d].insert(pos, v)
+        state.costs[d] = new
+        state.undone.discard(g)
+
+    def remove(self, state: _State, v: int) -> None:
+        for d, r in enumerate(state.routes):
+            if v in r:
+                r.remove(v)
+                state.costs[d] = self.route_cost(d, r)
+                state.undone.add(self.node_of[v])
+                return
+
+    def recreate(self, state: _State, order: Sequence[int], rng: np.random.Generator | None, regret: bool) -> None:
+        """Insert the nodes of ``order`` (regret-2 when ``regret``, else greedily in that order)."""
+        left = [g for g in order if g in state.undone]
+        while left:
+            if regret:
+                scored = []
+                for g in left:
+                    ins = self.best_insertions(state, g)
+                    if not ins:
+                        continue
+                    second = ins[1][0] if len(ins) > 1 else math.inf
+                    scored.append((-(second - ins[0][0]), ins[0][0], g, ins[0]))
+                if not scored:
+                    return
+                scored.sort(key=lambda t: (t[0], t[1], t[2]))
+                _, _, g, choice = scored[0]
+                self.insert(state, g, choice)
+                left.remove(g)
+            else:
+                g = left.pop(0)
+                ins = self.best_insertions(state, g)
+                if ins:
+                    k = 0
+                    if rng is not None and len(ins) > 1 and rng.uniform() < 0.1:
+                        k = 1  # a little noise: sometimes the second best vehicle
+                    self.insert(state, g, ins[k])
+
+    def two_opt(self, state: _State) -> None:
+        """Improve every route by 2-opt and or-opt (move one visit) until no move helps."""
+        for d, r in enumerate(state.routes):
+            improved = True
+            while improved and len(r) >= 2:
+                improved = False
+                best = state.costs[d]
+                for i in range(len(r)):
+                    for j in range(i + 1, len(r)):
+                        cand = r[:i] + r[i:j + 1][::-1] + r[j + 1:]
+                        cost = self.route_cost(d, cand)
+                        if cost < best - 1e-7:
+                            r[:] = cand
+                            best = cost
+                            improved = True
+                    for j in range(len(r)):
+                        if j == i:
+                            continue
+                        cand = r[:i] + r[i + 1:]
+                        cand.insert(j, r[i])
+                        cost = self.route_cost(d, cand)
+                        if cost < best - 1e-7:
+                            r[:] = cand
+                            best = cost
+                            improved = True
+                state.costs[d] = best
+
+
+def _copy(state: _State) -> _State:
+    return _State([list(r) for r in state.routes], list(state.costs), set(state.undone))
+
+
+def construct(problem: RoutingProblem, nodes: Sequence[int]) -> RouteResult:
+    """Regret-2 insertion of ``nodes`` (see the module docstring); nodes that fit nowhere are dropped."""
+    m = _Model(problem, nodes)
+    state = _State([[] for _ in m.names], [0.0] * len(m.names), set(m.nodes))
+    m.recreate(state, m.nodes, None, regret=True)
+    m.two_opt(state)
+    return _result(m, state, bound=0.0, optimal=False, solver="construct", status="heuristic")
+
+
+def _result(m: _Model, state: _State, bound: float, optimal: bool, solver: str, status: str) -> RouteResult:
+    routes = {name: tuple(state.routes[d]) for d, name in enumerate(m.names)}
+    costs = {name: m.problem.route_cost(name, r) for name, r in routes.items()}
+    value = m.problem.value(costs)
+    return RouteResult(
+        routes=MappingProxyType(routes),
+        route_costs=MappingProxyType(costs),
+        objective=value,
+        lower_bound=min(bound, value),
+        dropped_nodes=tuple(sorted(state.undone)),
+        optimal=optimal,
+        solver=solver,
+        solve_time_s=0.0,
+        status=status,
+    )
+
+
+def search(
+    problem: RoutingProblem,
+    nodes: Sequence[int],
+    *,
+    time_limit_s: float,
+    clock: Callable[[], float],
+    bound_s: float,
+    start: Mapping[str, Sequence[int]] | None = None,
+    progress: RoutingProgress | None = None,
+    seed: int = 0,
+    max_iterations: int | None = None,
+) -> RouteResult:
+    """Ruin and recreate from the regret-2 construction (or ``start``) until the time limit or the bound.
+
+    Args:
+        bound_s: a valid lower bound on the objective of doing every node (stops the search when met).
+        start: initial routes (visit indices) to improve instead of the construction.
+        max_iterations: stop after this many ruin-and-recreate steps (tests; None: only the time limit).
+    """
+    t0 = clock()
+    m = _Model(problem, nodes)
+    state = _State([[] for _ in m.names], [0.0] * len(m.names), set(m.nodes))
+    if start is not None:
+        for d, name in enumerate(m.names):
+            state.routes[d] = [int(v) for v in start.get(name, ())]
+            state.costs[d] = m.route_cost(d, state.routes[d])
+            for v in state.routes[d]:
+                state.undone.discard(m.node_of[v])
+    m.recreate(state, sorted(state.undone), None, regret=True)
+    m.two_opt(state)
+    rng = np.random.default_rng(seed)
+
+    def key(s: _State) -> tuple[int, float]:
+        return (len(s.undone), m.value(s.costs))
+
+    best = _copy(state)
+    best_key = key(best)
+    cur, cur_key = _copy(state), best_key
+
+    def report() -> None:
+        if progress is not None:
+            progress({"solver": "search", "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
+                      "tasks_routed": len(m.nodes) - best_key[0],
+                      "gap": round(max(0.0, 1 - bound_s / best_key[1]), 4) if best_key[1] > 0 else 0.0})
+
+    report()
+    proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
+    temp0 = 0.01 * max(best_key[1], 1e-3)
+    it = 0
+    n = len(m.nodes)
+    while not proven and n > 0:
+        if max_iterations is not None and it >= max_iterations:
+            break
+        elapsed = clock() - t0
+        if elapsed >= time_limit_s:
+            break
+        it += 1
+        cand = _copy(cur)
+        done = [v for r in cand.routes for v in r]
+        k = int(rng.integers(1, max(2, min(6, n // 3 + 1)) + 1))
+        mode = rng.uniform()
+        if done:
+            if mode < 0.4:
+                removed = list(rng.choice(done, size=min(k, len(done)), replace=False))
+            elif mode < 0.7:
+                d = int(np.argmax(cand.costs))
+                r = cand.routes[d]
+                removed = list(rng.choice(r, size=min(k, len(r)), replace=False)) if r else []
+            else:
+                d = int(rng.choice([i for i, r in enumerate(cand.routes) if r]))
+                r = cand.routes[d]
+                s = int(rng.integers(len(r)))
+                removed = r[s:s + k]
+            for v in list(removed):
+                m.remove(cand, int(v))
+        order = sorted(cand.undone)
+        rng.shuffle(order)
+        m.recreate(cand, order, rng, regret=rng.uniform() < 0.3)
+        m.two_opt(cand)
+        ck = key(cand)
+        temp = temp0 * max(0.0, 1 - elapsed / time_limit_s)
+        if ck < cur_key or (ck[0] == cur_key[0] and temp > 0
+                            and rng.uniform() < math.exp(-(ck[1] - cur_key[1]) / temp)):
+            cur, cur_key = cand, ck
+        if ck < best_key:
+            best, best_key = _copy(cand), ck
+            report()
+            proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
+    status = "optimal" if proven else "time_limit"
+    return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
+                   status=status)
