@@ -52,6 +52,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from types import MappingProxyType
@@ -92,6 +93,8 @@ class RoutingSolution:
         solve_time_s: the solver's time, summed over iterations [s] (see :func:`_solver_time`).
         iterations: number of MILP solves (1 = no subtour appeared).
         reconnected: whether leftover subtours were spliced in afterwards.
+        proven: whether HiGHS proved the last solve optimal (within ``mip_rel_gap``), i.e. it
+            did not stop at the time limit.
     """
 
     routes: Mapping[str, tuple[int, ...]]
@@ -100,6 +103,7 @@ class RoutingSolution:
     solve_time_s: float
     iterations: int
     reconnected: bool
+    proven: bool = True
 
 
 def solve_routing(
@@ -226,7 +230,10 @@ def solve_routing(
             rhs = np.concatenate(ub_rhs + ([np.asarray(cut_rhs)] if cut_rows else []))
             cons.append(sp.vstack(blocks).tocsr() @ z <= rhs)
         prob = cp.Problem(cp.Minimize(goal), cons)
-        prob.solve(**_solver_args(mip_rel_gap, time_limit_s))
+        with warnings.catch_warnings():
+            # A solve stopped by the time limit comes back "inaccurate" with its incumbent: expected here.
+            warnings.simplefilter("ignore", UserWarning)
+            prob.solve(**_solver_args(mip_rel_gap, time_limit_s))
         solve_time += _solver_time(prob)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
             limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
@@ -274,6 +281,7 @@ def solve_routing(
         solve_time_s=solve_time,
         iterations=iterations,
         reconnected=reconnected,
+        proven=prob.status == cp.OPTIMAL,
     )
 
 
@@ -574,7 +582,7 @@ def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, ti
     value = problem.value(costs)
     if value > heur.objective + 1e-9:
         return replace(heur, solver="milp+ortools", solve_time_s=clock() - t0)
-    proven = sol.solve_time_s < 0.9 * left and not sol.reconnected
+    proven = sol.proven and not sol.reconnected
     return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value,
                        value if proven else min(bound, value), (), proven, "milp", clock() - t0,
                        "optimal" if proven else "time_limit")

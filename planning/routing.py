@@ -388,7 +388,7 @@ def solve_ortools(
     done_nodes = {int(node_arr[v]) for r in routes.values() for v in r}
     dropped = tuple(g for g in nodes if g not in done_nodes)
     bound = bound_s if not dropped else lower_bound(problem, sorted(done_nodes))
-    optimal = value <= bound + 1e-6 * max(1.0, value)
+    optimal = not dropped and value <= bound + 1e-6 * max(1.0, value)
     return RouteResult(
         routes=MappingProxyType({d: tuple(r) for d, r in routes.items()}),
         route_costs=MappingProxyType(costs),

@@ -265,10 +265,14 @@ def search(
         it += 1
         cand = _copy(cur)
         done = [v for r in cand.routes for v in r]
-        k = int(rng.integers(1, max(2, min(6, n // 3 + 1)) + 1))
+        # Mostly small ruins; now and then a large one to leave a deep local optimum.
+        k_max = max(2, min(6, n // 3 + 1)) if rng.uniform() < 0.8 else min(n, max(3, min(10, n // 2)))
+        k = int(rng.integers(1, k_max + 1))
         mode = rng.uniform()
         if done:
-            if mode < 0.4:
+            if mode < 0.05:
+                removed = list(done)  # a restart: everything is reinserted in a random order
+            elif mode < 0.4:
                 removed = list(rng.choice(done, size=min(k, len(done)), replace=False))
             elif mode < 0.7:
                 d = int(np.argmax(cand.costs))
