@@ -135,7 +135,8 @@ def solve_routing(
         total_time_weight: weight of the total time next to the makespan (BALANCED).
         max_iterations: MILP solves before falling back to reconnection.
         mip_rel_gap: HiGHS's relative optimality gap of each solve.
-        time_limit_s: HiGHS's time limit for each solve [s] (None: none). A
+        time_limit_s: HiGHS's time limit over all solves (subtour rounds) [s]
+            (None: none); when it runs out, subtours left are reconnected. A
             solve stopped by it without a solution raises InfeasibleError
             saying so (SciPy's HiGHS interface takes no starting incumbent).
 
@@ -233,7 +234,8 @@ def solve_routing(
         with warnings.catch_warnings():
             # A solve stopped by the time limit comes back "inaccurate" with its incumbent: expected here.
             warnings.simplefilter("ignore", UserWarning)
-            prob.solve(**_solver_args(mip_rel_gap, time_limit_s))
+            left = None if time_limit_s is None else max(0.05, time_limit_s - solve_time)
+            prob.solve(**_solver_args(mip_rel_gap, left))
         solve_time += _solver_time(prob)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
             limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
@@ -246,7 +248,8 @@ def solve_routing(
             )
         chosen = np.nonzero(z.value > 0.5)[0]
         routes, cycles = _decompose(vehicles, a_d[chosen], a_i[chosen], a_j[chosen])
-        if not any(cycles.values()) or iterations >= max_iterations:
+        out_of_time = time_limit_s is not None and solve_time >= time_limit_s
+        if not any(cycles.values()) or iterations >= max_iterations or out_of_time:
             break
         for subs in cycles.values():
             for cyc in subs:

@@ -86,6 +86,8 @@ def test_check_refuses_a_garbled_plan(tmp_path: Path, capsys: pytest.CaptureFixt
 def test_seed_only_plan_has_no_smooth_robustness(tmp_path: Path) -> None:
     out = tmp_path / "seed.plan.json"
     code = main(["plan", str(SINGLE), "-o", str(out), "--seed-only", "-q"])
-    assert code in (0, 1)  # a seed may be thin, but it is written and judged
     doc = json.loads(out.read_text())
     assert doc["robustness"]["exact"] is not None
+    # A seed may be thin, but it is written and judged: the exit code is the written plan's verdict.
+    violated = [k for k, v in doc["robustness"]["requirements"].items() if v < 0]
+    assert code == (0 if doc["robustness"]["exact"] > 0 and not violated else 1)

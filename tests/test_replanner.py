@@ -303,8 +303,9 @@ def test_min_time_closed_forms() -> None:
     assert min_time_1d(0.0, 0.0, 1.0, 0.0, 10.0, 1.0) == pytest.approx(2.0)
     # With a cruise at the velocity limit: d / v + v / a.
     assert min_time_1d(0.0, 0.0, 10.0, 0.0, 1.0, 1.0) == pytest.approx(11.0)
-    # Moving the wrong way first costs the turn-around.
-    assert min_time_1d(0.0, -1.0, 0.0, 0.0, 10.0, 1.0) > 1.0
+    # Moving the wrong way first costs the turn-around: bang-bang, +a for 1 + sqrt(2)/2 s then -a,
+    # total 1 + sqrt(2) (stopping first, 1 s, then 0.5 m rest to rest, sqrt(2) s, is the same).
+    assert min_time_1d(0.0, -1.0, 0.0, 0.0, 10.0, 1.0) == pytest.approx(1.0 + math.sqrt(2.0))
     assert min_time_1d(0.0, 0.0, 0.0, 0.0, 1.0, 1.0) == pytest.approx(0.0)
     assert min_time_to_reach_1d(0.0, 0.0, 2.0, 3.0, 10.0, 1.0) == pytest.approx(2.0)  # sqrt(2 d / a)
     assert min_time_to_reach_1d(2.5, 0.0, 2.0, 3.0, 1.0, 1.0) == 0.0

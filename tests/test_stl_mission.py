@@ -3,7 +3,6 @@ between the numpy and CasADi interpreters on the same mission."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import casadi as ca
@@ -245,4 +244,3 @@ def test_mission_formula_names_and_weights() -> None:
     assert w["obstacles:a"] == 4 and w["separation"] == 3 and w["target:T1"] == 1 and w["workspace:b"] == 2
     assert f.horizon == N
     assert mission_formula(sc) is f  # built once per scenario
-    assert math.isfinite(f.horizon)
