@@ -206,7 +206,7 @@ def test_plan_mission_two_drones_meets_the_margin_with_consistent_report() -> No
     assert plan.solver["iterations"] > 0
     # Progress names the stages in order, with IPOPT iterations in between.
     order = [s for i, s in enumerate(events) if i == 0 or events[i - 1] != s]
-    assert order == ["milp", "seed", "optimize:epigraph", "evaluate", "done"]
+    assert order == ["assign", "seed", "optimize:epigraph", "evaluate", "done"]
     # The plan's robustness is the independent evaluation of its trajectories.
     again = evaluate(scn, plan.trajectories())
     assert plan.robustness.exact == pytest.approx(again.exact, abs=1e-12)
