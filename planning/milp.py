@@ -235,7 +235,12 @@ def solve_routing(
             # A solve stopped by the time limit comes back "inaccurate" with its incumbent: expected here.
             warnings.simplefilter("ignore", UserWarning)
             left = None if time_limit_s is None else max(0.05, time_limit_s - solve_time)
-            prob.solve(**_solver_args(mip_rel_gap, left))
+            try:
+                prob.solve(**_solver_args(mip_rel_gap, left))
+            except cp.SolverError:
+                # SciPy reports "time limit, no solution" as a failure; cvxpy raises for it.
+                raise InfeasibleError(f"task assignment: the MILP found no assignment within its time limit "
+                                      f"of {time_limit_s} s") from None
         solve_time += _solver_time(prob)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
             limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"

@@ -370,7 +370,7 @@ def solve_ortools(
             done = sum(1 for idx in by_node.values() if any(routing.NextVar(i).Value() != i for i in idx))
             inc = obj_units / _SCALE * _UNIT_S - penalty * (len(by_node) - done) / _SCALE * _UNIT_S
             progress({"solver": "ortools", "incumbent_s": round(inc, 3), "bound_s": round(bound_s, 3),
-                      "tasks_routed": done, "gap": _gap(inc, bound_s)})
+                      "nodes_routed": done, "gap": _gap(inc, bound_s)})
         if bound_s is not None and obj_units <= math.ceil(bound_s / _UNIT_S * _SCALE * (1 + 1e-9)):
             routing.solver().FinishCurrentSearch()
 

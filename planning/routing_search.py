@@ -248,7 +248,7 @@ def search(
     def report() -> None:
         if progress is not None:
             progress({"solver": "search", "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
-                      "tasks_routed": len(m.nodes) - best_key[0],
+                      "nodes_routed": len(m.nodes) - best_key[0],
                       "gap": round(max(0.0, 1 - bound_s / best_key[1]), 4) if best_key[1] > 0 else 0.0})
 
     report()

@@ -226,7 +226,12 @@ def test_plan_mission_seed_only_skips_the_optimizer() -> None:
 def test_plan_mission_out_of_reach_task_gives_a_flagged_plan() -> None:
     scn = small_scenario(horizon_s=10.0, far_target=True)
     plan = plan_mission(scn)
-    assert plan.solver["seed"] == "compressed"
+    # In 10 s no task can be done there and back (u1 needs 13 s for T1, 16 s for the blade; u2 48 s
+    # for T2): every task is dropped from the routes, named with its numbers, and the seed fits.
+    assert plan.solver["seed"] == "fits"
+    dropped = {d["task"]: d["reason"] for d in plan.solver["dropped_tasks"]}
+    assert set(dropped) == {"target:T1", "target:T2", "blade:b1"}
+    assert all("from home and back, horizon 10.0 s" in r for r in dropped.values())
     assert plan.robustness.exact < 0
     assert plan.solver["meets_margin"] is False
     assert "target:T2" in plan.robustness.violated()
