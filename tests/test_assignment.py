@@ -263,3 +263,22 @@ def test_cli_time_limit_is_validated_on_one_line(tmp_path: Path) -> None:
         assert proc.returncode == 2
         assert "Traceback" not in proc.stderr
         assert "argument --time-limit:" in proc.stderr and bad in proc.stderr
+
+
+def test_progress_lines_and_plan_file_report_incumbent_bound_and_gap() -> None:
+    from planning.pipeline import plan_mission
+
+    sc = generate_mission("restricted_loose", 3, 10, seed=7).scenario
+    events: list[tuple[str, dict]] = []  # type: ignore[type-arg]
+    plan = plan_mission(sc, seed_only=True, time_limit_s=0.2, progress=lambda s, i: events.append((s, dict(i))))
+    found = [i for s, i in events if s == "assign" and "incumbent_s" in i]
+    assert found, events
+    for info in found:
+        assert info["bound_s"] <= info["incumbent_s"] + 1e-9
+        assert info["gap"] == pytest.approx(max(0.0, 1 - info["bound_s"] / info["incumbent_s"]), abs=2e-4)
+    # Incumbents only improve within one solve (one placement round per solver run).
+    done = next(i for s, i in events if s == "assign" and i.get("done"))
+    rec = plan.solver["assignment_search"]
+    assert rec["objective_s"] == pytest.approx(done["objective"]) and rec["gap"] == pytest.approx(done["gap"], abs=1e-4)
+    assert rec["lower_bound_s"] <= rec["objective_s"] and rec["time_limit_s"] == 0.2
+    assert plan.solver["dropped_tasks"] == []
