@@ -135,6 +135,8 @@ def optimality(runs: int, quick: bool, prove: bool, milp_proof_s: float) -> dict
                         entry["milp_check"] = {"objective_s": m["objective_s"], "proven": m["proven"],
                                                "time_s": m["time_s"], "time_limit_s": milp_proof_s}
                     optima[key] = entry
+                    RESULTS.mkdir(exist_ok=True)
+                    optima_path.write_text(json.dumps(optima, indent=1, sort_keys=True) + "\n")
                     print(f"  proved {key}: {entry['objective_s']:.3f} s in {entry['time_s']:.2f} s", flush=True)
                 opt = optima[key]
                 limit = default_time_limit_s(len(nodes), nv)

@@ -30,8 +30,11 @@ from types import MappingProxyType
 import numpy as np
 
 from planning.routing import Objective, RouteResult, RoutingProblem, RoutingProgress
+from planning.routing_exact import solve_exact
 
 _EPS = 1e-9
+#: Share of the time limit for ruin and recreate; the rest goes to the exact pairwise polish.
+SEARCH_SHARE = 0.85
 
 
 @dataclass
@@ -238,8 +241,10 @@ def search(
     m.two_opt(state)
     rng = np.random.default_rng(seed)
 
-    def key(s: _State) -> tuple[int, float]:
-        return (len(s.undone), m.value(s.costs))
+    def key(s: _State) -> tuple[int, float, tuple[float, ...]]:
+        # Most nodes, then the objective, then (ties, e.g. two routes at the makespan) the routes
+        # longest first: moving work off one of two longest routes is progress, not a plateau.
+        return (len(s.undone), round(m.value(s.costs), 9), tuple(sorted((round(c, 9) for c in s.costs), reverse=True)))
 
     best = _copy(state)
     best_key = key(best)
@@ -260,7 +265,7 @@ def search(
         if max_iterations is not None and it >= max_iterations:
             break
         elapsed = clock() - t0
-        if elapsed >= time_limit_s:
+        if elapsed >= SEARCH_SHARE * time_limit_s:
             break
         it += 1
         cand = _copy(cur)
@@ -290,7 +295,7 @@ def search(
         m.recreate(cand, order, rng, regret=rng.uniform() < 0.3)
         m.two_opt(cand)
         ck = key(cand)
-        temp = temp0 * max(0.0, 1 - elapsed / time_limit_s)
+        temp = temp0 * max(0.0, 1 - elapsed / (SEARCH_SHARE * time_limit_s))
         if ck < cur_key or (ck[0] == cur_key[0] and temp > 0
                             and rng.uniform() < math.exp(-(ck[1] - cur_key[1]) / temp)):
             cur, cur_key = cand, ck
@@ -298,6 +303,50 @@ def search(
             best, best_key = _copy(cand), ck
             report()
             proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
+    if not proven:
+        _polish_pairs(m, best, lambda: time_limit_s - (clock() - t0))
+        proven = not best.undone and m.value(best.costs) <= bound_s + 1e-6 * max(1.0, bound_s)
     status = "optimal" if proven else "time_limit"
     return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
                    status=status)
+
+
+#: Pairs of routes with at most this many nodes together are re-split exactly in the polish.
+PAIR_MAX_NODES = 8
+
+
+def _polish_pairs(m: _Model, state: _State, time_left: Callable[[], float]) -> None:
+    """Re-split the longest route with each other route exactly (:mod:`planning.routing_exact`), while it helps.
+
+    A large-neighbourhood move aimed at the makespan: the nodes of two routes are
+    redistributed between the two vehicles and both routes re-ordered optimally
+    (for the pair's own balanced objective); the change is kept when the whole
+    fleet's objective drops. Runs until no pair improves or the time is up.
+    """
+    improved = True
+    while improved and time_left() > 0:
+        improved = False
+        top = int(np.argmax(state.costs))
+        for e in sorted(range(len(m.names)), key=lambda k: -state.costs[k]):
+            if e == top or time_left() <= 0:
+                continue
+            pair = (top, e)
+            nodes = sorted({m.node_of[v] for d in pair for v in state.routes[d]})
+            if not nodes or len(nodes) > PAIR_MAX_NODES:
+                continue
+            names = [m.names[d] for d in pair]
+            sub = RoutingProblem({n: m.problem.costs[n] for n in names}, m.problem.visit_node,
+                                 m.problem.node_names, {n: m.problem.limits_s[n] for n in names},
+                                 m.problem.objective, m.w)
+            ex = solve_exact(sub, nodes)
+            if ex.dropped_nodes:
+                continue
+            costs = list(state.costs)
+            for d, n in zip(pair, names, strict=True):
+                costs[d] = m.route_cost(d, ex.routes[n])
+            if m.value(costs) < m.value(state.costs) - 1e-9:
+                for d, n in zip(pair, names, strict=True):
+                    state.routes[d] = list(ex.routes[n])
+                state.costs = costs
+                improved = True
+                break
