@@ -10,10 +10,10 @@ built once (its time is reported as ``build_s``); the solvers then run on the
 same problem under the default time limit
 (:func:`planning.milp.default_time_limit_s`):
 
-* ``routing``: the default assigner (OR-Tools for 30 % of the limit, then the
-  ruin-and-recreate search; the exact DP for <= 8 nodes);
-* ``ortools``: OR-Tools routing with guided local search alone;
-* ``search``: the regret construction + ruin-and-recreate search alone;
+* ``routing``: the default assigner (the exact DP for <= 8 nodes, else the
+  regret construction + ruin-and-recreate search with its pairwise polish);
+* ``ortools``: OR-Tools routing with guided local search (``--assigner ortools``);
+* ``search``: the search alone, also on <= 8 nodes;
 * ``milp``: the paper's MILP in cvxpy/HiGHS with the same time limit (the
   baseline; "none" when HiGHS has no incumbent by then).
 

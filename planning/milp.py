@@ -75,7 +75,7 @@ from planning.routing import (
     solve_ortools,
 )
 from planning.routing_exact import EXACT_MAX_NODES, solve_exact
-from planning.routing_search import construct, search
+from planning.routing_search import search
 from planning.scenario import AssignmentSolver, Scenario
 from planning.visits import BladeNodes, FlightModel, Visit, can_do
 
@@ -427,8 +427,8 @@ class Assignment:
         lower_bound_s: a valid lower bound on ``objective`` for the tasks done [s]
             (see :func:`planning.routing.lower_bound`; equal to it when proven optimal).
         optimal: whether ``objective`` is proven optimal (for the tasks done, on the edge estimates).
-        solver: who found the routes: "ortools", "exact", "milp" (or "milp+ortools" when the MILP
-            gave no answer in time and the routing incumbent was kept).
+        solver: who found the routes: "exact", "routing" (the search), "ortools", "milp" (or
+            "milp+routing" when the MILP had nothing better in time and the search's answer was kept).
         time_limit_s: the time limit the solver ran under [s].
         dropped: tasks left out, each with the reason in numbers (empty: every task is done).
     """
@@ -524,8 +524,8 @@ MAX_PLACEMENT_ROUNDS = 6
 Assigner = AssignmentSolver
 
 
-#: Share of the time limit given to OR-Tools before the ruin-and-recreate search takes over.
-ORTOOLS_SHARE = 0.3
+#: With the MILP assigner: share of the time limit for the search's incumbent (the MILP gets the rest).
+MILP_INCUMBENT_SHARE = 0.2
 
 #: Default assignment time limit: this many seconds per node and vehicle ...
 DEFAULT_TIME_PER_NODE_VEHICLE_S = 0.008
@@ -556,25 +556,20 @@ def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, ti
         exact = solve_exact(problem, nodes)
         if not exact.dropped_nodes:
             return replace(exact, solve_time_s=clock() - t0)
-    # OR-Tools (cheapest insertion + guided local search) for a share of the budget, then the
-    # ruin-and-recreate search from the regret construction, or from OR-Tools' answer when that does
-    # more tasks; the better answer is kept (see docs/milp_seed.md for the measured choice).
-    first = solve_ortools(problem, nodes, time_limit_s=ORTOOLS_SHARE * time_limit_s, progress=progress,
-                          bound_s=bound)
-    heur = first
-    if not first.optimal:
-        left = max(0.0, time_limit_s - (clock() - t0))
-        built = construct(problem, nodes)
-        start = first.routes if len(first.dropped_nodes) < len(built.dropped_nodes) else built.routes
-        found = search(problem, nodes, time_limit_s=left, clock=clock, bound_s=bound, start=start,
-                       progress=progress)
-        if (len(found.dropped_nodes), found.objective) < (len(first.dropped_nodes), first.objective):
-            heur = found
+    if assigner is Assigner.ORTOOLS:
+        heur = solve_ortools(problem, nodes, time_limit_s=time_limit_s, progress=progress, bound_s=bound)
+    else:
+        # The regret construction + ruin-and-recreate search: what won on the benchmark families
+        # (docs/milp_seed.md); for the MILP, its answer is the incumbent to beat.
+        share = 1.0 if assigner is Assigner.ROUTING else MILP_INCUMBENT_SHARE
+        heur = search(problem, nodes, time_limit_s=share * max(0.0, time_limit_s - (clock() - t0)), clock=clock,
+                      bound_s=bound, progress=progress)
     if heur.dropped_nodes:
         done = sorted(set(nodes) - set(heur.dropped_nodes))
         heur = replace(heur, lower_bound=min(heur.objective, lower_bound(problem, done)))
-    if assigner is Assigner.ROUTING or heur.dropped_nodes:
-        return replace(heur, solver="routing" if heur is not first else "ortools", solve_time_s=clock() - t0)
+    if assigner is not Assigner.MILP or heur.dropped_nodes:
+        return replace(heur, solver=heur.solver if assigner is not Assigner.ROUTING else "routing",
+                       solve_time_s=clock() - t0)
     left = max(0.05, time_limit_s - (clock() - t0))
     sub = _restrict(problem, nodes)
     try:
@@ -583,13 +578,13 @@ def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, ti
                             total_time_weight=problem.total_time_weight, max_iterations=max_iterations,
                             time_limit_s=left)
     except InfeasibleError:
-        return replace(heur, solver="milp+ortools", solve_time_s=clock() - t0)
+        return replace(heur, solver="milp+routing", solve_time_s=clock() - t0)
     visits = sub.visits
     routes = {d: tuple(visits[k] for k in r) for d, r in sol.routes.items()}
     costs = {d: problem.route_cost(d, r) for d, r in routes.items()}
     value = problem.value(costs)
     if value > heur.objective + 1e-9:
-        return replace(heur, solver="milp+ortools", solve_time_s=clock() - t0)
+        return replace(heur, solver="milp+routing", solve_time_s=clock() - t0)
     proven = sol.proven and not sol.reconnected
     return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value,
                        value if proven else min(bound, value), (), proven, "milp", clock() - t0,
@@ -650,8 +645,11 @@ def assign_tasks(
             a row), PER_SIDE (each side its own node), or None (default): the
             paper's PER_BLADE, falling back to PER_SIDE when that drops a task.
         enforce_horizon: bound every route by T_N (default).
-        assigner: ROUTING (default: OR-Tools; the exact DP for at most
-            :data:`planning.routing_exact.EXACT_MAX_NODES` nodes) or MILP (the paper's).
+        assigner: ROUTING (default: the ruin-and-recreate search of
+            :mod:`planning.routing_search`; the exact DP for at most
+            :data:`planning.routing_exact.EXACT_MAX_NODES` nodes), ORTOOLS (OR-Tools' routing
+            library with guided local search) or MILP (the paper's, with the search's answer
+            kept when the MILP has nothing better in time).
         time_limit_s: the solver's time limit per solve [s]; default
             :func:`default_time_limit_s`.
         progress: called with ``{"solver", "incumbent_s", "bound_s", "gap", "tasks_routed"}``

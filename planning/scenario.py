@@ -224,7 +224,8 @@ class ReplanConfig:
 class AssignmentSolver(enum.Enum):
     """Which solver assigns and orders the tasks (:func:`planning.milp.assign_tasks`)."""
 
-    ROUTING = "routing"  # OR-Tools routing + guided local search (exact DP for tiny missions); default
+    ROUTING = "routing"  # regret construction + ruin-and-recreate search (exact DP for small missions); default
+    ORTOOLS = "ortools"  # OR-Tools routing library with guided local search
     MILP = "milp"  # the paper's MILP (4) in cvxpy/HiGHS, under the time limit
 
 

@@ -36,8 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "8 ms per task and vehicle within 0.3..8 s)",
     )
     parser.add_argument(
-        "--assigner", choices=["routing", "milp"], default=None,
-        help="task assignment solver: routing (OR-Tools, default) or milp (the paper's MILP, HiGHS)",
+        "--assigner", choices=["routing", "ortools", "milp"], default=None,
+        help="task assignment solver: routing (construction + ruin-and-recreate search, default), "
+             "ortools (OR-Tools routing, guided local search) or milp (the paper's MILP, HiGHS)",
     )
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines, only the result")
 
