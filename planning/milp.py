@@ -77,7 +77,7 @@ from planning.routing import (
 from planning.routing_exact import EXACT_MAX_NODES, solve_exact
 from planning.routing_search import search
 from planning.scenario import AssignmentSolver, Scenario
-from planning.visits import BladeNodes, FlightModel, Visit, can_do
+from planning.visits import BladeNodes, FlightModel, Vec3, Visit, can_do
 
 _TOL = 1e-6
 
@@ -501,6 +501,10 @@ def routing_instance(
         able = [can_do(v, veh) for v in visits]
         do = [model.estimate_visit_steps(v, veh) if ok else 0 for v, ok in zip(visits, able, strict=True)]
         home = veh.home_enu_m
+        # Only the pairs this vehicle may fly (both ends allowed, not two variants of one node),
+        # timed all at once; the path geometry is shared with the other vehicles (router cache).
+        cells: list[tuple[int, int]] = []
+        links: list[tuple[Vec3, Vec3]] = []
         for a in range(n + 1):
             if a > 0 and not able[a - 1]:
                 continue
@@ -511,7 +515,13 @@ def routing_instance(
                 if a > 0 and b > 0 and visit_node[a - 1] == visit_node[b - 1]:
                     continue
                 dst = home if b == 0 else model.entry(visits[b - 1])
-                c[a, b] = (model.link_steps(src, dst, veh) + (do[b - 1] if b > 0 else 0)) * dt
+                cells.append((a, b))
+                links.append(model.link(src, dst, veh))
+        if cells:
+            steps = model.flight_steps_many(links, veh)
+            rows, cols = np.asarray(cells).T
+            do_b = np.asarray([0, *do], dtype=float)[cols]
+            c[rows, cols] = (steps + do_b) * dt
         costs[veh.name] = c
     return RoutingInstance(visits, node_names, visit_node, MappingProxyType(costs))
 

@@ -246,6 +246,60 @@ def grid_profile(
         n += 1
 
 
+def grid_steps(
+    delta_m: np.ndarray, max_velocity_mps: Sequence[float], max_acceleration_mps2: Sequence[float], dt_s: float
+) -> np.ndarray:
+    """``grid_profile(p, p + delta[i], ...).n_steps`` for every row i at once [intervals].
+
+    The same arithmetic as :func:`grid_profile` with ``min_steps = 0``, on
+    arrays: the edge costs time thousands of legs per vehicle, and the legs'
+    geometry does not depend on the vehicle (only this timing does).
+
+    Args:
+        delta_m: (M, 3) leg displacements [m; ENU].
+        max_velocity_mps, max_acceleration_mps2: per-axis limits [m/s], [m/s^2].
+        dt_s: sampling period [s].
+
+    Returns:
+        (M,) int durations in sampling intervals (0 for a leg that does not move).
+    """
+    d = np.abs(np.asarray(delta_m, dtype=float)).reshape(-1, 3)
+    v = np.asarray(max_velocity_mps, dtype=float)
+    a = np.asarray(max_acceleration_mps2, dtype=float)
+    moving = d > _EPS
+    out = np.zeros(d.shape[0], dtype=np.int64)
+    rows = np.nonzero(np.any(moving, axis=1))[0]
+    if rows.size == 0:
+        return out
+    d, moving = d[rows], moving[rows]
+    with np.errstate(divide="ignore"):
+        v_s = np.min(np.where(moving, v / d, np.inf), axis=1)
+        a_s = np.min(np.where(moving, a / d, np.inf), axis=1)
+    k_v = 1.0 / (v_s * dt_s)
+    k_a = 1.0 / (a_s * dt_s * dt_s)
+    t_min = np.where(1.0 <= v_s * v_s / a_s, 2.0 * np.sqrt(1.0 / a_s), 1.0 / v_s + v_s / a_s)
+    n = np.maximum(np.ceil(t_min / dt_s - 1e-9), 2.0)
+    steps = np.zeros(rows.size)
+    todo = np.arange(rows.size)
+    while todo.size:
+        nn, ka, kv = n[todo], k_a[todo], k_v[todo]
+        disc = nn * nn - 4.0 * ka
+        root = np.sqrt(np.maximum(disc, 0.0))
+        m_lo = np.maximum(1.0, np.ceil((nn - root) / 2.0 - 1e-9))
+        m_hi = np.minimum(np.floor(nn / 2.0), np.floor(nn - kv + 1e-9))
+        while True:  # the rounding guard of grid_profile, on every row at once
+            bad = (m_hi >= m_lo) & ((m_hi * (nn - m_hi) < ka * (1 - 1e-12)) | (nn - m_hi < kv * (1 - 1e-12)))
+            if not np.any(bad):
+                break
+            m_hi = m_hi - bad
+        found = (disc >= 0) & (m_lo <= m_hi)
+        steps[todo[found]] = nn[found]
+        todo = todo[~found]
+        n[todo] += 1.0
+    out[rows] = steps.astype(np.int64)
+    return out
+
+
 # --------------------------------------------------------------------------- obstacles
 
 
@@ -281,6 +335,10 @@ def segments_hit_boxes(
     return np.asarray(hi_t - lo_t > 1e-9, dtype=bool)
 
 
+#: Tie-break length [m] added per hop of a routed path (far below any geometric difference).
+HOP_TIE_M = 1e-7
+
+
 class Router:
     """Obstacle-avoiding waypoint paths between points of one scenario (built once, queried many times).
 
@@ -310,11 +368,14 @@ class Router:
         free = ~self._blocked(self._corners[ii], self._corners[jj])
         length = np.linalg.norm(self._corners[jj] - self._corners[ii], axis=1)
         # The corner graph as edge lists (both directions); each query adds its two endpoints.
-        w = np.maximum(length[free], 1e-9)
+        # Each hop costs HOP_TIE_M more, so that among paths of equal length the one with the fewest
+        # stops wins (the vehicle stops at every corner: fewer stops fly faster).
+        w = np.maximum(length[free], 1e-9) + HOP_TIE_M
         self._edges = (np.concatenate([ii[free], jj[free]]), np.concatenate([jj[free], ii[free]]),
                        np.concatenate([w, w]))
         self._cache: dict[tuple[tuple[float, ...], tuple[float, ...]], tuple[tuple[float, float, float], ...]] = {}
         self._seen: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._apsp: tuple[np.ndarray, np.ndarray] | None = None
 
     def _candidates(self, workspace: Box, pad: float) -> np.ndarray:
         if self._lo.shape[0] == 0:
@@ -340,12 +401,18 @@ class Router:
             return np.zeros(a.shape[0], dtype=bool)
         m = self._margin
         lo_m, hi_m = self._lo - m, self._hi + m
-        near_a = np.all((a[:, None, :] > lo_m) & (a[:, None, :] < hi_m), axis=2)
-        near_b = np.all((b[:, None, :] > lo_m) & (b[:, None, :] < hi_m), axis=2)
-        relax = (near_a | near_b)[:, :, None]
-        lo = np.where(relax, self._lo[None], lo_m[None])
-        hi = np.where(relax, self._hi[None], hi_m[None])
-        return np.any(segments_hit_boxes(a, b, lo, hi), axis=1)
+        # Only the (segment, box) pairs whose bounding boxes overlap can meet: test those exactly.
+        seg_lo, seg_hi = np.minimum(a, b), np.maximum(a, b)
+        seg, box = np.nonzero(np.all((seg_lo[:, None, :] < hi_m[None]) & (seg_hi[:, None, :] > lo_m[None]), axis=2))
+        out = np.zeros(a.shape[0], dtype=bool)
+        if seg.size == 0:
+            return out
+        pa, pb, blo, bhi = a[seg], b[seg], lo_m[box], hi_m[box]
+        near = np.all((pa > blo) & (pa < bhi), axis=1) | np.all((pb > blo) & (pb < bhi), axis=1)
+        lo = np.where(near[:, None], self._lo[box], blo)[:, None, :]
+        hi = np.where(near[:, None], self._hi[box], bhi)[:, None, :]
+        out[seg[segments_hit_boxes(pa, pb, lo, hi)[:, 0]]] = True
+        return out
 
     def path(
         self, a: Sequence[float], b: Sequence[float]
@@ -359,28 +426,66 @@ class Router:
         self._cache[key] = out
         return out
 
-    def _search(self, a: np.ndarray, b: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+    def paths(self, pairs: Sequence[tuple[Sequence[float], Sequence[float]]]) -> list[tuple[tuple[float, float, float], ...]]:
+        """:meth:`path` of every ``(a, b)`` pair, with one vectorised free-segment test for the new ones."""
+        keys = [(tuple(float(x) for x in a), tuple(float(x) for x in b)) for a, b in pairs]
+        new = list(dict.fromkeys(k for k in keys if k not in self._cache))
+        if new:
+            a = np.asarray([k[0] for k in new], dtype=float).reshape(-1, 3)
+            b = np.asarray([k[1] for k in new], dtype=float).reshape(-1, 3)
+            free = ~self._blocked(a, b) | np.all(np.isclose(a, b), axis=1)
+            if self._corners.shape[0]:
+                self._see(np.vstack([a[~free], b[~free]]))
+            for k, is_free, pa, pb in zip(new, free, a, b, strict=True):
+                self._cache[k] = (k[0], k[1]) if is_free else self._search(pa, pb, checked=True)  # type: ignore[assignment]
+        return [self._cache[k] for k in keys]
+
+    def _corner_paths(self) -> tuple[np.ndarray, np.ndarray]:
+        """All-pairs shortest distances [m] and predecessors on the corner graph (computed once)."""
+        if self._apsp is None:
+            n = self._corners.shape[0]
+            graph = sp.csr_matrix((self._edges[2], (self._edges[0], self._edges[1])), shape=(n, n))
+            dist, pred = shortest_path(graph, method="D", directed=False, return_predecessors=True)
+            self._apsp = (np.asarray(dist, dtype=float), np.asarray(pred))
+        return self._apsp
+
+    def _search(self, a: np.ndarray, b: np.ndarray, checked: bool = False) -> tuple[tuple[float, float, float], ...]:
+        """The shortest path a -> corner i -> ... -> corner j -> b over the corners visible from each end.
+
+        ``checked``: the caller already knows the straight segment is blocked.
+        """
         direct = (_vec(a), _vec(b))
-        if np.allclose(a, b) or self.is_free(a, b) or self._corners.shape[0] == 0:
+        if self._corners.shape[0] == 0 or (not checked and (np.allclose(a, b) or self.is_free(a, b))):
             return direct
+        free_a, dist_a = self._visible(a)
+        free_b, dist_b = self._visible(b)
+        if free_a.size == 0 or free_b.size == 0:
+            return direct
+        dist, pred = self._corner_paths()
+        total = dist_a[:, None] + dist[np.ix_(free_a, free_b)] + dist_b[None, :]
+        k = int(np.argmin(total))
+        if not math.isfinite(float(total.flat[k])):
+            return direct
+        i, j = int(free_a[k // free_b.size]), int(free_b[k % free_b.size])
+        chain = [j]
+        while chain[-1] != i:
+            chain.append(int(pred[i, chain[-1]]))
+        return (direct[0], *(_vec(self._corners[c]) for c in reversed(chain)), direct[1])
+
+    def _see(self, points: np.ndarray, chunk_segments: int = 20000) -> None:
+        """Fill the visibility cache of :meth:`_visible` for many points, in vectorised chunks."""
+        todo = list(dict.fromkeys(_vec(p) for p in points if _vec(p) not in self._seen))
         n = self._corners.shape[0]
-        rows, cols, vals = [self._edges[0]], [self._edges[1]], [self._edges[2]]
-        for col, p in ((n, a), (n + 1, b)):
-            free, dist = self._visible(p)
-            rows += [np.full(free.shape, col), free]
-            cols += [free, np.full(free.shape, col)]
-            vals += [dist, dist]
-        graph = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(n + 2, n + 2))
-        dist_from_a, pred = shortest_path(graph, method="D", directed=False, return_predecessors=True,
-                                          indices=n)
-        if not math.isfinite(float(dist_from_a[n + 1])):
-            return direct
-        chain = [n + 1]
-        while chain[-1] != n:
-            chain.append(int(pred[chain[-1]]))
-        nodes = np.vstack([self._corners, a[None, :], b[None, :]])
-        return tuple(_vec(nodes[k]) for k in reversed(chain))
+        if not todo or n == 0:
+            return
+        per = max(1, chunk_segments // n)
+        for s in range(0, len(todo), per):
+            pts = np.asarray(todo[s:s + per], dtype=float)
+            blocked = self._blocked(np.repeat(pts, n, axis=0), np.tile(self._corners, (pts.shape[0], 1)))
+            for key, p, row in zip(todo[s:s + per], pts, blocked.reshape(pts.shape[0], n), strict=True):
+                free = np.nonzero(~row)[0]
+                dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9) + HOP_TIE_M
+                self._seen[key] = (free, dist)
 
     def _visible(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The corners visible from ``p`` and their distances [m] (cached: endpoints recur across queries)."""
@@ -390,7 +495,7 @@ class Router:
             n = self._corners.shape[0]
             rep = np.repeat(p[None, :], n, axis=0)
             free = np.nonzero(~self._blocked(rep, self._corners))[0]
-            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9)
+            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9) + HOP_TIE_M
             hit = self._seen[key] = (free, dist)
         return hit
 

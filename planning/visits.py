@@ -48,6 +48,7 @@ from planning.primitives import (
     GridProfile,
     Router,
     grid_profile,
+    grid_steps,
     segments_hit_boxes,
     straight_line_times,
 )
@@ -458,7 +459,9 @@ class FlightModel:
         self._keep_out = _inflated(scenario, self.obstacle_margin_m)
         self._flights: dict[tuple[str, Vec3, Vec3], tuple[Segment, ...]] = {}
         self._visits: dict[tuple[str, Visit], tuple[Segment, ...]] = {}
-        self._links: dict[tuple[str, Spot, Spot], tuple[Vec3, Vec3]] = {}
+        self._links: dict[tuple[object, Spot, Spot], tuple[Vec3, Vec3]] = {}
+        self._links_by_id: dict[tuple[object, int, int], tuple[Spot, Spot, tuple[Vec3, Vec3]]] = {}
+        self._steps: dict[tuple[tuple[tuple[float, ...], tuple[float, ...]], Vec3, Vec3], int] = {}
         self._moves: dict[tuple[Vec3, Vec3, Spot, int], np.ndarray] = {}
 
     def visits(self, blade_nodes: BladeNodes = BladeNodes.PER_BLADE) -> tuple[Visit, ...]:
@@ -487,7 +490,37 @@ class FlightModel:
 
     def flight_steps(self, a: Vec3, b: Vec3, vehicle: Vehicle) -> int:
         """Duration of :meth:`flight` in sampling intervals."""
-        return sum(s.n_steps for s in self.flight(a, b, vehicle))
+        return int(self.flight_steps_many([(a, b)], vehicle)[0])
+
+    def flight_steps_many(self, pairs: Sequence[tuple[Vec3, Vec3]], vehicle: Vehicle) -> np.ndarray:
+        """:meth:`flight_steps` of every ``(a, b)`` pair [intervals] (cached per limit set).
+
+        The obstacle-avoiding geometry comes from the router (once per pair,
+        for every vehicle); only the timing of the legs depends on the
+        vehicle's limits, and it is computed for all new legs at once
+        (:func:`planning.primitives.grid_steps`).
+        """
+        lim = _limits(vehicle)
+        out = np.zeros(len(pairs), dtype=np.int64)
+        todo = [(k, a, b) for k, (a, b) in enumerate(pairs)]
+        hits = [self._steps.get((lim, a, b)) for _, a, b in todo]
+        missing = [t for t, h in zip(todo, hits, strict=True) if h is None]
+        for (k, _, _), h in zip(todo, hits, strict=True):
+            if h is not None:
+                out[k] = h
+        if missing:
+            paths = self.router.paths([(a, b) for _, a, b in missing])
+            sizes = np.asarray([len(p) for p in paths])
+            pts = np.asarray([x for p in paths for x in p], dtype=float).reshape(-1, 3)
+            last = np.cumsum(sizes) - 1  # a path's last point starts no leg
+            starts = np.setdiff1d(np.arange(pts.shape[0] - 1), last)
+            deltas = pts[starts + 1] - pts[starts]
+            owner = np.repeat(np.arange(len(paths)), sizes - 1)
+            legs = grid_steps(deltas, vehicle.max_velocity_mps, vehicle.max_acceleration_mps2, self.dt_s)
+            totals = np.bincount(owner, weights=legs, minlength=len(paths)).astype(np.int64)
+            for (k, a, b), total in zip(missing, totals, strict=True):
+                out[k] = self._steps[(lim, a, b)] = int(total)
+        return out
 
     # ------------------------------------------------------------------ placing holds
 
@@ -517,12 +550,23 @@ class FlightModel:
         flight between them: a lower estimate of the leg once the hold points
         are placed for the whole route (up to obstacles and grid rounding).
         """
-        key = (vehicle.name, src, dst)
-        hit = self._links.get(key)
-        if hit is not None:
-            return hit
         banded_src = isinstance(src, Area) and src.band is not None
         banded_dst = isinstance(dst, Area) and dst.band is not None
+        # Only a blade area's search depends on the vehicle (through its limits).
+        lim = _limits(vehicle) if banded_src or banded_dst else None
+        # By identity first: hashing a spot (nested frozen dataclasses) costs more than the closed form.
+        fast = self._links_by_id.get((lim, id(src), id(dst)))
+        if fast is not None and fast[0] is src and fast[1] is dst:
+            return fast[2]
+        key = (lim, src, dst)
+        hit = self._links.get(key)
+        if hit is None:
+            hit = self._links[key] = self._link(src, dst, vehicle, banded_src, banded_dst)
+        self._links_by_id[(lim, id(src), id(dst))] = (src, dst, hit)  # holds src, dst: ids stay valid
+        return hit
+
+    def _link(self, src: Spot, dst: Spot, vehicle: Vehicle, banded_src: bool, banded_dst: bool) -> tuple[Vec3, Vec3]:
+        """:meth:`link` without the cache."""
         if banded_src and banded_dst:
             # Two blade areas (sides of one blade): the boxes' nearest points, snapped to candidates.
             (alo, ahi), (blo, bhi) = _spot_box(src), _spot_box(dst)
@@ -542,7 +586,6 @@ class FlightModel:
             (alo, ahi), (blo, bhi) = _spot_box(src), _spot_box(dst)
             a, b = _nearest_box_points(alo, ahi, blo, bhi)
             out = (_vec(a), _vec(b))
-        self._links[key] = out
         return out
 
     def link_steps(self, src: Spot, dst: Spot, vehicle: Vehicle) -> int:
@@ -727,6 +770,11 @@ class FlightModel:
     def route_steps(self, vehicle: Vehicle, visits: Sequence[Visit]) -> int:
         """Minimum duration [intervals] of :meth:`timeline`."""
         return sum(s.n_steps for s in self.timeline(vehicle, visits))
+
+
+def _limits(vehicle: Vehicle) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The vehicle's (velocity, acceleration) limits: the only part of it a flight's timing depends on."""
+    return tuple(vehicle.max_velocity_mps), tuple(vehicle.max_acceleration_mps2)
 
 
 def can_do(visit: Visit, vehicle: Vehicle) -> bool:
