@@ -124,11 +124,25 @@ class _Model:
                 state.undone.add(self.node_of[v])
                 return
 
-    def recreate(self, state: _State, order: Sequence[int], rng: np.random.Generator | None, regret: bool) -> None:
-        """Insert the nodes of ``order`` (regret-2 when ``regret``, else greedily in that order)."""
+    def recreate(self, state: _State, order: Sequence[int], rng: np.random.Generator | None, regret: bool,
+                 time_left: Callable[[], float] | None = None) -> int:
+        """Insert the nodes of ``order`` (regret-2 when ``regret``, else greedily in that order).
+
+        Regret-2 scores every node left at each step (quadratic in the nodes);
+        once ``time_left()`` is not positive the rest goes in greedily in
+        ``order`` (linear), so a construction always ends.
+
+        Returns:
+            how many nodes were placed by regret before the time ran out
+            (all of them when it did not).
+        """
         left = [g for g in order if g in state.undone]
+        by_regret = 0
         while left:
+            if regret and time_left is not None and time_left() <= 0:
+                regret = False  # out of time: the cheaper greedy construction for the rest
             if regret:
+                by_regret += 1
                 scored = []
                 for g in left:
                     ins = self.best_insertions(state, g)
@@ -137,7 +151,7 @@ class _Model:
                     second = ins[1][0] if len(ins) > 1 else math.inf
                     scored.append((-(second - ins[0][0]), ins[0][0], g, ins[0]))
                 if not scored:
-                    return
+                    return by_regret
                 scored.sort(key=lambda t: (t[0], t[1], t[2]))
                 _, _, g, choice = scored[0]
                 self.insert(state, g, choice)
@@ -150,12 +164,19 @@ class _Model:
                     if rng is not None and len(ins) > 1 and rng.uniform() < 0.1:
                         k = 1  # a little noise: sometimes the second best vehicle
                     self.insert(state, g, ins[k])
+        return by_regret
 
-    def two_opt(self, state: _State) -> None:
-        """Improve every route by 2-opt and or-opt (move one visit) until no move helps."""
+    def two_opt(self, state: _State, time_left: Callable[[], float] | None = None) -> bool:
+        """Improve every route by 2-opt and or-opt (move one visit) until no move helps or time is out.
+
+        Returns:
+            whether it ran to the end (False: stopped by ``time_left()``, routes still valid).
+        """
         for d, r in enumerate(state.routes):
             improved = True
             while improved and len(r) >= 2:
+                if time_left is not None and time_left() <= 0:
+                    return False
                 improved = False
                 best = state.costs[d]
                 for i in range(len(r)):
@@ -177,6 +198,7 @@ class _Model:
                             best = cost
                             improved = True
                 state.costs[d] = best
+        return True
 
 
 def _copy(state: _State) -> _State:
@@ -237,8 +259,17 @@ def search(
             state.costs[d] = m.route_cost(d, state.routes[d])
             for v in state.routes[d]:
                 state.undone.discard(m.node_of[v])
-    m.recreate(state, sorted(state.undone), None, regret=True)
-    m.two_opt(state)
+    # The construction shares the time limit (regret-2, then greedy when out of time).
+    def construction_left() -> float:
+        return SEARCH_SHARE * time_limit_s - (clock() - t0)
+
+    n_undone = len(state.undone)
+    by_regret = m.recreate(state, sorted(state.undone), None, regret=True, time_left=construction_left)
+    polished = m.two_opt(state, time_left=construction_left)
+    construction = ("regret-2" if by_regret >= n_undone else
+                    f"regret-2 for {by_regret} of {n_undone} nodes, then greedy (time limit)")
+    if not polished:
+        construction += "; 2-opt cut short (time limit)"
     rng = np.random.default_rng(seed)
 
     def key(s: _State) -> tuple[int, float, tuple[float, ...]]:
@@ -252,14 +283,15 @@ def search(
 
     def report() -> None:
         if progress is not None:
-            progress({"solver": "search", "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
+            progress({"solver": "search", "construction": construction, "iterations": it,
+                      "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
                       "nodes_routed": len(m.nodes) - best_key[0],
                       "gap": round(max(0.0, 1 - bound_s / best_key[1]), 4) if best_key[1] > 0 else 0.0})
 
+    it = 0
     report()
     proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
     temp0 = 0.01 * max(best_key[1], 1e-3)
-    it = 0
     n = len(m.nodes)
     while not proven and n > 0:
         if max_iterations is not None and it >= max_iterations:
@@ -292,8 +324,8 @@ def search(
                 m.remove(cand, int(v))
         order = sorted(cand.undone)
         rng.shuffle(order)
-        m.recreate(cand, order, rng, regret=rng.uniform() < 0.3)
-        m.two_opt(cand)
+        m.recreate(cand, order, rng, regret=rng.uniform() < 0.3, time_left=construction_left)
+        m.two_opt(cand, time_left=construction_left)
         ck = key(cand)
         temp = temp0 * max(0.0, 1 - elapsed / (SEARCH_SHARE * time_limit_s))
         if ck < cur_key or (ck[0] == cur_key[0] and temp > 0

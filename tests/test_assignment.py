@@ -197,6 +197,38 @@ def test_tiny_time_limit_still_returns_a_feasible_incumbent_with_a_gap() -> None
     assert a.time_limit_s == 0.02 and a.gap > 0 and not a.optimal
 
 
+def test_construction_honours_the_time_limit_and_says_how_far_it_got(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Every insertion evaluation "costs" 10 ms of a fake clock: the full regret-2 construction of
+    # 20 nodes would take > 2 s; under a 0.5 s limit it must switch to the greedy one and stop.
+    import planning.routing_search as rs
+
+    sc = generate_mission("restricted_loose", 6, 20, seed=2).scenario
+    inst = routing_instance(sc)
+    p = RoutingProblem(inst.costs, inst.visit_node, inst.node_names,
+                       dict.fromkeys(sc.vehicle_names, sc.timing.horizon_s))
+    nodes = screen_nodes(p).kept
+    clock = _FakeClock(0.0)
+    original = rs._Model.best_insertions
+
+    def slow(self: object, state: object, g: int) -> object:
+        clock.t += 0.01
+        return original(self, state, g)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(rs._Model, "best_insertions", slow)
+    events: list[dict[str, object]] = []
+    found = search(p, nodes, time_limit_s=0.5, clock=clock, bound_s=lower_bound(p, nodes), progress=events.append)
+    # Regret stops at the limit's search share; the greedy rest costs one evaluation per node left.
+    assert clock.t <= 0.5 + 0.01 * len(nodes) + 0.05
+    assert "then greedy (time limit)" in str(events[0]["construction"])
+    assert not found.dropped_nodes and found.status == "time_limit"
+    assert all(c <= sc.timing.horizon_s for c in found.route_costs.values())
+    # With time to spare the construction is the full regret-2.
+    events.clear()
+    search(p, nodes, time_limit_s=1e9, clock=_FakeClock(0.0), bound_s=0.0, max_iterations=0,
+           progress=events.append)
+    assert events[0]["construction"] == "regret-2"
+
+
 def test_milp_assigner_is_kept_and_answers_under_a_time_limit() -> None:
     sc = generate_mission("field_loose", 2, 4, seed=3).scenario
     a = assign_tasks(sc, assigner=Assigner.MILP, time_limit_s=5.0)
