@@ -11,6 +11,7 @@ from planning.primitives import (
     Router,
     axis_min_time,
     grid_profile,
+    grid_steps,
     min_time_1d,
     segments_hit_boxes,
     straight_line_min_time,
@@ -98,3 +99,60 @@ def test_router_goes_around_a_box_and_keeps_the_margin() -> None:
     assert not hits.any()
     assert np.all(pts >= 0) and np.all(pts <= 10)
     assert r.path((1, 1, 2), (1, 9, 2)) == ((1.0, 1.0, 2.0), (1.0, 9.0, 2.0))  # free: straight
+
+
+def test_grid_steps_equal_grid_profile_on_random_legs() -> None:
+    # The vectorised timing of the edge costs must agree with the seed's own profile, leg by leg.
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        v = rng.uniform(0.2, 3.0, 3)
+        a = rng.uniform(0.2, 3.0, 3)
+        dt = float(rng.choice([0.05, 0.1, 0.2, 0.5]))
+        delta = rng.normal(0, 10, (60, 3)) * (rng.uniform(size=(60, 3)) < 0.8)  # some axes still
+        delta[0] = 0.0
+        delta[1] = [1e-3, 0.0, 0.0]
+        got = grid_steps(delta, v, a, dt)
+        want = [grid_profile((0.0, 0.0, 0.0), tuple(d), v, a, dt).n_steps for d in delta]
+        assert got.tolist() == want
+
+
+def _random_field(rng: np.random.Generator, n_boxes: int) -> tuple[Box, list[Box]]:
+    boxes = []
+    for _ in range(n_boxes):
+        lo = rng.uniform([0, 0, 0], [18, 18, 4])
+        boxes.append(Box(f"b{len(boxes)}", tuple(lo), tuple(lo + rng.uniform(0.5, 3.0, 3))))
+    return Box("ws", (0.0, 0.0, 0.0), (20.0, 20.0, 8.0)), boxes
+
+
+def test_router_paths_are_free_and_as_short_as_the_graph_search() -> None:
+    # The all-pairs corner distances answer each query; compare with a plain Dijkstra on the
+    # corner graph plus both ends, on random fields, and check every leg is free.
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(3)
+    routed = 0
+    for _ in range(6):
+        ws, boxes = _random_field(rng, 6)
+        r = Router(ws, boxes, margin_m=0.3)
+        corners = r._corners
+        n = corners.shape[0]
+        pairs = [(tuple(rng.uniform(ws.lo, ws.hi)), tuple(rng.uniform(ws.lo, ws.hi))) for _ in range(40)]
+        pairs = [(a, b) for a, b in pairs if not any(bx.contains(a, -0.3) or bx.contains(b, -0.3) for bx in boxes)]
+        for (a, b), path in zip(pairs, r.paths(pairs), strict=True):
+            assert path[0] == a and path[-1] == b
+            if len(path) == 2:
+                continue
+            routed += 1
+            assert all(r.is_free(p, q) for p, q in zip(path[:-1], path[1:], strict=True))
+            nodes = np.vstack([corners, a, b])
+            ii, jj = np.triu_indices(n + 2, k=1)
+            free = ~r._blocked(nodes[ii], nodes[jj]) & ~((ii == n) & (jj == n + 1))
+            w = np.zeros((n + 2, n + 2))
+            w[ii[free], jj[free]] = np.linalg.norm(nodes[ii[free]] - nodes[jj[free]], axis=1)
+            w = w + w.T
+            best = dijkstra(csr_matrix(w), indices=n)[n + 1]
+            length = sum(math.dist(p, q) for p, q in zip(path[:-1], path[1:], strict=True))
+            assert length == pytest.approx(best, abs=1e-5)
+            break  # one routed query per field keeps the O(n^2) reference cheap
+    assert routed >= 3
