@@ -31,7 +31,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check gcs planning mavlink_bridge tests benchmarks
 
 typecheck: $(STAMP)
-	$(BIN)/mypy gcs planning mavlink_bridge
+	$(BIN)/mypy gcs planning mavlink_bridge tests/mission_families.py
 
 unit: $(STAMP)
 	$(BIN)/pytest -q -m "not slow and not sitl"

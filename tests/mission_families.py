@@ -147,9 +147,9 @@ def generate_mission(family: str, n_vehicles: int, n_tasks: int, seed: int,
         tower = ([round(cx - 0.5, 2), round(cy - 0.5, 2), 0.0], [round(cx + 0.5, 2), round(cy + 0.5, 2), 7.0])
         blade_x = round(cx - 2.0, 2)
         blade = ([round(blade_x - 0.2, 2), round(cy - 0.3, 2), 1.5], [round(blade_x + 0.2, 2), round(cy + 0.3, 2), 7.0])
-        for name, (lo, hi) in (("tower", tower), ("blade1", blade)):
-            obstacles.append({"name": name, "min": lo, "max": hi})
-            boxes.append((lo, hi))
+        for name, (olo, ohi) in (("tower", tower), ("blade1", blade)):
+            obstacles.append({"name": name, "min": olo, "max": ohi})
+            boxes.append((olo, ohi))
         tip = [blade_x, round(cy, 2), 1.5]
         blade_map = {
             "name": "blade1", "rotor_shaft": [blade_x, round(cy, 2), 7.0], "leading_edge": tip,
