@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -172,7 +173,11 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def scaling(quick: bool) -> list[dict[str, Any]]:
+def scaling(quick: bool, runs: int = 3, milp: bool = True) -> list[dict[str, Any]]:
+    """Larger missions: the edge-cost build (median over ``runs`` fresh builds) and each solver once.
+
+    ``total_s`` = median build + the default assigner's solve: the whole assignment's time.
+    """
     sizes = [(6, 20), (10, 50)] if not quick else [(6, 20)]
     seeds = range(2)
     rows = []
@@ -180,17 +185,23 @@ def scaling(quick: bool) -> list[dict[str, Any]]:
         for family in LARGE_FAMILIES:
             for seed in (seeds if nt <= 20 else range(1)):
                 sc = generate_mission(family, nv, nt, seed).scenario
-                p, nodes, build = _problem(sc)
+                builds = []
+                for _ in range(max(1, runs)):
+                    p, nodes, build = _problem(sc)
+                    builds.append(build)
+                build = statistics.median(builds)
                 limit = default_time_limit_s(len(nodes), nv)
                 row: dict[str, Any] = {"instance": _key(family, nv, nt, seed), "vehicles": nv, "tasks": nt,
-                                       "build_s": build, "time_limit_s": limit,
+                                       "build_s": build, "build_runs_s": builds, "time_limit_s": limit,
                                        "bound_s": lower_bound(p, nodes)}
                 for kind in ("routing", "ortools", "search"):
                     row[kind] = _run(kind, p, nodes, limit)
-                row["milp"] = _milp(p, nodes, 10.0)
+                row["total_s"] = build + row["routing"]["time_s"]
+                row["milp"] = _milp(p, nodes, 10.0) if milp else {"objective_s": None, "skipped": True}
                 rows.append(row)
                 print(f"  {row['instance']}: routing {row['routing']['objective_s']:.2f} s (gap "
-                      f"{row['routing']['gap']:.3f}) in {row['routing']['time_s']:.2f} s, build {build:.1f} s; "
+                      f"{row['routing']['gap']:.3f}) in {row['routing']['time_s']:.2f} s, build {build:.2f} s "
+                      f"(median of {len(builds)}), total {row['total_s']:.2f} s; "
                       f"ortools {row['ortools']['objective_s']:.2f}, milp {row['milp']['objective_s']}", flush=True)
     return rows
 
@@ -239,18 +250,25 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--prove", action="store_true", help="recompute the stored optima")
     ap.add_argument("--milp-proof-s", type=float, default=20.0, help="MILP cross-check time per optimum [s]")
     ap.add_argument("--milp-cap-s", type=float, default=30.0, help="cap of the no-limit MILP in the issue table")
+    ap.add_argument("--part", choices=("all", "optimality", "scaling", "issue_table"), default="all",
+                    help="run one part only (the other parts of assignment.json are kept)")
+    ap.add_argument("--no-milp", action="store_true", help="scaling: skip the 10 s MILP baseline")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    print("optimality (<= 12 tasks x 4 vehicles):", flush=True)
-    opt = optimality(args.runs, args.quick, args.prove, args.milp_proof_s)
-    print(json.dumps(opt["summary"], indent=1))
-    print("scaling:", flush=True)
-    big = scaling(args.quick)
-    print("issue table:", flush=True)
-    table = issue_table(args.milp_cap_s if not args.quick else 10.0)
-    doc = {"machine": platform.platform(), "python": platform.python_version(), "runs": args.runs,
-           "quick": args.quick, "optimality": opt, "scaling": big, "issue_table": table,
-           "wall_s": time.perf_counter() - t0}
+    out = RESULTS / "assignment.json"
+    doc: dict[str, Any] = json.loads(out.read_text()) if args.part != "all" and out.exists() else {}
+    if args.part in ("all", "optimality"):
+        print("optimality (<= 12 tasks x 4 vehicles):", flush=True)
+        doc["optimality"] = optimality(args.runs, args.quick, args.prove, args.milp_proof_s)
+        print(json.dumps(doc["optimality"]["summary"], indent=1))
+    if args.part in ("all", "scaling"):
+        print("scaling:", flush=True)
+        doc["scaling"] = scaling(args.quick, args.runs, milp=not args.no_milp)
+    if args.part in ("all", "issue_table"):
+        print("issue table:", flush=True)
+        doc["issue_table"] = issue_table(args.milp_cap_s if not args.quick else 10.0)
+    doc.update({"machine": platform.platform(), "python": platform.python_version(), "runs": args.runs,
+                "quick": args.quick, "load_average_at_end": list(os.getloadavg()), "wall_s": time.perf_counter() - t0})
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "assignment.json").write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {RESULTS / 'assignment.json'} in {doc['wall_s']:.0f} s")
