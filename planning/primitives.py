@@ -335,10 +335,6 @@ def segments_hit_boxes(
     return np.asarray(hi_t - lo_t > 1e-9, dtype=bool)
 
 
-#: Tie-break length [m] added per hop of a routed path (far below any geometric difference).
-HOP_TIE_M = 1e-7
-
-
 class Router:
     """Obstacle-avoiding waypoint paths between points of one scenario (built once, queried many times).
 
@@ -368,9 +364,7 @@ class Router:
         free = ~self._blocked(self._corners[ii], self._corners[jj])
         length = np.linalg.norm(self._corners[jj] - self._corners[ii], axis=1)
         # The corner graph as edge lists (both directions); each query adds its two endpoints.
-        # Each hop costs HOP_TIE_M more, so that among paths of equal length the one with the fewest
-        # stops wins (the vehicle stops at every corner: fewer stops fly faster).
-        w = np.maximum(length[free], 1e-9) + HOP_TIE_M
+        w = np.maximum(length[free], 1e-9)
         self._edges = (np.concatenate([ii[free], jj[free]]), np.concatenate([jj[free], ii[free]]),
                        np.concatenate([w, w]))
         self._cache: dict[tuple[tuple[float, ...], tuple[float, ...]], tuple[tuple[float, float, float], ...]] = {}
@@ -484,7 +478,7 @@ class Router:
             blocked = self._blocked(np.repeat(pts, n, axis=0), np.tile(self._corners, (pts.shape[0], 1)))
             for key, p, row in zip(todo[s:s + per], pts, blocked.reshape(pts.shape[0], n), strict=True):
                 free = np.nonzero(~row)[0]
-                dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9) + HOP_TIE_M
+                dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9)
                 self._seen[key] = (free, dist)
 
     def _visible(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -495,7 +489,7 @@ class Router:
             n = self._corners.shape[0]
             rep = np.repeat(p[None, :], n, axis=0)
             free = np.nonzero(~self._blocked(rep, self._corners))[0]
-            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9) + HOP_TIE_M
+            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9)
             hit = self._seen[key] = (free, dist)
         return hit
 
