@@ -324,8 +324,8 @@ def search(
                 m.remove(cand, int(v))
         order = sorted(cand.undone)
         rng.shuffle(order)
-        m.recreate(cand, order, rng, regret=rng.uniform() < 0.3, time_left=construction_left)
-        m.two_opt(cand, time_left=construction_left)
+        m.recreate(cand, order, rng, regret=rng.uniform() < 0.3)
+        m.two_opt(cand)
         ck = key(cand)
         temp = temp0 * max(0.0, 1 - elapsed / (SEARCH_SHARE * time_limit_s))
         if ck < cur_key or (ck[0] == cur_key[0] and temp > 0
