@@ -143,7 +143,32 @@ def fix_task_windows(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> tup
     return tuple(out)
 
 
-def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> tuple[np.ndarray, np.ndarray]:
+def reach_radius(t_s: np.ndarray, horizon_s: float, max_velocity_mps: np.ndarray,
+                 max_acceleration_mps2: np.ndarray) -> np.ndarray:
+    """Per sample and axis, how far from home a vehicle can be [m] (N+1, 3).
+
+    Starting from home at rest at 0 and back at home at rest at ``horizon_s``,
+    the per-axis displacement at ``t`` is at most the distance covered
+    accelerating from rest at the limits for ``min(t, horizon_s - t)``. A
+    necessary condition only (used to exclude obstacle faces nobody can reach).
+    """
+    tau = np.minimum(t_s, horizon_s - t_s)[:, None]
+    v = np.asarray(max_velocity_mps, dtype=float)[None, :]
+    a = np.asarray(max_acceleration_mps2, dtype=float)[None, :]
+    t_sat = v / a
+    return np.where(tau <= t_sat, 0.5 * a * tau**2, v * tau - 0.5 * v * v / a)
+
+
+def reachable_faces(home_enu_m: np.ndarray, radius_m: np.ndarray, obstacle: Box) -> np.ndarray:
+    """(N+1, 6) whether the vehicle can be outside each face (lower x y z, upper x y z) at each sample."""
+    home = np.asarray(home_enu_m, dtype=float)[None, :]
+    lower = home - radius_m <= np.asarray(obstacle.lo)[None, :]
+    upper = home + radius_m >= np.asarray(obstacle.hi)[None, :]
+    return np.hstack([lower, upper])
+
+
+def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box,
+                       reachable: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per sample, the obstacle face to stay outside of: (axis (n,), sign (n,) +1 upper / -1 lower).
 
     Where the seed is outside, the face it is farthest outside of (a seed that
@@ -153,10 +178,19 @@ def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> t
     face for the whole run: the admissible face (with room between it and the
     workspace boundary) needing the least total push, so consecutive samples
     never have to jump between opposite faces.
+
+    ``reachable`` (n, 6) excludes the faces the vehicle cannot be outside of
+    at a sample (:func:`reachable_faces`): a seed that does not obey the limits
+    (a route squeezed into a horizon too short for it) may be far beyond a
+    face the vehicle cannot reach in time, and fixing that face would make
+    the stage infeasible. A sample where no face is reachable keeps all.
     """
     lo = np.asarray(obstacle.lo)
     hi = np.asarray(obstacle.hi)
     faces = np.hstack([lo - seed_pos, seed_pos - hi])  # (n, 6): faces 0-2 lower, 3-5 upper
+    if reachable is not None:
+        usable = reachable & np.any(reachable, axis=1, keepdims=True) | ~np.any(reachable, axis=1, keepdims=True)
+        faces = np.where(usable, faces, -np.inf)
     best = np.argmax(faces, axis=1)
     room = np.concatenate([lo - np.asarray(workspace.lo), np.asarray(workspace.hi) - hi])
     admissible = room > FACE_ROOM_M
@@ -171,9 +205,12 @@ def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> t
         while k_end + 1 < n and close[k_end + 1]:
             k_end += 1
         push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
+        unreachable = np.isinf(push)
         push[~admissible] = np.inf
         if np.all(np.isinf(push)):
             push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
+        if np.all(np.isinf(push)):
+            push = np.where(unreachable, np.inf, 0.0)
         best[k:k_end + 1] = int(np.argmin(push))
         k = k_end + 1
     return best % 3, np.where(best >= 3, 1.0, -1.0)
@@ -253,11 +290,16 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
 
     for vv in fleet.vehicles:
         linear.append(_box_linear(f"workspace:{vv.name}", vv.offset, all_k, scenario.workspace))
+    t_k = all_k * fleet.dt_s
     for vv in fleet.vehicles:
         seed_p = seed[vv.name].trajectory.position_enu_m
+        veh = scenario.vehicle(vv.name)
+        radius = reach_radius(t_k, n * fleet.dt_s, np.asarray(veh.max_velocity_mps),
+                              np.asarray(veh.max_acceleration_mps2))
         idx, sign, const = [], [], []
         for obs in scenario.obstacles:
-            axis, sgn = fix_obstacle_faces(seed_p, obs, scenario.workspace)
+            reach = reachable_faces(np.asarray(veh.home_enu_m), radius, obs)
+            axis, sgn = fix_obstacle_faces(seed_p, obs, scenario.workspace, reach)
             # Signed distance outside the fixed face: sign * p[axis] - (hi or lo)[axis].
             idx.append(vv.offset + 3 * all_k + axis)
             sign.append(sgn)

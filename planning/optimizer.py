@@ -47,10 +47,16 @@ from planning.errors import PlanningError
 from planning.headings import plan_headings
 from planning.mission import evaluate
 from planning.plan import VehiclePlan
+from planning.plan_checks import (
+    Admissibility,
+    admissibility,
+    is_safety_requirement,
+    is_task_requirement,
+)
 from planning.scenario import Scenario
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
-from planning.transcription import FleetTranscription, build_fleet, dynamics_defect, dynamics_matrix
+from planning.transcription import FleetTranscription, build_fleet, dynamics_matrix
 
 #: progress(stage, info): stage names "optimize:epigraph", "optimize:smooth", "optimize:weighted".
 ProgressFn = Callable[[str, dict[str, Any]], None]
@@ -74,6 +80,17 @@ MAX_STRETCH = 2.0
 REFINE_SHIFT_S = 0.5
 #: Re-solves allowed when skipped separation samples come close.
 MAX_SEPARATION_ROUNDS = 3
+#: Every safety row (workspace, obstacles, separation, home) is kept at least this [m] whatever the
+#: epigraph variable ``t`` does: safety is a hard constraint, only task rows follow ``t`` below zero.
+SAFETY_FLOOR_M = 0.01
+#: IPOPT return statuses whose result may be accepted. ``Solved_To_Acceptable_Level`` means
+#: IPOPT met ``acceptable_tol`` (10 x tol) for 15 iterations: accepted because the result is
+#: then checked anyway (dynamics, limits, safety, exact robustness).
+ACCEPTED_STATUSES = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
+#: Rounds of giving up tasks whose rows cannot reach zero (see :func:`optimize`).
+MAX_GIVE_UP_ROUNDS = 3
+#: A task is given up when its stage-1 bound is negative and within this of the bound ``t`` [m].
+GIVE_UP_TOL_M = 1e-2
 
 
 @dataclass(frozen=True)
@@ -124,7 +141,8 @@ class StageReport:
         status: IPOPT return status, e.g. "Solve_Succeeded".
         objective: the stage's robustness objective at its solution: the
             epigraph bound ``t``, or the smooth / weighted robustness [m].
-        accepted: whether the stage's trajectory was kept.
+        accepted: whether the stage's trajectory was kept (see :func:`stage_verdict`).
+        note: why it was or was not kept, e.g. ``"IPOPT status Maximum_Iterations_Exceeded"``.
     """
 
     name: str
@@ -134,6 +152,7 @@ class StageReport:
     status: str
     objective: float
     accepted: bool
+    note: str = ""
 
 
 @dataclass(frozen=True)
@@ -142,17 +161,26 @@ class OptimizerResult:
 
     Attributes:
         vehicles: per vehicle, the optimized trajectory and its task windows.
+        source: the stage the plan came from: ``"epigraph"``, ``"refine"``,
+            ``"smooth"``, ``"weighted"``, or the fallback ``"seed"`` /
+            ``"hover_and_return"`` when no stage was accepted.
+        seed_admissible: whether the seed itself was admissible.
+        seed_reason: ``"admissible"`` or why not (failures with margins).
         stages: one report per stage run, in order.
         iterations: IPOPT iterations over all stages.
-        status: IPOPT status of the last accepted stage.
-        objective: robustness objective of the last accepted stage [m].
-        robustness_bound: the epigraph bound: a lower bound of the exact
-            robustness of the stage-1 trajectory [m].
-        requirement_bounds: per requirement, the stage-1 lower bound of its
+        status: IPOPT status of the last accepted stage (``fallback:<source>`` if none).
+        objective: robustness objective of the last accepted epigraph/refine/smooth stage [m]
+            (-inf if none).
+        robustness_bound: the epigraph bound of the last accepted epigraph
+            stage: a lower bound of its exact robustness [m] (-inf if none).
+        requirement_bounds: per requirement, that stage's lower bound of its
             exact robustness [m].
     """
 
     vehicles: Mapping[str, VehiclePlan]
+    source: str
+    seed_admissible: bool
+    seed_reason: str
     stages: tuple[StageReport, ...]
     iterations: int
     status: str
@@ -246,20 +274,103 @@ def _vehicle_plans(scenario: Scenario, fleet: FleetTranscription, x: np.ndarray,
     return out
 
 
-def _seed_is_admissible(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> bool:
-    """Whether the seed itself obeys the dynamics, each vehicle's limits, the start and the final rest."""
-    dt = scenario.timing.dt_s
+def hover_plan(scenario: Scenario) -> dict[str, VehiclePlan]:
+    """The safe hover-and-return plan: every vehicle stays at its home at rest for the whole horizon.
+
+    It obeys every vehicle limit and the dynamics exactly, ends at home and,
+    for a valid scenario (homes inside the workspace, outside every obstacle
+    and apart), satisfies every safety requirement; it does no task. It is
+    the plan of last resort when the seed is not admissible and no optimizer
+    stage is accepted.
+    """
+    n = scenario.timing.n_steps
+    t = np.arange(n + 1) * scenario.timing.dt_s
+    zeros = np.zeros((n + 1, 3))
+    out: dict[str, VehiclePlan] = {}
+    for veh in scenario.vehicles:
+        pos = np.tile(np.asarray(veh.home_enu_m, dtype=float), (n + 1, 1))
+        out[veh.name] = VehiclePlan(Trajectory(t, pos, zeros, zeros, np.zeros(n + 1)), ())
+    return out
+
+
+@dataclass(frozen=True)
+class SeedCheck:
+    """Whether the seed may be flown as it is, and the plan the optimizer falls back to.
+
+    Attributes:
+        admissible: the seed obeys the dynamics, every limit, starts at home
+            at rest, ends at rest, and satisfies every safety requirement.
+        reason: ``"admissible"`` or the failures with their margins.
+        fallback: the seed if admissible, else :func:`hover_plan`.
+        fallback_name: ``"seed"`` or ``"hover_and_return"``.
+    """
+
+    admissible: bool
+    reason: str
+    fallback: Mapping[str, VehiclePlan]
+    fallback_name: str
+
+
+def check_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> SeedCheck:
+    """Check the seed's admissibility; an inadmissible seed is replaced by the hover-and-return plan."""
+    _check_seed(scenario, seed)
+    problems: list[str] = []
     for veh in scenario.vehicles:
         tr = seed[veh.name].trajectory
-        a = tr.acceleration_enu_mps2[:-1]
-        if (dynamics_defect(tr.position_enu_m, tr.velocity_enu_mps, tr.acceleration_enu_mps2, dt) > 1e-6
-                or np.any(np.abs(tr.velocity_enu_mps) > np.asarray(veh.max_velocity_mps) + 1e-9)
-                or np.any(np.abs(a) > np.asarray(veh.max_acceleration_mps2) + 1e-9)
-                or np.max(np.abs(tr.position_enu_m[0] - np.asarray(veh.home_enu_m))) > 1e-9
-                or np.max(np.abs(tr.velocity_enu_mps[0])) > 1e-9
-                or np.max(np.abs(tr.velocity_enu_mps[-1])) > 1e-9):
-            return False
-    return True
+        if np.max(np.abs(tr.position_enu_m[0] - np.asarray(veh.home_enu_m))) > 1e-9:
+            problems.append(f"start:{veh.name} not at home")
+        if np.max(np.abs(tr.velocity_enu_mps[0])) > 1e-9 or np.max(np.abs(tr.velocity_enu_mps[-1])) > 1e-9:
+            problems.append(f"rest:{veh.name} not at rest at the start or end")
+    adm = admissibility(scenario, {k: v.trajectory for k, v in seed.items()})
+    if not adm.ok:
+        problems.insert(0, adm.describe())
+    if not problems:
+        return SeedCheck(True, "admissible", dict(seed), "seed")
+    return SeedCheck(False, "; ".join(problems), hover_plan(scenario), "hover_and_return")
+
+
+#: Plan score: (-number of violated requirements, exact robustness [m]).
+Score = tuple[int, float]
+
+
+def _score(scenario: Scenario, plans: Mapping[str, VehiclePlan]) -> Score:
+    """Most requirements satisfied first, then the exact robustness.
+
+    For a satisfiable mission this orders plans by exact robustness. When a
+    task cannot be done its (large negative) robustness dominates the exact
+    value, so comparing the exact value alone would not prefer a plan that
+    additionally does an easy task.
+    """
+    rob = evaluate(scenario, {k: v.trajectory for k, v in plans.items()})
+    return (-len(rob.violated()), rob.exact)
+
+
+def _better(a: Score, b: Score, strict: bool) -> bool:
+    """Whether score ``a`` beats ``b`` (``strict``: by more than 1e-6 m in robustness)."""
+    if a[0] != b[0]:
+        return a[0] > b[0]
+    return a[1] > b[1] + 1e-6 if strict else a[1] >= b[1]
+
+
+def _describe(score: Score) -> str:
+    return f"{-score[0]} violated, exact {score[1]:+.4f} m"
+
+
+def stage_verdict(scenario: Scenario, plans: Mapping[str, VehiclePlan], status: str) -> tuple[bool, str]:
+    """Whether a stage's result may be accepted, and why not.
+
+    Accepted only when IPOPT's status is in :data:`ACCEPTED_STATUSES`, and the
+    result satisfies the dynamics within
+    :data:`planning.plan_checks.DYNAMICS_TOLERANCE_MPS`, every velocity and
+    acceleration limit and every safety requirement
+    (:func:`planning.plan_checks.admissibility`).
+    """
+    if status not in ACCEPTED_STATUSES:
+        return False, f"IPOPT status {status}"
+    adm: Admissibility = admissibility(scenario, {k: v.trajectory for k, v in plans.items()})
+    if not adm.ok:
+        return False, adm.describe()
+    return True, "accepted"
 
 
 def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[str, VehiclePlan]:
@@ -370,8 +481,8 @@ def _separation_selection(scenario: Scenario, positions: Mapping[str, np.ndarray
     return out
 
 
-def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, idx: np.ndarray, sign: np.ndarray,
-                  const: np.ndarray, dt: float) -> tuple[dict[str, ca.MX], int, int]:
+def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, nl_safety: np.ndarray, idx: np.ndarray,
+                  sign: np.ndarray, const: np.ndarray, dt: float) -> tuple[dict[str, ca.MX], int, int, int]:
     """The stage-1 NLP with every linear part as a constant sparse matrix.
 
     Why: the dynamics and the single-variable margin rows are affine, so we
@@ -380,7 +491,12 @@ def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, idx: np.ndarray
     the Hessian, so ``nlpsol`` differentiates only the small SX function of
     the nonlinear rows (separation, blade band). That removes most of the
     build time compared with differentiating thousands of scalar SX rows.
-    Decision variable 0 is the epigraph variable ``t``.
+    Decision variable 0 is the epigraph variable ``t``. The nonlinear safety
+    rows (``nl_safety``: separation) appear a second time without ``t``, to
+    be bounded below by :data:`SAFETY_FLOOR_M` (the linear safety rows get
+    that floor as variable bounds instead, see :func:`_safety_floor_bounds`).
+    Returns the NLP and the numbers of dynamics rows, ``margin - t`` rows and
+    floored safety rows, in that order in ``g``.
     """
     nx = int(fleet.x.numel())
     x = ca.MX.sym("x", nx)
@@ -394,14 +510,31 @@ def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, idx: np.ndarray
                           for vv in fleet.vehicles])
     energy = ca.sumsqr(x[acc.tolist()]) * dt
     n_nl = int(nl_fn.numel_out(0))
-    g = ca.vertcat(ca.mtimes(a_dyn, x), ca.mtimes(a_lin, x) + ca.DM(const), nl_fn(x) - x[0])
+    nl = nl_fn(x)
+    safety_rows = np.nonzero(nl_safety)[0]
+    floored = nl[safety_rows.tolist()] if safety_rows.size else ca.MX(0, 1)
+    g = ca.vertcat(ca.mtimes(a_dyn, x), ca.mtimes(a_lin, x) + ca.DM(const), nl - x[0], floored)
     return ({"x": x, "f": -x[0] + ACCEL_REGULARISATION * energy, "g": g},
-            int(a_dyn.shape[0]), n_lin + n_nl)
+            int(a_dyn.shape[0]), n_lin + n_nl, int(safety_rows.size))
+
+
+def _safety_floor_bounds(lin: LinearRows, lbx: np.ndarray, ubx: np.ndarray) -> None:
+    """Bound the variables of a safety requirement's linear rows so that each row is >= :data:`SAFETY_FLOOR_M`.
+
+    ``sign * x_i + const >= floor`` is a bound on ``x_i``; it holds whatever
+    ``t`` does, so safety is never traded for a task. Variables fixed by the
+    transcription (the start at home) are left as they are.
+    """
+    free = lbx[lin.index] < ubx[lin.index]
+    lo_new = np.where(free & (lin.sign > 0), SAFETY_FLOOR_M - lin.const, -np.inf)
+    hi_new = np.where(free & (lin.sign < 0), lin.const - SAFETY_FLOOR_M, np.inf)
+    np.maximum.at(lbx, lin.index, lo_new)
+    np.minimum.at(ubx, lin.index, hi_new)
 
 
 def _skipped_separation_binds(scenario: Scenario, positions: Mapping[str, np.ndarray],
-                               selection: Mapping[tuple[str, str], np.ndarray], t: float) -> bool:
-    """Whether a sample without a separation row has a margin below ``t + SEPARATION_ACTIVE_M``.
+                               selection: Mapping[tuple[str, str], np.ndarray], t_safety: float) -> bool:
+    """Whether a sample without a separation row has a margin below ``t_safety + SEPARATION_ACTIVE_M``.
 
     Only then can a row there change the solution; otherwise the reported
     bound (computed over every sample anyway) stays valid without a re-solve.
@@ -410,7 +543,7 @@ def _skipped_separation_binds(scenario: Scenario, positions: Mapping[str, np.nda
     for pair, d in dist.items():
         skipped = np.ones(d.size, dtype=bool)
         skipped[selection[pair]] = False
-        if np.any(skipped & (d - scenario.safety.min_separation_m < t + SEPARATION_ACTIVE_M)):
+        if np.any(skipped & (d - scenario.safety.min_separation_m < t_safety + SEPARATION_ACTIVE_M)):
             return True
     return False
 
@@ -451,16 +584,20 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
         kept_const: list[np.ndarray] = []
         for lin in margins.linear:
             keep = _linear_to_bounds(lin, x0, lbx, ubx, cap)
+            if is_safety_requirement(lin.requirement):
+                _safety_floor_bounds(lin, lbx, ubx)
             kept_idx.append(lin.index[keep])
             kept_sign.append(lin.sign[keep])
             kept_const.append(lin.const[keep])
         x0 = np.clip(x0, lbx, ubx)
         nl_rows = ca.vertcat(*[m.rows for m in margins.nonlinear]) if margins.nonlinear else ca.SX(0, 1)
+        nl_safety = (np.concatenate([np.full(int(m.rows.numel()), is_safety_requirement(m.requirement))
+                                     for m in margins.nonlinear]) if margins.nonlinear else np.zeros(0, bool))
         nl_fn = ca.Function("nonlinear_margins", [fleet.x], [nl_rows])
-        nlp, n_dyn, n_rows = _epigraph_nlp(fleet, nl_fn, np.concatenate(kept_idx), np.concatenate(kept_sign),
-                                           np.concatenate(kept_const), dt)
-        lbg = np.zeros(n_dyn + n_rows)
-        ubg = np.concatenate([np.zeros(n_dyn), np.full(n_rows, np.inf)])
+        nlp, n_dyn, n_rows, n_floor = _epigraph_nlp(fleet, nl_fn, nl_safety, np.concatenate(kept_idx),
+                                                    np.concatenate(kept_sign), np.concatenate(kept_const), dt)
+        lbg = np.concatenate([np.zeros(n_dyn + n_rows), np.full(n_floor, SAFETY_FLOOR_M)])
+        ubg = np.concatenate([np.zeros(n_dyn), np.full(n_rows + n_floor, np.inf)])
         # Start with t = the start point's own bound, so every margin row holds at x0.
         start_vals = [lin.values(x0) for lin in margins.linear] + [np.asarray(nl_fn(x0)).ravel()]
         x0[0] = min(cap, float(np.min(np.concatenate(start_vals))))
@@ -472,7 +609,7 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
         solve_total += solve_s
         iterations += max(0, int(stats.get("iter_count", 0)))
         positions = {vv.name: fleet.unpack(x, vv.name)[0] for vv in fleet.vehicles}
-        if not _skipped_separation_binds(scenario, positions, selection, float(x[0])):
+        if not _skipped_separation_binds(scenario, positions, selection, max(float(x[0]), SAFETY_FLOOR_M)):
             break
         # A sample without a row came close enough to bind: add rows and re-solve from here.
         selection = _separation_selection(scenario, positions, selection)
@@ -525,50 +662,86 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
     Raises:
         PlanningError: the seed does not cover every vehicle on the scenario grid.
     """
-    plans, report, bounds, x, fleet = optimize_epigraph(scenario, stretch_seed(scenario, seed), options=options,
-                                                        progress=progress, timer=timer)
-    stages = [report]
-    final_status = report.status
-    final_objective = report.objective
-    bound = report.objective
-    best_exact = evaluate(scenario, {k: v.trajectory for k, v in plans.items()}).exact
-    if _seed_is_admissible(scenario, seed):
-        # Never hand back less than we started from: IPOPT stops ~tol short of
-        # a bound the seed may already touch, and the seed obeys the limits.
-        seed_exact = evaluate(scenario, {k: v.trajectory for k, v in seed.items()}).exact
-        if seed_exact > best_exact:
-            plans = {k: seed[k] for k in scenario.vehicle_names}
-            final_status = f"{report.status}:seed_kept"
-            best_exact = seed_exact
+    seed_check = check_seed(scenario, seed)
+    if progress is not None:
+        progress("optimize:seed", {"admissible": seed_check.admissible, "fallback": seed_check.fallback_name,
+                                   "reason": seed_check.reason})
+    plans = dict(seed_check.fallback)
+    best = _score(scenario, plans)
+    final_status = f"fallback:{seed_check.fallback_name}"
+    final_objective = -math.inf
+    bound = -math.inf
+    bounds: dict[str, float] = {}
+    stages: list[StageReport] = []
+    source = seed_check.fallback_name
+
+    def consider(name: str, r_plans: dict[str, VehiclePlan], r_report: StageReport, *, strict: bool) -> bool:
+        """Judge one stage's result; keep it when accepted and better than the best so far."""
+        nonlocal plans, best, source
+        ok, why = stage_verdict(scenario, r_plans, r_report.status)
+        score = _score(scenario, r_plans) if ok else None
+        # Never hand back less than we hold: IPOPT stops ~tol short of a bound the
+        # fallback (an admissible seed) may already touch.
+        better = score is not None and _better(score, best, strict)
+        if score is not None and not better:
+            why = f"not better: {_describe(score)} vs {_describe(best)}"
+        stages.append(dataclasses.replace(r_report, name=name, accepted=better, note=why))
+        if progress is not None:
+            progress(f"optimize:{name}", {"accepted": better, "verdict": why})
+        if better and score is not None:
+            plans, best, source = r_plans, score, name
+        return better
+
+    e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, seed),
+                                                                options=options, progress=progress, timer=timer)
+    if consider("epigraph", e_plans, e_report, strict=False):
+        final_status, final_objective, bound, bounds = e_report.status, e_report.objective, e_report.objective, e_bounds
+    # A task the fixed choices cannot satisfy caps t below zero, and every other task then only
+    # needs margin >= t: give such tasks up (they stay violated and named) and re-solve so the
+    # tasks that can be done are done.
+    given_up: frozenset[str] = frozenset()
+    for _ in range(MAX_GIVE_UP_ROUNDS):
+        # The tasks that hold t down (bound within GIVE_UP_TOL_M of it), if it is below zero.
+        t_now = min(e_bounds.values(), default=0.0)
+        failing = frozenset(k for k, v in e_bounds.items()
+                            if is_task_requirement(k) and v < 0.0 and v <= t_now + GIVE_UP_TOL_M) - given_up
+        if not failing or e_report.status not in ACCEPTED_STATUSES:
+            break
+        given_up |= failing
+        kept = {k: VehiclePlan(v.trajectory, tuple(w for w in v.tasks if w.task not in given_up))
+                for k, v in seed.items()}
+        e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, kept),
+                                                                    options=options, progress=progress,
+                                                                    timer=timer)
+        if consider("give_up", e_plans, e_report, strict=True):
+            final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,
+                                                            e_report.objective, e_bounds)
     for _ in range(refine_passes):
+        if source == "hover_and_return":
+            break  # no task windows to re-fix
         # Re-fix the choices on the best trajectory so far, each task window free
         # to move by REFINE_SHIFT_S and the obstacle faces re-chosen: the seed's
         # timing no longer caps stage 1 (for a seed that fills the horizon with
         # minimal dwells this is where most of the gain comes from).
         widened = {k: VehiclePlan(v.trajectory, _widened(v.tasks, REFINE_SHIFT_S, scenario.timing.horizon_s))
                    for k, v in plans.items()}
-        r_plans, r_report, r_bounds, r_x, r_fleet = optimize_epigraph(scenario, stretch_seed(scenario, widened),
-                                                                      options=options, progress=progress,
-                                                                      timer=timer)
-        r_exact = evaluate(scenario, {k: v.trajectory for k, v in r_plans.items()}).exact
-        accepted = r_exact > best_exact + 1e-6
-        stages.append(dataclasses.replace(r_report, name="refine", accepted=accepted))
-        if not accepted:
+        r_plans, r_report, r_bounds, _rx, _rf = optimize_epigraph(scenario, stretch_seed(scenario, widened),
+                                                                  options=options, progress=progress, timer=timer)
+        if not consider("refine", r_plans, r_report, strict=True):
             break
-        plans, bounds, x, fleet, best_exact = r_plans, r_bounds, r_x, r_fleet, r_exact
-        final_status, final_objective, bound = r_report.status, r_report.objective, r_report.objective
+        final_status, final_objective, bound, bounds = r_report.status, r_report.objective, r_report.objective, r_bounds
     if weighted or full_smooth:
         from planning.smooth_stage import optimize_smooth
 
-        smooth_plans, smooth_report = optimize_smooth(scenario, plans, fleet, x, weighted=weighted,
-                                                      progress=progress, timer=timer)
-        stages.append(smooth_report)
-        if smooth_report.accepted:
-            plans = smooth_plans
-            final_status = smooth_report.status
-            final_objective = smooth_report.objective
+        smooth_plans, smooth_report = optimize_smooth(scenario, plans, weighted=weighted, progress=progress,
+                                                      timer=timer)
+        if consider(smooth_report.name, smooth_plans, smooth_report, strict=False):
+            final_status, final_objective = smooth_report.status, smooth_report.objective
     return OptimizerResult(
         vehicles=plans,
+        source=source,
+        seed_admissible=seed_check.admissible,
+        seed_reason=seed_check.reason,
         stages=tuple(stages),
         iterations=sum(s.iterations for s in stages),
         status=final_status,

@@ -15,7 +15,7 @@ from typing import Any
 from planning.errors import InfeasibleError
 from planning.milp import assign_tasks
 from planning.mission import evaluate
-from planning.optimizer import ProgressFn, optimize
+from planning.optimizer import ProgressFn, check_seed, optimize
 from planning.plan import Plan
 from planning.scenario import Scenario
 from planning.seed import seed_plan
@@ -77,9 +77,15 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
     _emit(progress, "seed", {"done": True, "elapsed_s": stages["seed_s"]})
 
     if seed_only:
-        vehicles = seed
+        checked = check_seed(scenario, seed)
+        _emit(progress, "seed", {"admissible": checked.admissible, "written": checked.fallback_name,
+                                 "reason": checked.reason})
+        vehicles = dict(checked.fallback)
         solver["status"] = "seed_only"
         solver["iterations"] = 0
+        solver["source"] = checked.fallback_name
+        solver["seed_admissible"] = checked.admissible
+        solver["seed_check"] = checked.reason
     else:
         result = optimize(scenario, seed, weighted=weighted, full_smooth=full_smooth, progress=progress,
                           timer=timer)
@@ -92,9 +98,13 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
         solver["status"] = result.status
         solver["optimizer"] = [
             {"stage": st.name, "build_s": st.build_s, "solve_s": st.solve_s, "iterations": st.iterations,
-             "status": st.status, "objective": _finite(st.objective), "accepted": st.accepted}
+             "status": st.status, "objective": _finite(st.objective), "accepted": st.accepted,
+             "verdict": st.note}
             for st in result.stages
         ]
+        solver["source"] = result.source
+        solver["seed_admissible"] = result.seed_admissible
+        solver["seed_check"] = result.seed_reason
         solver["robustness_bound"] = _finite(result.robustness_bound)
 
     _emit(progress, "evaluate", {})

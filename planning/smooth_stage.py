@@ -11,9 +11,11 @@ so its exact Hessian is a dense outer product of gradients (the prototype
 never finished building it in 300 s). L-BFGS needs only gradients, which
 CasADi's reverse mode gives at a few times the cost of one evaluation.
 
-The stage result is accepted only if the *exact* robustness (evaluated
-independently by :func:`planning.mission.evaluate`) does not drop below that
-of the stage-1 trajectory.
+The stage result is accepted (by :func:`planning.optimizer.optimize`) only if
+IPOPT converged, the result is admissible (dynamics, limits, safety) and the
+*exact* robustness (evaluated independently by
+:func:`planning.mission.evaluate`) does not drop below that of the plan it
+started from.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from planning.optimizer import (
 )
 from planning.plan import VehiclePlan
 from planning.scenario import Scenario
-from planning.transcription import FleetTranscription, build_fleet
+from planning.transcription import build_fleet
 
 #: Default settings of the smooth stage: L-BFGS, a looser tolerance (the
 #: acceptance test is on the exact robustness anyway) and a time limit.
@@ -64,8 +66,7 @@ def smoothing_for(scenario: Scenario) -> float:
     return lam
 
 
-def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], stage1: FleetTranscription,
-                    x_stage1: np.ndarray, *, weighted: bool = False, progress: ProgressFn | None = None,
+def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], *, weighted: bool = False, progress: ProgressFn | None = None,
                     options: SolverOptions | None = None, smoothing: float | None = None,
                     timer: Callable[[], float] = time.perf_counter,
                     ) -> tuple[dict[str, VehiclePlan], StageReport]:
@@ -83,8 +84,7 @@ def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], stage1
     energy = ca.sumsqr(ca.vertcat(*[ca.vec(vv.acc) for vv in fleet.vehicles])) * dt
     nlp = {"x": fleet.x, "f": -rho + ACCEL_REGULARISATION * energy, "g": fleet.dynamics}
     ng = int(fleet.dynamics.numel())
-    # The stage-1 vector is [t, vehicle blocks...] with the same block layout.
-    x0 = np.clip(np.asarray(x_stage1[stage1.x.numel() - fleet.x.numel():], dtype=float), fleet.lbx, fleet.ubx)
+    x0 = fleet.pack([], {k: v.trajectory for k, v in plans.items()})
     pre_build_s = timer() - t0
     x, stats, build_s, solve_s = _solve(name, nlp, x0, fleet.lbx, fleet.ubx, np.zeros(ng), np.zeros(ng), opts,
                                         progress, lambda _x, f: -f, timer)
@@ -92,15 +92,15 @@ def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], stage1
     # The smooth stage may move or reassign visits: read the windows off the result.
     windows = windows_from_trajectories(scenario, {vv.name: fleet.unpack(x, vv.name)[0] for vv in fleet.vehicles})
     new_plans = _vehicle_plans(scenario, fleet, x, windows)
-    before = evaluate(scenario, {k: v.trajectory for k, v in plans.items()}, weighted=weighted)
     after = evaluate(scenario, {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted)
-    accepted = bool(math.isfinite(after.exact) and after.exact >= before.exact - 1e-9)
+    # Acceptance (IPOPT status, dynamics, limits, safety, exact robustness not lower) is the
+    # optimizer's: see planning.optimizer.stage_verdict.
     # The objective at the stage's own lambda (the plan's ``smooth`` uses the scenario's).
     objective = evaluate(dataclasses.replace(scenario, smoothing=lam),
                          {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted).smooth
     report = StageReport(name, pre_build_s + build_s, solve_s, max(0, int(stats.get("iter_count", 0))), status,
-                         float(objective), accepted)
+                         float(objective), False)
     if progress is not None:
         progress(f"optimize:{name}", {"done": True, "objective": objective, "exact": after.exact,
-                                      "accepted": accepted, "status": status, "smoothing": lam})
+                                      "status": status, "smoothing": lam})
     return new_plans, report
