@@ -53,6 +53,15 @@ def is_task_requirement(name: str) -> bool:
     return name.split(":", 1)[0] in ("target", "blade")
 
 
+_UNITS = {"velocity": "m/s", "speed_fd": "m/s", "dynamics": "m/s", "acceleration": "m/s^2",
+          "acceleration_fd": "m/s^2", "dynamics_acceleration": "m/s^2"}
+
+
+def margin_unit(name: str) -> str:
+    """The unit of a margin named ``name`` (``velocity:uav1`` -> ``m/s``; requirements -> ``m``)."""
+    return _UNITS.get(name.split(":", 1)[0], "m")
+
+
 @dataclass(frozen=True)
 class VehicleDynamics:
     """How one vehicle's planned samples agree with the model and its limits (worst axis, worst sample).
@@ -229,11 +238,11 @@ class Admissibility:
         return not self.failures()
 
     def describe(self) -> str:
-        """One line naming each failure with its margin, e.g. ``workspace:uav1 -2.400 m, velocity:uav2 -1.900``."""
+        """One line naming each failure with its margin, e.g. ``workspace:uav1 -2.400 m, velocity:uav2 -1.900 m/s``."""
         fails = self.failures()
         if not fails:
             return "admissible"
-        return ", ".join(f"{k} {v:+.3f}{' m' if k in self.safety else ''}" for k, v in fails.items())
+        return ", ".join(f"{k} {v:+.3f} {margin_unit(k)}" for k, v in fails.items())
 
 
 def admissibility(scenario: Scenario, trajectories: Mapping[str, Trajectory]) -> Admissibility:

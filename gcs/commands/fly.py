@@ -19,6 +19,7 @@ from typing import Any
 
 from gcs.inputs import InputError, load_inputs
 from gcs.plan_file import check_writable
+from planning.plan import Plan
 from planning.scenario import Autopilot, Scenario
 
 HELP = "Fly a plan (in-process simulator or real vehicles), replan on deviation, record, and judge the flight."
@@ -51,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-replan", action="store_true", help="never replan (follow the plan whatever happens)")
     parser.add_argument("--rate", type=float, default=20.0, help="setpoint rate [Hz] (default 20)")
     parser.add_argument("--accept-violations", action="store_true",
-                        help="fly a plan whose own robustness is not positive (each violation is still listed)")
+                        help="fly a plan whose only violations are task requirements (target:*, blade:*; each is listed); "
+                             "a plan breaking safety, dynamics or limits is never flown")
 
 
 @dataclass(frozen=True)
@@ -155,14 +157,43 @@ def run(args: argparse.Namespace) -> int:
     if faults and not args.sim:
         print("gcs fly: fault injection (--gust, --blackout, ...) needs --sim", file=sys.stderr)
         return 2
+    refusal = flight_refusal(scenario, plan, accept_violations=args.accept_violations)
+    if refusal is not None:
+        print(f"gcs fly: {refusal}", file=sys.stderr)
+        return 1
     rob = evaluate(scenario, plan.trajectories())
-    if not rob.exact > 0:
-        for k, v in rob.violated().items():
-            print(f"gcs fly: plan VIOLATES {k}: robustness {v:+.3f} m", file=sys.stderr)
-        if not args.accept_violations:
-            print("gcs fly: refusing to fly a plan that violates the mission (--accept-violations to fly it anyway)", file=sys.stderr)
-            return 1
+    for k, v in rob.violated().items():
+        print(f"gcs fly: plan VIOLATES {k}: robustness {v:+.3f} m (accepted: --accept-violations)", file=sys.stderr)
     return _fly(args, scenario, plan, faults, wind if args.wind else None)
+
+
+def flight_refusal(scenario: Scenario, plan: Plan, *, accept_violations: bool) -> str | None:
+    """Why a plan must not be flown (one line naming the requirement and its margin), or None.
+
+    A plan that breaks a safety requirement (workspace, obstacles, separation,
+    return home), the dynamics or a vehicle limit is never flown. A plan
+    whose only violations are task requirements (``target:*``, ``blade:*``)
+    is flown with ``accept_violations``.
+    """
+    from planning.mission import evaluate
+    from planning.plan_checks import is_task_requirement, margin_unit, plan_admissibility
+
+    adm = plan_admissibility(scenario, plan)
+    fails = adm.failures()
+    if fails:
+        name, margin = next(iter(fails.items()))
+        unit = margin_unit(name)
+        more = f" (and {len(fails) - 1} more: {', '.join(list(fails)[1:4])})" if len(fails) > 1 else ""
+        return (f"refusing to fly: the plan violates {name} by {-margin:.3f} {unit}{more}; "
+                "a plan that breaks safety, dynamics or limits is never flown (re-plan it)")
+    rob = evaluate(scenario, plan.trajectories())
+    tasks = {k: v for k, v in rob.violated().items() if is_task_requirement(k)}
+    if tasks and not accept_violations:
+        worst, value = next(iter(tasks.items()))
+        more = f" (and {len(tasks) - 1} more)" if len(tasks) > 1 else ""
+        return (f"refusing to fly: the plan violates {worst}: robustness {value:+.3f} m{more} "
+                "(--accept-violations flies a plan whose only violations are tasks)")
+    return None
 
 
 class _StickyInterrupt:
