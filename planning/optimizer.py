@@ -87,6 +87,10 @@ SAFETY_FLOOR_M = 0.01
 #: IPOPT met ``acceptable_tol`` (10 x tol) for 15 iterations: accepted because the result is
 #: then checked anyway (dynamics, limits, safety, exact robustness).
 ACCEPTED_STATUSES = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
+#: Default wall-time budget [s] of :func:`optimize` for starting optional stages (give-up, refine).
+DEFAULT_TIME_BUDGET_S = 20.0
+#: An optional stage starts only with at least this multiple of the previous stage's time left.
+STAGE_TIME_FACTOR = 1.5
 #: Rounds of giving up tasks whose rows cannot reach zero (see :func:`optimize`).
 MAX_GIVE_UP_ROUNDS = 3
 #: A task is given up when its stage-1 bound is negative and within this of the bound ``t`` [m].
@@ -102,12 +106,18 @@ class SolverOptions:
         max_iter: iteration limit.
         max_wall_time_s: wall-time limit [s] of the IPOPT run.
         limited_memory: use an L-BFGS Hessian instead of the exact one.
+        mu_oracle: IPOPT's barrier oracle of the adaptive strategy. "probing"
+            (Mehrotra's probing heuristic) took half the iterations of the
+            default "quality-function" on the 6 vehicle x 20 task x 600 sample
+            benchmark (32 against 64, each iteration no dearer) and found a
+            higher bound; see docs/optimizer.md.
     """
 
     tol: float = 1e-4
     max_iter: int = 200
     max_wall_time_s: float = 20.0
     limited_memory: bool = False
+    mu_oracle: str = "probing"
 
     def ipopt(self) -> dict[str, Any]:
         """The nlpsol option dict."""
@@ -118,6 +128,7 @@ class SolverOptions:
             # Adaptive barrier updates take far fewer iterations on max-min
             # problems whose active set changes, than the monotone default.
             "ipopt.mu_strategy": "adaptive",
+            "ipopt.mu_oracle": self.mu_oracle,
             "ipopt.tol": self.tol,
             "ipopt.acceptable_tol": 10 * self.tol,
             "ipopt.max_iter": self.max_iter,
@@ -166,6 +177,7 @@ class OptimizerResult:
             ``"hover_and_return"`` when no stage was accepted.
         seed_admissible: whether the seed itself was admissible.
         seed_reason: ``"admissible"`` or why not (failures with margins).
+        skipped: optional stages not started for lack of time budget.
         stages: one report per stage run, in order.
         iterations: IPOPT iterations over all stages.
         status: IPOPT status of the last accepted stage (``fallback:<source>`` if none).
@@ -181,6 +193,7 @@ class OptimizerResult:
     source: str
     seed_admissible: bool
     seed_reason: str
+    skipped: tuple[str, ...]
     stages: tuple[StageReport, ...]
     iterations: int
     status: str
@@ -643,6 +656,7 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
 def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: bool = False,
              full_smooth: bool = False, progress: ProgressFn | None = None,
              options: SolverOptions | None = None, refine_passes: int = 1,
+             time_budget_s: float = DEFAULT_TIME_BUDGET_S,
              timer: Callable[[], float] = time.perf_counter) -> OptimizerResult:
     """Optimize the seed into a fleet plan maximising the robustness of formula (2).
 
@@ -657,11 +671,31 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         options: IPOPT settings of the epigraph stage.
         refine_passes: epigraph re-solves with the choices re-fixed on the
             previous result (stops at the first that does not improve).
+        time_budget_s: wall time [s] after which no further optional stage
+            (give-up, refine) starts; one starts only if the time left is at
+            least :data:`STAGE_TIME_FACTOR` times the last stage's, and it runs
+            with the time left as IPOPT's wall-time limit. A skipped stage is
+            reported (progress line and ``skipped``).
         timer: monotonic time source [s] used only to report stage timings.
 
     Raises:
         PlanningError: the seed does not cover every vehicle on the scenario grid.
     """
+    t_start = timer()
+    skipped: list[str] = []
+
+    def time_left(name: str, last: StageReport) -> SolverOptions | None:
+        """The options for an optional stage ``name`` within the budget, or None (skipped, reported)."""
+        left = time_budget_s - (timer() - t_start)
+        if left < STAGE_TIME_FACTOR * (last.build_s + last.solve_s):
+            skipped.append(name)
+            if progress is not None:
+                progress(f"optimize:{name}", {"skipped": True, "time_left_s": left,
+                                              "last_stage_s": last.build_s + last.solve_s})
+            return None
+        base = options or SolverOptions()
+        return dataclasses.replace(base, max_wall_time_s=min(base.max_wall_time_s, left))
+
     seed_check = check_seed(scenario, seed)
     if progress is not None:
         progress("optimize:seed", {"admissible": seed_check.admissible, "fallback": seed_check.fallback_name,
@@ -707,11 +741,14 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
                             if is_task_requirement(k) and v < 0.0 and v <= t_now + GIVE_UP_TOL_M) - given_up
         if not failing or e_report.status not in ACCEPTED_STATUSES:
             break
+        opts_left = time_left("give_up", e_report)
+        if opts_left is None:
+            break
         given_up |= failing
         kept = {k: VehiclePlan(v.trajectory, tuple(w for w in v.tasks if w.task not in given_up))
                 for k, v in seed.items()}
         e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, kept),
-                                                                    options=options, progress=progress,
+                                                                    options=opts_left, progress=progress,
                                                                     timer=timer)
         if consider("give_up", e_plans, e_report, strict=True):
             final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,
@@ -719,6 +756,9 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
     for _ in range(refine_passes):
         if source == "hover_and_return":
             break  # no task windows to re-fix
+        opts_left = time_left("refine", stages[-1])
+        if opts_left is None:
+            break
         # Re-fix the choices on the best trajectory so far, each task window free
         # to move by REFINE_SHIFT_S and the obstacle faces re-chosen: the seed's
         # timing no longer caps stage 1 (for a seed that fills the horizon with
@@ -726,7 +766,8 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         widened = {k: VehiclePlan(v.trajectory, _widened(v.tasks, REFINE_SHIFT_S, scenario.timing.horizon_s))
                    for k, v in plans.items()}
         r_plans, r_report, r_bounds, _rx, _rf = optimize_epigraph(scenario, stretch_seed(scenario, widened),
-                                                                  options=options, progress=progress, timer=timer)
+                                                                  options=opts_left, progress=progress,
+                                                                  timer=timer)
         if not consider("refine", r_plans, r_report, strict=True):
             break
         final_status, final_objective, bound, bounds = r_report.status, r_report.objective, r_report.objective, r_bounds
@@ -742,6 +783,7 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         source=source,
         seed_admissible=seed_check.admissible,
         seed_reason=seed_check.reason,
+        skipped=tuple(skipped),
         stages=tuple(stages),
         iterations=sum(s.iterations for s in stages),
         status=final_status,

@@ -103,6 +103,7 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
             for st in result.stages
         ]
         solver["source"] = result.source
+        solver["skipped"] = list(result.skipped)
         solver["seed_admissible"] = result.seed_admissible
         solver["seed_check"] = result.seed_reason
         solver["robustness_bound"] = _finite(result.robustness_bound)

@@ -44,7 +44,8 @@ from planning.transcription import build_fleet
 
 #: Default settings of the smooth stage: L-BFGS, a looser tolerance (the
 #: acceptance test is on the exact robustness anyway) and a time limit.
-SMOOTH_OPTIONS = SolverOptions(tol=1e-3, max_iter=300, max_wall_time_s=60.0, limited_memory=True)
+SMOOTH_OPTIONS = SolverOptions(tol=1e-3, max_iter=300, max_wall_time_s=60.0, limited_memory=True,
+                               mu_oracle="quality-function")
 
 
 def smoothing_for(scenario: Scenario) -> float:
