@@ -653,6 +653,14 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
     return plans, report, bounds, x, fleet
 
 
+def _renamed(progress: ProgressFn | None, name: str) -> ProgressFn | None:
+    """``progress`` with the epigraph stage's lines named ``optimize:<name>`` (a re-solve of stage 1)."""
+    if progress is None:
+        return None
+    inner = progress
+    return lambda stage, info: inner(f"optimize:{name}" if stage == "optimize:epigraph" else stage, info)
+
+
 def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: bool = False,
              full_smooth: bool = False, progress: ProgressFn | None = None,
              options: SolverOptions | None = None, refine_passes: int = 1,
@@ -748,7 +756,8 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         kept = {k: VehiclePlan(v.trajectory, tuple(w for w in v.tasks if w.task not in given_up))
                 for k, v in seed.items()}
         e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, kept),
-                                                                    options=opts_left, progress=progress,
+                                                                    options=opts_left,
+                                                                    progress=_renamed(progress, "give_up"),
                                                                     timer=timer)
         if consider("give_up", e_plans, e_report, strict=True):
             final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,
@@ -766,7 +775,8 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         widened = {k: VehiclePlan(v.trajectory, _widened(v.tasks, REFINE_SHIFT_S, scenario.timing.horizon_s))
                    for k, v in plans.items()}
         r_plans, r_report, r_bounds, _rx, _rf = optimize_epigraph(scenario, stretch_seed(scenario, widened),
-                                                                  options=opts_left, progress=progress,
+                                                                  options=opts_left,
+                                                                  progress=_renamed(progress, "refine"),
                                                                   timer=timer)
         if not consider("refine", r_plans, r_report, strict=True):
             break

@@ -37,7 +37,8 @@ def test_check_recomputes_and_agrees(single_plan: Path, capsys: pytest.CaptureFi
     assert out["satisfied"] is True
     assert out["exact"] == pytest.approx(stored["exact"], abs=1e-4)
     assert set(out["requirements"]) == set(stored["requirements"])
-    assert all(v >= 0 for v in out["limits"].values())
+    assert all(v >= -1e-9 for v in out["limits"].values())  # round-off of the finite differences
+    assert out["flyable"] is True
 
 
 def test_check_names_a_violated_requirement(single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -86,6 +87,9 @@ def test_check_refuses_a_garbled_plan(tmp_path: Path, capsys: pytest.CaptureFixt
 def test_seed_only_plan_has_no_smooth_robustness(tmp_path: Path) -> None:
     out = tmp_path / "seed.plan.json"
     code = main(["plan", str(SINGLE), "-o", str(out), "--seed-only", "-q"])
-    assert code in (0, 1)  # a seed may be thin, but it is written and judged
     doc = json.loads(out.read_text())
-    assert doc["robustness"]["exact"] is not None
+    exact = doc["robustness"]["exact"]
+    # A seed may be thin, but it is written and judged: the exit code follows its own robustness.
+    assert isinstance(exact, float)
+    assert code == (0 if exact > 0 and all(v > 0 for v in doc["robustness"]["requirements"].values()) else 1)
+    assert doc["solver"]["source"] == "seed"

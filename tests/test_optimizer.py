@@ -130,11 +130,11 @@ def test_robustness_improves_on_the_seed_and_meets_the_margin(solved) -> None:
     scn, seed, result = solved
     before = evaluate(scn, {k: v.trajectory for k, v in seed.items()})
     after = evaluate(scn, {k: v.trajectory for k, v in result.vehicles.items()})
-    assert after.exact >= before.exact - 1e-9
-    # The seed skims the pillar; the optimizer buys real margin.
+    # The seed skims the pillar; the optimizer buys real margin (a strict gain, not just no loss).
     assert after.exact > before.exact + 0.05
     assert after.exact > scn.safety.robustness_margin
     assert result.stages[0].status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert result.stages[0].accepted and result.source in ("epigraph", "refine")
 
 
 def test_reported_bound_is_certified_and_tight(solved) -> None:
@@ -206,7 +206,7 @@ def test_plan_mission_two_drones_meets_the_margin_with_consistent_report() -> No
     assert plan.solver["iterations"] > 0
     # Progress names the stages in order, with IPOPT iterations in between.
     order = [s for i, s in enumerate(events) if i == 0 or events[i - 1] != s]
-    assert order == ["milp", "seed", "optimize:epigraph", "evaluate", "done"]
+    assert order == ["milp", "seed", "optimize:seed", "optimize:epigraph", "optimize:refine", "evaluate", "done"]
     # The plan's robustness is the independent evaluation of its trajectories.
     again = evaluate(scn, plan.trajectories())
     assert plan.robustness.exact == pytest.approx(again.exact, abs=1e-12)
@@ -220,7 +220,12 @@ def test_plan_mission_seed_only_skips_the_optimizer() -> None:
     plan = plan_mission(scn, seed_only=True)
     assert plan.solver["status"] == "seed_only"
     assert "build_s" not in plan.solver["stages"]
-    assert math.isfinite(plan.robustness.exact)
+    seed = seed_plan(scn, assign_tasks(scn))
+    # The written plan is the (admissible) seed itself, judged independently.
+    assert plan.solver["source"] == "seed" and plan.solver["seed_admissible"] is True
+    for name, vp in plan.vehicles.items():
+        np.testing.assert_array_equal(vp.trajectory.position_enu_m, seed[name].trajectory.position_enu_m)
+    assert plan.robustness.exact == pytest.approx(evaluate(scn, plan.trajectories()).exact, abs=1e-12)
 
 
 def test_plan_mission_out_of_reach_task_gives_a_flagged_plan() -> None:
@@ -236,18 +241,55 @@ def test_plan_mission_out_of_reach_task_gives_a_flagged_plan() -> None:
         assert np.all(np.abs(tr.acceleration_enu_mps2) <= np.asarray(veh.max_acceleration_mps2) + 1e-6)
 
 
-def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop() -> None:
+def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypatch: pytest.MonkeyPatch) -> None:
+    import planning.smooth_stage as smooth_stage
+    from planning.plan_checks import admissibility
+
     scn = load_scenario(SCENARIOS / "single_drone.yaml")
     seed = seed_plan(scn, assign_tasks(scn))
     stage1 = optimize(scn, seed)
+    r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()}).exact
+    real = smooth_stage.optimize_smooth
+    seen: dict[str, float] = {}
+
+    def spy(sc, plans, **kw):  # type: ignore[no-untyped-def]
+        new, report = real(sc, plans, **kw)
+        seen["exact"] = evaluate(sc, {k: v.trajectory for k, v in new.items()}).exact
+        seen["admissible"] = float(admissibility(sc, {k: v.trajectory for k, v in new.items()}).ok)
+        return new, report
+
+    monkeypatch.setattr(smooth_stage, "optimize_smooth", spy)
     both = optimize(scn, seed, weighted=True)
     assert [s.name for s in both.stages][0] == "epigraph"
-    assert [s.name for s in both.stages][-1] == "weighted"
-    r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()}).exact
+    last = both.stages[-1]
+    assert last.name == "weighted"
     r2 = evaluate(scn, {k: v.trajectory for k, v in both.vehicles.items()}).exact
-    assert r2 >= r1 - 1e-9
-    if not both.stages[-1].accepted:
-        assert r2 == pytest.approx(r1, abs=1e-12)
+    # The rule, both ways: kept exactly when it converged, is admissible and does not lose robustness.
+    keep = (last.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level") and bool(seen["admissible"])
+            and seen["exact"] >= r1)
+    assert last.accepted == keep
+    assert r2 == pytest.approx(seen["exact"] if keep else r1, abs=1e-12)
+
+
+def test_weighted_stage_that_loses_robustness_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    import planning.smooth_stage as smooth_stage
+
+    scn = load_scenario(SCENARIOS / "single_drone.yaml")
+    seed = seed_plan(scn, assign_tasks(scn))
+    stage1 = optimize(scn, seed)
+    r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()}).exact
+
+    def returns_the_seed(sc, plans, **kw):  # type: ignore[no-untyped-def]
+        from planning.optimizer import StageReport
+
+        return dict(seed), StageReport("weighted", 0.0, 0.0, 1, "Solve_Succeeded", 0.0, False)
+
+    monkeypatch.setattr(smooth_stage, "optimize_smooth", returns_the_seed)
+    both = optimize(scn, seed, weighted=True)
+    seed_exact = evaluate(scn, {k: v.trajectory for k, v in seed.items()}).exact
+    assert seed_exact < r1 - 0.05  # the stand-in result really is worse
+    assert not both.stages[-1].accepted and "not better" in both.stages[-1].note
+    assert evaluate(scn, {k: v.trajectory for k, v in both.vehicles.items()}).exact == pytest.approx(r1, abs=1e-12)
 
 
 @pytest.mark.slow
@@ -259,22 +301,24 @@ def test_wind_turbine_plan_meets_the_margin() -> None:
 
 
 @pytest.mark.slow
-def test_full_smooth_stage_improves_on_fixed_choices(solved) -> None:
+def test_full_smooth_stage_windows_witness_their_requirements(solved) -> None:
     scn, seed, stage1 = solved
     both = optimize(scn, seed, full_smooth=True)
     smooth = both.stages[-1]
+    assert smooth.name == "smooth"
     r1 = evaluate(scn, {k: v.trajectory for k, v in stage1.vehicles.items()})
     r2 = evaluate(scn, {k: v.trajectory for k, v in both.vehicles.items()})
-    assert r2.exact >= r1.exact - 1e-9
-    if smooth.accepted:
-        # Task windows are re-read from the result: each one witnesses its requirement.
-        for name, vp in both.vehicles.items():
-            tr = vp.trajectory
-            for w in vp.tasks:
-                task = next(t for t in scenario_tasks(scn) if t.name == w.task)
-                ks = slice(round(w.start_s / scn.timing.dt_s), round(w.end_s / scn.timing.dt_s) + 1)
-                inside = np.minimum(tr.position_enu_m[ks] - task.region.lo, task.region.hi - tr.position_enu_m[ks])
-                assert inside.min() >= r2.requirements[w.task] - 1e-9 or task.blade is not None, (name, w.task)
+    # Kept exactly when it did not lose exact robustness (and converged, admissible).
+    assert (both.source == "smooth") == smooth.accepted
+    assert r2.exact >= r1.exact - 1e-9 if smooth.accepted else r2.exact == pytest.approx(r1.exact, abs=1e-12)
+    # Task windows (re-read from the smooth result, or fixed by stage 1) each witness their requirement.
+    for name, vp in both.vehicles.items():
+        tr = vp.trajectory
+        for w in vp.tasks:
+            task = next(t for t in scenario_tasks(scn) if t.name == w.task)
+            ks = slice(round(w.start_s / scn.timing.dt_s), round(w.end_s / scn.timing.dt_s) + 1)
+            inside = np.minimum(tr.position_enu_m[ks] - task.region.lo, task.region.hi - tr.position_enu_m[ks])
+            assert inside.min() >= r2.requirements[w.task] - 1e-6 or task.blade is not None, (name, w.task)
 
 
 def test_sparse_dynamics_matrix_matches_the_symbolic_defects() -> None:

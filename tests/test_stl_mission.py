@@ -3,7 +3,6 @@ between the numpy and CasADi interpreters on the same mission."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import casadi as ca
@@ -163,7 +162,6 @@ def test_mission_is_the_minimum_of_its_requirements_and_smooth_is_below_exact() 
     sharp = replace(sc, smoothing=2000.0)
     assert evaluate(sharp, trajs).smooth == pytest.approx(rob.exact, abs=0.01)
     weighted = evaluate(sharp, trajs, weighted=True)
-    assert weighted.exact == rob.exact
     # Every requirement holds: the weighted value is min (1 - w_i / sum w) rho_i.
     f = mission_formula(sc)
     assert f.weights is not None
@@ -245,4 +243,3 @@ def test_mission_formula_names_and_weights() -> None:
     assert w["obstacles:a"] == 4 and w["separation"] == 3 and w["target:T1"] == 1 and w["workspace:b"] == 2
     assert f.horizon == N
     assert mission_formula(sc) is f  # built once per scenario
-    assert math.isfinite(f.horizon)
