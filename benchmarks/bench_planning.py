@@ -1,7 +1,18 @@
 """Planning benchmark: median stage times and robustness of the bundled scenarios,
 and how the plan time grows with vehicles, targets and horizon samples.
 
-Run: ``.venv/bin/python benchmarks/bench_planning.py [--runs 5] [--quick]``.
+Run: ``.venv/bin/python benchmarks/bench_planning.py [--runs 5] [--quick] [--assignment greedy|milp]``.
+
+The ``at_size`` section plans generated missions (``tests/mission_families.py``,
+family ``field_loose``) up to 6 vehicles x 20 tasks x 600 samples per vehicle,
+stage by stage (assignment, seed, optimizer build, solve, evaluate). Until
+the bounded-time assignment of the ``assign`` branch is merged, the MILP of
+``planning.milp`` does not return at these sizes, so ``--assignment greedy``
+(the default) replaces it by a cheapest-insertion heuristic on the MILP's own
+edge costs (:func:`greedy_assignment`); its time is reported as the
+assignment stage. ``ratio_to_baseline`` compares, in the same run, the
+epigraph stage against IPOPT's default barrier oracle (the optimizer before
+this change).
 Writes ``benchmarks/results/planning.json``. Stage times come from the plan's
 own ``solver`` record (MILP, seed, optimizer build and solve); ``wall_s`` is the
 whole ``plan_mission`` call measured here. The machine is shared: medians.
@@ -21,7 +32,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import planning.pipeline  # noqa: E402
 from gcs.scenario_file import load_scenario  # noqa: E402
+from planning.milp import Assignment, routing_instance  # noqa: E402
+from planning.optimizer import SolverOptions, optimize_epigraph, stretch_seed  # noqa: E402
 from planning.pipeline import plan_mission  # noqa: E402
 from planning.scenario import (  # noqa: E402
     Box,
@@ -34,6 +48,9 @@ from planning.scenario import (  # noqa: E402
     Vehicle,
     Weights,
 )
+from planning.seed import seed_plan  # noqa: E402
+from planning.visits import FlightModel  # noqa: E402
+from tests.mission_families import generate_mission  # noqa: E402
 
 
 def _flatten_stages(solver: dict[str, Any]) -> dict[str, float]:
@@ -124,11 +141,106 @@ def synthetic_fleet(n_vehicles: int, targets_per_vehicle: int, horizon_s: float,
     )
 
 
+def greedy_assignment(scenario: Scenario, **_: Any) -> Assignment:
+    """Cheapest insertion on the MILP's edge costs, balanced (min makespan, then total time).
+
+    A stand-in for the bounded-time assignment of the ``assign`` branch, so
+    that the later stages can be measured at sizes the MILP does not reach.
+    Each task goes, in turn, where it raises the largest route cost least.
+    """
+    model = FlightModel(scenario)
+    inst = routing_instance(scenario, model)
+    first: dict[str, int] = {}
+    for i, v in enumerate(inst.visits):
+        first.setdefault(v.node, i)
+    routes: dict[str, list[int]] = {v.name: [] for v in scenario.vehicles}
+
+    def cost(veh: str, seq: list[int]) -> float:
+        c = inst.costs[veh]
+        nodes = [0, *[i + 1 for i in seq], 0]
+        return float(sum(c[a, b] for a, b in zip(nodes[:-1], nodes[1:], strict=True)))
+
+    todo = list(first.values())
+    while todo:
+        best: tuple[float, float, int, str, list[int]] | None = None
+        span = {v: cost(v, r) for v, r in routes.items()}
+        for i in todo:
+            for veh in scenario.vehicle_names:
+                if veh not in inst.visits[i].vehicles:
+                    continue
+                for pos in range(len(routes[veh]) + 1):
+                    seq = routes[veh][:pos] + [i] + routes[veh][pos:]
+                    c = cost(veh, seq)
+                    key = (max(c, *(span[o] for o in span if o != veh)), c - span[veh])
+                    if best is None or key < best[:2]:
+                        best = (*key, i, veh, seq)
+        if best is None:
+            raise RuntimeError("greedy assignment: a task nobody may do")
+        _, _, i, veh, seq = best
+        routes[veh] = seq
+        todo.remove(i)
+    visits = {veh: model.place(scenario.vehicle(veh), [inst.visits[i] for i in seq]) for veh, seq in routes.items()}
+    dt = scenario.timing.dt_s
+    times = {veh: model.route_steps(scenario.vehicle(veh), vis) * dt for veh, vis in visits.items()}
+    return Assignment(
+        sequences={veh: tuple(t for x in vis for t in x.tasks) for veh, vis in visits.items()},
+        visits=visits, route_times_s=times, objective=max(times.values()), solve_time_s=0.0,
+        subtour_iterations=0)
+
+
+def at_size(runs: int, quick: bool) -> dict[str, Any]:
+    """Stage times of generated missions growing in vehicles, tasks and samples (medians over ``runs``)."""
+    big = (6, 20, 600)
+    families = {
+        "vehicles": [(v, 20, 600) for v in (2, 4, 6)],
+        "tasks": [(6, t, 600) for t in (8, 14, 20)],
+        "samples": [(6, 20, n) for n in (150, 300, 600)],
+    }
+    if quick:
+        families = {k: v[:2] for k, v in families.items()}
+    cache: dict[tuple[int, int, int], dict[str, Any]] = {}
+    out: dict[str, Any] = {"family": "field_loose", "seed": 1, "scaling": {}}
+    for name, sizes in families.items():
+        rows = []
+        for size in sizes:
+            if size not in cache:
+                sc = generate_mission("field_loose", size[0], size[1], 1, samples_per_vehicle=size[2]).scenario
+                cache[size] = {"vehicles": size[0], "tasks": size[1], "samples_per_vehicle": size[2] + 1,
+                               **measure(sc, runs)}
+                r = cache[size]
+                print(f"at_size {size}: wall {r['wall_s_median']:.2f} s exact {r['exact_median']:+.3f} "
+                      f"stages {r['stages_median_s']}", flush=True)
+            rows.append(cache[size])
+        out["scaling"][name] = rows
+    if not quick:
+        sc = generate_mission("field_loose", *big[:2], 1, samples_per_vehicle=big[2]).scenario
+        seed = stretch_seed(sc, seed_plan(sc, greedy_assignment(sc)))
+        new: list[dict[str, Any]] = []
+        old: list[dict[str, Any]] = []
+        for _ in range(runs):
+            for opts, acc in ((SolverOptions(), new), (SolverOptions(mu_oracle="quality-function"), old)):
+                t0 = time.perf_counter()
+                _p, rep, *_ = optimize_epigraph(sc, seed, options=opts)
+                acc.append({"s": time.perf_counter() - t0, "iterations": rep.iterations, "bound": rep.objective,
+                            "status": rep.status})
+        med_new = statistics.median(r["s"] for r in new)
+        med_old = statistics.median(r["s"] for r in old)
+        out["epigraph_6x20x600"] = {"probing": new, "quality_function_baseline": old,
+                                    "median_s": med_new, "baseline_median_s": med_old,
+                                    "ratio_to_baseline": med_new / med_old}
+        print(f"epigraph 6x20x600: {med_new:.2f} s vs baseline {med_old:.2f} s "
+              f"(ratio {med_new / med_old:.2f})", flush=True)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="fewer runs and sizes (a smoke run)")
     ap.add_argument("-o", "--output", default=str(ROOT / "benchmarks" / "results" / "planning.json"))
+    ap.add_argument("--assignment", choices=("greedy", "milp"), default="greedy",
+                    help="assignment of the at-size missions (greedy: stand-in, see the module docstring)")
+    ap.add_argument("--only-at-size", action="store_true", help="only the at-size section")
     args = ap.parse_args()
     runs = 2 if args.quick else args.runs
     result: dict[str, Any] = {
@@ -136,7 +248,7 @@ def main() -> int:
         "scenarios": {},
         "scaling": {},
     }
-    for path in sorted((ROOT / "scenarios").glob("*.yaml")):
+    for path in [] if args.only_at_size else sorted((ROOT / "scenarios").glob("*.yaml")):
         sc = load_scenario(path)
         for label, kwargs in (("plan", {}), ("seed_only", {"seed_only": True}), ("weighted", {"weighted": True})):
             if args.quick and label == "weighted":
@@ -152,13 +264,22 @@ def main() -> int:
         "targets_per_vehicle": [synthetic_fleet(2, k, 4.0 + 4.5 * k, 0.05) for k in (1, 2, 3)],
         "horizon_samples": [synthetic_fleet(2, 2, 12.0, dt) for dt in (0.1, 0.05, 0.025)],
     }
-    for family, scs in families.items():
+    for family, scs in families.items() if not args.only_at_size else ():
         rows = []
         for sc in scs if not args.quick else scs[:2]:
             r = measure(sc, max(1, runs // 2) if not args.quick else 1)
             rows.append({"scenario": sc.name, **r})
             print(f"{family:20s} {sc.name:30s} wall {r['wall_s_median']:.3f} s exact {r['exact_median']:+.3f}", flush=True)
         result["scaling"][family] = rows
+    if args.assignment == "greedy":
+        real = planning.pipeline.assign_tasks
+        planning.pipeline.assign_tasks = greedy_assignment  # type: ignore[assignment]
+    try:
+        result["at_size"] = at_size(max(1, runs // 2) if not args.quick else 1, args.quick)
+        result["at_size"]["assignment"] = args.assignment
+    finally:
+        if args.assignment == "greedy":
+            planning.pipeline.assign_tasks = real
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")

@@ -10,9 +10,12 @@ bound of the exact robustness of formula (2):
 - obstacles: the exact robustness of "outside the box" is the max over its six
   faces of the signed face distances; we fix one face per sample (linear, and
   a lower bound of the max);
-- separation: ``|p_i - p_j| - Gamma_dis`` (the only nonlinear family besides the
-  blade band, and each row touches six variables, so the exact Hessian stays
-  block-sparse);
+- separation: ``n_k . (p_i - p_j) - Gamma_dis`` with ``n_k`` the unit vector
+  between the two seed positions at sample k: linear, and a lower bound of
+  ``|p_i - p_j| - Gamma_dis`` (Cauchy-Schwarz), so the bound stays certified
+  and the rows add nothing to the Hessian (at 6 vehicles, with the vehicles
+  waiting near their homes, exact ``|p_i - p_j|`` rows made every IPOPT
+  iteration six times dearer). The refine pass re-linearises at its start;
 - blade band: ``dist - (Gamma - eps)`` and ``(Gamma + eps) - dist`` with the
   distance to the blade segment, over the blade-side window only;
 - ``eventually``/``or`` are fixed to the seed's vehicle and visit window,
@@ -236,12 +239,35 @@ class LinearRows:
 
 
 @dataclass(frozen=True, eq=False)
+class PairRows:
+    """Linearised separation margins ``normal . (x[index_a] - x[index_b]) + const`` [m] (one row per sample).
+
+    Attributes:
+        requirement: ``"separation"``.
+        index_a, index_b: (m, 3) position variable indices of the two vehicles.
+        normal: (m, 3) unit vectors from b to a at the linearisation point.
+        const: (m,) ``-Gamma_dis``.
+    """
+
+    requirement: str
+    index_a: np.ndarray
+    index_b: np.ndarray
+    normal: np.ndarray
+    const: np.ndarray
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        """The margins at decision vector ``x`` [m] (each a lower bound of the true separation margin)."""
+        return np.sum(self.normal * (x[self.index_a] - x[self.index_b]), axis=1) + self.const
+
+
+@dataclass(frozen=True, eq=False)
 class EpigraphMargins:
     """All margins and the choices they were fixed with.
 
     Attributes:
         linear: box and obstacle-face rows (single-variable, linear).
-        nonlinear: blade-band and separation rows (SX).
+        nonlinear: blade-band rows (SX).
+        pairs: linearised separation rows.
         tasks: the fixed task choices.
         separation_samples: per vehicle pair, the samples whose separation row
             is in ``nonlinear`` (the others are checked after the solve).
@@ -249,6 +275,7 @@ class EpigraphMargins:
 
     linear: tuple[LinearRows, ...]
     nonlinear: tuple[MarginRows, ...]
+    pairs: tuple[PairRows, ...]
     tasks: tuple[FixedChoice, ...]
     separation_samples: Mapping[tuple[str, str], np.ndarray]
 
@@ -309,18 +336,14 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
                                      np.concatenate(const)))
     names = tuple(vv.name for vv in fleet.vehicles)
     sep_k: dict[tuple[str, str], np.ndarray] = {}
-    if len(names) > 1:
-        rows = []
-        for i, a in enumerate(names):
-            for b in names[i + 1:]:
-                ks = all_k if separation_samples is None else np.asarray(separation_samples[(a, b)], dtype=int)
-                sep_k[(a, b)] = ks
-                if ks.size == 0:
-                    continue
-                diff = fleet.vehicle(a).pos[:, ks.tolist()] - fleet.vehicle(b).pos[:, ks.tolist()]
-                rows.append(ca.sqrt(ca.sum1(diff * diff) + _SQRT_EPS).T - scenario.safety.min_separation_m)
-        if rows:
-            nonlinear.append(MarginRows("separation", ca.vertcat(*rows)))
+    pairs: list[PairRows] = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ks = all_k if separation_samples is None else np.asarray(separation_samples[(a, b)], dtype=int)
+            sep_k[(a, b)] = ks
+            if ks.size == 0:
+                continue
+            pairs.append(_pair_rows(scenario, fleet, seed, a, b, ks))
     for c in choices:
         task = tasks[c.task]
         vv = fleet.vehicle(c.vehicle)
@@ -332,7 +355,25 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
         # Formula (2)'s home requirement is hm at the final sample (see planning.mission).
         linear.append(_box_linear(f"home:{vv.name}", vv.offset, np.array([n]),
                                   scenario.vehicle(vv.name).home_region))
-    return EpigraphMargins(tuple(linear), tuple(nonlinear), choices, sep_k)
+    return EpigraphMargins(tuple(linear), tuple(nonlinear), tuple(pairs), choices, sep_k)
+
+
+def _pair_rows(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str, VehiclePlan], a: str, b: str,
+               ks: np.ndarray) -> PairRows:
+    """Separation rows of pair (a, b) at samples ``ks``, linearised at the seed positions.
+
+    Where the seed positions coincide (no direction), the direction between
+    the two homes is used (never zero: homes are apart).
+    """
+    diff = seed[a].trajectory.position_enu_m[ks] - seed[b].trajectory.position_enu_m[ks]
+    norm = np.linalg.norm(diff, axis=1)
+    homes = np.asarray(scenario.vehicle(a).home_enu_m, float) - np.asarray(scenario.vehicle(b).home_enu_m, float)
+    fallback = homes / max(float(np.linalg.norm(homes)), 1e-9)
+    normal = np.where(norm[:, None] > 1e-6, diff / np.maximum(norm, 1e-12)[:, None], fallback[None, :])
+    oa, ob = fleet.vehicle(a).offset, fleet.vehicle(b).offset
+    axes = np.arange(3)[None, :]
+    return PairRows("separation", oa + 3 * ks[:, None] + axes, ob + 3 * ks[:, None] + axes, normal,
+                    np.full(ks.size, -scenario.safety.min_separation_m))
 
 
 def robustness_cap(scenario: Scenario) -> float:

@@ -38,6 +38,7 @@ import numpy as np
 
 from planning.epigraph import (
     LinearRows,
+    PairRows,
     build_margins,
     robustness_cap,
     separation_distances,
@@ -115,7 +116,7 @@ class SolverOptions:
 
     tol: float = 1e-4
     max_iter: int = 200
-    max_wall_time_s: float = 20.0
+    max_wall_time_s: float = 60.0
     limited_memory: bool = False
     mu_oracle: str = "probing"
 
@@ -494,20 +495,43 @@ def _separation_selection(scenario: Scenario, positions: Mapping[str, np.ndarray
     return out
 
 
+def _pair_matrix(pairs: Sequence[PairRows], nx: int, with_t: bool) -> tuple[ca.DM, np.ndarray]:
+    """The linearised separation rows as a sparse matrix (and constants): ``A x + b`` (minus ``t`` if ``with_t``)."""
+    m = sum(p.const.size for p in pairs)
+    if m == 0:
+        return ca.DM(0, nx), np.zeros(0)
+    rows, cols, vals = [], [], []
+    r0 = 0
+    for p in pairs:
+        r = r0 + np.repeat(np.arange(p.const.size), 3)
+        rows += [r, r]
+        cols += [p.index_a.reshape(-1), p.index_b.reshape(-1)]
+        vals += [p.normal.reshape(-1), -p.normal.reshape(-1)]
+        if with_t:
+            rows.append(r0 + np.arange(p.const.size))
+            cols.append(np.zeros(p.const.size, dtype=int))
+            vals.append(-np.ones(p.const.size))
+        r0 += p.const.size
+    mat = ca.DM.triplet(np.concatenate(rows).tolist(), np.concatenate(cols).tolist(),
+                        np.concatenate(vals).tolist(), m, nx)
+    return mat, np.concatenate([p.const for p in pairs])
+
+
 def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, nl_safety: np.ndarray, idx: np.ndarray,
-                  sign: np.ndarray, const: np.ndarray, dt: float) -> tuple[dict[str, ca.MX], int, int, int]:
+                  sign: np.ndarray, const: np.ndarray, pairs: Sequence[PairRows], dt: float
+                  ) -> tuple[dict[str, ca.MX], int, int, int]:
     """The stage-1 NLP with every linear part as a constant sparse matrix.
 
-    Why: the dynamics and the single-variable margin rows are affine, so we
-    hand them to CasADi as ``A @ x + b`` with a numeric sparse ``A`` (an MX
-    matrix product): their Jacobian is ``A`` itself and they add nothing to
-    the Hessian, so ``nlpsol`` differentiates only the small SX function of
-    the nonlinear rows (separation, blade band). That removes most of the
-    build time compared with differentiating thousands of scalar SX rows.
-    Decision variable 0 is the epigraph variable ``t``. The nonlinear safety
-    rows (``nl_safety``: separation) appear a second time without ``t``, to
-    be bounded below by :data:`SAFETY_FLOOR_M` (the linear safety rows get
-    that floor as variable bounds instead, see :func:`_safety_floor_bounds`).
+    Why: the dynamics, the single-variable margin rows and the linearised
+    separation rows are affine, so we hand them to CasADi as ``A @ x + b``
+    with a numeric sparse ``A`` (an MX matrix product): their Jacobian is
+    ``A`` itself and they add nothing to the Hessian, so ``nlpsol``
+    differentiates only the small SX function of the nonlinear rows (the
+    blade band). Decision variable 0 is the epigraph variable ``t``. The
+    safety rows get a second copy without ``t``, bounded below by
+    :data:`SAFETY_FLOOR_M` (separation here, nonlinear safety rows via
+    ``nl_safety``; the single-variable safety rows get that floor as variable
+    bounds instead, see :func:`_safety_floor_bounds`).
     Returns the NLP and the numbers of dynamics rows, ``margin - t`` rows and
     floored safety rows, in that order in ``g``.
     """
@@ -519,6 +543,8 @@ def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, nl_safety: np.n
     cols = np.concatenate([idx, np.zeros(n_lin, dtype=int)])
     vals = np.concatenate([sign, -np.ones(n_lin)])
     a_lin = ca.DM.triplet(rows.tolist(), cols.tolist(), vals.tolist(), n_lin, nx)
+    a_pair_t, b_pair = _pair_matrix(pairs, nx, with_t=True)
+    a_pair, _ = _pair_matrix(pairs, nx, with_t=False)
     acc = np.concatenate([vv.offset + 6 * (fleet.n_steps + 1) + np.arange(3 * fleet.n_steps)
                           for vv in fleet.vehicles])
     energy = ca.sumsqr(x[acc.tolist()]) * dt
@@ -526,9 +552,11 @@ def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, nl_safety: np.n
     nl = nl_fn(x)
     safety_rows = np.nonzero(nl_safety)[0]
     floored = nl[safety_rows.tolist()] if safety_rows.size else ca.MX(0, 1)
-    g = ca.vertcat(ca.mtimes(a_dyn, x), ca.mtimes(a_lin, x) + ca.DM(const), nl - x[0], floored)
+    n_pair = int(b_pair.size)
+    g = ca.vertcat(ca.mtimes(a_dyn, x), ca.mtimes(a_lin, x) + ca.DM(const), ca.mtimes(a_pair_t, x) + ca.DM(b_pair),
+                   nl - x[0], ca.mtimes(a_pair, x) + ca.DM(b_pair), floored)
     return ({"x": x, "f": -x[0] + ACCEL_REGULARISATION * energy, "g": g},
-            int(a_dyn.shape[0]), n_lin + n_nl, int(safety_rows.size))
+            int(a_dyn.shape[0]), n_lin + n_pair + n_nl, n_pair + int(safety_rows.size))
 
 
 def _safety_floor_bounds(lin: LinearRows, lbx: np.ndarray, ubx: np.ndarray) -> None:
@@ -608,11 +636,13 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
                                      for m in margins.nonlinear]) if margins.nonlinear else np.zeros(0, bool))
         nl_fn = ca.Function("nonlinear_margins", [fleet.x], [nl_rows])
         nlp, n_dyn, n_rows, n_floor = _epigraph_nlp(fleet, nl_fn, nl_safety, np.concatenate(kept_idx),
-                                                    np.concatenate(kept_sign), np.concatenate(kept_const), dt)
+                                                    np.concatenate(kept_sign), np.concatenate(kept_const),
+                                                    margins.pairs, dt)
         lbg = np.concatenate([np.zeros(n_dyn + n_rows), np.full(n_floor, SAFETY_FLOOR_M)])
         ubg = np.concatenate([np.zeros(n_dyn), np.full(n_rows + n_floor, np.inf)])
         # Start with t = the start point's own bound, so every margin row holds at x0.
-        start_vals = [lin.values(x0) for lin in margins.linear] + [np.asarray(nl_fn(x0)).ravel()]
+        start_vals = ([lin.values(x0) for lin in margins.linear] + [p.values(x0) for p in margins.pairs]
+                      + [np.asarray(nl_fn(x0)).ravel()])
         x0[0] = min(cap, float(np.min(np.concatenate(start_vals))))
         pre_build_s = timer() - t0
 
