@@ -42,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
 from planning.scenario import Box
@@ -308,10 +309,12 @@ class Router:
         ii, jj = np.triu_indices(n, k=1)
         free = ~self._blocked(self._corners[ii], self._corners[jj])
         length = np.linalg.norm(self._corners[jj] - self._corners[ii], axis=1)
-        graph = np.zeros((n + 2, n + 2))
-        graph[ii[free], jj[free]] = np.maximum(length[free], 1e-9)
-        self._graph = graph + graph.T
+        # The corner graph as edge lists (both directions); each query adds its two endpoints.
+        w = np.maximum(length[free], 1e-9)
+        self._edges = (np.concatenate([ii[free], jj[free]]), np.concatenate([jj[free], ii[free]]),
+                       np.concatenate([w, w]))
         self._cache: dict[tuple[tuple[float, ...], tuple[float, ...]], tuple[tuple[float, float, float], ...]] = {}
+        self._seen: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
 
     def _candidates(self, workspace: Box, pad: float) -> np.ndarray:
         if self._lo.shape[0] == 0:
@@ -361,13 +364,14 @@ class Router:
         if np.allclose(a, b) or self.is_free(a, b) or self._corners.shape[0] == 0:
             return direct
         n = self._corners.shape[0]
-        graph = self._graph.copy()
+        rows, cols, vals = [self._edges[0]], [self._edges[1]], [self._edges[2]]
         for col, p in ((n, a), (n + 1, b)):
-            rep = np.repeat(p[None, :], n, axis=0)
-            free = ~self._blocked(rep, self._corners)
-            dist = np.linalg.norm(self._corners - p[None, :], axis=1)
-            graph[col, :n] = np.where(free, np.maximum(dist, 1e-9), 0.0)
-            graph[:n, col] = graph[col, :n]
+            free, dist = self._visible(p)
+            rows += [np.full(free.shape, col), free]
+            cols += [free, np.full(free.shape, col)]
+            vals += [dist, dist]
+        graph = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(n + 2, n + 2))
         dist_from_a, pred = shortest_path(graph, method="D", directed=False, return_predecessors=True,
                                           indices=n)
         if not math.isfinite(float(dist_from_a[n + 1])):
@@ -377,6 +381,18 @@ class Router:
             chain.append(int(pred[chain[-1]]))
         nodes = np.vstack([self._corners, a[None, :], b[None, :]])
         return tuple(_vec(nodes[k]) for k in reversed(chain))
+
+    def _visible(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The corners visible from ``p`` and their distances [m] (cached: endpoints recur across queries)."""
+        key = _vec(p)
+        hit = self._seen.get(key)
+        if hit is None:
+            n = self._corners.shape[0]
+            rep = np.repeat(p[None, :], n, axis=0)
+            free = np.nonzero(~self._blocked(rep, self._corners))[0]
+            dist = np.maximum(np.linalg.norm(self._corners[free] - p[None, :], axis=1), 1e-9)
+            hit = self._seen[key] = (free, dist)
+        return hit
 
     def is_free(self, a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> bool:
         """Whether the straight segment a -> b avoids every inflated obstacle."""
