@@ -36,6 +36,7 @@ import casadi as ca
 import numpy as np
 
 from planning.plan import VehiclePlan
+from planning.plan_checks import trajectory_limit_margins
 from planning.scenario import Blade, Box, Scenario
 from planning.tasks import Task, TaskKind, TaskWindow, scenario_tasks
 from planning.transcription import FleetTranscription
@@ -301,8 +302,13 @@ def separation_distances(positions: Mapping[str, np.ndarray], names: tuple[str, 
 
 
 def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str, VehiclePlan],
-                  separation_samples: Mapping[tuple[str, str], np.ndarray] | None = None) -> EpigraphMargins:
+                  separation_samples: Mapping[tuple[str, str], np.ndarray] | None = None,
+                  geometry_seed: Mapping[str, VehiclePlan] | None = None) -> EpigraphMargins:
     """Margins of every requirement of formula (2) with the seed's choices fixed.
+
+    ``geometry_seed`` (default ``seed``) is where the obstacle faces and the
+    separation directions are taken from; the task windows always come from
+    ``seed``.
 
     ``separation_samples`` selects, per vehicle pair, the samples that get a
     separation row (default: all).
@@ -319,7 +325,7 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
         linear.append(_box_linear(f"workspace:{vv.name}", vv.offset, all_k, scenario.workspace))
     t_k = all_k * fleet.dt_s
     for vv in fleet.vehicles:
-        seed_p = seed[vv.name].trajectory.position_enu_m
+        seed_p = (geometry_seed or seed)[vv.name].trajectory.position_enu_m
         veh = scenario.vehicle(vv.name)
         radius = reach_radius(t_k, n * fleet.dt_s, np.asarray(veh.max_velocity_mps),
                               np.asarray(veh.max_acceleration_mps2))
@@ -343,7 +349,7 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
             sep_k[(a, b)] = ks
             if ks.size == 0:
                 continue
-            pairs.append(_pair_rows(scenario, fleet, seed, a, b, ks))
+            pairs.append(_pair_rows(scenario, fleet, geometry_seed or seed, a, b, ks))
     for c in choices:
         task = tasks[c.task]
         vv = fleet.vehicle(c.vehicle)
@@ -363,9 +369,17 @@ def _pair_rows(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str,
     """Separation rows of pair (a, b) at samples ``ks``, linearised at the seed positions.
 
     Where the seed positions coincide (no direction), the direction between
-    the two homes is used (never zero: homes are apart).
+    the two homes is used (never zero: homes are apart). If either seed
+    breaks its vehicle's limits (a route squeezed into the horizon), its
+    positions are not a place the vehicles can be, and a direction taken from
+    them can be infeasible (the vehicles cannot swap sides in one step); then
+    the home direction is used at every sample, which the hover-and-return
+    plan satisfies.
     """
+    realizable = not trajectory_limit_margins(scenario, {a: seed[a].trajectory, b: seed[b].trajectory}).violated()
     diff = seed[a].trajectory.position_enu_m[ks] - seed[b].trajectory.position_enu_m[ks]
+    if not realizable:
+        diff = np.zeros_like(diff)
     norm = np.linalg.norm(diff, axis=1)
     homes = np.asarray(scenario.vehicle(a).home_enu_m, float) - np.asarray(scenario.vehicle(b).home_enu_m, float)
     fallback = homes / max(float(np.linalg.norm(homes)), 1e-9)

@@ -53,6 +53,7 @@ from planning.plan_checks import (
     admissibility,
     is_safety_requirement,
     is_task_requirement,
+    trajectory_limit_margins,
 )
 from planning.scenario import Scenario
 from planning.tasks import TaskWindow
@@ -591,6 +592,7 @@ def _skipped_separation_binds(scenario: Scenario, positions: Mapping[str, np.nda
 
 def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
                       options: SolverOptions | None = None, progress: ProgressFn | None = None,
+                      geometry_seed: Mapping[str, VehiclePlan] | None = None,
                       timer: Callable[[], float] = time.perf_counter,
                       ) -> tuple[dict[str, VehiclePlan], StageReport, dict[str, float], np.ndarray,
                                  FleetTranscription]:
@@ -600,7 +602,9 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
     distance is within :data:`SEPARATION_SCREEN_M` of the threshold. After the
     solve every pair and sample is checked; if a skipped sample came closer
     than ``t`` allows, its rows are added and the problem is re-solved warm
-    (rarely needed). Returns the vehicle plans, the stage report, the
+    (rarely needed). ``geometry_seed`` fixes the obstacle faces and
+    separation directions instead of ``seed`` (see
+    :func:`planning.epigraph.build_margins`). Returns the vehicle plans, the stage report, the
     per-requirement lower bounds, the solution vector and the transcription.
     """
     _check_seed(scenario, seed)
@@ -616,7 +620,7 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
     for _round in range(MAX_SEPARATION_ROUNDS):
         t0 = timer()
         fleet = build_fleet(scenario.vehicles, n, dt, n_extra=1)
-        margins = build_margins(scenario, fleet, seed, selection)
+        margins = build_margins(scenario, fleet, seed, selection, geometry_seed)
         lbx, ubx = fleet.lbx.copy(), fleet.ubx.copy()
         ubx[0] = cap
         x0 = fleet.pack([0.0], {k: v.trajectory for k, v in seed.items()}) if x_start is None else x_start
@@ -768,6 +772,23 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
                                                                 options=options, progress=progress, timer=timer)
     if consider("epigraph", e_plans, e_report, strict=False):
         final_status, final_objective, bound, bounds = e_report.status, e_report.objective, e_report.objective, e_bounds
+    geometry: Mapping[str, VehiclePlan] | None = None
+    if not stages[-1].accepted and not seed_check.admissible and e_report.status not in ACCEPTED_STATUSES:
+        # The faces and directions of a seed the vehicles cannot fly may be out of reach
+        # (IPOPT: infeasible). Fix them, for each vehicle whose seed breaks its limits, from
+        # hovering at home instead (which satisfies them), keeping the seed's task windows.
+        opts_left = time_left("safe_geometry", e_report)
+        if opts_left is not None:
+            # Per vehicle: its own seed where that obeys its limits, else hovering at home.
+            hover = hover_plan(scenario)
+            geometry = {v: seed[v] if not trajectory_limit_margins(scenario, {v: seed[v].trajectory}).violated()
+                        else hover[v] for v in scenario.vehicle_names}
+            e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(
+                scenario, stretch_seed(scenario, seed), options=opts_left,
+                progress=_renamed(progress, "safe_geometry"), geometry_seed=geometry, timer=timer)
+            if consider("safe_geometry", e_plans, e_report, strict=False):
+                final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,
+                                                                e_report.objective, e_bounds)
     # A task the fixed choices cannot satisfy caps t below zero, and every other task then only
     # needs margin >= t: give such tasks up (they stay violated and named) and re-solve so the
     # tasks that can be done are done.
@@ -788,6 +809,7 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, kept),
                                                                     options=opts_left,
                                                                     progress=_renamed(progress, "give_up"),
+                                                                    geometry_seed=geometry,
                                                                     timer=timer)
         if consider("give_up", e_plans, e_report, strict=True):
             final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,

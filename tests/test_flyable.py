@@ -1,7 +1,8 @@
 """Every written plan is flyable (issue 8): stage acceptance, fallbacks, safety kept hard, plan checks.
 
 The regression mission (``UNSAT``): the target ``far`` may only be done by the
-slow vehicle, which cannot fly there and back in the 10 s horizon. Before the
+slow vehicle, which cannot fly there and back in the horizon (12 s here, 10 s when the
+failure was reported; the fast vehicle needs 11 s for the easy target). Before the
 fix, ``gcs plan --weighted`` wrote a plan with the fast vehicle 3.0 m outside
 the workspace and never home, the slow vehicle's positions disagreeing with
 its velocities (``dynamics:slow`` -0.14), and the easy target ``near`` undone.
@@ -46,7 +47,7 @@ UNSAT = """\
 name: unsat
 description: one far target only the slow vehicle may do, out of its reach in the horizon
 origin: {lat: 47.3977, lon: 8.5456, alt: 488.0}
-timing: {dt: 0.1, horizon: 10.0, inspect_time: 1.0}
+timing: {dt: 0.1, horizon: 12.0, inspect_time: 1.0}
 workspace: {min: [0, 0, 0], max: [20, 8, 4]}
 obstacles:
   - {name: pillar, min: [5.0, 2.5, 0.0], max: [6.0, 5.5, 3.0]}
@@ -206,13 +207,29 @@ def test_inadmissible_seed_is_replaced_by_hover_and_return() -> None:
     _assert_flyable(scenario, {k: v.trajectory for k, v in result.vehicles.items()})
 
 
-def test_seed_only_with_an_inadmissible_seed_writes_hover_and_return(tmp_path: Path) -> None:
+def test_seed_only_with_an_inadmissible_seed_writes_hover_and_return(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import planning.pipeline
+
+    real = planning.pipeline.seed_plan
+
+    def squeezed(scenario, assignment, **kw):  # type: ignore[no-untyped-def]
+        # Whatever the assignment does, hand the pipeline a seed over the limits (a route squeezed in time).
+        out = {}
+        for name, vp in real(scenario, assignment, **kw).items():
+            tr = vp.trajectory
+            out[name] = VehiclePlan(Trajectory(tr.t_s, tr.position_enu_m, 3.0 * tr.velocity_enu_mps,
+                                               9.0 * tr.acceleration_enu_mps2, tr.yaw_enu_rad), vp.tasks)
+        return out
+
+    monkeypatch.setattr(planning.pipeline, "seed_plan", squeezed)
     scen = tmp_path / "unsat.yaml"
     scen.write_text(UNSAT)
     out = tmp_path / "seed.plan.json"
     assert main(["plan", str(scen), "-o", str(out), "--seed-only", "-q"]) == 1
     doc = json.loads(out.read_text())
     assert doc["solver"]["source"] == "hover_and_return" and doc["solver"]["seed_admissible"] is False
+    assert "velocity:" in doc["solver"]["seed_check"]
     scenario = load_scenario(scen)
     _assert_flyable(scenario, read_plan(out).trajectories())
 
@@ -317,10 +334,31 @@ def test_stage_one_keeps_safety_hard_while_an_impossible_task_pulls_t_below_zero
     scen.write_text(UNSAT)
     scenario = load_scenario(scen)
     seed = seed_plan(scenario, assign_tasks(scenario, enforce_horizon=False), compress=True)
-    plans, report, bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, seed))
+    assert [w.task for w in seed["slow"].tasks] == ["target:far"]  # routed although impossible
+    geometry = {"fast": seed["fast"], "slow": hover_plan(scenario)["slow"]}
+    plans, report, bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, seed),
+                                                          geometry_seed=geometry)
     assert report.status == "Solve_Succeeded"
     assert report.objective < -5.0  # target:far holds t down
     safety = {k: v for k, v in evaluate(scenario, {k: v.trajectory for k, v in plans.items()}).requirements.items()
               if is_safety_requirement(k)}
     assert min(safety.values()) >= SAFETY_FLOOR_M - 1e-6, safety
     assert all(v >= SAFETY_FLOOR_M - 1e-6 for k, v in bounds.items() if is_safety_requirement(k)), bounds
+
+
+def test_a_routed_impossible_task_still_gives_a_flyable_plan_doing_the_rest(tmp_path: Path) -> None:
+    # The assignment of before issue 8 routed a task nobody can do in time and squeezed the
+    # seed into the horizon; the optimizer alone must still return a flyable plan.
+    scen = tmp_path / "unsat.yaml"
+    scen.write_text(UNSAT)
+    scenario = load_scenario(scen)
+    seed = seed_plan(scenario, assign_tasks(scenario, enforce_horizon=False), compress=True)
+    events: list[str] = []
+    result = optimize(scenario, seed, progress=lambda s, i: events.append(s) if "accepted" in i else None)
+    assert not result.seed_admissible
+    assert "optimize:give_up" in events
+    trajs = {k: v.trajectory for k, v in result.vehicles.items()}
+    _assert_flyable(scenario, trajs)
+    rob = evaluate(scenario, trajs)
+    assert set(rob.violated()) == {"target:far"}
+    assert rob.requirements["target:near"] > scenario.safety.robustness_margin
