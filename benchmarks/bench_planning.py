@@ -1,16 +1,15 @@
 """Planning benchmark: median stage times and robustness of the bundled scenarios,
 and how the plan time grows with vehicles, targets and horizon samples.
 
-Run: ``.venv/bin/python benchmarks/bench_planning.py [--runs 5] [--quick] [--assignment greedy|milp]``.
+Run: ``.venv/bin/python benchmarks/bench_planning.py [--runs 5] [--quick] [--assignment pipeline|greedy]``.
 
 The ``at_size`` section plans generated missions (``tests/mission_families.py``,
 family ``field_loose``) up to 6 vehicles x 20 tasks x 600 samples per vehicle,
-stage by stage (assignment, seed, optimizer build, solve, evaluate). Until
-the bounded-time assignment of the ``assign`` branch is merged, the MILP of
-``planning.milp`` does not return at these sizes, so ``--assignment greedy``
-(the default) replaces it by a cheapest-insertion heuristic on the MILP's own
-edge costs (:func:`greedy_assignment`); its time is reported as the
-assignment stage. ``ratio_to_baseline`` compares, in the same run, the
+stage by stage (assignment, seed, optimizer build, solve, evaluate), with
+the pipeline's own bounded-time assignment (``--assignment pipeline``, the
+default). ``--assignment greedy`` replaces it by a cheapest-insertion
+heuristic on the MILP's edge costs (:func:`greedy_assignment`), which is how
+the later stages were measured before that assignment was merged. ``ratio_to_baseline`` compares, in the same run, the
 epigraph stage against IPOPT's default barrier oracle (the optimizer before
 this change).
 Writes ``benchmarks/results/planning.json``. Stage times come from the plan's
@@ -176,7 +175,7 @@ def greedy_assignment(scenario: Scenario, **_: Any) -> Assignment:
                         best = (*key, i, veh, seq)
         if best is None:
             raise RuntimeError("greedy assignment: a task nobody may do")
-        _, _, i, veh, seq = best
+        _key, _gain, i, veh, seq = best
         routes[veh] = seq
         todo.remove(i)
     visits = {veh: model.place(scenario.vehicle(veh), [inst.visits[i] for i in seq]) for veh, seq in routes.items()}
@@ -214,7 +213,7 @@ def at_size(runs: int, quick: bool) -> dict[str, Any]:
         out["scaling"][name] = rows
     if not quick:
         sc = generate_mission("field_loose", *big[:2], 1, samples_per_vehicle=big[2]).scenario
-        seed = stretch_seed(sc, seed_plan(sc, greedy_assignment(sc)))
+        seed = stretch_seed(sc, seed_plan(sc, planning.pipeline.assign_tasks(sc)))
         new: list[dict[str, Any]] = []
         old: list[dict[str, Any]] = []
         for _ in range(runs):
@@ -238,7 +237,7 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="fewer runs and sizes (a smoke run)")
     ap.add_argument("-o", "--output", default=str(ROOT / "benchmarks" / "results" / "planning.json"))
-    ap.add_argument("--assignment", choices=("greedy", "milp"), default="greedy",
+    ap.add_argument("--assignment", choices=("pipeline", "greedy"), default="pipeline",
                     help="assignment of the at-size missions (greedy: stand-in, see the module docstring)")
     ap.add_argument("--only-at-size", action="store_true", help="only the at-size section")
     args = ap.parse_args()

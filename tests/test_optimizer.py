@@ -206,7 +206,7 @@ def test_plan_mission_two_drones_meets_the_margin_with_consistent_report() -> No
     assert plan.solver["iterations"] > 0
     # Progress names the stages in order, with IPOPT iterations in between.
     order = [s for i, s in enumerate(events) if i == 0 or events[i - 1] != s]
-    assert order == ["milp", "seed", "optimize:seed", "optimize:epigraph", "optimize:refine", "evaluate", "done"]
+    assert order == ["assign", "seed", "optimize:seed", "optimize:epigraph", "optimize:refine", "evaluate", "done"]
     # The plan's robustness is the independent evaluation of its trajectories.
     again = evaluate(scn, plan.trajectories())
     assert plan.robustness.exact == pytest.approx(again.exact, abs=1e-12)
@@ -231,14 +231,19 @@ def test_plan_mission_seed_only_skips_the_optimizer() -> None:
 def test_plan_mission_out_of_reach_task_gives_a_flagged_plan() -> None:
     scn = small_scenario(horizon_s=10.0, far_target=True)
     plan = plan_mission(scn)
-    assert plan.solver["seed"] == "compressed"
+    # The assignment drops the tasks that cannot be done in time (named, with the reason) and routes
+    # the rest; exactly the dropped tasks are violated.
+    dropped = {d["task"] for d in plan.solver["dropped_tasks"]}
+    assert "target:T2" in dropped
     assert plan.robustness.exact < 0
     assert plan.solver["meets_margin"] is False
-    assert "target:T2" in plan.robustness.violated()
-    for veh in scn.vehicles:
-        tr = plan.vehicles[veh.name].trajectory
-        assert np.all(np.abs(tr.velocity_enu_mps) <= np.asarray(veh.max_velocity_mps) + 1e-6)
-        assert np.all(np.abs(tr.acceleration_enu_mps2) <= np.asarray(veh.max_acceleration_mps2) + 1e-6)
+    # (a dropped blade node ``blade:b1`` covers its sides' requirements ``blade:b1_front``, ...)
+    violated = set(plan.robustness.violated())
+    assert violated and all(any(v == d or v.startswith(f"{d}_") for d in dropped) for v in violated), (violated, dropped)
+    from planning.plan_checks import plan_admissibility
+
+    adm = plan_admissibility(scn, plan)
+    assert adm.ok, adm.describe()
 
 
 def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypatch: pytest.MonkeyPatch) -> None:
