@@ -354,7 +354,9 @@ def test_a_routed_impossible_task_still_gives_a_flyable_plan_doing_the_rest(tmp_
     scenario = load_scenario(scen)
     seed = seed_plan(scenario, assign_tasks(scenario, enforce_horizon=False), compress=True)
     events: list[str] = []
-    result = optimize(scenario, seed, progress=lambda s, i: events.append(s) if "accepted" in i else None)
+    # An unlimited time budget: the give-up re-solve must run whatever the machine's load.
+    result = optimize(scenario, seed, time_budget_s=1e9,
+                      progress=lambda s, i: events.append(s) if "accepted" in i else None)
     assert not result.seed_admissible
     assert "optimize:give_up" in events
     trajs = {k: v.trajectory for k, v in result.vehicles.items()}
