@@ -341,7 +341,50 @@ def check_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> SeedCheck
         problems.insert(0, adm.describe())
     if not problems:
         return SeedCheck(True, "admissible", dict(seed), "seed")
+    partial = _partial_seed(scenario, seed)
+    if partial is not None:
+        plans, hovering = partial
+        return SeedCheck(False, "; ".join(problems) + f"; hovering at home: {', '.join(hovering)}", plans,
+                         "partial_seed")
     return SeedCheck(False, "; ".join(problems), hover_plan(scenario), "hover_and_return")
+
+
+def _partial_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]
+                  ) -> tuple[dict[str, VehiclePlan], tuple[str, ...]] | None:
+    """The seed for the vehicles whose own seed is admissible and in no conflict, hovering at home for the rest.
+
+    A vehicle hovers when its seed alone breaks a limit, the dynamics or a safety
+    requirement, or starts or ends wrong; then, while the fleet breaks separation,
+    every vehicle of a pair too close hovers as well (a hovering vehicle is at its home, so
+    a route passing over that home makes the passer hover too). Returns the plans and
+    the hovering vehicles, or None when no vehicle keeps its seed.
+    """
+    hover = hover_plan(scenario)
+    hovering: set[str] = set()
+    for veh in scenario.vehicles:
+        tr = seed[veh.name].trajectory
+        # Its own requirements, with everybody else at home (separation is judged below).
+        own_fail = admissibility(scenario, {v: tr if v == veh.name else hover[v].trajectory
+                                            for v in scenario.vehicle_names}).failures()
+        at_home = np.max(np.abs(tr.position_enu_m[0] - np.asarray(veh.home_enu_m))) <= 1e-9
+        rest = max(np.max(np.abs(tr.velocity_enu_mps[0])), np.max(np.abs(tr.velocity_enu_mps[-1]))) <= 1e-9
+        if any(k != "separation" for k in own_fail) or not (at_home and rest):
+            hovering.add(veh.name)
+    gap = scenario.safety.min_separation_m
+    for _ in range(len(scenario.vehicles)):
+        plans = {v: hover[v] if v in hovering else seed[v] for v in scenario.vehicle_names}
+        dist = separation_distances({k: v.trajectory.position_enu_m for k, v in plans.items()},
+                                    scenario.vehicle_names)
+        close = {v for pair, d in dist.items() if d.min() < gap for v in pair} - hovering
+        if not close:
+            break
+        hovering |= close
+    if len(hovering) == len(scenario.vehicles):
+        return None
+    plans = {v: hover[v] if v in hovering else seed[v] for v in scenario.vehicle_names}
+    if not admissibility(scenario, {k: v.trajectory for k, v in plans.items()}).ok:
+        return None
+    return plans, tuple(v for v in scenario.vehicle_names if v in hovering)
 
 
 #: Plan score: (-number of violated requirements, exact robustness [m]).
@@ -388,7 +431,8 @@ def stage_verdict(scenario: Scenario, plans: Mapping[str, VehiclePlan], status: 
     return True, "accepted"
 
 
-def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[str, VehiclePlan]:
+def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
+                 reserve_s: float = HOME_RESERVE_S) -> dict[str, VehiclePlan]:
     """The seed slowed down in time so that each vehicle's tour uses the whole horizon.
 
     A seed that finishes early (its slack spent hovering at home) fixes task
@@ -398,7 +442,7 @@ def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[st
     resampled at ``t / s``, velocities divided by ``s``, accelerations by
     ``s^2``, so the limits still hold) moves every window later by the same
     factor and leaves time to fly into the middle of each task. The vehicle
-    is kept to arrive home :data:`HOME_RESERVE_S` before the end.
+    is kept to arrive home ``reserve_s`` [s] (default :data:`HOME_RESERVE_S`) before the end.
     """
     horizon = scenario.timing.horizon_s
     out: dict[str, VehiclePlan] = {}
@@ -410,7 +454,7 @@ def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[st
         stays = np.flip(np.cumprod(np.flip(at_home)).astype(bool))
         k_home = int(np.argmax(stays)) if np.any(stays) else tr.t_s.size - 1
         t_home = float(tr.t_s[k_home])
-        factor = (horizon - HOME_RESERVE_S) / t_home if t_home > 0 else 1.0
+        factor = (horizon - reserve_s) / t_home if t_home > 0 else 1.0
         if factor <= 1.0 + 1e-6:
             out[veh.name] = vp
             continue
@@ -424,6 +468,29 @@ def stretch_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[st
                         for w in vp.tasks)
         out[veh.name] = VehiclePlan(Trajectory(tr.t_s, pos, vel, acc, tr.yaw_enu_rad), windows)
     return out
+
+
+def _separated_start(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> dict[str, VehiclePlan]:
+    """Stage 1's start: the stretched seed (:func:`stretch_seed`) unless stretching brings two vehicles
+    closer than the separation distance where the seed keeps them apart; then the seed itself.
+
+    Stretching moves each vehicle by its own factor in time, so it can undo the waits that
+    :func:`planning.seed.separate_seed` put in; stage 1 fixes the task windows and cannot
+    resolve such a crossing itself.
+    """
+    stretched = stretch_seed(scenario, seed)
+    if len(scenario.vehicles) < 2:
+        return stretched
+    gap = scenario.safety.min_separation_m
+
+    def closest(plans: Mapping[str, VehiclePlan]) -> float:
+        dist = separation_distances({k: v.trajectory.position_enu_m for k, v in plans.items()},
+                                    scenario.vehicle_names)
+        return float(min(d.min() for d in dist.values()))
+
+    if closest(stretched) < gap <= closest(seed):
+        return dict(seed)
+    return stretched
 
 
 def _widened(windows: tuple[TaskWindow, ...], shift_s: float, horizon_s: float) -> tuple[TaskWindow, ...]:
@@ -768,7 +835,8 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
             plans, best, source = r_plans, score, name
         return better
 
-    e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, seed),
+    start = _separated_start(scenario, seed)
+    e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, start,
                                                                 options=options, progress=progress, timer=timer)
     if consider("epigraph", e_plans, e_report, strict=False):
         final_status, final_objective, bound, bounds = e_report.status, e_report.objective, e_report.objective, e_bounds
@@ -784,7 +852,7 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
             geometry = {v: seed[v] if not trajectory_limit_margins(scenario, {v: seed[v].trajectory}).violated()
                         else hover[v] for v in scenario.vehicle_names}
             e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(
-                scenario, stretch_seed(scenario, seed), options=opts_left,
+                scenario, start, options=opts_left,
                 progress=_renamed(progress, "safe_geometry"), geometry_seed=geometry, timer=timer)
             if consider("safe_geometry", e_plans, e_report, strict=False):
                 final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,
@@ -806,7 +874,7 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         given_up |= failing
         kept = {k: VehiclePlan(v.trajectory, tuple(w for w in v.tasks if w.task not in given_up))
                 for k, v in seed.items()}
-        e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, kept),
+        e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, _separated_start(scenario, kept),
                                                                     options=opts_left,
                                                                     progress=_renamed(progress, "give_up"),
                                                                     geometry_seed=geometry,

@@ -18,7 +18,7 @@ from planning.mission import evaluate
 from planning.optimizer import ProgressFn, check_seed, optimize
 from planning.plan import Plan
 from planning.scenario import Scenario
-from planning.seed import seed_plan
+from planning.seed import SEPARATION_HOLDS, seed_plan, separate_seed
 
 
 def _emit(progress: ProgressFn | None, stage: str, info: dict[str, Any]) -> None:
@@ -86,8 +86,23 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
     except InfeasibleError:
         seed = seed_plan(scenario, assignment, compress=True)
         compressed = True
+    # Separation-aware seed: vehicles wait where two seed routes meet at the same time; the
+    # waits are paid from a hold at home kept free at the end (a growing share of the horizon).
+    sep = separate_seed(scenario, seed)
+    if sep.unresolved and not compressed:
+        for share in SEPARATION_HOLDS:
+            again = separate_seed(scenario, seed_plan(scenario, assignment,
+                                                      home_hold_s=share * scenario.timing.horizon_s))
+            if len(again.unresolved) < len(sep.unresolved):
+                sep = again
+            if not sep.unresolved:
+                break
+    seed = sep.plans
+    solver["seed_waits"] = [{"vehicle": v, "t_s": t, "wait_s": d} for v, t, d in sep.waits]
+    solver["seed_conflicts"] = [{"pair": [a, b], "t_s": t, "margin_m": m} for a, b, t, m in sep.unresolved]
     stages["seed_s"] = timer() - t0
     solver["seed"] = "compressed" if compressed else "fits"
+    _emit(progress, "seed", {"waits": len(sep.waits), "conflicts": len(sep.unresolved)})
     _emit(progress, "seed", {"done": True, "elapsed_s": stages["seed_s"]})
 
     if seed_only:

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -221,3 +221,163 @@ def _compressed(plan: VehiclePlan, horizon_s: float) -> VehiclePlan:
     )
     windows = tuple(TaskWindow(w.task, w.vehicle, w.start_s / r, w.end_s / r) for w in plan.tasks)
     return VehiclePlan(traj, windows)
+
+
+@dataclass(frozen=True)
+class Separation:
+    """The outcome of :func:`separate_seed`.
+
+    Attributes:
+        plans: the seed with the waits inserted (the input where nothing was needed).
+        waits: per inserted wait ``(vehicle, t_s, duration_s)``: the vehicle holds at
+            rest at mission time ``t_s`` [s] for ``duration_s`` [s] more.
+        unresolved: pairs still closer than the separation distance plus the buffer,
+            ``(vehicle_a, vehicle_b, t_s, margin_m)`` at the earliest such sample
+            (margin = distance - Gamma_dis [m], negative when violated).
+    """
+
+    plans: dict[str, VehiclePlan]
+    waits: tuple[tuple[str, float, float], ...]
+    unresolved: tuple[tuple[str, str, float, float], ...]
+
+
+#: Shares of the horizon kept as a hold at home, tried in turn, when the seed's own end hold
+#: cannot pay for the waits that separate it (see :func:`separate_seed`).
+SEPARATION_HOLDS = (0.1, 0.2, 0.35)
+
+#: Waits tried before the earliest conflict, per vehicle of the pair: the latest rest points.
+_REST_POINTS_TRIED = 4
+
+
+def _home_tail(plan: VehiclePlan) -> int:
+    """How many samples before the last one repeat it exactly at rest (they may be dropped)."""
+    tr = plan.trajectory
+    last_p, n = tr.position_enu_m[-1], tr.position_enu_m.shape[0]
+    same = ((np.max(np.abs(tr.position_enu_m - last_p), axis=1) <= 1e-9)
+            & (np.max(np.abs(tr.velocity_enu_mps), axis=1) <= 1e-9)
+            & (np.max(np.abs(tr.acceleration_enu_mps2), axis=1) <= 1e-9))
+    same[-1] = True  # its acceleration is never applied
+    k = n - 1
+    while k > 0 and same[k - 1]:
+        k -= 1
+    return n - 1 - k
+
+
+def _rest_points(plan: VehiclePlan, before: int) -> list[int]:
+    """The last sample of each run of samples at rest that ends at or before ``before``, latest first."""
+    v = np.max(np.abs(plan.trajectory.velocity_enu_mps[: before + 1]), axis=1) <= 1e-9
+    ends = [k for k in range(v.size) if v[k] and (k + 1 >= v.size or not v[k + 1])]
+    return sorted(ends, reverse=True)
+
+
+def _waited_positions(pos: np.ndarray, k: int, d: int) -> np.ndarray:
+    return np.concatenate([pos[:k], np.repeat(pos[k:k + 1], d, axis=0), pos[k:pos.shape[0] - d]])
+
+
+def insert_wait(plan: VehiclePlan, k: int, d: int) -> VehiclePlan:
+    """``plan`` holding at rest ``d`` more samples at sample ``k`` (where it is at rest).
+
+    The ``d`` samples are taken from the hold at the end (see :func:`_home_tail`), so the
+    plan still ends where it did, at rest. The inserted samples repeat sample ``k`` with
+    zero velocity and acceleration, so the discrete double-integrator dynamics and every
+    limit hold exactly as before; windows starting at or after ``k`` move ``d`` samples
+    later, a window around ``k`` ends ``d`` samples later (the vehicle waits inside it).
+
+    Raises:
+        ValueError: the vehicle is not at rest at ``k`` or the end hold is shorter than ``d``.
+    """
+    tr = plan.trajectory
+    if d <= 0:
+        return plan
+    if np.max(np.abs(tr.velocity_enu_mps[k])) > 1e-9:
+        raise ValueError(f"insert_wait: not at rest at sample {k}")
+    if d > _home_tail(plan):
+        raise ValueError(f"insert_wait: {d} samples wanted, the end hold has {_home_tail(plan)}")
+    n = tr.t_s.shape[0]
+    hold = np.zeros((d, 3))
+
+    def shifted(a: np.ndarray, fill: np.ndarray) -> np.ndarray:
+        return np.concatenate([a[:k], fill, a[k:n - d]])
+
+    dt = tr.dt_s
+    traj = Trajectory(tr.t_s, _waited_positions(tr.position_enu_m, k, d), shifted(tr.velocity_enu_mps, hold),
+                      shifted(tr.acceleration_enu_mps2, hold), shifted(tr.yaw_enu_rad, np.full(d, tr.yaw_enu_rad[k])))
+    t_k = float(tr.t_s[k])
+    windows = []
+    for w in plan.tasks:
+        if w.start_s >= t_k - 1e-9:
+            windows.append(TaskWindow(w.task, w.vehicle, round(w.start_s + d * dt, 9), round(w.end_s + d * dt, 9)))
+        elif w.end_s > t_k + 1e-9:
+            windows.append(TaskWindow(w.task, w.vehicle, w.start_s, round(w.end_s + d * dt, 9)))
+        else:
+            windows.append(w)
+    return VehiclePlan(traj, tuple(windows))
+
+
+def _conflicts(pos: dict[str, np.ndarray], names: Sequence[str], limit_m: float) -> np.ndarray:
+    """Per sample, how many pairs are closer than ``limit_m`` [m]."""
+    n = next(iter(pos.values())).shape[0]
+    count = np.zeros(n, dtype=int)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            count += np.linalg.norm(pos[a] - pos[b], axis=1) < limit_m
+    return count
+
+
+def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m: float = 0.3,
+                  max_waits: int = 50) -> Separation:
+    """Make the seed separation-feasible by letting vehicles wait (greedy, earliest conflict first).
+
+    Where two seed trajectories come closer than Gamma_dis + ``buffer_m`` [m] at the same
+    sample, one of the two vehicles waits at rest at one of its latest rest points before
+    that sample (at home before departing, or after a task's hover) for the fewest samples
+    that clear every conflict up to that sample without making the total number of
+    conflicting samples grow; of both vehicles and their rest points the shortest wait is
+    taken. Waits are paid from the hold at home at the end, so the horizon bounds them.
+    The windows move with the vehicle. At most ``max_waits`` waits are inserted; the pairs
+    left in conflict are named in ``unresolved``.
+    """
+    names = list(scenario.vehicle_names)
+    limit = scenario.safety.min_separation_m + buffer_m
+    plans = dict(seed)
+    waits: list[tuple[str, float, float]] = []
+    dt = scenario.timing.dt_s
+    if len(names) < 2:
+        return Separation(plans, (), ())
+    for _ in range(max_waits):
+        pos = {v: plans[v].trajectory.position_enu_m for v in names}
+        count = _conflicts(pos, names, limit)
+        hit = np.nonzero(count)[0]
+        if hit.size == 0:
+            break
+        k_c = int(hit[0])
+        total = int(count.sum())
+        pair = next((a, b) for i, a in enumerate(names) for b in names[i + 1:]
+                    if np.linalg.norm(pos[a][k_c] - pos[b][k_c]) < limit)
+        best: tuple[int, str, int] | None = None
+        for v in pair:
+            tail = _home_tail(plans[v])
+            others = [o for o in names if o != v]
+            for k in _rest_points(plans[v], k_c)[:_REST_POINTS_TRIED]:
+                top = min(tail, best[0] - 1 if best else tail)
+                for d in range(1, top + 1):
+                    cand = dict(pos)
+                    cand[v] = _waited_positions(pos[v], k, d)
+                    c = _conflicts(cand, names, limit) if len(others) else count
+                    if not np.any(c[:k_c + 1]) and int(c.sum()) < total:
+                        best = (d, v, k)
+                        break
+        if best is None:
+            break
+        d, v, k = best
+        plans[v] = insert_wait(plans[v], k, d)
+        waits.append((v, float(k * dt), float(d * dt)))
+    pos = {v: plans[v].trajectory.position_enu_m for v in names}
+    unresolved = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            dist = np.linalg.norm(pos[a] - pos[b], axis=1)
+            ks = np.nonzero(dist < limit)[0]
+            if ks.size:
+                unresolved.append((a, b, float(ks[0] * dt), float(dist.min() - scenario.safety.min_separation_m)))
+    return Separation(plans, tuple(waits), tuple(unresolved))
