@@ -271,6 +271,8 @@ def _rest_points(plan: VehiclePlan, before: int) -> list[int]:
 
 
 def _waited_positions(pos: np.ndarray, k: int, d: int) -> np.ndarray:
+    if k + d >= pos.shape[0]:
+        return pos  # inside the end hold: waiting there is the hold itself
     return np.concatenate([pos[:k], np.repeat(pos[k:k + 1], d, axis=0), pos[k:pos.shape[0] - d]])
 
 
@@ -294,6 +296,8 @@ def insert_wait(plan: VehiclePlan, k: int, d: int) -> VehiclePlan:
     if d > _home_tail(plan):
         raise ValueError(f"insert_wait: {d} samples wanted, the end hold has {_home_tail(plan)}")
     n = tr.t_s.shape[0]
+    if k + d >= n:
+        return plan  # inside the end hold: waiting there is the hold itself
     hold = np.zeros((d, 3))
 
     def shifted(a: np.ndarray, fill: np.ndarray) -> np.ndarray:

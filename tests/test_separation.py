@@ -113,13 +113,12 @@ def test_partial_fallback_hovers_only_the_conflicting_vehicles() -> None:
     assert "target:A" not in rob.violated()  # a still does its task
 
 
-def test_conflicting_seed_alone_falls_back_to_the_seed_of_no_vehicle_in_conflict() -> None:
+def test_both_vehicles_of_a_conflict_hover() -> None:
     scenario, assignment = _cross()
     seed = seed_plan(scenario, assignment)
     assert _closest(seed, scenario.vehicle_names) < scenario.safety.min_separation_m
     checked = check_seed(scenario, seed)
-    # Both are in the one conflict: hovering one alone would still leave the other's route
-    # over nobody's home, but the rule hovers every vehicle of a pair too close.
+    # Both are in the one conflict: every vehicle of a pair too close hovers, and then none is left.
     assert checked.fallback_name == "hover_and_return"
     assert "separation" in checked.reason
 
@@ -132,13 +131,17 @@ def test_insert_wait_keeps_dynamics_limits_and_end(k_hint: int, d: int, name: st
     vp = seed[name]
     rest = np.nonzero(np.max(np.abs(vp.trajectory.velocity_enu_mps), axis=1) <= 1e-9)[0]
     k = int(rest[k_hint % rest.size])
-    if k >= vp.trajectory.t_s.size - 1 - d:
+    p = vp.trajectory.position_enu_m
+    still = np.max(np.abs(p - p[-1]), axis=1) <= 1e-9
+    tail = int(np.argmin(still[::-1][1:])) if not still.all() else still.size - 1  # samples before the last
+    if d > tail:
         with pytest.raises(ValueError, match="end hold"):
             insert_wait(vp, k, d)
         return
     out = insert_wait(vp, k, d)
     tr, orig = out.trajectory, vp.trajectory
-    adm = admissibility(scenario, {name: tr})
+    others = {o: hover_plan(scenario)[o].trajectory for o in scenario.vehicle_names if o != name}
+    adm = admissibility(scenario, {name: tr, **others})
     assert adm.ok, adm.describe()
     assert adm.limits.vehicles[name].position_velocity_mps <= DYNAMICS_TOLERANCE_MPS
     np.testing.assert_array_equal(tr.position_enu_m[-1], orig.position_enu_m[-1])
@@ -148,8 +151,7 @@ def test_insert_wait_keeps_dynamics_limits_and_end(k_hint: int, d: int, name: st
     for w_new, w_old in zip(out.tasks, vp.tasks, strict=True):
         if w_old.start_s >= k * dt - 1e-9:
             assert w_new.start_s == pytest.approx(w_old.start_s + d * dt)
-    rob = evaluate(scenario, {name: tr, **{o: hover_plan(scenario)[o].trajectory for o in scenario.vehicle_names
-                                          if o != name}})
+    rob = evaluate(scenario, {name: tr, **others})
     assert f"target:{'A' if name == 'a' else 'B'}" not in rob.violated()
 
 
