@@ -357,7 +357,7 @@ def _partial_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]
     requirement, or starts or ends wrong; then, while the fleet breaks separation,
     every vehicle of a pair too close hovers as well (a hovering vehicle is at its home, so
     a route passing over that home makes the passer hover too). Returns the plans and
-    the hovering vehicles, or None when no vehicle keeps its seed.
+    the hovering vehicles, or None when no vehicle that keeps its seed does a task.
     """
     hover = hover_plan(scenario)
     hovering: set[str] = set()
@@ -379,8 +379,8 @@ def _partial_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]
         if not close:
             break
         hovering |= close
-    if len(hovering) == len(scenario.vehicles):
-        return None
+    if not any(seed[v].tasks for v in scenario.vehicle_names if v not in hovering):
+        return None  # nobody left who does a task: that is the hover-and-return plan
     plans = {v: hover[v] if v in hovering else seed[v] for v in scenario.vehicle_names}
     if not admissibility(scenario, {k: v.trajectory for k, v in plans.items()}).ok:
         return None

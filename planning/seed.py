@@ -335,8 +335,8 @@ def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m:
     Where two seed trajectories come closer than Gamma_dis + ``buffer_m`` [m] at the same
     sample, one of the two vehicles waits at rest at one of its latest rest points before
     that sample (at home before departing, or after a task's hover) for the fewest samples
-    that clear every conflict up to that sample without making the total number of
-    conflicting samples grow; of both vehicles and their rest points the shortest wait is
+    that clear every conflict up to the end of that meeting while the total number of
+    conflicting samples falls; of both vehicles and their rest points the shortest wait is
     taken. Waits are paid from the hold at home at the end, so the horizon bounds them.
     The windows move with the vehicle. At most ``max_waits`` waits are inserted; the pairs
     left in conflict are named in ``unresolved``.
@@ -358,17 +358,22 @@ def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m:
         total = int(count.sum())
         pair = next((a, b) for i, a in enumerate(names) for b in names[i + 1:]
                     if np.linalg.norm(pos[a][k_c] - pos[b][k_c]) < limit)
+        a_, b_ = pair
+        ab = np.linalg.norm(pos[a_] - pos[b_], axis=1) < limit
+        k_end = k_c + int(np.argmin(ab[k_c:])) - 1 if not ab[k_c:].all() else ab.size - 1
         best: tuple[int, str, int] | None = None
         for v in pair:
             tail = _home_tail(plans[v])
             others = [o for o in names if o != v]
+            without = count - sum((np.linalg.norm(pos[v] - pos[o], axis=1) < limit).astype(int) for o in others)
             for k in _rest_points(plans[v], k_c)[:_REST_POINTS_TRIED]:
                 top = min(tail, best[0] - 1 if best else tail)
                 for d in range(1, top + 1):
-                    cand = dict(pos)
-                    cand[v] = _waited_positions(pos[v], k, d)
-                    c = _conflicts(cand, names, limit) if len(others) else count
-                    if not np.any(c[:k_c + 1]) and int(c.sum()) < total:
+                    moved = _waited_positions(pos[v], k, d)
+                    c = without + sum((np.linalg.norm(moved - pos[o], axis=1) < limit).astype(int)
+                                      for o in others)
+                    # This meeting cleared (and nothing before it), fewer conflicting samples overall.
+                    if not np.any(c[:k_end + 1]) and int(c.sum()) < total:
                         best = (d, v, k)
                         break
         if best is None:
