@@ -41,6 +41,7 @@ import math
 import os
 import queue
 import select
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -68,6 +69,7 @@ MAV_STATE_ACTIVE = 4
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
+MAV_PARAM_TYPE_REAL32 = 9
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
@@ -145,6 +147,8 @@ class CommandResult:
         progress: last IN_PROGRESS percentage reported, if any.
         result_param2: the ack's result_param2 (autopilot-specific detail).
         vehicle: the link's name, for messages.
+        texts: STATUSTEXTs the vehicle sent while the command was pending
+            (and shortly after a refusal): the autopilot's own reason.
     """
 
     command: int
@@ -154,6 +158,17 @@ class CommandResult:
     progress: int | None = None
     result_param2: int = 0
     vehicle: str = ""
+    texts: tuple[str, ...] = ()
+
+    @property
+    def reason(self) -> str:
+        """The autopilot's own words for the outcome (its STATUSTEXTs joined), or ''."""
+        return "; ".join(dict.fromkeys(self.texts))
+
+    def describe(self) -> str:
+        """``status after N attempt(s)`` plus the autopilot's STATUSTEXT when it sent one."""
+        why = f': "{self.reason}"' if self.texts else ""
+        return f"{self.status.name.lower()} after {self.attempts} attempt(s){why}"
 
     @property
     def ok(self) -> bool:
@@ -171,9 +186,10 @@ class CommandError(LinkError):
     """A command was not accepted; ``result`` says how."""
 
     def __init__(self, result: CommandResult) -> None:
+        why = f' ("{result.reason}")' if result.texts else ""
         super().__init__(
             f"{result.vehicle}: command {result.command} {result.status.name} "
-            f"after {result.attempts} attempt(s), {result.elapsed_s:.2f} s"
+            f"after {result.attempts} attempt(s), {result.elapsed_s:.2f} s{why}"
         )
         self.result = result
 
@@ -574,12 +590,24 @@ class VehicleLink:
                     if in_progress_until is None:
                         in_progress_until = self._clock.now() + pol.in_progress_timeout_s
                     continue
-                return CommandResult(
+                res = CommandResult(
                     command, status, attempts, self._clock.now() - start, progress, int(ack.result_param2), self.name
                 )
+                return self._with_texts(res, start)
         finally:
             with self._pending_lock:
                 self._pending.pop(command, None)
+
+    def _with_texts(self, res: CommandResult, since_s: float, wait_s: float = 0.3) -> CommandResult:
+        """Attach the STATUSTEXTs that came with a refusal (they may trail the ACK by a few ms)."""
+        if res.ok:
+            return res
+        deadline = self._clock.now() + wait_s
+        texts = self.telemetry().texts_since(since_s)
+        while not texts and self._clock.now() < deadline and not self._closed:
+            time.sleep(0.01)
+            texts = self.telemetry().texts_since(since_s)
+        return dataclasses.replace(res, texts=tuple(texts)) if texts else res
 
     def _wait_ack(self, pending: _Pending, until_s: float) -> Any:
         # Poll in short real-time slices: the deadline is on the injected clock.
@@ -699,6 +727,43 @@ class VehicleLink:
         else:
             interval_us = 0.0
         return self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (float(message_id), interval_us))
+
+    def read_param(self, name: str, timeout_s: float = 3.0, attempts: int = 3) -> float | None:
+        """PARAM_REQUEST_READ ``name`` -> its value (float), or None if the vehicle never answers.
+
+        A parameter the firmware does not have gets no PARAM_VALUE at all
+        (ArduPilot, PX4), so None also means "no such parameter". PX4 sends
+        integer parameters byte-wise (the int32's bits in the float field),
+        ArduPilot as a C cast: both are decoded to the number.
+        """
+        bytewise = self._known_autopilot() is Autopilot.PX4
+        if self._target_system is None:
+            raise LinkError(f"{self.name}: no target system yet (call wait_heartbeat first)")
+        got: queue.SimpleQueue[float] = queue.SimpleQueue()
+
+        def on_msg(msg: Any) -> None:
+            if msg.get_type() == "PARAM_VALUE":
+                pid = msg.param_id.decode("ascii", "replace") if isinstance(msg.param_id, bytes) else str(msg.param_id)
+                if pid.rstrip("\x00") == name:
+                    value = float(msg.param_value)
+                    if bytewise and int(msg.param_type) != MAV_PARAM_TYPE_REAL32:
+                        value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+                    got.put(value)
+
+        self.add_listener(on_msg)
+        try:
+            for _ in range(attempts):
+                self.send_message(self._mod.MAVLink_param_request_read_message(
+                    self._target_system, self.target_component, name.encode("ascii"), -1))
+                deadline = self._clock.now() + timeout_s / attempts
+                while self._clock.now() < deadline:
+                    try:
+                        return got.get(timeout=0.02)
+                    except queue.Empty:
+                        pass
+            return None
+        finally:
+            self.remove_listener(on_msg)
 
     def request_message(self, message_id: int) -> CommandResult:
         """MAV_CMD_REQUEST_MESSAGE: ask for one message now (e.g. HOME_POSITION 242)."""

@@ -52,6 +52,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from types import MappingProxyType
@@ -74,9 +75,9 @@ from planning.routing import (
     solve_ortools,
 )
 from planning.routing_exact import EXACT_MAX_NODES, solve_exact
-from planning.routing_search import construct, search
+from planning.routing_search import search
 from planning.scenario import AssignmentSolver, Scenario
-from planning.visits import BladeNodes, FlightModel, Visit, can_do
+from planning.visits import BladeNodes, FlightModel, Vec3, Visit, can_do
 
 _TOL = 1e-6
 
@@ -92,6 +93,8 @@ class RoutingSolution:
         solve_time_s: the solver's time, summed over iterations [s] (see :func:`_solver_time`).
         iterations: number of MILP solves (1 = no subtour appeared).
         reconnected: whether leftover subtours were spliced in afterwards.
+        proven: whether HiGHS proved the last solve optimal (within ``mip_rel_gap``), i.e. it
+            did not stop at the time limit.
     """
 
     routes: Mapping[str, tuple[int, ...]]
@@ -100,6 +103,7 @@ class RoutingSolution:
     solve_time_s: float
     iterations: int
     reconnected: bool
+    proven: bool = True
 
 
 def solve_routing(
@@ -131,7 +135,8 @@ def solve_routing(
         total_time_weight: weight of the total time next to the makespan (BALANCED).
         max_iterations: MILP solves before falling back to reconnection.
         mip_rel_gap: HiGHS's relative optimality gap of each solve.
-        time_limit_s: HiGHS's time limit for each solve [s] (None: none). A
+        time_limit_s: HiGHS's time limit over all solves (subtour rounds) [s]
+            (None: none); when it runs out, subtours left are reconnected. A
             solve stopped by it without a solution raises InfeasibleError
             saying so (SciPy's HiGHS interface takes no starting incumbent).
 
@@ -226,7 +231,16 @@ def solve_routing(
             rhs = np.concatenate(ub_rhs + ([np.asarray(cut_rhs)] if cut_rows else []))
             cons.append(sp.vstack(blocks).tocsr() @ z <= rhs)
         prob = cp.Problem(cp.Minimize(goal), cons)
-        prob.solve(**_solver_args(mip_rel_gap, time_limit_s))
+        with warnings.catch_warnings():
+            # A solve stopped by the time limit comes back "inaccurate" with its incumbent: expected here.
+            warnings.simplefilter("ignore", UserWarning)
+            left = None if time_limit_s is None else max(0.05, time_limit_s - solve_time)
+            try:
+                prob.solve(**_solver_args(mip_rel_gap, left))
+            except cp.SolverError:
+                # SciPy reports "time limit, no solution" as a failure; cvxpy raises for it.
+                raise InfeasibleError(f"task assignment: the MILP found no assignment within its time limit "
+                                      f"of {time_limit_s} s") from None
         solve_time += _solver_time(prob)
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
             limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
@@ -239,7 +253,8 @@ def solve_routing(
             )
         chosen = np.nonzero(z.value > 0.5)[0]
         routes, cycles = _decompose(vehicles, a_d[chosen], a_i[chosen], a_j[chosen])
-        if not any(cycles.values()) or iterations >= max_iterations:
+        out_of_time = time_limit_s is not None and solve_time >= time_limit_s
+        if not any(cycles.values()) or iterations >= max_iterations or out_of_time:
             break
         for subs in cycles.values():
             for cyc in subs:
@@ -274,6 +289,7 @@ def solve_routing(
         solve_time_s=solve_time,
         iterations=iterations,
         reconnected=reconnected,
+        proven=prob.status == cp.OPTIMAL,
     )
 
 
@@ -411,8 +427,8 @@ class Assignment:
         lower_bound_s: a valid lower bound on ``objective`` for the tasks done [s]
             (see :func:`planning.routing.lower_bound`; equal to it when proven optimal).
         optimal: whether ``objective`` is proven optimal (for the tasks done, on the edge estimates).
-        solver: who found the routes: "ortools", "exact", "milp" (or "milp+ortools" when the MILP
-            gave no answer in time and the routing incumbent was kept).
+        solver: who found the routes: "exact", "routing" (the search), "ortools", "milp" (or
+            "milp+routing" when the MILP had nothing better in time and the search's answer was kept).
         time_limit_s: the time limit the solver ran under [s].
         dropped: tasks left out, each with the reason in numbers (empty: every task is done).
     """
@@ -485,6 +501,10 @@ def routing_instance(
         able = [can_do(v, veh) for v in visits]
         do = [model.estimate_visit_steps(v, veh) if ok else 0 for v, ok in zip(visits, able, strict=True)]
         home = veh.home_enu_m
+        # Only the pairs this vehicle may fly (both ends allowed, not two variants of one node),
+        # timed all at once; the path geometry is shared with the other vehicles (router cache).
+        cells: list[tuple[int, int]] = []
+        links: list[tuple[Vec3, Vec3]] = []
         for a in range(n + 1):
             if a > 0 and not able[a - 1]:
                 continue
@@ -495,7 +515,13 @@ def routing_instance(
                 if a > 0 and b > 0 and visit_node[a - 1] == visit_node[b - 1]:
                     continue
                 dst = home if b == 0 else model.entry(visits[b - 1])
-                c[a, b] = (model.link_steps(src, dst, veh) + (do[b - 1] if b > 0 else 0)) * dt
+                cells.append((a, b))
+                links.append(model.link(src, dst, veh))
+        if cells:
+            steps = model.flight_steps_many(links, veh)
+            rows, cols = np.asarray(cells).T
+            do_b = np.asarray([0, *do], dtype=float)[cols]
+            c[rows, cols] = (steps + do_b) * dt
         costs[veh.name] = c
     return RoutingInstance(visits, node_names, visit_node, MappingProxyType(costs))
 
@@ -508,8 +534,8 @@ MAX_PLACEMENT_ROUNDS = 6
 Assigner = AssignmentSolver
 
 
-#: Share of the time limit given to OR-Tools before the ruin-and-recreate search takes over.
-ORTOOLS_SHARE = 0.3
+#: With the MILP assigner: share of the time limit for the search's incumbent (the MILP gets the rest).
+MILP_INCUMBENT_SHARE = 0.2
 
 #: Default assignment time limit: this many seconds per node and vehicle ...
 DEFAULT_TIME_PER_NODE_VEHICLE_S = 0.008
@@ -540,25 +566,20 @@ def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, ti
         exact = solve_exact(problem, nodes)
         if not exact.dropped_nodes:
             return replace(exact, solve_time_s=clock() - t0)
-    # OR-Tools (cheapest insertion + guided local search) for a share of the budget, then the
-    # ruin-and-recreate search from the regret construction, or from OR-Tools' answer when that does
-    # more tasks; the better answer is kept (see docs/milp_seed.md for the measured choice).
-    first = solve_ortools(problem, nodes, time_limit_s=ORTOOLS_SHARE * time_limit_s, progress=progress,
-                          bound_s=bound)
-    heur = first
-    if not first.optimal:
-        left = max(0.0, time_limit_s - (clock() - t0))
-        built = construct(problem, nodes)
-        start = first.routes if len(first.dropped_nodes) < len(built.dropped_nodes) else built.routes
-        found = search(problem, nodes, time_limit_s=left, clock=clock, bound_s=bound, start=start,
-                       progress=progress)
-        if (len(found.dropped_nodes), found.objective) < (len(first.dropped_nodes), first.objective):
-            heur = found
+    if assigner is Assigner.ORTOOLS:
+        heur = solve_ortools(problem, nodes, time_limit_s=time_limit_s, progress=progress, bound_s=bound)
+    else:
+        # The regret construction + ruin-and-recreate search: what won on the benchmark families
+        # (docs/milp_seed.md); for the MILP, its answer is the incumbent to beat.
+        share = 1.0 if assigner is Assigner.ROUTING else MILP_INCUMBENT_SHARE
+        heur = search(problem, nodes, time_limit_s=share * max(0.0, time_limit_s - (clock() - t0)), clock=clock,
+                      bound_s=bound, progress=progress)
     if heur.dropped_nodes:
         done = sorted(set(nodes) - set(heur.dropped_nodes))
         heur = replace(heur, lower_bound=min(heur.objective, lower_bound(problem, done)))
-    if assigner is Assigner.ROUTING or heur.dropped_nodes:
-        return replace(heur, solver="routing" if heur is not first else "ortools", solve_time_s=clock() - t0)
+    if assigner is not Assigner.MILP or heur.dropped_nodes:
+        return replace(heur, solver=heur.solver if assigner is not Assigner.ROUTING else "routing",
+                       solve_time_s=clock() - t0)
     left = max(0.05, time_limit_s - (clock() - t0))
     sub = _restrict(problem, nodes)
     try:
@@ -567,14 +588,14 @@ def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, ti
                             total_time_weight=problem.total_time_weight, max_iterations=max_iterations,
                             time_limit_s=left)
     except InfeasibleError:
-        return replace(heur, solver="milp+ortools", solve_time_s=clock() - t0)
+        return replace(heur, solver="milp+routing", solve_time_s=clock() - t0)
     visits = sub.visits
     routes = {d: tuple(visits[k] for k in r) for d, r in sol.routes.items()}
     costs = {d: problem.route_cost(d, r) for d, r in routes.items()}
     value = problem.value(costs)
     if value > heur.objective + 1e-9:
-        return replace(heur, solver="milp+ortools", solve_time_s=clock() - t0)
-    proven = sol.solve_time_s < 0.9 * left and not sol.reconnected
+        return replace(heur, solver="milp+routing", solve_time_s=clock() - t0)
+    proven = sol.proven and not sol.reconnected
     return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value,
                        value if proven else min(bound, value), (), proven, "milp", clock() - t0,
                        "optimal" if proven else "time_limit")
@@ -634,8 +655,11 @@ def assign_tasks(
             a row), PER_SIDE (each side its own node), or None (default): the
             paper's PER_BLADE, falling back to PER_SIDE when that drops a task.
         enforce_horizon: bound every route by T_N (default).
-        assigner: ROUTING (default: OR-Tools; the exact DP for at most
-            :data:`planning.routing_exact.EXACT_MAX_NODES` nodes) or MILP (the paper's).
+        assigner: ROUTING (default: the ruin-and-recreate search of
+            :mod:`planning.routing_search`; the exact DP for at most
+            :data:`planning.routing_exact.EXACT_MAX_NODES` nodes), ORTOOLS (OR-Tools' routing
+            library with guided local search) or MILP (the paper's, with the search's answer
+            kept when the MILP has nothing better in time).
         time_limit_s: the solver's time limit per solve [s]; default
             :func:`default_time_limit_s`.
         progress: called with ``{"solver", "incumbent_s", "bound_s", "gap", "tasks_routed"}``

@@ -370,7 +370,7 @@ def solve_ortools(
             done = sum(1 for idx in by_node.values() if any(routing.NextVar(i).Value() != i for i in idx))
             inc = obj_units / _SCALE * _UNIT_S - penalty * (len(by_node) - done) / _SCALE * _UNIT_S
             progress({"solver": "ortools", "incumbent_s": round(inc, 3), "bound_s": round(bound_s, 3),
-                      "tasks_routed": done, "gap": _gap(inc, bound_s)})
+                      "nodes_routed": done, "gap": _gap(inc, bound_s)})
         if bound_s is not None and obj_units <= math.ceil(bound_s / _UNIT_S * _SCALE * (1 + 1e-9)):
             routing.solver().FinishCurrentSearch()
 
@@ -388,7 +388,7 @@ def solve_ortools(
     done_nodes = {int(node_arr[v]) for r in routes.values() for v in r}
     dropped = tuple(g for g in nodes if g not in done_nodes)
     bound = bound_s if not dropped else lower_bound(problem, sorted(done_nodes))
-    optimal = value <= bound + 1e-6 * max(1.0, value)
+    optimal = not dropped and value <= bound + 1e-6 * max(1.0, value)
     return RouteResult(
         routes=MappingProxyType({d: tuple(r) for d, r in routes.items()}),
         route_costs=MappingProxyType(costs),

@@ -30,8 +30,11 @@ from types import MappingProxyType
 import numpy as np
 
 from planning.routing import Objective, RouteResult, RoutingProblem, RoutingProgress
+from planning.routing_exact import solve_exact
 
 _EPS = 1e-9
+#: Share of the time limit for ruin and recreate; the rest goes to the exact pairwise polish.
+SEARCH_SHARE = 0.85
 
 
 @dataclass
@@ -121,11 +124,25 @@ class _Model:
                 state.undone.add(self.node_of[v])
                 return
 
-    def recreate(self, state: _State, order: Sequence[int], rng: np.random.Generator | None, regret: bool) -> None:
-        """Insert the nodes of ``order`` (regret-2 when ``regret``, else greedily in that order)."""
+    def recreate(self, state: _State, order: Sequence[int], rng: np.random.Generator | None, regret: bool,
+                 time_left: Callable[[], float] | None = None) -> int:
+        """Insert the nodes of ``order`` (regret-2 when ``regret``, else greedily in that order).
+
+        Regret-2 scores every node left at each step (quadratic in the nodes);
+        once ``time_left()`` is not positive the rest goes in greedily in
+        ``order`` (linear), so a construction always ends.
+
+        Returns:
+            how many nodes were placed by regret before the time ran out
+            (all of them when it did not).
+        """
         left = [g for g in order if g in state.undone]
+        by_regret = 0
         while left:
+            if regret and time_left is not None and time_left() <= 0:
+                regret = False  # out of time: the cheaper greedy construction for the rest
             if regret:
+                by_regret += 1
                 scored = []
                 for g in left:
                     ins = self.best_insertions(state, g)
@@ -134,7 +151,7 @@ class _Model:
                     second = ins[1][0] if len(ins) > 1 else math.inf
                     scored.append((-(second - ins[0][0]), ins[0][0], g, ins[0]))
                 if not scored:
-                    return
+                    return by_regret
                 scored.sort(key=lambda t: (t[0], t[1], t[2]))
                 _, _, g, choice = scored[0]
                 self.insert(state, g, choice)
@@ -147,12 +164,19 @@ class _Model:
                     if rng is not None and len(ins) > 1 and rng.uniform() < 0.1:
                         k = 1  # a little noise: sometimes the second best vehicle
                     self.insert(state, g, ins[k])
+        return by_regret
 
-    def two_opt(self, state: _State) -> None:
-        """Improve every route by 2-opt and or-opt (move one visit) until no move helps."""
+    def two_opt(self, state: _State, time_left: Callable[[], float] | None = None) -> bool:
+        """Improve every route by 2-opt and or-opt (move one visit) until no move helps or time is out.
+
+        Returns:
+            whether it ran to the end (False: stopped by ``time_left()``, routes still valid).
+        """
         for d, r in enumerate(state.routes):
             improved = True
             while improved and len(r) >= 2:
+                if time_left is not None and time_left() <= 0:
+                    return False
                 improved = False
                 best = state.costs[d]
                 for i in range(len(r)):
@@ -174,6 +198,7 @@ class _Model:
                             best = cost
                             improved = True
                 state.costs[d] = best
+        return True
 
 
 def _copy(state: _State) -> _State:
@@ -234,12 +259,23 @@ def search(
             state.costs[d] = m.route_cost(d, state.routes[d])
             for v in state.routes[d]:
                 state.undone.discard(m.node_of[v])
-    m.recreate(state, sorted(state.undone), None, regret=True)
-    m.two_opt(state)
+    # The construction shares the time limit (regret-2, then greedy when out of time).
+    def construction_left() -> float:
+        return SEARCH_SHARE * time_limit_s - (clock() - t0)
+
+    n_undone = len(state.undone)
+    by_regret = m.recreate(state, sorted(state.undone), None, regret=True, time_left=construction_left)
+    polished = m.two_opt(state, time_left=construction_left)
+    construction = ("regret-2" if by_regret >= n_undone else
+                    f"regret-2 for {by_regret} of {n_undone} nodes, then greedy (time limit)")
+    if not polished:
+        construction += "; 2-opt cut short (time limit)"
     rng = np.random.default_rng(seed)
 
-    def key(s: _State) -> tuple[int, float]:
-        return (len(s.undone), m.value(s.costs))
+    def key(s: _State) -> tuple[int, float, tuple[float, ...]]:
+        # Most nodes, then the objective, then (ties, e.g. two routes at the makespan) the routes
+        # longest first: moving work off one of two longest routes is progress, not a plateau.
+        return (len(s.undone), round(m.value(s.costs), 9), tuple(sorted((round(c, 9) for c in s.costs), reverse=True)))
 
     best = _copy(state)
     best_key = key(best)
@@ -247,28 +283,33 @@ def search(
 
     def report() -> None:
         if progress is not None:
-            progress({"solver": "search", "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
-                      "tasks_routed": len(m.nodes) - best_key[0],
+            progress({"solver": "search", "construction": construction, "iterations": it,
+                      "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
+                      "nodes_routed": len(m.nodes) - best_key[0],
                       "gap": round(max(0.0, 1 - bound_s / best_key[1]), 4) if best_key[1] > 0 else 0.0})
 
+    it = 0
     report()
     proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
     temp0 = 0.01 * max(best_key[1], 1e-3)
-    it = 0
     n = len(m.nodes)
     while not proven and n > 0:
         if max_iterations is not None and it >= max_iterations:
             break
         elapsed = clock() - t0
-        if elapsed >= time_limit_s:
+        if elapsed >= SEARCH_SHARE * time_limit_s:
             break
         it += 1
         cand = _copy(cur)
         done = [v for r in cand.routes for v in r]
-        k = int(rng.integers(1, max(2, min(6, n // 3 + 1)) + 1))
+        # Mostly small ruins; now and then a large one to leave a deep local optimum.
+        k_max = max(2, min(6, n // 3 + 1)) if rng.uniform() < 0.8 else min(n, max(3, min(10, n // 2)))
+        k = int(rng.integers(1, k_max + 1))
         mode = rng.uniform()
         if done:
-            if mode < 0.4:
+            if mode < 0.05:
+                removed = list(done)  # a restart: everything is reinserted in a random order
+            elif mode < 0.4:
                 removed = list(rng.choice(done, size=min(k, len(done)), replace=False))
             elif mode < 0.7:
                 d = int(np.argmax(cand.costs))
@@ -283,10 +324,10 @@ def search(
                 m.remove(cand, int(v))
         order = sorted(cand.undone)
         rng.shuffle(order)
-        m.recreate(cand, order, rng, regret=rng.uniform() < 0.3)
-        m.two_opt(cand)
+        m.recreate(cand, order, rng, regret=rng.uniform() < 0.3, time_left=construction_left)
+        m.two_opt(cand, time_left=construction_left)
         ck = key(cand)
-        temp = temp0 * max(0.0, 1 - elapsed / time_limit_s)
+        temp = temp0 * max(0.0, 1 - elapsed / (SEARCH_SHARE * time_limit_s))
         if ck < cur_key or (ck[0] == cur_key[0] and temp > 0
                             and rng.uniform() < math.exp(-(ck[1] - cur_key[1]) / temp)):
             cur, cur_key = cand, ck
@@ -294,6 +335,50 @@ def search(
             best, best_key = _copy(cand), ck
             report()
             proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
+    if not proven:
+        _polish_pairs(m, best, lambda: time_limit_s - (clock() - t0))
+        proven = not best.undone and m.value(best.costs) <= bound_s + 1e-6 * max(1.0, bound_s)
     status = "optimal" if proven else "time_limit"
     return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
                    status=status)
+
+
+#: Pairs of routes with at most this many nodes together are re-split exactly in the polish.
+PAIR_MAX_NODES = 8
+
+
+def _polish_pairs(m: _Model, state: _State, time_left: Callable[[], float]) -> None:
+    """Re-split the longest route with each other route exactly (:mod:`planning.routing_exact`), while it helps.
+
+    A large-neighbourhood move aimed at the makespan: the nodes of two routes are
+    redistributed between the two vehicles and both routes re-ordered optimally
+    (for the pair's own balanced objective); the change is kept when the whole
+    fleet's objective drops. Runs until no pair improves or the time is up.
+    """
+    improved = True
+    while improved and time_left() > 0:
+        improved = False
+        top = int(np.argmax(state.costs))
+        for e in sorted(range(len(m.names)), key=lambda k: -state.costs[k]):
+            if e == top or time_left() <= 0:
+                continue
+            pair = (top, e)
+            nodes = sorted({m.node_of[v] for d in pair for v in state.routes[d]})
+            if not nodes or len(nodes) > PAIR_MAX_NODES:
+                continue
+            names = [m.names[d] for d in pair]
+            sub = RoutingProblem({n: m.problem.costs[n] for n in names}, m.problem.visit_node,
+                                 m.problem.node_names, {n: m.problem.limits_s[n] for n in names},
+                                 m.problem.objective, m.w)
+            ex = solve_exact(sub, nodes)
+            if ex.dropped_nodes:
+                continue
+            costs = list(state.costs)
+            for d, n in zip(pair, names, strict=True):
+                costs[d] = m.route_cost(d, ex.routes[n])
+            if m.value(costs) < m.value(state.costs) - 1e-9:
+                for d, n in zip(pair, names, strict=True):
+                    state.routes[d] = list(ex.routes[n])
+                state.costs = costs
+                improved = True
+                break
