@@ -78,6 +78,9 @@ def test_upload_and_start_against_simulator(tmp_path: Path, autopilot: Autopilot
         "upload", s_path, p_path, "--connect", f"uav1=udpin:127.0.0.1:{base}",
         "--connect", f"uav2=udpin:127.0.0.1:{base + 1}", "--start"])), daemon=True)
     try:
+        # `gcs upload --start` does not wait for the estimate (the simulator, like a real
+        # vehicle, refuses GUIDED/AUTO before its EKF start-up is over): start after it.
+        time.sleep(fleet.ekf_startup_s + 0.2)
         cli.start()
         missions = fleet_missions(sc, inspection_plan(sc))
         deadline = time.monotonic() + 20.0

@@ -28,6 +28,17 @@ from planning.trajectory import wrap_angle
 GRAVITY_MPS2 = 9.80665
 _MAX_SUBSTEP_S = 0.01
 
+MAX_SPEED_MPS = 100.0
+"""Physical bound on each velocity component [m/s]: no multirotor goes faster, so
+an absurd impulse or gust saturates here instead of overflowing the telemetry."""
+
+MAX_EXTERNAL_ACC_MPS2 = 100.0
+"""Physical bound on each component of an external (gust) acceleration [m/s^2]."""
+
+STATIC_FRICTION_MPS2 = 0.6 * GRAVITY_MPS2
+"""Horizontal acceleration [m/s^2] that static friction (coefficient 0.6) holds on
+the ground: a parked vehicle does not slide in wind below about 20 m/s."""
+
 
 @dataclass(frozen=True)
 class Limits:
@@ -244,14 +255,25 @@ class PointMass:
         drag = self.airframe.drag_per_s
         wind = self.wind_ned_mps
         ext = self.external_acc_ned_mps2
-        falling = not armed and pos[2] < -1e-3
+        total = [0.0, 0.0, 0.0]
         for i in range(3):
             acc[i] += alpha * (a_cmd[i] - acc[i])
-            total = acc[i] - drag * (vel[i] - float(wind[i])) + float(ext[i])
-            if falling and i == 2:
-                total += GRAVITY_MPS2
-            vel[i] += total * h
-            pos[i] += vel[i] * h
+            ext_i = float(ext[i])
+            if not -MAX_EXTERNAL_ACC_MPS2 <= ext_i <= MAX_EXTERNAL_ACC_MPS2:
+                ext_i = math.copysign(MAX_EXTERNAL_ACC_MPS2, ext_i)
+            total[i] = acc[i] - drag * (vel[i] - float(wind[i])) + ext_i
+        if not armed and pos[2] < -1e-3:
+            total[2] += GRAVITY_MPS2  # a disarmed vehicle in the air falls
+        if pos[2] >= 0.0 and vel[2] >= 0.0 and vel[0] == 0.0 and vel[1] == 0.0 \
+                and total[0] * total[0] + total[1] * total[1] <= STATIC_FRICTION_MPS2 * STATIC_FRICTION_MPS2:
+            # Static friction: standing on the ground, a horizontal push below mu*g moves nothing.
+            total[0] = total[1] = 0.0
+        for i in range(3):
+            v = vel[i] + total[i] * h
+            if not -MAX_SPEED_MPS <= v <= MAX_SPEED_MPS:
+                v = math.copysign(MAX_SPEED_MPS, v)
+            vel[i] = v
+            pos[i] += v * h
         st.yaw_ned_rad = wrap_angle(st.yaw_ned_rad + st.yaw_rate_rps * h)
         if pos[2] >= 0.0:
             # Ground contact: no sinking, and friction holds the vehicle still.
