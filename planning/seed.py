@@ -338,8 +338,9 @@ def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m:
     that clear every conflict up to the end of that meeting while the total number of
     conflicting samples falls; of both vehicles and their rest points the shortest wait is
     taken. Waits are paid from the hold at home at the end, so the horizon bounds them.
-    The windows move with the vehicle. At most ``max_waits`` waits are inserted; the pairs
-    left in conflict are named in ``unresolved``.
+    The windows move with the vehicle. A meeting no wait clears is left (to stage 1) and
+    the pass goes on after it. At most ``max_waits`` meetings are handled; the pairs left
+    in conflict are named in ``unresolved``.
     """
     names = list(scenario.vehicle_names)
     limit = scenario.safety.min_separation_m + buffer_m
@@ -348,10 +349,11 @@ def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m:
     dt = scenario.timing.dt_s
     if len(names) < 2:
         return Separation(plans, (), ())
+    floor = 0  # meetings before this sample were found impossible to clear: left to stage 1
     for _ in range(max_waits):
         pos = {v: plans[v].trajectory.position_enu_m for v in names}
         count = _conflicts(pos, names, limit)
-        hit = np.nonzero(count)[0]
+        hit = np.nonzero(count[floor:])[0] + floor
         if hit.size == 0:
             break
         k_c = int(hit[0])
@@ -373,11 +375,12 @@ def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m:
                     c = without + sum((np.linalg.norm(moved - pos[o], axis=1) < limit).astype(int)
                                       for o in others)
                     # This meeting cleared (and nothing before it), fewer conflicting samples overall.
-                    if not np.any(c[:k_end + 1]) and int(c.sum()) < total:
+                    if not np.any(c[floor:k_end + 1]) and int(c.sum()) < total:
                         best = (d, v, k)
                         break
         if best is None:
-            break
+            floor = k_end + 1  # no wait clears this meeting: go on with the next one
+            continue
         d, v, k = best
         plans[v] = insert_wait(plans[v], k, d)
         waits.append((v, float(k * dt), float(d * dt)))
