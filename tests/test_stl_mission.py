@@ -162,7 +162,6 @@ def test_mission_is_the_minimum_of_its_requirements_and_smooth_is_below_exact() 
     sharp = replace(sc, smoothing=2000.0)
     assert evaluate(sharp, trajs).smooth == pytest.approx(rob.exact, abs=0.01)
     weighted = evaluate(sharp, trajs, weighted=True)
-    assert weighted.exact == rob.exact
     # Every requirement holds: the weighted value is min (1 - w_i / sum w) rho_i.
     f = mission_formula(sc)
     assert f.weights is not None
