@@ -10,9 +10,12 @@ bound of the exact robustness of formula (2):
 - obstacles: the exact robustness of "outside the box" is the max over its six
   faces of the signed face distances; we fix one face per sample (linear, and
   a lower bound of the max);
-- separation: ``|p_i - p_j| - Gamma_dis`` (the only nonlinear family besides the
-  blade band, and each row touches six variables, so the exact Hessian stays
-  block-sparse);
+- separation: ``n_k . (p_i - p_j) - Gamma_dis`` with ``n_k`` the unit vector
+  between the two seed positions at sample k: linear, and a lower bound of
+  ``|p_i - p_j| - Gamma_dis`` (Cauchy-Schwarz), so the bound stays certified
+  and the rows add nothing to the Hessian (at 6 vehicles, with the vehicles
+  waiting near their homes, exact ``|p_i - p_j|`` rows made every IPOPT
+  iteration six times dearer). The refine pass re-linearises at its start;
 - blade band: ``dist - (Gamma - eps)`` and ``(Gamma + eps) - dist`` with the
   distance to the blade segment, over the blade-side window only;
 - ``eventually``/``or`` are fixed to the seed's vehicle and visit window,
@@ -33,6 +36,7 @@ import casadi as ca
 import numpy as np
 
 from planning.plan import VehiclePlan
+from planning.plan_checks import trajectory_limit_margins
 from planning.scenario import Blade, Box, Scenario
 from planning.tasks import Task, TaskKind, TaskWindow, scenario_tasks
 from planning.transcription import FleetTranscription
@@ -143,7 +147,32 @@ def fix_task_windows(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> tup
     return tuple(out)
 
 
-def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> tuple[np.ndarray, np.ndarray]:
+def reach_radius(t_s: np.ndarray, horizon_s: float, max_velocity_mps: np.ndarray,
+                 max_acceleration_mps2: np.ndarray) -> np.ndarray:
+    """Per sample and axis, how far from home a vehicle can be [m] (N+1, 3).
+
+    Starting from home at rest at 0 and back at home at rest at ``horizon_s``,
+    the per-axis displacement at ``t`` is at most the distance covered
+    accelerating from rest at the limits for ``min(t, horizon_s - t)``. A
+    necessary condition only (used to exclude obstacle faces nobody can reach).
+    """
+    tau = np.minimum(t_s, horizon_s - t_s)[:, None]
+    v = np.asarray(max_velocity_mps, dtype=float)[None, :]
+    a = np.asarray(max_acceleration_mps2, dtype=float)[None, :]
+    t_sat = v / a
+    return np.where(tau <= t_sat, 0.5 * a * tau**2, v * tau - 0.5 * v * v / a)
+
+
+def reachable_faces(home_enu_m: np.ndarray, radius_m: np.ndarray, obstacle: Box) -> np.ndarray:
+    """(N+1, 6) whether the vehicle can be outside each face (lower x y z, upper x y z) at each sample."""
+    home = np.asarray(home_enu_m, dtype=float)[None, :]
+    lower = home - radius_m <= np.asarray(obstacle.lo)[None, :]
+    upper = home + radius_m >= np.asarray(obstacle.hi)[None, :]
+    return np.hstack([lower, upper])
+
+
+def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box,
+                       reachable: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per sample, the obstacle face to stay outside of: (axis (n,), sign (n,) +1 upper / -1 lower).
 
     Where the seed is outside, the face it is farthest outside of (a seed that
@@ -153,10 +182,19 @@ def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> t
     face for the whole run: the admissible face (with room between it and the
     workspace boundary) needing the least total push, so consecutive samples
     never have to jump between opposite faces.
+
+    ``reachable`` (n, 6) excludes the faces the vehicle cannot be outside of
+    at a sample (:func:`reachable_faces`): a seed that does not obey the limits
+    (a route squeezed into a horizon too short for it) may be far beyond a
+    face the vehicle cannot reach in time, and fixing that face would make
+    the stage infeasible. A sample where no face is reachable keeps all.
     """
     lo = np.asarray(obstacle.lo)
     hi = np.asarray(obstacle.hi)
     faces = np.hstack([lo - seed_pos, seed_pos - hi])  # (n, 6): faces 0-2 lower, 3-5 upper
+    if reachable is not None:
+        usable = reachable & np.any(reachable, axis=1, keepdims=True) | ~np.any(reachable, axis=1, keepdims=True)
+        faces = np.where(usable, faces, -np.inf)
     best = np.argmax(faces, axis=1)
     room = np.concatenate([lo - np.asarray(workspace.lo), np.asarray(workspace.hi) - hi])
     admissible = room > FACE_ROOM_M
@@ -171,9 +209,12 @@ def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box) -> t
         while k_end + 1 < n and close[k_end + 1]:
             k_end += 1
         push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
+        unreachable = np.isinf(push)
         push[~admissible] = np.inf
         if np.all(np.isinf(push)):
             push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
+        if np.all(np.isinf(push)):
+            push = np.where(unreachable, np.inf, 0.0)
         best[k:k_end + 1] = int(np.argmin(push))
         k = k_end + 1
     return best % 3, np.where(best >= 3, 1.0, -1.0)
@@ -199,12 +240,35 @@ class LinearRows:
 
 
 @dataclass(frozen=True, eq=False)
+class PairRows:
+    """Linearised separation margins ``normal . (x[index_a] - x[index_b]) + const`` [m] (one row per sample).
+
+    Attributes:
+        requirement: ``"separation"``.
+        index_a, index_b: (m, 3) position variable indices of the two vehicles.
+        normal: (m, 3) unit vectors from b to a at the linearisation point.
+        const: (m,) ``-Gamma_dis``.
+    """
+
+    requirement: str
+    index_a: np.ndarray
+    index_b: np.ndarray
+    normal: np.ndarray
+    const: np.ndarray
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        """The margins at decision vector ``x`` [m] (each a lower bound of the true separation margin)."""
+        return np.sum(self.normal * (x[self.index_a] - x[self.index_b]), axis=1) + self.const
+
+
+@dataclass(frozen=True, eq=False)
 class EpigraphMargins:
     """All margins and the choices they were fixed with.
 
     Attributes:
         linear: box and obstacle-face rows (single-variable, linear).
-        nonlinear: blade-band and separation rows (SX).
+        nonlinear: blade-band rows (SX).
+        pairs: linearised separation rows.
         tasks: the fixed task choices.
         separation_samples: per vehicle pair, the samples whose separation row
             is in ``nonlinear`` (the others are checked after the solve).
@@ -212,6 +276,7 @@ class EpigraphMargins:
 
     linear: tuple[LinearRows, ...]
     nonlinear: tuple[MarginRows, ...]
+    pairs: tuple[PairRows, ...]
     tasks: tuple[FixedChoice, ...]
     separation_samples: Mapping[tuple[str, str], np.ndarray]
 
@@ -237,8 +302,13 @@ def separation_distances(positions: Mapping[str, np.ndarray], names: tuple[str, 
 
 
 def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str, VehiclePlan],
-                  separation_samples: Mapping[tuple[str, str], np.ndarray] | None = None) -> EpigraphMargins:
+                  separation_samples: Mapping[tuple[str, str], np.ndarray] | None = None,
+                  geometry_seed: Mapping[str, VehiclePlan] | None = None) -> EpigraphMargins:
     """Margins of every requirement of formula (2) with the seed's choices fixed.
+
+    ``geometry_seed`` (default ``seed``) is where the obstacle faces and the
+    separation directions are taken from; the task windows always come from
+    ``seed``.
 
     ``separation_samples`` selects, per vehicle pair, the samples that get a
     separation row (default: all).
@@ -253,11 +323,16 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
 
     for vv in fleet.vehicles:
         linear.append(_box_linear(f"workspace:{vv.name}", vv.offset, all_k, scenario.workspace))
+    t_k = all_k * fleet.dt_s
     for vv in fleet.vehicles:
-        seed_p = seed[vv.name].trajectory.position_enu_m
+        seed_p = (geometry_seed or seed)[vv.name].trajectory.position_enu_m
+        veh = scenario.vehicle(vv.name)
+        radius = reach_radius(t_k, n * fleet.dt_s, np.asarray(veh.max_velocity_mps),
+                              np.asarray(veh.max_acceleration_mps2))
         idx, sign, const = [], [], []
         for obs in scenario.obstacles:
-            axis, sgn = fix_obstacle_faces(seed_p, obs, scenario.workspace)
+            reach = reachable_faces(np.asarray(veh.home_enu_m), radius, obs)
+            axis, sgn = fix_obstacle_faces(seed_p, obs, scenario.workspace, reach)
             # Signed distance outside the fixed face: sign * p[axis] - (hi or lo)[axis].
             idx.append(vv.offset + 3 * all_k + axis)
             sign.append(sgn)
@@ -267,18 +342,14 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
                                      np.concatenate(const)))
     names = tuple(vv.name for vv in fleet.vehicles)
     sep_k: dict[tuple[str, str], np.ndarray] = {}
-    if len(names) > 1:
-        rows = []
-        for i, a in enumerate(names):
-            for b in names[i + 1:]:
-                ks = all_k if separation_samples is None else np.asarray(separation_samples[(a, b)], dtype=int)
-                sep_k[(a, b)] = ks
-                if ks.size == 0:
-                    continue
-                diff = fleet.vehicle(a).pos[:, ks.tolist()] - fleet.vehicle(b).pos[:, ks.tolist()]
-                rows.append(ca.sqrt(ca.sum1(diff * diff) + _SQRT_EPS).T - scenario.safety.min_separation_m)
-        if rows:
-            nonlinear.append(MarginRows("separation", ca.vertcat(*rows)))
+    pairs: list[PairRows] = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ks = all_k if separation_samples is None else np.asarray(separation_samples[(a, b)], dtype=int)
+            sep_k[(a, b)] = ks
+            if ks.size == 0:
+                continue
+            pairs.append(_pair_rows(scenario, fleet, geometry_seed or seed, a, b, ks))
     for c in choices:
         task = tasks[c.task]
         vv = fleet.vehicle(c.vehicle)
@@ -290,7 +361,33 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
         # Formula (2)'s home requirement is hm at the final sample (see planning.mission).
         linear.append(_box_linear(f"home:{vv.name}", vv.offset, np.array([n]),
                                   scenario.vehicle(vv.name).home_region))
-    return EpigraphMargins(tuple(linear), tuple(nonlinear), choices, sep_k)
+    return EpigraphMargins(tuple(linear), tuple(nonlinear), tuple(pairs), choices, sep_k)
+
+
+def _pair_rows(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str, VehiclePlan], a: str, b: str,
+               ks: np.ndarray) -> PairRows:
+    """Separation rows of pair (a, b) at samples ``ks``, linearised at the seed positions.
+
+    Where the seed positions coincide (no direction), the direction between
+    the two homes is used (never zero: homes are apart). If either seed
+    breaks its vehicle's limits (a route squeezed into the horizon), its
+    positions are not a place the vehicles can be, and a direction taken from
+    them can be infeasible (the vehicles cannot swap sides in one step); then
+    the home direction is used at every sample, which the hover-and-return
+    plan satisfies.
+    """
+    realizable = not trajectory_limit_margins(scenario, {a: seed[a].trajectory, b: seed[b].trajectory}).violated()
+    diff = seed[a].trajectory.position_enu_m[ks] - seed[b].trajectory.position_enu_m[ks]
+    if not realizable:
+        diff = np.zeros_like(diff)
+    norm = np.linalg.norm(diff, axis=1)
+    homes = np.asarray(scenario.vehicle(a).home_enu_m, float) - np.asarray(scenario.vehicle(b).home_enu_m, float)
+    fallback = homes / max(float(np.linalg.norm(homes)), 1e-9)
+    normal = np.where(norm[:, None] > 1e-6, diff / np.maximum(norm, 1e-12)[:, None], fallback[None, :])
+    oa, ob = fleet.vehicle(a).offset, fleet.vehicle(b).offset
+    axes = np.arange(3)[None, :]
+    return PairRows("separation", oa + 3 * ks[:, None] + axes, ob + 3 * ks[:, None] + axes, normal,
+                    np.full(ks.size, -scenario.safety.min_separation_m))
 
 
 def robustness_cap(scenario: Scenario) -> float:

@@ -13,12 +13,12 @@ from collections.abc import Callable
 from typing import Any
 
 from planning.errors import InfeasibleError
-from planning.milp import assign_tasks
+from planning.milp import Assigner, assign_tasks
 from planning.mission import evaluate
-from planning.optimizer import ProgressFn, optimize
+from planning.optimizer import ProgressFn, check_seed, optimize
 from planning.plan import Plan
 from planning.scenario import Scenario
-from planning.seed import seed_plan
+from planning.seed import SEPARATION_HOLDS, seed_plan, separate_seed
 
 
 def _emit(progress: ProgressFn | None, stage: str, info: dict[str, Any]) -> None:
@@ -28,42 +28,56 @@ def _emit(progress: ProgressFn | None, stage: str, info: dict[str, Any]) -> None
 
 def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool = False,
                  full_smooth: bool = False, progress: ProgressFn | None = None,
-                 timer: Callable[[], float] = time.perf_counter) -> Plan:
+                 timer: Callable[[], float] = time.perf_counter, time_limit_s: float | None = None,
+                 assigner: Assigner | None = None) -> Plan:
     """Plan ``scenario``: assign tasks (MILP), seed, optimize, evaluate.
 
     Args:
         seed_only: skip the optimizer; the plan is the seed.
         weighted: add the wSTL-weighted smooth stage (section 4.4).
         full_smooth: add the unweighted full smooth stage.
-        progress: ``progress(stage, info)``; stages "milp", "seed",
+        progress: ``progress(stage, info)``; stages "assign", "seed",
             "optimize:epigraph", "optimize:smooth"/"optimize:weighted", "evaluate",
             "done". Optimizer stages report per IPOPT iteration
             ``{"iteration", "objective", "best"}``.
         timer: monotonic time source [s], used only for the reported timings.
+        time_limit_s: the assignment's time limit [s] (default: the scenario's
+            ``assignment.time_limit``, else :func:`planning.milp.default_time_limit_s`).
+        assigner: the assignment solver (default: the scenario's ``assignment.solver``).
 
-    When no assignment fits the horizon, the routes are planned without the
-    horizon bound and the seed is squeezed into it; the optimizer then
-    enforces the limits and the plan comes back with negative robustness on
-    the requirements it cannot meet (``solver["seed"] == "compressed"``),
-    instead of failing.
-
-    Raises:
-        InfeasibleError: a task no vehicle is allowed to do.
+    The assignment always answers: tasks that cannot be done in time (alone,
+    or together with the others) are dropped from the routes and listed in
+    ``solver["dropped_tasks"]`` with the reason in numbers; the routes of the
+    rest fit the horizon. Progress stage "assign" reports the incumbent, the
+    lower bound and the gap.
     """
     stages: dict[str, float] = {}
     solver: dict[str, Any] = {"stages": stages}
-    _emit(progress, "milp", {})
+    _emit(progress, "assign", {})
     t0 = timer()
     compressed = False
-    try:
-        assignment = assign_tasks(scenario)
-    except InfeasibleError:
-        assignment = assign_tasks(scenario, enforce_horizon=False)
-        compressed = True
+    limit = time_limit_s if time_limit_s is not None else scenario.assignment.time_limit_s
+    assignment = assign_tasks(scenario, assigner=assigner or scenario.assignment.solver, time_limit_s=limit,
+                              progress=lambda info: _emit(progress, "assign", info), clock=timer)
     stages["milp_s"] = timer() - t0
     solver["assignment"] = {v: list(seq) for v, seq in assignment.sequences.items()}
     solver["milp_objective_s"] = float(assignment.objective)
-    _emit(progress, "milp", {"done": True, "elapsed_s": stages["milp_s"], "objective": assignment.objective})
+    solver["assignment_search"] = {
+        "solver": assignment.solver,
+        "objective_s": float(assignment.objective),
+        "lower_bound_s": float(assignment.lower_bound_s),
+        "gap": float(assignment.gap),
+        "optimal": bool(assignment.optimal),
+        "time_limit_s": float(assignment.time_limit_s),
+        "solve_s": float(assignment.solve_time_s),
+        "makespan_s": float(assignment.makespan_s),
+    }
+    solver["dropped_tasks"] = [{"task": d.node, "reason": d.reason, "alone": d.alone} for d in assignment.dropped]
+    _emit(progress, "assign", {"done": True, "elapsed_s": stages["milp_s"], "solver": assignment.solver,
+                               "objective": assignment.objective, "bound": assignment.lower_bound_s,
+                               "gap": round(assignment.gap, 4), "dropped": len(assignment.dropped)})
+    for d in assignment.dropped:
+        _emit(progress, "assign", {"dropped": d.node, "reason": d.reason})
 
     _emit(progress, "seed", {})
     t0 = timer()
@@ -72,14 +86,35 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
     except InfeasibleError:
         seed = seed_plan(scenario, assignment, compress=True)
         compressed = True
+    # Separation-aware seed: vehicles wait where two seed routes meet at the same time; the
+    # waits are paid from a hold at home kept free at the end (a growing share of the horizon).
+    sep = separate_seed(scenario, seed)
+    if sep.unresolved and not compressed:
+        for share in SEPARATION_HOLDS:
+            again = separate_seed(scenario, seed_plan(scenario, assignment,
+                                                      home_hold_s=share * scenario.timing.horizon_s))
+            if len(again.unresolved) < len(sep.unresolved):
+                sep = again
+            if not sep.unresolved:
+                break
+    seed = sep.plans
+    solver["seed_waits"] = [{"vehicle": v, "t_s": t, "wait_s": d} for v, t, d in sep.waits]
+    solver["seed_conflicts"] = [{"pair": [a, b], "t_s": t, "margin_m": m} for a, b, t, m in sep.unresolved]
     stages["seed_s"] = timer() - t0
     solver["seed"] = "compressed" if compressed else "fits"
+    _emit(progress, "seed", {"waits": len(sep.waits), "conflicts": len(sep.unresolved)})
     _emit(progress, "seed", {"done": True, "elapsed_s": stages["seed_s"]})
 
     if seed_only:
-        vehicles = seed
+        checked = check_seed(scenario, seed)
+        _emit(progress, "seed", {"admissible": checked.admissible, "written": checked.fallback_name,
+                                 "reason": checked.reason})
+        vehicles = dict(checked.fallback)
         solver["status"] = "seed_only"
         solver["iterations"] = 0
+        solver["source"] = checked.fallback_name
+        solver["seed_admissible"] = checked.admissible
+        solver["seed_check"] = checked.reason
     else:
         result = optimize(scenario, seed, weighted=weighted, full_smooth=full_smooth, progress=progress,
                           timer=timer)
@@ -92,9 +127,14 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
         solver["status"] = result.status
         solver["optimizer"] = [
             {"stage": st.name, "build_s": st.build_s, "solve_s": st.solve_s, "iterations": st.iterations,
-             "status": st.status, "objective": _finite(st.objective), "accepted": st.accepted}
+             "status": st.status, "objective": _finite(st.objective), "accepted": st.accepted,
+             "verdict": st.note}
             for st in result.stages
         ]
+        solver["source"] = result.source
+        solver["skipped"] = list(result.skipped)
+        solver["seed_admissible"] = result.seed_admissible
+        solver["seed_check"] = result.seed_reason
         solver["robustness_bound"] = _finite(result.robustness_bound)
 
     _emit(progress, "evaluate", {})

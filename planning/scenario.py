@@ -221,6 +221,28 @@ class ReplanConfig:
     threshold_m: float
 
 
+class AssignmentSolver(enum.Enum):
+    """Which solver assigns and orders the tasks (:func:`planning.milp.assign_tasks`)."""
+
+    ROUTING = "routing"  # regret construction + ruin-and-recreate search (exact DP for small missions); default
+    ORTOOLS = "ortools"  # OR-Tools routing library with guided local search
+    MILP = "milp"  # the paper's MILP (4) in cvxpy/HiGHS, under the time limit
+
+
+@dataclass(frozen=True)
+class AssignmentConfig:
+    """Task assignment settings.
+
+    Attributes:
+        time_limit_s: the solver's time limit [s], or None for the size-based default
+            (:func:`planning.milp.default_time_limit_s`).
+        solver: which solver.
+    """
+
+    time_limit_s: float | None = None
+    solver: AssignmentSolver = AssignmentSolver.ROUTING
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One fleet mission, validated.
@@ -241,6 +263,7 @@ class Scenario:
     blades: tuple[Blade, ...] = ()
     origin: Origin | None = None
     description: str = ""
+    assignment: AssignmentConfig = field(default_factory=AssignmentConfig)
 
     def vehicle(self, name: str) -> Vehicle:
         """The vehicle called ``name`` (KeyError naming it otherwise)."""
