@@ -74,7 +74,7 @@ def _texts(f: Flown) -> list[str]:
 # ---------------------------------------------------------------------------- 1. landing confirmed
 def test_blackout_during_landing_is_retried_until_landed_and_disarmed(tmp_path: Path, two: Mission) -> None:
     # The case: uav2 silent from t=7.9 s for 6 s, i.e. across the LAND command.
-    f = fly(tmp_path, two, blackouts=[("uav2", 7.9, 6.0)], options=FlyOptions(land_timeout_s=20.0))
+    f = fly(tmp_path, two, blackouts=[("uav2", 7.9, 6.0)], options=FlyOptions(land_timeout_s=45.0))  # RTL first (GCS failsafe)
     assert f.armed_at_end == {"uav1": False, "uav2": False}, f.modes
     assert f.final_z["uav2"] < 0.1
     assert all(rep.confirmed for rep in f.outcome.landing.values()), [r.describe() for r in f.outcome.landing.values()]
