@@ -12,9 +12,11 @@ import pytest
 
 from gcs.cli import main
 from gcs.plan_file import write_json_atomic
-
-ROOT = Path(__file__).resolve().parents[1]
-SINGLE = ROOT / "scenarios" / "single_drone.yaml"
+from tests.cli_support import (  # single_plan: the fixture in tests/conftest.py
+    ROOT,
+    SINGLE,
+    one_error,
+)
 
 
 def _no_planning(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -82,17 +84,6 @@ def test_plan_refuses_a_directory_output_before_planning(
     assert list(tmp_path.iterdir()) == []  # no probe left behind
 
 
-@pytest.fixture(scope="module")
-def single_plan(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("plan") / "single.plan.json"
-    assert main(["plan", str(SINGLE), "-o", str(out), "-q"]) == 0
-    return out
-
-
-def _one_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    return err[0]
 
 
 def test_fly_fault_with_a_non_number_names_the_option(
@@ -100,9 +91,9 @@ def test_fly_fault_with_a_non_number_names_the_option(
 ) -> None:
     # Was "gcs fly: could not convert string to float: 'x'".
     assert main(["fly", str(SINGLE), str(single_plan), "--sim", "--gust", "uav1:x:3,0,0:1"]) == 2
-    assert "--gust" in _one_error(capsys)
+    assert "--gust" in one_error(capsys)
     assert main(["fly", str(SINGLE), str(single_plan), "--sim", "--wind", "1,a,0"]) == 2
-    assert "--wind" in _one_error(capsys)
+    assert "--wind" in one_error(capsys)
 
 
 def test_fly_unwritable_record_is_refused_without_traceback(
@@ -113,7 +104,7 @@ def test_fly_unwritable_record_is_refused_without_traceback(
     afile.write_text("x")
     rc = main(["fly", str(SINGLE), str(single_plan), "--sim", "--record", str(afile / "f.rrd")])
     assert rc == 2
-    line = _one_error(capsys)
+    line = one_error(capsys)
     assert "cannot write the flight log" in line and str(afile) in line
 
 
@@ -123,7 +114,7 @@ def test_fly_sim_with_connect_says_they_exclude_each_other(
     # Was "say where the vehicles are: --sim, or --connect ...", which is what the user did.
     rc = main(["fly", str(SINGLE), str(single_plan), "--sim", "--connect", "uav1=udpin:127.0.0.1:30999"])
     assert rc == 2
-    assert "cannot be combined" in _one_error(capsys)
+    assert "cannot be combined" in one_error(capsys)
 
 
 TWO = ROOT / "scenarios" / "two_drones.yaml"
@@ -136,7 +127,7 @@ def test_view_unwritable_output_is_one_line_not_a_traceback(
     afile = tmp_path / "afile"
     afile.write_text("x")
     assert main(["view", "--no-spawn", str(single_plan), "-o", str(tmp_path)]) == 2
-    assert "cannot write" in _one_error(capsys)
+    assert "cannot write" in one_error(capsys)
 
 
 def test_view_refuses_a_scenario_the_plan_does_not_belong_to(
@@ -144,7 +135,7 @@ def test_view_refuses_a_scenario_the_plan_does_not_belong_to(
 ) -> None:
     out = tmp_path / "v.rrd"
     assert main(["view", "--no-spawn", str(single_plan), "--scenario", str(TWO), "-o", str(out)]) == 2
-    assert "does not match" in _one_error(capsys)
+    assert "does not match" in one_error(capsys)
     assert not out.exists()
 
 
@@ -156,7 +147,7 @@ def test_mission_commands_refuse_a_plan_of_another_scenario(
     args = ["-o", str(tmp_path / "e")] if command == "export" else [
         "--connect", "uav1=udpin:127.0.0.1:30998", "--connect", "uav2=udpin:127.0.0.1:30999", "--timeout", "0.2"]
     assert main([command, str(TWO), str(single_plan), *args]) == 2
-    line = _one_error(capsys)
+    line = one_error(capsys)
     assert "does not match" in line and str(single_plan) in line
     assert not (tmp_path / "e").exists()
 
@@ -165,7 +156,7 @@ def test_export_without_origin_names_the_scenario_file(
     single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert main(["export", str(SINGLE), str(single_plan), "-o", str(tmp_path / "e")]) == 2
-    line = _one_error(capsys)
+    line = one_error(capsys)
     assert str(SINGLE) in line and "origin" in line
 
 
@@ -179,7 +170,7 @@ def test_report_refuses_another_scenario_and_keeps_the_verdict(
     verdict = tmp_path / "f.verdict.json"
     verdict.write_text('{"keep": true}')
     assert main(["report", str(log), "--scenario", str(SINGLE), "--plan", str(single_plan)]) == 2
-    line = _one_error(capsys)
+    line = one_error(capsys)
     assert "do not match this flight" in line and "uav2" in line
     assert verdict.read_text() == '{"keep": true}'
 
@@ -204,7 +195,7 @@ def test_plan_ctrl_c_swallowed_by_the_solver_still_aborts_without_writing(
     out = tmp_path / "p.json"
     out.write_text("old")
     assert main(["plan", str(SINGLE), "-q", "-o", str(out)]) == 130
-    assert "interrupted" in _one_error(capsys)
+    assert "interrupted" in one_error(capsys)
     assert out.read_text() == "old"
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
@@ -272,7 +263,7 @@ def test_upload_refuses_a_timeout_that_is_not_a_positive_number(
     # --timeout nan was accepted (and -1 waited no time at all).
     rc = main(["upload", str(TWO), str(single_plan), "--connect", "uav1=udpin:127.0.0.1:30997", "--timeout", value])
     assert rc == 2
-    assert "--timeout" in _one_error(capsys)
+    assert "--timeout" in one_error(capsys)
 
 
 def test_a_second_flight_of_a_plan_never_overwrites_the_first(tmp_path: Path) -> None:

@@ -22,23 +22,11 @@ from gcs.commands import fly
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim.fleet import SimFleet
 from mavlink_bridge.sim.vehicle import MAX_SPEED_MPS, Limits, PointMass
+from tests.cli_support import (  # single_plan: the fixture in tests/conftest.py
+    SINGLE,
+    one_error,
+)
 from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
-
-ROOT = Path(__file__).resolve().parents[1]
-SINGLE = ROOT / "scenarios" / "single_drone.yaml"
-
-
-@pytest.fixture(scope="module")
-def single_plan(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("plan") / "single.plan.json"
-    assert main(["plan", str(SINGLE), "-o", str(out), "-q"]) == 0
-    return out
-
-
-def _one_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    return err[0]
 
 
 @pytest.mark.parametrize(
@@ -63,7 +51,7 @@ def test_absurd_fault_options_are_refused_in_one_line(
     option: str, value: str, named: str, single_plan: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert main(["fly", str(SINGLE), str(single_plan), "--sim", option, value]) == 2
-    assert named in _one_error(capsys)
+    assert named in one_error(capsys)
 
 
 def test_wind_with_a_leading_minus_is_a_value_not_an_option(single_plan: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -74,7 +62,7 @@ def test_wind_with_a_leading_minus_is_a_value_not_an_option(single_plan: Path, c
         assert fly.parse_wind(args.wind)[0] < 0
     # End to end: the wind is accepted, so the one error left is the bad gust's.
     assert main(["fly", str(SINGLE), str(single_plan), "--sim", "--wind", "-2,0,0", "--gust", "uav1:1:1e9,0,0:0.5"]) == 2
-    assert "--gust" in _one_error(capsys)
+    assert "--gust" in one_error(capsys)
 
 
 def test_prepare_argv_leaves_other_arguments_alone() -> None:
