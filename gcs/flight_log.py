@@ -10,6 +10,14 @@ Line types (``"type"`` key), all positions in scenario ENU metres and times
 in mission seconds:
 
 - ``header``: scenario and plan paths, vehicle names, start wall time.
+- ``clock``: ``mission_t0_monotonic_s, mission_t0_utc, speed``: when mission
+  time 0 happened on the system-wide clocks (Linux ``CLOCK_MONOTONIC`` [s],
+  which every process of the machine shares, and UTC as ISO 8601 with
+  microseconds), and how many clock seconds pass per real second (1 unless a
+  simulated flight ran faster). Mission time ``t`` happened at monotonic
+  ``mission_t0_monotonic_s + t / speed``: the line that lets another
+  program's log (an autopilot's, a simulator's ground truth) be laid on
+  mission time without guessing an offset.
 - ``state``: ``vehicle, t, pos, vel, yaw, mode, armed`` (one telemetry sample);
   ``trusted: false, why`` when the plausibility gate rejected it (not used as truth).
 - ``landing``: ``vehicle, confirmed, pos, mode, armed, detail``: how its landing ended.
@@ -24,10 +32,12 @@ in mission seconds:
 
 from __future__ import annotations
 
+import datetime
 import json
 import logging
 import math
 import threading
+import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,6 +164,11 @@ class FlightLog:
         self._write({"type": "accuracy", "vehicle": vehicle, "horiz_m": round(float(horiz_m), 4),
                      "vert_m": round(float(vert_m), 4), "source": source})
 
+    def clock(self, mission_clock: MissionClock) -> None:
+        """When mission time 0 happened on the system-wide clocks (see :class:`MissionClock`)."""
+        self._write({"type": "clock", "mission_t0_monotonic_s": round(mission_clock.t0_monotonic_s, 6),
+                     "mission_t0_utc": mission_clock.t0_utc, "speed": mission_clock.speed})
+
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
         """An operator-visible event."""
         self._write({"type": "event", "t": round(float(t_s), 4), "level": level, "text": text})
@@ -165,6 +180,46 @@ class FlightLog:
             if self._fh is not None:
                 self._fh.close()
                 self._fh = None
+
+
+@dataclass(frozen=True)
+class MissionClock:
+    """Where mission time 0 lies on the system-wide clocks.
+
+    Attributes:
+        t0_monotonic_s: ``time.monotonic()`` [s] at mission time 0 (Linux
+            ``CLOCK_MONOTONIC``: the same clock in every process of the machine).
+        t0_utc: UTC at mission time 0, ISO 8601 with microseconds.
+        speed: mission seconds per real second (1 in real time).
+    """
+
+    t0_monotonic_s: float
+    t0_utc: str
+    speed: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.t0_monotonic_s) and math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"mission clock needs a finite t0 and a positive speed, got "
+                             f"t0 {self.t0_monotonic_s!r} s, speed {self.speed!r}")
+
+    @classmethod
+    def locate(cls, t0_clock_s: float, clock_now_s: float, speed: float = 1.0) -> MissionClock:
+        """Mission time 0 at ``t0_clock_s`` on an injected clock that reads ``clock_now_s`` now and runs
+        ``speed`` times real time, placed on the system clocks read now (the two reads microseconds apart)."""
+        if not speed > 0:
+            raise ValueError(f"mission clock speed must be positive, got {speed!r}")
+        mono, wall = time.monotonic(), time.time()
+        ahead_s = (t0_clock_s - clock_now_s) / speed  # real seconds from now to mission time 0
+        utc = datetime.datetime.fromtimestamp(wall + ahead_s, datetime.UTC).isoformat(timespec="microseconds")
+        return cls(mono + ahead_s, utc, speed)
+
+    def mission_time_s(self, monotonic_s: Any) -> Any:
+        """Mission time [s] of ``time.monotonic()`` readings [s] (a float or a numpy array)."""
+        return (monotonic_s - self.t0_monotonic_s) * self.speed
+
+    def monotonic_s(self, mission_t_s: Any) -> Any:
+        """``time.monotonic()`` [s] at mission time ``mission_t_s`` [s] (inverse of :meth:`mission_time_s`)."""
+        return self.t0_monotonic_s + mission_t_s / self.speed
 
 
 @dataclass(frozen=True)
@@ -187,6 +242,8 @@ class FlightData:
     landing_details: Mapping[str, str] = field(default_factory=dict)
     #: Per vehicle: 3-D 1-sigma position accuracy of its estimate [m] (root sum of squares).
     accuracy_m: Mapping[str, float] = field(default_factory=dict)
+    #: Where mission time 0 lies on the system-wide clocks (None in a log from before the line existed).
+    clock: MissionClock | None = None
 
 
 def read_flight_log(path: str | Path) -> FlightData:
@@ -203,6 +260,7 @@ def read_flight_log(path: str | Path) -> FlightData:
     untrusted: dict[str, int] = {}
     landings: dict[str, bool] = {}
     landing_details: dict[str, str] = {}
+    mission_clock: MissionClock | None = None
     with Path(path).open(encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, 1):
             try:
@@ -241,6 +299,9 @@ def read_flight_log(path: str | Path) -> FlightData:
                             f"{where}, mode {rec.get('mode') or '?'}, armed {rec.get('armed')}: {rec.get('detail', '')}")
                 elif kind == "accuracy":
                     accuracy[str(rec["vehicle"])] = math.hypot(float(rec["horiz_m"]), float(rec["vert_m"]))
+                elif kind == "clock":
+                    mission_clock = MissionClock(float(rec["mission_t0_monotonic_s"]), str(rec["mission_t0_utc"]),
+                                                 float(rec.get("speed", 1.0)))
                 elif kind == "end":
                     end_reason = str(rec.get("reason", ""))
             except (ValueError, KeyError, TypeError) as exc:
@@ -276,4 +337,5 @@ def read_flight_log(path: str | Path) -> FlightData:
         landings=landings,
         landing_details=landing_details,
         accuracy_m=accuracy,
+        clock=mission_clock,
     )

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import datetime
 import io
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gcs.console import ConsoleView, FleetStatus, VehicleStatus
-from gcs.flight_log import FlightLog, read_flight_log
+from gcs.flight_log import FlightLog, MissionClock, read_flight_log
 from gcs.postflight import FlightFiles, splice
 from gcs.recording import FlightRecorder, recorded_entities
 from planning.scenario import (
@@ -72,6 +74,36 @@ def test_flight_log_round_trip_survives_a_truncated_last_line(tmp_path: Path) ->
     lines = path.read_text().splitlines()
     for line in lines[:-1]:
         json.loads(line)
+
+
+def test_clock_line_places_mission_time_on_the_system_clocks(tmp_path: Path) -> None:
+    """Mission time 0 fixed 1.5 clock s ahead on a clock running 3x: 0.5 real s ahead of now."""
+    before_mono, before_wall = time.monotonic(), time.time()
+    mc = MissionClock.locate(t0_clock_s=11.5, clock_now_s=10.0, speed=3.0)
+    after_mono, after_wall = time.monotonic(), time.time()
+    assert before_mono + 0.5 <= mc.t0_monotonic_s <= after_mono + 0.5
+    t0_utc = datetime.datetime.fromisoformat(mc.t0_utc).timestamp()
+    assert before_wall + 0.5 - 1e-6 <= t0_utc <= after_wall + 0.5 + 1e-6
+    path = tmp_path / "f.jsonl"
+    log = FlightLog(path, {"scenario": "s.yaml", "plan": "p.json"})
+    log.clock(mc)
+    log.close(1.0, "completed")
+    back = read_flight_log(path).clock
+    assert back is not None and back.speed == 3.0 and back.t0_utc == mc.t0_utc
+    assert back.t0_monotonic_s == pytest.approx(mc.t0_monotonic_s, abs=1e-6)
+    # 6 mission seconds are 2 real seconds after mission time 0, and back.
+    assert back.monotonic_s(6.0) == pytest.approx(mc.t0_monotonic_s + 2.0, abs=1e-6)
+    assert back.mission_time_s(np.array([back.monotonic_s(6.0)])) == pytest.approx([6.0])
+    # A log without the line (older flights) reads back without a clock; a broken line is skipped.
+    old = tmp_path / "old.jsonl"
+    FlightLog(old, {}).close(0.0, "completed")
+    assert read_flight_log(old).clock is None
+    with old.open("a") as fh:
+        fh.write(json.dumps({"type": "clock", "mission_t0_monotonic_s": 5.0, "mission_t0_utc": "x", "speed": 0}) + "\n")
+    bad = read_flight_log(old)
+    assert bad.clock is None and bad.skipped_lines == 1
+    with pytest.raises(ValueError, match="speed"):
+        MissionClock.locate(1.0, 0.0, speed=0.0)
 
 
 def test_splice_replaces_only_the_window() -> None:

@@ -260,8 +260,10 @@ def test_sigint_to_gcs_fly_lands_and_keeps_the_log_and_verdict(tmp_path: Path, s
             time.sleep(0.1)
         assert started, "the flight never started"
         time.sleep(0.5)  # ~1.5 s of mission time
+        t_sigint = time.monotonic()
         proc.send_signal(signal.SIGINT)
         _out, err = proc.communicate(timeout=60)
+        t_exit = time.monotonic()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -272,6 +274,11 @@ def test_sigint_to_gcs_fly_lands_and_keeps_the_log_and_verdict(tmp_path: Path, s
     assert data.end_reason is not None and data.end_reason.startswith("interrupted by the operator")
     texts = [t for _, _, t in data.events]
     assert any(t.startswith("Ctrl-C") for t in texts) and "every vehicle landed and disarmed" in texts
+    # The clock line puts mission time on this process's monotonic clock (3 mission s per real s).
+    assert data.clock is not None and data.clock.speed == 3.0
+    t_ctrl_c = next(t for t, _, text in data.events if text.startswith("Ctrl-C"))
+    assert t_sigint <= data.clock.monotonic_s(t_ctrl_c) <= t_sigint + 1.5
+    assert data.clock.monotonic_s(float(data.tracks["uav1"].t_s[-1])) <= t_exit
     track = data.tracks["uav1"]
     assert track.position_enu_m[-1, 2] < GROUND_Z_M + 0.1
     doc = (files.stem.with_name(files.stem.name + ".verdict.json")).read_text()

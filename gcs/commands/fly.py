@@ -331,7 +331,7 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
     from gcs.commands.report import print_summary
     from gcs.console import ConsoleView
     from gcs.executor import FlightEnd, FlyOptions, MissionExecutor, ReplannerLike
-    from gcs.flight_log import FlightLog
+    from gcs.flight_log import FlightLog, MissionClock
     from gcs.postflight import analyse_flight, record_robustness
     from gcs.recording import FlightRecorder
     from mavlink_bridge.clock import MonotonicClock
@@ -442,6 +442,11 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
                 log.event(0.0, f"{v.name}: cannot open {urls[v.name]}: {exc}", "ERROR")
                 return 1
 
+        def on_mission_start(t0_clock: float) -> None:
+            # Mission time 0 on the machine's clocks: other logs (SIH ground truth, the autopilot's) line up with it.
+            log.clock(MissionClock.locate(t0_clock, clock.now(), clock.speed))
+            schedule_faults(t0_clock)
+
         def schedule_faults(t0_clock: float) -> None:
             if fleet is None:
                 return
@@ -463,7 +468,7 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
                     threshold_sigmas=args.threshold_sigmas, position_timeout_s=args.estimate_timeout,
                     replan_threshold_m=args.replan_threshold,
                 ),
-                on_mission_start=schedule_faults,
+                on_mission_start=on_mission_start,
             )
             executor.interrupt_pending = lambda: _INTERRUPT.pending
             outcome = executor.run()
