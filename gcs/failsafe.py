@@ -11,10 +11,12 @@
   not in it, falling back to NAV_LAND and then the autopilot's RTL; once it
   reports being on the ground it is disarmed if the autopilot has not done
   so (a refused disarm is reported and retried, never ignored). The landing
-  is confirmed only when a HEARTBEAT newer than the landing command says
-  disarmed and the vehicle is on the ground; otherwise, at the stated
-  timeout, the report says where the vehicle is, in what mode, and whether
-  it is armed.
+  is confirmed only when a HEARTBEAT newer than the first landing command
+  says disarmed and the vehicle is on the ground by telemetry newer than that
+  command too (EXTENDED_SYS_STATE ON_GROUND; only without a fresh one, a still
+  position near where it took off); the report quotes those messages.
+  Otherwise, at the stated timeout, the report says where the vehicle is, in
+  what mode, and whether it is armed.
 """
 
 from __future__ import annotations
@@ -107,7 +109,8 @@ class LandingReport:
         where = ("at (" + ", ".join(f"{x:.2f}" for x in self.position_enu_m) + ") m"
                  if self.position_enu_m is not None else "position unknown")
         if self.confirmed:
-            return f"{self.vehicle}: landed and disarmed {where}"
+            proof = self.detail.removeprefix("landed and disarmed").removeprefix(": ")
+            return f"{self.vehicle}: landed and disarmed {where}" + (f" ({proof})" if proof else "")
         armed = "armed" if self.armed else ("disarmed" if self.armed is not None else "armed state unknown")
         return f"{self.vehicle}: NOT confirmed landed and disarmed: {where}, mode {self.mode or '?'}, {armed} ({self.detail})"
 
@@ -133,16 +136,29 @@ class LandingPolicy:
     link_timeout_s: float = 1.5
 
 
-def _on_ground(m: VehicleMachine, policy: LandingPolicy, since_s: float) -> bool:
+def _ground_evidence(m: VehicleMachine, policy: LandingPolicy, since_s: float) -> str:
+    """Why ``m`` counts as on the ground, from telemetry received after ``since_s`` [clock s]
+    ('' when it does not): EXTENDED_SYS_STATE ON_GROUND, or, only without a fresh
+    EXTENDED_SYS_STATE, a still LOCAL_POSITION_NED near where it took off."""
     snap = m.link.telemetry()
     ls = snap.landed_state
     if ls is not None and ls.received_s > since_s and snap.is_fresh("landed_state", policy.link_timeout_s):
-        return ls.value is LandedState.ON_GROUND
+        if ls.value is not LandedState.ON_GROUND:
+            return ""
+        return f"EXTENDED_SYS_STATE {ls.received_s - since_s:.2f} s after it: landed_state ON_GROUND"
     lp = snap.local_position
-    if lp is None or not snap.is_fresh("local_position", policy.link_timeout_s):
-        return False
+    if lp is None or lp.received_s <= since_s or not snap.is_fresh("local_position", policy.link_timeout_s):
+        return ""
     pos, vel = lp.value.to_scenario(m.frame)
-    return bool(pos[2] - m.ground_enu_m[2] < policy.ground_tolerance_m and float(np.linalg.norm(vel)) < 0.2)
+    height, speed = float(pos[2] - m.ground_enu_m[2]), float(np.linalg.norm(vel))
+    if not (height < policy.ground_tolerance_m and speed < 0.2):
+        return ""
+    return (f"LOCAL_POSITION_NED {lp.received_s - since_s:.2f} s after it: {height:+.2f} m from its take-off "
+            f"ground at {speed:.2f} m/s (no fresh EXTENDED_SYS_STATE)")
+
+
+def _on_ground(m: VehicleMachine, policy: LandingPolicy, since_s: float) -> bool:
+    return bool(_ground_evidence(m, policy, since_s))
 
 
 def land_vehicle(
@@ -168,23 +184,30 @@ def land_vehicle(
     next_disarm = start
     disarm_refusals = 0
     detail = f"not confirmed within {policy.timeout_s:g} s"
+    first_sent_s: float | None = None  # only telemetry newer than the first landing command proves a landing
     while clock.now() < deadline:
         if stop is not None and stop.is_set():
             detail = "stopped waiting (operator)"
             break
         snap = link.telemetry()
         st = snap.status
-        fresh_status = st is not None and st.received_s > start and snap.is_fresh("status", policy.link_timeout_s)
-        if fresh_status and st is not None and not st.value.armed and _on_ground(m, policy, start):
-            return _report(m, True, "landed and disarmed")
+        since = first_sent_s if first_sent_s is not None else start
+        fresh_status = st is not None and st.received_s > since and snap.is_fresh("status", policy.link_timeout_s)
+        if first_sent_s is not None and fresh_status and st is not None and not st.value.armed:
+            ground = _ground_evidence(m, policy, first_sent_s)
+            if ground:
+                return _report(m, True, f"landed and disarmed: HEARTBEAT {st.received_s - first_sent_s:.2f} s after "
+                                        f"the first landing command: disarmed, mode {st.value.mode_name}; {ground}")
         now = clock.now()
         in_land_mode = fresh_status and st is not None and bool(land_name) and st.value.mode_name == land_name
         if not land_name or not in_land_mode:
             if accepted_s is not None and fresh_status and not in_land_mode and st is not None and st.value.armed \
-                    and now - accepted_s > policy.resend_s and not _on_ground(m, policy, start):
+                    and now - accepted_s > policy.resend_s and not _on_ground(m, policy, since):
                 event(f"{m.name}: left its land mode (now {st.value.mode_name}); LAND again", "WARN")
                 accepted_s = None
             if accepted_s is None and now >= next_send:
+                if first_sent_s is None:
+                    first_sent_s = clock.now()
                 how, ok = _send_land(m, clock, policy, rounds, event)
                 rounds += 1
                 next_send = clock.now() + policy.resend_s
@@ -193,7 +216,7 @@ def land_vehicle(
                     land_name = how
                     with m.lock:
                         m.send_targets = False  # the autopilot lands it; no more position targets
-        if _on_ground(m, policy, start) and fresh_status and st is not None and st.value.armed:
+        if _on_ground(m, policy, since) and fresh_status and st is not None and st.value.armed:
             if on_ground_since is None:
                 on_ground_since = now
             if now - on_ground_since >= policy.disarm_after_s and now >= next_disarm:

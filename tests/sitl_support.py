@@ -196,41 +196,18 @@ class GroundTruth:
     def between(self, t0: float, t1: float) -> list[TruthSample]:
         return [s for s in list(self.samples) if t0 <= s.t_s <= t1]
 
-    def stop(self) -> None:
+    def stop(self, keep: Path | None = None) -> None:
+        """Stop receiving; with ``keep``, write every sample there as CSV (for a look after a failure)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(2.0)
         self._conn.close()
-
-
-def align_truth(truth_t: Sequence[float], truth_enu: Any, est_t: Sequence[float], est_enu: Any) -> float:
-    """The offset [s] with truth time = mission time + offset that best matches the estimate.
-
-    The flight log is on mission time, the truth on this process's monotonic
-    clock; the estimate is the truth plus noise, so the offset that minimises
-    the median distance between them (over a moving flight) is the clock offset.
-    """
-    import numpy as np
-
-    tt = np.asarray(truth_t)
-    te = np.asarray(est_t)
-    pe = np.asarray(est_enu)
-    pt = np.asarray(truth_enu)
-
-    def cost(off: float) -> float:
-        q = te + off
-        keep = (q >= tt[0]) & (q <= tt[-1])
-        if keep.sum() < 10:
-            return math.inf
-        interp = np.column_stack([np.interp(q[keep], tt, pt[:, i]) for i in range(3)])
-        return float(np.median(np.linalg.norm(interp - pe[keep], axis=1)))
-
-    centre = tt[0] - te[0]
-    span = (tt[-1] - tt[0]) + (te[-1] - te[0])
-    grid = np.arange(centre - span, centre + span, 0.25)
-    best = min(grid, key=cost)
-    fine = np.arange(best - 0.3, best + 0.3, 0.01)
-    return float(min(fine, key=cost))
+        if keep is not None:
+            with keep.open("w") as fh:
+                fh.write("monotonic_s,lat_deg,lon_deg,alt_m,vn_mps,ve_mps,vd_mps\n")
+                for s in self.samples:
+                    fh.write(f"{s.t_s:.6f},{s.lat_deg:.8f},{s.lon_deg:.8f},{s.alt_m:.3f},"
+                             + ",".join(f"{v:.2f}" for v in s.vel_ned_mps) + "\n")
 
 
 def run_gcs(args: Sequence[str], log: Path, timeout_s: float) -> subprocess.CompletedProcess[str]:
@@ -309,8 +286,8 @@ def sitl_rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
         finally:
             if launched is not None:
                 launched.stop()
-            for t in truth.values():
-                t.stop()
+            for name, t in truth.items():
+                t.stop(keep=tmp / f"truth_{name}.csv")
 
 
 #: A replan threshold low enough that real tracking errors replan (with --threshold-sigmas 0):

@@ -515,6 +515,9 @@ def test_a_disarm_refused_once_is_retried_until_confirmed() -> None:
     rep, events = _land(link, clock)
     assert rep.confirmed and link.disarms == 2 and not link.armed
     assert rep.describe().startswith("uav1: landed and disarmed at (0.00, 0.00, 0.00) m")
+    # The report quotes what proved it: messages received after the first landing command.
+    assert "HEARTBEAT" in rep.detail and "disarmed, mode AUTO.LAND" in rep.detail
+    assert "EXTENDED_SYS_STATE" in rep.detail and "ON_GROUND" in rep.detail, rep.detail
 
 
 def test_land_refused_falls_back_and_times_out_naming_where_and_the_mode() -> None:

@@ -8,6 +8,7 @@ in the flight log and the simulator's own state), not about the plan.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import re
 import signal
@@ -279,6 +280,9 @@ def test_sigint_to_gcs_fly_lands_and_keeps_the_log_and_verdict(tmp_path: Path, s
     t_ctrl_c = next(t for t, _, text in data.events if text.startswith("Ctrl-C"))
     assert t_sigint <= data.clock.monotonic_s(t_ctrl_c) <= t_sigint + 1.5
     assert data.clock.monotonic_s(float(data.tracks["uav1"].t_s[-1])) <= t_exit
+    # The landing line quotes the messages that proved it, all newer than the landing command.
+    landing = next(json.loads(line) for line in files.log.read_text().splitlines() if '"landing"' in line)
+    assert landing["confirmed"] and "HEARTBEAT" in landing["detail"] and "ON_GROUND" in landing["detail"], landing
     track = data.tracks["uav1"]
     assert track.position_enu_m[-1, 2] < GROUND_Z_M + 0.1
     doc = (files.stem.with_name(files.stem.name + ".verdict.json")).read_text()

@@ -7,13 +7,19 @@ skipped with where to get a build when missing. The launch scripts in
 sitl_configs/ start the instances (free ones, in temporary work dirs) and
 every flow runs the real CLI: ``gcs fly`` on 1 and 2 vehicles (take-off,
 streaming, replans forced by a low threshold, landing, verdict SATISFIED,
-tracking error bounds; PX4 also judged from SIH's ground truth), ``gcs upload
---start`` flying to completion with the ground station gone, Ctrl-C
-mid-mission, and link loss (the ground station killed mid-mission).
+tracking error bounds), ``gcs upload --start`` flying to completion with the
+ground station gone, Ctrl-C mid-mission, and link loss (the ground station
+killed mid-mission).
+
+PX4 flights are also judged from SIH's ground truth (HIL_STATE_QUATERNION,
+received here on ``time.monotonic()``), laid on mission time with the flight
+log's ``clock`` line (mission time 0 on the same system-wide clock): no
+offset is guessed.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import subprocess
@@ -48,7 +54,6 @@ from tests.sitl_support import (
     FORCING_THRESHOLD_M,
     GCS,
     Rig,
-    align_truth,
     fly_rig,
     forced_replans,
     run_gcs,
@@ -146,44 +151,66 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
 
 def _truth_track(rig: Rig, name: str, log: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(mission time [s], true position [m; scenario ENU], true velocity [m/s; ENU]) of ``name``
-    over the flight in ``log``."""
+    over the whole truth record, on the mission clock of the flight in ``log``.
+
+    SIH's truth is stamped with ``time.monotonic()`` on arrival here; the flight log's ``clock``
+    line says where mission time 0 lies on that clock (the same CLOCK_MONOTONIC in every process).
+    """
     data = read_flight_log(log)
-    est = data.tracks[name]
+    assert data.clock is not None, f"{log}: no clock line (mission time 0 on the system clock)"
     samples = list(rig.truth[name].samples)  # a snapshot: the receiver thread keeps appending
     assert len(samples) > 100, "no SIH ground truth received"
     origin = rig.scenario.origin
     assert origin is not None
-    tt = np.array([s.t_s for s in samples])
+    t = data.clock.mission_time_s(np.array([s.t_s for s in samples]))
     pt = np.array([geodetic_to_enu(s.lat_deg, s.lon_deg, s.alt_m, origin) for s in samples])
-    off = align_truth(tt, pt, est.t_s, est.position_enu_m)
     vel = np.array([ned_to_enu(np.asarray(s.vel_ned_mps)) for s in samples])
-    return tt - off, pt, vel
+    return t, pt, vel
 
 
-def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, float]:
+def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, float]]:
     """Judge a PX4 flight from SIH's ground truth: the true track against the reference
-    flown, and the whole formula on the true tracks. Returns each vehicle's median
-    true tracking error [m]."""
+    flown, and the whole formula on the true tracks.
+
+    Returns per vehicle the true tracking error's median and max [m] over the mission and
+    the median distance between the estimate and the truth [m] (a cross-check of the clock
+    line: a wrong mission time 0 would put the moving vehicle's truth far from its estimate)."""
     data = read_flight_log(log)
     reference = spliced_reference(read_plan(rig.plan_path), data)
     horizon = rig.scenario.timing.horizon_s
     tracks: dict[str, FlownTrack] = {}
-    medians: dict[str, float] = {}
+    figures: dict[str, dict[str, float]] = {}
     for name in rig.scenario.vehicle_names:
         t, p, _ = _truth_track(rig, name, log)
         keep = (t >= -1.0) & (t <= horizon + 1.0)
         t, p = t[keep], p[keep]
+        inside = (t >= 0) & (t <= horizon)
+        assert inside.sum() > 10 * horizon, f"{name}: {inside.sum()} truth samples in the {horizon:g} s mission"
         ref = np.array([reference[name].sample(float(x)).position_enu_m for x in np.clip(t, 0.0, horizon)])
         err = np.linalg.norm(p - ref, axis=1)
-        inside = (t >= 0) & (t <= horizon)
         assert err[inside].max() < bound_m, f"{name}: true tracking error {err[inside].max():.2f} m"
-        medians[name] = float(np.median(err[inside]))
+        est = data.tracks[name]
+        e_in = (est.t_s >= 0) & (est.t_s <= horizon)
+        truth_at_est = np.column_stack([np.interp(est.t_s[e_in], t, p[:, i]) for i in range(3)])
+        est_vs_truth = float(np.median(np.linalg.norm(est.position_enu_m[e_in] - truth_at_est, axis=1)))
+        assert est_vs_truth < 1.0, f"{name}: estimate a median {est_vs_truth:.2f} m from the truth (clock line wrong?)"
+        figures[name] = {"true_error_median_m": float(np.median(err[inside])), "true_error_max_m": float(err[inside].max()),
+                         "estimate_vs_truth_median_m": est_vs_truth}
         vel = np.gradient(p, t, axis=0)
         tracks[name] = FlownTrack(name, t, p, vel, np.zeros(len(t)))
     by_truth = flight_verdict(rig.scenario, tracks, reference)
     assert by_truth.exact > 0, f"by SIH ground truth: {by_truth.violated()}"
     assert all(tc.vehicle is not None for tc in by_truth.tasks), by_truth.tasks
-    return medians
+    if len(tracks) > 1:
+        names = list(tracks)
+        grid = np.arange(0.0, horizon, 0.05)
+        pos = {n: np.column_stack([np.interp(grid, tracks[n].t_s, tracks[n].position_enu_m[:, i]) for i in range(3)])
+               for n in names}
+        sep = min(float(np.linalg.norm(pos[a] - pos[b], axis=1).min()) for i, a in enumerate(names) for b in names[i + 1:])
+        assert sep > rig.scenario.safety.min_separation_m, f"true separation {sep:.2f} m"
+        figures["_fleet"] = {"true_min_separation_m": sep}
+    (log.parent / f"{log.stem}.truth.json").write_text(json.dumps(figures, indent=1) + "\n")
+    return figures
 
 
 def _watch(rig: Rig, until: Any, timeout_s: float) -> dict[str, list[tuple[float, Any]]]:
@@ -233,15 +260,20 @@ def _params_file(kind: str) -> list[tuple[str, float]]:
     return out
 
 
+@pytest.fixture(scope="class")
+def rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+    """The SITL instances and plan of the requesting class (its ``kind`` and ``vehicles``),
+    shared by its tests in order."""
+    kind, n = request.cls.kind, request.cls.vehicles
+    with sitl_rig(kind, n, tmp_path_factory.mktemp(f"sitl_{kind}_{n}")) as r:
+        yield r
+
+
 class _OneVehicle:
     """1 vehicle: parameters read back, a flight with replans, Ctrl-C mid-mission."""
 
     kind = ""
-
-    @pytest.fixture(scope="class")
-    def rig(self, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
-        with sitl_rig(self.kind, 1, tmp_path_factory.mktemp(f"sitl_{self.kind}_1")) as r:
-            yield r
+    vehicles = 1
 
     def test_parameters_read_back(self, rig: Rig) -> None:
         """Every name and value of the shipped parameter file exists in the built firmware."""
