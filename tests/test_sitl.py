@@ -345,31 +345,23 @@ class _OneVehicle:
 
 
 class _TwoVehicles:
-    """2 vehicles: a flight, an uploaded mission flown without the ground station, link loss."""
+    """2 vehicles: a flight with replans, an uploaded mission flown without the ground station, link loss."""
 
     kind = ""
+    vehicles = 2
 
-    @pytest.fixture(scope="class")
-    def rig(self, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
-        with sitl_rig(self.kind, 2, tmp_path_factory.mktemp(f"sitl_{self.kind}_2")) as r:
-            yield r
-
-    def test_fly_two_is_satisfied(self, rig: Rig) -> None:
-        """Two vehicles streamed on one clock, no replanning.
-
-        Replanning is covered on one vehicle (forced); here it is off because on a loaded
-        shared machine (4 helpers, 2 cores, 2 SITL instances) IPOPT hits its wall-time
-        limit, the vehicle holds, and the flight is lost for reasons of the machine."""
-        code, verdict, log, out = fly_rig(rig, "fly2", "--no-replan")
+    def test_fly_two_replans_and_is_satisfied(self, rig: Rig) -> None:
+        """Two vehicles streamed on one clock, replans forced by the low threshold, separation kept."""
+        code, verdict, log, out = fly_rig(rig, "fly2", *forced_replans(rig.kind))
         assert code == 0, out[-3000:]
         assert verdict["status"] == "SATISFIED", out[-3000:]
-        # Without replans a lag is never corrected: ArduCopter SITL tracks within ~0.15 m; PX4 SIH
-        # (0.3 m 1-sigma estimate noise) measured 0.9-2.3 m on the loaded 2-core machine.
-        bound = 1.0 if rig.kind == "ardupilot" else 2.5
-        assert max(verdict["max_tracking_error_m"].values()) < bound
+        assert max(verdict["max_tracking_error_m"].values()) < 1.0
+        ok = [r for r in verdict["replans"] if r["status"] == "ok"]
+        assert ok, f"a {FORCING_THRESHOLD_M[rig.kind]} m threshold must replan on a real vehicle"
+        assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         assert verdict["min_separation"]["distance_m"] > rig.scenario.safety.min_separation_m
         if rig.kind == "px4":
-            _check_truth(rig, log, bound_m=3.0)
+            _check_truth(rig, log, bound_m=1.5)
 
     def test_upload_start_flies_without_the_ground_station(self, rig: Rig) -> None:
         res = run_gcs(["upload", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--start"],
