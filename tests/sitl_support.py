@@ -289,9 +289,12 @@ def sitl_rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
                 t.stop(keep=tmp / f"truth_{name}.csv")
 
 
-#: A replan threshold low enough that real tracking errors replan (with --threshold-sigmas 0):
-#: PX4 SIH tracks its noisy estimate within ~0.3-0.5 m, ArduCopter SITL (noise-free GPS) ~0.15 m.
-FORCING_THRESHOLD_M = {"px4": 0.45, "ardupilot": 0.1}
+#: A replan threshold (with --threshold-sigmas 0) that real tracking errors cross a few times a
+#: flight, not all the time. Without replanning, PX4 SIH's estimated error was a median 0.55 m, max
+#: 0.8-1.1 m; at 0.45 m two vehicles replanned 22 times in 24 s, and under load one of those solves
+#: hit IPOPT's wall-time limit (the vehicle held and a task ended unverified). ArduCopter SITL
+#: (noise-free GPS) tracks within a median 0.05 m, max 0.12 m.
+FORCING_THRESHOLD_M = {"px4": 0.6, "ardupilot": 0.1}
 
 
 def forced_replans(kind: str) -> list[str]:

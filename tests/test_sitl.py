@@ -168,6 +168,14 @@ def _truth_track(rig: Rig, name: str, log: Path) -> tuple[np.ndarray, np.ndarray
     return t, pt, vel
 
 
+def _truth_bound_m(rig: Rig, log: Path) -> float:
+    """How far [m] the true position may stray from the reference flown: the replan threshold
+    (the estimate is held within it) plus 3 x the estimate's reported 3-D accuracy (1 sigma)."""
+    accuracy = read_flight_log(log).accuracy_m
+    assert accuracy, f"{log}: no accuracy line"
+    return FORCING_THRESHOLD_M[rig.kind] + 3.0 * max(accuracy.values())
+
+
 def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, float]]:
     """Judge a PX4 flight from SIH's ground truth: the true track against the reference
     flown, and the whole formula on the true tracks.
@@ -302,7 +310,7 @@ class _OneVehicle:
         # Sample -> first new setpoint includes the deliberate lead (at most replan_max_lead_s 0.6 s).
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         if rig.kind == "px4":
-            _check_truth(rig, log, bound_m=1.5)
+            _check_truth(rig, log, _truth_bound_m(rig, log))
 
     def test_ctrl_c_holds_lands_gently_and_disarms(self, rig: Rig) -> None:
         record = rig.work / "ctrlc.flight.rrd"
@@ -361,7 +369,7 @@ class _TwoVehicles:
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         assert verdict["min_separation"]["distance_m"] > rig.scenario.safety.min_separation_m
         if rig.kind == "px4":
-            _check_truth(rig, log, bound_m=1.5)
+            _check_truth(rig, log, _truth_bound_m(rig, log))
 
     def test_upload_start_flies_without_the_ground_station(self, rig: Rig) -> None:
         res = run_gcs(["upload", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--start"],
