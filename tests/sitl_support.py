@@ -112,11 +112,11 @@ def claim_instances(kind: str, n: int, *, first: int = 1, last: int = 30) -> Ite
             try:
                 yield list(range(start, start + n))
             finally:
-                for fh in handles:
-                    fh.close()
+                for held in handles:
+                    held.close()
             return
-        for fh in handles:
-            fh.close()
+        for held in handles:
+            held.close()
     pytest.skip(f"no {n} free {kind} SITL instances between {first} and {last}")
 
 
