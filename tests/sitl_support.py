@@ -37,9 +37,12 @@ import pytest
 import yaml
 
 from gcs.cli import main
+from gcs.flight_log import FlightData
 from gcs.scenario_file import load_scenario
 from gcs.sitl_manifest import manifest_document, write_manifest
+from mavlink_bridge.frames import geodetic_to_enu, ned_to_enu
 from planning.scenario import Scenario
+from planning.trajectory import Trajectory
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = REPO / "sitl_configs"
@@ -207,6 +210,34 @@ class GroundTruth:
                 for s in self.samples:
                     fh.write(f"{s.t_s:.6f},{s.lat_deg:.8f},{s.lon_deg:.8f},{s.alt_m:.3f},"
                              + ",".join(f"{v:.2f}" for v in s.vel_ned_mps) + "\n")
+
+
+def truth_track(rig: Rig, name: str, data: FlightData) -> tuple[Any, Any, Any]:
+    """(mission time [s], true position [m; scenario ENU], true velocity [m/s; ENU]) of ``name``
+    over the whole truth record so far, on the mission clock of the flight ``data``.
+
+    SIH's truth is stamped with ``time.monotonic()`` on arrival here; the flight log's ``clock``
+    line says where mission time 0 lies on that clock (the same CLOCK_MONOTONIC in every process).
+    """
+    import numpy as np
+
+    assert data.clock is not None, "the flight log has no clock line (mission time 0 on the system clock)"
+    samples = list(rig.truth[name].samples)  # a snapshot: the receiver thread keeps appending
+    assert len(samples) > 100, "no SIH ground truth received"
+    origin = rig.scenario.origin
+    assert origin is not None
+    t = data.clock.mission_time_s(np.array([s.t_s for s in samples]))
+    pt = np.array([geodetic_to_enu(s.lat_deg, s.lon_deg, s.alt_m, origin) for s in samples])
+    vel = np.array([ned_to_enu(np.asarray(s.vel_ned_mps)) for s in samples])
+    return t, pt, vel
+
+
+def true_tracking_error(t_s: Any, pos_enu_m: Any, reference: Trajectory, horizon_s: float) -> Any:
+    """Distance [m] of each true position from the reference flown at its mission time (clipped to the mission)."""
+    import numpy as np
+
+    ref = np.array([reference.sample(float(x)).position_enu_m for x in np.clip(t_s, 0.0, horizon_s)])
+    return np.linalg.norm(np.asarray(pos_enu_m) - ref, axis=1)
 
 
 def run_gcs(args: Sequence[str], log: Path, timeout_s: float) -> subprocess.CompletedProcess[str]:

@@ -40,7 +40,7 @@ from gcs.postflight import spliced_reference
 from gcs.scenario_file import load_scenario
 from gcs.sitl_manifest import load_manifest, manifest_document, write_manifest
 from mavlink_bridge.clock import MonotonicClock
-from mavlink_bridge.frames import geodetic_to_enu, ned_to_enu
+from mavlink_bridge.frames import geodetic_to_enu
 from mavlink_bridge.link import Dialect as LinkDialect
 from mavlink_bridge.link import VehicleLink
 from mavlink_bridge.mission_client import WireItem
@@ -58,6 +58,8 @@ from tests.sitl_support import (
     forced_replans,
     run_gcs,
     sitl_rig,
+    true_tracking_error,
+    truth_track,
     wait_for_line,
 )
 
@@ -149,25 +151,6 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
 # tests of its class in order: each flow ends with the vehicles landed.
 
 
-def _truth_track(rig: Rig, name: str, log: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(mission time [s], true position [m; scenario ENU], true velocity [m/s; ENU]) of ``name``
-    over the whole truth record, on the mission clock of the flight in ``log``.
-
-    SIH's truth is stamped with ``time.monotonic()`` on arrival here; the flight log's ``clock``
-    line says where mission time 0 lies on that clock (the same CLOCK_MONOTONIC in every process).
-    """
-    data = read_flight_log(log)
-    assert data.clock is not None, f"{log}: no clock line (mission time 0 on the system clock)"
-    samples = list(rig.truth[name].samples)  # a snapshot: the receiver thread keeps appending
-    assert len(samples) > 100, "no SIH ground truth received"
-    origin = rig.scenario.origin
-    assert origin is not None
-    t = data.clock.mission_time_s(np.array([s.t_s for s in samples]))
-    pt = np.array([geodetic_to_enu(s.lat_deg, s.lon_deg, s.alt_m, origin) for s in samples])
-    vel = np.array([ned_to_enu(np.asarray(s.vel_ned_mps)) for s in samples])
-    return t, pt, vel
-
-
 def _estimate_bound_m(kind: str) -> float:
     """Largest tracking error [m] by the estimate in a flight with forced replans. ArduCopter SITL
     tracks within 0.15 m. PX4 SIH: replans hold the estimate near the 0.6 m threshold, but a replan
@@ -197,13 +180,12 @@ def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, flo
     tracks: dict[str, FlownTrack] = {}
     figures: dict[str, dict[str, float]] = {}
     for name in rig.scenario.vehicle_names:
-        t, p, _ = _truth_track(rig, name, log)
+        t, p, _ = truth_track(rig, name, data)
         keep = (t >= -1.0) & (t <= horizon + 1.0)
         t, p = t[keep], p[keep]
         inside = (t >= 0) & (t <= horizon)
         assert inside.sum() > 10 * horizon, f"{name}: {inside.sum()} truth samples in the {horizon:g} s mission"
-        ref = np.array([reference[name].sample(float(x)).position_enu_m for x in np.clip(t, 0.0, horizon)])
-        err = np.linalg.norm(p - ref, axis=1)
+        err = true_tracking_error(t, p, reference[name], horizon)
         assert err[inside].max() < bound_m, f"{name}: true tracking error {err[inside].max():.2f} m"
         est = data.tracks[name]
         e_in = (est.t_s >= 0) & (est.t_s <= horizon)
@@ -228,7 +210,7 @@ def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, flo
         lo, hi = np.asarray(v.home_region.lo[:2]), np.asarray(v.home_region.hi[:2])
         end_xy = np.array([np.interp(horizon, tr.t_s, tr.position_enu_m[:, i]) for i in range(2)])
         assert np.all(end_xy > lo) and np.all(end_xy < hi), f"{name}: truly at {end_xy} at the end, home box {lo}..{hi}"
-        t_all, p_all, _ = _truth_track(rig, name, log)  # on to the landing (the log's last sample)
+        t_all, p_all, _ = truth_track(rig, name, data)  # on to the landing (the log's last sample)
         landed_xy = np.array([np.interp(data.tracks[name].t_s[-1], t_all, p_all[:, i]) for i in range(2)])
         assert np.all(landed_xy > lo) and np.all(landed_xy < hi), f"{name}: truly landed at {landed_xy}, home box {lo}..{hi}"
         figures[name]["true_home_margin_m"] = float(by_truth.requirements[f"home:{name}"])
@@ -368,7 +350,7 @@ class _OneVehicle:
         assert tr.position_enu_m[hold, 2].min() > p0[2] - 0.4, "held its height until LAND"
         assert (-tr.velocity_enu_mps[tr.t_s > t_land, 2]).max() < 1.2, "descended gently"
         if rig.kind == "px4":
-            t, p, v = _truth_track(rig, name, rig.work / "ctrlc.flight.jsonl")
+            t, p, v = truth_track(rig, name, read_flight_log(rig.work / "ctrlc.flight.jsonl"))
             after = t > t_land
             assert (-v[after, 2]).max() < 1.2, f"true descent {(-v[after, 2]).max():.2f} m/s"
             held = (t >= t_c) & (t <= t_land + 1.0)
