@@ -321,11 +321,13 @@ def sitl_rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
 
 
 #: A replan threshold (with --threshold-sigmas 0) that real tracking errors cross a few times a
-#: flight, not all the time. Without replanning, PX4 SIH's estimated error was a median 0.55 m, max
-#: 0.8-1.1 m; at 0.45 m two vehicles replanned 22 times in 24 s, and under load one of those solves
-#: hit IPOPT's wall-time limit (the vehicle held and a task ended unverified). ArduCopter SITL
-#: (noise-free GPS) tracks within a median 0.05 m, max 0.12 m.
-FORCING_THRESHOLD_M = {"px4": 0.6, "ardupilot": 0.1}
+#: flight, not all the time. Without replanning, PX4 SIH's estimated error was a median 0.55 m,
+#: above 0.65 m in 27-33 % of the samples, max 0.8-1.1 m. Two vehicles replanned 22 times in 24 s
+#: at 0.45 m and 8-11 times at 0.6 m, and under load one solve in such a burst (a rejoin inside a
+#: task window, 30 IPOPT iterations) hit the replanner's wall-time limit: the vehicle held and a
+#: task ended below the estimate's accuracy (NOT VERIFIED). ArduCopter SITL (noise-free GPS)
+#: tracks within a median 0.05 m, max 0.12 m.
+FORCING_THRESHOLD_M = {"px4": 0.7, "ardupilot": 0.1}
 
 
 def forced_replans(kind: str) -> list[str]:

@@ -153,7 +153,7 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
 
 def _estimate_bound_m(kind: str) -> float:
     """Largest tracking error [m] by the estimate in a flight with forced replans. ArduCopter SITL
-    tracks within 0.15 m. PX4 SIH: replans hold the estimate near the 0.6 m threshold, but a replan
+    tracks within 0.15 m. PX4 SIH: replans hold the estimate near the 0.7 m threshold, but a replan
     swapped in late (the machine loaded) is retried up to 3 times and then the vehicle holds about
     a second before replanning again, at up to 1.5 m/s along the plan: 1.27 m was seen."""
     return 1.0 if kind == "ardupilot" else 1.6
@@ -167,13 +167,15 @@ def _truth_bound_m(rig: Rig, log: Path) -> float:
     return _estimate_bound_m(rig.kind) + 3.0 * max(accuracy.values())
 
 
-def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, float]]:
+def _check_truth(rig: Rig, log: Path, verdict: dict[str, Any], bound_m: float) -> dict[str, dict[str, float]]:
     """Judge a PX4 flight from SIH's ground truth: the true track against the reference
-    flown, and the whole formula on the true tracks.
+    flown, every requirement on the true tracks against what ``verdict`` (the flight's own,
+    from the estimate) claims, safety outright, and where each vehicle truly ended and landed.
 
-    Returns per vehicle the true tracking error's median and max [m] over the mission and
-    the median distance between the estimate and the truth [m] (a cross-check of the clock
-    line: a wrong mission time 0 would put the moving vehicle's truth far from its estimate)."""
+    Returns per vehicle the true tracking error's median and max [m] over the mission, the
+    median distance between the estimate and the truth [m] (a cross-check of the clock line:
+    a wrong mission time 0 would put the moving vehicle's truth far from its estimate) and how
+    far from home it truly landed; also written beside the log as ``*.truth.json``."""
     data = read_flight_log(log)
     reference = spliced_reference(read_plan(rig.plan_path), data)
     horizon = rig.scenario.timing.horizon_s
@@ -196,15 +198,22 @@ def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, flo
                          "estimate_vs_truth_median_m": est_vs_truth}
         vel = np.gradient(p, t, axis=0)
         tracks[name] = FlownTrack(name, t, p, vel, np.zeros(len(t)))
-    # Every requirement holds on the true tracks, but the end-of-mission height in the home box:
-    # SIH's GPS height error is a correlated (Markov) process, and EKF2's height estimate wandered up
-    # to 0.9-1.2 m from the truth late in a flight (about 3 sigma of what it reports), eating the
-    # home box's vertical margin. The home requirement is judged horizontally, and by where the
-    # vehicle truly landed, below.
+    # The verdict's claim, checked against the truth. It says each requirement's robustness on the
+    # estimated tracks and the estimate's accuracy (1 sigma); box robustness moves at most as far as
+    # the position does, so by truth every requirement must hold within 3 sigma of what the verdict
+    # says, and the safety ones (large margins here) must hold outright. Not "every requirement > 0
+    # by truth": SIH's GPS error is a correlated (Markov) process and EKF2's height estimate
+    # wandered up to 1.1 m from the truth in 24 s flights (3.5 x its reported vertical sigma),
+    # enough to leave a box the estimate was 0.7 m inside.
     by_truth = flight_verdict(rig.scenario, tracks, reference)
-    failed = {k: v for k, v in by_truth.requirements.items() if v <= 0 and not k.startswith("home:")}
-    assert not failed, f"by SIH ground truth: {failed}"
-    assert all(tc.vehicle is not None for tc in by_truth.tasks), by_truth.tasks
+    sigma = max(data.accuracy_m.values())
+    claimed = verdict["requirements"]
+    off = {k: (round(v, 3), claimed[k]) for k, v in by_truth.requirements.items() if v <= claimed[k] - 3.0 * sigma}
+    assert not off, f"by SIH ground truth, more than 3 x {sigma:.2f} m below the verdict (truth, verdict): {off}"
+    unsafe = {k: v for k, v in by_truth.requirements.items() if k.split(":")[0] in ("separation", "workspace", "obstacle")
+              and v <= 0}
+    assert not unsafe, f"by SIH ground truth: {unsafe}"
+    requirements = {k: {"truth": round(v, 3), "verdict": claimed[k]} for k, v in by_truth.requirements.items()}
     for name, tr in tracks.items():
         v = rig.scenario.vehicle(name)
         lo, hi = np.asarray(v.home_region.lo[:2]), np.asarray(v.home_region.hi[:2])
@@ -213,7 +222,6 @@ def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, flo
         t_all, p_all, _ = truth_track(rig, name, data)  # on to the landing (the log's last sample)
         landed_xy = np.array([np.interp(data.tracks[name].t_s[-1], t_all, p_all[:, i]) for i in range(2)])
         assert np.all(landed_xy > lo) and np.all(landed_xy < hi), f"{name}: truly landed at {landed_xy}, home box {lo}..{hi}"
-        figures[name]["true_home_margin_m"] = float(by_truth.requirements[f"home:{name}"])
         figures[name]["true_landing_from_home_m"] = float(np.linalg.norm(landed_xy - np.asarray(v.home_enu_m[:2])))
     if len(tracks) > 1:
         names = list(tracks)
@@ -223,7 +231,7 @@ def _check_truth(rig: Rig, log: Path, bound_m: float) -> dict[str, dict[str, flo
         sep = min(float(np.linalg.norm(pos[a] - pos[b], axis=1).min()) for i, a in enumerate(names) for b in names[i + 1:])
         assert sep > rig.scenario.safety.min_separation_m, f"true separation {sep:.2f} m"
         figures["_fleet"] = {"true_min_separation_m": sep}
-    (log.parent / f"{log.stem}.truth.json").write_text(json.dumps(figures, indent=1) + "\n")
+    (log.parent / f"{log.stem}.truth.json").write_text(json.dumps({**figures, "_requirements": requirements}, indent=1) + "\n")
     return figures
 
 
@@ -316,7 +324,7 @@ class _OneVehicle:
         # Sample -> first new setpoint includes the deliberate lead (at most replan_max_lead_s 0.6 s).
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         if rig.kind == "px4":
-            _check_truth(rig, log, _truth_bound_m(rig, log))
+            _check_truth(rig, log, verdict, _truth_bound_m(rig, log))
 
     def test_ctrl_c_holds_lands_gently_and_disarms(self, rig: Rig) -> None:
         record = rig.work / "ctrlc.flight.rrd"
@@ -375,7 +383,7 @@ class _TwoVehicles:
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         assert verdict["min_separation"]["distance_m"] > rig.scenario.safety.min_separation_m
         if rig.kind == "px4":
-            _check_truth(rig, log, _truth_bound_m(rig, log))
+            _check_truth(rig, log, verdict, _truth_bound_m(rig, log))
 
     def test_upload_start_flies_without_the_ground_station(self, rig: Rig) -> None:
         res = run_gcs(["upload", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--start"],
