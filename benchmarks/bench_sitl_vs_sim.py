@@ -5,12 +5,13 @@ on real SITL (ArduCopter and/or PX4 SIH, started by the project's launch
 scripts exactly as ``make sitl`` does) and the same number of times on the
 in-process simulator in the same autopilot personality, all through the real
 ``gcs fly`` command in real time, with the same low replan threshold
-(``--threshold-sigmas 0``; 0.45 m for PX4, 0.1 m for ArduCopter, as in
-tests/test_sitl.py). Per flight it keeps, from the verdict: the status, the
+(``--threshold-sigmas 0``; 0.7 m for PX4, 0.1 m for ArduCopter, as in
+tests/sitl_support.py). Per flight it keeps, from the verdict: the status, the
 median and max tracking error against the flown reference over both
-vehicles, the number of accepted replans, and each replan's compute and
-latency. The report is the median over the flights (and over replans for
-compute and latency) per (firmware, where).
+vehicles, the number of accepted replans, each replan's compute and
+latency, and on PX4 SITL the tracking error by SIH's ground truth. The
+report is the median over the flights (and over replans for compute and
+latency) per (firmware, where).
 
 Run: ``.venv/bin/python benchmarks/bench_sitl_vs_sim.py [--runs 3] [--kind px4 --kind ardupilot]``.
 Writes ``benchmarks/results/sitl_vs_sim.json``. Needs the SITL binaries (see
@@ -40,7 +41,16 @@ import pytest  # noqa: E402  (the support module skips with pytest.skip)
 from gcs.flight_log import read_flight_log  # noqa: E402
 from gcs.plan_file import read_plan  # noqa: E402
 from gcs.postflight import spliced_reference  # noqa: E402
-from tests.sitl_support import fly_rig, forced_replans, rig_scenario, run_gcs, sitl_rig  # noqa: E402
+from tests.sitl_support import (  # noqa: E402
+    Rig,
+    fly_rig,
+    forced_replans,
+    rig_scenario,
+    run_gcs,
+    sitl_rig,
+    true_tracking_error,
+    truth_track,
+)
 
 
 def _errors(log: Path, plan_path: Path) -> list[float]:
@@ -56,14 +66,31 @@ def _errors(log: Path, plan_path: Path) -> list[float]:
     return out
 
 
-def _flight(verdict: dict[str, Any], log: Path, plan: Path) -> dict[str, Any]:
+def _true_errors(rig: Rig, log: Path) -> list[float]:
+    """PX4 SIH: every ground-truth position's distance to the reference flown, over the mission [m]
+    (truth laid on mission time by the flight log's clock line)."""
+    data = read_flight_log(log)
+    ref = spliced_reference(read_plan(rig.plan_path), data)
+    horizon = rig.scenario.timing.horizon_s
+    out: list[float] = []
+    for name in rig.truth:
+        t, p, _ = truth_track(rig, name, data)
+        inside = (t >= 0.0) & (t <= horizon)
+        out.extend(float(e) for e in true_tracking_error(t[inside], p[inside], ref[name], horizon))
+    return out
+
+
+def _flight(verdict: dict[str, Any], log: Path, plan: Path, rig: Rig | None = None) -> dict[str, Any]:
     ok = [r for r in verdict.get("replans", []) if r["status"] == "ok"]
     err = _errors(log, plan)
+    truth = _true_errors(rig, log) if rig is not None and rig.truth else []
     return {
         "status": verdict.get("status"),
         "exact_m": verdict.get("exact"),
         "median_error_m": float(np.median(err)) if err else None,
         "max_error_m": max(verdict.get("max_tracking_error_m", {}).values(), default=None),
+        "true_median_error_m": float(np.median(truth)) if truth else None,
+        "true_max_error_m": float(np.max(truth)) if truth else None,
         "replans": len(ok),
         "compute_ms": [r["compute_s"] * 1000 for r in ok],
         "latency_ms": [r["latency_s"] * 1000 for r in ok if r["latency_s"] is not None],
@@ -82,6 +109,8 @@ def _summary(flights: list[dict[str, Any]]) -> dict[str, Any]:
         "satisfied": sum(f["status"] == "SATISFIED" for f in flights),
         "median_tracking_error_m": med("median_error_m"),
         "max_tracking_error_m_median": med("max_error_m"),
+        "true_tracking_error_m_median": med("true_median_error_m"),
+        "true_max_tracking_error_m_median": med("true_max_error_m"),
         "replans_per_flight_median": med("replans"),
         "replan_compute_ms_median": float(np.median(compute)) if compute else None,
         "replan_latency_ms_median": float(np.median(latency)) if latency else None,
@@ -123,7 +152,7 @@ def main() -> int:
             with sitl_rig(kind, n, tmp / "sitl") as rig:
                 for k in range(args.runs):
                     code, verdict, log, _out = fly_rig(rig, f"sitl{k}", *forced_replans(kind))
-                    sitl_flights.append(_flight(verdict, log, rig.plan_path))
+                    sitl_flights.append(_flight(verdict, log, rig.plan_path, rig))
                     print(f"{kind} SITL flight {k}: exit {code}, {sitl_flights[-1]['status']}", flush=True)
         except pytest.skip.Exception as exc:
             print(f"{kind}: SITL skipped: {exc}", flush=True)
@@ -145,7 +174,9 @@ def main() -> int:
                 print(f"{kind:9s} {where:4s}: {s['satisfied']}/{s['flights']} satisfied, tracking error median "
                       f"{s['median_tracking_error_m']:.2f} m (max {s['max_tracking_error_m_median']:.2f} m), "
                       f"replans {s['replans_per_flight_median']}, compute {s['replan_compute_ms_median']} ms, "
-                      f"latency {s['replan_latency_ms_median']} ms")
+                      f"latency {s['replan_latency_ms_median']} ms"
+                      + (f"; by SIH ground truth: median {s['true_tracking_error_m_median']:.2f} m, "
+                         f"max {s['true_max_tracking_error_m_median']:.2f} m" if s['true_tracking_error_m_median'] else ""))
     print(f"wrote {out}")
     return 0
 
