@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from gcs.plan_file import write_json_atomic
+from planning.geometry import segment_distance
 from planning.scenario import Scenario
 from planning.trajectory import Trajectory
-from planning.verdict import Verdict, segment_distance, verdict_markdown, verdict_to_document
+from planning.verdict import Verdict, verdict_markdown, verdict_to_document
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,7 @@ def plot_flight(
             for i, name in enumerate(names):
                 if name not in blade.vehicles:
                     continue
-                d = segment_distance(flown[name].position_enu_m, np.asarray(blade.rotor_shaft), np.asarray(blade.leading_edge))
+                d = segment_distance(flown[name].position_enu_m, blade.rotor_shaft, blade.leading_edge)
                 ax.plot(flown[name].t_s, d, color=colors[i % len(colors)], lw=1.0, label=f"{name} to {blade.name}")
             ax.axhspan(blade.distance_m - blade.margin_m, blade.distance_m + blade.margin_m, color="green", alpha=0.15)
         ax.set_ylabel("blade distance [m]")

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planning.geometry import box_outside_margin
 from planning.scenario import Box, Scenario
 from planning.trajectory import Trajectory
 
@@ -123,8 +124,7 @@ def window_conflicts(
 
 def box_clearance(point: np.ndarray, box: Box) -> float:
     """Signed clearance [m] of ``point`` from ``box`` (negative inside: the exact robustness of "not in box")."""
-    p = np.asarray(point, dtype=float)
-    return float(np.max(np.concatenate([np.asarray(box.lo) - p, p - np.asarray(box.hi)])))
+    return float(box_outside_margin(point, box.lo, box.hi)[0])
 
 
 def safe_hold_point(scenario: Scenario, point_enu_m: np.ndarray) -> tuple[np.ndarray, str]:

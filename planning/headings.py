@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from planning.epigraph import segment_closest_numpy
+from planning.geometry import segment_closest, wrap_angle
 from planning.scenario import Scenario
 from planning.tasks import TaskKind, TaskWindow, scenario_tasks
 
@@ -65,15 +65,14 @@ def plan_headings(scenario: Scenario, vehicle: str, pos_enu_m: np.ndarray, vel_e
                 fixed[k0:k1 + 1] = True
         elif task.blade is not None:
             blade = blades[task.blade]
-            q = segment_closest_numpy(pos_enu_m[k0:k1 + 1], np.asarray(blade.rotor_shaft, float),
-                                      np.asarray(blade.leading_edge, float))
+            q = segment_closest(pos_enu_m[k0:k1 + 1], blade.rotor_shaft, blade.leading_edge)
             d = q - pos_enu_m[k0:k1 + 1]
             yaw[k0:k1 + 1] = np.arctan2(d[:, 1], d[:, 0])
             fixed[k0:k1 + 1] = True
 
     yaw = _rate_limited(yaw, fixed, YAW_RATE_RADPS * dt)
     yaw = _blend(yaw, fixed, max(1, int(round(BLEND_S / dt))))
-    return (yaw + np.pi) % (2.0 * np.pi) - np.pi
+    return wrap_angle(yaw)
 
 
 def _rate_limited(yaw: np.ndarray, fixed: np.ndarray, max_step_rad: float) -> np.ndarray:
@@ -86,7 +85,7 @@ def _rate_limited(yaw: np.ndarray, fixed: np.ndarray, max_step_rad: float) -> np
     out = yaw.copy()
     for k in range(1, yaw.size):
         if not fixed[k]:
-            step = (yaw[k] - out[k - 1] + np.pi) % (2.0 * np.pi) - np.pi
+            step = wrap_angle(float(yaw[k] - out[k - 1]))
             out[k] = out[k - 1] + float(np.clip(step, -max_step_rad, max_step_rad))
     return out
 
@@ -112,7 +111,7 @@ def _blend(yaw: np.ndarray, fixed: np.ndarray, width: int) -> np.ndarray:
     right_yaw = yaw[np.clip(nxt, 0, n - 1)]
 
     def towards(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return a + w * ((b - a + np.pi) % (2.0 * np.pi) - np.pi)
+        return a + w * wrap_angle(b - a)
 
     blended = towards(towards(yaw, right_yaw, w_right), left_yaw, w_left)
     return np.where(fixed, yaw, blended)

@@ -1,17 +1,134 @@
-"""Minimum flight time of a bounded double integrator, per axis (closed form).
+"""Minimum flight times of a bounded double integrator (closed forms): the one home of minimum times.
 
-Used by the replanner to skip rejoin points that are out of reach without
-calling the solver, and to estimate how late a task can start after a
-disturbance. Axes are independent under per-axis bounds, so the time for a 3D
-move is at least the largest per-axis time: a lower bound, never optimistic
-about feasibility in the wrong direction.
+Each vehicle is a double integrator per ENU axis with ``|v_j| <= V_j`` and
+``|a_j| <= A_j``. Two families:
+
+* rest to rest (:func:`rest_to_rest_time_1d`, :func:`axis_min_time`,
+  :func:`straight_line_min_time`, :func:`straight_line_times`,
+  :func:`paired_line_times`): what the seed and the assignment's edge costs
+  fly. Triangular profile (bang-bang) when the distance is short,
+  trapezoidal (bang-coast-bang) when the speed limit is reached; along a
+  straight line the axes are synchronised by one path parameter.
+* arbitrary start and end states (:func:`min_time_1d`, :func:`min_time_3d`,
+  :func:`min_time_to_box`): used by the replanner to skip rejoin points that
+  are out of reach without calling the solver. Axes are independent under
+  per-axis bounds, so the time for a 3D move is at least the largest per-axis
+  time: a lower bound, never optimistic about feasibility.
+
+Positions [m; ENU], times [s], limits [m/s], [m/s^2].
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
+
+_EPS = 1e-12
+
+
+def rest_to_rest_time_1d(distance_m: float, max_velocity_mps: float, max_acceleration_mps2: float) -> float:
+    """Rest-to-rest minimum time [s] to travel ``|distance_m|`` on one axis.
+
+    Triangular profile (accelerate, decelerate) when the distance is shorter
+    than ``V^2/A``, where the speed limit is never reached: ``2 sqrt(D/A)``.
+    Trapezoidal profile otherwise (accelerate to ``V``, coast, decelerate):
+    ``D/V + V/A``.
+    """
+    d = abs(float(distance_m))
+    v, a = float(max_velocity_mps), float(max_acceleration_mps2)
+    if v <= 0 or a <= 0:
+        raise ValueError("velocity and acceleration limits must be positive")
+    if d <= v * v / a:
+        return 2.0 * math.sqrt(d / a)
+    return d / v + v / a
+
+
+def axis_min_time(
+    p0_enu_m: Sequence[float],
+    p1_enu_m: Sequence[float],
+    max_velocity_mps: Sequence[float],
+    max_acceleration_mps2: Sequence[float],
+) -> float:
+    """Rest-to-rest minimum time [s] with independent axes: the max over axes of :func:`rest_to_rest_time_1d`.
+
+    A lower bound of :func:`straight_line_min_time`, equal to it when the
+    same axis binds both limits.
+    """
+    return max(
+        rest_to_rest_time_1d(float(p1_enu_m[j]) - float(p0_enu_m[j]), max_velocity_mps[j], max_acceleration_mps2[j])
+        for j in range(3)
+    )
+
+
+def effective_line_limits(
+    delta_m: np.ndarray, max_velocity_mps: Sequence[float], max_acceleration_mps2: Sequence[float]
+) -> tuple[float, float]:
+    """Velocity and acceleration limits [1/s, 1/s^2] of the path parameter s in [0, 1] along ``delta_m``
+    so that every axis respects its own (inf for a zero move)."""
+    v = np.asarray(max_velocity_mps, dtype=float)
+    a = np.asarray(max_acceleration_mps2, dtype=float)
+    moving = np.abs(delta_m) > _EPS
+    if not np.any(moving):
+        return math.inf, math.inf
+    d = np.abs(delta_m[moving])
+    return float(np.min(v[moving] / d)), float(np.min(a[moving] / d))
+
+
+def straight_line_min_time(
+    p0_enu_m: Sequence[float],
+    p1_enu_m: Sequence[float],
+    max_velocity_mps: Sequence[float],
+    max_acceleration_mps2: Sequence[float],
+) -> float:
+    """Rest-to-rest minimum time [s] along the straight segment, all axes synchronised."""
+    delta = np.asarray(p1_enu_m, dtype=float) - np.asarray(p0_enu_m, dtype=float)
+    v_s, a_s = effective_line_limits(delta, max_velocity_mps, max_acceleration_mps2)
+    if math.isinf(v_s):
+        return 0.0
+    return rest_to_rest_time_1d(1.0, v_s, a_s)
+
+
+def straight_line_times(
+    p_enu_m: np.ndarray,
+    q_enu_m: np.ndarray,
+    max_velocity_mps: Sequence[float],
+    max_acceleration_mps2: Sequence[float],
+) -> np.ndarray:
+    """:func:`straight_line_min_time` from every point of ``p`` to every point of ``q`` [s].
+
+    Vectorised: with ``1/v_s = max_j |D_j|/V_j`` and ``1/a_s = max_j |D_j|/A_j``
+    the path-parameter trapezoid over s in [0, 1] takes ``2 sqrt(1/a_s)`` when
+    it never reaches ``v_s`` (``(1/v_s)^2 <= 1/a_s``), else ``1/v_s + v_s/a_s``.
+
+    Args:
+        p_enu_m: (n, 3) start points [m; ENU].
+        q_enu_m: (m, 3) end points [m; ENU].
+
+    Returns:
+        (n, m) rest-to-rest times [s].
+    """
+    d = np.abs(np.asarray(q_enu_m, dtype=float)[None, :, :] - np.asarray(p_enu_m, dtype=float)[:, None, :])
+    inv_v = np.max(d / np.asarray(max_velocity_mps, dtype=float), axis=2)
+    inv_a = np.max(d / np.asarray(max_acceleration_mps2, dtype=float), axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coast = inv_v + np.where(inv_v > _EPS, inv_a / inv_v, 0.0)
+    return np.where(inv_v * inv_v <= inv_a, 2.0 * np.sqrt(inv_a), coast)
+
+
+def paired_line_times(p_enu_m: np.ndarray, q_enu_m: np.ndarray, max_velocity_mps: Sequence[float],
+                      max_acceleration_mps2: Sequence[float]) -> np.ndarray:
+    """:func:`straight_line_min_time` from ``p[i]`` to ``q[i]`` for each row i [s] (the diagonal of
+    :func:`straight_line_times`, without the (n, n) work)."""
+    d = np.abs(np.asarray(q_enu_m, dtype=float) - np.asarray(p_enu_m, dtype=float))
+    inv_v = np.max(d / np.asarray(max_velocity_mps, dtype=float), axis=1)
+    inv_a = np.max(d / np.asarray(max_acceleration_mps2, dtype=float), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coast = inv_v + np.where(inv_v > _EPS, inv_a / inv_v, 0.0)
+    return np.asarray(np.where(inv_v * inv_v <= inv_a, 2.0 * np.sqrt(inv_a), coast))
+
+
 
 
 def min_time_1d(x0: float, v0: float, x1: float, v1: float, vmax: float, amax: float) -> float:

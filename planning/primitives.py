@@ -4,11 +4,10 @@ Each vehicle is a double integrator per ENU axis with symmetric bounds
 ``|v_j| <= V_j`` and ``|a_j| <= A_j`` (the paper's model S^(j)). Two families
 of closed forms live here:
 
-* :func:`min_time_1d` / :func:`axis_min_time`: the classic rest-to-rest
-  minimum time of one axis (bang-bang when the distance is short, i.e. the
-  triangular profile; bang-coast-bang when the speed limit is reached, the
-  trapezoidal profile), and the max over the three axes.
-* :func:`straight_line_min_time` and :class:`GridProfile`: what the seed
+* the rest-to-rest minimum times (one axis, the max over the axes, the
+  straight line) are in :mod:`planning.min_time`, the one home of minimum
+  times;
+* :class:`GridProfile` (timed by :func:`planning.min_time.straight_line_min_time`): what the seed
   actually flies. The vehicle moves on the straight segment ``p0 -> p1`` with
   one trapezoidal profile of a path parameter ``s in [0, 1]``; axis ``j``
   moves ``s * D_j``, so the path stays straight (which makes the obstacle
@@ -45,97 +44,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
+from planning.min_time import effective_line_limits, rest_to_rest_time_1d
 from planning.scenario import Box
 
 _EPS = 1e-12
-
-
-def min_time_1d(distance_m: float, max_velocity_mps: float, max_acceleration_mps2: float) -> float:
-    """Rest-to-rest minimum time [s] to travel ``|distance_m|`` on one axis.
-
-    Triangular profile (accelerate, decelerate) when the distance is shorter
-    than ``V^2/A``, where the speed limit is never reached: ``2 sqrt(D/A)``.
-    Trapezoidal profile otherwise (accelerate to ``V``, coast, decelerate):
-    ``D/V + V/A``.
-    """
-    d = abs(float(distance_m))
-    v, a = float(max_velocity_mps), float(max_acceleration_mps2)
-    if v <= 0 or a <= 0:
-        raise ValueError("velocity and acceleration limits must be positive")
-    if d <= v * v / a:
-        return 2.0 * math.sqrt(d / a)
-    return d / v + v / a
-
-
-def axis_min_time(
-    p0_enu_m: Sequence[float],
-    p1_enu_m: Sequence[float],
-    max_velocity_mps: Sequence[float],
-    max_acceleration_mps2: Sequence[float],
-) -> float:
-    """Rest-to-rest minimum time [s] with independent axes: the max over axes of :func:`min_time_1d`.
-
-    A lower bound of :func:`straight_line_min_time`, equal to it when the
-    same axis binds both limits.
-    """
-    return max(
-        min_time_1d(float(p1_enu_m[j]) - float(p0_enu_m[j]), max_velocity_mps[j], max_acceleration_mps2[j])
-        for j in range(3)
-    )
-
-
-def _effective_limits(
-    delta_m: np.ndarray, max_velocity_mps: Sequence[float], max_acceleration_mps2: Sequence[float]
-) -> tuple[float, float]:
-    """Limits of the path parameter s in [0, 1] so that every axis respects its own."""
-    v = np.asarray(max_velocity_mps, dtype=float)
-    a = np.asarray(max_acceleration_mps2, dtype=float)
-    moving = np.abs(delta_m) > _EPS
-    if not np.any(moving):
-        return math.inf, math.inf
-    d = np.abs(delta_m[moving])
-    return float(np.min(v[moving] / d)), float(np.min(a[moving] / d))
-
-
-def straight_line_min_time(
-    p0_enu_m: Sequence[float],
-    p1_enu_m: Sequence[float],
-    max_velocity_mps: Sequence[float],
-    max_acceleration_mps2: Sequence[float],
-) -> float:
-    """Rest-to-rest minimum time [s] along the straight segment, all axes synchronised."""
-    delta = np.asarray(p1_enu_m, dtype=float) - np.asarray(p0_enu_m, dtype=float)
-    v_s, a_s = _effective_limits(delta, max_velocity_mps, max_acceleration_mps2)
-    if math.isinf(v_s):
-        return 0.0
-    return min_time_1d(1.0, v_s, a_s)
-
-
-def straight_line_times(
-    p_enu_m: np.ndarray,
-    q_enu_m: np.ndarray,
-    max_velocity_mps: Sequence[float],
-    max_acceleration_mps2: Sequence[float],
-) -> np.ndarray:
-    """:func:`straight_line_min_time` from every point of ``p`` to every point of ``q`` [s].
-
-    Vectorised: with ``1/v_s = max_j |D_j|/V_j`` and ``1/a_s = max_j |D_j|/A_j``
-    the path-parameter trapezoid over s in [0, 1] takes ``2 sqrt(1/a_s)`` when
-    it never reaches ``v_s`` (``(1/v_s)^2 <= 1/a_s``), else ``1/v_s + v_s/a_s``.
-
-    Args:
-        p_enu_m: (n, 3) start points [m; ENU].
-        q_enu_m: (m, 3) end points [m; ENU].
-
-    Returns:
-        (n, m) rest-to-rest times [s].
-    """
-    d = np.abs(np.asarray(q_enu_m, dtype=float)[None, :, :] - np.asarray(p_enu_m, dtype=float)[:, None, :])
-    inv_v = np.max(d / np.asarray(max_velocity_mps, dtype=float), axis=2)
-    inv_a = np.max(d / np.asarray(max_acceleration_mps2, dtype=float), axis=2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        coast = inv_v + np.where(inv_v > _EPS, inv_a / inv_v, 0.0)
-    return np.where(inv_v * inv_v <= inv_a, 2.0 * np.sqrt(inv_a), coast)
 
 
 @dataclass(frozen=True)
@@ -227,12 +139,12 @@ def grid_profile(
     p0 = tuple(float(x) for x in p0_enu_m)
     p1 = tuple(float(x) for x in p1_enu_m)
     delta = np.asarray(p1) - np.asarray(p0)
-    v_s, a_s = _effective_limits(delta, max_velocity_mps, max_acceleration_mps2)
+    v_s, a_s = effective_line_limits(delta, max_velocity_mps, max_acceleration_mps2)
     if math.isinf(v_s):
         return GridProfile(p0, p1, max(0, int(min_steps)), 0, dt_s)  # type: ignore[arg-type]
     k_v = 1.0 / (v_s * dt_s)  # need n - m >= k_v
     k_a = 1.0 / (a_s * dt_s * dt_s)  # need m (n - m) >= k_a
-    n = max(int(min_steps), int(math.ceil(min_time_1d(1.0, v_s, a_s) / dt_s - 1e-9)), 2)
+    n = max(int(min_steps), int(math.ceil(rest_to_rest_time_1d(1.0, v_s, a_s) / dt_s - 1e-9)), 2)
     while True:
         disc = n * n - 4.0 * k_a
         if disc >= 0:

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planning.geometry import box_contains
+
 Vec3 = tuple[float, float, float]
 
 
@@ -48,7 +50,7 @@ class Box:
 
     def contains(self, p: Vec3 | np.ndarray, margin_m: float = 0.0) -> bool:
         """Whether ``p`` [m; ENU] lies inside the box shrunk by ``margin_m``."""
-        return all(self.lo[j] + margin_m <= float(p[j]) <= self.hi[j] - margin_m for j in range(3))
+        return box_contains(p, self.lo, self.hi, margin_m)
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from planning.errors import ScenarioError
+from planning.geometry import box_contains, box_covers, segment_distance
 from planning.scenario import (
     AssignmentConfig,
     AssignmentSolver,
@@ -432,37 +433,18 @@ def _unique(names: Sequence[tuple[str, _Reader]], what: str) -> None:
         first[name] = r.path
 
 
-def _inside(box: Box, ws: Box) -> bool:
-    return all(ws.lo[j] <= box.lo[j] and box.hi[j] <= ws.hi[j] for j in range(3))
-
-
-def _strictly_inside(p: Vec3, box: Box) -> bool:
-    return all(box.lo[j] < p[j] < box.hi[j] for j in range(3))
-
-
-def _covers(outer: Box, inner: Box) -> bool:
-    return all(outer.lo[j] <= inner.lo[j] and inner.hi[j] <= outer.hi[j] for j in range(3))
-
-
 def _fmt_vec(v: Vec3) -> str:
     return "[" + ", ".join(_fmt(x) for x in v) + "]"
 
 
 def _check_region(r: _Reader, box: Box, ws: Box, obstacles: Sequence[Box], what: str) -> None:
-    if not _inside(box, ws):
+    if not box_covers(ws.lo, ws.hi, box.lo, box.hi):
         raise r.error(f"{what} {box.name!r} {_fmt_vec(box.lo)}..{_fmt_vec(box.hi)} is not inside "
                       f"the workspace {_fmt_vec(ws.lo)}..{_fmt_vec(ws.hi)}")
     for obs in obstacles:
-        if _covers(obs, box):
+        if box_covers(obs.lo, obs.hi, box.lo, box.hi):
             raise r.error(f"{what} {box.name!r} lies entirely inside obstacle {obs.name!r}, "
                           "so no vehicle can enter it")
-
-
-def _segment_point_distance(p: Vec3, a: Vec3, b: Vec3) -> float:
-    ab = [b[j] - a[j] for j in range(3)]
-    t = sum((p[j] - a[j]) * ab[j] for j in range(3)) / sum(x * x for x in ab)
-    t = min(1.0, max(0.0, t))
-    return math.dist(p, tuple(a[j] + t * ab[j] for j in range(3)))
 
 
 def _distance_range(box: Box, a: Vec3, b: Vec3, samples: int = 400) -> tuple[float, float]:
@@ -474,7 +456,7 @@ def _distance_range(box: Box, a: Vec3, b: Vec3, samples: int = 400) -> tuple[flo
     """
     corners = [(x, y, z) for x in (box.lo[0], box.hi[0]) for y in (box.lo[1], box.hi[1])
                for z in (box.lo[2], box.hi[2])]
-    d_max = max(_segment_point_distance(c, a, b) for c in corners)
+    d_max = float(segment_distance(corners, a, b).max())
     d_min = math.inf
     for k in range(samples + 1):
         t = k / samples
@@ -557,7 +539,7 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
 
     system_ids: dict[int, str] = {}
     for v, r in zip(vehicles, vreaders, strict=True):
-        if not _strictly_inside(v.home_enu_m, workspace):
+        if not box_contains(v.home_enu_m, workspace.lo, workspace.hi, strict=True):
             raise r.error(f"{_fmt_vec(v.home_enu_m)} is not inside the workspace "
                           f"{_fmt_vec(workspace.lo)}..{_fmt_vec(workspace.hi)}", "home")
         for obs in obstacles:

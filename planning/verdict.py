@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from planning.geometry import segment_distance, wrap_angle
 from planning.mission import mission_requirements, mission_signals, requirement_robustness
 from planning.scenario import Scenario
 from planning.stl.exact import robustness_signal
@@ -170,7 +171,7 @@ def resample_track(track: FlownTrack, dt_s: float, horizon_s: float) -> Trajecto
     vel = np.column_stack([np.interp(t, track.t_s, track.velocity_enu_mps[:, i]) for i in range(3)])
     # Unwrap before interpolating so that a heading crossing +-pi does not spin.
     yaw = np.interp(t, track.t_s, np.unwrap(np.asarray(track.yaw_enu_rad, dtype=float)))
-    yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
+    yaw = wrap_angle(yaw)
     acc = np.zeros_like(vel)
     acc[:-1] = np.diff(vel, axis=0) / dt_s
     return Trajectory(t, pos, vel, acc, yaw)
@@ -183,16 +184,9 @@ def _in_task(task: Task, scenario: Scenario, pos: np.ndarray) -> np.ndarray:
     inside = np.all((pos >= lo) & (pos <= hi), axis=1)
     if task.kind is TaskKind.BLADE_SIDE and task.blade is not None:
         blade = next(b for b in scenario.blades if b.name == task.blade)
-        d = segment_distance(pos, np.asarray(blade.rotor_shaft), np.asarray(blade.leading_edge))
+        d = segment_distance(pos, blade.rotor_shaft, blade.leading_edge)
         inside &= np.abs(d - blade.distance_m) <= blade.margin_m
     return inside
-
-
-def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance [m] from each row of ``p`` (n, 3) to the segment a-b."""
-    ab = b - a
-    s = np.clip(((p - a) @ ab) / float(ab @ ab), 0.0, 1.0)
-    return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
 
 
 def task_completions(scenario: Scenario, trajectories: Mapping[str, Trajectory]) -> tuple[TaskCompletion, ...]:

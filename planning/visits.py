@@ -44,13 +44,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from planning.geometry import nearest_box_points, segment_distance
+from planning.min_time import paired_line_times, straight_line_times
 from planning.primitives import (
     GridProfile,
     Router,
     grid_profile,
     grid_steps,
     segments_hit_boxes,
-    straight_line_times,
 )
 from planning.scenario import Box, Scenario, Vehicle
 
@@ -81,11 +82,7 @@ class BladeBand:
 
     def distance_m(self, p_enu_m: np.ndarray) -> np.ndarray:
         """Distance [m] of each point of (n, 3) ``p_enu_m`` to the blade segment."""
-        a = np.asarray(self.rotor_shaft, dtype=float)
-        ab = np.asarray(self.leading_edge, dtype=float) - a
-        p = np.asarray(p_enu_m, dtype=float).reshape(-1, 3)
-        s = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-        return np.asarray(np.linalg.norm(p - (a + s[:, None] * ab), axis=1))
+        return np.asarray(segment_distance(p_enu_m, self.rotor_shaft, self.leading_edge))
 
     def slack_m(self, p_enu_m: np.ndarray) -> np.ndarray:
         """How far inside the band each point is [m] (negative: outside)."""
@@ -366,27 +363,6 @@ def _spot_box(spot: Spot) -> tuple[np.ndarray, np.ndarray]:
     return p, p
 
 
-def _pair_times(p: np.ndarray, q: np.ndarray, vehicle: Vehicle) -> np.ndarray:
-    """Rest-to-rest straight flight time [s] from ``p[i]`` to ``q[i]`` for each row i."""
-    d = np.abs(np.asarray(q, dtype=float) - np.asarray(p, dtype=float))
-    inv_v = np.max(d / np.asarray(vehicle.max_velocity_mps, dtype=float), axis=1)
-    inv_a = np.max(d / np.asarray(vehicle.max_acceleration_mps2, dtype=float), axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        coast = inv_v + np.where(inv_v > 1e-12, inv_a / inv_v, 0.0)
-    return np.asarray(np.where(inv_v * inv_v <= inv_a, 2.0 * np.sqrt(inv_a), coast))
-
-
-def _nearest_box_points(
-    alo: np.ndarray, ahi: np.ndarray, blo: np.ndarray, bhi: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest points of two boxes, per axis (the overlap's middle where they overlap on an axis)."""
-    olo, ohi = np.maximum(alo, blo), np.minimum(ahi, bhi)
-    mid = (olo + ohi) / 2.0
-    a = np.where(olo <= ohi, mid, np.where(ahi < blo, ahi, alo))
-    b = np.where(olo <= ohi, mid, np.where(ahi < blo, blo, bhi))
-    return a, b
-
-
 def arrival_tail_times(
     p_enu_m: np.ndarray, q_enu_m: np.ndarray, box: Box, vehicle: Vehicle
 ) -> np.ndarray:
@@ -394,7 +370,7 @@ def arrival_tail_times(
 
     ``q`` lies in the box (convex), so the flight is inside from where its
     segment enters the box to its end. The path parameter's trapezoid
-    (limits ``v_s``, ``a_s`` as in :func:`planning.primitives.straight_line_times`)
+    (limits ``v_s``, ``a_s`` as in :func:`planning.min_time.straight_line_times`)
     covers the last fraction ``delta`` of the way in ``sqrt(2 delta / a_s)``
     while braking, plus ``(delta - d_a) / v_peak`` at the peak speed, etc.
     Continuous time; the seed counts the actual samples.
@@ -570,7 +546,7 @@ class FlightModel:
         if banded_src and banded_dst:
             # Two blade areas (sides of one blade): the boxes' nearest points, snapped to candidates.
             (alo, ahi), (blo, bhi) = _spot_box(src), _spot_box(dst)
-            a, b = _nearest_box_points(alo, ahi, blo, bhi)
+            a, b = nearest_box_points(alo, ahi, blo, bhi)
             p, q = _spot_points(src), _spot_points(dst)
             out = (_vec(p[int(np.argmin(np.linalg.norm(p - a, axis=1)))]),
                    _vec(q[int(np.argmin(np.linalg.norm(q - b, axis=1)))]))
@@ -579,12 +555,12 @@ class FlightModel:
             pts = _spot_points(band_spot)
             lo, hi = _spot_box(other)
             proj = np.clip(pts, lo, hi)
-            t = _pair_times(pts, proj, vehicle) + _centre_cost(band_spot)
+            t = paired_line_times(pts, proj, vehicle.max_velocity_mps, vehicle.max_acceleration_mps2) + _centre_cost(band_spot)
             k = int(np.argmin(t))
             out = (_vec(pts[k]), _vec(proj[k])) if banded_src else (_vec(proj[k]), _vec(pts[k]))
         else:
             (alo, ahi), (blo, bhi) = _spot_box(src), _spot_box(dst)
-            a, b = _nearest_box_points(alo, ahi, blo, bhi)
+            a, b = nearest_box_points(alo, ahi, blo, bhi)
             out = (_vec(a), _vec(b))
         return out
 

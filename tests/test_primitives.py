@@ -7,34 +7,27 @@ import math
 import numpy as np
 import pytest
 
-from planning.primitives import (
-    Router,
-    axis_min_time,
-    grid_profile,
-    grid_steps,
-    min_time_1d,
-    segments_hit_boxes,
-    straight_line_min_time,
-)
+from planning.min_time import axis_min_time, rest_to_rest_time_1d, straight_line_min_time
+from planning.primitives import Router, grid_profile, grid_steps, segments_hit_boxes
 from planning.scenario import Box
 
 
 def test_triangular_profile_time() -> None:
     # 0.5 m at V=1, A=1: never reaches V (needs 1 m), so t = 2 sqrt(D/A).
-    assert min_time_1d(0.5, 1.0, 1.0) == pytest.approx(2 * math.sqrt(0.5))
-    assert min_time_1d(-0.5, 1.0, 1.0) == pytest.approx(2 * math.sqrt(0.5))
+    assert rest_to_rest_time_1d(0.5, 1.0, 1.0) == pytest.approx(2 * math.sqrt(0.5))
+    assert rest_to_rest_time_1d(-0.5, 1.0, 1.0) == pytest.approx(2 * math.sqrt(0.5))
 
 
 def test_trapezoidal_profile_time() -> None:
     # 4 m at V=1, A=1: accelerate 1 s (0.5 m), coast 3 s, brake 1 s -> 5 s = D/V + V/A.
-    assert min_time_1d(4.0, 1.0, 1.0) == pytest.approx(5.0)
-    assert min_time_1d(3.0, 0.7, 0.7) == pytest.approx(3.0 / 0.7 + 1.0)
+    assert rest_to_rest_time_1d(4.0, 1.0, 1.0) == pytest.approx(5.0)
+    assert rest_to_rest_time_1d(3.0, 0.7, 0.7) == pytest.approx(3.0 / 0.7 + 1.0)
 
 
 def test_profiles_meet_at_the_switch_distance() -> None:
     d = 0.7 * 0.7 / 0.7
-    assert min_time_1d(d, 0.7, 0.7) == pytest.approx(2 * math.sqrt(d / 0.7))
-    assert min_time_1d(d, 0.7, 0.7) == pytest.approx(d / 0.7 + 1.0)
+    assert rest_to_rest_time_1d(d, 0.7, 0.7) == pytest.approx(2 * math.sqrt(d / 0.7))
+    assert rest_to_rest_time_1d(d, 0.7, 0.7) == pytest.approx(d / 0.7 + 1.0)
 
 
 def test_three_axes_take_the_slowest_axis() -> None:

@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from planning.geometry import segment_distance
 from planning.stl.formula import And, Formula, Matrix, Not, Predicate
 
 _AXES = "xyz"
@@ -82,11 +83,7 @@ class SegmentDistance:
             raise ValueError(f"segment {self.p0} - {self.p1} has zero length")
 
     def __call__(self, signals: Mapping[str, Matrix], ops: Any) -> Matrix:
-        d = tuple(b - a for a, b in zip(self.p0, self.p1, strict=True))
-        dd = sum(c * c for c in d)
-        rel = ops.sub_point(signals[self.signal], self.p0)
-        s = ops.clip(ops.dot_rows(rel, tuple(c / dd for c in d)), 0.0, 1.0)
-        dist = ops.norm_rows(rel - ops.outer(s, d))
+        dist = segment_distance(signals[self.signal], self.p0, self.p1, ops)
         return dist - self.bound if self.at_least else self.bound - dist
 
 
