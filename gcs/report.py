@@ -16,6 +16,7 @@ import numpy as np
 
 from gcs.plan_file import write_json_atomic
 from planning.geometry import segment_distance
+from planning.requirements import RequirementId
 from planning.scenario import Scenario
 from planning.trajectory import Trajectory
 from planning.verdict import Verdict, verdict_markdown, verdict_to_document
@@ -97,7 +98,7 @@ def plot_flight(
         i = names.index(task.vehicle) if task.vehicle in names else 0
         for ax in axes:
             ax.axvspan(task.start_s, task.end_s, color=colors[i % len(colors)], alpha=0.08)
-        axes[0].text(task.start_s, axes[0].get_ylim()[1], task.task.split(":", 1)[-1], fontsize=6, va="top")
+        axes[0].text(task.start_s, axes[0].get_ylim()[1], RequirementId.parse(task.task).subject, fontsize=6, va="top")
     axes[-1].set_xlabel("mission time [s]")
     word = verdict.status.lower() if verdict.status != "VIOLATED" else "VIOLATED"
     fig.suptitle(f"{scenario.name}: flown trajectories, formula {word} (robustness {verdict.exact:+.3f} m)")

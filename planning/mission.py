@@ -41,6 +41,7 @@ import numpy as np
 
 from planning.errors import PlanningError, ScenarioError
 from planning.plan import Robustness
+from planning.requirements import RequirementId
 from planning.scenario import Box, Scenario
 from planning.stl.evaluator import EXACT, Evaluation, Semantics
 from planning.stl.exact import NUMPY
@@ -103,17 +104,19 @@ def mission_requirements(scenario: Scenario) -> dict[str, tuple[Formula, float]]
     whole = Interval(0, n)
     out: dict[str, tuple[Formula, float]] = {}
     for v in scenario.vehicle_names:
-        out[f"workspace:{v}"] = (
-            Always(_inside(v, scenario.workspace), whole, name=f"workspace:{v}"), w.workspace)
+        rid = str(RequirementId.workspace(v))
+        out[rid] = (Always(_inside(v, scenario.workspace), whole, name=rid), w.workspace)
     if scenario.obstacles:
         for v in scenario.vehicle_names:
             avoid = conjunction([outside_box(position_signal(v), o.lo, o.hi) for o in scenario.obstacles])
-            out[f"obstacles:{v}"] = (Always(avoid, whole, name=f"obstacles:{v}"), w.obstacles)
+            rid = str(RequirementId.obstacles(v))
+            out[rid] = (Always(avoid, whole, name=rid), w.obstacles)
     pairs = list(itertools.combinations(scenario.vehicle_names, 2))
     if pairs:
         apart = conjunction([separated(position_signal(a), position_signal(b), scenario.safety.min_separation_m)
                              for a, b in pairs])
-        out["separation"] = (Always(apart, whole, name="separation"), w.separation)
+        rid = str(RequirementId.separation())
+        out[rid] = (Always(apart, whole, name=rid), w.separation)
     for task in scenario_tasks(scenario):
         if not task.vehicles:
             raise ScenarioError(task.name, "no vehicle may do this task")
@@ -126,7 +129,8 @@ def mission_requirements(scenario: Scenario) -> dict[str, tuple[Formula, float]]
         out[task.name] = (Eventually(some, Interval(0, n - span), name=task.name), weight)
     for v in scenario.vehicle_names:
         home = scenario.vehicle(v).home_region
-        out[f"home:{v}"] = (Always(_inside(v, home), Interval(n, n), name=f"home:{v}"), w.home)
+        rid = str(RequirementId.home(v))
+        out[rid] = (Always(_inside(v, home), Interval(n, n), name=rid), w.home)
     return out
 
 

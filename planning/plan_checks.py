@@ -30,6 +30,8 @@ import numpy as np
 
 from planning.mission import requirement_robustness
 from planning.plan import Plan
+from planning.requirements import is_safety_requirement as is_safety_requirement  # re-exported
+from planning.requirements import is_task_requirement as is_task_requirement  # re-exported
 from planning.scenario import Scenario
 from planning.trajectory import Trajectory
 
@@ -39,20 +41,6 @@ LIMIT_TOLERANCE = 1e-4
 #: Plan files round positions to 1e-6 m (2e-5 m/s at dt = 0.1 s); IPOPT meets the
 #: linear dynamics rows to ~1e-9 m. 1e-3 m/s is 1e-4 m of position per 0.1 s step.
 DYNAMICS_TOLERANCE_MPS = 1e-3
-#: Requirement-name groups of formula (2) that are safety requirements.
-SAFETY_GROUPS = ("workspace", "obstacles", "separation", "home")
-
-
-def is_safety_requirement(name: str) -> bool:
-    """Whether requirement ``name`` (``workspace:uav1``, ``separation``, ...) is a safety requirement."""
-    return name.split(":", 1)[0] in SAFETY_GROUPS
-
-
-def is_task_requirement(name: str) -> bool:
-    """Whether requirement ``name`` is a task (``target:*`` or ``blade:*``), the only kind a flown plan may violate."""
-    return name.split(":", 1)[0] in ("target", "blade")
-
-
 _UNITS = {"velocity": "m/s", "speed_fd": "m/s", "dynamics": "m/s", "acceleration": "m/s^2",
           "acceleration_fd": "m/s^2", "dynamics_acceleration": "m/s^2"}
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from planning.geometry import segment_distance, wrap_angle
 from planning.mission import mission_requirements, mission_signals, requirement_robustness
+from planning.requirements import RequirementId, is_task_requirement
 from planning.scenario import Scenario
 from planning.stl.exact import robustness_signal
 from planning.stl.formula import Always, Eventually
@@ -249,7 +250,7 @@ def flight_verdict(
     if missing:
         # A vehicle with no telemetry at all cannot have satisfied anything: it is
         # reported as a violated requirement rather than silently skipped.
-        reqs = {f"telemetry:{v}": -math.inf for v in missing}
+        reqs = {str(RequirementId.telemetry(v)): -math.inf for v in missing}
         return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end, acc,
                        landing_unconfirmed=unconfirmed, untrusted_samples=untrusted_doc)
     gaps = {n: telemetry_gaps(tr, horizon) for n, tr in tracks.items()}
@@ -265,7 +266,7 @@ def flight_verdict(
             absent[n] = Trajectory(traj.t_s, pos, traj.velocity_enu_mps, traj.acceleration_enu_mps2, traj.yaw_enu_rad)
         gapped = requirement_robustness(scenario, absent)
         for req, rho in gapped.items():
-            if req.startswith(("target:", "blade:")):
+            if is_task_requirement(req):
                 reqs[req] = min(reqs[req], rho)
         task_tracks = absent
     else:

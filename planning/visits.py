@@ -53,6 +53,7 @@ from planning.primitives import (
     grid_steps,
     segments_hit_boxes,
 )
+from planning.requirements import RequirementId
 from planning.scenario import Box, Scenario, Vehicle
 
 Vec3 = tuple[float, float, float]
@@ -306,7 +307,7 @@ def scenario_visits(
     visits: list[Visit] = []
     t_ins, t_bla = scenario.timing.inspect_time_s, scenario.timing.blade_time_s
     for t in scenario.targets:
-        name = f"target:{t.name}"
+        name = str(RequirementId.target(t.name))
         area = Area(_shrunk(t.region), None, keep_out, TARGET_GRID)
         visits.append(Visit(name, (name,), (Hold(name, _default_point(area), t_ins, t.yaw_enu_rad, area),),
                             t.vehicles))
@@ -321,10 +322,11 @@ def scenario_visits(
                              b.distance_m + b.margin_m - m)
             area = Area(region, band, keep_out, BLADE_GRID)
             point = _default_point(area)
-            holds[side.name] = Hold(f"blade:{side.name}", point, t_bla, band.facing_yaw(point), area)
+            holds[side.name] = Hold(str(RequirementId.blade_side(side.name)), point, t_bla, band.facing_yaw(point), area)
         if blade_nodes is BladeNodes.PER_SIDE:
             for side in b.sides:
-                visits.append(Visit(f"blade:{side.name}", (f"blade:{side.name}",), (holds[side.name],), b.vehicles))
+                rid = str(RequirementId.blade_side(side.name))
+                visits.append(Visit(rid, (rid,), (holds[side.name],), b.vehicles))
             continue
         orders = [tuple(b.sides)]
         if len(b.sides) > 1:
@@ -332,7 +334,7 @@ def scenario_visits(
         for order in orders:
             visits.append(Visit(
                 f"blade:{b.name}",
-                tuple(f"blade:{s.name}" for s in order),
+                tuple(str(RequirementId.blade_side(s.name)) for s in order),
                 tuple(holds[s.name] for s in order),
                 b.vehicles,
                 ">".join(s.name for s in order),

@@ -18,7 +18,12 @@ from planning.geometry import (
     segment_distance,
     wrap_angle,
 )
-from planning.min_time import paired_line_times, rest_to_rest_time_1d, straight_line_min_time, straight_line_times
+from planning.min_time import (
+    paired_line_times,
+    rest_to_rest_time_1d,
+    straight_line_min_time,
+    straight_line_times,
+)
 from planning.stl.casadi_backend import CasadiOps
 
 RNG = np.random.default_rng(7)
