@@ -134,16 +134,13 @@ def mission_requirements(scenario: Scenario) -> dict[str, tuple[Formula, float]]
     return out
 
 
-def mission_formula(scenario: Scenario, trajectories_are_named: bool = True) -> And:
+def mission_formula(scenario: Scenario) -> And:
     """Formula (2) for ``scenario``: the weighted conjunction of its named requirements.
 
     Its signals are the vehicles' positions named by vehicle
-    (:func:`position_signal`); ``trajectories_are_named`` must be True (the
-    only naming there is), kept for the agreed signature. The tree is
-    immutable, so it is built once per scenario and shared.
+    (:func:`position_signal`). The tree is immutable, so it is built once per
+    scenario and shared.
     """
-    if not trajectories_are_named:
-        raise ValueError("mission signals are named by vehicle; positional signals are not supported")
     try:
         return _mission_formula(scenario)
     except TypeError:  # a hand-built scenario holding a list is not hashable: build uncached

@@ -231,7 +231,6 @@ class SegmentKind(enum.Enum):
 
     FLY = "fly"
     HOLD = "hold"
-    SWEEP = "sweep"
 
 
 @dataclass(frozen=True)
