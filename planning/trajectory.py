@@ -1,6 +1,8 @@
-"""Timed trajectories of one vehicle, sampled on a uniform grid, in ENU.
+"""Timed trajectories of one vehicle, as knot samples in ENU.
 
-A trajectory holds knot samples ``t_k = t0 + k*dt``. Between knots it is
+A trajectory holds knot samples at strictly increasing times: a plan's are
+the uniform grid ``t_k = t0 + k*dt``; a reference spliced from a plan and
+replanned windows, or a flown track, may be spaced unevenly. Between knots it is
 evaluated with cubic Hermite interpolation on position and velocity, which
 reproduces the planner's double-integrator model (acceleration held constant
 over each step, so position is quadratic and velocity linear) exactly, and is
@@ -46,7 +48,7 @@ class Trajectory:
     """Knot samples of one vehicle's trajectory (arrays are read-only copies).
 
     Attributes:
-        t_s: (N+1,) mission times [s], uniformly spaced.
+        t_s: (N+1,) mission times [s], strictly increasing (uniform in plans).
         position_enu_m: (N+1, 3) positions [m; ENU].
         velocity_enu_mps: (N+1, 3) velocities [m/s; ENU].
         acceleration_enu_mps2: (N+1, 3) accelerations [m/s^2; ENU]; entry k is
@@ -90,7 +92,7 @@ class Trajectory:
 
     @property
     def dt_s(self) -> float:
-        """Mean sample spacing [s]."""
+        """Mean sample spacing [s]: the grid step of a plan's uniform samples, only a mean otherwise."""
         return float((self.t_s[-1] - self.t_s[0]) / (self.t_s.shape[0] - 1))
 
     def sample(self, t_s: float) -> TrajectorySample:
