@@ -491,29 +491,55 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
         raise f["name"].error("must not be empty")
     description = _opt(f, "description", _Reader.text, "")
     timing = _timing(f["timing"])
-    ws_reader = f["workspace"]
-    workspace = _box(ws_reader, "workspace")
+    workspace = _box(f["workspace"], "workspace")
     origin = _opt(f, "origin", _origin, None)
-
     # Vehicles first: capability lists refer to them.
     vreaders = f["vehicles"].sequence(allow_empty=False)
     vehicles = tuple(_vehicle(v, i) for i, v in enumerate(vreaders))
     _unique([(v.name, r) for v, r in zip(vehicles, vreaders, strict=True)], "vehicle")
     vehicle_names = tuple(v.name for v in vehicles)
+    obstacles = _obstacles(f)
+    targets = _targets(f, vehicle_names, workspace, obstacles)
+    blades = _blades(f, vehicle_names, workspace, obstacles, source)
+    safety = _safety(f["safety"])
+    _check_vehicles(vehicles, vreaders, workspace, obstacles, safety, source)
+    return Scenario(
+        name=name,
+        timing=timing,
+        workspace=workspace,
+        vehicles=vehicles,
+        safety=safety,
+        replan=_opt(f, "replan", _replan, ReplanConfig(threshold_m=1.0)),
+        smoothing=_opt(f, "smoothing", lambda x: x.number(positive=True), 10.0),
+        weights=_opt(f, "weights", _weights, Weights()),
+        obstacles=obstacles,
+        targets=targets,
+        blades=blades,
+        origin=origin,
+        description=description,
+        assignment=_opt(f, "assignment", _assignment, AssignmentConfig()),
+    )
 
-    obstacles: list[Box] = []
+
+def _obstacles(f: Mapping[str, _Reader]) -> tuple[Box, ...]:
     oreaders = f["obstacles"].sequence() if "obstacles" in f else []
-    for o in oreaders:
-        _, box, _ = _named_box(o)
-        obstacles.append(box)
+    obstacles = tuple(_named_box(o)[1] for o in oreaders)
     _unique([(b.name, r) for b, r in zip(obstacles, oreaders, strict=True)], "obstacle")
+    return obstacles
 
+
+def _targets(f: Mapping[str, _Reader], vehicle_names: tuple[str, ...], workspace: Box,
+             obstacles: Sequence[Box]) -> tuple[Target, ...]:
     treaders = f["targets"].sequence() if "targets" in f else []
     targets = tuple(_target(t, vehicle_names) for t in treaders)
     _unique([(t.name, r) for t, r in zip(targets, treaders, strict=True)], "target")
     for t, r in zip(targets, treaders, strict=True):
         _check_region(r, t.region, workspace, obstacles, "target")
+    return targets
 
+
+def _blades(f: Mapping[str, _Reader], vehicle_names: tuple[str, ...], workspace: Box,
+            obstacles: Sequence[Box], source: str) -> tuple[Blade, ...]:
     breaders = f["blades"].sequence() if "blades" in f else []
     blades = tuple(_blade(b, vehicle_names) for b in breaders)
     _unique([(b.name, r) for b, r in zip(blades, breaders, strict=True)], "blade")
@@ -534,9 +560,12 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
                 raise r.error(f"{_fmt_vec(point)} is outside the workspace "
                               f"{_fmt_vec(workspace.lo)}..{_fmt_vec(workspace.hi)}", key)
     _unique(side_entries, "blade side")
+    return blades
 
-    safety = _safety(f["safety"])
 
+def _check_vehicles(vehicles: Sequence[Vehicle], vreaders: Sequence[_Reader], workspace: Box,
+                    obstacles: Sequence[Box], safety: Safety, source: str) -> None:
+    """Homes inside the workspace and outside every obstacle, unique system ids, homes apart."""
     system_ids: dict[int, str] = {}
     for v, r in zip(vehicles, vreaders, strict=True):
         if not box_contains(v.home_enu_m, workspace.lo, workspace.hi, strict=True):
@@ -559,23 +588,6 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
             if d < safety.min_separation_m:
                 raise vr.error(f"{d:.3g} m from the home of {other.name!r}, closer than "
                                f"safety.min_separation ({_fmt(safety.min_separation_m)} m)", "home")
-
-    return Scenario(
-        name=name,
-        timing=timing,
-        workspace=workspace,
-        vehicles=vehicles,
-        safety=safety,
-        replan=_opt(f, "replan", _replan, ReplanConfig(threshold_m=1.0)),
-        smoothing=_opt(f, "smoothing", lambda x: x.number(positive=True), 10.0),
-        weights=_opt(f, "weights", _weights, Weights()),
-        obstacles=tuple(obstacles),
-        targets=targets,
-        blades=blades,
-        origin=origin,
-        description=description,
-        assignment=_opt(f, "assignment", _assignment, AssignmentConfig()),
-    )
 
 
 def _box_map(box: Box) -> dict[str, Any]:
