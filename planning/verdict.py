@@ -254,39 +254,12 @@ def flight_verdict(
         return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end, acc,
                        landing_unconfirmed=unconfirmed, untrusted_samples=untrusted_doc)
     gaps = {n: telemetry_gaps(tr, horizon) for n, tr in tracks.items()}
-    reqs = dict(requirement_robustness(scenario, flown))
-    if any(gaps.values()):
-        # Task requirements again with each vehicle "nowhere" inside its gaps: only
-        # what telemetry showed can do a task.
-        absent = {}
-        for n, traj in flown.items():
-            mask = _gap_mask(traj.t_s, gaps[n])
-            pos = traj.position_enu_m.copy()
-            pos[mask] = np.asarray(scenario.workspace.hi, dtype=float) + 1e3
-            absent[n] = Trajectory(traj.t_s, pos, traj.velocity_enu_mps, traj.acceleration_enu_mps2, traj.yaw_enu_rad)
-        gapped = requirement_robustness(scenario, absent)
-        for req, rho in gapped.items():
-            if is_task_requirement(req):
-                reqs[req] = min(reqs[req], rho)
-        task_tracks = absent
-    else:
-        task_tracks = flown
+    reqs, task_tracks = _requirements_over_gaps(scenario, flown, gaps)
     exact = min(reqs.values()) if reqs else math.nan
     resolution = max(acc.values(), default=0.0)
     not_verified = {k: v for k, v in reqs.items() if 0 < v < resolution}
-    best_d, pair, t_min = math.inf, None, None
-    for a, b in itertools.combinations(sorted(flown), 2):
-        d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
-        k = int(np.argmin(d))
-        if d[k] < best_d:
-            best_d, pair, t_min = float(d[k]), (a, b), float(flown[a].t_s[k])
-    errors: dict[str, float] = {}
-    for name, traj in flown.items():
-        ref = reference.get(name)
-        if ref is None:
-            continue
-        ref_pos = np.array([ref.sample(float(t)).position_enu_m for t in traj.t_s])
-        errors[name] = float(np.max(np.linalg.norm(traj.position_enu_m - ref_pos, axis=1)))
+    best_d, pair, t_min = _closest_pair(flown)
+    errors = {name: _max_tracking_error(traj, reference[name]) for name, traj in flown.items() if name in reference}
     return Verdict(
         satisfied=bool(exact > 0) and not not_verified and not unconfirmed,
         exact=float(exact),
@@ -304,6 +277,44 @@ def flight_verdict(
         untrusted_samples=untrusted_doc,
         telemetry_gaps={k: v for k, v in gaps.items() if v},
     )
+
+
+def _requirements_over_gaps(scenario: Scenario, flown: Mapping[str, Trajectory],
+                            gaps: Mapping[str, Sequence[tuple[float, float]]]
+                            ) -> tuple[dict[str, float], Mapping[str, Trajectory]]:
+    """Every requirement's exact robustness [m] on the flown tracks, tasks judged with each vehicle
+    "nowhere" inside its telemetry gaps (only what telemetry showed can do a task); and the tracks
+    the tasks were judged on."""
+    reqs = dict(requirement_robustness(scenario, flown))
+    if not any(gaps.values()):
+        return reqs, flown
+    absent = {}
+    for n, traj in flown.items():
+        mask = _gap_mask(traj.t_s, gaps[n])
+        pos = traj.position_enu_m.copy()
+        pos[mask] = np.asarray(scenario.workspace.hi, dtype=float) + 1e3
+        absent[n] = Trajectory(traj.t_s, pos, traj.velocity_enu_mps, traj.acceleration_enu_mps2, traj.yaw_enu_rad)
+    for req, rho in requirement_robustness(scenario, absent).items():
+        if is_task_requirement(req):
+            reqs[req] = min(reqs[req], rho)
+    return reqs, absent
+
+
+def _closest_pair(flown: Mapping[str, Trajectory]) -> tuple[float, tuple[str, str] | None, float | None]:
+    """The smallest distance [m] between two vehicles over the flight, which pair, and when [s]."""
+    best_d, pair, t_min = math.inf, None, None
+    for a, b in itertools.combinations(sorted(flown), 2):
+        d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
+        k = int(np.argmin(d))
+        if d[k] < best_d:
+            best_d, pair, t_min = float(d[k]), (a, b), float(flown[a].t_s[k])
+    return best_d, pair, t_min
+
+
+def _max_tracking_error(flown: Trajectory, reference: Trajectory) -> float:
+    """Largest distance [m] between the flown samples and the reference at the same mission times."""
+    ref_pos = np.array([reference.sample(float(t)).position_enu_m for t in flown.t_s])
+    return float(np.max(np.linalg.norm(flown.position_enu_m - ref_pos, axis=1)))
 
 
 def requirement_signals(
