@@ -144,54 +144,11 @@ def plan_from_document(doc: Any) -> Plan:
         raise PlanFormatError(f"format: expected {PLAN_FORMAT!r}, got {fmt!r}")
     if _get(doc, "frame", "") != "ENU":
         raise PlanFormatError("frame: only 'ENU' plans are supported")
-    rob = _get(doc, "robustness", "")
-    if not isinstance(rob, Mapping):
-        raise PlanFormatError("robustness: must be an object")
-    req_doc = rob.get("requirements", {})
-    if not isinstance(req_doc, Mapping):
-        raise PlanFormatError("robustness.requirements: must be an object")
-    reqs = {str(k): _opt_float(v, f"robustness.requirements.{k}") for k, v in req_doc.items()}
-    robustness = Robustness(
-        exact=_opt_float(rob.get("exact"), "robustness.exact"),
-        smooth=_opt_float(rob.get("smooth"), "robustness.smooth"),
-        requirements=reqs,
-    )
-    vehicles: dict[str, VehiclePlan] = {}
+    robustness = _robustness_from_document(_get(doc, "robustness", ""))
     vdoc = _get(doc, "vehicles", "")
     if not isinstance(vdoc, Mapping) or not vdoc:
         raise PlanFormatError("vehicles: must be a non-empty object")
-    for name, v in vdoc.items():
-        p = f"vehicles.{name}."
-        if not isinstance(v, Mapping):
-            raise PlanFormatError(f"vehicles.{name}: must be an object")
-        t = _array(_get(v, "t", p), (), p + "t")
-        arrays = {
-            "position": _array(_get(v, "position", p), (3,), p + "position"),
-            "velocity": _array(_get(v, "velocity", p), (3,), p + "velocity"),
-            "acceleration": _array(_get(v, "acceleration", p), (3,), p + "acceleration"),
-            "yaw": _array(_get(v, "yaw", p), (), p + "yaw"),
-        }
-        for key, arr in arrays.items():
-            if arr.shape[0] != t.shape[0]:
-                raise PlanFormatError(f"{p}{key}: {arr.shape[0]} samples, but {p}t has {t.shape[0]}")
-        try:
-            traj = Trajectory(t, arrays["position"], arrays["velocity"], arrays["acceleration"], arrays["yaw"])
-        except ValueError as exc:
-            raise PlanFormatError(f"vehicles.{name}: {exc}") from None
-        tasks_doc = v.get("tasks", [])
-        if not isinstance(tasks_doc, list):
-            raise PlanFormatError(f"{p}tasks: must be a list")
-        windows = []
-        for i, w in enumerate(tasks_doc):
-            wp = f"{p}tasks[{i}]."
-            if not isinstance(w, Mapping):
-                raise PlanFormatError(f"{p}tasks[{i}]: must be an object")
-            start = _opt_float(_get(w, "start", wp), wp + "start")
-            end = _opt_float(_get(w, "end", wp), wp + "end")
-            if not (math.isfinite(start) and math.isfinite(end) and start <= end):
-                raise PlanFormatError(f"{p}tasks[{i}]: needs finite start <= end, got {start}, {end}")
-            windows.append(TaskWindow(str(_get(w, "task", wp)), str(name), start, end))
-        vehicles[str(name)] = VehiclePlan(traj, tuple(windows))
+    vehicles = {str(name): _vehicle_plan_from_document(str(name), v) for name, v in vdoc.items()}
     dt = _opt_float(_get(doc, "dt", ""), "dt")
     horizon = _opt_float(_get(doc, "horizon", ""), "horizon")
     if not (dt > 0 and horizon > 0):
@@ -204,3 +161,51 @@ def plan_from_document(doc: Any) -> Plan:
         robustness=robustness,
         solver=dict(doc.get("solver", {})),
     )
+
+
+def _robustness_from_document(rob: Any) -> Robustness:
+    if not isinstance(rob, Mapping):
+        raise PlanFormatError("robustness: must be an object")
+    req_doc = rob.get("requirements", {})
+    if not isinstance(req_doc, Mapping):
+        raise PlanFormatError("robustness.requirements: must be an object")
+    reqs = {str(k): _opt_float(v, f"robustness.requirements.{k}") for k, v in req_doc.items()}
+    return Robustness(
+        exact=_opt_float(rob.get("exact"), "robustness.exact"),
+        smooth=_opt_float(rob.get("smooth"), "robustness.smooth"),
+        requirements=reqs,
+    )
+
+
+def _vehicle_plan_from_document(name: str, v: Any) -> VehiclePlan:
+    p = f"vehicles.{name}."
+    if not isinstance(v, Mapping):
+        raise PlanFormatError(f"vehicles.{name}: must be an object")
+    t = _array(_get(v, "t", p), (), p + "t")
+    arrays = {
+        "position": _array(_get(v, "position", p), (3,), p + "position"),
+        "velocity": _array(_get(v, "velocity", p), (3,), p + "velocity"),
+        "acceleration": _array(_get(v, "acceleration", p), (3,), p + "acceleration"),
+        "yaw": _array(_get(v, "yaw", p), (), p + "yaw"),
+    }
+    for key, arr in arrays.items():
+        if arr.shape[0] != t.shape[0]:
+            raise PlanFormatError(f"{p}{key}: {arr.shape[0]} samples, but {p}t has {t.shape[0]}")
+    try:
+        traj = Trajectory(t, arrays["position"], arrays["velocity"], arrays["acceleration"], arrays["yaw"])
+    except ValueError as exc:
+        raise PlanFormatError(f"vehicles.{name}: {exc}") from None
+    tasks_doc = v.get("tasks", [])
+    if not isinstance(tasks_doc, list):
+        raise PlanFormatError(f"{p}tasks: must be a list")
+    windows = []
+    for i, w in enumerate(tasks_doc):
+        wp = f"{p}tasks[{i}]."
+        if not isinstance(w, Mapping):
+            raise PlanFormatError(f"{p}tasks[{i}]: must be an object")
+        start = _opt_float(_get(w, "start", wp), wp + "start")
+        end = _opt_float(_get(w, "end", wp), wp + "end")
+        if not (math.isfinite(start) and math.isfinite(end) and start <= end):
+            raise PlanFormatError(f"{p}tasks[{i}]: needs finite start <= end, got {start}, {end}")
+        windows.append(TaskWindow(str(_get(w, "task", wp)), name, start, end))
+    return VehiclePlan(traj, tuple(windows))
