@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from planning.geometry import segment_closest, wrap_angle
-from planning.requirements import RequirementId
+from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Scenario
 from planning.tasks import TaskKind, TaskWindow, scenario_tasks
 
@@ -51,7 +51,7 @@ def plan_headings(scenario: Scenario, vehicle: str, pos_enu_m: np.ndarray, vel_e
 
     fixed = np.zeros(n, dtype=bool)
     tasks = {t.name: t for t in scenario_tasks(scenario)}
-    targets = {str(RequirementId.target(t.name)): t for t in scenario.targets}
+    targets = {str(RequirementId(RequirementKind.TARGET, t.name)): t for t in scenario.targets}
     blades = {b.name: b for b in scenario.blades}
     for w in windows:
         k0 = max(0, int(round(w.start_s / dt)))

@@ -41,7 +41,7 @@ import numpy as np
 
 from planning.errors import PlanningError, ScenarioError
 from planning.plan import Robustness
-from planning.requirements import RequirementId
+from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Box, Scenario
 from planning.stl.evaluator import EXACT, Evaluation, Semantics
 from planning.stl.exact import NUMPY
@@ -104,12 +104,12 @@ def mission_requirements(scenario: Scenario) -> dict[str, tuple[Formula, float]]
     whole = Interval(0, n)
     out: dict[str, tuple[Formula, float]] = {}
     for v in scenario.vehicle_names:
-        rid = str(RequirementId.workspace(v))
+        rid = str(RequirementId(RequirementKind.WORKSPACE, v))
         out[rid] = (Always(_inside(v, scenario.workspace), whole, name=rid), w.workspace)
     if scenario.obstacles:
         for v in scenario.vehicle_names:
             avoid = conjunction([outside_box(position_signal(v), o.lo, o.hi) for o in scenario.obstacles])
-            rid = str(RequirementId.obstacles(v))
+            rid = str(RequirementId(RequirementKind.OBSTACLES, v))
             out[rid] = (Always(avoid, whole, name=rid), w.obstacles)
     pairs = list(itertools.combinations(scenario.vehicle_names, 2))
     if pairs:
@@ -129,7 +129,7 @@ def mission_requirements(scenario: Scenario) -> dict[str, tuple[Formula, float]]
         out[task.name] = (Eventually(some, Interval(0, n - span), name=task.name), weight)
     for v in scenario.vehicle_names:
         home = scenario.vehicle(v).home_region
-        rid = str(RequirementId.home(v))
+        rid = str(RequirementId(RequirementKind.HOME, v))
         out[rid] = (Always(_inside(v, home), Interval(n, n), name=rid), w.home)
     return out
 

@@ -6,7 +6,7 @@ T1 is inspected), ``blade:B1_side0``, ``workspace:uav1``, ``obstacles:uav1``,
 ``separation:uav1-uav2`` (one pair, as the replanner and the fleet checks
 report it), ``telemetry:uav1`` (a flight without telemetry from that vehicle).
 :class:`RequirementId` is the only place that writes or reads that text: the
-planning core builds identifiers with the constructors below and asks them
+planning core builds identifiers (``RequirementId(kind, subject)``) and asks them
 their kind; the text form (``str(rid)``) is what plan files, flight logs,
 tables and recordings carry, and :meth:`RequirementId.parse` reads it back.
 """
@@ -67,35 +67,10 @@ class RequirementId:
             raise ValueError(f"unknown requirement {text!r} (kinds: {known})") from None
         return cls(kind, subject)
 
-    # --- constructors ---------------------------------------------------
-    @classmethod
-    def target(cls, name: str) -> RequirementId:
-        return cls(RequirementKind.TARGET, name)
-
-    @classmethod
-    def blade_side(cls, side: str) -> RequirementId:
-        return cls(RequirementKind.BLADE, side)
-
-    @classmethod
-    def workspace(cls, vehicle: str) -> RequirementId:
-        return cls(RequirementKind.WORKSPACE, vehicle)
-
-    @classmethod
-    def obstacles(cls, vehicle: str) -> RequirementId:
-        return cls(RequirementKind.OBSTACLES, vehicle)
-
-    @classmethod
-    def home(cls, vehicle: str) -> RequirementId:
-        return cls(RequirementKind.HOME, vehicle)
-
     @classmethod
     def separation(cls, a: str | None = None, b: str | None = None) -> RequirementId:
         """The fleet's separation (no arguments) or the pair ``a``-``b``'s."""
         return cls(RequirementKind.SEPARATION, "" if a is None or b is None else f"{a}-{b}")
-
-    @classmethod
-    def telemetry(cls, vehicle: str) -> RequirementId:
-        return cls(RequirementKind.TELEMETRY, vehicle)
 
 
 def requirement_kind(text: str) -> RequirementKind | None:

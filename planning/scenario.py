@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planning.geometry import box_contains
-from planning.requirements import RequirementId
+from planning.requirements import RequirementId, RequirementKind
 
 Vec3 = tuple[float, float, float]
 
@@ -185,7 +185,7 @@ class Vehicle:
         """The home box (3c) [m; ENU]."""
         r = self.home_radius_m
         h = self.home_enu_m
-        return Box(str(RequirementId.home(self.name)), (h[0] - r, h[1] - r, h[2] - r), (h[0] + r, h[1] + r, h[2] + r))
+        return Box(str(RequirementId(RequirementKind.HOME, self.name)), (h[0] - r, h[1] - r, h[2] - r), (h[0] + r, h[1] + r, h[2] + r))
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from planning.requirements import RequirementId
+from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Box, Scenario
 
 
@@ -55,10 +55,10 @@ def scenario_tasks(scenario: Scenario) -> tuple[Task, ...]:
     """Every task of the scenario: targets first, then blade sides, in file order."""
     tasks: list[Task] = []
     for t in scenario.targets:
-        tasks.append(Task(str(RequirementId.target(t.name)), TaskKind.TARGET, t.region,
+        tasks.append(Task(str(RequirementId(RequirementKind.TARGET, t.name)), TaskKind.TARGET, t.region,
                           scenario.timing.inspect_time_s, t.vehicles))
     for b in scenario.blades:
         for s in b.sides:
-            tasks.append(Task(str(RequirementId.blade_side(s.name)), TaskKind.BLADE_SIDE, s.region,
+            tasks.append(Task(str(RequirementId(RequirementKind.BLADE, s.name)), TaskKind.BLADE_SIDE, s.region,
                               scenario.timing.blade_time_s, b.vehicles, blade=b.name))
     return tuple(tasks)

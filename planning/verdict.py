@@ -17,7 +17,7 @@ import numpy as np
 
 from planning.geometry import segment_distance, wrap_angle
 from planning.mission import mission_requirements, mission_signals, requirement_robustness
-from planning.requirements import RequirementId, is_task_requirement
+from planning.requirements import RequirementId, RequirementKind, is_task_requirement
 from planning.scenario import Scenario
 from planning.stl.exact import robustness_signal
 from planning.stl.formula import Always, Eventually
@@ -250,7 +250,7 @@ def flight_verdict(
     if missing:
         # A vehicle with no telemetry at all cannot have satisfied anything: it is
         # reported as a violated requirement rather than silently skipped.
-        reqs = {str(RequirementId.telemetry(v)): -math.inf for v in missing}
+        reqs = {str(RequirementId(RequirementKind.TELEMETRY, v)): -math.inf for v in missing}
         return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end, acc,
                        landing_unconfirmed=unconfirmed, untrusted_samples=untrusted_doc)
     gaps = {n: telemetry_gaps(tr, horizon) for n, tr in tracks.items()}

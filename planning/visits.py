@@ -53,7 +53,7 @@ from planning.primitives import (
     grid_steps,
     segments_hit_boxes,
 )
-from planning.requirements import RequirementId
+from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Box, Scenario, Vehicle
 
 Vec3 = tuple[float, float, float]
@@ -306,7 +306,7 @@ def scenario_visits(
     visits: list[Visit] = []
     t_ins, t_bla = scenario.timing.inspect_time_s, scenario.timing.blade_time_s
     for t in scenario.targets:
-        name = str(RequirementId.target(t.name))
+        name = str(RequirementId(RequirementKind.TARGET, t.name))
         area = Area(_shrunk(t.region), None, keep_out, TARGET_GRID)
         visits.append(Visit(name, (name,), (Hold(name, _default_point(area), t_ins, t.yaw_enu_rad, area),),
                             t.vehicles))
@@ -321,10 +321,10 @@ def scenario_visits(
                              b.distance_m + b.margin_m - m)
             area = Area(region, band, keep_out, BLADE_GRID)
             point = _default_point(area)
-            holds[side.name] = Hold(str(RequirementId.blade_side(side.name)), point, t_bla, band.facing_yaw(point), area)
+            holds[side.name] = Hold(str(RequirementId(RequirementKind.BLADE, side.name)), point, t_bla, band.facing_yaw(point), area)
         if blade_nodes is BladeNodes.PER_SIDE:
             for side in b.sides:
-                rid = str(RequirementId.blade_side(side.name))
+                rid = str(RequirementId(RequirementKind.BLADE, side.name))
                 visits.append(Visit(rid, (rid,), (holds[side.name],), b.vehicles))
             continue
         orders = [tuple(b.sides)]
@@ -333,7 +333,7 @@ def scenario_visits(
         for order in orders:
             visits.append(Visit(
                 f"blade:{b.name}",
-                tuple(str(RequirementId.blade_side(s.name)) for s in order),
+                tuple(str(RequirementId(RequirementKind.BLADE, s.name)) for s in order),
                 tuple(holds[s.name] for s in order),
                 b.vehicles,
                 ">".join(s.name for s in order),

@@ -6,14 +6,19 @@ import pytest
 
 from gcs.scenario_file import load_scenario
 from planning.mission import mission_requirements
-from planning.requirements import RequirementId, RequirementKind, is_safety_requirement, is_task_requirement
+from planning.requirements import (
+    RequirementId,
+    RequirementKind,
+    is_safety_requirement,
+    is_task_requirement,
+)
 from planning.tasks import scenario_tasks
 
 
 @pytest.mark.parametrize("rid", [
-    RequirementId.target("T1"), RequirementId.blade_side("B1_s0"), RequirementId.workspace("uav1"),
-    RequirementId.obstacles("uav2"), RequirementId.home("uav3"), RequirementId.separation(),
-    RequirementId.separation("uav1", "uav2"), RequirementId.telemetry("uav1"),
+    RequirementId(RequirementKind.TARGET, "T1"), RequirementId(RequirementKind.BLADE, "B1_s0"), RequirementId(RequirementKind.WORKSPACE, "uav1"),
+    RequirementId(RequirementKind.OBSTACLES, "uav2"), RequirementId(RequirementKind.HOME, "uav3"), RequirementId.separation(),
+    RequirementId.separation("uav1", "uav2"), RequirementId(RequirementKind.TELEMETRY, "uav1"),
 ])
 def test_text_round_trip(rid: RequirementId) -> None:
     assert RequirementId.parse(str(rid)) == rid
@@ -21,7 +26,7 @@ def test_text_round_trip(rid: RequirementId) -> None:
 
 def test_text_forms_are_the_file_formats() -> None:
     # Plan files, flight logs and recordings carry these exact strings.
-    assert str(RequirementId.target("T1")) == "target:T1"
+    assert str(RequirementId(RequirementKind.TARGET, "T1")) == "target:T1"
     assert str(RequirementId.separation()) == "separation"
     assert str(RequirementId.separation("a", "b")) == "separation:a-b"
 
