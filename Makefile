@@ -28,10 +28,10 @@ demo: $(STAMP)
 	@echo "verdict:   $(OUT)/wind_turbine.flight.verdict.md, figure $(OUT)/wind_turbine.flight.png"
 
 lint: $(STAMP)
-	$(BIN)/ruff check gcs planning mavlink_bridge tests benchmarks
+	$(BIN)/ruff check gcs planning mavlink_bridge fleet_types tests benchmarks
 
 typecheck: $(STAMP)
-	$(BIN)/mypy gcs planning mavlink_bridge tests/mission_families.py
+	$(BIN)/mypy gcs planning mavlink_bridge fleet_types tests/mission_families.py
 
 unit: $(STAMP)
 	$(BIN)/pytest -q -m "not slow and not sitl"

@@ -17,9 +17,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from mavlink_bridge.autopilots import mode_request
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.link import CommandResult, LinkError, VehicleLink
-from mavlink_bridge.modes import FlightMode, UnsupportedModeError, mode_request
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot
 
 

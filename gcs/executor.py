@@ -67,6 +67,7 @@ from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.recording import FlightRecorder
 from gcs.replanning import ReplanCoordinator, ReplannerLike, _Job, hold_trajectory
 from gcs.vehicle_state import TransitionError, VehicleMachine, VehicleState
+from mavlink_bridge.autopilots import autopilot_from_heartbeat, decode_mode, mode_request
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu, yaw_ned_to_enu
 from mavlink_bridge.link import (
@@ -75,9 +76,9 @@ from mavlink_bridge.link import (
     LinkError,
     VehicleLink,
 )
-from mavlink_bridge.modes import FlightMode, UnsupportedModeError, decode_mode, mode_request
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTarget
-from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot, autopilot_from_heartbeat
+from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot
 from planning.fleet_check import safe_hold_point
 from planning.plan import Plan
 from planning.scenario import Autopilot, Scenario

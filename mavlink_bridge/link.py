@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import importlib
 import logging
 import math
 import os
@@ -46,21 +45,27 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from types import ModuleType
 from typing import Any
 
+from fleet_types import Autopilot
+from mavlink_bridge.autopilots import (
+    AltitudeReference,
+    AutopilotProfile,
+    ParamEncoding,
+    autopilot_from_heartbeat,
+    profile_for,
+)
 from mavlink_bridge.clock import Clock
-from mavlink_bridge.modes import FlightMode, UnsupportedModeError, mode_request
+from mavlink_bridge.dialects import Dialect
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.signing import SigningConfig, apply_signing, clear_signing
 from mavlink_bridge.telemetry import (
     LandedState,
     TelemetrySnapshot,
     TelemetryStore,
     VehicleStatus,
-    autopilot_from_heartbeat,
 )
 from mavlink_bridge.transport import UDP_SCHEMES, UdpTransport, open_udp
-from planning.scenario import Autopilot
 
 log = logging.getLogger(__name__)
 
@@ -80,17 +85,6 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 #: param2 of ARM_DISARM that forces arming/disarming (skips pre-arm checks).
 FORCE_ARM_MAGIC = 21196.0
-
-
-class Dialect(enum.Enum):
-    """Which generated MAVLink 2 dialect module parses and packs."""
-
-    COMMON = "common"
-    ARDUPILOTMEGA = "ardupilotmega"
-
-    def module(self) -> ModuleType:
-        """The ``pymavlink.dialects.v20`` module of this dialect."""
-        return importlib.import_module(f"pymavlink.dialects.v20.{self.value}")
 
 
 class LinkError(Exception):
@@ -566,11 +560,16 @@ class VehicleLink:
     # -- commands ---------------------------------------------------------------------
     def _unused(self) -> float:
         # MAVSDK sends NaN for unused parameters to PX4 (meaning "default/current"), 0 to ArduPilot.
-        return math.nan if self._known_autopilot() is Autopilot.PX4 else 0.0
+        profile = self._known_profile()
+        return 0.0 if profile is None else profile.unused_command_param
 
     def _known_autopilot(self) -> Autopilot | None:
         snap = self._telemetry.snapshot(self._clock.now())
         return None if snap.status is None else snap.status.value.autopilot
+
+    def _known_profile(self) -> AutopilotProfile | None:
+        ap = self._known_autopilot()
+        return None if ap is None else profile_for(ap)
 
     def command_long(
         self, command: int, params: Sequence[float] = (), *, policy: CommandPolicy | None = None
@@ -669,10 +668,10 @@ class VehicleLink:
         RTL 6). Raises UnsupportedModeError if the autopilot has no such mode,
         LinkError before the first heartbeat.
         """
-        ap = self._known_autopilot()
-        if ap is None:
+        profile = self._known_profile()
+        if profile is None:
             raise LinkError(f"{self.name}: cannot set a mode before the first HEARTBEAT")
-        req = mode_request(ap, mode)
+        req = profile.mode_request(mode)
         snap = self._telemetry.snapshot(self._clock.now())
         armed = snap.status is not None and snap.status.value.armed
         base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
@@ -680,10 +679,10 @@ class VehicleLink:
 
     def wait_for_mode(self, mode: FlightMode, timeout_s: float = 3.0) -> bool:
         """Wait until HEARTBEAT reports ``mode`` (the ack only says the vehicle agreed to switch)."""
-        ap = self._known_autopilot()
-        if ap is None:
+        profile = self._known_profile()
+        if profile is None:
             raise LinkError(f"{self.name}: no HEARTBEAT yet")
-        wanted = mode_request(ap, mode).name
+        wanted = profile.mode_request(mode).name
         return self._wait_status(lambda st: st.mode_name == wanted, timeout_s)
 
     def wait_for_armed(self, armed: bool = True, timeout_s: float = 3.0) -> bool:
@@ -707,16 +706,16 @@ class VehicleLink:
         param7 is AMSL, computed from GLOBAL_POSITION_INT (home AMSL +
         altitude); NaN (PX4's MIS_TAKEOFF_ALT) if no global position yet.
         """
-        ap = self._known_autopilot()
-        if ap is None:
+        profile = self._known_profile()
+        if profile is None:
             raise LinkError(f"{self.name}: cannot take off before the first HEARTBEAT")
-        if ap is Autopilot.ARDUPILOT:
-            res = self.command_long(MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, altitude_m))
+        u = profile.unused_command_param
+        if profile.takeoff.altitude_reference is AltitudeReference.HOME:
+            alt = altitude_m
         else:
             gp = self.telemetry().global_position
             alt = math.nan if gp is None else gp.value.alt_msl_m - gp.value.rel_alt_m + altitude_m
-            nan = math.nan
-            res = self.command_long(MAV_CMD_NAV_TAKEOFF, (nan, 0.0, 0.0, nan, nan, nan, alt))
+        res = self.command_long(MAV_CMD_NAV_TAKEOFF, (u, 0.0, 0.0, u, u, u, alt))
         if res.ok or res.attempts < 2:
             return res
         return self._believe_takeoff_refusal(res)
@@ -767,7 +766,8 @@ class VehicleLink:
         integer parameters byte-wise (the int32's bits in the float field),
         ArduPilot as a C cast: both are decoded to the number.
         """
-        bytewise = self._known_autopilot() is Autopilot.PX4
+        profile = self._known_profile()
+        bytewise = profile is not None and profile.param_encoding is ParamEncoding.BYTEWISE
         if self._target_system is None:
             raise LinkError(f"{self.name}: no target system yet (call wait_heartbeat first)")
         got: queue.SimpleQueue[float] = queue.SimpleQueue()

@@ -17,25 +17,13 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
+from fleet_types import Autopilot, Vec3
+from mavlink_bridge.autopilots import profile_from_heartbeat
 from mavlink_bridge.frames import VehicleFrame, ned_to_enu
-from mavlink_bridge.modes import decode_mode
-from planning.scenario import Autopilot, Vec3
 
 T = TypeVar("T")
-
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-
-
-def autopilot_from_heartbeat(autopilot_field: int) -> Autopilot | None:
-    """PX4 (12) or ArduPilot (3) from HEARTBEAT.autopilot; None for anything else (GCS, generic)."""
-    if autopilot_field == MAV_AUTOPILOT_PX4:
-        return Autopilot.PX4
-    if autopilot_field == MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return Autopilot.ARDUPILOT
-    return None
 
 
 class LandedState(enum.Enum):
@@ -258,16 +246,10 @@ class TelemetrySnapshot:
 
 
 class TelemetryStore:
-    """Thread-safe latest-value store fed by the link's receive thread.
+    """Thread-safe latest-value store fed by the link's receive thread."""
 
-    Args:
-        autopilot_hint: how to decode custom_mode before the first HEARTBEAT
-            tells us (PX4 unless known otherwise).
-    """
-
-    def __init__(self, autopilot_hint: Autopilot = Autopilot.PX4) -> None:
+    def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._autopilot = autopilot_hint
         self._status: Stamped[VehicleStatus] | None = None
         self._local: Stamped[LocalPosition] | None = None
         self._global: Stamped[GlobalPosition] | None = None
@@ -283,20 +265,20 @@ class TelemetryStore:
         m = msg
         mtype = m.get_type()
         if mtype == "HEARTBEAT":
-            ap = autopilot_from_heartbeat(m.autopilot)
-            if ap is None:
+            profile = profile_from_heartbeat(m.autopilot)
+            if profile is None:
                 return False
+            ap = profile.autopilot
             status = VehicleStatus(
                 autopilot=ap,
                 mav_type=m.type,
-                armed=bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+                armed=bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
                 base_mode=m.base_mode,
                 custom_mode=m.custom_mode,
-                mode_name=decode_mode(ap, m.custom_mode),
+                mode_name=profile.mode_name(m.custom_mode),
                 system_status=m.system_status,
             )
             with self._lock:
-                self._autopilot = ap
                 self._status = Stamped(status, now_s)
             return True
         if mtype == "LOCAL_POSITION_NED":

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-Vec3 = tuple[float, float, float]
+# Defined in the dependency-free fleet_types (the bridge speaks them too) and re-exported here.
+from fleet_types import Autopilot, Origin, Vec3
 
 
 @dataclass(frozen=True)
@@ -49,21 +50,6 @@ class Box:
     def contains(self, p: Vec3 | np.ndarray, margin_m: float = 0.0) -> bool:
         """Whether ``p`` [m; ENU] lies inside the box shrunk by ``margin_m``."""
         return all(self.lo[j] + margin_m <= float(p[j]) <= self.hi[j] - margin_m for j in range(3))
-
-
-@dataclass(frozen=True)
-class Origin:
-    """Geodetic origin of the scenario's ENU frame (WGS84).
-
-    Attributes:
-        lat_deg: latitude [deg].
-        lon_deg: longitude [deg].
-        alt_m: altitude above mean sea level [m].
-    """
-
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
 
 
 @dataclass(frozen=True)
@@ -137,13 +123,6 @@ class Blade:
     margin_m: float
     vehicles: tuple[str, ...]
     sides: tuple[BladeSide, ...]
-
-
-class Autopilot(enum.Enum):
-    """Which autopilot firmware a vehicle runs."""
-
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
 
 
 @dataclass(frozen=True)

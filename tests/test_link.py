@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavlink_bridge.autopilots import decode_mode, mode_request, px4_custom_mode
 from mavlink_bridge.clock import ManualClock, MonotonicClock
 from mavlink_bridge.frames import VehicleFrame
 from mavlink_bridge.link import (
@@ -21,13 +22,7 @@ from mavlink_bridge.link import (
     LinkError,
     VehicleLink,
 )
-from mavlink_bridge.modes import (
-    FlightMode,
-    UnsupportedModeError,
-    decode_mode,
-    mode_request,
-    px4_custom_mode,
-)
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTarget
 from mavlink_bridge.telemetry import LandedState
 from planning.scenario import Autopilot, Box
