@@ -19,20 +19,14 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from gcs.missions import VehicleMission, fleet_missions
+from mavlink_bridge.mission_items import EncodingOptions, MissionEnd, MissionItem
 from mavlink_bridge.mission_wire import INT_TO_FLOAT_FRAME as _INT_TO_FLOAT_FRAME
-from planning.mission_items import (
-    Dialect,
-    MissionEnd,
-    MissionItem,
-    MissionOptions,
-    VehicleMission,
-    fleet_missions,
-)
+from planning.mission_path import PathOptions
 from planning.plan import Plan
 from planning.plan_checks import consistency_errors
 from planning.scenario import Scenario
 
-QGC_FIRMWARE = {Dialect.PX4: 12, Dialect.ARDUPILOT: 3}  # MAV_AUTOPILOT_PX4 / _ARDUPILOTMEGA
 MAV_TYPE_QUADROTOR = 2
 
 
@@ -47,7 +41,7 @@ def missions_for(
     mismatch = [e for e in consistency_errors(scenario, plan) if e.startswith(("vehicles:", "dt:"))]
     if mismatch:
         raise ValueError(f"{plan_name} does not match {scenario_name}: {mismatch[0]}")
-    return fleet_missions(scenario, plan, options=MissionOptions(tolerance_m=tolerance_m, end=end))
+    return fleet_missions(scenario, plan, path=PathOptions(tolerance_m=tolerance_m), encoding=EncodingOptions(end=end))
 
 
 def _num(x: float) -> float | None:
@@ -56,7 +50,7 @@ def _num(x: float) -> float | None:
 
 def _body_items(mission: VehicleMission) -> tuple[MissionItem, ...]:
     """The items after home (ArduPilot's seq 0 is home, which files keep apart)."""
-    return mission.items[1:] if mission.dialect is Dialect.ARDUPILOT else mission.items
+    return mission.items[1:] if mission.profile.mission.home_is_item0 else mission.items
 
 
 def qgc_plan_document(mission: VehicleMission, *, cruise_speed_mps: float = 5.0,
@@ -82,7 +76,7 @@ def qgc_plan_document(mission: VehicleMission, *, cruise_speed_mps: float = 5.0,
         "groundStation": "stl-fleet-gcs",
         "mission": {
             "version": 2,
-            "firmwareType": QGC_FIRMWARE[mission.dialect],
+            "firmwareType": mission.profile.mav_autopilot,
             "vehicleType": MAV_TYPE_QUADROTOR,
             "globalPlanAltitudeMode": 1,
             "cruiseSpeed": cruise_speed_mps,

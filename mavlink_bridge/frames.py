@@ -13,6 +13,9 @@ Frames:
 * **WGS84** -- latitude/longitude [deg] and altitude above mean sea level
   [m] (altitude is treated as ellipsoidal by pymap3d; the difference cancels
   for relative altitudes over a scenario's extent).
+* **headings** -- ENU yaw [rad] (0 = east, CCW) against NED yaw [rad] (0 =
+  north, CW) for setpoints and telemetry, and against the MAVLink mission
+  heading [deg, 0 = north, CW, in [0, 360)] that mission items carry.
 
 ENU <-> NED is the same involution for positions, velocities and
 accelerations (swap x/y, negate z), so one pair of functions covers all three.
@@ -22,15 +25,30 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 import pymap3d
 
-from planning.scenario import Origin, Vehicle
-from planning.trajectory import wrap_angle
+from fleet_types import Origin, Vec3
 
 ArrayLike = npt.ArrayLike
+
+
+class HasHome(Protocol):
+    """Anything with a home position (a scenario vehicle)."""
+
+    @property
+    def home_enu_m(self) -> Vec3:
+        """Home [m; scenario ENU]."""
+        ...
+
+
+def _wrap_pi(angle_rad: float) -> float:
+    """An angle [rad] in [-pi, pi)."""
+    out = math.remainder(angle_rad, 2.0 * math.pi)
+    return -math.pi if out >= math.pi else out
 
 
 def _as_vectors(v: ArrayLike, what: str) -> np.ndarray:
@@ -70,12 +88,18 @@ def ned_to_enu_vec3(v_ned: tuple[float, float, float]) -> tuple[float, float, fl
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
     """Heading [rad; ENU, 0 = east, CCW] as NED yaw [rad; 0 = north, CW], in [-pi, pi)."""
-    return wrap_angle(math.pi / 2.0 - yaw_enu_rad)
+    return _wrap_pi(math.pi / 2.0 - yaw_enu_rad)
+
+
+def yaw_enu_to_ned_deg(yaw_enu_rad: float) -> float:
+    """Heading [rad; ENU, 0 = east, CCW] as a MAVLink mission heading [deg, 0 = north, CW] in [0, 360)."""
+    out = (90.0 - math.degrees(yaw_enu_rad)) % 360.0
+    return 0.0 if math.isclose(out, 360.0) else out
 
 
 def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
     """NED yaw [rad; 0 = north, CW] as ENU heading [rad; 0 = east, CCW], in [-pi, pi)."""
-    return wrap_angle(math.pi / 2.0 - yaw_ned_rad)
+    return _wrap_pi(math.pi / 2.0 - yaw_ned_rad)
 
 
 @dataclass(frozen=True)
@@ -99,7 +123,7 @@ class VehicleFrame:
         object.__setattr__(self, "offset_enu_m", off)
 
     @classmethod
-    def at_home(cls, vehicle: Vehicle, origin: Origin | None = None, ground_z_m: float | None = None) -> VehicleFrame:
+    def at_home(cls, vehicle: HasHome, origin: Origin | None = None, ground_z_m: float | None = None) -> VehicleFrame:
         """The frame of a vehicle whose EKF origin is its scenario home.
 
         A vehicle boots on the ground: pass ``ground_z_m`` (the workspace

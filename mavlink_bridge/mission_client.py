@@ -8,7 +8,8 @@ near 47 deg; ArduPilot and PX4 accept MISSION_ITEM_INT in reply to either).
 The vehicle ends with MISSION_ACK. ACCEPTED means the new mission is stored;
 any other result cancels the transfer. Whether the vehicle then keeps its
 previous mission depends on the firmware: PX4 uploads are atomic, ArduPilot
-writes items as they arrive (:attr:`StorageConvention.atomic_upload`). A
+writes items as they arrive (``MissionConventions.atomic_upload`` in the
+firmware's profile, :mod:`mavlink_bridge.autopilots`). A
 transient MAV_MISSION_NO_SPACE (ArduPilot right after boot, while its
 storage initialises) is retried after a pause. We never clear before
 uploading. A message we sent that gets no answer within
@@ -39,11 +40,10 @@ from typing import Any, Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavlink_bridge.autopilots import ARDUCOPTER, PX4, MissionConventions
+from mavlink_bridge.mission_items import POSITIONLESS_COMMANDS, MissionItem, command_name
 from mavlink_bridge.mission_wire import FLOAT_TO_INT_FRAME as _FLOAT_TO_INT_FRAME
 from mavlink_bridge.mission_wire import MISSION_TYPE_MISSION, WireItem
-from planning.mission_items import MavCmd, MissionItem
-
-_POSITIONLESS = {int(MavCmd.CONDITION_YAW), int(MavCmd.DO_CHANGE_SPEED), int(MavCmd.NAV_RETURN_TO_LAUNCH)}
 
 
 def mission_result_name(result: int) -> str:
@@ -123,40 +123,13 @@ class TransferReport:
     no_space_retries: int = 0
 
 
-@dataclass(frozen=True)
-class StorageConvention:
-    """How a firmware stores a mission, so a read-back can be compared fairly.
-
-    Attributes:
-        name: for messages.
-        altitude_resolution_m: altitudes come back rounded to this [m]
-            (ArduPilot stores whole centimetres; 0: float32 as sent).
-        home_is_item0: item 0 is the vehicle's home, overwritten by the
-            vehicle (ArduPilot): not compared.
-        ignored_params: (command, param index 1-4) pairs the firmware does not
-            store and returns with its own value (ArduCopter returns NAV_LAND
-            param4 as 1 whatever was sent).
-        atomic_upload: a rejected upload leaves the previous mission intact
-            (PX4); ArduPilot stores items as they arrive.
-    """
-
-    name: str
-    altitude_resolution_m: float = 0.0
-    home_is_item0: bool = False
-    ignored_params: frozenset[tuple[int, int]] = frozenset()
-    atomic_upload: bool = True
-
-
 #: PX4: float32 altitudes and params as sent, atomic uploads.
-PX4_STORAGE = StorageConvention("PX4")
+PX4_STORAGE = PX4.mission
 #: ArduCopter 4.x (AP_Mission): centimetre altitudes, item 0 = home, NAV_LAND
 #: param4 returned as 1, items written as they arrive.
-ARDUPILOT_STORAGE = StorageConvention(
-    "ArduPilot", altitude_resolution_m=0.01, home_is_item0=True,
-    ignored_params=frozenset({(int(MavCmd.NAV_LAND), 4)}), atomic_upload=False,
-)
-#: Exact float32 comparison, no skipped item (our own tests' reference).
-EXACT_STORAGE = StorageConvention("exact")
+ARDUPILOT_STORAGE = ARDUCOPTER.mission
+#: Exact float32 comparison, no skipped item (our own tests' reference): PX4's storage is exactly that.
+EXACT_STORAGE = PX4.mission
 
 
 def _alt_equal(a: float, b: float, resolution_m: float) -> bool:
@@ -180,7 +153,7 @@ def _f32_pos_equal(a: float, b: float) -> bool:
 
 def compare_items(sent: Sequence[MissionItem], received: Sequence[MissionItem], *,
                   skip_home: bool = False, float32_positions: bool = False,
-                  storage: StorageConvention = EXACT_STORAGE) -> list[str]:
+                  storage: MissionConventions = EXACT_STORAGE) -> list[str]:
     """Differences between an uploaded and a downloaded mission, one line each.
 
     Positions compare at the wire's resolution (int32 degrees * 1e7, i.e. one
@@ -205,7 +178,7 @@ def compare_items(sent: Sequence[MissionItem], received: Sequence[MissionItem], 
         if wa.command != wb.command:
             out.append(f"item {seq}: command {wa.command} != {wb.command}")
             continue
-        if wa.command not in _POSITIONLESS:
+        if wa.command not in POSITIONLESS_COMMANDS:
             fa = _FLOAT_TO_INT_FRAME.get(wa.frame, wa.frame)
             fb = _FLOAT_TO_INT_FRAME.get(wb.frame, wb.frame)
             if fa != fb:
@@ -491,7 +464,7 @@ class MissionClient:
         raise MissionTimeout(ts, "set_current", seq, "MISSION_CURRENT never reported the new item")
 
     def upload_and_verify(self, items: Sequence[MissionItem], *, skip_home: bool = False,
-                          storage: StorageConvention = EXACT_STORAGE,
+                          storage: MissionConventions = EXACT_STORAGE,
                           ) -> tuple[TransferReport, tuple[MissionItem, ...]]:
         """Upload, download back and compare under ``storage``'s conventions; :class:`MissionMismatch` on any difference."""
         report = self.upload(items)
@@ -503,10 +476,7 @@ class MissionClient:
 
 
 def _describe(item: MissionItem) -> str:
-    try:
-        name = MavCmd(item.command).name
-    except ValueError:
-        name = str(item.command)
+    name = command_name(item.command).removeprefix("MAV_CMD_")
     extra = f" ({item.note})" if item.note else ""
     return f"{name}{extra} params={list(item.params)} at {item.lat_deg:.7f},{item.lon_deg:.7f},{item.alt_m:.2f} m"
 

@@ -14,15 +14,18 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from planning.mission_items import MissionItem
+from mavlink_bridge.mission_items import MissionItem
 
-MISSION_TYPE_MISSION = 0
-#: GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT, GLOBAL_TERRAIN_ALT_INT.
-GLOBAL_INT_FRAMES = frozenset({5, 6, 11})
-#: Their float-coordinate counterparts (legacy MISSION_ITEM).
-GLOBAL_FLOAT_FRAMES = frozenset({0, 3, 10})
-INT_TO_FLOAT_FRAME = {5: 0, 6: 3, 11: 10}
+MISSION_TYPE_MISSION = mavlink2.MAV_MISSION_TYPE_MISSION
+#: The integer-coordinate global frames and their float counterparts (legacy MISSION_ITEM).
+INT_TO_FLOAT_FRAME = {
+    mavlink2.MAV_FRAME_GLOBAL_INT: mavlink2.MAV_FRAME_GLOBAL,
+    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+}
 FLOAT_TO_INT_FRAME = {v: k for k, v in INT_TO_FLOAT_FRAME.items()}
+GLOBAL_INT_FRAMES = frozenset(INT_TO_FLOAT_FRAME)
+GLOBAL_FLOAT_FRAMES = frozenset(FLOAT_TO_INT_FRAME)
 
 
 @dataclass(frozen=True)

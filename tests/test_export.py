@@ -11,8 +11,10 @@ from typing import Any
 import pytest
 
 from gcs.cli import main
+from gcs.missions import fleet_missions
 from mavlink_bridge.mission_client import compare_items
-from planning.mission_items import Dialect, MissionItem, fleet_missions
+from mavlink_bridge.mission_items import MissionItem
+from planning.scenario import Autopilot
 from tests.mission_fixtures import inspection_plan, scenario, write_inputs
 
 
@@ -57,8 +59,8 @@ def test_export_files_read_back_by_mavsdk(tmp_path: Path, mission_raw: Any) -> N
         doc = json.loads((out / f"{name}.plan").read_text())
         assert doc["fileType"] == "Plan" and doc["mission"]["version"] == 2
         assert doc["mission"]["plannedHomePosition"] == pytest.approx(list(m.home))
-        assert doc["mission"]["firmwareType"] == (12 if m.dialect is Dialect.PX4 else 3)
-        body = list(m.items[1:] if m.dialect is Dialect.ARDUPILOT else m.items)
+        assert doc["mission"]["firmwareType"] == (12 if m.autopilot is Autopilot.PX4 else 3)
+        body = list(m.items[1:] if m.autopilot is Autopilot.ARDUPILOT else m.items)
         qgc = _as_items(mission_raw.import_qgroundcontrol_mission(str(out / f"{name}.plan")))
         assert compare_items(body, qgc) == []
         text = (out / f"{name}.waypoints").read_text()

@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from gcs.missions import fleet_missions
 from mavlink_bridge.mission_client import (
     ARDUPILOT_STORAGE,
     PX4_STORAGE,
@@ -21,7 +22,7 @@ from mavlink_bridge.mission_client import (
     compare_items,
     connect,
 )
-from planning.mission_items import MissionItem, fleet_missions
+from mavlink_bridge.mission_items import MissionItem
 from tests.mission_fixtures import inspection_plan, scenario
 
 SYSID = 7

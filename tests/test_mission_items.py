@@ -1,4 +1,4 @@
-"""Plan -> mission conversion: path bound, dwell points, headings, dialects."""
+"""Plan -> mission conversion: path bound, dwell points, headings, firmware conventions."""
 
 from __future__ import annotations
 
@@ -8,19 +8,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as mav
 
-from planning.mission_items import (
-    Dialect,
-    MavCmd,
-    MavFrame,
-    MissionEnd,
-    MissionOptions,
-    fleet_missions,
-    mission_for_vehicle,
-    polyline_distance,
-    rdp_indices,
-    yaw_enu_to_ned_deg,
-)
+from gcs.missions import fleet_missions, mission_for_vehicle
+from mavlink_bridge.frames import yaw_enu_to_ned_deg
+from mavlink_bridge.mission_items import EncodingOptions, MissionEnd
+from planning.mission_path import PathOptions, polyline_distance, rdp_indices
 from planning.plan import VehiclePlan
 from planning.scenario import Autopilot
 from planning.tasks import TaskWindow
@@ -72,7 +65,7 @@ def test_rdp_keeps_ends_and_respects_tolerance() -> None:
 def test_bound_respected_on_random_smooth_trajectories(seed: int, tol: float) -> None:
     sc = scenario()
     traj = _random_smooth(seed)
-    m = mission_for_vehicle(sc, "uav1", VehiclePlan(traj), options=MissionOptions(tolerance_m=tol))
+    m = mission_for_vehicle(sc, "uav1", VehiclePlan(traj), path=PathOptions(tolerance_m=tol))
     assert m.fidelity.path_bound_m <= tol
     # Independent check on a finer grid than the converter used.
     wps = np.array([w.pos_enu_m for w in m.waypoints])
@@ -92,7 +85,7 @@ def test_looser_tolerance_means_fewer_waypoints() -> None:
     sc = scenario()
     traj = _random_smooth(7)
     counts = [mission_for_vehicle(sc, "uav1", VehiclePlan(traj),
-                                  options=MissionOptions(tolerance_m=tol)).fidelity.n_waypoints
+                                  path=PathOptions(tolerance_m=tol)).fidelity.n_waypoints
               for tol in (0.02, 0.1, 0.5)]
     assert counts[0] > counts[1] > counts[2]
 
@@ -107,7 +100,7 @@ def test_dwell_at_target_becomes_one_waypoint_with_hold_and_heading() -> None:
     assert dwell[0].hold_s >= win.end_s - win.start_s - 1e-9
     assert sc.targets[0].region.contains(dwell[0].pos_enu_m)
     item = next(i for i in m.items if i.note == "dwell target:T1")
-    assert item.command == MavCmd.NAV_WAYPOINT and item.frame == MavFrame.GLOBAL_RELATIVE_ALT_INT
+    assert item.command == mav.MAV_CMD_NAV_WAYPOINT and item.frame == mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
     assert item.param1 == pytest.approx(dwell[0].hold_s, abs=1e-3)
     assert item.param4 == pytest.approx(0.0)  # T1 faces north: NED heading 0
     assert item.alt_m == pytest.approx(2.5, abs=0.3)
@@ -133,34 +126,34 @@ def test_speed_per_leg_matches_plan_timing() -> None:
         length = float(np.linalg.norm(np.subtract(b.pos_enu_m, a.pos_enu_m)))
         assert a.depart_s + (a.hold_s - (a.depart_s - a.arrive_s)) + length / a.speed_to_next_mps \
             == pytest.approx(b.arrive_s, abs=1e-6)
-    speeds = [i.param2 for i in m.items if i.command == MavCmd.DO_CHANGE_SPEED]
+    speeds = [i.param2 for i in m.items if i.command == mav.MAV_CMD_DO_CHANGE_SPEED]
     assert speeds and all(0 < s <= math.hypot(2.0, 2.0) for s in speeds)
     assert m.fidelity.max_time_deviation_s > 0  # quintic legs are not constant speed
     assert m.fidelity.stop_and_go_duration_s > m.fidelity.mission_duration_s
 
 
-def test_dialect_differences() -> None:
+def test_firmware_differences() -> None:
     sc = scenario(autopilots=(Autopilot.PX4, Autopilot.PX4))
     plan = inspection_plan(sc)
-    px4 = mission_for_vehicle(sc, "uav1", plan.vehicles["uav1"], dialect=Dialect.PX4)
-    ap = mission_for_vehicle(sc, "uav1", plan.vehicles["uav1"], dialect=Dialect.ARDUPILOT)
+    px4 = mission_for_vehicle(sc, "uav1", plan.vehicles["uav1"], autopilot=Autopilot.PX4)
+    ap = mission_for_vehicle(sc, "uav1", plan.vehicles["uav1"], autopilot=Autopilot.ARDUPILOT)
     # ArduPilot: seq 0 is home (absolute altitude), PX4 starts with the takeoff.
-    assert px4.items[0].command == MavCmd.NAV_TAKEOFF
-    assert ap.items[0].command == MavCmd.NAV_WAYPOINT and ap.items[0].frame == MavFrame.GLOBAL
+    assert px4.items[0].command == mav.MAV_CMD_NAV_TAKEOFF
+    assert ap.items[0].command == mav.MAV_CMD_NAV_WAYPOINT and ap.items[0].frame == mav.MAV_FRAME_GLOBAL
     assert ap.items[0].alt_m == pytest.approx(sc.origin.alt_m)  # type: ignore[union-attr]
-    assert ap.items[1].command == MavCmd.NAV_TAKEOFF
+    assert ap.items[1].command == mav.MAV_CMD_NAV_TAKEOFF
     # Takeoff: PX4 uses lat/lon and yaw, ArduPilot climbs in place.
     assert px4.items[0].lat_deg != 0 and ap.items[1].lat_deg == 0 and ap.items[1].param4 == 0
     # Headings: PX4 in waypoint param4, ArduPilot as CONDITION_YAW items.
-    assert not any(i.command == MavCmd.CONDITION_YAW for i in px4.items)
-    yaws = [i for i in ap.items if i.command == MavCmd.CONDITION_YAW]
+    assert not any(i.command == mav.MAV_CMD_CONDITION_YAW for i in px4.items)
+    yaws = [i for i in ap.items if i.command == mav.MAV_CMD_CONDITION_YAW]
     assert yaws and all(i.param4 == 0 and i.param3 in (1.0, -1.0) for i in yaws)
-    assert all(i.param4 == 0 for i in ap.items if i.command == MavCmd.NAV_WAYPOINT)
+    assert all(i.param4 == 0 for i in ap.items if i.command == mav.MAV_CMD_NAV_WAYPOINT)
     assert 0.0 in [i.param1 for i in yaws]  # the target heading (north)
     # Same path either way.
     assert px4.waypoints == ap.waypoints
     for m in (px4, ap):
-        assert m.items[-1].command == MavCmd.NAV_LAND
+        assert m.items[-1].command == mav.MAV_CMD_NAV_LAND
         assert not any(math.isnan(p) for i in m.items for p in i.params)
 
 
@@ -168,8 +161,8 @@ def test_rtl_end_and_missing_origin() -> None:
     sc = scenario()
     plan = inspection_plan(sc)
     m = mission_for_vehicle(sc, "uav1", plan.vehicles["uav1"],
-                            options=MissionOptions(end=MissionEnd.RTL))
-    assert m.items[-1].command == MavCmd.NAV_RETURN_TO_LAUNCH
+                            encoding=EncodingOptions(end=MissionEnd.RTL))
+    assert m.items[-1].command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH
     from dataclasses import replace
 
     from planning.errors import ScenarioError
@@ -181,7 +174,7 @@ def test_planning_stays_pure() -> None:
     import ast
     import pathlib
 
-    src = pathlib.Path(__file__).parents[1] / "planning" / "mission_items.py"
+    src = pathlib.Path(__file__).parents[1] / "planning" / "mission_path.py"
     names = {n.names[0].name.split(".")[0] for n in ast.walk(ast.parse(src.read_text()))
              if isinstance(n, ast.Import)}
     names |= {n.module.split(".")[0] for n in ast.walk(ast.parse(src.read_text()))

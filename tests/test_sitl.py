@@ -29,6 +29,7 @@ import yaml
 
 from gcs.cli import main
 from gcs.flight_log import read_flight_log
+from gcs.missions import fleet_missions
 from gcs.plan_file import read_plan
 from gcs.postflight import spliced_reference
 from gcs.scenario_file import load_scenario
@@ -40,7 +41,6 @@ from mavlink_bridge.link import VehicleLink
 from mavlink_bridge.mission_client import WireItem
 from mavlink_bridge.ports import free_udp_base
 from mavlink_bridge.sim.fleet import SimFleet
-from planning.mission_items import fleet_missions
 from planning.scenario import Autopilot
 from planning.verdict import FlownTrack, flight_verdict
 from tests.mission_fixtures import inspection_plan, scenario, write_inputs

@@ -15,8 +15,8 @@ from pathlib import Path
 from gcs.mission_files import missions_for, qgc_plan_document, wpl_text
 from gcs.plan_file import read_plan
 from gcs.scenario_file import load_scenario
+from mavlink_bridge.mission_items import MissionEnd
 from planning.errors import PlanFormatError, PlanningError, ScenarioError
-from planning.mission_items import MissionEnd
 
 HELP = "Write the plan as QGroundControl .plan / QGC WPL 110 mission files (or a SITL fleet manifest)."
 
@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
                 p.write_text(wpl_text(m))
                 written.append(p.name)
             f = m.fidelity
-            print(f"{name} ({m.dialect.value}): {len(m.items)} items, {f.n_waypoints} waypoints, "
+            print(f"{name} ({m.autopilot.value}): {len(m.items)} items, {f.n_waypoints} waypoints, "
                   f"path within {f.path_bound_m:.3f} m of the plan (tolerance {f.tolerance_m} m), "
                   f"timing deviation <= {f.max_time_deviation_s:.2f} s -> {', '.join(written)}")
     except ScenarioError as exc:

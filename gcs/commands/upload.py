@@ -21,15 +21,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from gcs.mission_files import missions_for
+from gcs.missions import VehicleMission
 from gcs.plan_file import read_plan
 from gcs.scenario_file import load_scenario
+from mavlink_bridge.autopilots import AutopilotProfile
+from mavlink_bridge.mission_items import MissionEnd
 from planning.errors import PlanFormatError, PlanningError, ScenarioError
-from planning.mission_items import (
-    Dialect,
-    MissionEnd,
-    VehicleMission,
-)
-from planning.scenario import Scenario
+from planning.scenario import Autopilot, Scenario
 
 HELP = "Upload every vehicle's mission, read it back and compare; --start arms and starts all together."
 
@@ -94,7 +92,7 @@ def _targets(args: argparse.Namespace, scenario: Scenario, missions: Mapping[str
 
 def _describe(name: str, m: VehicleMission) -> str:
     f = m.fidelity
-    return (f"{name} ({m.dialect.value}): {len(m.items)} items, {f.n_waypoints} waypoints, path within "
+    return (f"{name} ({m.autopilot.value}): {len(m.items)} items, {f.n_waypoints} waypoints, path within "
             f"{f.path_bound_m:.3f} m of the plan (tolerance {f.tolerance_m} m); constant-speed legs deviate "
             f"<= {f.max_time_deviation_s:.2f} s from the plan's timing, "
             f"{f.mission_duration_s:.1f} s vs {f.plan_duration_s:.1f} s planned "
@@ -112,21 +110,19 @@ def _what_it_holds(stage: str, atomic: bool) -> str:
             "(above); it would fly what it holds: fix and upload again before starting")
 
 
-def _flies_alone(link: Any, dialect: Dialect) -> tuple[bool | None, str]:
+def _flies_alone(link: Any, profile: AutopilotProfile) -> tuple[bool | None, str]:
     """Whether the vehicle's GCS failsafe lets an AUTO mission fly on once our heartbeats stop.
 
     PX4: NAV_DLL_ACT 0 (no data-link-loss action). ArduCopter: FS_GCS_ENABLE 0,
     or FS_OPTIONS bit 1 (continue in AUTO on GCS failsafe). None: could not read.
+    (The parameters are the profile's ``failsafe``.)
     """
-    if dialect is Dialect.PX4:
-        v = link.read_param("NAV_DLL_ACT")
-        if v is None:
-            return None, "NAV_DLL_ACT unreadable"
-        return int(v) == 0, f"NAV_DLL_ACT {int(v)}"
-    enable, options = link.read_param("FS_GCS_ENABLE"), link.read_param("FS_OPTIONS")
-    if enable is None or options is None:
-        return None, "FS_GCS_ENABLE/FS_OPTIONS unreadable"
-    return int(enable) == 0 or bool(int(options) & 2), f"FS_GCS_ENABLE {int(enable)}, FS_OPTIONS {int(options)}"
+    fs = profile.failsafe
+    names = [fs.gcs_loss_param] + ([fs.gcs_loss_options_param] if fs.gcs_loss_options_param else [])
+    values = [link.read_param(n) for n in names]
+    if any(v is None for v in values):
+        return None, f"{'/'.join(names)} unreadable"
+    return fs.mission_flies_alone(*values), ", ".join(f"{n} {int(v)}" for n, v in zip(names, values, strict=True))
 
 
 def _wait_estimates(links: Mapping[str, Any], timeout_s: float) -> list[str]:
@@ -188,13 +184,13 @@ def _start_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
         print("gcs upload: no mission started", file=sys.stderr)
         return 2
     # Read before arming: an armed vehicle waiting on the ground may auto-disarm (PX4 COM_DISARM_PRFLT).
-    alone = {name: _flies_alone(link, missions[name].dialect) for name, link in links.items()}
+    alone = {name: _flies_alone(link, missions[name].profile) for name, link in links.items()}
     for name, link in links.items():
-        ap = missions[name].dialect
-        results_ready = [link.set_mode(FlightMode.HOLD if ap is Dialect.PX4 else FlightMode.OFFBOARD)]
+        ap = missions[name].autopilot
+        results_ready = [link.set_mode(FlightMode.HOLD if ap is Autopilot.PX4 else FlightMode.OFFBOARD)]
         if results_ready[-1].ok:
             results_ready.append(_arm(link, args.arm_timeout))
-        if ap is Dialect.ARDUPILOT and results_ready[-1].ok:
+        if ap is Autopilot.ARDUPILOT and results_ready[-1].ok:
             results_ready.append(link.set_mode(FlightMode.MISSION))
         bad = next((r for r in results_ready if not r.ok), None)
         if bad is not None:
@@ -236,11 +232,8 @@ def _start_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
 
 def run(args: argparse.Namespace) -> int:
     from mavlink_bridge.clock import MonotonicClock
-    from mavlink_bridge.link import Dialect as LinkDialect
     from mavlink_bridge.link import LinkError, VehicleLink
     from mavlink_bridge.mission_client import (
-        ARDUPILOT_STORAGE,
-        PX4_STORAGE,
         LinkTransport,
         MissionClient,
         MissionMismatch,
@@ -276,12 +269,11 @@ def run(args: argparse.Namespace) -> int:
         for t in targets:
             m = missions[t.name]
             try:
-                dialect = LinkDialect.ARDUPILOTMEGA if m.dialect is Dialect.ARDUPILOT else LinkDialect.COMMON
                 link = VehicleLink(t.url, clock=clock, target_system=t.system_id, name=t.name,
-                                   dialect=dialect).start()
+                                   dialect=m.profile.dialect).start()
                 links[t.name] = link
                 link.wait_heartbeat(args.timeout)
-                storage = ARDUPILOT_STORAGE if m.dialect is Dialect.ARDUPILOT else PX4_STORAGE
+                storage = m.profile.mission
                 with LinkTransport(link) as transport:
                     client = MissionClient(transport, t.system_id, link.target_component)
                     stage = "upload"
@@ -303,7 +295,7 @@ def run(args: argparse.Namespace) -> int:
             extra = [f"{report.resends} resends"] if report.resends else []
             if report.no_space_retries:
                 extra.append(f"{report.no_space_retries} retries after a transient NO_SPACE")
-            print(_describe(t.name, m) + f"; uploaded and verified ({storage.name} storage) in "
+            print(_describe(t.name, m) + f"; uploaded and verified ({m.profile.name} storage) in "
                   f"{report.duration_s:.2f} s" + (f" ({', '.join(extra)})" if extra else ""))
         if failed:
             return 2

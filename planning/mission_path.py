@@ -1,10 +1,12 @@
-"""Planned trajectories as autopilot missions (PX4 and ArduPilot dialects).
+"""The geometry and timing of a mission: a plan reduced to timed waypoints.
 
 Streaming setpoints reproduces a plan exactly but needs a live link for the
 whole flight. An uploaded mission flies on its own, at the cost of fidelity:
 the autopilot flies straight lines between waypoints at a commanded speed.
 This module turns one vehicle's :class:`~planning.trajectory.Trajectory` into
-such a mission and says what was lost:
+such a path and says what was lost; turning the path into MAVLink mission
+items for one firmware is the bridge's job
+(:mod:`mavlink_bridge.mission_items`), and ``gcs.missions`` joins the two.
 
 1. The plan is sampled densely (``substeps`` points per planner step, with the
    planner's own Hermite interpolation), so the bound below covers the motion
@@ -12,147 +14,43 @@ such a mission and says what was lost:
 2. Dwell runs are found: every task window, and every stretch where the plan
    is at rest (speed < ``rest_speed_mps`` for at least ``min_rest_s``). A run
    whose samples all lie within the tolerance of one point becomes one
-   waypoint with a hold time (waypoint param1) -- that is how the "stay
-   inside the target for T_ins" of a pylon inspection reaches the autopilot.
-   A run that moves more than that keeps its first and last sample as
-   waypoints, so the task window's ends are never simplified away.
+   waypoint with a hold time -- that is how the "stay inside the target for
+   T_ins" of a pylon inspection reaches the autopilot. A run that moves more
+   than that keeps its first and last sample as waypoints, so the task
+   window's ends are never simplified away.
 3. Between dwell points the path is reduced with Ramer-Douglas-Peucker in 3D
    (point-to-segment distance), keeping as few vertices as leave every dense
    sample within ``tolerance_m`` of the waypoint polyline.
 4. Each leg gets the constant speed that makes the vehicle arrive at the next
-   waypoint at the plan's time (``MAV_CMD_DO_CHANGE_SPEED``), clipped to
-   [``min_speed_mps``, the vehicle's horizontal speed limit]; a leg slower than
-   the minimum speed is flown at the minimum and the spare time is added to
-   the hold at its start, so waypoint arrival times still match the plan.
+   waypoint at the plan's time, clipped to [``min_speed_mps``, the vehicle's
+   horizontal speed limit]; a leg slower than the minimum speed is flown at
+   the minimum and the spare time is added to the hold at its start, so
+   waypoint arrival times still match the plan.
 
-Frames: the plan is in the scenario ENU frame. Mission positions are WGS84
-latitude/longitude [deg] from the scenario ``origin`` (pymap3d), altitude is
-relative to the vehicle's launch point [m] (``MAV_FRAME_GLOBAL_RELATIVE_ALT_INT``),
-which is taken to be at ENU height ``ground_z_enu_m`` (default 0, i.e. the
-origin's altitude is the ground). MAVLink headings are NED degrees, clockwise
-from north, in [0, 360).
-
-Dialect differences handled here (see docs/missions.md):
-
-* ArduPilot reserves sequence 0 for home: a home item (NAV_WAYPOINT, frame
-  GLOBAL, altitude AMSL) is prepended; the vehicle overwrites it with its own.
-  PX4 keeps home outside the mission.
-* NAV_TAKEOFF: PX4 takes off at the item's lat/lon and uses param4 as yaw;
-  ArduCopter ignores params 1-4 and lat/lon and climbs where it stands, so
-  they are sent as 0.
-* Headings: PX4 takes the waypoint's param4 (yaw). ArduCopter ignores
-  waypoint yaw, so a ``MAV_CMD_CONDITION_YAW`` (param1 heading, param3
-  direction, param4 0 = absolute) precedes each waypoint whose heading
-  differs from the previous one.
-* DO_CHANGE_SPEED: param1 1 = ground speed, param2 speed [m/s], param3 -1
-  (throttle unchanged), param4 0 (absolute). Both read param2; ArduCopter
-  ignores param1/param3.
-* Waypoint hold (param1): PX4 keeps a float; ArduCopter stores whole seconds
-  and drops params 2-4, so holds are rounded and param2 is sent as 0
-  (``Fidelity.hold_rounding_s`` reports the loss).
-* NAV_LAND: PX4 uses param4 as yaw (sent as the final heading, never NaN);
-  ArduPilot ignores it.
+Frames: everything here is scenario ENU [m], times are plan times [s], yaw
+is ENU [rad]. The launch point is the vehicle's home at ENU height
+``ground_z_enu_m`` (default 0).
 
 Pure: no I/O, no clock, no printing.
 """
 
 from __future__ import annotations
 
-import enum
 import math
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from planning.errors import PlanningError, ScenarioError
-from planning.plan import Plan, VehiclePlan
-from planning.scenario import Autopilot, Origin, Scenario, Vehicle
+from planning.errors import PlanningError
+from planning.plan import VehiclePlan
+from planning.scenario import Scenario, Vec3, Vehicle
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
 
-LatLonAlt = tuple[float, float, float]
-GeodeticConverter = Callable[[np.ndarray, Origin], tuple[np.ndarray, np.ndarray]]
-"""(N, 3) ENU positions [m] and the origin -> (lat_deg (N,), lon_deg (N,))."""
 
-
-class MavCmd(enum.IntEnum):
-    """The MAV_CMD values a mission uses (values of the MAVLink common dialect)."""
-
-    NAV_WAYPOINT = 16
-    NAV_RETURN_TO_LAUNCH = 20
-    NAV_LAND = 21
-    NAV_TAKEOFF = 22
-    CONDITION_YAW = 115
-    DO_CHANGE_SPEED = 178
-
-
-class MavFrame(enum.IntEnum):
-    """The MAV_FRAME values a mission uses."""
-
-    GLOBAL = 0
-    MISSION = 2
-    GLOBAL_RELATIVE_ALT = 3
-    GLOBAL_RELATIVE_ALT_INT = 6
-
-
-class Dialect(enum.Enum):
-    """Which autopilot's mission conventions to follow."""
-
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
-
-    @classmethod
-    def for_autopilot(cls, autopilot: Autopilot) -> Dialect:
-        """The dialect of a scenario vehicle's autopilot."""
-        return cls.PX4 if autopilot is Autopilot.PX4 else cls.ARDUPILOT
-
-
-class MissionEnd(enum.Enum):
-    """How a mission ends."""
-
-    LAND = "land"
-    """NAV_LAND at the vehicle's home."""
-    RTL = "rtl"
-    """NAV_RETURN_TO_LAUNCH (the autopilot's own return: its RTL altitude applies)."""
-
-
-class MissionItemsError(PlanningError):
-    """A plan cannot be turned into a mission (names the vehicle and why)."""
-
-
-@dataclass(frozen=True)
-class MissionItem:
-    """One autopilot-neutral mission item (a MISSION_ITEM_INT before encoding).
-
-    Attributes:
-        command: MAV_CMD value.
-        frame: MAV_FRAME value.
-        param1..param4: command parameters (float32 on the wire).
-        lat_deg: x: latitude [deg, WGS84] (0 when unused).
-        lon_deg: y: longitude [deg, WGS84] (0 when unused).
-        alt_m: z: altitude [m], relative to home for the RELATIVE_ALT frames,
-            above mean sea level for GLOBAL.
-        autocontinue: continue to the next item when this one completes.
-        note: why the item is there (``takeoff``, ``dwell target:T1``...); not sent.
-    """
-
-    command: int
-    frame: int
-    param1: float = 0.0
-    param2: float = 0.0
-    param3: float = 0.0
-    param4: float = 0.0
-    lat_deg: float = 0.0
-    lon_deg: float = 0.0
-    alt_m: float = 0.0
-    autocontinue: bool = True
-    note: str = field(default="", compare=False)
-
-    @property
-    def params(self) -> tuple[float, float, float, float]:
-        """(param1, param2, param3, param4)."""
-        return (self.param1, self.param2, self.param3, self.param4)
+class MissionPathError(PlanningError):
+    """A plan cannot be turned into a mission path (names the vehicle and why)."""
 
 
 @dataclass(frozen=True)
@@ -199,8 +97,9 @@ class Fidelity:
             brakes at its acceleration limit on every leg (a pessimistic model
             of an autopilot that stops at each waypoint) [s].
         hold_rounding_s: total |commanded - planned| hold over all waypoints
-            from the dialect's hold resolution (ArduCopter: whole seconds) [s];
+            from the firmware's hold resolution (ArduCopter: whole seconds) [s];
             the mission can drift from the plan's timeline by up to this much.
+            0 here; the mission encoder (which knows the firmware) fills it in.
     """
 
     tolerance_m: float
@@ -220,33 +119,24 @@ class Fidelity:
 
 
 @dataclass(frozen=True)
-class MissionOptions:
-    """How to build a mission.
+class PathOptions:
+    """How to reduce a plan to a mission path.
 
     Attributes:
         tolerance_m: max distance of the waypoint path from the plan [m].
-        end: land at home or RTL.
         substeps: dense samples per planner step used for the bound.
         min_speed_mps: slowest commanded leg speed [m/s] (autopilots refuse
             or misbehave on tiny speeds).
         rest_speed_mps: speed below which the plan counts as at rest [m/s].
         min_rest_s: a rest shorter than this is not a dwell [s].
-        acceptance_radius_m: waypoint param2 (PX4; ArduCopter uses WPNAV_RADIUS) [m].
-        yaw_tolerance_deg: heading changes smaller than this emit no
-            CONDITION_YAW (ArduPilot) [deg].
-        min_takeoff_alt_m: lowest takeoff altitude [m above launch].
         ground_z_enu_m: ENU height of the launch points [m].
     """
 
     tolerance_m: float = 0.3
-    end: MissionEnd = MissionEnd.LAND
     substeps: int = 4
     min_speed_mps: float = 0.2
     rest_speed_mps: float = 0.05
     min_rest_s: float = 0.5
-    acceptance_radius_m: float = 0.5
-    yaw_tolerance_deg: float = 2.0
-    min_takeoff_alt_m: float = 1.0
     ground_z_enu_m: float = 0.0
 
     def __post_init__(self) -> None:
@@ -256,49 +146,6 @@ class MissionOptions:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
         if not self.min_speed_mps > 0:
             raise ValueError(f"min_speed_mps must be positive, got {self.min_speed_mps}")
-
-
-@dataclass(frozen=True)
-class VehicleMission:
-    """One vehicle's mission.
-
-    Attributes:
-        vehicle: vehicle name.
-        dialect: the autopilot conventions the items follow.
-        items: the items in upload order (index = MAVLink seq; for ArduPilot
-            item 0 is home).
-        home: launch point (lat [deg], lon [deg], alt AMSL [m]).
-        waypoints: the reduced path with timing.
-        fidelity: path bound and timing loss.
-    """
-
-    vehicle: str
-    dialect: Dialect
-    items: tuple[MissionItem, ...]
-    home: LatLonAlt
-    waypoints: tuple[Waypoint, ...]
-    fidelity: Fidelity
-
-
-# ---------------------------------------------------------------- geometry
-
-
-def yaw_enu_to_ned_deg(yaw_enu_rad: float) -> float:
-    """ENU yaw [rad, 0 = east, CCW] as a MAVLink heading [deg, 0 = north, CW] in [0, 360)."""
-    deg = 90.0 - math.degrees(yaw_enu_rad)
-    out = deg % 360.0
-    return 0.0 if math.isclose(out, 360.0) else out
-
-
-def enu_to_latlon(p_enu_m: np.ndarray, origin: Origin) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) ENU positions [m] -> latitude, longitude [deg, WGS84] (pymap3d)."""
-    import pymap3d
-
-    p = np.atleast_2d(np.asarray(p_enu_m, dtype=float))
-    lat, lon, _ = pymap3d.enu2geodetic(
-        p[:, 0], p[:, 1], p[:, 2], origin.lat_deg, origin.lon_deg, origin.alt_m
-    )
-    return np.asarray(lat, dtype=float).reshape(-1), np.asarray(lon, dtype=float).reshape(-1)
 
 
 def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -382,7 +229,7 @@ class _Run:
     task: str | None
 
 
-def _dwell_runs(d: _Dense, windows: Sequence[TaskWindow], opts: MissionOptions) -> list[_Run]:
+def _dwell_runs(d: _Dense, windows: Sequence[TaskWindow], opts: PathOptions) -> list[_Run]:
     runs: list[_Run] = []
     for w in windows:
         idx = np.flatnonzero((d.t >= w.start_s - 1e-9) & (d.t <= w.end_s + 1e-9))
@@ -458,7 +305,7 @@ def _horizontal_limit(v: Vehicle) -> tuple[float, float]:
 
 
 def _timing(
-    d: _Dense, verts: list[_Vertex], vehicle: Vehicle, opts: MissionOptions
+    d: _Dense, verts: list[_Vertex], vehicle: Vehicle, opts: PathOptions
 ) -> tuple[list[float], list[float], float, float, float]:
     """Per-vertex hold and leg speed; max time deviation; mission and stop-and-go durations."""
     vmax, amax = _horizontal_limit(vehicle)
@@ -513,7 +360,25 @@ def _timing(
     return holds, speeds, max_dev, t_now - float(d.t[0]), t_stop - float(d.t[0])
 
 
-# ---------------------------------------------------------------- items
+# ---------------------------------------------------------------- the path
+
+
+@dataclass(frozen=True)
+class MissionPath:
+    """One vehicle's plan as a mission path (no firmware, no MAVLink yet).
+
+    Attributes:
+        vehicle: vehicle name.
+        waypoints: the reduced path with timing [ENU, plan time].
+        home_enu_m: the launch point [m; scenario ENU]: the home's x, y at the
+            ground height ``PathOptions.ground_z_enu_m``.
+        fidelity: path bound and timing loss.
+    """
+
+    vehicle: str
+    waypoints: tuple[Waypoint, ...]
+    home_enu_m: Vec3
+    fidelity: Fidelity
 
 
 def _waypoint_yaw(d: _Dense, v: _Vertex, scenario: Scenario) -> float:
@@ -524,69 +389,39 @@ def _waypoint_yaw(d: _Dense, v: _Vertex, scenario: Scenario) -> float:
     return float(d.yaw[v.arrive])
 
 
-def mission_for_vehicle(
-    scenario: Scenario,
-    vehicle_name: str,
-    vehicle_plan: VehiclePlan,
-    *,
-    dialect: Dialect | None = None,
-    options: MissionOptions | None = None,
-    to_latlon: GeodeticConverter | None = None,
-) -> VehicleMission:
-    """One vehicle's mission from its plan.
+def mission_path(
+    scenario: Scenario, vehicle_name: str, vehicle_plan: VehiclePlan, options: PathOptions | None = None
+) -> MissionPath:
+    """One vehicle's mission path from its plan.
 
     Args:
-        scenario: the scenario (its ``origin`` is required).
+        scenario: the scenario (vehicle limits, target headings).
         vehicle_name: which vehicle.
         vehicle_plan: its trajectory [ENU] and task windows.
-        dialect: PX4 or ArduPilot; default from the vehicle's ``mavlink.autopilot``.
-        options: tolerance and the rest (defaults: 0.3 m, land at home).
-        to_latlon: ENU -> lat/lon converter; default :func:`enu_to_latlon`.
+        options: tolerance and the rest (default: 0.3 m).
 
     Raises:
-        ScenarioError: the scenario has no origin.
-        MissionItemsError: the vehicle is unknown.
+        MissionPathError: the vehicle is unknown, or the reduction missed the tolerance.
     """
-    opts = options or MissionOptions()
-    if scenario.origin is None:
-        raise ScenarioError("origin", "a mission needs the scenario's geodetic origin (lat, lon, alt)")
+    opts = options or PathOptions()
     try:
         vehicle = scenario.vehicle(vehicle_name)
     except KeyError as exc:
-        raise MissionItemsError(str(exc.args[0])) from None
-    dia = dialect or Dialect.for_autopilot(vehicle.mavlink.autopilot)
-    convert = to_latlon or enu_to_latlon
-    origin = scenario.origin
-
+        raise MissionPathError(str(exc.args[0])) from None
     d = _densify(vehicle_plan.trajectory, opts.substeps)
-    runs = _dwell_runs(d, vehicle_plan.tasks, opts)
-    verts = _reduce(d, runs, opts.tolerance_m)
+    verts = _reduce(d, _dwell_runs(d, vehicle_plan.tasks, opts), opts.tolerance_m)
     holds, speeds, max_dev, mission_dur, stop_dur = _timing(d, verts, vehicle, opts)
-    vpos = np.array([v.pos for v in verts])
-    bound = float(np.max(polyline_distance(d.p, vpos)))
+    bound = float(np.max(polyline_distance(d.p, np.array([v.pos for v in verts]))))
     if bound > opts.tolerance_m + 1e-9:
-        raise MissionItemsError(
+        raise MissionPathError(
             f"vehicle {vehicle_name}: reduced path is {bound:.3f} m from the plan, "
             f"above the {opts.tolerance_m} m tolerance"
         )
     waypoints = tuple(
-        Waypoint(
-            (float(v.pos[0]), float(v.pos[1]), float(v.pos[2])),
-            float(d.t[v.arrive]),
-            float(d.t[v.depart]),
-            holds[j],
-            speeds[j],
-            _waypoint_yaw(d, v, scenario),
-            v.task,
-        )
+        Waypoint((float(v.pos[0]), float(v.pos[1]), float(v.pos[2])), float(d.t[v.arrive]),
+                 float(d.t[v.depart]), holds[j], speeds[j], _waypoint_yaw(d, v, scenario), v.task)
         for j, v in enumerate(verts)
     )
-    home_enu = np.array(
-        [[vehicle.home_enu_m[0], vehicle.home_enu_m[1], opts.ground_z_enu_m]], dtype=float
-    )
-    lat, lon = convert(np.vstack([vpos, home_enu]), origin)
-    home: LatLonAlt = (float(lat[-1]), float(lon[-1]), origin.alt_m + opts.ground_z_enu_m)
-    items = _items(dia, waypoints, lat[:-1], lon[:-1], home, opts)
     fidelity = Fidelity(
         tolerance_m=opts.tolerance_m,
         path_bound_m=bound,
@@ -596,95 +431,6 @@ def mission_for_vehicle(
         plan_duration_s=float(d.t[-1] - d.t[0]),
         mission_duration_s=mission_dur,
         stop_and_go_duration_s=stop_dur,
-        hold_rounding_s=sum(abs(_hold_param(w.hold_s, dia is Dialect.PX4) - w.hold_s) for w in waypoints),
     )
-    return VehicleMission(vehicle_name, dia, tuple(items), home, waypoints, fidelity)
-
-
-def _hold_param(hold_s: float, px4: bool) -> float:
-    # ArduCopter stores the waypoint delay as whole seconds (uint16); PX4 keeps a float.
-    return round(hold_s, 3) if px4 else float(round(hold_s))
-
-
-def _items(
-    dia: Dialect,
-    wps: Sequence[Waypoint],
-    lat: np.ndarray,
-    lon: np.ndarray,
-    home: LatLonAlt,
-    opts: MissionOptions,
-) -> list[MissionItem]:
-    rel = MavFrame.GLOBAL_RELATIVE_ALT_INT
-    px4 = dia is Dialect.PX4
-    items: list[MissionItem] = []
-    if not px4:
-        items.append(MissionItem(MavCmd.NAV_WAYPOINT, MavFrame.GLOBAL, lat_deg=home[0],
-                                 lon_deg=home[1], alt_m=home[2], note="home (ArduPilot seq 0)"))
-    z0 = wps[0].pos_enu_m[2] - opts.ground_z_enu_m
-    takeoff_alt = max(z0, opts.min_takeoff_alt_m)
-    yaw0 = yaw_enu_to_ned_deg(wps[0].yaw_enu_rad)
-    if px4:
-        items.append(MissionItem(MavCmd.NAV_TAKEOFF, rel, param4=yaw0, lat_deg=home[0],
-                                 lon_deg=home[1], alt_m=takeoff_alt, note="takeoff"))
-    else:
-        items.append(MissionItem(MavCmd.NAV_TAKEOFF, rel, alt_m=takeoff_alt, note="takeoff"))
-    last_speed = -1.0
-    last_yaw = yaw0
-    for j, wp in enumerate(wps):
-        yaw = yaw_enu_to_ned_deg(wp.yaw_enu_rad)
-        if not px4:
-            turn = (yaw - last_yaw + 180.0) % 360.0 - 180.0
-            if j == 0 or abs(turn) > opts.yaw_tolerance_deg:
-                items.append(MissionItem(MavCmd.CONDITION_YAW, MavFrame.MISSION, param1=yaw,
-                                         param3=1.0 if turn >= 0 else -1.0,
-                                         note=f"heading for waypoint {j}"))
-                last_yaw = yaw
-        note = f"dwell {wp.task}" if wp.task else f"waypoint {j}"
-        items.append(MissionItem(
-            MavCmd.NAV_WAYPOINT, rel,
-            param1=_hold_param(wp.hold_s, px4),
-            param2=opts.acceptance_radius_m if px4 else 0.0,
-            param3=0.0,
-            param4=yaw if px4 else 0.0,
-            lat_deg=float(lat[j]), lon_deg=float(lon[j]),
-            alt_m=wp.pos_enu_m[2] - opts.ground_z_enu_m,
-            note=note,
-        ))
-        if j < len(wps) - 1 and wp.speed_to_next_mps > 0 and abs(wp.speed_to_next_mps - last_speed) > 0.01:
-            items.append(MissionItem(MavCmd.DO_CHANGE_SPEED, MavFrame.MISSION, param1=1.0,
-                                     param2=round(wp.speed_to_next_mps, 3), param3=-1.0,
-                                     note=f"speed of leg {j}->{j + 1}"))
-            last_speed = wp.speed_to_next_mps
-    final_yaw = yaw_enu_to_ned_deg(wps[-1].yaw_enu_rad)
-    if opts.end is MissionEnd.LAND:
-        items.append(MissionItem(MavCmd.NAV_LAND, rel, param4=final_yaw if px4 else 0.0,
-                                 lat_deg=home[0], lon_deg=home[1], alt_m=0.0, note="land at home"))
-    else:
-        items.append(MissionItem(MavCmd.NAV_RETURN_TO_LAUNCH, MavFrame.MISSION, note="return to launch"))
-    return items
-
-
-def fleet_missions(
-    scenario: Scenario,
-    plan: Plan,
-    *,
-    dialects: Mapping[str, Dialect] | None = None,
-    options: MissionOptions | None = None,
-    to_latlon: GeodeticConverter | None = None,
-) -> dict[str, VehicleMission]:
-    """Every planned vehicle's mission (vehicle name -> mission), in plan order.
-
-    Raises:
-        MissionItemsError: the plan names a vehicle the scenario does not have.
-    """
-    out: dict[str, VehicleMission] = {}
-    for name, vp in plan.vehicles.items():
-        if name not in scenario.vehicle_names:
-            raise MissionItemsError(
-                f"plan vehicle {name!r} is not in scenario {scenario.name!r} "
-                f"(vehicles: {', '.join(scenario.vehicle_names)})"
-            )
-        out[name] = mission_for_vehicle(
-            scenario, name, vp, dialect=(dialects or {}).get(name), options=options, to_latlon=to_latlon
-        )
-    return out
+    home = (float(vehicle.home_enu_m[0]), float(vehicle.home_enu_m[1]), float(opts.ground_z_enu_m))
+    return MissionPath(vehicle_name, waypoints, home, fidelity)
