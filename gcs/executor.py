@@ -66,6 +66,7 @@ from gcs.flight_log import FlightLog
 from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.recording import FlightRecorder
 from gcs.replanning import ReplanCoordinator, ReplannerLike, _Job, hold_trajectory
+from gcs.setpoint_limits import setpoint_limits
 from gcs.vehicle_state import TransitionError, VehicleMachine, VehicleState
 from mavlink_bridge.autopilots import autopilot_from_heartbeat, decode_mode, mode_request
 from mavlink_bridge.clock import Clock
@@ -77,7 +78,7 @@ from mavlink_bridge.link import (
     VehicleLink,
 )
 from mavlink_bridge.modes import FlightMode, UnsupportedModeError
-from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTarget
+from mavlink_bridge.setpoints import SetpointStreamer, StreamTarget
 from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot
 from planning.fleet_check import safe_hold_point
 from planning.plan import Plan
@@ -754,7 +755,7 @@ class MissionExecutor:
             # Relaxed (replan) limits: the vehicle's own envelope. The velocity slack
             # lets a replan brake a vehicle a gust pushed beyond it; NaN, positions
             # outside the workspace and absurd values are still refused.
-            limits = SetpointLimits.for_vehicle(
+            limits = setpoint_limits(
                 self.scenario, name, allow_replan_limits=True, velocity_tolerance_mps=1.5
             )
             target = StreamTarget(name, _TimedSink(r, self.clock, self), r.frame, limits, r.link.target_system or 1, r.link.target_component)

@@ -4,7 +4,8 @@ Three layers, each testable on its own:
 
 1. **Pure conversion and encoding** -- :func:`local_setpoint`,
    :func:`global_setpoint`, :func:`encode_local_ned`, :func:`encode_global_int`
-   turn one :class:`~planning.trajectory.TrajectorySample` into a MAVLink
+   turn one :class:`SetpointSample` (``planning.trajectory.SetpointSample``
+   is one; the bridge does not import the planner) into a MAVLink
    message object (no socket, no clock). Packing the message (sequence
    number, signing) is the sink's job.
 2. **Validation** -- :class:`SetpointLimits` refuses a sample before it
@@ -13,9 +14,9 @@ Three layers, each testable on its own:
 3. **Streaming** -- :class:`SetpointStreamer` sends every registered
    vehicle's setpoint on fixed deadlines ``t0 + k / rate`` from one thread.
 
-Protocol contract (PX4): setpoints must already stream above 2 Hz for about a
-second before OFFBOARD is requested, and must keep streaming (loss longer than
-``COM_OF_LOSS_T``, default 1 s, triggers the failsafe). ArduCopter GUIDED
+Protocol contract (PX4): OFFBOARD is accepted once a setpoint arrived less
+than ``COM_OF_LOSS_T`` (default 1 s) ago; setpoints must keep streaming above
+2 Hz (a longer loss triggers the failsafe). ArduCopter GUIDED
 needs an armed take-off first and times velocity/acceleration targets out
 after ``GUID_TIMEOUT`` (about 3 s). Start the streamer, then switch modes.
 """
@@ -34,10 +35,60 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fleet_types import Vec3
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import VehicleFrame, enu_to_ned_vec3, yaw_enu_to_ned
-from planning.scenario import Box, Scenario, Vec3
-from planning.trajectory import Trajectory, TrajectorySample
+
+
+class SetpointSample(Protocol):
+    """One state to send (``planning.trajectory.SetpointSample`` is one)."""
+
+    @property
+    def t_s(self) -> float:
+        """Mission time [s]."""
+        ...
+
+    @property
+    def position_enu_m(self) -> Vec3:
+        """Position [m; scenario ENU]."""
+        ...
+
+    @property
+    def velocity_enu_mps(self) -> Vec3:
+        """Velocity [m/s; scenario ENU] (feedforward)."""
+        ...
+
+    @property
+    def acceleration_enu_mps2(self) -> Vec3:
+        """Acceleration [m/s^2; scenario ENU] (feedforward)."""
+        ...
+
+    @property
+    def yaw_enu_rad(self) -> float:
+        """Heading [rad; ENU, 0 = east, CCW]."""
+        ...
+
+
+class SampledTrajectory(Protocol):
+    """What the streamer samples (``planning.trajectory.Trajectory`` is one)."""
+
+    def sample(self, t_s: float) -> SetpointSample:
+        """The state at mission time ``t_s`` [s]."""
+        ...
+
+
+class Bounds(Protocol):
+    """An axis-aligned box [m; scenario ENU] (``planning.scenario.Box`` is one)."""
+
+    @property
+    def lo(self) -> Vec3:
+        """Lower corner [m; ENU]."""
+        ...
+
+    @property
+    def hi(self) -> Vec3:
+        """Upper corner [m; ENU]."""
+        ...
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +148,7 @@ class GlobalSetpoint:
     yaw_ned_rad: float
 
 
-def local_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms: int) -> LocalSetpointNed:
+def local_setpoint(sample: SetpointSample, frame: VehicleFrame, time_boot_ms: int) -> LocalSetpointNed:
     """A trajectory sample [scenario ENU] as a setpoint in the vehicle's local NED frame."""
     return LocalSetpointNed(
         time_boot_ms=time_boot_ms,
@@ -108,7 +159,7 @@ def local_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms: 
     )
 
 
-def global_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms: int) -> GlobalSetpoint:
+def global_setpoint(sample: SetpointSample, frame: VehicleFrame, time_boot_ms: int) -> GlobalSetpoint:
     """A trajectory sample [scenario ENU] as a WGS84 setpoint (frame needs an origin)."""
     lat, lon, rel_alt = frame.scenario_to_global_relative(sample.position_enu_m)
     return GlobalSetpoint(
@@ -190,24 +241,14 @@ class SetpointLimits:
         acceleration_tolerance_mps2: slack on the acceleration bound [m/s^2].
     """
 
-    workspace: Box
+    workspace: Bounds
     max_velocity_mps: Vec3
     max_acceleration_mps2: Vec3
     workspace_tolerance_m: float = 0.25
     velocity_tolerance_mps: float = 0.1
     acceleration_tolerance_mps2: float = 0.25
 
-    @classmethod
-    def for_vehicle(
-        cls, scenario: Scenario, vehicle: str, *, allow_replan_limits: bool = False, **tolerances: float
-    ) -> SetpointLimits:
-        """Limits of ``vehicle`` in ``scenario``; the replanner's relaxed ones if allowed."""
-        v = scenario.vehicle(vehicle)
-        vmax = v.replan_max_velocity_mps if allow_replan_limits else v.max_velocity_mps
-        amax = v.replan_max_acceleration_mps2 if allow_replan_limits else v.max_acceleration_mps2
-        return cls(scenario.workspace, vmax, amax, **tolerances)
-
-    def check(self, sample: TrajectorySample) -> Refusal | None:
+    def check(self, sample: SetpointSample) -> Refusal | None:
         """The refusal for ``sample``, or None when it may be sent."""
         values = (*sample.position_enu_m, *sample.velocity_enu_mps, *sample.acceleration_enu_mps2, sample.yaw_enu_rad)
         if not all(math.isfinite(x) for x in values):
@@ -303,7 +344,7 @@ class StreamTarget:
 
 
 class _VehicleStream:
-    def __init__(self, target: StreamTarget, trajectory: Trajectory) -> None:
+    def __init__(self, target: StreamTarget, trajectory: SampledTrajectory) -> None:
         self.target = target
         self.trajectory = trajectory  # replaced atomically by swap_trajectory
         self.last_valid: LocalSetpointNed | GlobalSetpoint | None = None
@@ -315,7 +356,7 @@ class _VehicleStream:
 @dataclass
 class _Prepared:
     stream: _VehicleStream
-    trajectory: Trajectory
+    trajectory: SampledTrajectory
     msg: mavlink2.MAVLink_message | None
 
 
@@ -381,7 +422,7 @@ class SetpointStreamer:
         )
 
     # -- configuration ----------------------------------------------------------------
-    def add_vehicle(self, target: StreamTarget, trajectory: Trajectory) -> None:
+    def add_vehicle(self, target: StreamTarget, trajectory: SampledTrajectory) -> None:
         """Start streaming ``trajectory`` for ``target`` (from the next tick)."""
         if self.variant is SetpointVariant.GLOBAL_INT and target.frame.origin is None:
             raise ValueError(f"vehicle {target.name!r}: GLOBAL_INT streaming needs a frame with an origin")
@@ -397,7 +438,7 @@ class SetpointStreamer:
                 raise KeyError(f"no stream for vehicle {name!r}")
             del self._streams[name]
 
-    def swap_trajectory(self, name: str, trajectory: Trajectory) -> None:
+    def swap_trajectory(self, name: str, trajectory: SampledTrajectory) -> None:
         """Replace ``name``'s trajectory atomically; the next tick samples the new one.
 
         The caller (the replanner) guarantees continuity with the old one at

@@ -13,13 +13,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs.setpoint_limits import setpoint_limits
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.frames import VehicleFrame, enu_to_geodetic
 from mavlink_bridge.setpoints import (
     TYPE_MASK_POS_VEL_ACC_YAW,
     RecordingSink,
     RefusalReason,
-    SetpointLimits,
     SetpointStreamer,
     SetpointVariant,
     StreamTarget,
@@ -80,7 +80,7 @@ def target(name: str, sink: RecordingSink, *, relaxed: bool = False) -> StreamTa
         name,
         sink,
         VehicleFrame.at_home(veh, ORIGIN),
-        SetpointLimits.for_vehicle(SCENARIO, name, allow_replan_limits=relaxed),
+        setpoint_limits(SCENARIO, name, allow_replan_limits=relaxed),
         veh.mavlink.system_id,
     )
 
@@ -222,8 +222,8 @@ def test_first_sample_invalid_sends_nothing() -> None:
 
 
 def test_limits_with_tolerance_and_relaxed_replan_limits() -> None:
-    strict = SetpointLimits.for_vehicle(SCENARIO, "uav1")
-    relaxed = SetpointLimits.for_vehicle(SCENARIO, "uav1", allow_replan_limits=True)
+    strict = setpoint_limits(SCENARIO, "uav1")
+    relaxed = setpoint_limits(SCENARIO, "uav1", allow_replan_limits=True)
 
     def s(p: tuple[float, float, float], v: tuple[float, float, float] = (0, 0, 0), a: tuple[float, float, float] = (0, 0, 0)) -> TrajectorySample:
         return TrajectorySample(0.0, p, v, a, 0.0)
@@ -315,7 +315,7 @@ def test_rate_bounds_and_duplicate_vehicle() -> None:
     with pytest.raises(ValueError, match="uav1"):
         s.add_vehicle(target("uav1", RecordingSink()), tr)
     g = SetpointStreamer(ManualClock(), variant=SetpointVariant.GLOBAL_INT)
-    no_origin = StreamTarget("x", RecordingSink(), VehicleFrame((0.0, 0.0, 0.0)), SetpointLimits.for_vehicle(SCENARIO, "uav1"), 1)
+    no_origin = StreamTarget("x", RecordingSink(), VehicleFrame((0.0, 0.0, 0.0)), setpoint_limits(SCENARIO, "uav1"), 1)
     with pytest.raises(ValueError, match="origin"):
         g.add_vehicle(no_origin, tr)
 
