@@ -8,7 +8,8 @@ here, importing nothing but the standard library:
 * :class:`Autopilot` -- which firmware a vehicle runs (a scenario names it, a
   HEARTBEAT reports it, :mod:`mavlink_bridge.autopilots` holds its facts);
 * :class:`Origin` -- the WGS84 point the scenario's ENU frame is anchored at;
-* ``Vec3`` -- a plain 3-tuple of floats (units and frame in each field's name).
+* ``Vec3`` -- a plain 3-tuple of floats (units and frame in each field's name);
+* :func:`wrap_angle` -- an angle wrapped to [-pi, pi) (headings in either frame).
 
 ``planning.scenario`` re-exports them, so ``planning.scenario.Autopilot is
 fleet_types.Autopilot``: a value read from a HEARTBEAT compares equal (``is``)
@@ -18,7 +19,9 @@ to one parsed from a scenario.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 Vec3 = tuple[float, float, float]
 
@@ -45,4 +48,14 @@ class Origin:
     alt_m: float
 
 
-__all__ = ["Autopilot", "Origin", "Vec3"]
+_Angle = TypeVar("_Angle", float, Any)
+
+
+def wrap_angle(angle_rad: _Angle) -> _Angle:
+    """Wrap an angle [rad] to [-pi, pi): a float, or elementwise a numpy array (anything with ``%``)."""
+    if isinstance(angle_rad, (int, float)):
+        return (float(angle_rad) + math.pi) % (2.0 * math.pi) - math.pi
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+__all__ = ["Autopilot", "Origin", "Vec3", "wrap_angle"]

@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 import pymap3d
 
-from fleet_types import Origin, Vec3
+from fleet_types import Origin, Vec3, wrap_angle
 
 ArrayLike = npt.ArrayLike
 
@@ -43,12 +43,6 @@ class HasHome(Protocol):
     def home_enu_m(self) -> Vec3:
         """Home [m; scenario ENU]."""
         ...
-
-
-def _wrap_pi(angle_rad: float) -> float:
-    """An angle [rad] in [-pi, pi)."""
-    out = math.remainder(angle_rad, 2.0 * math.pi)
-    return -math.pi if out >= math.pi else out
 
 
 def _as_vectors(v: ArrayLike, what: str) -> np.ndarray:
@@ -88,7 +82,7 @@ def ned_to_enu_vec3(v_ned: tuple[float, float, float]) -> tuple[float, float, fl
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
     """Heading [rad; ENU, 0 = east, CCW] as NED yaw [rad; 0 = north, CW], in [-pi, pi)."""
-    return _wrap_pi(math.pi / 2.0 - yaw_enu_rad)
+    return wrap_angle(math.pi / 2.0 - yaw_enu_rad)
 
 
 def yaw_enu_to_ned_deg(yaw_enu_rad: float) -> float:
@@ -99,7 +93,7 @@ def yaw_enu_to_ned_deg(yaw_enu_rad: float) -> float:
 
 def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
     """NED yaw [rad; 0 = north, CW] as ENU heading [rad; 0 = east, CCW], in [-pi, pi)."""
-    return _wrap_pi(math.pi / 2.0 - yaw_ned_rad)
+    return wrap_angle(math.pi / 2.0 - yaw_ned_rad)
 
 
 @dataclass(frozen=True)

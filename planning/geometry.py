@@ -1,4 +1,4 @@
-"""One home for the mission's geometry: segments, boxes and angles.
+"""One home for the mission's geometry: segments and boxes (and angles, from fleet_types).
 
 Every function works on points in scenario ENU metres, vectorised over rows
 of an ``(n, 3)`` array (a single ``(3,)`` point is accepted and treated as one
@@ -14,12 +14,14 @@ Minimum flight times live in :mod:`planning.min_time`.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any, TypeVar
 
 import numpy as np
 
+from fleet_types import (
+    wrap_angle as wrap_angle,  # re-exported: the one definition is shared with the bridge
+)
 from planning.stl.ops import NumpyOps
 
 _A = TypeVar("_A", float, np.ndarray)
@@ -108,8 +110,3 @@ def nearest_box_points(alo: np.ndarray, ahi: np.ndarray, blo: np.ndarray, bhi: n
     return a, b
 
 
-def wrap_angle(angle_rad: _A) -> _A:
-    """Wrap an angle [rad] (a float or an array) to [-pi, pi)."""
-    if isinstance(angle_rad, np.ndarray):
-        return np.asarray((angle_rad + np.pi) % (2.0 * np.pi) - np.pi)
-    return (float(angle_rad) + math.pi) % (2.0 * math.pi) - math.pi
