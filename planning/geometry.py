@@ -15,7 +15,7 @@ Minimum flight times live in :mod:`planning.min_time`.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
@@ -23,8 +23,6 @@ from fleet_types import (
     wrap_angle as wrap_angle,  # re-exported: the one definition is shared with the bridge
 )
 from planning.stl.ops import NumpyOps
-
-_A = TypeVar("_A", float, np.ndarray)
 
 #: Squared segment lengths below this count as a point (a degenerate segment).
 _DEGENERATE_SQ_M2 = 1e-24
