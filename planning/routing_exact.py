@@ -1,28 +1,36 @@
 """Exact routing for small instances: Held-Karp per vehicle, then an exact split of the nodes.
 
-Used to prove optima (tests, the benchmark's reference values) and, for
-instances of at most :data:`EXACT_MAX_NODES` nodes, as the assignment's proof
-of optimality. Complexity: ``2^n * V^2`` per vehicle for the route table and
-``3^n`` per vehicle and makespan candidate for the split, so it is meant for
-n <= 12 or so.
+The default assigner's answer for instances of at most
+:data:`EXACT_MAX_NODES` nodes (proven optimal, gap 0), the pairwise polish of
+the search for larger ones, and the reference optima of the tests and the
+benchmark. Every step is vectorised with numpy over node sets (bit masks).
 
-1. For every vehicle d and node set S: ``r_d(S)``, the cheapest route from
-   home through one variant of every node of S and back (dynamic programming
-   over (set, last visit); ``inf`` where d may not do a node of S or the
-   route exceeds d's limit).
-2. For a makespan cap M: ``h_M(S)``, the least total cost of giving disjoint
-   subsets of S to the vehicles with every route <= M (subset convolution,
-   one vehicle at a time). The balanced optimum is ``min_M (M + w h_M(all))``
-   over the route-cost values M (for the optimal routes with makespan M*,
-   M* + w h_M*(all) <= opt, and every term is at least the value of a real
-   solution). M is scanned upwards from the smallest value and the scan stops
-   when M alone reaches the best value found.
+1. **Routes** (Held-Karp): for every vehicle d and node set S, ``r_d(S)``,
+   the cheapest route from home through one variant of every node of S and
+   back (``inf`` where d may not do a node of S or the route exceeds d's
+   limit). The table over (set, last visit) is filled one set size at a time,
+   every set of that size at once: ``2^n * V^2`` per vehicle (V visits).
+2. **Split** for a makespan cap M: ``h_M(S)``, the least total cost of giving
+   disjoint subsets of S to the vehicles with every route <= M (a subset
+   convolution, one vehicle at a time, over every (set, subset) pair: ``3^n``
+   per vehicle; the last vehicle only for the sets wanted).
+3. **Balanced objective** ``M + w h_M(all)``: the optimum is the minimum over
+   the route-cost values M (for optimal routes with makespan M*,
+   ``M* + w h_M*(all) <= opt``, and every term is the value of a real
+   solution). The scan starts at the least makespan at all (one min-max
+   convolution) and stops when ``M + w h_inf(all)``, a lower bound on every
+   later term, reaches the best value found. With a time budget it may stop
+   earlier; the answer is then the best found, with that lower bound.
+
+Memory and time grow as ``3^n``: 12 nodes take about 0.1 s on one core
+(docs/milp_seed.md), :data:`HARD_MAX_NODES` is refused.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -30,135 +38,243 @@ import numpy as np
 
 from planning.routing import Objective, RouteResult, RoutingProblem
 
-#: The assignment proves optimality with this module up to this many nodes.
-EXACT_MAX_NODES = 8
+#: The default assigner proves optimality with this module up to this many nodes.
+EXACT_MAX_NODES = 12
 #: Refuse more nodes than this (memory and time grow as 3^n).
 HARD_MAX_NODES = 14
+#: Costs within this of a cap count as within it [s] (sums of multiples of the sampling period).
+_CAP_TOL_S = 1e-9
 
 
 @dataclass(frozen=True)
-class _Tables:
+class _RouteTables:
+    """Held-Karp results for one set of nodes (private).
+
+    Attributes:
+        nodes: the problem's node indices, bit b of a node set is ``nodes[b]``.
+        cost: (vehicles, 2^n) the cheapest route cost [s] per vehicle and node set (inf: impossible).
+        best_to: (vehicles, 2^n, V) the cheapest cost [s] from home through the set ending at each visit.
+        visit: (V,) the problem's visit index of every local visit.
+        visit_bit: (V,) the node-set bit of every local visit.
+    """
+
     nodes: tuple[int, ...]
-    cost: np.ndarray  # (vehicles, 2^n) route cost per node set
-    last: list[np.ndarray]  # per vehicle (2^n, V) dp table
-    visits: tuple[np.ndarray, ...]  # per local node: its visit indices
+    cost: np.ndarray
+    best_to: np.ndarray
+    visit: np.ndarray
+    visit_bit: np.ndarray
 
 
-def _route_tables(problem: RoutingProblem, nodes: Sequence[int]) -> _Tables:
+def _masks_by_size(n: int) -> list[np.ndarray]:
+    """The node sets (bit masks) of ``n`` nodes grouped by their number of nodes."""
+    masks = np.arange(1 << n, dtype=np.int64)
+    sizes = np.zeros(1 << n, dtype=np.int64)
+    for b in range(n):
+        sizes += (masks >> b) & 1
+    return [masks[sizes == k] for k in range(n + 1)]
+
+
+def _route_tables(problem: RoutingProblem, nodes: Sequence[int]) -> _RouteTables:
+    """Held-Karp for every vehicle and node set at once (see the module docstring, step 1)."""
     node_arr = np.asarray(problem.visit_node, dtype=int)
     nodes = tuple(nodes)
     n = len(nodes)
-    visits = tuple(np.nonzero(node_arr == g)[0] for g in nodes)
-    vis = np.concatenate(visits) if n else np.zeros(0, dtype=int)
-    local = np.concatenate([np.full(len(v), k) for k, v in enumerate(visits)]) if n else np.zeros(0, dtype=int)
-    n_masks = 1 << n
-    out = np.full((len(problem.vehicles), n_masks), np.inf)
-    tables = []
-    bit = 1 << local
-    for d, name in enumerate(problem.vehicles):
-        c = np.asarray(problem.costs[name], dtype=float)
-        inner = c[np.ix_(vis + 1, vis + 1)]
-        dp = np.full((n_masks, len(vis)), np.inf)
-        dp[bit, np.arange(len(vis))] = c[0, vis + 1]
-        back = c[vis + 1, 0]
-        for mask in range(1, n_masks):
-            row = dp[mask]
-            if not np.any(np.isfinite(row)):
-                continue
-            out[d, mask] = float(np.min(row + back))
-            free = (bit & mask) == 0
-            if not np.any(free):
-                continue
-            cand = np.min(row[:, None] + inner[:, free], axis=0)
-            targets = mask | bit[free]
-            idx = np.nonzero(free)[0]
-            np.minimum.at(dp, (targets, idx), cand)
-        out[d, 0] = 0.0
-        lim = problem.limits_s[name]
-        out[d, out[d] > lim + 1e-6] = np.inf
-        tables.append(dp)
-    return _Tables(nodes, out, tables, visits)
+    per_node = [np.nonzero(node_arr == g)[0] for g in nodes]
+    visit = np.concatenate(per_node) if n else np.zeros(0, dtype=np.int64)
+    visit_bit = np.concatenate([np.full(len(v), 1 << b, dtype=np.int64) for b, v in enumerate(per_node)]) \
+        if n else np.zeros(0, dtype=np.int64)
+    rows = visit + 1
+    mats = np.stack([np.asarray(problem.costs[d], dtype=float) for d in problem.vehicles])
+    from_home = mats[:, 0, rows]  # (D, V)
+    to_home = mats[:, rows, 0]  # (D, V)
+    between = mats[:, rows[:, None], rows[None, :]]  # (D, V from, V to)
+    n_veh, n_vis = from_home.shape
+    best_to = np.full((n_veh, 1 << n, n_vis), np.inf)
+    best_to[:, visit_bit, np.arange(n_vis)] = from_home
+    has = (np.arange(1 << n)[:, None] & visit_bit[None, :]) != 0  # (2^n, V): visit's node in the set
+    for size_masks in _masks_by_size(n)[2:]:
+        # best_to[S, j] = min_i best_to[S - node(j), i] + between[i, j], for j's node in S.
+        prev = size_masks[:, None] ^ visit_bit[None, :]  # (m, V to)
+        cand = best_to[:, prev, :] + np.swapaxes(between, 1, 2)[:, None, :, :]  # (D, m, V to, V from)
+        best = cand.min(axis=3)
+        best[:, ~has[size_masks]] = np.inf
+        best_to[:, size_masks, :] = best
+    cost = np.min(best_to + to_home[:, None, :], axis=2) if n_vis else np.full((n_veh, 1), np.inf)
+    cost[:, 0] = 0.0
+    limits = np.asarray([float(problem.limits_s[d]) for d in problem.vehicles])
+    cost[cost > limits[:, None] + 1e-6] = np.inf
+    return _RouteTables(nodes, cost, best_to, visit, visit_bit)
 
 
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every (mask, submask) pair, sorted by mask, and the start of each mask's block."""
-    masks, subs = [], []
-    for mask in range(1 << n):
-        s = mask
-        while True:
-            masks.append(mask)
-            subs.append(s)
-            if s == 0:
-                break
-            s = (s - 1) & mask
-    m = np.asarray(masks, dtype=np.int64)
-    s_ = np.asarray(subs, dtype=np.int64)
-    starts = np.searchsorted(m, np.arange(1 << n))
-    return m, s_, starts
+@functools.lru_cache(maxsize=4)
+def _set_subset_pairs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (set, subset) pair of ``n`` nodes as (set minus subset, subset), grouped by set,
+    and where each set's group starts.
+
+    Built from the ``3^n`` ternary codes (per node: outside the set, in the set
+    only, in the subset too), stably sorted by set.
+    """
+    codes = np.arange(3 ** n, dtype=np.int64)
+    sets = np.zeros_like(codes)
+    subsets = np.zeros_like(codes)
+    for b in range(n):
+        digit = (codes // 3 ** b) % 3
+        sets |= (digit > 0).astype(np.int64) << b
+        subsets |= (digit == 2).astype(np.int64) << b
+    order = np.argsort(sets, kind="stable")
+    sets, subsets = sets[order], subsets[order]
+    starts = np.searchsorted(sets, np.arange(1 << n))
+    return sets ^ subsets, subsets, starts
 
 
-def _split(cost: np.ndarray, cap: float, pairs: tuple[np.ndarray, np.ndarray, np.ndarray]
-           ) -> tuple[np.ndarray, list[np.ndarray]]:
-    """h(S) = least total with routes <= cap over all vehicles; also each stage's table for recovery."""
-    m, s, starts = pairs
-    capped = np.where(cost <= cap + 1e-9, cost, np.inf)
-    h = capped[0].copy()
-    stages = [h]
+@dataclass(frozen=True)
+class _Split:
+    """The split for one makespan cap (private): ``stages[d][S]`` = least total of vehicles 0..d doing S."""
+
+    cap: float
+    stages: tuple[np.ndarray, ...]
+    capped: np.ndarray  # (vehicles, 2^n) route costs, inf above the cap
+
+
+def _split(cost: np.ndarray, cap: float, wanted: np.ndarray | None = None) -> _Split:
+    """h_cap (module docstring, step 2): for every node set, or the last vehicle only for ``wanted`` sets."""
+    rest, subsets, starts = _set_subset_pairs(int(cost.shape[1]).bit_length() - 1)
+    capped = np.where(cost <= cap + _CAP_TOL_S, cost, np.inf)
+    stages = [capped[0]]
+    full_stages = cost.shape[0] if wanted is None else cost.shape[0] - 1
+    for d in range(1, full_stages):
+        stages.append(np.minimum.reduceat(stages[-1][rest] + capped[d][subsets], starts))
+    if len(stages) < cost.shape[0]:
+        assert wanted is not None
+        last = np.full(cost.shape[1], np.inf)
+        for s in wanted:
+            sub = subsets[starts[s]:starts[s + 1] if s + 1 < len(starts) else len(subsets)]
+            last[s] = float(np.min(stages[-1][s ^ sub] + capped[-1][sub]))
+        stages.append(last)
+    return _Split(cap, tuple(stages), capped)
+
+
+def _least_makespan(cost: np.ndarray) -> np.ndarray:
+    """Per node set the least makespan [s] of any split over the vehicles (a min-max convolution)."""
+    rest, subsets, starts = _set_subset_pairs(int(cost.shape[1]).bit_length() - 1)
+    g = cost[0]
     for d in range(1, cost.shape[0]):
-        vals = h[m ^ s] + capped[d][s]
-        h = np.minimum.reduceat(vals, starts)
-        stages.append(h)
-    return h, stages
+        g = np.minimum.reduceat(np.maximum(g[rest], cost[d][subsets]), starts)
+    return g
 
 
-def _recover(cost: np.ndarray, cap: float, stages: list[np.ndarray], full: int) -> list[int]:
-    """The node set of each vehicle in an optimal split of ``full``."""
-    capped = np.where(cost <= cap + 1e-9, cost, np.inf)
-    sets = [0] * cost.shape[0]
+def _subsets_of(s: int) -> np.ndarray:
+    """Every subset of the bit mask ``s``."""
+    bits = [1 << b for b in range(s.bit_length()) if s >> b & 1]
+    out = np.zeros(1, dtype=np.int64)
+    for bit in bits:
+        out = np.concatenate([out, out | bit])
+    return out
+
+
+def _recover(split: _Split, full: int) -> list[int]:
+    """The node set of each vehicle in a least-total split of ``full`` under the split's cap."""
+    n_veh = split.capped.shape[0]
+    sets = [0] * n_veh
     mask = full
-    for d in range(cost.shape[0] - 1, 0, -1):
-        target = stages[d][mask]
-        s = mask
-        while True:
-            if math.isclose(stages[d - 1][mask ^ s] + capped[d][s], target, rel_tol=1e-12, abs_tol=1e-9):
-                sets[d] = s
-                mask ^= s
-                break
-            if s == 0:
-                raise AssertionError("split recovery failed")
-            s = (s - 1) & mask
+    for d in range(n_veh - 1, 0, -1):
+        sub = _subsets_of(mask)
+        vals = split.stages[d - 1][mask ^ sub] + split.capped[d][sub]
+        k = int(np.argmin(vals))
+        if not math.isclose(float(vals[k]), float(split.stages[d][mask]), rel_tol=1e-12, abs_tol=1e-9):
+            raise AssertionError("split recovery failed")
+        sets[d] = int(sub[k])
+        mask ^= sets[d]
     sets[0] = mask
     return sets
 
 
-def _route_of(problem: RoutingProblem, tables: _Tables, d: int, mask: int) -> tuple[int, ...]:
-    """Visit order of vehicle d's optimal route through node set ``mask`` (backtracking the DP)."""
+def _route_of(problem: RoutingProblem, tables: _RouteTables, d: int, mask: int) -> tuple[int, ...]:
+    """Visit order of vehicle d's cheapest route through node set ``mask`` (backtracking the table)."""
     if mask == 0:
         return ()
-    name = problem.vehicles[d]
-    c = np.asarray(problem.costs[name], dtype=float)
-    dp = tables.last[d]
-    vis = np.concatenate(tables.visits)
-    local = np.concatenate([np.full(len(v), k) for k, v in enumerate(tables.visits)])
-    bit = 1 << local
-    end = int(np.argmin(dp[mask] + c[vis + 1, 0]))
-    seq = [end]
+    c = np.asarray(problem.costs[problem.vehicles[d]], dtype=float)
+    rows = tables.visit + 1
+    best_to = tables.best_to[d]
+    bit = tables.visit_bit
+    seq = [int(np.argmin(best_to[mask] + c[rows, 0]))]
     while mask != int(bit[seq[-1]]):
-        cur = seq[-1]
-        prev_mask = mask ^ int(bit[cur])
-        cand = dp[prev_mask] + c[vis + 1, vis[cur] + 1]
+        prev_mask = mask ^ int(bit[seq[-1]])
+        cand = best_to[prev_mask] + c[rows, rows[seq[-1]]]
         cand[(bit & prev_mask) == 0] = np.inf
-        prev = int(np.argmin(cand))
-        seq.append(prev)
+        seq.append(int(np.argmin(cand)))
         mask = prev_mask
-    return tuple(int(vis[k]) for k in reversed(seq))
+    return tuple(int(tables.visit[k]) for k in reversed(seq))
 
 
-def solve_exact(problem: RoutingProblem, nodes: Sequence[int]) -> RouteResult:
-    """The proven optimum routes within the limits: the most nodes of ``nodes``, then the least objective.
+@dataclass(frozen=True)
+class _Best:
+    """The best split found so far (private)."""
+
+    value: float
+    split: _Split
+    node_set: int
+
+
+def _scan_caps(cost: np.ndarray, targets: np.ndarray, w: float, h_inf: float,
+               time_left: Callable[[], float] | None) -> tuple[_Best, float]:
+    """The balanced optimum over the makespan caps (module docstring, step 3), and a lower bound on it.
+
+    ``h`` (the least total under a cap) never grows with the cap, so the caps are
+    searched by bisection: between two evaluated caps with the same ``h`` no cap
+    does better than the lower one, and an interval whose least cap plus
+    ``w h`` at its upper end reaches the best value is pruned. The lower bound
+    equals the value when the search ran to its end (else it is the least such
+    bound over the intervals left).
+    """
+    start = float(np.min(_least_makespan(cost)[targets]))
+    values = np.unique(np.round(cost[np.isfinite(cost)], 9))
+    caps = values[values >= start - _CAP_TOL_S]
+    least_total: dict[int, float] = {}
+    best: _Best | None = None
+
+    def evaluate(k: int) -> None:
+        nonlocal best
+        split = _split(cost, float(caps[k]), targets)
+        vals = split.stages[-1][targets]
+        j = int(np.argmin(vals))
+        least_total[k] = float(vals[j])
+        value = float(caps[k]) + w * least_total[k]
+        if best is None or value < best.value - 1e-12:
+            best = _Best(value, split, int(targets[j]))
+
+    evaluate(0)  # the least makespan: some target splits within it
+    assert best is not None
+    last = int(np.searchsorted(caps + w * h_inf, best.value - 1e-12, side="left")) - 1
+    intervals: list[tuple[int, int]] = []
+    if last > 0:
+        evaluate(last)
+        intervals.append((0, last))
+    while intervals:
+        lo, hi = intervals.pop()
+        floor = float(caps[lo + 1]) + w * least_total[hi] if hi - lo > 1 else math.inf
+        if floor >= best.value - 1e-12 or least_total[lo] <= least_total[hi] + 1e-12:
+            continue
+        if time_left is not None and time_left() <= 0:
+            left = [float(caps[a + 1]) + w * least_total[b] for a, b in intervals if b - a > 1]
+            return best, min([best.value, floor, *left])
+        mid = (lo + hi) // 2
+        evaluate(mid)
+        intervals += [(mid, hi), (lo, mid)]
+    return best, best.value
+
+
+def solve_exact(problem: RoutingProblem, nodes: Sequence[int],
+                time_left: Callable[[], float] | None = None) -> RouteResult:
+    """The optimum routes within the limits: the most nodes of ``nodes``, then the least objective.
 
     Nodes left out (when not all fit together) are in ``dropped_nodes``; the
     optimum is over the node sets of that largest size.
+
+    Args:
+        time_left: seconds left of a time budget (read between makespan caps); when it
+            reaches 0 the best routes so far are returned with a lower bound and
+            ``optimal=False``. None: run to the proven optimum.
 
     Raises:
         ValueError: more than :data:`HARD_MAX_NODES` nodes.
@@ -168,36 +284,23 @@ def solve_exact(problem: RoutingProblem, nodes: Sequence[int]) -> RouteResult:
         raise ValueError(f"solve_exact: {len(nodes)} nodes, more than the {HARD_MAX_NODES} it can handle")
     tables = _route_tables(problem, nodes)
     cost = tables.cost
-    pairs = _pairs(len(nodes))
-    w = problem.total_time_weight
     # Most nodes first: the largest node sets that some split fits at all (no makespan cap).
-    h_any, stages_any = _split(cost, math.inf, pairs)
-    feasible = np.nonzero(np.isfinite(h_any))[0]
-    popcount = np.array([bin(int(x)).count("1") for x in feasible])
-    most = int(popcount.max())
-    targets = feasible[popcount == most]
-    best: tuple[float, float, int, list[np.ndarray]]  # value, cap, node set, stages
+    uncapped = _split(cost, math.inf)
+    feasible = np.nonzero(np.isfinite(uncapped.stages[-1]))[0]
+    sizes = np.array([bin(int(x)).count("1") for x in feasible])
+    targets = feasible[sizes == sizes.max()]
     if problem.objective is Objective.TOTAL_TIME:
-        t = int(targets[np.argmin(h_any[targets])])
-        best = (float(h_any[t]), math.inf, t, stages_any)
+        t = int(targets[np.argmin(uncapped.stages[-1][targets])])
+        best = _Best(float(uncapped.stages[-1][t]), uncapped, t)
+        bound = best.value
     else:
-        best = (math.inf, math.inf, 0, stages_any)
-        for cap in np.unique(np.round(cost[np.isfinite(cost)], 9)):
-            if cap >= best[0]:
-                break
-            h, stages = _split(cost, float(cap), pairs)
-            vals = h[targets]
-            if np.any(np.isfinite(vals)):
-                k = int(np.argmin(vals))
-                value = float(cap) + w * float(vals[k])
-                if value < best[0] - 1e-12:
-                    best = (value, float(cap), int(targets[k]), stages)
-    vehicles = problem.vehicles
-    full = best[2]
-    dropped = tuple(g for b, g in enumerate(nodes) if not full >> b & 1)
-    sets = _recover(cost, best[1], best[3], full)
-    routes = {name: _route_of(problem, tables, d, sets[d]) for d, name in enumerate(vehicles)}
+        h_inf = float(np.min(uncapped.stages[-1][targets]))
+        best, bound = _scan_caps(cost, targets, problem.total_time_weight, h_inf, time_left)
+    sets = _recover(best.split, best.node_set)
+    routes = {name: _route_of(problem, tables, d, sets[d]) for d, name in enumerate(problem.vehicles)}
     costs = {name: problem.route_cost(name, r) for name, r in routes.items()}
     value = problem.value(costs)
-    return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value, value, dropped, True,
-                       "exact", 0.0, "optimal")
+    optimal = bound >= value - 1e-9 * max(1.0, value)
+    dropped = tuple(g for b, g in enumerate(nodes) if not best.node_set >> b & 1)
+    return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value, min(bound, value), dropped,
+                       optimal, "exact", 0.0, "optimal" if optimal else "time_limit")
