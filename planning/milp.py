@@ -559,45 +559,63 @@ def check_time_limit(value: float, key: str) -> float:
 
 def _solve(problem: RoutingProblem, nodes: Sequence[int], assigner: Assigner, time_limit_s: float,
            progress: RoutingProgress | None, clock: Callable[[], float], max_iterations: int) -> RouteResult:
-    """One routing solve of ``nodes`` under ``problem``'s limits with the chosen solver."""
+    """One routing solve of ``nodes`` under ``problem``'s limits with the chosen solver, within ``time_limit_s``.
+
+    ROUTING: the exact DP up to :data:`EXACT_MAX_NODES` nodes (proven optimal
+    unless the time runs out first), else the search. The bound and every
+    solver share the one time limit, read from ``clock``.
+    """
     t0 = clock()
-    bound = lower_bound(problem, nodes)
+
+    def time_left() -> float:
+        return time_limit_s - (clock() - t0)
+
     if assigner is Assigner.ROUTING and len(nodes) <= EXACT_MAX_NODES:
-        exact = solve_exact(problem, nodes)
-        if not exact.dropped_nodes:
-            return replace(exact, solve_time_s=clock() - t0)
+        exact = solve_exact(problem, nodes, time_left=time_left)
+        if progress is not None:
+            progress({"solver": "exact", "incumbent_s": round(exact.objective, 3),
+                      "bound_s": round(exact.lower_bound, 3), "nodes_routed": len(nodes) - len(exact.dropped_nodes),
+                      "gap": round(exact.gap, 4)})
+        return replace(exact, solve_time_s=clock() - t0)
+    bound = lower_bound(problem, nodes)
     if assigner is Assigner.ORTOOLS:
-        heur = solve_ortools(problem, nodes, time_limit_s=time_limit_s, progress=progress, bound_s=bound)
+        heur = solve_ortools(problem, nodes, time_limit_s=max(1e-3, time_left()), progress=progress, bound_s=bound)
     else:
         # The regret construction + ruin-and-recreate search: what won on the benchmark families
         # (docs/milp_seed.md); for the MILP, its answer is the incumbent to beat.
         share = 1.0 if assigner is Assigner.ROUTING else MILP_INCUMBENT_SHARE
-        heur = search(problem, nodes, time_limit_s=share * max(0.0, time_limit_s - (clock() - t0)), clock=clock,
-                      bound_s=bound, progress=progress)
+        heur = search(problem, nodes, time_limit_s=share * max(0.0, time_left()), clock=clock, bound_s=bound,
+                      progress=progress)
     if heur.dropped_nodes:
         done = sorted(set(nodes) - set(heur.dropped_nodes))
         heur = replace(heur, lower_bound=min(heur.objective, lower_bound(problem, done)))
-    if assigner is not Assigner.MILP or heur.dropped_nodes:
-        return replace(heur, solver=heur.solver if assigner is not Assigner.ROUTING else "routing",
-                       solve_time_s=clock() - t0)
-    left = max(0.05, time_limit_s - (clock() - t0))
+    if assigner is Assigner.MILP and not heur.dropped_nodes:
+        heur = _milp_or_incumbent(problem, nodes, heur, bound, max(0.05, time_left()), max_iterations)
+    elif assigner is Assigner.ROUTING:
+        heur = replace(heur, solver="routing")
+    return replace(heur, solve_time_s=clock() - t0)
+
+
+def _milp_or_incumbent(problem: RoutingProblem, nodes: Sequence[int], incumbent: RouteResult, bound: float,
+                       time_limit_s: float, max_iterations: int) -> RouteResult:
+    """The paper's MILP on ``nodes`` within ``time_limit_s``; ``incumbent`` ("milp+routing") unless it does better."""
+    kept = replace(incumbent, solver="milp+routing")
     sub = _restrict(problem, nodes)
     try:
         sol = solve_routing(sub.costs, sub.visit_node, sub.node_names, route_limits_s=problem.limits_s,
                             max_route_s=None, objective=problem.objective,
                             total_time_weight=problem.total_time_weight, max_iterations=max_iterations,
-                            time_limit_s=left)
+                            time_limit_s=time_limit_s)
     except InfeasibleError:
-        return replace(heur, solver="milp+routing", solve_time_s=clock() - t0)
-    visits = sub.visits
-    routes = {d: tuple(visits[k] for k in r) for d, r in sol.routes.items()}
+        return kept
+    routes = {d: tuple(sub.visits[k] for k in r) for d, r in sol.routes.items()}
     costs = {d: problem.route_cost(d, r) for d, r in routes.items()}
     value = problem.value(costs)
-    if value > heur.objective + 1e-9:
-        return replace(heur, solver="milp+routing", solve_time_s=clock() - t0)
+    if value > incumbent.objective + 1e-9:
+        return kept
     proven = sol.proven and not sol.reconnected
     return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value,
-                       value if proven else min(bound, value), (), proven, "milp", clock() - t0,
+                       value if proven else min(bound, value), (), proven, "milp", 0.0,
                        "optimal" if proven else "time_limit")
 
 
