@@ -231,6 +231,62 @@ def _result(m: _Model, state: _State, bound: float, optimal: bool, solver: str, 
     )
 
 
+def _start_state(m: _Model, start: Mapping[str, Sequence[int]] | None) -> _State:
+    """The empty routes, or ``start`` (visit indices per vehicle) with its nodes marked done."""
+    state = _State([[] for _ in m.names], [0.0] * len(m.names), set(m.nodes))
+    for d, name in enumerate(m.names):
+        state.routes[d] = [int(v) for v in (start or {}).get(name, ())]
+        state.costs[d] = m.route_cost(d, state.routes[d])
+        for v in state.routes[d]:
+            state.undone.discard(m.node_of[v])
+    return state
+
+
+def _construct_within(m: _Model, state: _State, time_left: Callable[[], float]) -> str:
+    """Complete ``state`` by regret-2 (greedy once out of time) and 2-opt; says how far it got."""
+    n_undone = len(state.undone)
+    by_regret = m.recreate(state, sorted(state.undone), None, regret=True, time_left=time_left)
+    polished = m.two_opt(state, time_left=time_left)
+    construction = ("regret-2" if by_regret >= n_undone else
+                    f"regret-2 for {by_regret} of {n_undone} nodes, then greedy (time limit)")
+    return construction if polished else construction + "; 2-opt cut short (time limit)"
+
+
+#: The search's order of solutions: (nodes left undone, objective [s], route costs longest first [s]).
+_Key = tuple[int, float, tuple[float, ...]]
+
+
+def _key(m: _Model, s: _State) -> _Key:
+    """Most nodes, then the objective, then (ties, e.g. two routes at the makespan) the routes longest
+    first: moving work off one of two longest routes is progress, not a plateau."""
+    return (len(s.undone), round(m.value(s.costs), 9), tuple(sorted((round(c, 9) for c in s.costs), reverse=True)))
+
+
+def _ruin(m: _Model, state: _State, rng: np.random.Generator) -> None:
+    """Remove a few visits from ``state``: at random, from the longest route, a string of one route,
+    or (rarely) all of them; mostly small ruins, now and then a large one to leave a deep local optimum."""
+    n = len(m.nodes)
+    done = [v for r in state.routes for v in r]
+    k_max = max(2, min(6, n // 3 + 1)) if rng.uniform() < 0.8 else min(n, max(3, min(10, n // 2)))
+    k = int(rng.integers(1, k_max + 1))
+    mode = rng.uniform()
+    if not done:
+        return
+    if mode < 0.05:
+        removed = list(done)  # a restart: everything is reinserted in a random order
+    elif mode < 0.4:
+        removed = list(rng.choice(done, size=min(k, len(done)), replace=False))
+    elif mode < 0.7:
+        r = state.routes[int(np.argmax(state.costs))]
+        removed = list(rng.choice(r, size=min(k, len(r)), replace=False)) if r else []
+    else:
+        r = state.routes[int(rng.choice([i for i, r in enumerate(state.routes) if r]))]
+        s = int(rng.integers(len(r)))
+        removed = r[s:s + k]
+    for v in list(removed):
+        m.remove(state, int(v))
+
+
 def search(
     problem: RoutingProblem,
     nodes: Sequence[int],
@@ -245,6 +301,9 @@ def search(
 ) -> RouteResult:
     """Ruin and recreate from the regret-2 construction (or ``start``) until the time limit or the bound.
 
+    The construction and the ruin-and-recreate steps share :data:`SEARCH_SHARE` of
+    the limit; the exact pairwise polish (:func:`_polish_pairs`) has the rest.
+
     Args:
         bound_s: a valid lower bound on the objective of doing every node (stops the search when met).
         start: initial routes (visit indices) to improve instead of the construction.
@@ -252,95 +311,69 @@ def search(
     """
     t0 = clock()
     m = _Model(problem, nodes)
-    state = _State([[] for _ in m.names], [0.0] * len(m.names), set(m.nodes))
-    if start is not None:
-        for d, name in enumerate(m.names):
-            state.routes[d] = [int(v) for v in start.get(name, ())]
-            state.costs[d] = m.route_cost(d, state.routes[d])
-            for v in state.routes[d]:
-                state.undone.discard(m.node_of[v])
-    # The construction shares the time limit (regret-2, then greedy when out of time).
-    def construction_left() -> float:
+
+    def search_left() -> float:
         return SEARCH_SHARE * time_limit_s - (clock() - t0)
 
-    n_undone = len(state.undone)
-    by_regret = m.recreate(state, sorted(state.undone), None, regret=True, time_left=construction_left)
-    polished = m.two_opt(state, time_left=construction_left)
-    construction = ("regret-2" if by_regret >= n_undone else
-                    f"regret-2 for {by_regret} of {n_undone} nodes, then greedy (time limit)")
-    if not polished:
-        construction += "; 2-opt cut short (time limit)"
-    rng = np.random.default_rng(seed)
+    state = _start_state(m, start)
+    construction = _construct_within(m, state, search_left)
 
-    def key(s: _State) -> tuple[int, float, tuple[float, ...]]:
-        # Most nodes, then the objective, then (ties, e.g. two routes at the makespan) the routes
-        # longest first: moving work off one of two longest routes is progress, not a plateau.
-        return (len(s.undone), round(m.value(s.costs), 9), tuple(sorted((round(c, 9) for c in s.costs), reverse=True)))
-
-    best = _copy(state)
-    best_key = key(best)
-    cur, cur_key = _copy(state), best_key
-
-    def report() -> None:
+    def report(best_key: _Key, iterations: int) -> None:
         if progress is not None:
-            progress({"solver": "search", "construction": construction, "iterations": it,
+            progress({"solver": "search", "construction": construction, "iterations": iterations,
                       "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
                       "nodes_routed": len(m.nodes) - best_key[0],
                       "gap": round(max(0.0, 1 - bound_s / best_key[1]), 4) if best_key[1] > 0 else 0.0})
 
+    best = _ruin_and_recreate(m, state, bound_s, search_left, SEARCH_SHARE * time_limit_s,
+                              np.random.default_rng(seed), report, max_iterations)
+    proven = _meets(m, best, bound_s)
+    if not proven:
+        _polish_pairs(m, best, lambda: time_limit_s - (clock() - t0))
+        proven = _meets(m, best, bound_s)
+    return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
+                   status="optimal" if proven else "time_limit")
+
+
+def _meets(m: _Model, state: _State, bound_s: float) -> bool:
+    """Whether ``state`` does every node and its objective meets the lower bound (proven optimal)."""
+    return not state.undone and m.value(state.costs) <= bound_s + 1e-6 * max(1.0, bound_s)
+
+
+def _ruin_and_recreate(m: _Model, state: _State, bound_s: float, time_left: Callable[[], float],
+                       duration_s: float, rng: np.random.Generator, report: Callable[[_Key, int], None],
+                       max_iterations: int | None) -> _State:
+    """The best state found by ruin and recreate from ``state`` until ``time_left()`` or the bound.
+
+    Acceptance is simulated annealing on :func:`_key` (a worse objective with
+    probability ``exp(-increase / temperature)``, never fewer nodes), the
+    temperature falling linearly from 1 % of the start's objective to 0 over
+    ``duration_s``. ``report(key, iterations)`` at the start and at each new best.
+    """
+    best, best_key = _copy(state), _key(m, state)
+    cur, cur_key = _copy(state), best_key
     it = 0
-    report()
-    proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
+    report(best_key, it)
     temp0 = 0.01 * max(best_key[1], 1e-3)
-    n = len(m.nodes)
-    while not proven and n > 0:
+    while not _meets(m, best, bound_s) and m.nodes and time_left() > 0:
         if max_iterations is not None and it >= max_iterations:
             break
-        elapsed = clock() - t0
-        if elapsed >= SEARCH_SHARE * time_limit_s:
-            break
         it += 1
+        temp = temp0 * max(0.0, time_left() / duration_s)
         cand = _copy(cur)
-        done = [v for r in cand.routes for v in r]
-        # Mostly small ruins; now and then a large one to leave a deep local optimum.
-        k_max = max(2, min(6, n // 3 + 1)) if rng.uniform() < 0.8 else min(n, max(3, min(10, n // 2)))
-        k = int(rng.integers(1, k_max + 1))
-        mode = rng.uniform()
-        if done:
-            if mode < 0.05:
-                removed = list(done)  # a restart: everything is reinserted in a random order
-            elif mode < 0.4:
-                removed = list(rng.choice(done, size=min(k, len(done)), replace=False))
-            elif mode < 0.7:
-                d = int(np.argmax(cand.costs))
-                r = cand.routes[d]
-                removed = list(rng.choice(r, size=min(k, len(r)), replace=False)) if r else []
-            else:
-                d = int(rng.choice([i for i, r in enumerate(cand.routes) if r]))
-                r = cand.routes[d]
-                s = int(rng.integers(len(r)))
-                removed = r[s:s + k]
-            for v in list(removed):
-                m.remove(cand, int(v))
+        _ruin(m, cand, rng)
         order = sorted(cand.undone)
         rng.shuffle(order)
         m.recreate(cand, order, rng, regret=rng.uniform() < 0.3)
         m.two_opt(cand)
-        ck = key(cand)
-        temp = temp0 * max(0.0, 1 - elapsed / (SEARCH_SHARE * time_limit_s))
+        ck = _key(m, cand)
         if ck < cur_key or (ck[0] == cur_key[0] and temp > 0
                             and rng.uniform() < math.exp(-(ck[1] - cur_key[1]) / temp)):
             cur, cur_key = cand, ck
         if ck < best_key:
             best, best_key = _copy(cand), ck
-            report()
-            proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
-    if not proven:
-        _polish_pairs(m, best, lambda: time_limit_s - (clock() - t0))
-        proven = not best.undone and m.value(best.costs) <= bound_s + 1e-6 * max(1.0, bound_s)
-    status = "optimal" if proven else "time_limit"
-    return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
-                   status=status)
+            report(best_key, it)
+    return best
 
 
 #: Pairs of routes with at most this many nodes together are re-split exactly in the polish.
