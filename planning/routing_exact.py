@@ -106,25 +106,61 @@ def _route_tables(problem: RoutingProblem, nodes: Sequence[int]) -> _RouteTables
     return _RouteTables(nodes, cost, best_to, visit, visit_bit)
 
 
-@functools.lru_cache(maxsize=4)
-def _set_subset_pairs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every (set, subset) pair of ``n`` nodes as (set minus subset, subset), grouped by set,
-    and where each set's group starts.
+@dataclass(frozen=True)
+class _SizeGroup:
+    """Every node set of one size k with all its subsets (private).
 
-    Built from the ``3^n`` ternary codes (per node: outside the set, in the set
-    only, in the subset too), stably sorted by set.
+    Attributes:
+        sets: (m,) the sets (bit masks), ascending.
+        rest: (m, 2^k) per set, the set minus each of its subsets.
+        subsets: (m, 2^k) per set, each of its subsets.
     """
-    codes = np.arange(3 ** n, dtype=np.int64)
-    sets = np.zeros_like(codes)
-    subsets = np.zeros_like(codes)
-    for b in range(n):
-        digit = (codes // 3 ** b) % 3
-        sets |= (digit > 0).astype(np.int64) << b
-        subsets |= (digit == 2).astype(np.int64) << b
-    order = np.argsort(sets, kind="stable")
-    sets, subsets = sets[order], subsets[order]
-    starts = np.searchsorted(sets, np.arange(1 << n))
-    return sets ^ subsets, subsets, starts
+
+    sets: np.ndarray
+    rest: np.ndarray
+    subsets: np.ndarray
+
+
+@functools.lru_cache(maxsize=4)
+def _size_groups(n: int) -> tuple[_SizeGroup, ...]:
+    """The (set, subset) pairs of ``n`` nodes (``3^n`` in all), one group per set size 0..n.
+
+    Sets of one size have equally many subsets, so a convolution over a group is
+    a row-wise minimum of an (m, 2^k) array instead of a ragged reduction.
+    """
+    masks = np.arange(1 << n, dtype=np.int64)
+    members = (masks[:, None] >> np.arange(n)) & 1  # (2^n, n)
+    size = members.sum(axis=1)
+    groups = []
+    for k in range(n + 1):
+        sets = masks[size == k]
+        bit_pos = np.nonzero(members[sets])[1].reshape(len(sets), k)
+        pick = (np.arange(1 << k)[:, None] >> np.arange(k)[None, :]) & 1  # (2^k, k): which bits a subset keeps
+        subsets = (np.int64(1) << bit_pos) @ pick.T
+        groups.append(_SizeGroup(sets, sets[:, None] ^ subsets, subsets))
+    return tuple(groups)
+
+
+def _n_nodes(cost: np.ndarray) -> int:
+    return int(cost.shape[1]).bit_length() - 1
+
+
+def _convolve(prev: np.ndarray, route: np.ndarray, combine: np.ufunc,
+              wanted: np.ndarray | None = None) -> np.ndarray:
+    """One vehicle more: ``out[S] = min over subsets s of S of combine(prev[S - s], route[s])``.
+
+    For every node set, or only for ``wanted`` sets (all of one size; inf elsewhere).
+    """
+    groups = _size_groups(_n_nodes(route[None, :]))
+    out = np.full(prev.shape, np.inf)
+    if wanted is None:
+        for g in groups:
+            out[g.sets] = combine(prev[g.rest], route[g.subsets]).min(axis=1)
+        return out
+    g = groups[bin(int(wanted[0])).count("1")]
+    rows = np.searchsorted(g.sets, wanted)
+    out[wanted] = combine(prev[g.rest[rows]], route[g.subsets[rows]]).min(axis=1)
+    return out
 
 
 @dataclass(frozen=True)
@@ -138,28 +174,18 @@ class _Split:
 
 def _split(cost: np.ndarray, cap: float, wanted: np.ndarray | None = None) -> _Split:
     """h_cap (module docstring, step 2): for every node set, or the last vehicle only for ``wanted`` sets."""
-    rest, subsets, starts = _set_subset_pairs(int(cost.shape[1]).bit_length() - 1)
     capped = np.where(cost <= cap + _CAP_TOL_S, cost, np.inf)
     stages = [capped[0]]
-    full_stages = cost.shape[0] if wanted is None else cost.shape[0] - 1
-    for d in range(1, full_stages):
-        stages.append(np.minimum.reduceat(stages[-1][rest] + capped[d][subsets], starts))
-    if len(stages) < cost.shape[0]:
-        assert wanted is not None
-        last = np.full(cost.shape[1], np.inf)
-        for s in wanted:
-            sub = subsets[starts[s]:starts[s + 1] if s + 1 < len(starts) else len(subsets)]
-            last[s] = float(np.min(stages[-1][s ^ sub] + capped[-1][sub]))
-        stages.append(last)
+    for d in range(1, cost.shape[0]):
+        stages.append(_convolve(stages[-1], capped[d], np.add, wanted if d == cost.shape[0] - 1 else None))
     return _Split(cap, tuple(stages), capped)
 
 
-def _least_makespan(cost: np.ndarray) -> np.ndarray:
-    """Per node set the least makespan [s] of any split over the vehicles (a min-max convolution)."""
-    rest, subsets, starts = _set_subset_pairs(int(cost.shape[1]).bit_length() - 1)
+def _least_makespan(cost: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """For the ``wanted`` node sets, the least makespan [s] of any split over the vehicles (min-max)."""
     g = cost[0]
     for d in range(1, cost.shape[0]):
-        g = np.minimum.reduceat(np.maximum(g[rest], cost[d][subsets]), starts)
+        g = _convolve(g, cost[d], np.maximum, wanted if d == cost.shape[0] - 1 else None)
     return g
 
 
@@ -227,7 +253,7 @@ def _scan_caps(cost: np.ndarray, targets: np.ndarray, w: float, h_inf: float,
     equals the value when the search ran to its end (else it is the least such
     bound over the intervals left).
     """
-    start = float(np.min(_least_makespan(cost)[targets]))
+    start = float(np.min(_least_makespan(cost, targets)[targets]))
     values = np.unique(np.round(cost[np.isfinite(cost)], 9))
     caps = values[values >= start - _CAP_TOL_S]
     least_total: dict[int, float] = {}
@@ -284,11 +310,16 @@ def solve_exact(problem: RoutingProblem, nodes: Sequence[int],
         raise ValueError(f"solve_exact: {len(nodes)} nodes, more than the {HARD_MAX_NODES} it can handle")
     tables = _route_tables(problem, nodes)
     cost = tables.cost
-    # Most nodes first: the largest node sets that some split fits at all (no makespan cap).
-    uncapped = _split(cost, math.inf)
-    feasible = np.nonzero(np.isfinite(uncapped.stages[-1]))[0]
-    sizes = np.array([bin(int(x)).count("1") for x in feasible])
-    targets = feasible[sizes == sizes.max()]
+    # Most nodes first: every node if some split fits them at all (no makespan cap), else the
+    # largest node sets that fit.
+    full = np.asarray([cost.shape[1] - 1])
+    uncapped = _split(cost, math.inf, full)
+    targets = full
+    if not np.isfinite(uncapped.stages[-1][full[0]]):
+        uncapped = _split(cost, math.inf)
+        feasible = np.nonzero(np.isfinite(uncapped.stages[-1]))[0]
+        sizes = np.array([bin(int(x)).count("1") for x in feasible])
+        targets = feasible[sizes == sizes.max()]
     if problem.objective is Objective.TOTAL_TIME:
         t = int(targets[np.argmin(uncapped.stages[-1][targets])])
         best = _Best(float(uncapped.stages[-1][t]), uncapped, t)
