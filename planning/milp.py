@@ -146,18 +146,55 @@ def solve_routing(
     """
     vehicles = list(costs)
     visit_node_arr = np.asarray(visit_node, dtype=int)
-    n_visits = visit_node_arr.shape[0]
-    n_nodes = len(node_names)
     _check_each_node_doable(costs, visit_node_arr, node_names, max_route_s)
+    arcs = _arcs(costs, visit_node_arr)
+    model = _MilpModel.build(arcs, visit_node_arr, len(node_names), len(vehicles),
+                             _route_limits(vehicles, max_route_s, route_limits_s), objective, total_time_weight)
+    cuts = _solve_with_subtour_cuts(model, arcs, vehicles, visit_node_arr, mip_rel_gap, max_iterations,
+                                    time_limit_s, max_route_s)
+    routes, reconnected = _reconnect(costs, cuts)
+    route_costs = {name: _route_cost(np.asarray(costs[name], dtype=float), routes[name]) for name in vehicles}
+    obj = cuts.objective
+    if reconnected:
+        span, tot = max(route_costs.values()), sum(route_costs.values())
+        obj = span + total_time_weight * tot if objective is Objective.BALANCED else tot
+        _check_reconnected_limits(vehicles, route_costs, model.limits)
+    return RoutingSolution(MappingProxyType({k: tuple(v - 1 for v in r) for k, r in routes.items()}),
+                           MappingProxyType(route_costs), obj, cuts.solve_time_s, cuts.iterations, reconnected,
+                           cuts.proven)
 
-    # Enumerate arcs (d, i, j) with finite cost; (d, 0, 0) is "stay home".
+
+def _reconnect(costs: Mapping[str, np.ndarray], cuts: _CutRounds) -> tuple[dict[str, list[int]], bool]:
+    """Each vehicle's route with its leftover subtours spliced in (the paper's reconnection); whether any was."""
+    routes = {name: list(r) for name, r in cuts.routes.items()}
+    reconnected = False
+    for name, subs in cuts.cycles.items():
+        for cyc in subs:
+            routes[name] = _splice(np.asarray(costs[name], dtype=float), routes[name], cyc)
+            reconnected = True
+    return routes, reconnected
+
+
+@dataclass(frozen=True)
+class _Arcs:
+    """The MILP's arcs (private): vehicle, from and to matrix index, cost [s]; (d, 0, 0) is "stay home"."""
+
+    d: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    cost: np.ndarray
+
+
+def _arcs(costs: Mapping[str, np.ndarray], visit_node: np.ndarray) -> _Arcs:
+    """Every arc with a finite cost (never between two variants of one node), per vehicle."""
+    n_visits = visit_node.shape[0]
     arc_d, arc_i, arc_j, arc_c = [], [], [], []
-    for d, name in enumerate(vehicles):
+    same = visit_node[:, None] == visit_node[None, :]
+    for d, name in enumerate(costs):
         c = np.asarray(costs[name], dtype=float)
         if c.shape != (n_visits + 1, n_visits + 1):
             raise ValueError(f"costs[{name!r}] must be {(n_visits + 1,) * 2}, got {c.shape}")
         ok = np.isfinite(c)
-        same = visit_node_arr[:, None] == visit_node_arr[None, :]
         ok[1:, 1:] &= ~same  # variants of one node never follow each other
         np.fill_diagonal(ok, False)
         ok[0, 0] = True
@@ -166,131 +203,158 @@ def solve_routing(
         arc_i.append(ii)
         arc_j.append(jj)
         arc_c.append(np.where((ii == 0) & (jj == 0), 0.0, c[ii, jj]))
-    a_d = np.concatenate(arc_d)
-    a_i = np.concatenate(arc_i)
-    a_j = np.concatenate(arc_j)
-    a_c = np.concatenate(arc_c)
-    n_arcs = a_d.shape[0]
-    cols = np.arange(n_arcs)
-    n_veh = len(vehicles)
+    return _Arcs(np.concatenate(arc_d), np.concatenate(arc_i), np.concatenate(arc_j), np.concatenate(arc_c))
 
-    def rows(selector: np.ndarray, row_of: np.ndarray, n_rows: int, vals: np.ndarray | float = 1.0) -> sp.csr_matrix:
-        v = np.broadcast_to(np.asarray(vals, dtype=float), selector.shape)[selector]
-        return sp.csr_matrix((v, (row_of[selector], cols[selector])), shape=(n_rows, n_arcs))
 
-    # (4d)/(4e): leave and re-enter the own depot once.
-    dep_out = rows(a_i == 0, a_d, n_veh)
-    dep_in = rows(a_j == 0, a_d, n_veh)
-    # (4b): in == out at every visit, per vehicle.
-    flow = (rows(a_j > 0, a_d * n_visits + (a_j - 1), n_veh * n_visits)
-            - rows(a_i > 0, a_d * n_visits + (a_i - 1), n_veh * n_visits))
-    # (4c): each node entered exactly once over all its variants and vehicles.
-    enters = a_j > 0
-    node_of_j = np.where(enters, visit_node_arr[np.maximum(a_j - 1, 0)], 0)
-    once = rows(enters, node_of_j, n_nodes)
-    # Route cost per vehicle.
-    route = rows(np.ones(n_arcs, dtype=bool), a_d, n_veh, a_c)
-    # 2-cycles between two nodes, any vehicle, either direction.
-    inner = (a_i > 0) & (a_j > 0)
-    node_i = np.where(inner, visit_node_arr[np.maximum(a_i - 1, 0)], 0)
-    node_j = np.where(inner, visit_node_arr[np.maximum(a_j - 1, 0)], 0)
-    lo_n, hi_n = np.minimum(node_i, node_j), np.maximum(node_i, node_j)
-    pair_sel = inner & (lo_n != hi_n)
-    two_cycle = rows(pair_sel, lo_n * n_nodes + hi_n, n_nodes * n_nodes)
-    two_cycle = two_cycle[np.asarray(two_cycle.getnnz(axis=1) > 0).ravel()]
+@dataclass(frozen=True)
+class _MilpModel:
+    """The MILP (4) without subtour cuts (private): variables, stacked constraint blocks, objective.
 
-    # Few, stacked constraint blocks: cvxpy's canonicalisation time grows with their number.
-    z = cp.Variable(n_arcs, boolean=True)
-    makespan = cp.Variable(nonneg=True)
-    a_eq = sp.vstack([dep_out, dep_in, flow, once]).tocsr()
-    b_eq = np.concatenate([np.ones(n_veh), np.ones(n_veh), np.zeros(n_veh * n_visits), np.ones(n_nodes)])
-    ub_blocks: list[sp.csr_matrix] = []
-    ub_rhs: list[np.ndarray] = []
-    if two_cycle.shape[0]:
-        ub_blocks.append(two_cycle)
-        ub_rhs.append(np.ones(two_cycle.shape[0]))
-    limits = _route_limits(vehicles, max_route_s, route_limits_s)
-    if limits is not None:
-        ub_blocks.append(route)
-        ub_rhs.append(limits)
-    base = [a_eq @ z == b_eq, route @ z <= makespan]
-    total = a_c @ z
-    goal = (makespan + total_time_weight * total) if objective is Objective.BALANCED else total
+    Attributes:
+        node_i, node_j: per arc the node at each end (0 where the end is a depot); ``inner``: both are nodes.
+        limits: per vehicle the route bound [s] (None: no vehicle has one).
+    """
 
+    z: cp.Variable
+    base: tuple[cp.Constraint, ...]
+    ub_blocks: tuple[sp.csr_matrix, ...]
+    ub_rhs: tuple[np.ndarray, ...]
+    goal: cp.Expression
+    inner: np.ndarray
+    node_i: np.ndarray
+    node_j: np.ndarray
+    limits: np.ndarray | None
+
+    @staticmethod
+    def build(arcs: _Arcs, visit_node: np.ndarray, n_nodes: int, n_veh: int, limits: np.ndarray | None,
+              objective: Objective, total_time_weight: float) -> _MilpModel:
+        """(4b)-(4e), the route bounds, 2-cycle cuts and the objective, in few stacked blocks
+        (cvxpy's canonicalisation time grows with the number of constraint objects)."""
+        n_visits = visit_node.shape[0]
+        n_arcs = arcs.d.shape[0]
+        cols = np.arange(n_arcs)
+
+        def rows(selector: np.ndarray, row_of: np.ndarray, n_rows: int,
+                 vals: np.ndarray | float = 1.0) -> sp.csr_matrix:
+            v = np.broadcast_to(np.asarray(vals, dtype=float), selector.shape)[selector]
+            return sp.csr_matrix((v, (row_of[selector], cols[selector])), shape=(n_rows, n_arcs))
+
+        dep_out = rows(arcs.i == 0, arcs.d, n_veh)  # (4d)/(4e): leave and re-enter the own depot once
+        dep_in = rows(arcs.j == 0, arcs.d, n_veh)
+        flow = (rows(arcs.j > 0, arcs.d * n_visits + (arcs.j - 1), n_veh * n_visits)  # (4b): in == out
+                - rows(arcs.i > 0, arcs.d * n_visits + (arcs.i - 1), n_veh * n_visits))
+        enters = arcs.j > 0  # (4c): each node entered exactly once over its variants and vehicles
+        once = rows(enters, np.where(enters, visit_node[np.maximum(arcs.j - 1, 0)], 0), n_nodes)
+        route = rows(np.ones(n_arcs, dtype=bool), arcs.d, n_veh, arcs.cost)
+        inner = (arcs.i > 0) & (arcs.j > 0)
+        node_i = np.where(inner, visit_node[np.maximum(arcs.i - 1, 0)], 0)
+        node_j = np.where(inner, visit_node[np.maximum(arcs.j - 1, 0)], 0)
+        lo_n, hi_n = np.minimum(node_i, node_j), np.maximum(node_i, node_j)
+        two_cycle = rows(inner & (lo_n != hi_n), lo_n * n_nodes + hi_n, n_nodes * n_nodes)
+        two_cycle = two_cycle[np.asarray(two_cycle.getnnz(axis=1) > 0).ravel()]
+        z = cp.Variable(n_arcs, boolean=True)
+        makespan = cp.Variable(nonneg=True)
+        a_eq = sp.vstack([dep_out, dep_in, flow, once]).tocsr()
+        b_eq = np.concatenate([np.ones(n_veh), np.ones(n_veh), np.zeros(n_veh * n_visits), np.ones(n_nodes)])
+        blocks = [(two_cycle, np.ones(two_cycle.shape[0]))] if two_cycle.shape[0] else []
+        if limits is not None:
+            blocks.append((route, limits))
+        total = arcs.cost @ z
+        goal = (makespan + total_time_weight * total) if objective is Objective.BALANCED else total
+        return _MilpModel(z, (a_eq @ z == b_eq, route @ z <= makespan), tuple(b for b, _ in blocks),
+                          tuple(r for _, r in blocks), goal, inner, node_i, node_j, limits)
+
+
+@dataclass(frozen=True)
+class _CutRounds:
+    """The result of the subtour-cut rounds (private): routes and cycles in matrix indices."""
+
+    routes: dict[str, list[int]]
+    cycles: dict[str, list[list[int]]]
+    objective: float
+    solve_time_s: float
+    iterations: int
+    proven: bool
+
+
+def _solve_with_subtour_cuts(model: _MilpModel, arcs: _Arcs, vehicles: Sequence[str], visit_node: np.ndarray,
+                             mip_rel_gap: float, max_iterations: int, time_limit_s: float | None,
+                             max_route_s: float | None) -> _CutRounds:
+    """Solve, find subtours, cut them for every vehicle, re-solve; until none, ``max_iterations`` or the time.
+
+    Raises:
+        InfeasibleError: a solve found no assignment (infeasible, or out of time), saying which.
+    """
     cut_rows: list[np.ndarray] = []
     cut_rhs: list[float] = []
     solve_time = 0.0
     iterations = 0
-    routes: dict[str, list[int]] = {}
-    cycles: dict[str, list[list[int]]] = {}
     while True:
         iterations += 1
-        cons = list(base)
-        blocks = ub_blocks + ([sp.csr_matrix(np.vstack(cut_rows))] if cut_rows else [])
+        cons = list(model.base)
+        blocks = list(model.ub_blocks) + ([sp.csr_matrix(np.vstack(cut_rows))] if cut_rows else [])
         if blocks:
-            rhs = np.concatenate(ub_rhs + ([np.asarray(cut_rhs)] if cut_rows else []))
-            cons.append(sp.vstack(blocks).tocsr() @ z <= rhs)
-        prob = cp.Problem(cp.Minimize(goal), cons)
-        with warnings.catch_warnings():
-            # A solve stopped by the time limit comes back "inaccurate" with its incumbent: expected here.
-            warnings.simplefilter("ignore", UserWarning)
-            left = None if time_limit_s is None else max(0.05, time_limit_s - solve_time)
-            try:
-                prob.solve(**_solver_args(mip_rel_gap, left))
-            except cp.SolverError:
-                # SciPy reports "time limit, no solution" as a failure; cvxpy raises for it.
-                raise InfeasibleError(f"task assignment: the MILP found no assignment within its time limit "
-                                      f"of {time_limit_s} s") from None
+            rhs = np.concatenate(list(model.ub_rhs) + ([np.asarray(cut_rhs)] if cut_rows else []))
+            cons.append(sp.vstack(blocks).tocsr() @ model.z <= rhs)
+        prob = cp.Problem(cp.Minimize(model.goal), cons)
+        left = None if time_limit_s is None else max(0.05, time_limit_s - solve_time)
+        _solve_milp(prob, mip_rel_gap, left, time_limit_s)
         solve_time += _solver_time(prob)
-        if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
-            limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
-            if time_limit_s is not None and solve_time >= 0.9 * time_limit_s:
-                raise InfeasibleError(f"task assignment: the MILP found no assignment within its time limit "
-                                      f"of {time_limit_s:g} s (status {prob.status})")
-            raise InfeasibleError(
-                f"task assignment: no assignment of all tasks to {', '.join(vehicles)} fits{limit} "
-                f"(MILP status {prob.status}); lengthen the horizon or allow more vehicles per task"
-            )
-        chosen = np.nonzero(z.value > 0.5)[0]
-        routes, cycles = _decompose(vehicles, a_d[chosen], a_i[chosen], a_j[chosen])
+        if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or model.z.value is None:
+            raise _no_assignment(prob.status, vehicles, max_route_s, time_limit_s, solve_time)
+        chosen = np.nonzero(model.z.value > 0.5)[0]
+        routes, cycles = _decompose(vehicles, arcs.d[chosen], arcs.i[chosen], arcs.j[chosen])
         out_of_time = time_limit_s is not None and solve_time >= time_limit_s
         if not any(cycles.values()) or iterations >= max_iterations or out_of_time:
-            break
+            return _CutRounds(routes, cycles, float(prob.value), solve_time, iterations, prob.status == cp.OPTIMAL)
         for subs in cycles.values():
             for cyc in subs:
-                group = set(int(visit_node_arr[v - 1]) for v in cyc)
-                in_s = inner & np.isin(node_i, list(group)) & np.isin(node_j, list(group))
+                group = list({int(visit_node[v - 1]) for v in cyc})
+                in_s = model.inner & np.isin(model.node_i, group) & np.isin(model.node_j, group)
                 cut_rows.append(in_s.astype(float))
                 cut_rhs.append(len(group) - 1.0)
 
-    reconnected = False
-    for name, subs in cycles.items():
-        for cyc in subs:
-            routes[name] = _splice(np.asarray(costs[name], dtype=float), routes[name], cyc)
-            reconnected = True
-    route_costs = {name: _route_cost(np.asarray(costs[name], dtype=float), routes[name]) for name in vehicles}
-    if reconnected:
-        span = max(route_costs.values())
-        tot = sum(route_costs.values())
-        obj = span + total_time_weight * tot if objective is Objective.BALANCED else tot
-        if limits is not None:
-            for name, lim in zip(vehicles, limits, strict=True):
-                if route_costs[name] > lim + _TOL:
-                    raise InfeasibleError(
-                        f"task assignment: reconnecting subtours made {name}'s route {route_costs[name]:.2f} s "
-                        f"long, over {lim:.2f} s"
-                    )
-    else:
-        obj = float(prob.value)
-    return RoutingSolution(
-        routes=MappingProxyType({k: tuple(v - 1 for v in r) for k, r in routes.items()}),
-        route_costs=MappingProxyType(route_costs),
-        objective=obj,
-        solve_time_s=solve_time,
-        iterations=iterations,
-        reconnected=reconnected,
-        proven=prob.status == cp.OPTIMAL,
+
+def _solve_milp(prob: cp.Problem, mip_rel_gap: float, left_s: float | None, time_limit_s: float | None) -> None:
+    """One HiGHS solve of ``prob`` (see :func:`_solver_args`).
+
+    Raises:
+        InfeasibleError: SciPy reported "time limit, no solution" (cvxpy raises for it).
+    """
+    with warnings.catch_warnings():
+        # A solve stopped by the time limit comes back "inaccurate" with its incumbent: expected here.
+        warnings.simplefilter("ignore", UserWarning)
+        try:
+            prob.solve(**_solver_args(mip_rel_gap, left_s))
+        except cp.SolverError:
+            raise InfeasibleError(f"task assignment: the MILP found no assignment within its time limit "
+                                  f"of {time_limit_s} s") from None
+
+
+def _no_assignment(status: str, vehicles: Sequence[str], max_route_s: float | None, time_limit_s: float | None,
+                   solve_time_s: float) -> InfeasibleError:
+    """The error for a solve without an assignment: out of time, or no assignment fits."""
+    if time_limit_s is not None and solve_time_s >= 0.9 * time_limit_s:
+        return InfeasibleError(f"task assignment: the MILP found no assignment within its time limit "
+                               f"of {time_limit_s:g} s (status {status})")
+    limit = "" if max_route_s is None else f" within {max_route_s:.2f} s per vehicle"
+    return InfeasibleError(
+        f"task assignment: no assignment of all tasks to {', '.join(vehicles)} fits{limit} "
+        f"(MILP status {status}); lengthen the horizon or allow more vehicles per task"
     )
+
+
+def _check_reconnected_limits(vehicles: Sequence[str], route_costs: Mapping[str, float],
+                              limits: np.ndarray | None) -> None:
+    """Raise InfeasibleError when reconnecting subtours pushed a route over its bound."""
+    if limits is None:
+        return
+    for name, lim in zip(vehicles, limits, strict=True):
+        if route_costs[name] > lim + _TOL:
+            raise InfeasibleError(
+                f"task assignment: reconnecting subtours made {name}'s route {route_costs[name]:.2f} s "
+                f"long, over {lim:.2f} s"
+            )
 
 
 def _solver_args(mip_rel_gap: float, time_limit_s: float | None = None) -> dict[str, Any]:
