@@ -754,23 +754,12 @@ def assign_tasks(
     if time_limit_s is not None:
         check_time_limit(time_limit_s, "time_limit_s")
     model = model or FlightModel(scenario)
-    horizon = scenario.timing.n_steps * scenario.timing.dt_s
     if blade_nodes is None:
-        blade_nodes = BladeNodes.PER_BLADE
-        if scenario.blades:
-            whole = assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight, model=model,
-                                 max_iterations=max_iterations, blade_nodes=BladeNodes.PER_BLADE,
-                                 enforce_horizon=enforce_horizon, assigner=assigner, time_limit_s=time_limit_s,
-                                 progress=progress, clock=clock)
-            if not whole.dropped:
-                return whole
-            sides = assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight, model=model,
-                                 max_iterations=max_iterations, blade_nodes=BladeNodes.PER_SIDE,
-                                 enforce_horizon=enforce_horizon, assigner=assigner, time_limit_s=time_limit_s,
-                                 progress=progress, clock=clock)
-            n_whole = sum(len(s) for s in whole.sequences.values())
-            n_sides = sum(len(s) for s in sides.sequences.values())
-            return sides if n_sides > n_whole else whole
+        def with_nodes(kind: BladeNodes) -> Assignment:
+            return assign_tasks(scenario, objective=objective, total_time_weight=total_time_weight, model=model,
+                                max_iterations=max_iterations, blade_nodes=kind, enforce_horizon=enforce_horizon,
+                                assigner=assigner, time_limit_s=time_limit_s, progress=progress, clock=clock)
+        return _per_blade_else_per_side(scenario, with_nodes)
     inst = routing_instance(scenario, model, blade_nodes)
     names = scenario.vehicle_names
     if not inst.visits:
@@ -779,43 +768,111 @@ def assign_tasks(
             MappingProxyType(dict.fromkeys(names, 0.0)), 0.0, 0.0, 0, optimal=True, solver=assigner.value,
             time_limit_s=0.0,
         )
-    limit = horizon if enforce_horizon else math.inf
+    limit = scenario.timing.n_steps * scenario.timing.dt_s if enforce_horizon else math.inf
     problem = RoutingProblem(inst.costs, inst.visit_node, inst.node_names, MappingProxyType(dict.fromkeys(names, limit)),
                              objective, total_time_weight)
     screening = screen_nodes(problem)
     nodes = list(screening.kept)
     budget = time_limit_s if time_limit_s is not None else default_time_limit_s(len(nodes), len(names))
+
+    def solve(p: RoutingProblem, todo: Sequence[int], limit_s: float) -> RouteResult:
+        return _solve(p, todo, assigner, limit_s, progress, clock, max_iterations)
+
+    placed = _placement_rounds(scenario, model, inst, problem, nodes, budget, solve, clock)
+    sol = placed.result
+    dropped = [*screening.dropped, *placed.dropped,
+               *_jointly_dropped(placed.problem, sol, inst.node_names)]
+    sequences = {v: tuple(itertools.chain.from_iterable(x.tasks for x in vis)) for v, vis in placed.visits.items()}
+    return Assignment(
+        sequences=MappingProxyType(sequences),
+        visits=MappingProxyType(placed.visits),
+        route_times_s=MappingProxyType(placed.times),
+        objective=sol.objective,
+        solve_time_s=placed.solve_time_s,
+        subtour_iterations=placed.solves,
+        lower_bound_s=sol.lower_bound,
+        optimal=sol.optimal,
+        solver=sol.solver,
+        time_limit_s=budget,
+        dropped=tuple(dropped),
+    )
+
+
+def _per_blade_else_per_side(scenario: Scenario, with_nodes: Callable[[BladeNodes], Assignment]) -> Assignment:
+    """The paper's one node per blade; when that drops a task, one node per side if it does more tasks."""
+    whole = with_nodes(BladeNodes.PER_BLADE)
+    if not scenario.blades or not whole.dropped:
+        return whole
+    sides = with_nodes(BladeNodes.PER_SIDE)
+    n_whole = sum(len(s) for s in whole.sequences.values())
+    n_sides = sum(len(s) for s in sides.sequences.values())
+    return sides if n_sides > n_whole else whole
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """The last routing solve with its routes placed (private).
+
+    Attributes:
+        problem: the routing problem with the route bounds the rounds ended with.
+        visits, times: per vehicle the placed visits and the true route time [s].
+        dropped: tasks the last resort left out (a route still over the horizon).
+        solve_time_s, solves: solver time summed over the rounds [s], and how many solves.
+    """
+
+    result: RouteResult
+    problem: RoutingProblem
+    visits: Mapping[str, tuple[Visit, ...]]
+    times: Mapping[str, float]
+    dropped: tuple[DroppedNode, ...]
+    solve_time_s: float
+    solves: int
+
+
+def _placement_rounds(scenario: Scenario, model: FlightModel, inst: RoutingInstance, problem: RoutingProblem,
+                      nodes: list[int], budget: float,
+                      solve: Callable[[RoutingProblem, Sequence[int], float], RouteResult],
+                      clock: Callable[[], float]) -> _Placed:
+    """Solve, place every route's holds, and re-solve with a lower bound for each vehicle that overruns.
+
+    At most :data:`MAX_PLACEMENT_ROUNDS` rounds share ``budget`` [s] (each gets at
+    least a fifth of it); if the last still overruns, each overrunning vehicle's last
+    task is dropped, with its placed route time as the reason, and the rest solved once more.
+    """
     dt = scenario.timing.dt_s
-    limits: dict[str, float] = dict.fromkeys(names, limit)
-    solve_time = 0.0
-    solves = 0
-    dropped: list[DroppedNode] = list(screening.dropped)
+    limits = dict(problem.limits_s)
+    solve_time, solves = 0.0, 0
     started = clock()
-    for _ in range(MAX_PLACEMENT_ROUNDS + 1):
-        # The rounds share the time limit (each gets at least a fifth of it).
-        left = max(0.2 * budget, budget - (clock() - started))
-        sol = _solve(problem, nodes, assigner, left, progress, clock, max_iterations)
+
+    def solve_and_place(limit_s: float) -> tuple[RouteResult, dict[str, tuple[Visit, ...]], dict[str, float]]:
+        nonlocal solve_time, solves
+        sol = solve(problem, nodes, limit_s)
         solve_time += sol.solve_time_s
         solves += 1
         visits = {v.name: model.place(v, [inst.visits[k] for k in sol.routes[v.name]]) for v in scenario.vehicles}
-        times = {v.name: model.route_steps(v, visits[v.name]) * dt for v in scenario.vehicles}
+        return sol, visits, {v.name: model.route_steps(v, visits[v.name]) * dt for v in scenario.vehicles}
+
+    for _ in range(MAX_PLACEMENT_ROUNDS + 1):
+        sol, visits, times = solve_and_place(max(0.2 * budget, budget - (clock() - started)))
         over = {name: t - limits[name] for name, t in times.items() if t > limits[name] + _TOL}
         if not over:
-            break
+            return _Placed(sol, problem, visits, times, (), solve_time, solves)
         for name, excess in over.items():
             limits[name] = min(limits[name], sol.route_costs[name]) - excess - dt / 2
         problem = replace(problem, limits_s=MappingProxyType(dict(limits)))
-    else:
-        # Still overrunning after every round: leave out each overrunning vehicle's last task and stop.
-        for name in over:
-            last = sol.routes[name][-1]
-            g = inst.visit_node[last]
-            nodes.remove(g)
-            dropped.append(DroppedNode(inst.node_names[g], f"{name}'s placed route needed {times[name]:.1f} s with "
-                                       f"it, horizon {horizon:.1f} s", False))
-        sol = _solve(problem, nodes, assigner, 0.2 * budget, progress, clock, max_iterations)
-        visits = {v.name: model.place(v, [inst.visits[k] for k in sol.routes[v.name]]) for v in scenario.vehicles}
-        times = {v.name: model.route_steps(v, visits[v.name]) * dt for v in scenario.vehicles}
+    dropped = []
+    for name in over:
+        g = inst.visit_node[sol.routes[name][-1]]
+        nodes.remove(g)
+        dropped.append(DroppedNode(inst.node_names[g], f"{name}'s placed route needed {times[name]:.1f} s with "
+                                   f"it, horizon {scenario.timing.n_steps * dt:.1f} s", False))
+    sol, visits, times = solve_and_place(0.2 * budget)
+    return _Placed(sol, problem, visits, times, tuple(dropped), solve_time, solves)
+
+
+def _jointly_dropped(problem: RoutingProblem, sol: RouteResult, node_names: Sequence[str]) -> list[DroppedNode]:
+    """The nodes the routing left out, each with its cheapest insertion into the routes against the limit."""
+    out = []
     for g in sol.dropped_nodes:
         fit = cheapest_insertion(problem, sol.routes, g)
         if fit is None:
@@ -823,18 +880,5 @@ def assign_tasks(
         else:
             reason = (f"does not fit with the other tasks: the cheapest place, in {fit[0]}'s route, makes it "
                       f"{fit[1]:.1f} s, horizon {problem.limits_s[fit[0]]:.1f} s")
-        dropped.append(DroppedNode(inst.node_names[g], reason, False))
-    sequences = {v: tuple(itertools.chain.from_iterable(x.tasks for x in vis)) for v, vis in visits.items()}
-    return Assignment(
-        sequences=MappingProxyType(sequences),
-        visits=MappingProxyType(visits),
-        route_times_s=MappingProxyType(times),
-        objective=sol.objective,
-        solve_time_s=solve_time,
-        subtour_iterations=solves,
-        lower_bound_s=sol.lower_bound,
-        optimal=sol.optimal,
-        solver=sol.solver,
-        time_limit_s=budget,
-        dropped=tuple(dropped),
-    )
+        out.append(DroppedNode(node_names[g], reason, False))
+    return out
