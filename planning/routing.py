@@ -266,6 +266,92 @@ class RouteResult:
 RoutingProgress = Callable[[dict[str, Any]], None]
 
 
+@dataclass(frozen=True)
+class _OrToolsModel:
+    """The OR-Tools routing model of one solve (private).
+
+    Attributes:
+        manager, routing: OR-Tools' index manager and routing model.
+        index_of: per OR-Tools node its row/column in the cost matrices (0..k-1 the homes, then the visits).
+        by_node: per routing node the OR-Tools indices of its variants (one disjunction each).
+        penalty: the cost of leaving a node out (above any mission), in objective units.
+    """
+
+    manager: Any
+    routing: Any
+    index_of: tuple[int, ...]
+    by_node: Mapping[int, tuple[int, ...]]
+    penalty: int
+
+
+def _ortools_model(problem: RoutingProblem, nodes: Sequence[int]) -> _OrToolsModel:
+    """Per-vehicle transit and arc costs, the time dimension with the route limits and the makespan
+    as its global span cost, allowed vehicles per visit, one droppable disjunction per node."""
+    from ortools.constraint_solver import pywrapcp
+
+    vehicles = problem.vehicles
+    node_arr = np.asarray(problem.visit_node, dtype=int)
+    visits = [int(v) for v in np.nonzero(np.isin(node_arr, list(nodes)))[0]]
+    k = len(vehicles)
+    # OR-Tools nodes: 0..k-1 the homes (vehicle d starts and ends at d), then one per visit.
+    index_of = [0] * k + [v + 1 for v in visits]
+    manager = pywrapcp.RoutingIndexManager(len(index_of), k, list(range(k)), list(range(k)))
+    routing = pywrapcp.RoutingModel(manager)
+    w = problem.total_time_weight if problem.objective is Objective.BALANCED else 1.0
+    big = 10**9
+    time_cb: list[int] = []
+    limit_ms = []
+    worst = 0.0
+    for d, name in enumerate(vehicles):
+        c = np.array(problem.costs[name], dtype=float)
+        c[0, 0] = 0.0  # an unused vehicle flies home -> home at no cost
+        sub = c[np.ix_(index_of, index_of)]  # other vehicles' homes: row/col of this one's (never visited)
+        finite = np.isfinite(sub)
+        worst += float(np.max(sub[finite], initial=0.0)) * len(index_of)
+        ms_list = np.where(finite, np.rint(sub / _UNIT_S), big).astype(np.int64).tolist()
+        arc_list = np.where(finite, np.rint(sub / _UNIT_S * w * _SCALE), big * _SCALE).astype(np.int64).tolist()
+
+        def transit(i: int, j: int, _m: list[list[int]] = ms_list) -> int:
+            return _m[manager.IndexToNode(i)][manager.IndexToNode(j)]
+
+        def arc(i: int, j: int, _m: list[list[int]] = arc_list) -> int:
+            return _m[manager.IndexToNode(i)][manager.IndexToNode(j)]
+
+        time_cb.append(routing.RegisterTransitCallback(transit))
+        routing.SetArcCostEvaluatorOfVehicle(routing.RegisterTransitCallback(arc), d)
+        lim = problem.limits_s[name]
+        limit_ms.append(int(math.floor(lim / _UNIT_S + 1e-6)) if math.isfinite(lim) else big)
+    routing.AddDimensionWithVehicleTransitAndCapacity(time_cb, 0, limit_ms, True, "time")
+    if problem.objective is Objective.BALANCED:
+        routing.GetDimensionOrDie("time").SetGlobalSpanCostCoefficient(_SCALE)
+    penalty = int(min(2**62, (worst / _UNIT_S + 1) * _SCALE * (1 + k) * 4))
+    by_node: dict[int, list[int]] = {}
+    for pos, v in enumerate(visits):
+        index = manager.NodeToIndex(k + pos)
+        by_node.setdefault(int(node_arr[v]), []).append(index)
+        allowed = [d for d, name in enumerate(vehicles)
+                   if math.isfinite(problem.costs[name][0, v + 1]) and math.isfinite(problem.costs[name][v + 1, 0])]
+        routing.VehicleVar(index).SetValues([-1, *allowed])  # -1: left out (the disjunction's penalty paid)
+    for idx in by_node.values():
+        routing.AddDisjunction(idx, penalty, 1)
+    return _OrToolsModel(manager, routing, tuple(index_of), MappingProxyType({g: tuple(i) for g, i in by_node.items()}),
+                         penalty)
+
+
+def _ortools_routes(model: _OrToolsModel, vehicles: Sequence[str], assignment: Any) -> dict[str, list[int]]:
+    """Vehicle -> visit indices (0-based) of an OR-Tools assignment, in flying order."""
+    routing, manager = model.routing, model.manager
+    routes: dict[str, list[int]] = {}
+    for d, name in enumerate(vehicles):
+        seq: list[int] = []
+        i = assignment.Value(routing.NextVar(routing.Start(d)))
+        while not routing.IsEnd(i):
+            seq.append(model.index_of[manager.IndexToNode(i)] - 1)
+            i = assignment.Value(routing.NextVar(i))
+        routes[name] = seq
+    return routes
+
+
 def solve_ortools(
     problem: RoutingProblem,
     nodes: Sequence[int],
@@ -290,88 +376,23 @@ def solve_ortools(
         raise ValueError(f"time_limit_s must be positive and finite, got {time_limit_s!r}")
     vehicles = problem.vehicles
     nodes = list(nodes)
-    if bound_s is None:
-        bound_s = lower_bound(problem, nodes)
+    bound = lower_bound(problem, nodes) if bound_s is None else bound_s
+    nothing = MappingProxyType(dict.fromkeys(vehicles, 0.0))
     empty = MappingProxyType({d: () for d in vehicles})
     if not nodes:
-        return RouteResult(empty, MappingProxyType(dict.fromkeys(vehicles, 0.0)), 0.0, 0.0, (), True,
-                           "ortools", 0.0, "optimal")
-    node_arr = np.asarray(problem.visit_node, dtype=int)
-    visits = [int(v) for v in np.nonzero(np.isin(node_arr, nodes))[0]]
-    k = len(vehicles)
-    # OR-Tools nodes: 0..k-1 the homes (vehicle d starts and ends at d), then one per visit.
-    index_of = [0] * k + [v + 1 for v in visits]  # row/column in the cost matrices
-    n_or = len(index_of)
-    manager = pywrapcp.RoutingIndexManager(n_or, k, list(range(k)), list(range(k)))
-    routing = pywrapcp.RoutingModel(manager)
-    w = problem.total_time_weight if problem.objective is Objective.BALANCED else 1.0
-    span_coef = _SCALE if problem.objective is Objective.BALANCED else 0
-    big = 10**9
-    time_cb: list[int] = []
-    limit_ms = []
-    worst = 0.0
-    for d, name in enumerate(vehicles):
-        c = np.array(problem.costs[name], dtype=float)
-        c[0, 0] = 0.0  # an unused vehicle flies home -> home at no cost
-        sub = c[np.ix_(index_of, index_of)]
-        finite = np.isfinite(sub)
-        worst += float(np.max(sub[finite], initial=0.0)) * n_or
-        ms = np.where(finite, np.rint(sub / _UNIT_S), big).astype(np.int64)
-        # Other vehicles' homes are never visited by this vehicle: its own home is row/col d.
-        ms_list = ms.tolist()
-        arc_list = np.where(finite, np.rint(sub / _UNIT_S * w * _SCALE), big * _SCALE).astype(np.int64).tolist()
-
-        def transit(i: int, j: int, _m: list[list[int]] = ms_list) -> int:
-            return _m[manager.IndexToNode(i)][manager.IndexToNode(j)]
-
-        def arc(i: int, j: int, _m: list[list[int]] = arc_list) -> int:
-            return _m[manager.IndexToNode(i)][manager.IndexToNode(j)]
-
-        time_cb.append(routing.RegisterTransitCallback(transit))
-        routing.SetArcCostEvaluatorOfVehicle(routing.RegisterTransitCallback(arc), d)
-        lim = problem.limits_s[name]
-        limit_ms.append(int(math.floor(lim / _UNIT_S + 1e-6)) if math.isfinite(lim) else big)
-    routing.AddDimensionWithVehicleTransitAndCapacity(time_cb, 0, limit_ms, True, "time")
-    time_dim = routing.GetDimensionOrDie("time")
-    if span_coef:
-        time_dim.SetGlobalSpanCostCoefficient(span_coef)
-    penalty = int(min(2**62, (worst / _UNIT_S + 1) * _SCALE * (1 + k) * 4))
-    by_node: dict[int, list[int]] = {}
-    for pos, v in enumerate(visits):
-        by_node.setdefault(int(node_arr[v]), []).append(manager.NodeToIndex(k + pos))
-    for pos, v in enumerate(visits):
-        allowed = [d for d, name in enumerate(vehicles)
-                   if math.isfinite(problem.costs[name][0, v + 1]) and math.isfinite(problem.costs[name][v + 1, 0])]
-        # -1: the node may be left out (its disjunction's penalty is paid instead).
-        routing.VehicleVar(manager.NodeToIndex(k + pos)).SetValues([-1, *allowed])
-    for idx in by_node.values():
-        routing.AddDisjunction(idx, penalty, 1)
-
-    found: list[float] = []
-
-    def objective_of(assignment: Any) -> tuple[dict[str, list[int]], dict[str, float], float]:
-        routes: dict[str, list[int]] = {}
-        for d, name in enumerate(vehicles):
-            seq: list[int] = []
-            i = routing.Start(d)
-            i = assignment.Value(routing.NextVar(i))
-            while not routing.IsEnd(i):
-                seq.append(index_of[manager.IndexToNode(i)] - 1)
-                i = assignment.Value(routing.NextVar(i))
-            routes[name] = seq
-        costs = {name: problem.route_cost(name, r) for name, r in routes.items()}
-        return routes, costs, problem.value(costs)
+        return RouteResult(empty, nothing, 0.0, 0.0, (), True, "ortools", 0.0, "optimal")
+    model = _ortools_model(problem, nodes)
+    routing = model.routing
 
     def on_solution() -> None:
         # Called inside the search for each improving solution (the model's current assignment).
         obj_units = routing.CostVar().Value()
-        found.append(obj_units)
         if progress is not None:
-            done = sum(1 for idx in by_node.values() if any(routing.NextVar(i).Value() != i for i in idx))
-            inc = obj_units / _SCALE * _UNIT_S - penalty * (len(by_node) - done) / _SCALE * _UNIT_S
-            progress({"solver": "ortools", "incumbent_s": round(inc, 3), "bound_s": round(bound_s, 3),
-                      "nodes_routed": done, "gap": _gap(inc, bound_s)})
-        if bound_s is not None and obj_units <= math.ceil(bound_s / _UNIT_S * _SCALE * (1 + 1e-9)):
+            done = sum(1 for idx in model.by_node.values() if any(routing.NextVar(i).Value() != i for i in idx))
+            inc = (obj_units - model.penalty * (len(model.by_node) - done)) / _SCALE * _UNIT_S
+            progress({"solver": "ortools", "incumbent_s": round(inc, 3), "bound_s": round(bound, 3),
+                      "nodes_routed": done, "gap": _gap(inc, bound)})
+        if obj_units <= math.ceil(bound / _UNIT_S * _SCALE * (1 + 1e-9)):
             routing.solver().FinishCurrentSearch()
 
     routing.AddAtSolutionCallback(on_solution)
@@ -382,24 +403,18 @@ def solve_ortools(
     solution = routing.SolveWithParameters(params)
     if solution is None:
         # No first solution (cannot happen with droppable nodes, kept for safety): route nothing.
-        return RouteResult(empty, MappingProxyType(dict.fromkeys(vehicles, 0.0)), 0.0, 0.0,
-                           tuple(nodes), False, "ortools", 0.0, "heuristic")
-    routes, costs, value = objective_of(solution)
+        return RouteResult(empty, nothing, 0.0, 0.0, tuple(nodes), False, "ortools", 0.0, "heuristic")
+    routes = _ortools_routes(model, vehicles, solution)
+    costs = {name: problem.route_cost(name, r) for name, r in routes.items()}
+    value = problem.value(costs)
+    node_arr = np.asarray(problem.visit_node, dtype=int)
     done_nodes = {int(node_arr[v]) for r in routes.values() for v in r}
     dropped = tuple(g for g in nodes if g not in done_nodes)
-    bound = bound_s if not dropped else lower_bound(problem, sorted(done_nodes))
+    if dropped:
+        bound = lower_bound(problem, sorted(done_nodes))
     optimal = not dropped and value <= bound + 1e-6 * max(1.0, value)
-    return RouteResult(
-        routes=MappingProxyType({d: tuple(r) for d, r in routes.items()}),
-        route_costs=MappingProxyType(costs),
-        objective=value,
-        lower_bound=min(bound, value),
-        dropped_nodes=dropped,
-        optimal=optimal,
-        solver="ortools",
-        solve_time_s=0.0,
-        status="optimal" if optimal else "time_limit",
-    )
+    return RouteResult(MappingProxyType({d: tuple(r) for d, r in routes.items()}), MappingProxyType(costs), value,
+                       min(bound, value), dropped, optimal, "ortools", 0.0, "optimal" if optimal else "time_limit")
 
 
 def _gap(incumbent: float, bound: float) -> float:
