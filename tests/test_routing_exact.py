@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -65,6 +66,20 @@ def test_exact_equals_brute_force_on_generated_missions(family: str, seed: int) 
     ex = solve_exact(p, nodes)
     k, best = _most_nodes_then_best(p, nodes)
     assert ex.optimal and ex.status == "optimal"
+    assert len(nodes) - len(ex.dropped_nodes) == k
+    assert ex.objective == pytest.approx(best, rel=1e-9)
+    _check_routes(p, ex)
+
+
+@pytest.mark.parametrize(("family", "seed", "share"), [
+    ("field_loose", 2, 0.8), ("restricted_loose", 3, 0.7), ("turbine_loose", 1, 0.75), ("field_tight", 4, 0.6),
+])
+def test_exact_keeps_every_route_within_a_binding_limit(family: str, seed: int, share: float) -> None:
+    free, nodes = _mission_problem(family, 3, 5, seed)
+    makespan = max(solve_exact(free, nodes).route_costs.values())
+    p = replace(free, limits_s=dict.fromkeys(free.vehicles, share * makespan))
+    ex = solve_exact(p, nodes)
+    k, best = _most_nodes_then_best(p, nodes)
     assert len(nodes) - len(ex.dropped_nodes) == k
     assert ex.objective == pytest.approx(best, rel=1e-9)
     _check_routes(p, ex)
