@@ -316,3 +316,30 @@ def test_progress_lines_and_plan_file_report_incumbent_bound_and_gap() -> None:
     assert rec["objective_s"] == pytest.approx(done["objective"]) and rec["gap"] == pytest.approx(done["gap"], abs=1e-4)
     assert rec["lower_bound_s"] <= rec["objective_s"] and rec["time_limit_s"] == 0.2
     assert plan.solver["dropped_tasks"] == []
+
+
+def test_default_assigner_proves_up_to_exact_max_nodes_and_searches_beyond() -> None:
+    import time
+
+    from planning.milp import _solve
+    from planning.routing_exact import EXACT_MAX_NODES
+
+    sc = generate_mission("restricted_tight", 4, 12, seed=0).scenario  # one node does not fit with the rest
+    inst = routing_instance(sc)
+    p = RoutingProblem(inst.costs, inst.visit_node, inst.node_names, dict.fromkeys(sc.vehicle_names, sc.timing.horizon_s))
+    nodes = list(screen_nodes(p).kept)
+    assert len(nodes) == EXACT_MAX_NODES == 12
+    events: list[dict] = []  # type: ignore[type-arg]
+    res = _solve(p, nodes, Assigner.ROUTING, 60.0, events.append, time.perf_counter, 30)
+    ref = solve_exact(p, nodes)
+    assert res.solver == "exact" and res.optimal and res.gap == 0.0
+    assert res.dropped_nodes == ref.dropped_nodes and len(res.dropped_nodes) == 1
+    assert res.objective == pytest.approx(ref.objective)
+    assert [e["solver"] for e in events] == ["exact"] and events[0]["gap"] == 0.0
+    assert events[0]["nodes_routed"] == 11
+    bigger = generate_mission("field_loose", 4, 13, seed=0).scenario
+    inst = routing_instance(bigger)
+    p = RoutingProblem(inst.costs, inst.visit_node, inst.node_names,
+                       dict.fromkeys(bigger.vehicle_names, bigger.timing.horizon_s))
+    res = _solve(p, list(screen_nodes(p).kept), Assigner.ROUTING, 0.2, None, _FakeClock(0.001), 30)
+    assert res.solver == "routing"
