@@ -10,18 +10,23 @@ built once (its time is reported as ``build_s``); the solvers then run on the
 same problem under the default time limit
 (:func:`planning.milp.default_time_limit_s`):
 
-* ``routing``: the default assigner (the exact DP for <= 8 nodes, else the
-  regret construction + ruin-and-recreate search with its pairwise polish);
+* ``routing``: the default assigner (the exact DP of :mod:`planning.routing_exact`
+  for <= 12 nodes, proven optimal unless out of time; else the regret
+  construction + ruin-and-recreate search with its pairwise polish);
 * ``ortools``: OR-Tools routing with guided local search (``--assigner ortools``);
-* ``search``: the search alone, also on <= 8 nodes;
+* ``search``: the search alone, also on <= 12 nodes;
 * ``milp``: the paper's MILP in cvxpy/HiGHS with the same time limit (the
   baseline; "none" when HiGHS has no incumbent by then).
 
-Optima (instances of at most 12 tasks) are proven by the exact dynamic
-program of :mod:`planning.routing_exact` (Held-Karp routes per vehicle and
-an exact split over makespan caps), cross-checked where it finishes by a long
-MILP run (HiGHS, mip_rel_gap 1e-6, up to ``--milp-proof-s`` seconds). Times
-are medians over ``--runs`` runs on a shared 2-core machine.
+Optima (instances of at most 12 tasks): the stored ones were proven by the
+exact DP as it was on main 43e7d58 (a plain implementation: Held-Karp per
+vehicle, the split over every makespan cap from the smallest; 4-16 s per
+12-task instance), so the default's ratio of 1.0000 is a check of the
+vectorised DP against an independent implementation. ``--prove`` recomputes
+them with the current DP, cross-checked on 8 tasks by a long MILP run
+(HiGHS, mip_rel_gap 1e-6, up to ``--milp-proof-s`` seconds). Times are
+medians over ``--runs`` runs on a shared 2-core machine; the load average
+is recorded.
 """
 
 from __future__ import annotations
@@ -166,6 +171,8 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "median_ratio": statistics.median(found) if found else None,
             "worst_ratio": max(found) if found else None,
             "within_2pct": sum(1 for x in found if x <= 1.02 + 1e-9),
+            "proven_optimal": sum(1 for r in rows if r[kind].get("proven")),
+            "worst_time_s": max(r[kind]["time_s"] for r in rows),
             "no_answer_or_fewer_tasks": len(ratios) - len(found),
             "instances": len(ratios),
             "median_time_s": statistics.median(r[kind]["time_s"] for r in rows),
@@ -255,6 +262,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-milp", action="store_true", help="scaling: skip the 10 s MILP baseline")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
+    load_at_start = list(os.getloadavg())
     out = RESULTS / "assignment.json"
     doc: dict[str, Any] = json.loads(out.read_text()) if args.part != "all" and out.exists() else {}
     if args.part in ("all", "optimality"):
@@ -268,7 +276,7 @@ def main(argv: list[str]) -> int:
         print("issue table:", flush=True)
         doc["issue_table"] = issue_table(args.milp_cap_s if not args.quick else 10.0)
     doc.update({"machine": platform.platform(), "python": platform.python_version(), "runs": args.runs,
-                "quick": args.quick, "load_average_at_end": list(os.getloadavg()), "wall_s": time.perf_counter() - t0})
+                "quick": args.quick, "load_average_at_start": load_at_start, "load_average_at_end": list(os.getloadavg()), "wall_s": time.perf_counter() - t0})
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "assignment.json").write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {RESULTS / 'assignment.json'} in {doc['wall_s']:.0f} s")
