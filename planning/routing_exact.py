@@ -240,22 +240,28 @@ class _Best:
     node_set: int
 
 
-def _scan_caps(cost: np.ndarray, targets: np.ndarray, w: float, h_inf: float,
-               time_left: Callable[[], float] | None) -> tuple[_Best, float]:
+def _scan_caps(cost: np.ndarray, targets: np.ndarray, w: float, first: _Best, h_inf: float,
+               time_left: Callable[[], float]) -> tuple[_Best, float]:
     """The balanced optimum over the makespan caps (module docstring, step 3), and a lower bound on it.
 
-    ``h`` (the least total under a cap) never grows with the cap, so the caps are
-    searched by bisection: between two evaluated caps with the same ``h`` no cap
-    does better than the lower one, and an interval whose least cap plus
-    ``w h`` at its upper end reaches the best value is pruned. The lower bound
-    equals the value when the search ran to its end (else it is the least such
-    bound over the intervals left).
+    ``first`` is an incumbent (the least-total split) whose value bounds the caps
+    worth trying. ``h`` (the least total under a cap) never grows with the cap,
+    so the caps are searched by bisection: between two evaluated caps with the
+    same ``h`` no cap does better than the lower one, and an interval whose least
+    cap plus ``w h`` at its upper end reaches the best value is pruned. The lower
+    bound equals the value when the search ran to its end; out of time, it is the
+    least such bound over what is left.
     """
+    if time_left() <= 0:
+        return first, min(first.value, h_inf / cost.shape[0] + w * h_inf)  # makespan >= total / vehicles
     start = float(np.min(_least_makespan(cost, targets)[targets]))
     values = np.unique(np.round(cost[np.isfinite(cost)], 9))
     caps = values[values >= start - _CAP_TOL_S]
+    last = int(np.searchsorted(caps + w * h_inf, first.value - 1e-12, side="left")) - 1
+    if last < 0:
+        return first, first.value
     least_total: dict[int, float] = {}
-    best: _Best | None = None
+    best = first
 
     def evaluate(k: int) -> None:
         nonlocal best
@@ -264,22 +270,23 @@ def _scan_caps(cost: np.ndarray, targets: np.ndarray, w: float, h_inf: float,
         j = int(np.argmin(vals))
         least_total[k] = float(vals[j])
         value = float(caps[k]) + w * least_total[k]
-        if best is None or value < best.value - 1e-12:
+        if value < best.value - 1e-12:
             best = _Best(value, split, int(targets[j]))
 
+    if time_left() <= 0:
+        return best, min(best.value, start + w * h_inf)
     evaluate(0)  # the least makespan: some target splits within it
-    assert best is not None
-    last = int(np.searchsorted(caps + w * h_inf, best.value - 1e-12, side="left")) - 1
-    intervals: list[tuple[int, int]] = []
     if last > 0:
+        if time_left() <= 0:
+            return best, min(best.value, float(caps[1]) + w * h_inf)
         evaluate(last)
-        intervals.append((0, last))
+    intervals = [(0, last)] if last > 0 else []
     while intervals:
         lo, hi = intervals.pop()
         floor = float(caps[lo + 1]) + w * least_total[hi] if hi - lo > 1 else math.inf
         if floor >= best.value - 1e-12 or least_total[lo] <= least_total[hi] + 1e-12:
             continue
-        if time_left is not None and time_left() <= 0:
+        if time_left() <= 0:
             left = [float(caps[a + 1]) + w * least_total[b] for a, b in intervals if b - a > 1]
             return best, min([best.value, floor, *left])
         mid = (lo + hi) // 2
@@ -296,7 +303,8 @@ def solve_exact(problem: RoutingProblem, nodes: Sequence[int],
     optimum is over the node sets of that largest size.
 
     Args:
-        time_left: seconds left of a time budget (read between makespan caps); when it
+        time_left: seconds left of a time budget, read after the route tables and the
+            least-total split (the first incumbent) and between makespan caps; when it
             reaches 0 the best routes so far are returned with a lower bound and
             ``optimal=False``. None: run to the proven optimum.
 
@@ -318,18 +326,25 @@ def solve_exact(problem: RoutingProblem, nodes: Sequence[int],
         feasible = np.nonzero(np.isfinite(uncapped.stages[-1]))[0]
         sizes = np.array([bin(int(x)).count("1") for x in feasible])
         targets = feasible[sizes == sizes.max()]
+    t = int(targets[np.argmin(uncapped.stages[-1][targets])])
+    h_inf = float(uncapped.stages[-1][t])
     if problem.objective is Objective.TOTAL_TIME:
-        t = int(targets[np.argmin(uncapped.stages[-1][targets])])
-        best = _Best(float(uncapped.stages[-1][t]), uncapped, t)
-        bound = best.value
+        best, bound = _Best(h_inf, uncapped, t), h_inf
     else:
-        h_inf = float(np.min(uncapped.stages[-1][targets]))
-        best, bound = _scan_caps(cost, targets, problem.total_time_weight, h_inf, time_left)
+        makespan = max(float(cost[d, s]) for d, s in enumerate(_recover(uncapped, t)))
+        first = _Best(makespan + problem.total_time_weight * h_inf, uncapped, t)
+        best, bound = _scan_caps(cost, targets, problem.total_time_weight, first, h_inf,
+                                 time_left if time_left is not None else lambda: math.inf)
+    return _result(problem, tables, best, bound)
+
+
+def _result(problem: RoutingProblem, tables: _RouteTables, best: _Best, bound: float) -> RouteResult:
+    """The routes of ``best`` with their objective, proven optimal when it meets ``bound``."""
     sets = _recover(best.split, best.node_set)
     routes = {name: _route_of(problem, tables, d, sets[d]) for d, name in enumerate(problem.vehicles)}
     costs = {name: problem.route_cost(name, r) for name, r in routes.items()}
     value = problem.value(costs)
     optimal = bound >= value - 1e-9 * max(1.0, value)
-    dropped = tuple(g for b, g in enumerate(nodes) if not best.node_set >> b & 1)
+    dropped = tuple(g for b, g in enumerate(tables.nodes) if not best.node_set >> b & 1)
     return RouteResult(MappingProxyType(routes), MappingProxyType(costs), value, min(bound, value), dropped,
                        optimal, "exact", 0.0, "optimal" if optimal else "time_limit")

@@ -47,13 +47,22 @@ class _State:
 
 
 class _Model:
-    """The problem in the arrays the search needs."""
+    """The problem in the arrays the search needs.
+
+    Attributes:
+        names: vehicle names; vehicle d below is ``names[d]``.
+        edge_s: per vehicle its (1+V, 1+V) edge costs [s] (see :mod:`planning.routing`).
+        limit_s: per vehicle its route bound [s].
+        nodes: the nodes to route; ``variants[g]`` their visits, ``node_of[v]`` the node of a visit.
+        able: per node the (vehicle, visit) pairs allowed at all (home -> visit -> home finite).
+        w: the total time's weight; ``balanced``: the objective is makespan + w * total (else total).
+    """
 
     def __init__(self, problem: RoutingProblem, nodes: Sequence[int]) -> None:
         self.problem = problem
         self.names = problem.vehicles
-        self.c = [np.array(problem.costs[d], dtype=float) for d in self.names]
-        self.limit = [float(problem.limits_s[d]) for d in self.names]
+        self.edge_s = [np.array(problem.costs[d], dtype=float) for d in self.names]
+        self.limit_s = [float(problem.limits_s[d]) for d in self.names]
         node_arr = np.asarray(problem.visit_node, dtype=int)
         self.nodes = list(nodes)
         self.variants = {g: [int(v) for v in np.nonzero(node_arr == g)[0]] for g in self.nodes}
@@ -63,7 +72,7 @@ class _Model:
         # Who may do which variant at all.
         self.able = {
             g: [(d, v) for d in range(len(self.names)) for v in vs
-                if math.isfinite(self.c[d][0, v + 1]) and math.isfinite(self.c[d][v + 1, 0])]
+                if math.isfinite(self.edge_s[d][0, v + 1]) and math.isfinite(self.edge_s[d][v + 1, 0])]
             for g, vs in self.variants.items()
         }
 
@@ -74,7 +83,7 @@ class _Model:
     def route_cost(self, d: int, route: Sequence[int]) -> float:
         if not route:
             return 0.0
-        c = self.c[d]
+        c = self.edge_s[d]
         seq = [0, *(v + 1 for v in route), 0]
         return float(c[seq[:-1], seq[1:]].sum())
 
@@ -87,7 +96,7 @@ class _Model:
         for d in range(len(self.names)):
             best: tuple[float, int, int, int, float] | None = None
             seq = np.asarray([0, *(v + 1 for v in state.routes[d]), 0])
-            c = self.c[d]
+            c = self.edge_s[d]
             base = c[seq[:-1], seq[1:]] if len(seq) > 2 else np.zeros(1)
             other_max = next((costs[k] for k in order if k != d), 0.0)
             for dd, v in self.able[g]:
@@ -99,7 +108,7 @@ class _Model:
                     delta = c[seq[:-1], v + 1] + c[v + 1, seq[1:]] - base
                 k = int(np.argmin(delta))
                 new = costs[d] + float(delta[k])
-                if not math.isfinite(new) or new > self.limit[d] + _EPS:
+                if not math.isfinite(new) or new > self.limit_s[d] + _EPS:
                     continue
                 obj = (max(other_max, new) + self.w * (total + float(delta[k]))) if self.balanced \
                     else total + float(delta[k])
