@@ -195,19 +195,15 @@ def lower_bound(problem: RoutingProblem, nodes: Sequence[int]) -> float:
     node_arr = np.asarray(problem.visit_node, dtype=int)
     n, k = len(nodes), len(vehicles)
     big = 1e9
-    # Node-to-node relaxed costs: min over vehicles and variants.
-    between = np.full((n, n), np.inf)
-    from_home = np.full(n, np.inf)
-    to_home = np.full(n, np.inf)
-    sel = [np.nonzero(node_arr == g)[0] + 1 for g in nodes]
-    for d in vehicles:
-        c = np.asarray(problem.costs[d], dtype=float)
-        for a in range(n):
-            from_home[a] = min(from_home[a], float(np.min(c[0, sel[a]])))
-            to_home[a] = min(to_home[a], float(np.min(c[sel[a], 0])))
-            for b in range(n):
-                if a != b:
-                    between[a, b] = min(between[a, b], float(np.min(c[np.ix_(sel[a], sel[b])])))
+    # Node-to-node relaxed costs: min over vehicles and variants (the visits grouped by node).
+    visit_rows = np.concatenate([np.nonzero(node_arr == g)[0] + 1 for g in nodes])
+    starts = np.searchsorted(np.concatenate([np.full(np.count_nonzero(node_arr == g), a)
+                                             for a, g in enumerate(nodes)]), np.arange(n))
+    stacked = np.stack([np.asarray(problem.costs[d], dtype=float) for d in vehicles]).min(axis=0)
+    from_home = np.minimum.reduceat(stacked[0, visit_rows], starts)
+    to_home = np.minimum.reduceat(stacked[visit_rows, 0], starts)
+    between = np.minimum.reduceat(np.minimum.reduceat(stacked[np.ix_(visit_rows, visit_rows)], starts, axis=0), starts, axis=1)
+    np.fill_diagonal(between, np.inf)
     m = np.full((n + k, n + k), big)
     m[:n, :n] = np.where(np.isfinite(between), between, big)
     m[n:, :n] = np.where(np.isfinite(from_home), from_home, big)[None, :]
