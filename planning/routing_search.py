@@ -22,6 +22,7 @@ decides how many iterations run). Objective values [s].
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -385,42 +386,55 @@ def _ruin_and_recreate(m: _Model, state: _State, bound_s: float, time_left: Call
     return best
 
 
-#: Pairs of routes with at most this many nodes together are re-split exactly in the polish.
-PAIR_MAX_NODES = 8
+#: Groups of routes (the longest with one or two others) with at most this many nodes together are
+#: re-split exactly in the polish.
+GROUP_MAX_NODES = 12
 
 
 def _polish_pairs(m: _Model, state: _State, time_left: Callable[[], float]) -> None:
-    """Re-split the longest route with each other route exactly (:mod:`planning.routing_exact`), while it helps.
+    """Re-split the longest route with each other route, then with each two others, exactly
+    (:mod:`planning.routing_exact`), while it helps.
 
-    A large-neighbourhood move aimed at the makespan: the nodes of two routes are
-    redistributed between the two vehicles and both routes re-ordered optimally
-    (for the pair's own balanced objective); the change is kept when the whole
-    fleet's objective drops. Runs until no pair improves or the time is up.
+    A large-neighbourhood move aimed at the makespan: the nodes of two or three
+    routes are redistributed among their vehicles and the routes re-ordered
+    optimally (for the group's own balanced objective); the change is kept when
+    the whole fleet's objective drops. Runs until no group improves or the time left
+    is less than 1.5 times the longest re-split so far (so the polish ends within the limit).
     """
+    longest_step = 0.0  # [s]: a re-split is started only while 1.5 times this is left
+
+    def resplit(group: Sequence[int]) -> bool:
+        nonlocal longest_step
+        before = time_left()
+        better = _resplit(m, state, group, time_left)
+        longest_step = max(longest_step, before - time_left())
+        return better
+
     improved = True
-    while improved and time_left() > 0:
-        improved = False
+    while improved and time_left() > 1.5 * longest_step:
         top = int(np.argmax(state.costs))
-        for e in sorted(range(len(m.names)), key=lambda k: -state.costs[k]):
-            if e == top or time_left() <= 0:
-                continue
-            pair = (top, e)
-            nodes = sorted({m.node_of[v] for d in pair for v in state.routes[d]})
-            if not nodes or len(nodes) > PAIR_MAX_NODES:
-                continue
-            names = [m.names[d] for d in pair]
-            sub = RoutingProblem({n: m.problem.costs[n] for n in names}, m.problem.visit_node,
-                                 m.problem.node_names, {n: m.problem.limits_s[n] for n in names},
-                                 m.problem.objective, m.w)
-            ex = solve_exact(sub, nodes)
-            if ex.dropped_nodes:
-                continue
-            costs = list(state.costs)
-            for d, n in zip(pair, names, strict=True):
-                costs[d] = m.route_cost(d, ex.routes[n])
-            if m.value(costs) < m.value(state.costs) - 1e-9:
-                for d, n in zip(pair, names, strict=True):
-                    state.routes[d] = list(ex.routes[n])
-                state.costs = costs
-                improved = True
-                break
+        others = sorted((k for k in range(len(m.names)) if k != top), key=lambda k: -state.costs[k])
+        groups = [(top, e) for e in others] + [(top, *two) for two in itertools.combinations(others, 2)]
+        improved = any(time_left() > 1.5 * longest_step and resplit(group) for group in groups)
+
+
+def _resplit(m: _Model, state: _State, group: Sequence[int], time_left: Callable[[], float]) -> bool:
+    """Re-split the nodes of the ``group``'s routes among its vehicles exactly; whether the fleet improved."""
+    nodes = sorted({m.node_of[v] for d in group for v in state.routes[d]})
+    if not nodes or len(nodes) > GROUP_MAX_NODES:
+        return False
+    names = [m.names[d] for d in group]
+    sub = RoutingProblem({n: m.problem.costs[n] for n in names}, m.problem.visit_node, m.problem.node_names,
+                         {n: m.problem.limits_s[n] for n in names}, m.problem.objective, m.w)
+    ex = solve_exact(sub, nodes, time_left=time_left)
+    if ex.dropped_nodes:
+        return False
+    costs = list(state.costs)
+    for d, n in zip(group, names, strict=True):
+        costs[d] = m.route_cost(d, ex.routes[n])
+    if m.value(costs) >= m.value(state.costs) - 1e-9:
+        return False
+    for d, n in zip(group, names, strict=True):
+        state.routes[d] = list(ex.routes[n])
+    state.costs = costs
+    return True
