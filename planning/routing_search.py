@@ -14,7 +14,9 @@ when the longest route changes):
   with randomised greedy insertion, and keeps the result if it does more
   nodes or has a lower objective, or with a small simulated-annealing
   probability; the best solution is kept. Stops at the time limit, or when
-  the objective meets the lower bound (proven optimal).
+  the objective meets the lower bound (proven optimal). The last share of the
+  limit re-splits the longest route with one or two others exactly
+  (:mod:`planning.routing_exact`), the move that lowers a tied makespan.
 
 Deterministic for a given ``seed`` and iteration count (the time limit only
 decides how many iterations run). Objective values [s].
@@ -34,7 +36,7 @@ from planning.routing import Objective, RouteResult, RoutingProblem, RoutingProg
 from planning.routing_exact import solve_exact
 
 _EPS = 1e-9
-#: Share of the time limit for ruin and recreate; the rest goes to the exact pairwise polish.
+#: Share of the time limit for ruin and recreate; the rest goes to the exact re-split of route groups.
 SEARCH_SHARE = 0.85
 
 
@@ -312,7 +314,7 @@ def search(
     """Ruin and recreate from the regret-2 construction (or ``start``) until the time limit or the bound.
 
     The construction and the ruin-and-recreate steps share :data:`SEARCH_SHARE` of
-    the limit; the exact pairwise polish (:func:`_polish_pairs`) has the rest.
+    the limit; the exact re-split of route groups (:func:`_polish_groups`) has the rest.
 
     Args:
         bound_s: a valid lower bound on the objective of doing every node (stops the search when met).
@@ -339,7 +341,7 @@ def search(
                               np.random.default_rng(seed), report, max_iterations)
     proven = _meets(m, best, bound_s)
     if not proven:
-        _polish_pairs(m, best, lambda: time_limit_s - (clock() - t0))
+        _polish_groups(m, best, lambda: time_limit_s - (clock() - t0))
         proven = _meets(m, best, bound_s)
     return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
                    status="optimal" if proven else "time_limit")
@@ -391,7 +393,7 @@ def _ruin_and_recreate(m: _Model, state: _State, bound_s: float, time_left: Call
 GROUP_MAX_NODES = 12
 
 
-def _polish_pairs(m: _Model, state: _State, time_left: Callable[[], float]) -> None:
+def _polish_groups(m: _Model, state: _State, time_left: Callable[[], float]) -> None:
     """Re-split the longest route with each other route, then with each two others, exactly
     (:mod:`planning.routing_exact`), while it helps.
 

@@ -131,12 +131,12 @@ def test_size_groups_hold_every_set_subset_pair_once(n: int) -> None:
 @pytest.mark.parametrize("seed", range(4))
 def test_polish_re_splitting_three_routes_reaches_the_optimum_of_a_three_vehicle_fleet(seed: int) -> None:
     # The longest route with both others is one group: its exact re-split is the fleet's optimum.
-    from planning.routing_search import _Model, _polish_pairs, _start_state, construct
+    from planning.routing_search import _Model, _polish_groups, _start_state, construct
 
     p, nodes = _mission_problem("restricted_loose", 3, 8, seed)
     start = construct(p, nodes)
     m = _Model(p, nodes)
     state = _start_state(m, start.routes)
-    _polish_pairs(m, state, lambda: math.inf)
+    _polish_groups(m, state, lambda: math.inf)
     assert m.value(state.costs) == pytest.approx(solve_exact(p, nodes).objective, rel=1e-9)
     assert all(c <= p.limits_s[d] + 1e-9 for d, c in zip(m.names, state.costs, strict=True))
