@@ -370,13 +370,16 @@ def _pair_rows(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str,
 
     Where the seed positions coincide (no direction), the direction between
     the two homes is used (never zero: homes are apart). If either seed
-    breaks its vehicle's limits (a route squeezed into the horizon), its
+    breaks its vehicle's velocity or acceleration limits (a route squeezed into the horizon; a
+    time-stretched seed, whose resampled columns only disagree slightly with the discretisation,
+    does not count), its
     positions are not a place the vehicles can be, and a direction taken from
     them can be infeasible (the vehicles cannot swap sides in one step); then
     the home direction is used at every sample, which the hover-and-return
     plan satisfies.
     """
-    realizable = not trajectory_limit_margins(scenario, {a: seed[a].trajectory, b: seed[b].trajectory}).violated()
+    realizable = not trajectory_limit_margins(scenario, {a: seed[a].trajectory,
+                                                         b: seed[b].trajectory}).limits_violated()
     diff = seed[a].trajectory.position_enu_m[ks] - seed[b].trajectory.position_enu_m[ks]
     if not realizable:
         diff = np.zeros_like(diff)

@@ -849,7 +849,7 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         if opts_left is not None:
             # Per vehicle: its own seed where that obeys its limits, else hovering at home.
             hover = hover_plan(scenario)
-            geometry = {v: seed[v] if not trajectory_limit_margins(scenario, {v: seed[v].trajectory}).violated()
+            geometry = {v: seed[v] if not trajectory_limit_margins(scenario, {v: seed[v].trajectory}).limits_violated()
                         else hover[v] for v in scenario.vehicle_names}
             e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(
                 scenario, start, options=opts_left,

@@ -161,6 +161,16 @@ class LimitMargins:
         bad = {k: v for k, v in self.margins.items() if v < -self.tolerances.get(k, LIMIT_TOLERANCE)}
         return dict(sorted(bad.items(), key=lambda kv: kv[1]))
 
+    def limits_violated(self) -> dict[str, float]:
+        """:meth:`violated` without the dynamics-consistency margins: the velocity and acceleration
+        limits only (of the sampled columns and of the position finite differences).
+
+        Whether positions are a place the vehicles can be at those times: a time-stretched seed
+        (resampled, so its columns disagree slightly with the exact discretisation) passes; a route
+        squeezed into too short a horizon does not.
+        """
+        return {k: v for k, v in self.violated().items() if not k.startswith("dynamics")}
+
 
 def trajectory_limit_margins(scenario: Scenario, trajectories: Mapping[str, Trajectory]) -> LimitMargins:
     """Velocity, acceleration and dynamics margins of every trajectory of a scenario vehicle."""
