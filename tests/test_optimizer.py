@@ -339,3 +339,25 @@ def test_sparse_dynamics_matrix_matches_the_symbolic_defects() -> None:
     symbolic = np.asarray(ca.Function("d", [fleet.x], [fleet.dynamics])(x)).ravel()
     sparse = np.asarray(ca.mtimes(dynamics_matrix(fleet), ca.DM(x))).ravel()
     np.testing.assert_allclose(sparse, symbolic, atol=1e-12)
+
+
+def test_separation_rows_are_linearised_at_a_time_stretched_seed() -> None:
+    """A stretched seed (resampled, so its columns disagree a little with the discretisation) is still a
+    place the vehicles can be: its separation rows must be tangent there (value = true distance margin),
+    not the home-direction fallback of an unrealizable seed (which made stage 1 infeasible at 6 x 20 x 600)."""
+    from planning.epigraph import build_margins
+    from planning.optimizer import stretch_seed
+    from planning.plan_checks import trajectory_limit_margins
+    from planning.transcription import build_fleet
+
+    scn = small_scenario()
+    stretched = stretch_seed(scn, seed_plan(scn, assign_tasks(scn)))
+    trajs = {k: v.trajectory for k, v in stretched.items()}
+    margins = trajectory_limit_margins(scn, trajs)
+    assert margins.violated() and not margins.limits_violated()  # only the resampling's disagreement
+    fleet = build_fleet(scn.vehicles, scn.timing.n_steps, scn.timing.dt_s, n_extra=1)
+    rows = build_margins(scn, fleet, stretched)
+    x = fleet.pack([0.0], trajs)
+    (pair,) = rows.pairs
+    true = np.linalg.norm(trajs["u1"].position_enu_m - trajs["u2"].position_enu_m, axis=1) - scn.safety.min_separation_m
+    np.testing.assert_allclose(pair.values(x), true, atol=1e-9)
