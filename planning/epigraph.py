@@ -39,7 +39,7 @@ from planning.plan import VehiclePlan
 from planning.plan_checks import trajectory_limit_margins
 from planning.scenario import Blade, Box, Scenario
 from planning.tasks import Task, TaskKind, TaskWindow, scenario_tasks
-from planning.transcription import FleetTranscription
+from planning.transcription import DecisionLayout, FleetTranscription
 
 #: Seed samples less than this outside an obstacle (or inside it) share one fixed face [m].
 FACE_RUN_DISTANCE_M = 0.05
@@ -281,12 +281,12 @@ class EpigraphMargins:
     separation_samples: Mapping[tuple[str, str], np.ndarray]
 
 
-def _box_linear(requirement: str, offset: int, ks: np.ndarray, box: Box) -> LinearRows:
-    """``p - lo`` and ``hi - p`` rows at samples ``ks`` of the vehicle block at ``offset``."""
-    ks = np.asarray(ks, dtype=int)
-    idx = (offset + 3 * ks[:, None] + np.arange(3)[None, :]).reshape(-1)
-    lo = np.tile(np.asarray(box.lo, dtype=float), ks.size)
-    hi = np.tile(np.asarray(box.hi, dtype=float), ks.size)
+def _box_linear(requirement: str, index: np.ndarray, box: Box) -> LinearRows:
+    """``p - lo`` and ``hi - p`` rows of the position variables ``index`` ((K, 3), from the layout)."""
+    idx = np.asarray(index, dtype=int).reshape(-1)
+    k = idx.size // 3
+    lo = np.tile(np.asarray(box.lo, dtype=float), k)
+    hi = np.tile(np.asarray(box.hi, dtype=float), k)
     return LinearRows(requirement, np.concatenate([idx, idx]),
                       np.concatenate([np.ones(idx.size), -np.ones(idx.size)]), np.concatenate([-lo, hi]))
 
@@ -313,58 +313,76 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
     ``separation_samples`` selects, per vehicle pair, the samples that get a
     separation row (default: all).
     """
-    n = fleet.n_steps
-    all_k = np.arange(n + 1)
-    linear: list[LinearRows] = []
-    nonlinear: list[MarginRows] = []
+    layout = fleet.layout
+    geometry = geometry_seed or seed
     choices = fix_task_windows(scenario, seed)
-    tasks = {t.name: t for t in scenario_tasks(scenario)}
-    blades = {b.name: b for b in scenario.blades}
+    linear = [_box_linear(f"workspace:{v}", layout.position_index(v), scenario.workspace) for v in layout.vehicles]
+    linear += [rows for v in layout.vehicles
+               if (rows := _obstacle_rows(scenario, layout, v, geometry[v].trajectory.position_enu_m)) is not None]
+    pairs, sep_k = _separation_rows(scenario, layout, geometry, separation_samples)
+    task_linear, nonlinear = _task_rows(scenario, fleet, choices)
+    # Formula (2)'s home requirement is hm at the final sample (see planning.mission).
+    home = [_box_linear(f"home:{v}", layout.position_index(v, np.array([layout.n_steps])),
+                        scenario.vehicle(v).home_region) for v in layout.vehicles]
+    return EpigraphMargins(tuple(linear + task_linear + home), tuple(nonlinear), tuple(pairs), choices, sep_k)
 
-    for vv in fleet.vehicles:
-        linear.append(_box_linear(f"workspace:{vv.name}", vv.offset, all_k, scenario.workspace))
-    t_k = all_k * fleet.dt_s
-    for vv in fleet.vehicles:
-        seed_p = (geometry_seed or seed)[vv.name].trajectory.position_enu_m
-        veh = scenario.vehicle(vv.name)
-        radius = reach_radius(t_k, n * fleet.dt_s, np.asarray(veh.max_velocity_mps),
-                              np.asarray(veh.max_acceleration_mps2))
-        idx, sign, const = [], [], []
-        for obs in scenario.obstacles:
-            reach = reachable_faces(np.asarray(veh.home_enu_m), radius, obs)
-            axis, sgn = fix_obstacle_faces(seed_p, obs, scenario.workspace, reach)
-            # Signed distance outside the fixed face: sign * p[axis] - (hi or lo)[axis].
-            idx.append(vv.offset + 3 * all_k + axis)
-            sign.append(sgn)
-            const.append(np.where(sgn > 0, -np.asarray(obs.hi)[axis], np.asarray(obs.lo)[axis]))
-        if idx:
-            linear.append(LinearRows(f"obstacles:{vv.name}", np.concatenate(idx), np.concatenate(sign),
-                                     np.concatenate(const)))
-    names = tuple(vv.name for vv in fleet.vehicles)
+
+def _obstacle_rows(scenario: Scenario, layout: DecisionLayout, vehicle: str, seed_pos: np.ndarray
+                   ) -> LinearRows | None:
+    """One fixed face per obstacle and sample (:func:`fix_obstacle_faces`), or None without obstacles."""
+    n = layout.n_steps
+    veh = scenario.vehicle(vehicle)
+    t_k = np.arange(n + 1) * scenario.timing.dt_s
+    radius = reach_radius(t_k, n * scenario.timing.dt_s, np.asarray(veh.max_velocity_mps),
+                          np.asarray(veh.max_acceleration_mps2))
+    pos_index = layout.position_index(vehicle)
+    idx, sign, const = [], [], []
+    for obs in scenario.obstacles:
+        reach = reachable_faces(np.asarray(veh.home_enu_m), radius, obs)
+        axis, sgn = fix_obstacle_faces(seed_pos, obs, scenario.workspace, reach)
+        # Signed distance outside the fixed face: sign * p[axis] - (hi or lo)[axis].
+        idx.append(pos_index[np.arange(n + 1), axis])
+        sign.append(sgn)
+        const.append(np.where(sgn > 0, -np.asarray(obs.hi)[axis], np.asarray(obs.lo)[axis]))
+    if not idx:
+        return None
+    return LinearRows(f"obstacles:{vehicle}", np.concatenate(idx), np.concatenate(sign), np.concatenate(const))
+
+
+def _separation_rows(scenario: Scenario, layout: DecisionLayout, geometry: Mapping[str, VehiclePlan],
+                     samples: Mapping[tuple[str, str], np.ndarray] | None
+                     ) -> tuple[list[PairRows], dict[tuple[str, str], np.ndarray]]:
+    """Linearised separation rows of every pair at its selected samples (default all), and the selection."""
+    names = layout.vehicles
     sep_k: dict[tuple[str, str], np.ndarray] = {}
     pairs: list[PairRows] = []
     for i, a in enumerate(names):
         for b in names[i + 1:]:
-            ks = all_k if separation_samples is None else np.asarray(separation_samples[(a, b)], dtype=int)
+            ks = np.arange(layout.n_steps + 1) if samples is None else np.asarray(samples[(a, b)], dtype=int)
             sep_k[(a, b)] = ks
-            if ks.size == 0:
-                continue
-            pairs.append(_pair_rows(scenario, fleet, geometry_seed or seed, a, b, ks))
+            if ks.size:
+                pairs.append(_pair_rows(scenario, layout, geometry, a, b, ks))
+    return pairs, sep_k
+
+
+def _task_rows(scenario: Scenario, fleet: FleetTranscription, choices: tuple[FixedChoice, ...]
+               ) -> tuple[list[LinearRows], list[MarginRows]]:
+    """Each fixed task's box rows over its window, and the blade-band rows of the blade sides."""
+    tasks = {t.name: t for t in scenario_tasks(scenario)}
+    blades = {b.name: b for b in scenario.blades}
+    linear: list[LinearRows] = []
+    nonlinear: list[MarginRows] = []
     for c in choices:
         task = tasks[c.task]
-        vv = fleet.vehicle(c.vehicle)
-        linear.append(_box_linear(c.task, vv.offset, np.arange(c.k_start, c.k_end + 1), task.region))
+        ks = np.arange(c.k_start, c.k_end + 1)
+        linear.append(_box_linear(c.task, fleet.layout.position_index(c.vehicle, ks), task.region))
         if task.kind is TaskKind.BLADE_SIDE and task.blade is not None:
-            nonlinear.append(MarginRows(c.task, _blade_band_rows(vv.pos[:, c.k_start:c.k_end + 1],
-                                                                 blades[task.blade])))
-    for vv in fleet.vehicles:
-        # Formula (2)'s home requirement is hm at the final sample (see planning.mission).
-        linear.append(_box_linear(f"home:{vv.name}", vv.offset, np.array([n]),
-                                  scenario.vehicle(vv.name).home_region))
-    return EpigraphMargins(tuple(linear), tuple(nonlinear), tuple(pairs), choices, sep_k)
+            pos = fleet.vehicle(c.vehicle).pos[:, c.k_start:c.k_end + 1]
+            nonlinear.append(MarginRows(c.task, _blade_band_rows(pos, blades[task.blade])))
+    return linear, nonlinear
 
 
-def _pair_rows(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str, VehiclePlan], a: str, b: str,
+def _pair_rows(scenario: Scenario, layout: DecisionLayout, seed: Mapping[str, VehiclePlan], a: str, b: str,
                ks: np.ndarray) -> PairRows:
     """Separation rows of pair (a, b) at samples ``ks``, linearised at the seed positions.
 
@@ -387,9 +405,7 @@ def _pair_rows(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[str,
     homes = np.asarray(scenario.vehicle(a).home_enu_m, float) - np.asarray(scenario.vehicle(b).home_enu_m, float)
     fallback = homes / max(float(np.linalg.norm(homes)), 1e-9)
     normal = np.where(norm[:, None] > 1e-6, diff / np.maximum(norm, 1e-12)[:, None], fallback[None, :])
-    oa, ob = fleet.vehicle(a).offset, fleet.vehicle(b).offset
-    axes = np.arange(3)[None, :]
-    return PairRows("separation", oa + 3 * ks[:, None] + axes, ob + 3 * ks[:, None] + axes, normal,
+    return PairRows("separation", layout.position_index(a, ks), layout.position_index(b, ks), normal,
                     np.full(ks.size, -scenario.safety.min_separation_m))
 
 

@@ -31,12 +31,12 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from planning.epigraph import (
+    EpigraphMargins,
     LinearRows,
     PairRows,
     build_margins,
@@ -45,7 +45,16 @@ from planning.epigraph import (
     windows_from_choices,
 )
 from planning.errors import PlanningError
-from planning.headings import plan_headings
+from planning.ipopt_stage import (
+    ACCEL_REGULARISATION,
+    ACCEPTED_STATUSES,
+    ProgressFn,
+    SolverOptions,
+    StageBounds,
+    StageReport,
+    solve_stage,
+    vehicle_plans,
+)
 from planning.mission import evaluate
 from planning.plan import VehiclePlan
 from planning.plan_checks import (
@@ -56,18 +65,27 @@ from planning.plan_checks import (
     trajectory_limit_margins,
 )
 from planning.scenario import Scenario
+from planning.smooth_stage import optimize_smooth
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
-from planning.transcription import FleetTranscription, build_fleet, dynamics_matrix
+from planning.transcription import DecisionLayout, FleetTranscription, build_fleet, dynamics_matrix
 
-#: progress(stage, info): stage names "optimize:epigraph", "optimize:smooth", "optimize:weighted".
-ProgressFn = Callable[[str, dict[str, Any]], None]
+__all__ = [
+    "ACCEPTED_STATUSES",
+    "DEFAULT_ITERATION_BUDGET",
+    "OptimizerResult",
+    "ProgressFn",
+    "SeedCheck",
+    "SolverOptions",
+    "StageReport",
+    "check_seed",
+    "hover_plan",
+    "optimize",
+    "optimize_epigraph",
+    "stage_verdict",
+    "stretch_seed",
+]
 
-#: Weight of the acceleration-energy regulariser relative to the robustness.
-#: Small enough to cost < 1e-3 m of robustness, large enough to make the
-#: max-min problem strictly convex in the samples that no active constraint
-#: pins down, which IPOPT rewards with fewer iterations and smooth flight.
-ACCEL_REGULARISATION = 1e-4
 #: Linear rows the seed satisfies by this much become variable bounds [m].
 FAR_MARGIN_M = 3.0
 #: Separation rows are built where the pair is closer than Gamma_dis + this [m].
@@ -85,87 +103,16 @@ MAX_SEPARATION_ROUNDS = 3
 #: Every safety row (workspace, obstacles, separation, home) is kept at least this [m] whatever the
 #: epigraph variable ``t`` does: safety is a hard constraint, only task rows follow ``t`` below zero.
 SAFETY_FLOOR_M = 0.01
-#: IPOPT return statuses whose result may be accepted. ``Solved_To_Acceptable_Level`` means
-#: IPOPT met ``acceptable_tol`` (10 x tol) for 15 iterations: accepted because the result is
-#: then checked anyway (dynamics, limits, safety, exact robustness).
-ACCEPTED_STATUSES = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
-#: Default wall-time budget [s] of :func:`optimize` for starting optional stages (give-up, refine).
-DEFAULT_TIME_BUDGET_S = 20.0
-#: An optional stage starts only with at least this multiple of the previous stage's time left.
-STAGE_TIME_FACTOR = 1.5
+#: Default IPOPT iteration budget of :func:`optimize` over its epigraph-family stages (stage 1 and
+#: its re-solves: safe geometry, give-up, refine). Stage 1 takes 20 to 40 iterations on the bundled
+#: and generated missions; an optional stage starts only while the iterations left cover the last
+#: stage's again, and runs with at most that many. Iterations, not seconds: the plan must not
+#: depend on the machine's load (docs/optimizer.md, "Deterministic limits").
+DEFAULT_ITERATION_BUDGET = 400
 #: Rounds of giving up tasks whose rows cannot reach zero (see :func:`optimize`).
 MAX_GIVE_UP_ROUNDS = 3
 #: A task is given up when its stage-1 bound is negative and within this of the bound ``t`` [m].
 GIVE_UP_TOL_M = 1e-2
-
-
-@dataclass(frozen=True)
-class SolverOptions:
-    """IPOPT settings of one stage.
-
-    Attributes:
-        tol: IPOPT convergence tolerance (scaled NLP error).
-        max_iter: iteration limit.
-        max_wall_time_s: wall-time limit [s] of the IPOPT run.
-        limited_memory: use an L-BFGS Hessian instead of the exact one.
-        mu_oracle: IPOPT's barrier oracle of the adaptive strategy. "probing"
-            (Mehrotra's probing heuristic) took half the iterations of the
-            default "quality-function" on the 6 vehicle x 20 task x 600 sample
-            benchmark (32 against 64, each iteration no dearer) and found a
-            higher bound; see docs/optimizer.md.
-    """
-
-    tol: float = 1e-4
-    max_iter: int = 200
-    max_wall_time_s: float = 60.0
-    limited_memory: bool = False
-    mu_oracle: str = "probing"
-
-    def ipopt(self) -> dict[str, Any]:
-        """The nlpsol option dict."""
-        opts: dict[str, Any] = {
-            "print_time": False,
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            # Adaptive barrier updates take far fewer iterations on max-min
-            # problems whose active set changes, than the monotone default.
-            "ipopt.mu_strategy": "adaptive",
-            "ipopt.mu_oracle": self.mu_oracle,
-            "ipopt.tol": self.tol,
-            "ipopt.acceptable_tol": 10 * self.tol,
-            "ipopt.max_iter": self.max_iter,
-            "ipopt.max_wall_time": self.max_wall_time_s,
-        }
-        if self.limited_memory:
-            opts["ipopt.hessian_approximation"] = "limited-memory"
-            opts["ipopt.limited_memory_max_history"] = 20
-        return opts
-
-
-@dataclass(frozen=True)
-class StageReport:
-    """What one optimizer stage did.
-
-    Attributes:
-        name: "epigraph", "smooth" or "weighted".
-        build_s: time to build the CasADi problem and the IPOPT solver [s].
-        solve_s: IPOPT wall time [s].
-        iterations: IPOPT iterations.
-        status: IPOPT return status, e.g. "Solve_Succeeded".
-        objective: the stage's robustness objective at its solution: the
-            epigraph bound ``t``, or the smooth / weighted robustness [m].
-        accepted: whether the stage's trajectory was kept (see :func:`stage_verdict`).
-        note: why it was or was not kept, e.g. ``"IPOPT status Maximum_Iterations_Exceeded"``.
-    """
-
-    name: str
-    build_s: float
-    solve_s: float
-    iterations: int
-    status: str
-    objective: float
-    accepted: bool
-    note: str = ""
 
 
 @dataclass(frozen=True)
@@ -179,7 +126,7 @@ class OptimizerResult:
             ``"hover_and_return"`` when no stage was accepted.
         seed_admissible: whether the seed itself was admissible.
         seed_reason: ``"admissible"`` or why not (failures with margins).
-        skipped: optional stages not started for lack of time budget.
+        skipped: optional stages not started because the iteration budget was spent.
         stages: one report per stage run, in order.
         iterations: IPOPT iterations over all stages.
         status: IPOPT status of the last accepted stage (``fallback:<source>`` if none).
@@ -206,87 +153,6 @@ class OptimizerResult:
     def stage_timings(self) -> dict[str, dict[str, float]]:
         """``{stage: {"build_s", "solve_s"}}`` for the plan's solver info."""
         return {s.name: {"build_s": s.build_s, "solve_s": s.solve_s} for s in self.stages}
-
-
-class _IterationReporter(ca.Callback):  # type: ignore[misc]
-    """IPOPT iteration callback forwarding (iteration, epigraph t) to ``progress``.
-
-    It receives the primal iterate, which is cheap to copy (a few thousand
-    doubles) compared with one IPOPT iteration.
-    """
-
-    def __init__(self, name: str, nx: int, ng: int, stage: str, progress: ProgressFn,
-                 objective_of: Callable[[np.ndarray, float], float]) -> None:
-        ca.Callback.__init__(self)
-        self._nx, self._ng = nx, ng
-        self._stage = stage
-        self._progress = progress
-        self._objective_of = objective_of
-        self._iteration = 0
-        self.best = -math.inf
-        self.construct(name, {"enable_fd": False})
-
-    def get_n_in(self) -> int:
-        return int(ca.nlpsol_n_out())
-
-    def get_n_out(self) -> int:
-        return 1
-
-    def get_name_in(self, i: int) -> str:
-        return str(ca.nlpsol_out(i))
-
-    def get_name_out(self, i: int) -> str:
-        return "ret"
-
-    def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        n = ca.nlpsol_out(i)
-        if n in ("f",):
-            return ca.Sparsity.scalar()
-        if n in ("x", "lam_x"):
-            return ca.Sparsity.dense(self._nx)
-        if n in ("g", "lam_g"):
-            return ca.Sparsity.dense(self._ng)
-        return ca.Sparsity(0, 0)
-
-    def eval(self, arg: Sequence[ca.DM]) -> list[Any]:
-        x = np.asarray(arg[0]).ravel()
-        f = float(arg[1])
-        value = self._objective_of(x, f)
-        self.best = max(self.best, value)
-        self._progress(self._stage, {"iteration": self._iteration, "objective": value, "best": self.best})
-        self._iteration += 1
-        return [0]
-
-
-def _solve(name: str, nlp: dict[str, Any], x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray,
-           lbg: np.ndarray, ubg: np.ndarray, options: SolverOptions, progress: ProgressFn | None,
-           objective_of: Callable[[np.ndarray, float], float],
-           timer: Callable[[], float]) -> tuple[np.ndarray, dict[str, Any], float, float]:
-    t_build = timer()
-    opts = options.ipopt()
-    reporter = None
-    if progress is not None:
-        reporter = _IterationReporter(f"{name}_cb", int(nlp["x"].numel()), int(nlp["g"].numel()),
-                                      f"optimize:{name}", progress, objective_of)
-        opts["iteration_callback"] = reporter
-    solver = ca.nlpsol(name, "ipopt", nlp, opts)
-    build_s = timer() - t_build
-    t_solve = timer()
-    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-    solve_s = timer() - t_solve
-    stats = dict(solver.stats())
-    return np.asarray(sol["x"]).ravel(), stats, build_s, solve_s
-
-
-def _vehicle_plans(scenario: Scenario, fleet: FleetTranscription, x: np.ndarray,
-                   windows: Mapping[str, tuple[Any, ...]]) -> dict[str, VehiclePlan]:
-    t = np.arange(fleet.n_steps + 1) * fleet.dt_s
-    out: dict[str, VehiclePlan] = {}
-    for vv in fleet.vehicles:
-        pos, vel, acc = fleet.unpack(x, vv.name)
-        yaw = plan_headings(scenario, vv.name, pos, vel, windows[vv.name])
-        out[vv.name] = VehiclePlan(Trajectory(t, pos, vel, acc, yaw), tuple(windows[vv.name]))
-    return out
 
 
 def hover_plan(scenario: Scenario) -> dict[str, VehiclePlan]:
@@ -563,8 +429,9 @@ def _separation_selection(scenario: Scenario, positions: Mapping[str, np.ndarray
     return out
 
 
-def _pair_matrix(pairs: Sequence[PairRows], nx: int, with_t: bool) -> tuple[ca.DM, np.ndarray]:
-    """The linearised separation rows as a sparse matrix (and constants): ``A x + b`` (minus ``t`` if ``with_t``)."""
+def _pair_matrix(pairs: Sequence[PairRows], nx: int, t_index: int | None) -> tuple[ca.DM, np.ndarray]:
+    """The linearised separation rows as a sparse matrix (and constants): ``A x + b``, minus the epigraph
+    variable ``x[t_index]`` unless ``t_index`` is None."""
     m = sum(p.const.size for p in pairs)
     if m == 0:
         return ca.DM(0, nx), np.zeros(0)
@@ -575,9 +442,9 @@ def _pair_matrix(pairs: Sequence[PairRows], nx: int, with_t: bool) -> tuple[ca.D
         rows += [r, r]
         cols += [p.index_a.reshape(-1), p.index_b.reshape(-1)]
         vals += [p.normal.reshape(-1), -p.normal.reshape(-1)]
-        if with_t:
+        if t_index is not None:
             rows.append(r0 + np.arange(p.const.size))
-            cols.append(np.zeros(p.const.size, dtype=int))
+            cols.append(np.full(p.const.size, t_index))
             vals.append(-np.ones(p.const.size))
         r0 += p.const.size
     mat = ca.DM.triplet(np.concatenate(rows).tolist(), np.concatenate(cols).tolist(),
@@ -595,7 +462,7 @@ def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, nl_safety: np.n
     with a numeric sparse ``A`` (an MX matrix product): their Jacobian is
     ``A`` itself and they add nothing to the Hessian, so ``nlpsol``
     differentiates only the small SX function of the nonlinear rows (the
-    blade band). Decision variable 0 is the epigraph variable ``t``. The
+    blade band). The layout's extra variable 0 is the epigraph variable ``t``. The
     safety rows get a second copy without ``t``, bounded below by
     :data:`SAFETY_FLOOR_M` (separation here, nonlinear safety rows via
     ``nl_safety``; the single-variable safety rows get that floor as variable
@@ -603,27 +470,27 @@ def _epigraph_nlp(fleet: FleetTranscription, nl_fn: ca.Function, nl_safety: np.n
     Returns the NLP and the numbers of dynamics rows, ``margin - t`` rows and
     floored safety rows, in that order in ``g``.
     """
-    nx = int(fleet.x.numel())
+    layout = fleet.layout
+    nx = layout.size
+    t_i = layout.extra_index(0)
     x = ca.MX.sym("x", nx)
     a_dyn = dynamics_matrix(fleet)
     n_lin = int(idx.size)
     rows = np.concatenate([np.arange(n_lin), np.arange(n_lin)])
-    cols = np.concatenate([idx, np.zeros(n_lin, dtype=int)])
+    cols = np.concatenate([idx, np.full(n_lin, t_i)])
     vals = np.concatenate([sign, -np.ones(n_lin)])
     a_lin = ca.DM.triplet(rows.tolist(), cols.tolist(), vals.tolist(), n_lin, nx)
-    a_pair_t, b_pair = _pair_matrix(pairs, nx, with_t=True)
-    a_pair, _ = _pair_matrix(pairs, nx, with_t=False)
-    acc = np.concatenate([vv.offset + 6 * (fleet.n_steps + 1) + np.arange(3 * fleet.n_steps)
-                          for vv in fleet.vehicles])
-    energy = ca.sumsqr(x[acc.tolist()]) * dt
+    a_pair_t, b_pair = _pair_matrix(pairs, nx, t_i)
+    a_pair, _ = _pair_matrix(pairs, nx, None)
+    energy = ca.sumsqr(x[layout.all_accelerations().tolist()]) * dt
     n_nl = int(nl_fn.numel_out(0))
     nl = nl_fn(x)
     safety_rows = np.nonzero(nl_safety)[0]
     floored = nl[safety_rows.tolist()] if safety_rows.size else ca.MX(0, 1)
     n_pair = int(b_pair.size)
     g = ca.vertcat(ca.mtimes(a_dyn, x), ca.mtimes(a_lin, x) + ca.DM(const), ca.mtimes(a_pair_t, x) + ca.DM(b_pair),
-                   nl - x[0], ca.mtimes(a_pair, x) + ca.DM(b_pair), floored)
-    return ({"x": x, "f": -x[0] + ACCEL_REGULARISATION * energy, "g": g},
+                   nl - x[t_i], ca.mtimes(a_pair, x) + ca.DM(b_pair), floored)
+    return ({"x": x, "f": -x[t_i] + ACCEL_REGULARISATION * energy, "g": g},
             int(a_dyn.shape[0]), n_lin + n_pair + n_nl, n_pair + int(safety_rows.size))
 
 
@@ -657,6 +524,83 @@ def _skipped_separation_binds(scenario: Scenario, positions: Mapping[str, np.nda
     return False
 
 
+@dataclass(frozen=True, eq=False)
+class _EpigraphProblem:
+    """One stage-1 NLP: transcription, margins, the nonlinear rows' function, the NLP and its bounds."""
+
+    fleet: FleetTranscription
+    margins: EpigraphMargins
+    nl_fn: ca.Function
+    nlp: dict[str, ca.MX]
+    bounds: StageBounds
+
+
+def _build_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan],
+                    selection: Mapping[tuple[str, str], np.ndarray],
+                    geometry_seed: Mapping[str, VehiclePlan] | None, x_start: np.ndarray | None) -> _EpigraphProblem:
+    """The stage-1 NLP for ``seed``'s choices, started at ``x_start`` (default: the seed itself).
+
+    The far linear rows become bounds (:func:`_linear_to_bounds`), the safety
+    rows get their floor, and ``t`` starts at the start point's own bound so
+    that every margin row holds there.
+    """
+    fleet = build_fleet(scenario.vehicles, scenario.timing.n_steps, scenario.timing.dt_s, n_extra=1)
+    t_i = fleet.layout.extra_index(0)
+    cap = robustness_cap(scenario)
+    margins = build_margins(scenario, fleet, seed, selection, geometry_seed)
+    lbx, ubx = fleet.lbx.copy(), fleet.ubx.copy()
+    ubx[t_i] = cap
+    x0 = fleet.pack([0.0], {k: v.trajectory for k, v in seed.items()}) if x_start is None else x_start.copy()
+    kept: list[LinearRows] = []
+    for lin in margins.linear:
+        keep = _linear_to_bounds(lin, x0, lbx, ubx, cap)
+        if is_safety_requirement(lin.requirement):
+            _safety_floor_bounds(lin, lbx, ubx)
+        kept.append(LinearRows(lin.requirement, lin.index[keep], lin.sign[keep], lin.const[keep]))
+    x0 = np.clip(x0, lbx, ubx)
+    nl_rows = ca.vertcat(*[m.rows for m in margins.nonlinear]) if margins.nonlinear else ca.SX(0, 1)
+    nl_safety = (np.concatenate([np.full(int(m.rows.numel()), is_safety_requirement(m.requirement))
+                                 for m in margins.nonlinear]) if margins.nonlinear else np.zeros(0, bool))
+    nl_fn = ca.Function("nonlinear_margins", [fleet.x], [nl_rows])
+    nlp, n_dyn, n_rows, n_floor = _epigraph_nlp(fleet, nl_fn, nl_safety, np.concatenate([k.index for k in kept]),
+                                                np.concatenate([k.sign for k in kept]),
+                                                np.concatenate([k.const for k in kept]), margins.pairs, fleet.dt_s)
+    lbg = np.concatenate([np.zeros(n_dyn + n_rows), np.full(n_floor, SAFETY_FLOOR_M)])
+    ubg = np.concatenate([np.zeros(n_dyn), np.full(n_rows + n_floor, np.inf)])
+    start_vals = ([lin.values(x0) for lin in margins.linear] + [p.values(x0) for p in margins.pairs]
+                  + [np.asarray(nl_fn(x0)).ravel()])
+    x0[t_i] = min(cap, float(np.min(np.concatenate(start_vals))))
+    return _EpigraphProblem(fleet, margins, nl_fn, nlp, StageBounds(x0, lbx, ubx, lbg, ubg))
+
+
+def _requirement_bounds(scenario: Scenario, problem: _EpigraphProblem, x: np.ndarray,
+                        positions: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """Per requirement, the smallest of its rows at ``x``: a lower bound of its exact robustness [m].
+
+    Separation is measured exactly over every pair and sample (also the
+    samples without rows), so it needs no row to be certified.
+    """
+    values: dict[str, list[np.ndarray]] = {}
+    for lin in problem.margins.linear:
+        values.setdefault(lin.requirement, []).append(lin.values(x))
+    nl_vals = np.asarray(problem.nl_fn(x)).ravel()
+    i = 0
+    for m in problem.margins.nonlinear:
+        k = int(m.rows.numel())
+        values.setdefault(m.requirement, []).append(nl_vals[i:i + k])
+        i += k
+    bounds = {name: float(np.min(np.concatenate(v))) for name, v in values.items() if sum(a.size for a in v)}
+    if len(scenario.vehicles) > 1:
+        dist = separation_distances(positions, scenario.vehicle_names)
+        bounds["separation"] = float(min(d.min() for d in dist.values())) - scenario.safety.min_separation_m
+    return bounds
+
+
+def _epigraph_t(x: np.ndarray, _f: float) -> float:
+    """The epigraph variable ``t`` of a stage-1 iterate (the layout's extra variable 0) [m]."""
+    return float(x[DecisionLayout(0, (), 1).extra_index(0)])
+
+
 def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
                       options: SolverOptions | None = None, progress: ProgressFn | None = None,
                       geometry_seed: Mapping[str, VehiclePlan] | None = None,
@@ -669,89 +613,44 @@ def optimize_epigraph(scenario: Scenario, seed: Mapping[str, VehiclePlan], *,
     distance is within :data:`SEPARATION_SCREEN_M` of the threshold. After the
     solve every pair and sample is checked; if a skipped sample came closer
     than ``t`` allows, its rows are added and the problem is re-solved warm
-    (rarely needed). ``geometry_seed`` fixes the obstacle faces and
+    (rarely needed; at most :data:`MAX_SEPARATION_ROUNDS` solves, each within
+    ``options.max_iter`` iterations). ``geometry_seed`` fixes the obstacle faces and
     separation directions instead of ``seed`` (see
-    :func:`planning.epigraph.build_margins`). Returns the vehicle plans, the stage report, the
+    :func:`planning.epigraph.build_margins`). ``timer`` [s] times the report only.
+    Returns the vehicle plans, the stage report, the
     per-requirement lower bounds, the solution vector and the transcription.
     """
     _check_seed(scenario, seed)
     opts = options or SolverOptions()
-    n = scenario.timing.n_steps
-    dt = scenario.timing.dt_s
-    cap = robustness_cap(scenario)
-    seed_pos = {k: v.trajectory.position_enu_m for k, v in seed.items()}
-    selection = _separation_selection(scenario, seed_pos)
+    selection = _separation_selection(scenario, {k: v.trajectory.position_enu_m for k, v in seed.items()})
     x_start: np.ndarray | None = None
     build_total = solve_total = 0.0
     iterations = 0
     for _round in range(MAX_SEPARATION_ROUNDS):
         t0 = timer()
-        fleet = build_fleet(scenario.vehicles, n, dt, n_extra=1)
-        margins = build_margins(scenario, fleet, seed, selection, geometry_seed)
-        lbx, ubx = fleet.lbx.copy(), fleet.ubx.copy()
-        ubx[0] = cap
-        x0 = fleet.pack([0.0], {k: v.trajectory for k, v in seed.items()}) if x_start is None else x_start
-        kept_idx: list[np.ndarray] = []
-        kept_sign: list[np.ndarray] = []
-        kept_const: list[np.ndarray] = []
-        for lin in margins.linear:
-            keep = _linear_to_bounds(lin, x0, lbx, ubx, cap)
-            if is_safety_requirement(lin.requirement):
-                _safety_floor_bounds(lin, lbx, ubx)
-            kept_idx.append(lin.index[keep])
-            kept_sign.append(lin.sign[keep])
-            kept_const.append(lin.const[keep])
-        x0 = np.clip(x0, lbx, ubx)
-        nl_rows = ca.vertcat(*[m.rows for m in margins.nonlinear]) if margins.nonlinear else ca.SX(0, 1)
-        nl_safety = (np.concatenate([np.full(int(m.rows.numel()), is_safety_requirement(m.requirement))
-                                     for m in margins.nonlinear]) if margins.nonlinear else np.zeros(0, bool))
-        nl_fn = ca.Function("nonlinear_margins", [fleet.x], [nl_rows])
-        nlp, n_dyn, n_rows, n_floor = _epigraph_nlp(fleet, nl_fn, nl_safety, np.concatenate(kept_idx),
-                                                    np.concatenate(kept_sign), np.concatenate(kept_const),
-                                                    margins.pairs, dt)
-        lbg = np.concatenate([np.zeros(n_dyn + n_rows), np.full(n_floor, SAFETY_FLOOR_M)])
-        ubg = np.concatenate([np.zeros(n_dyn), np.full(n_rows + n_floor, np.inf)])
-        # Start with t = the start point's own bound, so every margin row holds at x0.
-        start_vals = ([lin.values(x0) for lin in margins.linear] + [p.values(x0) for p in margins.pairs]
-                      + [np.asarray(nl_fn(x0)).ravel()])
-        x0[0] = min(cap, float(np.min(np.concatenate(start_vals))))
-        pre_build_s = timer() - t0
-
-        x, stats, build_s, solve_s = _solve("epigraph", nlp, x0, lbx, ubx, lbg, ubg, opts,
-                                            progress, lambda xk, _f: float(xk[0]), timer)
-        build_total += pre_build_s + build_s
-        solve_total += solve_s
-        iterations += max(0, int(stats.get("iter_count", 0)))
-        positions = {vv.name: fleet.unpack(x, vv.name)[0] for vv in fleet.vehicles}
-        if not _skipped_separation_binds(scenario, positions, selection, max(float(x[0]), SAFETY_FLOOR_M)):
+        problem = _build_epigraph(scenario, seed, selection, geometry_seed, x_start)
+        build_total += timer() - t0
+        sol = solve_stage("epigraph", problem.nlp, problem.bounds, opts, progress, _epigraph_t, timer)
+        build_total += sol.build_s
+        solve_total += sol.solve_s
+        iterations += sol.iterations
+        x = sol.x
+        positions = {name: problem.fleet.layout.unpack(x, name)[0] for name in scenario.vehicle_names}
+        if not _skipped_separation_binds(scenario, positions, selection, max(_epigraph_t(x, 0.0), SAFETY_FLOOR_M)):
             break
         # A sample without a row came close enough to bind: add rows and re-solve from here.
         selection = _separation_selection(scenario, positions, selection)
         x_start = x
-
-    values: dict[str, list[np.ndarray]] = {}
-    for lin in margins.linear:
-        values.setdefault(lin.requirement, []).append(lin.values(x))
-    nl_vals = np.asarray(nl_fn(x)).ravel()
-    i = 0
-    for m in margins.nonlinear:
-        k = int(m.rows.numel())
-        values.setdefault(m.requirement, []).append(nl_vals[i:i + k])
-        i += k
-    bounds = {name: float(np.min(np.concatenate(v))) for name, v in values.items() if sum(a.size for a in v)}
-    if len(scenario.vehicles) > 1:
-        # Every pair and sample, including the samples without rows.
-        dist = separation_distances(positions, scenario.vehicle_names)
-        bounds["separation"] = float(min(d.min() for d in dist.values())) - scenario.safety.min_separation_m
+    bounds = _requirement_bounds(scenario, problem, x, positions)
     t_bound = float(min(bounds.values()))
-    windows = {vv.name: windows_from_choices(margins.tasks, vv.name, dt) for vv in fleet.vehicles}
-    plans = _vehicle_plans(scenario, fleet, x, windows)
-    report = StageReport("epigraph", build_total, solve_total, iterations,
-                         str(stats.get("return_status", "unknown")), t_bound, True)
+    dt = scenario.timing.dt_s
+    windows = {v: windows_from_choices(problem.margins.tasks, v, dt) for v in scenario.vehicle_names}
+    plans = vehicle_plans(scenario, problem.fleet, x, windows)
+    report = StageReport("epigraph", build_total, solve_total, iterations, sol.status, t_bound, True)
     if progress is not None:
         progress("optimize:epigraph", {"done": True, "objective": t_bound, "iterations": report.iterations,
                                        "status": report.status})
-    return plans, report, bounds, x, fleet
+    return plans, report, bounds, x, problem.fleet
 
 
 def _renamed(progress: ProgressFn | None, name: str) -> ProgressFn | None:
@@ -762,12 +661,169 @@ def _renamed(progress: ProgressFn | None, name: str) -> ProgressFn | None:
     return lambda stage, info: inner(f"optimize:{name}" if stage == "optimize:epigraph" else stage, info)
 
 
+class _Keeper:
+    """The best plan so far and every stage's verdict: one stage is kept only if accepted and better.
+
+    Holds what :func:`optimize` reports: the plans, their source, the stage
+    reports, the iteration budget left for optional stages, and the figures of
+    the last accepted stage.
+    """
+
+    def __init__(self, scenario: Scenario, seed_check: SeedCheck, options: SolverOptions,
+                 iteration_budget: int, progress: ProgressFn | None) -> None:
+        self.scenario = scenario
+        self.progress = progress
+        self.options = options
+        self.iterations_left = iteration_budget
+        self.plans: dict[str, VehiclePlan] = dict(seed_check.fallback)
+        self.best = _score(scenario, self.plans)
+        self.source = seed_check.fallback_name
+        self.status = f"fallback:{seed_check.fallback_name}"
+        self.objective = -math.inf
+        self.bound = -math.inf
+        self.bounds: dict[str, float] = {}
+        self.stages: list[StageReport] = []
+        self.skipped: list[str] = []
+
+    def consider(self, name: str, plans: dict[str, VehiclePlan], report: StageReport, *, strict: bool,
+                 bounds: dict[str, float] | None = None) -> bool:
+        """Judge one stage's result; keep it when accepted and better than the best so far.
+
+        ``bounds`` (epigraph-family stages) are its per-requirement lower bounds; its
+        objective then also becomes the reported robustness bound.
+        """
+        ok, why = stage_verdict(self.scenario, plans, report.status)
+        score = _score(self.scenario, plans) if ok else None
+        # Never hand back less than we hold: IPOPT stops ~tol short of a bound the
+        # fallback (an admissible seed) may already touch.
+        better = score is not None and _better(score, self.best, strict)
+        if score is not None and not better:
+            why = f"not better: {_describe(score)} vs {_describe(self.best)}"
+        self.stages.append(dataclasses.replace(report, name=name, accepted=better, note=why))
+        if bounds is not None:
+            self.iterations_left -= report.iterations
+        if self.progress is not None:
+            self.progress(f"optimize:{name}", {"accepted": better, "verdict": why})
+        if better and score is not None:
+            self.plans, self.best, self.source = plans, score, name
+            self.status, self.objective = report.status, report.objective
+            if bounds is not None:
+                self.bound, self.bounds = report.objective, bounds
+        return better
+
+    def options_for(self, name: str, last: StageReport) -> SolverOptions | None:
+        """Options of optional stage ``name`` within the iteration budget, or None (skipped, reported).
+
+        It starts only while the iterations left are at least ``last``'s, and may use all of them.
+        """
+        left = self.iterations_left
+        if left < max(1, last.iterations):
+            self.skipped.append(name)
+            if self.progress is not None:
+                self.progress(f"optimize:{name}", {"skipped": True, "iterations_left": left,
+                                                   "last_stage_iterations": last.iterations})
+            return None
+        return dataclasses.replace(self.options, max_iter=min(self.options.max_iter, left))
+
+    def result(self, seed_check: SeedCheck) -> OptimizerResult:
+        """What :func:`optimize` returns."""
+        return OptimizerResult(vehicles=self.plans, source=self.source, seed_admissible=seed_check.admissible,
+                               seed_reason=seed_check.reason, skipped=tuple(self.skipped), stages=tuple(self.stages),
+                               iterations=sum(s.iterations for s in self.stages), status=self.status,
+                               objective=self.objective, robustness_bound=self.bound,
+                               requirement_bounds=self.bounds)
+
+
+def _safe_geometry_stage(keeper: _Keeper, seed: Mapping[str, VehiclePlan], start: Mapping[str, VehiclePlan],
+                         last: StageReport, timer: Callable[[], float]
+                         ) -> tuple[Mapping[str, VehiclePlan], StageReport, dict[str, float]] | None:
+    """Stage 1 again with the faces and directions fixed from a realizable geometry.
+
+    Returns that geometry with the stage's report and bounds, or None when the budget is spent.
+
+    The faces and directions of a seed the vehicles cannot fly may be out of reach
+    (IPOPT: infeasible). Fix them, for each vehicle whose seed breaks its limits, from
+    hovering at home instead (which satisfies them), keeping the seed's task windows.
+    """
+    scenario = keeper.scenario
+    opts = keeper.options_for("safe_geometry", last)
+    if opts is None:
+        return None
+    hover = hover_plan(scenario)
+    geometry = {v: seed[v] if not trajectory_limit_margins(scenario, {v: seed[v].trajectory}).limits_violated()
+                else hover[v] for v in scenario.vehicle_names}
+    plans, report, bounds, _x, _fleet = optimize_epigraph(scenario, start, options=opts, geometry_seed=geometry,
+                                                          progress=_renamed(keeper.progress, "safe_geometry"),
+                                                          timer=timer)
+    keeper.consider("safe_geometry", plans, report, strict=False, bounds=bounds)
+    return geometry, report, bounds
+
+
+def _give_up_stages(keeper: _Keeper, seed: Mapping[str, VehiclePlan], report: StageReport,
+                    bounds: Mapping[str, float], geometry: Mapping[str, VehiclePlan] | None,
+                    timer: Callable[[], float]) -> None:
+    """Give up the tasks that hold ``t`` below zero and re-solve, so that the tasks that can be done are.
+
+    A task the fixed choices cannot satisfy caps ``t`` below zero, and every other task then
+    only needs ``margin >= t``; given-up tasks stay violated and named.
+    """
+    scenario = keeper.scenario
+    given_up: frozenset[str] = frozenset()
+    for _ in range(MAX_GIVE_UP_ROUNDS):
+        # The tasks that hold t down (bound within GIVE_UP_TOL_M of it), if it is below zero.
+        t_now = min(bounds.values(), default=0.0)
+        failing = frozenset(k for k, v in bounds.items()
+                            if is_task_requirement(k) and v < 0.0 and v <= t_now + GIVE_UP_TOL_M) - given_up
+        if not failing or report.status not in ACCEPTED_STATUSES:
+            return
+        opts = keeper.options_for("give_up", report)
+        if opts is None:
+            return
+        given_up |= failing
+        kept = {k: VehiclePlan(v.trajectory, tuple(w for w in v.tasks if w.task not in given_up))
+                for k, v in seed.items()}
+        plans, report, bounds, _x, _fleet = optimize_epigraph(scenario, _separated_start(scenario, kept),
+                                                              options=opts, geometry_seed=geometry,
+                                                              progress=_renamed(keeper.progress, "give_up"),
+                                                              timer=timer)
+        keeper.consider("give_up", plans, report, strict=True, bounds=bounds)
+
+
+def _refine_stages(keeper: _Keeper, passes: int, timer: Callable[[], float]) -> None:
+    """Re-fix the choices on the best trajectory so far and re-solve, while that improves.
+
+    Each task window is free to move by :data:`REFINE_SHIFT_S` and the obstacle faces are
+    re-chosen: the seed's timing no longer caps stage 1 (for a seed that fills the horizon
+    with minimal dwells this is where most of the gain comes from).
+    """
+    scenario = keeper.scenario
+    for _ in range(passes):
+        if keeper.source == "hover_and_return":
+            return  # no task windows to re-fix
+        opts = keeper.options_for("refine", keeper.stages[-1])
+        if opts is None:
+            return
+        widened = {k: VehiclePlan(v.trajectory, _widened(v.tasks, REFINE_SHIFT_S, scenario.timing.horizon_s))
+                   for k, v in keeper.plans.items()}
+        plans, report, bounds, _x, _fleet = optimize_epigraph(scenario, stretch_seed(scenario, widened),
+                                                              options=opts, timer=timer,
+                                                              progress=_renamed(keeper.progress, "refine"))
+        if not keeper.consider("refine", plans, report, strict=True, bounds=bounds):
+            return
+
+
 def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: bool = False,
              full_smooth: bool = False, progress: ProgressFn | None = None,
              options: SolverOptions | None = None, refine_passes: int = 1,
-             time_budget_s: float = DEFAULT_TIME_BUDGET_S,
+             iteration_budget: int = DEFAULT_ITERATION_BUDGET,
              timer: Callable[[], float] = time.perf_counter) -> OptimizerResult:
     """Optimize the seed into a fleet plan maximising the robustness of formula (2).
+
+    Stage 1 (:func:`optimize_epigraph`) from the separated, stretched seed; if it
+    failed on an inadmissible seed, once more with a realizable geometry; then
+    give-up re-solves (tasks that cannot be done), refine passes, and the
+    optional smooth / weighted stage. Every stage is judged by
+    :func:`stage_verdict` and kept only if better than the best so far.
 
     Args:
         scenario: the mission.
@@ -777,147 +833,37 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
             epigraph stage, with the weights of ``scenario.weights``.
         full_smooth: run the unweighted full smooth stage after the epigraph stage.
         progress: ``progress(stage, info)`` called per IPOPT iteration and stage.
-        options: IPOPT settings of the epigraph stage.
+        options: IPOPT settings of the epigraph-family stages.
         refine_passes: epigraph re-solves with the choices re-fixed on the
             previous result (stops at the first that does not improve).
-        time_budget_s: wall time [s] after which no further optional stage
-            (give-up, refine) starts; one starts only if the time left is at
-            least :data:`STAGE_TIME_FACTOR` times the last stage's, and it runs
-            with the time left as IPOPT's wall-time limit. A skipped stage is
-            reported (progress line and ``skipped``).
+        iteration_budget: IPOPT iterations for the epigraph-family stages
+            together; an optional stage (safe geometry, give-up, refine) starts
+            only while at least the last stage's iterations are left, with at
+            most the iterations left. A skipped stage is reported (progress
+            line and ``skipped``). Deterministic: no stage depends on time.
         timer: monotonic time source [s] used only to report stage timings.
 
     Raises:
         PlanningError: the seed does not cover every vehicle on the scenario grid.
     """
-    t_start = timer()
-    skipped: list[str] = []
-
-    def time_left(name: str, last: StageReport) -> SolverOptions | None:
-        """The options for an optional stage ``name`` within the budget, or None (skipped, reported)."""
-        left = time_budget_s - (timer() - t_start)
-        if left < STAGE_TIME_FACTOR * (last.build_s + last.solve_s):
-            skipped.append(name)
-            if progress is not None:
-                progress(f"optimize:{name}", {"skipped": True, "time_left_s": left,
-                                              "last_stage_s": last.build_s + last.solve_s})
-            return None
-        base = options or SolverOptions()
-        return dataclasses.replace(base, max_wall_time_s=min(base.max_wall_time_s, left))
-
     seed_check = check_seed(scenario, seed)
     if progress is not None:
         progress("optimize:seed", {"admissible": seed_check.admissible, "fallback": seed_check.fallback_name,
                                    "reason": seed_check.reason})
-    plans = dict(seed_check.fallback)
-    best = _score(scenario, plans)
-    final_status = f"fallback:{seed_check.fallback_name}"
-    final_objective = -math.inf
-    bound = -math.inf
-    bounds: dict[str, float] = {}
-    stages: list[StageReport] = []
-    source = seed_check.fallback_name
-
-    def consider(name: str, r_plans: dict[str, VehiclePlan], r_report: StageReport, *, strict: bool) -> bool:
-        """Judge one stage's result; keep it when accepted and better than the best so far."""
-        nonlocal plans, best, source
-        ok, why = stage_verdict(scenario, r_plans, r_report.status)
-        score = _score(scenario, r_plans) if ok else None
-        # Never hand back less than we hold: IPOPT stops ~tol short of a bound the
-        # fallback (an admissible seed) may already touch.
-        better = score is not None and _better(score, best, strict)
-        if score is not None and not better:
-            why = f"not better: {_describe(score)} vs {_describe(best)}"
-        stages.append(dataclasses.replace(r_report, name=name, accepted=better, note=why))
-        if progress is not None:
-            progress(f"optimize:{name}", {"accepted": better, "verdict": why})
-        if better and score is not None:
-            plans, best, source = r_plans, score, name
-        return better
-
+    keeper = _Keeper(scenario, seed_check, options or SolverOptions(), iteration_budget, progress)
     start = _separated_start(scenario, seed)
-    e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, start,
-                                                                options=options, progress=progress, timer=timer)
-    if consider("epigraph", e_plans, e_report, strict=False):
-        final_status, final_objective, bound, bounds = e_report.status, e_report.objective, e_report.objective, e_bounds
+    e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, start, options=keeper.options,
+                                                                progress=progress, timer=timer)
+    keeper.consider("epigraph", e_plans, e_report, strict=False, bounds=e_bounds)
     geometry: Mapping[str, VehiclePlan] | None = None
-    if not stages[-1].accepted and not seed_check.admissible and e_report.status not in ACCEPTED_STATUSES:
-        # The faces and directions of a seed the vehicles cannot fly may be out of reach
-        # (IPOPT: infeasible). Fix them, for each vehicle whose seed breaks its limits, from
-        # hovering at home instead (which satisfies them), keeping the seed's task windows.
-        opts_left = time_left("safe_geometry", e_report)
-        if opts_left is not None:
-            # Per vehicle: its own seed where that obeys its limits, else hovering at home.
-            hover = hover_plan(scenario)
-            geometry = {v: seed[v] if not trajectory_limit_margins(scenario, {v: seed[v].trajectory}).limits_violated()
-                        else hover[v] for v in scenario.vehicle_names}
-            e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(
-                scenario, start, options=opts_left,
-                progress=_renamed(progress, "safe_geometry"), geometry_seed=geometry, timer=timer)
-            if consider("safe_geometry", e_plans, e_report, strict=False):
-                final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,
-                                                                e_report.objective, e_bounds)
-    # A task the fixed choices cannot satisfy caps t below zero, and every other task then only
-    # needs margin >= t: give such tasks up (they stay violated and named) and re-solve so the
-    # tasks that can be done are done.
-    given_up: frozenset[str] = frozenset()
-    for _ in range(MAX_GIVE_UP_ROUNDS):
-        # The tasks that hold t down (bound within GIVE_UP_TOL_M of it), if it is below zero.
-        t_now = min(e_bounds.values(), default=0.0)
-        failing = frozenset(k for k, v in e_bounds.items()
-                            if is_task_requirement(k) and v < 0.0 and v <= t_now + GIVE_UP_TOL_M) - given_up
-        if not failing or e_report.status not in ACCEPTED_STATUSES:
-            break
-        opts_left = time_left("give_up", e_report)
-        if opts_left is None:
-            break
-        given_up |= failing
-        kept = {k: VehiclePlan(v.trajectory, tuple(w for w in v.tasks if w.task not in given_up))
-                for k, v in seed.items()}
-        e_plans, e_report, e_bounds, _x, _fleet = optimize_epigraph(scenario, _separated_start(scenario, kept),
-                                                                    options=opts_left,
-                                                                    progress=_renamed(progress, "give_up"),
-                                                                    geometry_seed=geometry,
-                                                                    timer=timer)
-        if consider("give_up", e_plans, e_report, strict=True):
-            final_status, final_objective, bound, bounds = (e_report.status, e_report.objective,
-                                                            e_report.objective, e_bounds)
-    for _ in range(refine_passes):
-        if source == "hover_and_return":
-            break  # no task windows to re-fix
-        opts_left = time_left("refine", stages[-1])
-        if opts_left is None:
-            break
-        # Re-fix the choices on the best trajectory so far, each task window free
-        # to move by REFINE_SHIFT_S and the obstacle faces re-chosen: the seed's
-        # timing no longer caps stage 1 (for a seed that fills the horizon with
-        # minimal dwells this is where most of the gain comes from).
-        widened = {k: VehiclePlan(v.trajectory, _widened(v.tasks, REFINE_SHIFT_S, scenario.timing.horizon_s))
-                   for k, v in plans.items()}
-        r_plans, r_report, r_bounds, _rx, _rf = optimize_epigraph(scenario, stretch_seed(scenario, widened),
-                                                                  options=opts_left,
-                                                                  progress=_renamed(progress, "refine"),
-                                                                  timer=timer)
-        if not consider("refine", r_plans, r_report, strict=True):
-            break
-        final_status, final_objective, bound, bounds = r_report.status, r_report.objective, r_report.objective, r_bounds
+    if not keeper.stages[-1].accepted and not seed_check.admissible and e_report.status not in ACCEPTED_STATUSES:
+        safe = _safe_geometry_stage(keeper, seed, start, e_report, timer)
+        if safe is not None:
+            geometry, e_report, e_bounds = safe
+    _give_up_stages(keeper, seed, e_report, e_bounds, geometry, timer)
+    _refine_stages(keeper, refine_passes, timer)
     if weighted or full_smooth:
-        from planning.smooth_stage import optimize_smooth
-
-        smooth_plans, smooth_report = optimize_smooth(scenario, plans, weighted=weighted, progress=progress,
+        smooth_plans, smooth_report = optimize_smooth(scenario, keeper.plans, weighted=weighted, progress=progress,
                                                       timer=timer)
-        if consider(smooth_report.name, smooth_plans, smooth_report, strict=False):
-            final_status, final_objective = smooth_report.status, smooth_report.objective
-    return OptimizerResult(
-        vehicles=plans,
-        source=source,
-        seed_admissible=seed_check.admissible,
-        seed_reason=seed_check.reason,
-        skipped=tuple(skipped),
-        stages=tuple(stages),
-        iterations=sum(s.iterations for s in stages),
-        status=final_status,
-        objective=final_objective,
-        robustness_bound=bound,
-        requirement_bounds=bounds,
-    )
+        keeper.consider(smooth_report.name, smooth_plans, smooth_report, strict=False)
+    return keeper.result(seed_check)

@@ -29,23 +29,24 @@ import casadi as ca
 import numpy as np
 
 from planning.epigraph import windows_from_trajectories
-from planning.mission import evaluate, mission_casadi, mission_requirements
-from planning.optimizer import (
+from planning.ipopt_stage import (
     ACCEL_REGULARISATION,
     ProgressFn,
     SolverOptions,
+    StageBounds,
     StageReport,
-    _solve,
-    _vehicle_plans,
+    solve_stage,
+    vehicle_plans,
 )
+from planning.mission import evaluate, mission_casadi, mission_requirements
 from planning.plan import VehiclePlan
 from planning.scenario import Scenario
 from planning.transcription import build_fleet
 
 #: Default settings of the smooth stage: L-BFGS, a looser tolerance (the
-#: acceptance test is on the exact robustness anyway) and a time limit.
-SMOOTH_OPTIONS = SolverOptions(tol=1e-3, max_iter=300, max_wall_time_s=60.0, limited_memory=True,
-                               mu_oracle="quality-function")
+#: acceptance test is on the exact robustness anyway) and an iteration limit
+#: (no time limit: the plan must not depend on the machine's load).
+SMOOTH_OPTIONS = SolverOptions(tol=1e-3, max_iter=300, limited_memory=True, mu_oracle="quality-function")
 
 
 def smoothing_for(scenario: Scenario) -> float:
@@ -71,7 +72,11 @@ def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], *, wei
                     options: SolverOptions | None = None, smoothing: float | None = None,
                     timer: Callable[[], float] = time.perf_counter,
                     ) -> tuple[dict[str, VehiclePlan], StageReport]:
-    """Maximise the smooth (``weighted``: wSTL smooth) robustness, warm-started from stage 1."""
+    """Maximise the smooth (``weighted``: wSTL smooth) robustness, warm-started from stage 1.
+
+    Bounded by ``options.max_iter`` IPOPT iterations (default :data:`SMOOTH_OPTIONS`);
+    ``timer`` [s] times the report only.
+    """
     name = "weighted" if weighted else "smooth"
     opts = options or SMOOTH_OPTIONS
     lam = smoothing_for(scenario) if smoothing is None else float(smoothing)
@@ -87,20 +92,19 @@ def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], *, wei
     ng = int(fleet.dynamics.numel())
     x0 = fleet.pack([], {k: v.trajectory for k, v in plans.items()})
     pre_build_s = timer() - t0
-    x, stats, build_s, solve_s = _solve(name, nlp, x0, fleet.lbx, fleet.ubx, np.zeros(ng), np.zeros(ng), opts,
-                                        progress, lambda _x, f: -f, timer)
-    status = str(stats.get("return_status", "unknown"))
+    sol = solve_stage(name, nlp, StageBounds(x0, fleet.lbx, fleet.ubx, np.zeros(ng), np.zeros(ng)), opts,
+                      progress, lambda _x, f: -f, timer)
+    x, status = sol.x, sol.status
     # The smooth stage may move or reassign visits: read the windows off the result.
     windows = windows_from_trajectories(scenario, {vv.name: fleet.unpack(x, vv.name)[0] for vv in fleet.vehicles})
-    new_plans = _vehicle_plans(scenario, fleet, x, windows)
+    new_plans = vehicle_plans(scenario, fleet, x, windows)
     after = evaluate(scenario, {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted)
     # Acceptance (IPOPT status, dynamics, limits, safety, exact robustness not lower) is the
     # optimizer's: see planning.optimizer.stage_verdict.
     # The objective at the stage's own lambda (the plan's ``smooth`` uses the scenario's).
     objective = evaluate(dataclasses.replace(scenario, smoothing=lam),
                          {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted).smooth
-    report = StageReport(name, pre_build_s + build_s, solve_s, max(0, int(stats.get("iter_count", 0))), status,
-                         float(objective), False)
+    report = StageReport(name, pre_build_s + sol.build_s, sol.solve_s, sol.iterations, status, float(objective), False)
     if progress is not None:
         progress(f"optimize:{name}", {"done": True, "objective": objective, "exact": after.exact,
                                       "status": status, "smoothing": lam})

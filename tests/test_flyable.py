@@ -235,6 +235,7 @@ def test_seed_only_with_an_inadmissible_seed_writes_hover_and_return(
 
 
 def test_a_smooth_stage_result_that_breaks_safety_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    import planning.optimizer as optimizer
     import planning.smooth_stage as smooth_stage
 
     scenario = load_scenario(TWO)
@@ -250,7 +251,7 @@ def test_a_smooth_stage_result_that_breaks_safety_is_refused(monkeypatch: pytest
                                                tr.acceleration_enu_mps2, tr.yaw_enu_rad), vp.tasks)
         return out, replace(report, status="Solve_Succeeded")
 
-    monkeypatch.setattr(smooth_stage, "optimize_smooth", leaves_the_workspace)
+    monkeypatch.setattr(optimizer, "optimize_smooth", leaves_the_workspace)
     result = optimize(scenario, seed, weighted=True)
     last = result.stages[-1]
     assert last.name == "weighted" and not last.accepted and "workspace:" in last.note
@@ -354,8 +355,8 @@ def test_a_routed_impossible_task_still_gives_a_flyable_plan_doing_the_rest(tmp_
     scenario = load_scenario(scen)
     seed = seed_plan(scenario, assign_tasks(scenario, enforce_horizon=False), compress=True)
     events: list[str] = []
-    # An unlimited time budget: the give-up re-solve must run whatever the machine's load.
-    result = optimize(scenario, seed, time_budget_s=1e9,
+    # The default iteration budget: the give-up re-solve runs whatever the machine's load.
+    result = optimize(scenario, seed,
                       progress=lambda s, i: events.append(s) if "accepted" in i else None)
     assert not result.seed_admissible
     assert "optimize:give_up" in events

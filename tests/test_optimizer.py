@@ -249,6 +249,7 @@ def test_plan_mission_out_of_reach_task_gives_a_flagged_plan() -> None:
 
 
 def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypatch: pytest.MonkeyPatch) -> None:
+    import planning.optimizer as optimizer
     import planning.smooth_stage as smooth_stage
     from planning.plan_checks import admissibility
 
@@ -265,7 +266,7 @@ def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypat
         seen["admissible"] = float(admissibility(sc, {k: v.trajectory for k, v in new.items()}).ok)
         return new, report
 
-    monkeypatch.setattr(smooth_stage, "optimize_smooth", spy)
+    monkeypatch.setattr(optimizer, "optimize_smooth", spy)
     both = optimize(scn, seed, weighted=True)
     assert [s.name for s in both.stages][0] == "epigraph"
     last = both.stages[-1]
@@ -279,7 +280,7 @@ def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypat
 
 
 def test_weighted_stage_that_loses_robustness_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
-    import planning.smooth_stage as smooth_stage
+    import planning.optimizer as optimizer
 
     scn = load_scenario(SCENARIOS / "single_drone.yaml")
     seed = seed_plan(scn, assign_tasks(scn))
@@ -291,7 +292,7 @@ def test_weighted_stage_that_loses_robustness_is_refused(monkeypatch: pytest.Mon
 
         return dict(seed), StageReport("weighted", 0.0, 0.0, 1, "Solve_Succeeded", 0.0, False)
 
-    monkeypatch.setattr(smooth_stage, "optimize_smooth", returns_the_seed)
+    monkeypatch.setattr(optimizer, "optimize_smooth", returns_the_seed)
     both = optimize(scn, seed, weighted=True)
     seed_exact = evaluate(scn, {k: v.trajectory for k, v in seed.items()}).exact
     assert seed_exact < r1 - 0.05  # the stand-in result really is worse
