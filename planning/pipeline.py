@@ -13,10 +13,10 @@ from collections.abc import Callable
 from typing import Any
 
 from planning.errors import InfeasibleError
-from planning.milp import Assigner, assign_tasks
+from planning.milp import Assigner, Assignment, assign_tasks
 from planning.mission import evaluate
-from planning.optimizer import ProgressFn, check_seed, optimize
-from planning.plan import Plan
+from planning.optimizer import OptimizerResult, ProgressFn, check_seed, optimize
+from planning.plan import Plan, VehiclePlan
 from planning.scenario import Scenario
 from planning.seed import SEPARATION_HOLDS, seed_plan, separate_seed
 
@@ -53,13 +53,49 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
     """
     stages: dict[str, float] = {}
     solver: dict[str, Any] = {"stages": stages}
-    _emit(progress, "assign", {})
     t0 = timer()
-    compressed = False
+    assignment = _assign(scenario, solver, progress, timer, time_limit_s, assigner)
+    stages["milp_s"] = timer() - t0
+    _emit(progress, "assign", {"done": True, "elapsed_s": stages["milp_s"], "solver": assignment.solver,
+                               "objective": assignment.objective, "bound": assignment.lower_bound_s,
+                               "gap": round(assignment.gap, 4), "dropped": len(assignment.dropped)})
+    for d in assignment.dropped:
+        _emit(progress, "assign", {"dropped": d.node, "reason": d.reason})
+
+    _emit(progress, "seed", {})
+    t0 = timer()
+    seed = _separated_seed(scenario, assignment, solver, progress)
+    stages["seed_s"] = timer() - t0
+    _emit(progress, "seed", {"done": True, "elapsed_s": stages["seed_s"]})
+
+    if seed_only:
+        vehicles = _seed_only(scenario, seed, solver, progress)
+    else:
+        result = optimize(scenario, seed, weighted=weighted, full_smooth=full_smooth, progress=progress,
+                          timer=timer)
+        vehicles = dict(result.vehicles)
+        _record_optimizer(result, solver, stages)
+
+    _emit(progress, "evaluate", {})
+    t0 = timer()
+    robustness = evaluate(scenario, {k: v.trajectory for k, v in vehicles.items()}, weighted=weighted)
+    stages["evaluate_s"] = timer() - t0
+    stages["total_s"] = sum(v for k, v in stages.items() if k != "total_s")
+    solver["total_s"] = stages["total_s"]
+    solver["meets_margin"] = bool(robustness.exact >= scenario.safety.robustness_margin)
+    _emit(progress, "done", {"exact": robustness.exact, "smooth": robustness.smooth,
+                             "violated": robustness.violated()})
+    return Plan(scenario=scenario.name, dt_s=scenario.timing.dt_s, horizon_s=scenario.timing.horizon_s,
+                vehicles=vehicles, robustness=robustness, solver=solver)
+
+
+def _assign(scenario: Scenario, solver: dict[str, Any], progress: ProgressFn | None, timer: Callable[[], float],
+            time_limit_s: float | None, assigner: Assigner | None) -> Assignment:
+    """The bounded-time assignment, recorded in ``solver`` (routes, search figures, dropped tasks)."""
+    _emit(progress, "assign", {})
     limit = time_limit_s if time_limit_s is not None else scenario.assignment.time_limit_s
     assignment = assign_tasks(scenario, assigner=assigner or scenario.assignment.solver, time_limit_s=limit,
                               progress=lambda info: _emit(progress, "assign", info), clock=timer)
-    stages["milp_s"] = timer() - t0
     solver["assignment"] = {v: list(seq) for v, seq in assignment.sequences.items()}
     solver["milp_objective_s"] = float(assignment.objective)
     solver["assignment_search"] = {
@@ -73,21 +109,22 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
         "makespan_s": float(assignment.makespan_s),
     }
     solver["dropped_tasks"] = [{"task": d.node, "reason": d.reason, "alone": d.alone} for d in assignment.dropped]
-    _emit(progress, "assign", {"done": True, "elapsed_s": stages["milp_s"], "solver": assignment.solver,
-                               "objective": assignment.objective, "bound": assignment.lower_bound_s,
-                               "gap": round(assignment.gap, 4), "dropped": len(assignment.dropped)})
-    for d in assignment.dropped:
-        _emit(progress, "assign", {"dropped": d.node, "reason": d.reason})
+    return assignment
 
-    _emit(progress, "seed", {})
-    t0 = timer()
+
+def _separated_seed(scenario: Scenario, assignment: Assignment, solver: dict[str, Any],
+                    progress: ProgressFn | None) -> dict[str, VehiclePlan]:
+    """The seed (compressed if it does not fit), with waits where two routes meet; recorded in ``solver``.
+
+    Vehicles wait where two seed routes meet at the same time; the waits are paid from a
+    hold at home kept free at the end (a growing share of the horizon, :data:`SEPARATION_HOLDS`).
+    """
+    compressed = False
     try:
         seed = seed_plan(scenario, assignment, compress=compressed)
     except InfeasibleError:
         seed = seed_plan(scenario, assignment, compress=True)
         compressed = True
-    # Separation-aware seed: vehicles wait where two seed routes meet at the same time; the
-    # waits are paid from a hold at home kept free at the end (a growing share of the horizon).
     sep = separate_seed(scenario, seed)
     if sep.unresolved and not compressed:
         for share in SEPARATION_HOLDS:
@@ -97,63 +134,46 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
                 sep = again
             if not sep.unresolved:
                 break
-    seed = sep.plans
     solver["seed_waits"] = [{"vehicle": v, "t_s": t, "wait_s": d} for v, t, d in sep.waits]
     solver["seed_conflicts"] = [{"pair": [a, b], "t_s": t, "margin_m": m} for a, b, t, m in sep.unresolved]
-    stages["seed_s"] = timer() - t0
     solver["seed"] = "compressed" if compressed else "fits"
     _emit(progress, "seed", {"waits": len(sep.waits), "conflicts": len(sep.unresolved)})
-    _emit(progress, "seed", {"done": True, "elapsed_s": stages["seed_s"]})
+    return dict(sep.plans)
 
-    if seed_only:
-        checked = check_seed(scenario, seed)
-        _emit(progress, "seed", {"admissible": checked.admissible, "written": checked.fallback_name,
-                                 "reason": checked.reason})
-        vehicles = dict(checked.fallback)
-        solver["status"] = "seed_only"
-        solver["iterations"] = 0
-        solver["source"] = checked.fallback_name
-        solver["seed_admissible"] = checked.admissible
-        solver["seed_check"] = checked.reason
-    else:
-        result = optimize(scenario, seed, weighted=weighted, full_smooth=full_smooth, progress=progress,
-                          timer=timer)
-        vehicles = dict(result.vehicles)
-        for st in result.stages:
-            prefix = "" if st.name == "epigraph" else f"{st.name}_"
-            stages[f"{prefix}build_s"] = st.build_s
-            stages[f"{prefix}solve_s"] = st.solve_s
-        solver["iterations"] = result.iterations
-        solver["status"] = result.status
-        solver["optimizer"] = [
-            {"stage": st.name, "build_s": st.build_s, "solve_s": st.solve_s, "iterations": st.iterations,
-             "status": st.status, "objective": _finite(st.objective), "accepted": st.accepted,
-             "verdict": st.note}
-            for st in result.stages
-        ]
-        solver["source"] = result.source
-        solver["skipped"] = list(result.skipped)
-        solver["seed_admissible"] = result.seed_admissible
-        solver["seed_check"] = result.seed_reason
-        solver["robustness_bound"] = _finite(result.robustness_bound)
 
-    _emit(progress, "evaluate", {})
-    t0 = timer()
-    robustness = evaluate(scenario, {k: v.trajectory for k, v in vehicles.items()}, weighted=weighted)
-    stages["evaluate_s"] = timer() - t0
-    stages["total_s"] = sum(v for k, v in stages.items() if k != "total_s")
-    solver["total_s"] = stages["total_s"]
-    solver["meets_margin"] = bool(robustness.exact >= scenario.safety.robustness_margin)
-    _emit(progress, "done", {"exact": robustness.exact, "smooth": robustness.smooth,
-                             "violated": robustness.violated()})
-    return Plan(
-        scenario=scenario.name,
-        dt_s=scenario.timing.dt_s,
-        horizon_s=scenario.timing.horizon_s,
-        vehicles=vehicles,
-        robustness=robustness,
-        solver=solver,
-    )
+def _seed_only(scenario: Scenario, seed: dict[str, VehiclePlan], solver: dict[str, Any],
+               progress: ProgressFn | None) -> dict[str, VehiclePlan]:
+    """The plan without the optimizer: the seed if admissible, else its fallback; recorded in ``solver``."""
+    checked = check_seed(scenario, seed)
+    _emit(progress, "seed", {"admissible": checked.admissible, "written": checked.fallback_name,
+                             "reason": checked.reason})
+    solver["status"] = "seed_only"
+    solver["iterations"] = 0
+    solver["source"] = checked.fallback_name
+    solver["seed_admissible"] = checked.admissible
+    solver["seed_check"] = checked.reason
+    return dict(checked.fallback)
+
+
+def _record_optimizer(result: OptimizerResult, solver: dict[str, Any], stages: dict[str, float]) -> None:
+    """The optimizer's stages, status, source and bound in the plan's ``solver`` record."""
+    for st in result.stages:
+        prefix = "" if st.name == "epigraph" else f"{st.name}_"
+        stages[f"{prefix}build_s"] = st.build_s
+        stages[f"{prefix}solve_s"] = st.solve_s
+    solver["iterations"] = result.iterations
+    solver["status"] = result.status
+    solver["optimizer"] = [
+        {"stage": st.name, "build_s": st.build_s, "solve_s": st.solve_s, "iterations": st.iterations,
+         "status": st.status, "objective": _finite(st.objective), "accepted": st.accepted,
+         "verdict": st.note}
+        for st in result.stages
+    ]
+    solver["source"] = result.source
+    solver["skipped"] = list(result.skipped)
+    solver["seed_admissible"] = result.seed_admissible
+    solver["seed_check"] = result.seed_reason
+    solver["robustness_bound"] = _finite(result.robustness_bound)
 
 
 def _finite(x: float) -> float | None:

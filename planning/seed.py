@@ -328,6 +328,60 @@ def _conflicts(pos: dict[str, np.ndarray], names: Sequence[str], limit_m: float)
     return count
 
 
+def _meeting(pos: dict[str, np.ndarray], names: Sequence[str], k_c: int, limit_m: float
+             ) -> tuple[tuple[str, str], int]:
+    """The first pair closer than ``limit_m`` [m] at sample ``k_c`` and the last sample of that meeting."""
+    a_, b_ = next((a, b) for i, a in enumerate(names) for b in names[i + 1:]
+                  if np.linalg.norm(pos[a][k_c] - pos[b][k_c]) < limit_m)
+    ab = np.linalg.norm(pos[a_] - pos[b_], axis=1) < limit_m
+    k_end = k_c + int(np.argmin(ab[k_c:])) - 1 if not ab[k_c:].all() else ab.size - 1
+    return (a_, b_), k_end
+
+
+def _shortest_wait(plans: dict[str, VehiclePlan], pos: dict[str, np.ndarray], names: Sequence[str],
+                   pair: tuple[str, str], k_c: int, k_end: int, floor: int, limit_m: float,
+                   count: np.ndarray) -> tuple[int, str, int] | None:
+    """(samples, vehicle, rest sample) of the shortest wait that clears the meeting ``[k_c, k_end]``.
+
+    Of both vehicles of ``pair`` and their latest rest points before ``k_c``: the
+    fewest samples that leave no conflict from ``floor`` to ``k_end`` while the
+    total number of conflicting samples falls. None when no wait the home tail can
+    pay for does.
+    """
+    total = int(count.sum())
+    best: tuple[int, str, int] | None = None
+    for v in pair:
+        tail = _home_tail(plans[v])
+        others = [o for o in names if o != v]
+        without = count - sum((np.linalg.norm(pos[v] - pos[o], axis=1) < limit_m).astype(int) for o in others)
+        for k in _rest_points(plans[v], k_c)[:_REST_POINTS_TRIED]:
+            top = min(tail, best[0] - 1 if best else tail)
+            for d in range(1, top + 1):
+                moved = _waited_positions(pos[v], k, d)
+                c = without + sum((np.linalg.norm(moved - pos[o], axis=1) < limit_m).astype(int) for o in others)
+                # This meeting cleared (and nothing before it), fewer conflicting samples overall.
+                if not np.any(c[floor:k_end + 1]) and int(c.sum()) < total:
+                    best = (d, v, k)
+                    break
+    return best
+
+
+def _unresolved(scenario: Scenario, plans: dict[str, VehiclePlan], limit_m: float
+                ) -> tuple[tuple[str, str, float, float], ...]:
+    """Per pair still closer than ``limit_m``: (a, b, first time [s], distance margin [m])."""
+    names = list(scenario.vehicle_names)
+    pos = {v: plans[v].trajectory.position_enu_m for v in names}
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            dist = np.linalg.norm(pos[a] - pos[b], axis=1)
+            ks = np.nonzero(dist < limit_m)[0]
+            if ks.size:
+                out.append((a, b, float(ks[0] * scenario.timing.dt_s),
+                            float(dist.min() - scenario.safety.min_separation_m)))
+    return tuple(out)
+
+
 def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m: float = 0.3,
                   max_waits: int = 50) -> Separation:
     """Make the seed separation-feasible by letting vehicles wait (greedy, earliest conflict first).
@@ -337,16 +391,15 @@ def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m:
     that sample (at home before departing, or after a task's hover) for the fewest samples
     that clear every conflict up to the end of that meeting while the total number of
     conflicting samples falls; of both vehicles and their rest points the shortest wait is
-    taken. Waits are paid from the hold at home at the end, so the horizon bounds them.
-    The windows move with the vehicle. A meeting no wait clears is left (to stage 1) and
-    the pass goes on after it. At most ``max_waits`` meetings are handled; the pairs left
-    in conflict are named in ``unresolved``.
+    taken (:func:`_shortest_wait`). Waits are paid from the hold at home at the end, so the
+    horizon bounds them. The windows move with the vehicle. A meeting no wait clears is left
+    (to stage 1) and the pass goes on after it. At most ``max_waits`` meetings are handled;
+    the pairs left in conflict are named in ``unresolved``.
     """
     names = list(scenario.vehicle_names)
     limit = scenario.safety.min_separation_m + buffer_m
     plans = dict(seed)
     waits: list[tuple[str, float, float]] = []
-    dt = scenario.timing.dt_s
     if len(names) < 2:
         return Separation(plans, (), ())
     floor = 0  # meetings before this sample were found impossible to clear: left to stage 1
@@ -357,39 +410,12 @@ def separate_seed(scenario: Scenario, seed: dict[str, VehiclePlan], *, buffer_m:
         if hit.size == 0:
             break
         k_c = int(hit[0])
-        total = int(count.sum())
-        pair = next((a, b) for i, a in enumerate(names) for b in names[i + 1:]
-                    if np.linalg.norm(pos[a][k_c] - pos[b][k_c]) < limit)
-        a_, b_ = pair
-        ab = np.linalg.norm(pos[a_] - pos[b_], axis=1) < limit
-        k_end = k_c + int(np.argmin(ab[k_c:])) - 1 if not ab[k_c:].all() else ab.size - 1
-        best: tuple[int, str, int] | None = None
-        for v in pair:
-            tail = _home_tail(plans[v])
-            others = [o for o in names if o != v]
-            without = count - sum((np.linalg.norm(pos[v] - pos[o], axis=1) < limit).astype(int) for o in others)
-            for k in _rest_points(plans[v], k_c)[:_REST_POINTS_TRIED]:
-                top = min(tail, best[0] - 1 if best else tail)
-                for d in range(1, top + 1):
-                    moved = _waited_positions(pos[v], k, d)
-                    c = without + sum((np.linalg.norm(moved - pos[o], axis=1) < limit).astype(int)
-                                      for o in others)
-                    # This meeting cleared (and nothing before it), fewer conflicting samples overall.
-                    if not np.any(c[floor:k_end + 1]) and int(c.sum()) < total:
-                        best = (d, v, k)
-                        break
+        pair, k_end = _meeting(pos, names, k_c, limit)
+        best = _shortest_wait(plans, pos, names, pair, k_c, k_end, floor, limit, count)
         if best is None:
             floor = k_end + 1  # no wait clears this meeting: go on with the next one
             continue
         d, v, k = best
         plans[v] = insert_wait(plans[v], k, d)
-        waits.append((v, float(k * dt), float(d * dt)))
-    pos = {v: plans[v].trajectory.position_enu_m for v in names}
-    unresolved = []
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            dist = np.linalg.norm(pos[a] - pos[b], axis=1)
-            ks = np.nonzero(dist < limit)[0]
-            if ks.size:
-                unresolved.append((a, b, float(ks[0] * dt), float(dist.min() - scenario.safety.min_separation_m)))
-    return Separation(plans, tuple(waits), tuple(unresolved))
+        waits.append((v, float(k * scenario.timing.dt_s), float(d * scenario.timing.dt_s)))
+    return Separation(plans, tuple(waits), _unresolved(scenario, plans, limit))
