@@ -9,10 +9,22 @@ stage by stage (assignment, seed, optimizer build, solve, evaluate), with
 the pipeline's own bounded-time assignment (``--assignment pipeline``, the
 default). ``--assignment greedy`` replaces it by a cheapest-insertion
 heuristic on the MILP's edge costs (:func:`greedy_assignment`), which is how
-the later stages were measured before that assignment was merged. ``ratio_to_baseline`` compares, in the same run, the
-epigraph stage against IPOPT's default barrier oracle (the optimizer before
-this change).
-Writes ``benchmarks/results/planning.json``. Stage times come from the plan's
+the later stages were measured before that assignment was merged. Every
+size reports wall and CPU time (medians over ``--runs``) and which stage the
+plan came from.
+
+``stage1_options_6x20x600`` (not with ``--quick``) says what stage 1's NLP
+holds at 6 x 20 x 600 (variables, separation rows against one per pair and
+sample, Jacobian and Hessian nonzeros), where IPOPT's time goes (function
+evaluations against IPOPT itself, CasADi's timing statistics) and compares
+IPOPT option variants run by run, as ratios to the code's default measured
+in the same run. ``--baseline-src DIR`` (a ``git archive main`` copy) times
+the whole plan at 6 x 20 x 600 against the old code, interleaved, each in
+a fresh subprocess.
+
+Run at size: ``nice -n 15 .venv/bin/python benchmarks/bench_planning.py --only-at-size --runs 3
+--baseline-src /tmp/main_src -o benchmarks/results/planning_at_size.json``.
+Writes ``benchmarks/results/planning.json`` by default. Stage times come from the plan's
 own ``solver`` record (MILP, seed, optimizer build and solve); ``wall_s`` is the
 whole ``plan_mission`` call measured here. The machine is shared: medians.
 """
@@ -21,8 +33,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,7 +48,7 @@ sys.path.insert(0, str(ROOT))
 import planning.pipeline  # noqa: E402
 from gcs.scenario_file import load_scenario  # noqa: E402
 from planning.milp import Assignment, routing_instance  # noqa: E402
-from planning.optimizer import SolverOptions, optimize_epigraph, stretch_seed  # noqa: E402
+from planning.optimizer import SolverOptions, optimize_epigraph  # noqa: E402
 from planning.pipeline import plan_mission  # noqa: E402
 from planning.scenario import (  # noqa: E402
     Box,
@@ -47,7 +61,7 @@ from planning.scenario import (  # noqa: E402
     Vehicle,
     Weights,
 )
-from planning.seed import seed_plan  # noqa: E402
+from planning.seed import seed_plan, separate_seed  # noqa: E402
 from planning.visits import FlightModel  # noqa: E402
 from tests.mission_families import generate_mission  # noqa: E402
 
@@ -70,10 +84,16 @@ def measure(scenario: Scenario, runs: int, **kwargs: Any) -> dict[str, Any]:
     exact: list[float] = []
     smooth: list[float] = []
     iterations: list[float] = []
+    cpus: list[float] = []
+    sources: list[str] = []
+    violated: list[int] = []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         plan = plan_mission(scenario, **kwargs)
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        sources.append(str(plan.solver.get("source")))
+        violated.append(len(plan.robustness.violated()))
         for k, v in _flatten_stages(dict(plan.solver)).items():
             stages.setdefault(k, []).append(v)
         exact.append(plan.robustness.exact)
@@ -85,6 +105,9 @@ def measure(scenario: Scenario, runs: int, **kwargs: Any) -> dict[str, Any]:
         "runs": runs,
         "wall_s_median": statistics.median(walls),
         "wall_s_all": walls,
+        "cpu_s_median": statistics.median(cpus),
+        "sources": sources,
+        "violated_max": max(violated),
         "stages_median_s": {k: statistics.median(v) for k, v in sorted(stages.items())},
         "iterations_median": statistics.median(iterations) if iterations else None,
         "exact_median": statistics.median(exact),
@@ -187,9 +210,129 @@ def greedy_assignment(scenario: Scenario, **_: Any) -> Assignment:
         subtour_iterations=0)
 
 
+def _stage1_problem(sc: Scenario) -> tuple[Any, dict[str, Any]]:
+    """The pipeline's stage-1 start at size (separated seed, stretched) and what its NLP holds."""
+    import casadi as ca
+
+    from planning.optimizer import _build_epigraph, _separated_start, _separation_selection
+
+    assignment = planning.pipeline.assign_tasks(sc, time_limit_s=sc.assignment.time_limit_s)
+    seed = separate_seed(sc, seed_plan(sc, assignment)).plans
+    start = _separated_start(sc, seed)
+    selection = _separation_selection(sc, {k: v.trajectory.position_enu_m for k, v in start.items()})
+    problem = _build_epigraph(sc, start, selection, None, None)
+    x = problem.nlp["x"]
+    jac = ca.Function("jac", [x], [ca.jacobian(problem.nlp["g"], x)])
+    lag = problem.nlp["f"] + ca.dot(ca.MX.sym("lam", problem.nlp["g"].shape[0]), problem.nlp["g"])
+    hess = ca.hessian(lag, x)[0]
+    n_pairs = len(sc.vehicles) * (len(sc.vehicles) - 1) // 2
+    size = {
+        "variables": int(x.numel()),
+        "constraint_rows": int(problem.nlp["g"].numel()),
+        "separation_rows": int(sum(p.const.size for p in problem.margins.pairs)),
+        "separation_rows_if_dense": n_pairs * (sc.timing.n_steps + 1),
+        "jacobian_nnz": int(jac.sparsity_out(0).nnz()),
+        "hessian_nnz": int(hess.sparsity().nnz()),
+        "hessian_dense_entries": int(x.numel()) ** 2,
+    }
+    return start, size
+
+
+def _ipopt_timing(sc: Scenario, start: Any, options: SolverOptions) -> dict[str, Any]:
+    """One stage-1 solve with CasADi's timing statistics: function evaluations vs IPOPT itself [s]."""
+    import casadi as ca
+
+    from planning.optimizer import _build_epigraph, _separation_selection
+
+    selection = _separation_selection(sc, {k: v.trajectory.position_enu_m for k, v in start.items()})
+    problem = _build_epigraph(sc, start, selection, None, None)
+    solver = ca.nlpsol("timing", "ipopt", problem.nlp, options.ipopt())
+    b = problem.bounds
+    w0, c0 = time.perf_counter(), time.process_time()
+    solver(x0=b.x0, lbx=b.lbx, ubx=b.ubx, lbg=b.lbg, ubg=b.ubg)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    st = solver.stats()
+    evals = {k[len("t_proc_"):]: float(v) for k, v in st.items() if k.startswith("t_proc_nlp_")}
+    return {"wall_s": wall, "cpu_s": cpu, "iterations": int(st["iter_count"]), "status": st["return_status"],
+            "function_evaluations_cpu_s": evals, "ipopt_cpu_s": float(st.get("t_proc_total", cpu)) - sum(evals.values())}
+
+
+#: Stage-1 option variants compared at 6 x 20 x 600 (the first is the code's default, the baseline).
+OPTION_VARIANTS: dict[str, SolverOptions] = {
+    "default (exact Hessian, adaptive, probing)": SolverOptions(),
+    "limited-memory Hessian": SolverOptions(limited_memory=True),
+    "mu_oracle quality-function": SolverOptions(mu_oracle="quality-function"),
+    "mu_strategy monotone": SolverOptions(mu_strategy="monotone"),
+    "expand=True (SX evaluation)": SolverOptions(extra=(("expand", True),)),
+    "no NLP scaling": SolverOptions(extra=(("ipopt.nlp_scaling_method", "none"),)),
+    "constant Jacobian/Hessian flags": SolverOptions(extra=(("ipopt.jac_c_constant", "yes"),
+                                                            ("ipopt.jac_d_constant", "yes"))),
+}
+
+
+def stage1_options(runs: int) -> dict[str, Any]:
+    """Stage 1 at 6 x 20 x 600 under each option variant, interleaved run by run; ratios to the default."""
+    sc = generate_mission("field_loose", 6, 20, 1, samples_per_vehicle=600).scenario
+    start, size = _stage1_problem(sc)
+    rows: dict[str, list[dict[str, Any]]] = {k: [] for k in OPTION_VARIANTS}
+    for _ in range(runs):
+        for name, opts in OPTION_VARIANTS.items():
+            w0, c0 = time.perf_counter(), time.process_time()
+            _p, rep, *_ = optimize_epigraph(sc, start, options=opts)
+            rows[name].append({"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0,
+                               "iterations": rep.iterations, "bound": rep.objective, "status": rep.status})
+    base = next(iter(OPTION_VARIANTS))
+    out: dict[str, Any] = {"nlp": size, "variants": {}}
+    for name, rs in rows.items():
+        wall = statistics.median(r["wall_s"] for r in rs)
+        cpu = statistics.median(r["cpu_s"] for r in rs)
+        out["variants"][name] = {
+            "runs": rs, "wall_s_median": wall, "cpu_s_median": cpu,
+            "cpu_ratio_to_default": cpu / statistics.median(r["cpu_s"] for r in rows[base]),
+            "wall_ratio_to_default": wall / statistics.median(r["wall_s"] for r in rows[base]),
+        }
+        print(f"stage1 option {name:45s} wall {wall:6.2f} s cpu {cpu:6.2f} s "
+              f"it {rs[0]['iterations']} bound {rs[0]['bound']:+.3f} {rs[0]['status']}", flush=True)
+    out["timing"] = _ipopt_timing(sc, start, SolverOptions())
+    print(f"stage1 timing {out['timing']}", flush=True)
+    return out
+
+
+_WHOLE_PLAN = """
+import json, os, sys, time
+sys.path.insert(0, os.getcwd())
+from tests.mission_families import generate_mission
+from planning.pipeline import plan_mission
+sc = generate_mission("field_loose", {v}, {t}, 1, samples_per_vehicle={n}).scenario
+w0, c0 = time.perf_counter(), time.process_time()
+plan = plan_mission(sc)
+print(json.dumps({{"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0,
+                  "exact": plan.robustness.exact, "source": plan.solver.get("source"),
+                  "violated": sorted(plan.robustness.violated())}}))
+"""
+
+
+def against_baseline(baseline_src: Path, runs: int, size: tuple[int, int, int]) -> dict[str, Any]:
+    """The whole ``plan_mission`` at ``size``, this code against the code in ``baseline_src`` (e.g. a
+    ``git archive main`` copy), each in a fresh niced subprocess, interleaved run by run."""
+    code = _WHOLE_PLAN.format(v=size[0], t=size[1], n=size[2])
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    rows: dict[str, list[dict[str, Any]]] = {"this": [], "baseline": []}
+    for _ in range(runs):
+        for label, src in (("this", ROOT), ("baseline", baseline_src)):
+            done = subprocess.run([sys.executable, "-c", code], cwd=src, env=env, capture_output=True, text=True,
+                                  timeout=1800, check=True)
+            rows[label].append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(f"whole plan {size} {label}: {rows[label][-1]}", flush=True)
+    med = {k: {m: statistics.median(r[m] for r in v) for m in ("wall_s", "cpu_s")} for k, v in rows.items()}
+    return {"size": list(size), "runs": rows, "median": med,
+            "wall_ratio": med["this"]["wall_s"] / med["baseline"]["wall_s"],
+            "cpu_ratio": med["this"]["cpu_s"] / med["baseline"]["cpu_s"],
+            "load_average_at_end": list(os.getloadavg())}
+
+
 def at_size(runs: int, quick: bool) -> dict[str, Any]:
     """Stage times of generated missions growing in vehicles, tasks and samples (medians over ``runs``)."""
-    big = (6, 20, 600)
     families = {
         "vehicles": [(v, 20, 600) for v in (2, 4, 6)],
         "tasks": [(6, t, 600) for t in (8, 14, 20)],
@@ -207,28 +350,12 @@ def at_size(runs: int, quick: bool) -> dict[str, Any]:
                 cache[size] = {"vehicles": size[0], "tasks": size[1], "samples_per_vehicle": size[2] + 1,
                                **measure(sc, runs)}
                 r = cache[size]
-                print(f"at_size {size}: wall {r['wall_s_median']:.2f} s exact {r['exact_median']:+.3f} "
-                      f"stages {r['stages_median_s']}", flush=True)
+                print(f"at_size {size}: wall {r['wall_s_median']:.2f} s cpu {r['cpu_s_median']:.2f} s "
+                      f"exact {r['exact_median']:+.3f} sources {r['sources']} stages {r['stages_median_s']}",
+                      flush=True)
             rows.append(cache[size])
         out["scaling"][name] = rows
-    if not quick:
-        sc = generate_mission("field_loose", *big[:2], 1, samples_per_vehicle=big[2]).scenario
-        seed = stretch_seed(sc, seed_plan(sc, planning.pipeline.assign_tasks(sc)))
-        new: list[dict[str, Any]] = []
-        old: list[dict[str, Any]] = []
-        for _ in range(runs):
-            for opts, acc in ((SolverOptions(), new), (SolverOptions(mu_oracle="quality-function"), old)):
-                t0 = time.perf_counter()
-                _p, rep, *_ = optimize_epigraph(sc, seed, options=opts)
-                acc.append({"s": time.perf_counter() - t0, "iterations": rep.iterations, "bound": rep.objective,
-                            "status": rep.status})
-        med_new = statistics.median(r["s"] for r in new)
-        med_old = statistics.median(r["s"] for r in old)
-        out["epigraph_6x20x600"] = {"probing": new, "quality_function_baseline": old,
-                                    "median_s": med_new, "baseline_median_s": med_old,
-                                    "ratio_to_baseline": med_new / med_old}
-        print(f"epigraph 6x20x600: {med_new:.2f} s vs baseline {med_old:.2f} s "
-              f"(ratio {med_new / med_old:.2f})", flush=True)
+    out["load_average_at_end"] = list(os.getloadavg())
     return out
 
 
@@ -239,7 +366,10 @@ def main() -> int:
     ap.add_argument("-o", "--output", default=str(ROOT / "benchmarks" / "results" / "planning.json"))
     ap.add_argument("--assignment", choices=("pipeline", "greedy"), default="pipeline",
                     help="assignment of the at-size missions (greedy: stand-in, see the module docstring)")
-    ap.add_argument("--only-at-size", action="store_true", help="only the at-size section")
+    ap.add_argument("--only-at-size", action="store_true", help="only the at-size sections")
+    ap.add_argument("--baseline-src", type=Path, default=None,
+                    help="a source tree of the old code (git archive main | tar -x -C DIR): whole plan at "
+                         "6 x 20 x 600 against it, interleaved")
     args = ap.parse_args()
     runs = 2 if args.quick else args.runs
     result: dict[str, Any] = {
@@ -274,8 +404,12 @@ def main() -> int:
         real = planning.pipeline.assign_tasks
         planning.pipeline.assign_tasks = greedy_assignment  # type: ignore[assignment]
     try:
-        result["at_size"] = at_size(max(1, runs // 2) if not args.quick else 1, args.quick)
+        result["at_size"] = at_size(runs if not args.quick else 1, args.quick)
         result["at_size"]["assignment"] = args.assignment
+        if not args.quick:
+            result["at_size"]["stage1_options_6x20x600"] = stage1_options(runs)
+        if args.baseline_src is not None:
+            result["at_size"]["whole_plan_vs_baseline"] = against_baseline(args.baseline_src, runs, (6, 20, 600))
     finally:
         if args.assignment == "greedy":
             planning.pipeline.assign_tasks = real

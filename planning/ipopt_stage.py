@@ -59,12 +59,17 @@ class SolverOptions:
             default "quality-function" on the 6 vehicle x 20 task x 600 sample
             benchmark (32 against 64, each iteration no dearer) and found a
             higher bound; see docs/optimizer.md.
+        mu_strategy: IPOPT's barrier update, "adaptive" or "monotone".
+        extra: further nlpsol options as ``(key, value)`` pairs (``"ipopt.nlp_scaling_method"``,
+            ``"expand"``, ...), for the option comparisons of benchmarks/bench_planning.py.
     """
 
     tol: float = 1e-4
     max_iter: int = 200
     limited_memory: bool = False
     mu_oracle: str = "probing"
+    mu_strategy: str = "adaptive"
+    extra: tuple[tuple[str, Any], ...] = ()
 
     def ipopt(self) -> dict[str, Any]:
         """The nlpsol option dict."""
@@ -74,7 +79,7 @@ class SolverOptions:
             "ipopt.sb": "yes",
             # Adaptive barrier updates take far fewer iterations on max-min
             # problems whose active set changes, than the monotone default.
-            "ipopt.mu_strategy": "adaptive",
+            "ipopt.mu_strategy": self.mu_strategy,
             "ipopt.mu_oracle": self.mu_oracle,
             "ipopt.tol": self.tol,
             "ipopt.acceptable_tol": 10 * self.tol,
@@ -83,6 +88,7 @@ class SolverOptions:
         if self.limited_memory:
             opts["ipopt.hessian_approximation"] = "limited-memory"
             opts["ipopt.limited_memory_max_history"] = 20
+        opts.update(dict(self.extra))
         return opts
 
 
