@@ -28,16 +28,8 @@ from collections.abc import Callable, Mapping
 import casadi as ca
 import numpy as np
 
+from planning import ipopt_stage as stage
 from planning.epigraph import windows_from_trajectories
-from planning.ipopt_stage import (
-    ACCEL_REGULARISATION,
-    ProgressFn,
-    SolverOptions,
-    StageBounds,
-    StageReport,
-    solve_stage,
-    vehicle_plans,
-)
 from planning.mission import evaluate, mission_casadi, mission_requirements
 from planning.plan import VehiclePlan
 from planning.scenario import Scenario
@@ -46,7 +38,7 @@ from planning.transcription import build_fleet
 #: Default settings of the smooth stage: L-BFGS, a looser tolerance (the
 #: acceptance test is on the exact robustness anyway) and an iteration limit
 #: (no time limit: the plan must not depend on the machine's load).
-SMOOTH_OPTIONS = SolverOptions(tol=1e-3, max_iter=300, limited_memory=True, mu_oracle="quality-function")
+SMOOTH_OPTIONS = stage.SolverOptions(tol=1e-3, max_iter=300, limited_memory=True, mu_oracle="quality-function")
 
 
 def smoothing_for(scenario: Scenario) -> float:
@@ -68,10 +60,10 @@ def smoothing_for(scenario: Scenario) -> float:
     return lam
 
 
-def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], *, weighted: bool = False, progress: ProgressFn | None = None,
-                    options: SolverOptions | None = None, smoothing: float | None = None,
+def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], *, weighted: bool = False, progress: stage.ProgressFn | None = None,
+                    options: stage.SolverOptions | None = None, smoothing: float | None = None,
                     timer: Callable[[], float] = time.perf_counter,
-                    ) -> tuple[dict[str, VehiclePlan], StageReport]:
+                    ) -> tuple[dict[str, VehiclePlan], stage.StageReport]:
     """Maximise the smooth (``weighted``: wSTL smooth) robustness, warm-started from stage 1.
 
     Bounded by ``options.max_iter`` IPOPT iterations (default :data:`SMOOTH_OPTIONS`);
@@ -88,23 +80,23 @@ def optimize_smooth(scenario: Scenario, plans: Mapping[str, VehiclePlan], *, wei
                            smoothing=lam)
     rho = exprs["mission"]
     energy = ca.sumsqr(ca.vertcat(*[ca.vec(vv.acc) for vv in fleet.vehicles])) * dt
-    nlp = {"x": fleet.x, "f": -rho + ACCEL_REGULARISATION * energy, "g": fleet.dynamics}
+    nlp = {"x": fleet.x, "f": -rho + stage.ACCEL_REGULARISATION * energy, "g": fleet.dynamics}
     ng = int(fleet.dynamics.numel())
     x0 = fleet.pack([], {k: v.trajectory for k, v in plans.items()})
     pre_build_s = timer() - t0
-    sol = solve_stage(name, nlp, StageBounds(x0, fleet.lbx, fleet.ubx, np.zeros(ng), np.zeros(ng)), opts,
+    sol = stage.solve_stage(name, nlp, stage.StageBounds(x0, fleet.lbx, fleet.ubx, np.zeros(ng), np.zeros(ng)), opts,
                       progress, lambda _x, f: -f, timer)
     x, status = sol.x, sol.status
     # The smooth stage may move or reassign visits: read the windows off the result.
     windows = windows_from_trajectories(scenario, {vv.name: fleet.unpack(x, vv.name)[0] for vv in fleet.vehicles})
-    new_plans = vehicle_plans(scenario, fleet, x, windows)
+    new_plans = stage.vehicle_plans(scenario, fleet, x, windows)
     after = evaluate(scenario, {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted)
     # Acceptance (IPOPT status, dynamics, limits, safety, exact robustness not lower) is the
     # optimizer's: see planning.optimizer.stage_verdict.
     # The objective at the stage's own lambda (the plan's ``smooth`` uses the scenario's).
     objective = evaluate(dataclasses.replace(scenario, smoothing=lam),
                          {k: v.trajectory for k, v in new_plans.items()}, weighted=weighted).smooth
-    report = StageReport(name, pre_build_s + sol.build_s, sol.solve_s, sol.iterations, status, float(objective), False)
+    report = stage.StageReport(name, pre_build_s + sol.build_s, sol.solve_s, sol.iterations, status, float(objective), False)
     if progress is not None:
         progress(f"optimize:{name}", {"done": True, "objective": objective, "exact": after.exact,
                                       "status": status, "smoothing": lam})
