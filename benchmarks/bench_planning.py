@@ -222,7 +222,7 @@ def _stage1_problem(sc: Scenario) -> tuple[Any, dict[str, Any]]:
     selection = _separation_selection(sc, {k: v.trajectory.position_enu_m for k, v in start.items()})
     problem = _build_epigraph(sc, start, selection, None, None)
     x = problem.nlp["x"]
-    jac = ca.Function("jac", [x], [ca.jacobian(problem.nlp["g"], x)])
+    jac = ca.Function("stage1_jacobian", [x], [ca.jacobian(problem.nlp["g"], x)])
     lag = problem.nlp["f"] + ca.dot(ca.MX.sym("lam", problem.nlp["g"].shape[0]), problem.nlp["g"])
     hess = ca.hessian(lag, x)[0]
     n_pairs = len(sc.vehicles) * (len(sc.vehicles) - 1) // 2
@@ -246,7 +246,7 @@ def _ipopt_timing(sc: Scenario, start: Any, options: SolverOptions) -> dict[str,
 
     selection = _separation_selection(sc, {k: v.trajectory.position_enu_m for k, v in start.items()})
     problem = _build_epigraph(sc, start, selection, None, None)
-    solver = ca.nlpsol("timing", "ipopt", problem.nlp, options.ipopt())
+    solver = ca.nlpsol("stage1_timing", "ipopt", problem.nlp, options.ipopt())
     b = problem.bounds
     w0, c0 = time.perf_counter(), time.process_time()
     solver(x0=b.x0, lbx=b.lbx, ubx=b.ubx, lbg=b.lbg, ubg=b.ubg)
@@ -270,9 +270,9 @@ OPTION_VARIANTS: dict[str, SolverOptions] = {
 }
 
 
-def stage1_options(runs: int) -> dict[str, Any]:
-    """Stage 1 at 6 x 20 x 600 under each option variant, interleaved run by run; ratios to the default."""
-    sc = generate_mission("field_loose", 6, 20, 1, samples_per_vehicle=600).scenario
+def stage1_options(runs: int, size: tuple[int, int, int] = (6, 20, 600)) -> dict[str, Any]:
+    """Stage 1 at ``size`` under each option variant, interleaved run by run; ratios to the default."""
+    sc = generate_mission("field_loose", size[0], size[1], 1, samples_per_vehicle=size[2]).scenario
     start, size = _stage1_problem(sc)
     rows: dict[str, list[dict[str, Any]]] = {k: [] for k in OPTION_VARIANTS}
     for _ in range(runs):
@@ -406,18 +406,24 @@ def main() -> int:
     try:
         result["at_size"] = at_size(runs if not args.quick else 1, args.quick)
         result["at_size"]["assignment"] = args.assignment
+        _write(Path(args.output), result)
         if not args.quick:
             result["at_size"]["stage1_options_6x20x600"] = stage1_options(runs)
+            _write(Path(args.output), result)
         if args.baseline_src is not None:
             result["at_size"]["whole_plan_vs_baseline"] = against_baseline(args.baseline_src, runs, (6, 20, 600))
     finally:
         if args.assignment == "greedy":
             planning.pipeline.assign_tasks = real
-    out = Path(args.output)
+    _write(Path(args.output), result)
+    return 0
+
+
+def _write(out: Path, result: dict[str, Any]) -> None:
+    """Write the results so far (a long run keeps its finished sections)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out}")
-    return 0
+    print(f"wrote {out}", flush=True)
 
 
 if __name__ == "__main__":
