@@ -362,3 +362,26 @@ def test_separation_rows_are_linearised_at_a_time_stretched_seed() -> None:
     (pair,) = rows.pairs
     true = np.linalg.norm(trajs["u1"].position_enu_m - trajs["u2"].position_enu_m, axis=1) - scn.safety.min_separation_m
     np.testing.assert_allclose(pair.values(x), true, atol=1e-9)
+
+
+def test_weighted_stage_starts_from_the_stage_1_plan_not_the_refined_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    # From the refined windows the weighted objective is nearly stationary (wind turbine: refused at
+    # -0.004 m); from stage 1 it frees the visits (+0.08 m). Plans are deterministic (iteration limits).
+    import planning.optimizer as optimizer
+
+    scn = small_scenario()
+    seed = seed_plan(scn, assign_tasks(scn))
+    refined = optimize(scn, seed)
+    assert refined.source == "refine"  # else this test would not tell the two starts apart
+    stage1 = optimize(scn, seed, refine_passes=0)
+    started: dict[str, np.ndarray] = {}
+
+    def spy(sc, plans, **kw):  # type: ignore[no-untyped-def]
+        started.update({k: v.trajectory.position_enu_m for k, v in plans.items()})
+        return dict(plans), optimizer.StageReport("weighted", 0.0, 0.0, 1, "Solve_Succeeded", 0.0, False)
+
+    monkeypatch.setattr(optimizer, "optimize_smooth", spy)
+    optimize(scn, seed, weighted=True)
+    for name, vp in stage1.vehicles.items():
+        np.testing.assert_allclose(started[name], vp.trajectory.position_enu_m, atol=1e-9)
+    assert any(not np.allclose(started[k], v.trajectory.position_enu_m) for k, v in refined.vehicles.items())
