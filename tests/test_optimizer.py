@@ -385,3 +385,28 @@ def test_weighted_stage_starts_from_the_stage_1_plan_not_the_refined_one(monkeyp
     for name, vp in stage1.vehicles.items():
         np.testing.assert_allclose(started[name], vp.trajectory.position_enu_m, atol=1e-9)
     assert any(not np.allclose(started[k], v.trajectory.position_enu_m) for k, v in refined.vehicles.items())
+
+
+def test_decision_layout_indices_are_the_transcription_symbols() -> None:
+    # The one home of every offset: its indices must name exactly the symbols build_fleet made,
+    # and pack/unpack must round-trip.
+    import casadi as ca
+
+    from planning.transcription import build_fleet
+
+    scn = small_scenario(horizon_s=1.0)
+    fleet = build_fleet(scn.vehicles, scn.timing.n_steps, scn.timing.dt_s, n_extra=1)
+    lay = fleet.layout
+    assert lay.size == int(fleet.x.numel())
+    x = np.random.default_rng(5).normal(size=lay.size)
+    for vv in fleet.vehicles:
+        for sym, index in ((vv.pos, lay.position_index(vv.name)), (vv.vel, lay.velocity_index(vv.name)),
+                           (vv.acc, lay.acceleration_index(vv.name))):
+            value = np.asarray(ca.Function("f", [fleet.x], [sym])(x))  # (3, samples)
+            np.testing.assert_array_equal(value.T, x[index])
+        pos, vel, acc = lay.unpack(x, vv.name)
+        assert pos.shape == (scn.timing.n_steps + 1, 3) and acc.shape == (scn.timing.n_steps, 3)
+    states = {v: lay.unpack(x, v) for v in lay.vehicles}
+    np.testing.assert_array_equal(lay.pack([x[lay.extra_index(0)]], states), x)
+    with pytest.raises(IndexError):
+        lay.extra_index(1)
