@@ -14,7 +14,9 @@ when the longest route changes):
   with randomised greedy insertion, and keeps the result if it does more
   nodes or has a lower objective, or with a small simulated-annealing
   probability; the best solution is kept. Stops at the time limit, or when
-  the objective meets the lower bound (proven optimal).
+  the objective meets the lower bound (proven optimal). The last share of the
+  limit re-splits the longest route with one or two others exactly
+  (:mod:`planning.routing_exact`), the move that lowers a tied makespan.
 
 Deterministic for a given ``seed`` and iteration count (the time limit only
 decides how many iterations run). Objective values [s].
@@ -22,6 +24,7 @@ decides how many iterations run). Objective values [s].
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -33,7 +36,7 @@ from planning.routing import Objective, RouteResult, RoutingProblem, RoutingProg
 from planning.routing_exact import solve_exact
 
 _EPS = 1e-9
-#: Share of the time limit for ruin and recreate; the rest goes to the exact pairwise polish.
+#: Share of the time limit for ruin and recreate; the rest goes to the exact re-split of route groups.
 SEARCH_SHARE = 0.85
 
 
@@ -47,13 +50,22 @@ class _State:
 
 
 class _Model:
-    """The problem in the arrays the search needs."""
+    """The problem in the arrays the search needs.
+
+    Attributes:
+        names: vehicle names; vehicle d below is ``names[d]``.
+        edge_s: per vehicle its (1+V, 1+V) edge costs [s] (see :mod:`planning.routing`).
+        limit_s: per vehicle its route bound [s].
+        nodes: the nodes to route; ``variants[g]`` their visits, ``node_of[v]`` the node of a visit.
+        able: per node the (vehicle, visit) pairs allowed at all (home -> visit -> home finite).
+        w: the total time's weight; ``balanced``: the objective is makespan + w * total (else total).
+    """
 
     def __init__(self, problem: RoutingProblem, nodes: Sequence[int]) -> None:
         self.problem = problem
         self.names = problem.vehicles
-        self.c = [np.array(problem.costs[d], dtype=float) for d in self.names]
-        self.limit = [float(problem.limits_s[d]) for d in self.names]
+        self.edge_s = [np.array(problem.costs[d], dtype=float) for d in self.names]
+        self.limit_s = [float(problem.limits_s[d]) for d in self.names]
         node_arr = np.asarray(problem.visit_node, dtype=int)
         self.nodes = list(nodes)
         self.variants = {g: [int(v) for v in np.nonzero(node_arr == g)[0]] for g in self.nodes}
@@ -63,7 +75,7 @@ class _Model:
         # Who may do which variant at all.
         self.able = {
             g: [(d, v) for d in range(len(self.names)) for v in vs
-                if math.isfinite(self.c[d][0, v + 1]) and math.isfinite(self.c[d][v + 1, 0])]
+                if math.isfinite(self.edge_s[d][0, v + 1]) and math.isfinite(self.edge_s[d][v + 1, 0])]
             for g, vs in self.variants.items()
         }
 
@@ -74,7 +86,7 @@ class _Model:
     def route_cost(self, d: int, route: Sequence[int]) -> float:
         if not route:
             return 0.0
-        c = self.c[d]
+        c = self.edge_s[d]
         seq = [0, *(v + 1 for v in route), 0]
         return float(c[seq[:-1], seq[1:]].sum())
 
@@ -87,7 +99,7 @@ class _Model:
         for d in range(len(self.names)):
             best: tuple[float, int, int, int, float] | None = None
             seq = np.asarray([0, *(v + 1 for v in state.routes[d]), 0])
-            c = self.c[d]
+            c = self.edge_s[d]
             base = c[seq[:-1], seq[1:]] if len(seq) > 2 else np.zeros(1)
             other_max = next((costs[k] for k in order if k != d), 0.0)
             for dd, v in self.able[g]:
@@ -99,7 +111,7 @@ class _Model:
                     delta = c[seq[:-1], v + 1] + c[v + 1, seq[1:]] - base
                 k = int(np.argmin(delta))
                 new = costs[d] + float(delta[k])
-                if not math.isfinite(new) or new > self.limit[d] + _EPS:
+                if not math.isfinite(new) or new > self.limit_s[d] + _EPS:
                     continue
                 obj = (max(other_max, new) + self.w * (total + float(delta[k]))) if self.balanced \
                     else total + float(delta[k])
@@ -231,6 +243,62 @@ def _result(m: _Model, state: _State, bound: float, optimal: bool, solver: str, 
     )
 
 
+def _start_state(m: _Model, start: Mapping[str, Sequence[int]] | None) -> _State:
+    """The empty routes, or ``start`` (visit indices per vehicle) with its nodes marked done."""
+    state = _State([[] for _ in m.names], [0.0] * len(m.names), set(m.nodes))
+    for d, name in enumerate(m.names):
+        state.routes[d] = [int(v) for v in (start or {}).get(name, ())]
+        state.costs[d] = m.route_cost(d, state.routes[d])
+        for v in state.routes[d]:
+            state.undone.discard(m.node_of[v])
+    return state
+
+
+def _construct_within(m: _Model, state: _State, time_left: Callable[[], float]) -> str:
+    """Complete ``state`` by regret-2 (greedy once out of time) and 2-opt; says how far it got."""
+    n_undone = len(state.undone)
+    by_regret = m.recreate(state, sorted(state.undone), None, regret=True, time_left=time_left)
+    polished = m.two_opt(state, time_left=time_left)
+    construction = ("regret-2" if by_regret >= n_undone else
+                    f"regret-2 for {by_regret} of {n_undone} nodes, then greedy (time limit)")
+    return construction if polished else construction + "; 2-opt cut short (time limit)"
+
+
+#: The search's order of solutions: (nodes left undone, objective [s], route costs longest first [s]).
+_Key = tuple[int, float, tuple[float, ...]]
+
+
+def _key(m: _Model, s: _State) -> _Key:
+    """Most nodes, then the objective, then (ties, e.g. two routes at the makespan) the routes longest
+    first: moving work off one of two longest routes is progress, not a plateau."""
+    return (len(s.undone), round(m.value(s.costs), 9), tuple(sorted((round(c, 9) for c in s.costs), reverse=True)))
+
+
+def _ruin(m: _Model, state: _State, rng: np.random.Generator) -> None:
+    """Remove a few visits from ``state``: at random, from the longest route, a string of one route,
+    or (rarely) all of them; mostly small ruins, now and then a large one to leave a deep local optimum."""
+    n = len(m.nodes)
+    done = [v for r in state.routes for v in r]
+    k_max = max(2, min(6, n // 3 + 1)) if rng.uniform() < 0.8 else min(n, max(3, min(10, n // 2)))
+    k = int(rng.integers(1, k_max + 1))
+    mode = rng.uniform()
+    if not done:
+        return
+    if mode < 0.05:
+        removed = list(done)  # a restart: everything is reinserted in a random order
+    elif mode < 0.4:
+        removed = list(rng.choice(done, size=min(k, len(done)), replace=False))
+    elif mode < 0.7:
+        r = state.routes[int(np.argmax(state.costs))]
+        removed = list(rng.choice(r, size=min(k, len(r)), replace=False)) if r else []
+    else:
+        r = state.routes[int(rng.choice([i for i, r in enumerate(state.routes) if r]))]
+        s = int(rng.integers(len(r)))
+        removed = r[s:s + k]
+    for v in list(removed):
+        m.remove(state, int(v))
+
+
 def search(
     problem: RoutingProblem,
     nodes: Sequence[int],
@@ -245,6 +313,9 @@ def search(
 ) -> RouteResult:
     """Ruin and recreate from the regret-2 construction (or ``start``) until the time limit or the bound.
 
+    The construction and the ruin-and-recreate steps share :data:`SEARCH_SHARE` of
+    the limit; the exact re-split of route groups (:func:`_polish_groups`) has the rest.
+
     Args:
         bound_s: a valid lower bound on the objective of doing every node (stops the search when met).
         start: initial routes (visit indices) to improve instead of the construction.
@@ -252,133 +323,120 @@ def search(
     """
     t0 = clock()
     m = _Model(problem, nodes)
-    state = _State([[] for _ in m.names], [0.0] * len(m.names), set(m.nodes))
-    if start is not None:
-        for d, name in enumerate(m.names):
-            state.routes[d] = [int(v) for v in start.get(name, ())]
-            state.costs[d] = m.route_cost(d, state.routes[d])
-            for v in state.routes[d]:
-                state.undone.discard(m.node_of[v])
-    # The construction shares the time limit (regret-2, then greedy when out of time).
-    def construction_left() -> float:
+
+    def search_left() -> float:
         return SEARCH_SHARE * time_limit_s - (clock() - t0)
 
-    n_undone = len(state.undone)
-    by_regret = m.recreate(state, sorted(state.undone), None, regret=True, time_left=construction_left)
-    polished = m.two_opt(state, time_left=construction_left)
-    construction = ("regret-2" if by_regret >= n_undone else
-                    f"regret-2 for {by_regret} of {n_undone} nodes, then greedy (time limit)")
-    if not polished:
-        construction += "; 2-opt cut short (time limit)"
-    rng = np.random.default_rng(seed)
+    state = _start_state(m, start)
+    construction = _construct_within(m, state, search_left)
 
-    def key(s: _State) -> tuple[int, float, tuple[float, ...]]:
-        # Most nodes, then the objective, then (ties, e.g. two routes at the makespan) the routes
-        # longest first: moving work off one of two longest routes is progress, not a plateau.
-        return (len(s.undone), round(m.value(s.costs), 9), tuple(sorted((round(c, 9) for c in s.costs), reverse=True)))
-
-    best = _copy(state)
-    best_key = key(best)
-    cur, cur_key = _copy(state), best_key
-
-    def report() -> None:
+    def report(best_key: _Key, iterations: int) -> None:
         if progress is not None:
-            progress({"solver": "search", "construction": construction, "iterations": it,
+            progress({"solver": "search", "construction": construction, "iterations": iterations,
                       "incumbent_s": round(best_key[1], 3), "bound_s": round(bound_s, 3),
                       "nodes_routed": len(m.nodes) - best_key[0],
                       "gap": round(max(0.0, 1 - bound_s / best_key[1]), 4) if best_key[1] > 0 else 0.0})
 
+    best = _ruin_and_recreate(m, state, bound_s, search_left, SEARCH_SHARE * time_limit_s,
+                              np.random.default_rng(seed), report, max_iterations)
+    proven = _meets(m, best, bound_s)
+    if not proven:
+        _polish_groups(m, best, lambda: time_limit_s - (clock() - t0))
+        proven = _meets(m, best, bound_s)
+    return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
+                   status="optimal" if proven else "time_limit")
+
+
+def _meets(m: _Model, state: _State, bound_s: float) -> bool:
+    """Whether ``state`` does every node and its objective meets the lower bound (proven optimal)."""
+    return not state.undone and m.value(state.costs) <= bound_s + 1e-6 * max(1.0, bound_s)
+
+
+def _ruin_and_recreate(m: _Model, state: _State, bound_s: float, time_left: Callable[[], float],
+                       duration_s: float, rng: np.random.Generator, report: Callable[[_Key, int], None],
+                       max_iterations: int | None) -> _State:
+    """The best state found by ruin and recreate from ``state`` until ``time_left()`` or the bound.
+
+    Acceptance is simulated annealing on :func:`_key` (a worse objective with
+    probability ``exp(-increase / temperature)``, never fewer nodes), the
+    temperature falling linearly from 1 % of the start's objective to 0 over
+    ``duration_s``. ``report(key, iterations)`` at the start and at each new best.
+    """
+    best, best_key = _copy(state), _key(m, state)
+    cur, cur_key = _copy(state), best_key
     it = 0
-    report()
-    proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
+    report(best_key, it)
     temp0 = 0.01 * max(best_key[1], 1e-3)
-    n = len(m.nodes)
-    while not proven and n > 0:
+    while not _meets(m, best, bound_s) and m.nodes and time_left() > 0:
         if max_iterations is not None and it >= max_iterations:
             break
-        elapsed = clock() - t0
-        if elapsed >= SEARCH_SHARE * time_limit_s:
-            break
         it += 1
+        temp = temp0 * max(0.0, time_left() / duration_s)
         cand = _copy(cur)
-        done = [v for r in cand.routes for v in r]
-        # Mostly small ruins; now and then a large one to leave a deep local optimum.
-        k_max = max(2, min(6, n // 3 + 1)) if rng.uniform() < 0.8 else min(n, max(3, min(10, n // 2)))
-        k = int(rng.integers(1, k_max + 1))
-        mode = rng.uniform()
-        if done:
-            if mode < 0.05:
-                removed = list(done)  # a restart: everything is reinserted in a random order
-            elif mode < 0.4:
-                removed = list(rng.choice(done, size=min(k, len(done)), replace=False))
-            elif mode < 0.7:
-                d = int(np.argmax(cand.costs))
-                r = cand.routes[d]
-                removed = list(rng.choice(r, size=min(k, len(r)), replace=False)) if r else []
-            else:
-                d = int(rng.choice([i for i, r in enumerate(cand.routes) if r]))
-                r = cand.routes[d]
-                s = int(rng.integers(len(r)))
-                removed = r[s:s + k]
-            for v in list(removed):
-                m.remove(cand, int(v))
+        _ruin(m, cand, rng)
         order = sorted(cand.undone)
         rng.shuffle(order)
         m.recreate(cand, order, rng, regret=rng.uniform() < 0.3)
         m.two_opt(cand)
-        ck = key(cand)
-        temp = temp0 * max(0.0, 1 - elapsed / (SEARCH_SHARE * time_limit_s))
+        ck = _key(m, cand)
         if ck < cur_key or (ck[0] == cur_key[0] and temp > 0
                             and rng.uniform() < math.exp(-(ck[1] - cur_key[1]) / temp)):
             cur, cur_key = cand, ck
         if ck < best_key:
             best, best_key = _copy(cand), ck
-            report()
-            proven = not best.undone and best_key[1] <= bound_s + 1e-6 * max(1.0, bound_s)
-    if not proven:
-        _polish_pairs(m, best, lambda: time_limit_s - (clock() - t0))
-        proven = not best.undone and m.value(best.costs) <= bound_s + 1e-6 * max(1.0, bound_s)
-    status = "optimal" if proven else "time_limit"
-    return _result(m, best, bound=bound_s if not best.undone else 0.0, optimal=proven, solver="search",
-                   status=status)
+            report(best_key, it)
+    return best
 
 
-#: Pairs of routes with at most this many nodes together are re-split exactly in the polish.
-PAIR_MAX_NODES = 8
+#: Groups of routes (the longest with one or two others) with at most this many nodes together are
+#: re-split exactly in the polish.
+GROUP_MAX_NODES = 12
 
 
-def _polish_pairs(m: _Model, state: _State, time_left: Callable[[], float]) -> None:
-    """Re-split the longest route with each other route exactly (:mod:`planning.routing_exact`), while it helps.
+def _polish_groups(m: _Model, state: _State, time_left: Callable[[], float]) -> None:
+    """Re-split the longest route with each other route, then with each two others, exactly
+    (:mod:`planning.routing_exact`), while it helps.
 
-    A large-neighbourhood move aimed at the makespan: the nodes of two routes are
-    redistributed between the two vehicles and both routes re-ordered optimally
-    (for the pair's own balanced objective); the change is kept when the whole
-    fleet's objective drops. Runs until no pair improves or the time is up.
+    A large-neighbourhood move aimed at the makespan: the nodes of two or three
+    routes are redistributed among their vehicles and the routes re-ordered
+    optimally (for the group's own balanced objective); the change is kept when
+    the whole fleet's objective drops. Runs until no group improves or the time left
+    is less than 1.5 times the longest re-split so far (so the polish ends within the limit).
     """
+    longest_step = 0.0  # [s]: a re-split is started only while 1.5 times this is left
+
+    def resplit(group: Sequence[int]) -> bool:
+        nonlocal longest_step
+        before = time_left()
+        better = _resplit(m, state, group, time_left)
+        longest_step = max(longest_step, before - time_left())
+        return better
+
     improved = True
-    while improved and time_left() > 0:
-        improved = False
+    while improved and time_left() > 1.5 * longest_step:
         top = int(np.argmax(state.costs))
-        for e in sorted(range(len(m.names)), key=lambda k: -state.costs[k]):
-            if e == top or time_left() <= 0:
-                continue
-            pair = (top, e)
-            nodes = sorted({m.node_of[v] for d in pair for v in state.routes[d]})
-            if not nodes or len(nodes) > PAIR_MAX_NODES:
-                continue
-            names = [m.names[d] for d in pair]
-            sub = RoutingProblem({n: m.problem.costs[n] for n in names}, m.problem.visit_node,
-                                 m.problem.node_names, {n: m.problem.limits_s[n] for n in names},
-                                 m.problem.objective, m.w)
-            ex = solve_exact(sub, nodes)
-            if ex.dropped_nodes:
-                continue
-            costs = list(state.costs)
-            for d, n in zip(pair, names, strict=True):
-                costs[d] = m.route_cost(d, ex.routes[n])
-            if m.value(costs) < m.value(state.costs) - 1e-9:
-                for d, n in zip(pair, names, strict=True):
-                    state.routes[d] = list(ex.routes[n])
-                state.costs = costs
-                improved = True
-                break
+        others = sorted((k for k in range(len(m.names)) if k != top), key=lambda k: -state.costs[k])
+        groups = [(top, e) for e in others] + [(top, *two) for two in itertools.combinations(others, 2)]
+        improved = any(time_left() > 1.5 * longest_step and resplit(group) for group in groups)
+
+
+def _resplit(m: _Model, state: _State, group: Sequence[int], time_left: Callable[[], float]) -> bool:
+    """Re-split the nodes of the ``group``'s routes among its vehicles exactly; whether the fleet improved."""
+    nodes = sorted({m.node_of[v] for d in group for v in state.routes[d]})
+    if not nodes or len(nodes) > GROUP_MAX_NODES:
+        return False
+    names = [m.names[d] for d in group]
+    sub = RoutingProblem({n: m.problem.costs[n] for n in names}, m.problem.visit_node, m.problem.node_names,
+                         {n: m.problem.limits_s[n] for n in names}, m.problem.objective, m.w)
+    ex = solve_exact(sub, nodes, time_left=time_left)
+    if ex.dropped_nodes:
+        return False
+    costs = list(state.costs)
+    for d, n in zip(group, names, strict=True):
+        costs[d] = m.route_cost(d, ex.routes[n])
+    if m.value(costs) >= m.value(state.costs) - 1e-9:
+        return False
+    for d, n in zip(group, names, strict=True):
+        state.routes[d] = list(ex.routes[n])
+    state.costs = costs
+    return True

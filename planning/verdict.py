@@ -15,7 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from planning.geometry import segment_distance, wrap_angle
 from planning.mission import mission_requirements, mission_signals, requirement_robustness
+from planning.requirements import RequirementId, RequirementKind, is_task_requirement
 from planning.scenario import Scenario
 from planning.stl.exact import robustness_signal
 from planning.stl.formula import Always, Eventually
@@ -170,7 +172,7 @@ def resample_track(track: FlownTrack, dt_s: float, horizon_s: float) -> Trajecto
     vel = np.column_stack([np.interp(t, track.t_s, track.velocity_enu_mps[:, i]) for i in range(3)])
     # Unwrap before interpolating so that a heading crossing +-pi does not spin.
     yaw = np.interp(t, track.t_s, np.unwrap(np.asarray(track.yaw_enu_rad, dtype=float)))
-    yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
+    yaw = wrap_angle(yaw)
     acc = np.zeros_like(vel)
     acc[:-1] = np.diff(vel, axis=0) / dt_s
     return Trajectory(t, pos, vel, acc, yaw)
@@ -183,16 +185,9 @@ def _in_task(task: Task, scenario: Scenario, pos: np.ndarray) -> np.ndarray:
     inside = np.all((pos >= lo) & (pos <= hi), axis=1)
     if task.kind is TaskKind.BLADE_SIDE and task.blade is not None:
         blade = next(b for b in scenario.blades if b.name == task.blade)
-        d = segment_distance(pos, np.asarray(blade.rotor_shaft), np.asarray(blade.leading_edge))
+        d = segment_distance(pos, blade.rotor_shaft, blade.leading_edge)
         inside &= np.abs(d - blade.distance_m) <= blade.margin_m
     return inside
-
-
-def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance [m] from each row of ``p`` (n, 3) to the segment a-b."""
-    ab = b - a
-    s = np.clip(((p - a) @ ab) / float(ab @ ab), 0.0, 1.0)
-    return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
 
 
 def task_completions(scenario: Scenario, trajectories: Mapping[str, Trajectory]) -> tuple[TaskCompletion, ...]:
@@ -255,43 +250,16 @@ def flight_verdict(
     if missing:
         # A vehicle with no telemetry at all cannot have satisfied anything: it is
         # reported as a violated requirement rather than silently skipped.
-        reqs = {f"telemetry:{v}": -math.inf for v in missing}
+        reqs = {str(RequirementId(RequirementKind.TELEMETRY, v)): -math.inf for v in missing}
         return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end, acc,
                        landing_unconfirmed=unconfirmed, untrusted_samples=untrusted_doc)
     gaps = {n: telemetry_gaps(tr, horizon) for n, tr in tracks.items()}
-    reqs = dict(requirement_robustness(scenario, flown))
-    if any(gaps.values()):
-        # Task requirements again with each vehicle "nowhere" inside its gaps: only
-        # what telemetry showed can do a task.
-        absent = {}
-        for n, traj in flown.items():
-            mask = _gap_mask(traj.t_s, gaps[n])
-            pos = traj.position_enu_m.copy()
-            pos[mask] = np.asarray(scenario.workspace.hi, dtype=float) + 1e3
-            absent[n] = Trajectory(traj.t_s, pos, traj.velocity_enu_mps, traj.acceleration_enu_mps2, traj.yaw_enu_rad)
-        gapped = requirement_robustness(scenario, absent)
-        for req, rho in gapped.items():
-            if req.startswith(("target:", "blade:")):
-                reqs[req] = min(reqs[req], rho)
-        task_tracks = absent
-    else:
-        task_tracks = flown
+    reqs, task_tracks = _requirements_over_gaps(scenario, flown, gaps)
     exact = min(reqs.values()) if reqs else math.nan
     resolution = max(acc.values(), default=0.0)
     not_verified = {k: v for k, v in reqs.items() if 0 < v < resolution}
-    best_d, pair, t_min = math.inf, None, None
-    for a, b in itertools.combinations(sorted(flown), 2):
-        d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
-        k = int(np.argmin(d))
-        if d[k] < best_d:
-            best_d, pair, t_min = float(d[k]), (a, b), float(flown[a].t_s[k])
-    errors: dict[str, float] = {}
-    for name, traj in flown.items():
-        ref = reference.get(name)
-        if ref is None:
-            continue
-        ref_pos = np.array([ref.sample(float(t)).position_enu_m for t in traj.t_s])
-        errors[name] = float(np.max(np.linalg.norm(traj.position_enu_m - ref_pos, axis=1)))
+    best_d, pair, t_min = _closest_pair(flown)
+    errors = {name: _max_tracking_error(traj, reference[name]) for name, traj in flown.items() if name in reference}
     return Verdict(
         satisfied=bool(exact > 0) and not not_verified and not unconfirmed,
         exact=float(exact),
@@ -309,6 +277,44 @@ def flight_verdict(
         untrusted_samples=untrusted_doc,
         telemetry_gaps={k: v for k, v in gaps.items() if v},
     )
+
+
+def _requirements_over_gaps(scenario: Scenario, flown: Mapping[str, Trajectory],
+                            gaps: Mapping[str, Sequence[tuple[float, float]]]
+                            ) -> tuple[dict[str, float], Mapping[str, Trajectory]]:
+    """Every requirement's exact robustness [m] on the flown tracks, tasks judged with each vehicle
+    "nowhere" inside its telemetry gaps (only what telemetry showed can do a task); and the tracks
+    the tasks were judged on."""
+    reqs = dict(requirement_robustness(scenario, flown))
+    if not any(gaps.values()):
+        return reqs, flown
+    absent = {}
+    for n, traj in flown.items():
+        mask = _gap_mask(traj.t_s, gaps[n])
+        pos = traj.position_enu_m.copy()
+        pos[mask] = np.asarray(scenario.workspace.hi, dtype=float) + 1e3
+        absent[n] = Trajectory(traj.t_s, pos, traj.velocity_enu_mps, traj.acceleration_enu_mps2, traj.yaw_enu_rad)
+    for req, rho in requirement_robustness(scenario, absent).items():
+        if is_task_requirement(req):
+            reqs[req] = min(reqs[req], rho)
+    return reqs, absent
+
+
+def _closest_pair(flown: Mapping[str, Trajectory]) -> tuple[float, tuple[str, str] | None, float | None]:
+    """The smallest distance [m] between two vehicles over the flight, which pair, and when [s]."""
+    best_d, pair, t_min = math.inf, None, None
+    for a, b in itertools.combinations(sorted(flown), 2):
+        d = np.linalg.norm(flown[a].position_enu_m - flown[b].position_enu_m, axis=1)
+        k = int(np.argmin(d))
+        if d[k] < best_d:
+            best_d, pair, t_min = float(d[k]), (a, b), float(flown[a].t_s[k])
+    return best_d, pair, t_min
+
+
+def _max_tracking_error(flown: Trajectory, reference: Trajectory) -> float:
+    """Largest distance [m] between the flown samples and the reference at the same mission times."""
+    ref_pos = np.array([reference.sample(float(t)).position_enu_m for t in flown.t_s])
+    return float(np.max(np.linalg.norm(flown.position_enu_m - ref_pos, axis=1)))
 
 
 def requirement_signals(
