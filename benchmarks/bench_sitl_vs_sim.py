@@ -5,8 +5,8 @@ on real SITL (ArduCopter and/or PX4 SIH, started by the project's launch
 scripts exactly as ``make sitl`` does) and the same number of times on the
 in-process simulator in the same autopilot personality, all through the real
 ``gcs fly`` command in real time, with the same low replan threshold
-(``--threshold-sigmas 0``; 0.7 m for PX4, 0.1 m for ArduCopter, as in
-tests/sitl_support.py). Per flight it keeps, from the verdict: the status, the
+(``--threshold-sigmas 0``; PX4 0.6 m for 1 vehicle, 0.7 m for 2, ArduCopter 0.1 m,
+as in tests/sitl_support.py). Per flight it keeps, from the verdict: the status, the
 median and max tracking error against the flown reference over both
 vehicles, the number of accepted replans, each replan's compute and
 latency, and on PX4 SITL the tracking error by SIH's ground truth. The
@@ -142,7 +142,7 @@ def main() -> int:
         sim_flights = []
         for k in range(args.runs):
             res = run_gcs(["fly", str(s_path), str(plan), "--sim", "--no-record", "--record",
-                           str(tmp / f"sim{k}.flight.rrd"), *forced_replans(kind)], tmp / f"sim{k}.out", 300)
+                           str(tmp / f"sim{k}.flight.rrd"), *forced_replans(kind, n)], tmp / f"sim{k}.out", 300)
             verdict = json.loads((tmp / f"sim{k}.flight.verdict.json").read_text())
             sim_flights.append(_flight(verdict, tmp / f"sim{k}.flight.jsonl", plan))
             print(f"{kind} sim flight {k}: exit {res.returncode}, {sim_flights[-1]['status']}", flush=True)
@@ -151,7 +151,7 @@ def main() -> int:
             (tmp / "sitl").mkdir(exist_ok=True)
             with sitl_rig(kind, n, tmp / "sitl") as rig:
                 for k in range(args.runs):
-                    code, verdict, log, _out = fly_rig(rig, f"sitl{k}", *forced_replans(kind))
+                    code, verdict, log, _out = fly_rig(rig, f"sitl{k}", *forced_replans(kind, n))
                     sitl_flights.append(_flight(verdict, log, rig.plan_path, rig))
                     print(f"{kind} SITL flight {k}: exit {code}, {sitl_flights[-1]['status']}", flush=True)
         except pytest.skip.Exception as exc:

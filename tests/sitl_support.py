@@ -320,19 +320,20 @@ def sitl_rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
                 t.stop(keep=tmp / f"truth_{name}.csv")
 
 
-#: A replan threshold (with --threshold-sigmas 0) that real tracking errors cross a few times a
-#: flight, not all the time. Without replanning, PX4 SIH's estimated error was a median 0.55 m,
-#: above 0.65 m in 27-33 % of the samples, max 0.8-1.1 m. Two vehicles replanned 22 times in 24 s
-#: at 0.45 m and 8-11 times at 0.6 m, and under load one solve in such a burst (a rejoin inside a
-#: task window, 30 IPOPT iterations) hit the replanner's wall-time limit: the vehicle held and a
-#: task ended below the estimate's accuracy (NOT VERIFIED). ArduCopter SITL (noise-free GPS)
-#: tracks within a median 0.05 m, max 0.12 m.
-FORCING_THRESHOLD_M = {"px4": 0.7, "ardupilot": 0.1}
+#: A replan threshold [m] (with --threshold-sigmas 0) per firmware and fleet size that real
+#: tracking errors cross a few times a flight, not all the time. Without replanning, PX4 SIH's
+#: estimated error was a median 0.55 m, above 0.65 m in 27-33 % of the samples, max 0.8-1.1 m: one
+#: vehicle replanned 11-13 times at 0.45 m, 3 at 0.6 m, once at 0.7 m. Two vehicles replanned 22
+#: times in 24 s at 0.45 m and 8-11 times at 0.6 m, and one solve in such a burst (a rejoin inside
+#: a task window, 30 IPOPT iterations, two solves at once on the loaded 2 cores) hit the
+#: replanner's wall-time limit: the vehicle held and a task ended below the estimate's accuracy.
+#: ArduCopter SITL (noise-free GPS) tracks within a median 0.05 m, max 0.12 m.
+FORCING_THRESHOLD_M = {("px4", 1): 0.6, ("px4", 2): 0.7, ("ardupilot", 1): 0.1, ("ardupilot", 2): 0.1}
 
 
-def forced_replans(kind: str) -> list[str]:
-    """``gcs fly`` options that force replans on a real vehicle of ``kind``."""
-    return ["--replan-threshold", str(FORCING_THRESHOLD_M[kind]), "--threshold-sigmas", "0"]
+def forced_replans(kind: str, vehicles: int) -> list[str]:
+    """``gcs fly`` options that force replans on ``vehicles`` real vehicles of ``kind``."""
+    return ["--replan-threshold", str(FORCING_THRESHOLD_M[kind, vehicles]), "--threshold-sigmas", "0"]
 
 
 def fly_rig(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple[int, dict[str, Any], Path, str]:

@@ -153,7 +153,7 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
 
 def _estimate_bound_m(kind: str) -> float:
     """Largest tracking error [m] by the estimate in a flight with forced replans. ArduCopter SITL
-    tracks within 0.15 m. PX4 SIH: replans hold the estimate near the 0.7 m threshold, but a replan
+    tracks within 0.15 m. PX4 SIH: replans hold the estimate near the 0.6-0.7 m threshold, but a replan
     swapped in late (the machine loaded) is retried up to 3 times and then the vehicle holds about
     a second before replanning again, at up to 1.5 m/s along the plan: 1.27 m was seen."""
     return 1.0 if kind == "ardupilot" else 1.6
@@ -314,13 +314,13 @@ class _OneVehicle:
             link.close()
 
     def test_fly_replans_and_is_satisfied(self, rig: Rig) -> None:
-        code, verdict, log, out = fly_rig(rig, "fly1", *forced_replans(rig.kind))
+        code, verdict, log, out = fly_rig(rig, "fly1", *forced_replans(rig.kind, len(rig.instances)))
         assert code == 0, out[-3000:]
         assert verdict["status"] == "SATISFIED", out[-3000:]
         assert "every vehicle reached its take-off height" in out
         assert max(verdict["max_tracking_error_m"].values()) < _estimate_bound_m(rig.kind)
         ok = [r for r in verdict["replans"] if r["status"] == "ok"]
-        assert ok, f"a {FORCING_THRESHOLD_M[rig.kind]} m threshold must replan on a real vehicle"
+        assert ok, f"a {FORCING_THRESHOLD_M[rig.kind, len(rig.instances)]} m threshold must replan on a real vehicle"
         # Sample -> first new setpoint includes the deliberate lead (at most replan_max_lead_s 0.6 s).
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         if rig.kind == "px4":
@@ -374,12 +374,12 @@ class _TwoVehicles:
 
     def test_fly_two_replans_and_is_satisfied(self, rig: Rig) -> None:
         """Two vehicles streamed on one clock, replans forced by the low threshold, separation kept."""
-        code, verdict, log, out = fly_rig(rig, "fly2", *forced_replans(rig.kind))
+        code, verdict, log, out = fly_rig(rig, "fly2", *forced_replans(rig.kind, len(rig.instances)))
         assert code == 0, out[-3000:]
         assert verdict["status"] == "SATISFIED", out[-3000:]
         assert max(verdict["max_tracking_error_m"].values()) < _estimate_bound_m(rig.kind)
         ok = [r for r in verdict["replans"] if r["status"] == "ok"]
-        assert ok, f"a {FORCING_THRESHOLD_M[rig.kind]} m threshold must replan on a real vehicle"
+        assert ok, f"a {FORCING_THRESHOLD_M[rig.kind, len(rig.instances)]} m threshold must replan on a real vehicle"
         assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
         assert verdict["min_separation"]["distance_m"] > rig.scenario.safety.min_separation_m
         if rig.kind == "px4":
