@@ -866,9 +866,10 @@ class MissionExecutor:
         """(position [m], speed [m/s]) within which ``r`` counts as settled at its start."""
         opts = self.options
         acc = r.accuracy
-        # The mean velocity over the settle window averages the noise away; half
-        # the reported speed accuracy still allows for its correlated part.
-        speed = max(opts.start_speed_tolerance_mps, 0.5 * (acc.speed_mps or 0.0))
+        # The reported speed accuracy (1 sigma), not less: the velocity error is correlated
+        # over longer than the settle window (PX4 SIH reports 0.4 m/s; a hovering vehicle's
+        # mean estimated speed over 1 s was 0.14-0.28 m/s, above half of it).
+        speed = max(opts.start_speed_tolerance_mps, acc.speed_mps or 0.0)
         return max(opts.start_tolerance_m, acc.position_m), speed
 
     def _wait_settled(self) -> bool:
