@@ -193,7 +193,11 @@ def _check_truth(rig: Rig, log: Path, verdict: dict[str, Any], bound_m: float) -
         e_in = (est.t_s >= 0) & (est.t_s <= horizon)
         truth_at_est = np.column_stack([np.interp(est.t_s[e_in], t, p[:, i]) for i in range(3)])
         est_vs_truth = float(np.median(np.linalg.norm(est.position_enu_m[e_in] - truth_at_est, axis=1)))
-        assert est_vs_truth < 1.0, f"{name}: estimate a median {est_vs_truth:.2f} m from the truth (clock line wrong?)"
+        # With the right mission time 0 the median sits near the reported 3-D accuracy (0.18-0.44 m
+        # against 0.42-0.43 m reported); a clock 1 s off puts it at 0.76-0.96 m.
+        sigma_3d = data.accuracy_m[name]
+        assert est_vs_truth < 1.5 * sigma_3d, (f"{name}: estimate a median {est_vs_truth:.2f} m from the truth, "
+                                               f"over 1.5 x its {sigma_3d:.2f} m accuracy (clock line wrong?)")
         figures[name] = {"true_error_median_m": float(np.median(err[inside])), "true_error_max_m": float(err[inside].max()),
                          "estimate_vs_truth_median_m": est_vs_truth}
         vel = np.gradient(p, t, axis=0)
