@@ -1,9 +1,9 @@
 """Exact routing for small instances: Held-Karp per vehicle, then an exact split of the nodes.
 
 The default assigner's answer for instances of at most
-:data:`EXACT_MAX_NODES` nodes (proven optimal, gap 0), the pairwise polish of
-the search for larger ones, and the reference optima of the tests and the
-benchmark. Every step is vectorised with numpy over node sets (bit masks).
+:data:`EXACT_MAX_NODES` nodes (proven optimal, gap 0), the re-split of route
+groups in the search's polish for larger ones, and the reference optima of
+the tests and the benchmark. Every step is vectorised with numpy over node sets (bit masks).
 
 1. **Routes** (Held-Karp): for every vehicle d and node set S, ``r_d(S)``,
    the cheapest route from home through one variant of every node of S and
@@ -17,13 +17,14 @@ benchmark. Every step is vectorised with numpy over node sets (bit masks).
 3. **Balanced objective** ``M + w h_M(all)``: the optimum is the minimum over
    the route-cost values M (for optimal routes with makespan M*,
    ``M* + w h_M*(all) <= opt``, and every term is the value of a real
-   solution). The scan starts at the least makespan at all (one min-max
-   convolution) and stops when ``M + w h_inf(all)``, a lower bound on every
-   later term, reaches the best value found. With a time budget it may stop
-   earlier; the answer is then the best found, with that lower bound.
+   solution). The least-total split (no cap) is the first incumbent. The caps
+   tried lie between the least makespan at all (one min-max convolution) and
+   where ``M + w h_inf(all)``, a lower bound on every later term, reaches the
+   incumbent, searched by bisection (:func:`_scan_caps`). With a time budget
+   it may stop earlier; the answer is then the best found, with a lower bound.
 
-Memory and time grow as ``3^n``: 12 nodes take about 0.1 s on one core
-(docs/milp_seed.md), :data:`HARD_MAX_NODES` is refused.
+Memory and time grow as ``3^n``: 12 nodes x 4 vehicles take 0.05-0.1 s of CPU
+(docs/milp_seed.md); more than :data:`HARD_MAX_NODES` is refused.
 """
 
 from __future__ import annotations
