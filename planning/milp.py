@@ -737,19 +737,21 @@ def assign_tasks(
             a row), PER_SIDE (each side its own node), or None (default): the
             paper's PER_BLADE, falling back to PER_SIDE when that drops a task.
         enforce_horizon: bound every route by T_N (default).
-        assigner: ROUTING (default: the ruin-and-recreate search of
-            :mod:`planning.routing_search`; the exact DP for at most
-            :data:`planning.routing_exact.EXACT_MAX_NODES` nodes), ORTOOLS (OR-Tools' routing
-            library with guided local search) or MILP (the paper's, with the search's answer
-            kept when the MILP has nothing better in time).
-        time_limit_s: the solver's time limit per solve [s]; default
-            :func:`default_time_limit_s`.
-        progress: called with ``{"solver", "incumbent_s", "bound_s", "gap", "tasks_routed"}``
+        assigner: ROUTING (default: the exact DP of :mod:`planning.routing_exact` for at most
+            :data:`planning.routing_exact.EXACT_MAX_NODES` nodes, else the ruin-and-recreate
+            search of :mod:`planning.routing_search`), ORTOOLS (OR-Tools' routing library with
+            guided local search) or MILP (the paper's, with the search's answer kept when the
+            MILP has nothing better in time).
+        time_limit_s: the assignment's time limit [s], shared by the placement rounds (each
+            gets at least a fifth of it); default :func:`default_time_limit_s`.
+        progress: called with ``{"solver", "incumbent_s", "bound_s", "gap", "nodes_routed"}``
             at each improving incumbent.
-        clock: monotonic time source [s] for the reported solve times.
+        clock: monotonic time source [s] for the time limits and the reported solve times.
 
     Raises:
         ValueError: ``time_limit_s`` not positive and finite.
+
+    (Over 60 lines for this docstring; the body is about 45.)
     """
     if time_limit_s is not None:
         check_time_limit(time_limit_s, "time_limit_s")
