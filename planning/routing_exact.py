@@ -120,7 +120,7 @@ class _SizeGroup:
     subsets: np.ndarray
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=HARD_MAX_NODES + 1)  # one entry per size: the polish mixes them
 def _size_groups(n: int) -> tuple[_SizeGroup, ...]:
     """The (set, subset) pairs of ``n`` nodes (``3^n`` in all), one group per set size 0..n.
 
