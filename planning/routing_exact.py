@@ -93,11 +93,10 @@ def _route_tables(problem: RoutingProblem, nodes: Sequence[int]) -> _RouteTables
     best_to = np.full((n_veh, 1 << n, n_vis), np.inf)
     best_to[:, visit_bit, np.arange(n_vis)] = from_home
     for size_masks in _masks_by_size(n)[2:]:
-        # best_to[S, j] = min_i best_to[S - node(j), i] + between[i, j]. Where j's node is not in S,
-        # S ^ bit is a set one larger, not filled yet (inf): no mask needed.
-        prev = size_masks[:, None] ^ visit_bit[None, :]  # (m, V to)
-        cand = best_to[:, prev, :] + np.swapaxes(between, 1, 2)[:, None, :, :]  # (D, m, V to, V from)
-        best_to[:, size_masks, :] = cand.min(axis=3)
+        for j in range(n_vis):
+            # best_to[S, j] = min_i best_to[S - node(j), i] + between[i, j], for the sets S holding j's node.
+            sets = size_masks[(size_masks & visit_bit[j]) != 0]
+            best_to[:, sets, j] = (best_to[:, sets ^ visit_bit[j], :] + between[:, None, :, j]).min(axis=2)
     cost = np.min(best_to + to_home[:, None, :], axis=2) if n_vis else np.full((n_veh, 1), np.inf)
     cost[:, 0] = 0.0
     limits = np.asarray([float(problem.limits_s[d]) for d in problem.vehicles])
