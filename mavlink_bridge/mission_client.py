@@ -14,7 +14,9 @@ transient MAV_MISSION_NO_SPACE (ArduPilot right after boot, while its
 storage initialises) is retried after a pause. We never clear before
 uploading. A message we sent that gets no answer within
 ``item_timeout_s`` is sent again, at most ``max_retries`` times; the whole
-transfer is also bounded by ``overall_timeout_s``.
+transfer is also bounded by ``overall_timeout_s``. Every wait is on the
+injected clock (the link's, for a :class:`LinkTransport`), through the one
+retry engine of :mod:`mavlink_bridge.retry`.
 
 Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then MISSION_REQUEST_INT /
 MISSION_ITEM_INT per item, and we end with MISSION_ACK(ACCEPTED).
@@ -41,9 +43,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.autopilots import ARDUCOPTER, PX4, MissionConventions
+from mavlink_bridge.clock import Clock, MonotonicClock
 from mavlink_bridge.mission_items import POSITIONLESS_COMMANDS, MissionItem, command_name
 from mavlink_bridge.mission_wire import FLOAT_TO_INT_FRAME as _FLOAT_TO_INT_FRAME
 from mavlink_bridge.mission_wire import MISSION_TYPE_MISSION, WireItem
+from mavlink_bridge.retry import POLL_SLICE_S, RetryPolicy, exchange
 
 
 def mission_result_name(result: int) -> str:
@@ -112,7 +116,7 @@ class TransferReport:
         count: items transferred.
         resends: messages we had to send again after a timeout.
         legacy_requests: legacy MISSION_REQUESTs the vehicle sent (each answered with MISSION_ITEM_INT).
-        duration_s: wall time [s].
+        duration_s: how long it took [s, the client's clock].
         no_space_retries: uploads started again after a transient NO_SPACE.
     """
 
@@ -212,7 +216,7 @@ class Transport(Protocol):
         ...
 
     def recv(self, types: Sequence[str], timeout_s: float) -> Any | None:
-        """The next message of one of ``types``, or None after ``timeout_s`` [s]."""
+        """The next message of one of ``types``, or None after ``timeout_s`` [real s: one poll slice]."""
         ...
 
 
@@ -238,6 +242,7 @@ class LinkTransport:
 
     def __init__(self, link: Any) -> None:
         self.link = link
+        self.clock: Clock = link.clock
         self.source_system = int(link.source_system)
         self._q: queue.Queue[Any] = queue.Queue()
         link.add_listener(self._q.put)
@@ -246,6 +251,7 @@ class LinkTransport:
         self.link.send_message(msg)
 
     def recv(self, types: Sequence[str], timeout_s: float) -> Any | None:
+        """The next queued message of ``types`` within ``timeout_s`` real seconds (one poll slice)."""
         until = time.monotonic() + timeout_s
         while True:
             remaining = until - time.monotonic()
@@ -280,13 +286,16 @@ class MissionClient:
         item_timeout_s: wait for each answer before sending again [s] (protocol default 1.5).
         max_retries: resends of one message before giving up (protocol: 5).
         overall_timeout_s: bound on one whole transfer [s].
+        clock: the injected clock of every wait; default the transport's
+            (a :class:`LinkTransport`: its link's), else real time.
     """
 
     def __init__(self, conn: Any, target_system: int, target_component: int = 1, *,
                  item_timeout_s: float = 1.5, max_retries: int = 5,
-                 overall_timeout_s: float = 60.0) -> None:
+                 overall_timeout_s: float = 60.0, clock: Clock | None = None) -> None:
         self.transport: Transport = conn if hasattr(conn, "recv") and hasattr(conn, "send") \
             and not hasattr(conn, "recv_match") else MavfileTransport(conn)
+        self.clock: Clock = clock or getattr(self.transport, "clock", None) or MonotonicClock()
         self.target_system = target_system
         self.target_component = target_component
         self.item_timeout_s = item_timeout_s
@@ -304,30 +313,24 @@ class MissionClient:
         return getattr(msg, "mission_type", MISSION_TYPE_MISSION) == MISSION_TYPE_MISSION
 
     def _recv(self, types: Sequence[str], until_s: float) -> Any | None:
-        while True:
-            remaining = until_s - time.monotonic()
-            if remaining <= 0:
-                return None
-            msg = self.transport.recv(types, min(remaining, 0.1))
+        """The next of our messages of ``types`` before clock time ``until_s``, else None."""
+        while self.clock.now() < until_s:
+            msg = self.transport.recv(types, POLL_SLICE_S)
             if msg is not None and self._ours(msg):
                 return msg
+        return None
 
     def _send(self, msg: Any) -> None:
         self.transport.send(msg)
 
     def _exchange(self, op: str, seq: int | None, send: Any, types: Sequence[str],
                   deadline_s: float, counter: list[int]) -> Any:
-        """Send ``send``, wait for one of ``types``; resend on timeout."""
-        for attempt in range(self.max_retries + 1):
-            if attempt:
-                counter[0] += 1
-            self._send(send)
-            until = min(time.monotonic() + self.item_timeout_s, deadline_s)
-            msg = self._recv(types, until)
-            if msg is not None:
-                return msg
-            if time.monotonic() >= deadline_s:
-                break
+        """Send ``send``, wait for one of ``types``; resend on timeout (``counter[0]`` counts resends)."""
+        msg, sends = exchange(self.clock, lambda _attempt: self._send(send), lambda until: self._recv(types, until),
+                              RetryPolicy(self.item_timeout_s, self.max_retries + 1), deadline_s)
+        counter[0] += sends - 1
+        if msg is not None:
+            return msg
         what = f"no {' or '.join(types)} after {counter[0] + 1} sends"
         raise MissionTimeout(self.target_system, op, seq, f"{what} (timeout {self.item_timeout_s} s)")
 
@@ -354,7 +357,7 @@ class MissionClient:
                 if exc.result != mavlink2.MAV_MISSION_NO_SPACE or retries >= no_space_retries:
                     raise
                 retries += 1
-                time.sleep(no_space_wait_s)
+                self.clock.sleep_until(self.clock.now() + no_space_wait_s)
                 continue
             return TransferReport(report.count, report.resends, report.legacy_requests, report.duration_s, retries)
 
@@ -366,7 +369,7 @@ class MissionClient:
             MissionTimeout: the vehicle stopped answering.
             MissionProtocolError: the vehicle asked for an item that does not exist.
         """
-        t0 = time.monotonic()
+        t0 = self.clock.now()
         deadline = t0 + self.overall_timeout_s
         ts, tc = self.target_system, self.target_component
         wire = [WireItem.from_item(i, it, current=(i == 0)) for i, it in enumerate(items)]
@@ -381,7 +384,7 @@ class MissionClient:
             kind = msg.get_type()
             if kind == "MISSION_ACK":
                 if msg.type == mavlink2.MAV_MISSION_ACCEPTED and (last_seq == len(wire) - 1 or not wire):
-                    return TransferReport(len(wire), counter[0], legacy, time.monotonic() - t0)
+                    return TransferReport(len(wire), counter[0], legacy, self.clock.now() - t0)
                 if msg.type == mavlink2.MAV_MISSION_ACCEPTED:
                     raise MissionRejected(ts, "upload", last_seq,
                                           f"vehicle accepted after item {last_seq} of {len(wire)}", 0)
@@ -414,7 +417,7 @@ class MissionClient:
 
     def download_with_report(self) -> tuple[tuple[MissionItem, ...], TransferReport]:
         """:meth:`download` plus its :class:`TransferReport`."""
-        t0 = time.monotonic()
+        t0 = self.clock.now()
         deadline = t0 + self.overall_timeout_s
         ts, tc = self.target_system, self.target_component
         counter = [0]
@@ -437,13 +440,13 @@ class MissionClient:
                 # A stale item from an earlier request: ask again.
             out.append(WireItem.from_message(msg).to_item())
         self._send(self._msg("mission_ack", ts, tc, mavlink2.MAV_MISSION_ACCEPTED, MISSION_TYPE_MISSION))
-        return tuple(out), TransferReport(n, counter[0], 0, time.monotonic() - t0)
+        return tuple(out), TransferReport(n, counter[0], 0, self.clock.now() - t0)
 
     def clear(self) -> None:
         """MISSION_CLEAR_ALL -> ACK."""
         ts, tc = self.target_system, self.target_component
         msg = self._exchange("clear", None, self._msg("mission_clear_all", ts, tc, MISSION_TYPE_MISSION),
-                             ["MISSION_ACK"], time.monotonic() + self.overall_timeout_s, [0])
+                             ["MISSION_ACK"], self.clock.now() + self.overall_timeout_s, [0])
         if msg.type != mavlink2.MAV_MISSION_ACCEPTED:
             result = int(msg.type)
             raise MissionRejected(ts, "clear", None, mission_result_name(result), result)
@@ -451,7 +454,7 @@ class MissionClient:
     def set_current(self, seq: int) -> None:
         """Make ``seq`` the current item (MISSION_SET_CURRENT -> MISSION_CURRENT(seq))."""
         ts, tc = self.target_system, self.target_component
-        deadline = time.monotonic() + self.overall_timeout_s
+        deadline = self.clock.now() + self.overall_timeout_s
         counter = [0]
         req = self._msg("mission_set_current", ts, tc, seq)
         for _ in range(self.max_retries + 1):

@@ -13,14 +13,19 @@ import collections
 import enum
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as _apm
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet_types import Autopilot, Vec3
 from mavlink_bridge.autopilots import profile_from_heartbeat
+from mavlink_bridge.clock import Clock
+from mavlink_bridge.commands import CommandResult, CommandSender
+from mavlink_bridge.connection import HeartbeatTimeout
 from mavlink_bridge.frames import VehicleFrame, ned_to_enu
 
 T = TypeVar("T")
@@ -29,11 +34,11 @@ T = TypeVar("T")
 class LandedState(enum.Enum):
     """EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE)."""
 
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
+    UNDEFINED = mavlink2.MAV_LANDED_STATE_UNDEFINED
+    ON_GROUND = mavlink2.MAV_LANDED_STATE_ON_GROUND
+    IN_AIR = mavlink2.MAV_LANDED_STATE_IN_AIR
+    TAKEOFF = mavlink2.MAV_LANDED_STATE_TAKEOFF
+    LANDING = mavlink2.MAV_LANDED_STATE_LANDING
 
 
 @dataclass(frozen=True)
@@ -94,8 +99,8 @@ class Attitude:
 
 
 @dataclass(frozen=True)
-class VehicleStatus:
-    """HEARTBEAT decoded: autopilot, armed flag, mode."""
+class HeartbeatStatus:
+    """HEARTBEAT decoded: autopilot, armed flag, mode (the vehicle's status as it reports it)."""
 
     autopilot: Autopilot
     mav_type: int
@@ -115,15 +120,15 @@ class Battery:
     remaining_pct: int | None
 
 
-#: EKF_STATUS_REPORT / ESTIMATOR_STATUS flag bits (ESTIMATOR_STATUS_FLAGS, same values in both).
-EKF_ATTITUDE = 1
-EKF_VELOCITY_HORIZ = 2
-EKF_VELOCITY_VERT = 4
-EKF_POS_HORIZ_ABS = 16
-EKF_POS_VERT_ABS = 32
-EKF_CONST_POS_MODE = 128
-EKF_UNINITIALIZED = 1024
-EKF_GPS_GLITCH = 32768
+#: Estimator flag bits: ArduPilot's EKF_STATUS_FLAGS (EKF_STATUS_REPORT). PX4's
+#: ESTIMATOR_STATUS_FLAGS (ESTIMATOR_STATUS) has the same bits 0-9, all we require.
+EKF_ATTITUDE = _apm.EKF_ATTITUDE
+EKF_VELOCITY_HORIZ = _apm.EKF_VELOCITY_HORIZ
+EKF_VELOCITY_VERT = _apm.EKF_VELOCITY_VERT
+EKF_POS_HORIZ_ABS = _apm.EKF_POS_HORIZ_ABS
+EKF_POS_VERT_ABS = _apm.EKF_POS_VERT_ABS
+EKF_UNINITIALIZED = _apm.EKF_UNINITIALIZED
+EKF_GPS_GLITCH = _apm.EKF_GPS_GLITCHING
 #: What a position-controlled flight needs of the estimate.
 EKF_NEEDED = EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_VELOCITY_VERT | EKF_POS_HORIZ_ABS | EKF_POS_VERT_ABS
 
@@ -197,7 +202,7 @@ class TelemetrySnapshot:
     """
 
     now_s: float
-    status: Stamped[VehicleStatus] | None
+    status: Stamped[HeartbeatStatus] | None
     local_position: Stamped[LocalPosition] | None
     global_position: Stamped[GlobalPosition] | None
     attitude: Stamped[Attitude] | None
@@ -245,124 +250,174 @@ class TelemetrySnapshot:
         return self.age_s(field_name) <= max_age_s
 
 
+def _heartbeat(m: Any) -> HeartbeatStatus | None:
+    profile = profile_from_heartbeat(m.autopilot)
+    if profile is None:
+        return None
+    return HeartbeatStatus(
+        autopilot=profile.autopilot,
+        mav_type=m.type,
+        armed=bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
+        base_mode=m.base_mode,
+        custom_mode=m.custom_mode,
+        mode_name=profile.mode_name(m.custom_mode),
+        system_status=m.system_status,
+    )
+
+
+def _local_position(m: Any) -> LocalPosition:
+    return LocalPosition(m.time_boot_ms, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
+
+
+def _global_position(m: Any) -> GlobalPosition:
+    hdg = m.hdg
+    return GlobalPosition(
+        m.time_boot_ms, m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0, m.relative_alt / 1000.0,
+        (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0), None if hdg == 0xFFFF else hdg / 100.0,
+    )
+
+
+def _attitude(m: Any) -> Attitude:
+    return Attitude(m.time_boot_ms, m.roll, m.pitch, m.yaw, (m.rollspeed, m.pitchspeed, m.yawspeed))
+
+
+def _battery(m: Any) -> Battery:
+    cur, rem = m.current_battery, m.battery_remaining
+    return Battery(m.voltage_battery / 1000.0, None if cur == -1 else cur / 100.0, None if rem == -1 else int(rem))
+
+
+def _landed_state(m: Any) -> LandedState:
+    try:
+        return LandedState(m.landed_state)
+    except ValueError:
+        return LandedState.UNDEFINED
+
+
+def _estimator_status(m: Any) -> EstimatorHealth:
+    return EstimatorHealth(int(m.flags), "ESTIMATOR_STATUS", _finite_or_none(m.pos_horiz_accuracy),
+                           _finite_or_none(m.pos_vert_accuracy))
+
+
+def _ekf_status(m: Any) -> EstimatorHealth:
+    return EstimatorHealth(int(m.flags), "EKF_STATUS_REPORT")
+
+
+def _gps(m: Any) -> GpsFix:
+    # h_acc/v_acc [mm] and vel_acc [mm/s] are MAVLink 2 extensions; 0 means "not reported".
+    def acc(name: str) -> float | None:
+        v = getattr(m, name, 0) or 0
+        return v / 1000.0 if v > 0 else None
+
+    return GpsFix(int(m.fix_type), acc("h_acc"), acc("v_acc"), acc("vel_acc"))
+
+
+def _status_text(m: Any) -> StatusText:
+    text = m.text.decode("utf-8", "replace") if isinstance(m.text, bytes) else str(m.text)
+    return StatusText(int(m.severity), text.rstrip("\x00"))
+
+
+#: Message type -> (TelemetrySnapshot field, decoder); a decoder returning None drops the message.
+_DECODERS: dict[str, tuple[str, Callable[[Any], Any]]] = {
+    "HEARTBEAT": ("status", _heartbeat),
+    "LOCAL_POSITION_NED": ("local_position", _local_position),
+    "GLOBAL_POSITION_INT": ("global_position", _global_position),
+    "ATTITUDE": ("attitude", _attitude),
+    "SYS_STATUS": ("battery", _battery),
+    "EXTENDED_SYS_STATE": ("landed_state", _landed_state),
+    "ESTIMATOR_STATUS": ("estimator", _estimator_status),
+    "EKF_STATUS_REPORT": ("estimator", _ekf_status),
+    "GPS_RAW_INT": ("gps", _gps),
+    "STATUSTEXT": ("status_texts", _status_text),
+}
+_LATEST_FIELDS = tuple(dict.fromkeys(f for f, _ in _DECODERS.values() if f != "status_texts"))
+
+
 class TelemetryStore:
     """Thread-safe latest-value store fed by the link's receive thread."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._status: Stamped[VehicleStatus] | None = None
-        self._local: Stamped[LocalPosition] | None = None
-        self._global: Stamped[GlobalPosition] | None = None
-        self._attitude: Stamped[Attitude] | None = None
-        self._battery: Stamped[Battery] | None = None
-        self._landed: Stamped[LandedState] | None = None
-        self._estimator: Stamped[EstimatorHealth] | None = None
-        self._gps: Stamped[GpsFix] | None = None
+        self._latest: dict[str, Stamped[Any]] = {}
         self._texts: collections.deque[Stamped[StatusText]] = collections.deque(maxlen=20)
 
     def update(self, msg: Any, now_s: float) -> bool:
         """Record ``msg`` (a pymavlink message) if it is one we track; True if it was."""
-        m = msg
-        mtype = m.get_type()
-        if mtype == "HEARTBEAT":
-            profile = profile_from_heartbeat(m.autopilot)
-            if profile is None:
-                return False
-            ap = profile.autopilot
-            status = VehicleStatus(
-                autopilot=ap,
-                mav_type=m.type,
-                armed=bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
-                base_mode=m.base_mode,
-                custom_mode=m.custom_mode,
-                mode_name=profile.mode_name(m.custom_mode),
-                system_status=m.system_status,
-            )
-            with self._lock:
-                self._status = Stamped(status, now_s)
-            return True
-        if mtype == "LOCAL_POSITION_NED":
-            lp = LocalPosition(m.time_boot_ms, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
-            with self._lock:
-                self._local = Stamped(lp, now_s)
-            return True
-        if mtype == "GLOBAL_POSITION_INT":
-            hdg = m.hdg
-            gp = GlobalPosition(
-                m.time_boot_ms,
-                m.lat / 1e7,
-                m.lon / 1e7,
-                m.alt / 1000.0,
-                m.relative_alt / 1000.0,
-                (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0),
-                None if hdg == 0xFFFF else hdg / 100.0,
-            )
-            with self._lock:
-                self._global = Stamped(gp, now_s)
-            return True
-        if mtype == "ATTITUDE":
-            att = Attitude(
-                m.time_boot_ms,
-                m.roll,
-                m.pitch,
-                m.yaw,
-                (m.rollspeed, m.pitchspeed, m.yawspeed),
-            )
-            with self._lock:
-                self._attitude = Stamped(att, now_s)
-            return True
-        if mtype == "SYS_STATUS":
-            cur = m.current_battery
-            rem = m.battery_remaining
-            bat = Battery(
-                m.voltage_battery / 1000.0,
-                None if cur == -1 else cur / 100.0,
-                None if rem == -1 else int(rem),
-            )
-            with self._lock:
-                self._battery = Stamped(bat, now_s)
-            return True
-        if mtype == "EXTENDED_SYS_STATE":
-            try:
-                landed = LandedState(m.landed_state)
-            except ValueError:
-                landed = LandedState.UNDEFINED
-            with self._lock:
-                self._landed = Stamped(landed, now_s)
-            return True
-        if mtype in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
-            if mtype == "ESTIMATOR_STATUS":
-                est = EstimatorHealth(int(m.flags), mtype, _finite_or_none(m.pos_horiz_accuracy),
-                                      _finite_or_none(m.pos_vert_accuracy))
+        entry = _DECODERS.get(msg.get_type())
+        if entry is None:
+            return False
+        field_name, decode = entry
+        value = decode(msg)
+        if value is None:
+            return False
+        with self._lock:
+            if field_name == "status_texts":
+                self._texts.append(Stamped(value, now_s))
             else:
-                est = EstimatorHealth(int(m.flags), mtype)
-            with self._lock:
-                self._estimator = Stamped(est, now_s)
-            return True
-        if mtype == "GPS_RAW_INT":
-            # h_acc/v_acc [mm] and vel_acc [mm/s] are MAVLink 2 extensions; 0 means "not reported".
-            def acc(name: str) -> float | None:
-                v = getattr(m, name, 0) or 0
-                return v / 1000.0 if v > 0 else None
-
-            fix = GpsFix(int(m.fix_type), acc("h_acc"), acc("v_acc"), acc("vel_acc"))
-            with self._lock:
-                self._gps = Stamped(fix, now_s)
-            return True
-        if mtype == "STATUSTEXT":
-            text = m.text.decode("utf-8", "replace") if isinstance(m.text, bytes) else str(m.text)
-            with self._lock:
-                self._texts.append(Stamped(StatusText(int(m.severity), text.rstrip("\x00")), now_s))
-            return True
-        return False
+                self._latest[field_name] = Stamped(value, now_s)
+        return True
 
     def snapshot(self, now_s: float) -> TelemetrySnapshot:
         """A consistent copy of everything at clock time ``now_s``."""
         with self._lock:
-            return TelemetrySnapshot(
-                now_s, self._status, self._local, self._global, self._attitude, self._battery, self._landed,
-                self._estimator, self._gps, tuple(self._texts),
-            )
+            latest = {f: self._latest.get(f) for f in _LATEST_FIELDS}
+            return TelemetrySnapshot(now_s, status_texts=tuple(self._texts), **latest)
+
+
+class TelemetryService:
+    """One vehicle's telemetry: the store, the first-HEARTBEAT event, message rates.
+
+    Args:
+        clock: the injected clock (receive times, waits).
+        target_component: the autopilot component (HEARTBEATs of other components are not the vehicle's status).
+        commands: the link's command sender (for message rates).
+        connection: the connection string, for messages.
+    """
+
+    def __init__(self, clock: Clock, target_component: int, commands: CommandSender, connection: str) -> None:
+        self.store = TelemetryStore()
+        self._clock = clock
+        self._component = target_component
+        self._commands = commands
+        self._connection = connection
+        self._heartbeat_seen = threading.Event()
+
+    def on_message(self, msg: Any) -> None:
+        """Record one message from the vehicle (the receive thread calls this first, for every message)."""
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            if msg.get_srcComponent() == self._component and self.store.update(msg, self._clock.now()):
+                self._heartbeat_seen.set()
+        elif mtype != "COMMAND_ACK":
+            self.store.update(msg, self._clock.now())
+
+    def snapshot(self) -> TelemetrySnapshot:
+        """Latest telemetry with ages measured now."""
+        return self.store.snapshot(self._clock.now())
+
+    def wait_heartbeat(self, timeout_s: float) -> HeartbeatStatus:
+        """Block until a vehicle HEARTBEAT arrives; HeartbeatTimeout after ``timeout_s`` [clock s]."""
+        deadline = self._clock.now() + timeout_s
+        while not self._heartbeat_seen.is_set():
+            if self._clock.now() >= deadline:
+                raise HeartbeatTimeout(self._connection, timeout_s)
+            self._heartbeat_seen.wait(0.01)
+        status = self.snapshot().status
+        assert status is not None
+        return status.value
+
+    def request_message_interval(self, message_id: int, rate_hz: float) -> CommandResult:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0 sets it, 0 disables, < 0 restores the default."""
+        if rate_hz > 0:
+            interval_us = 1e6 / rate_hz
+        elif rate_hz == 0:
+            interval_us = -1.0
+        else:
+            interval_us = 0.0
+        return self._commands.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (float(message_id), interval_us))
+
+    def request_message(self, message_id: int) -> CommandResult:
+        """MAV_CMD_REQUEST_MESSAGE: ask for one message now (e.g. HOME_POSITION 242)."""
+        return self._commands.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, (float(message_id),))
 
 
 def _finite_or_none(v: float) -> float | None:

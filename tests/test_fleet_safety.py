@@ -64,7 +64,7 @@ def _forge(link: VehicleLink, build: Any) -> None:
     enc = mavlink2.MAVLink(None, srcSystem=link.target_system or 1, srcComponent=1)
     buf = build(enc).pack(enc)
     for msg in mavlink2.MAVLink(None).parse_buffer(buf) or []:
-        link._handle(msg)
+        link.connection.dispatch(msg)
 
 
 def _texts(f: Flown) -> list[str]:
@@ -108,7 +108,7 @@ def _forger(vehicle: str, t_from: float, duration: float, sample: Any, rate_hz: 
 
     def start(links: dict[str, VehicleLink], t0: float) -> None:
         link = links[vehicle]
-        clock = link._clock
+        clock = link.clock
 
         def run() -> None:
             clock.sleep_until(t0 + t_from)
@@ -181,7 +181,7 @@ def test_a_single_forged_heartbeat_does_not_abort_the_mission(tmp_path: Path, tw
         link = links["uav1"]
 
         def run() -> None:
-            link._clock.sleep_until(t0 + 2.0)
+            link.clock.sleep_until(t0 + 2.0)
             # Disarmed, custom mode 0: what an unsigned sender on the vehicle's address can claim.
             _forge(link, lambda enc: enc.heartbeat_encode(2, 12, 1, 0, 4))
 
@@ -197,13 +197,13 @@ def test_a_single_forged_heartbeat_does_not_abort_the_mission(tmp_path: Path, tw
 def test_a_lost_arm_ack_is_resolved_by_the_heartbeat(tmp_path: Path, single: Mission) -> None:
     def lose_arm_acks(links: dict[str, VehicleLink]) -> None:
         for link in links.values():
-            original = link._on_ack
+            original = link.commands.on_ack
 
             def drop(msg: Any, original: Any = original) -> None:
                 if msg.command != mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
                     original(msg)
 
-            link._on_ack = drop  # type: ignore[method-assign]
+            link.commands.on_ack = drop  # type: ignore[method-assign]
 
     f = fly(tmp_path, single, link_hook=lose_arm_acks)
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message

@@ -18,7 +18,7 @@ from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.vehicle_state import SwapRefused, TransitionError, VehicleMachine, VehicleState
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.link import CommandResult, CommandStatus
-from mavlink_bridge.telemetry import Stamped, TelemetrySnapshot, VehicleStatus
+from mavlink_bridge.telemetry import HeartbeatStatus, Stamped, TelemetrySnapshot
 from planning.fleet_check import (
     OtherVehicle,
     hold_point_problems,
@@ -236,14 +236,14 @@ class _FakeLink:
 
     def __init__(self, clock: ManualClock) -> None:
         self.clock = clock
-        self.status: Stamped[VehicleStatus] | None = None
+        self.status: Stamped[HeartbeatStatus] | None = None
 
     def telemetry(self) -> TelemetrySnapshot:
         return TelemetrySnapshot(self.clock.now(), self.status, None, None, None, None, None)
 
 
-def _status(armed: bool, at: float) -> Stamped[VehicleStatus]:
-    return Stamped(VehicleStatus(Autopilot.PX4, 2, armed, 129 if armed else 1, 0, "OFFBOARD", 4), at)
+def _status(armed: bool, at: float) -> Stamped[HeartbeatStatus]:
+    return Stamped(HeartbeatStatus(Autopilot.PX4, 2, armed, 129 if armed else 1, 0, "OFFBOARD", 4), at)
 
 
 def test_a_lost_ack_is_resolved_by_a_newer_heartbeat_never_an_older_one() -> None:
@@ -464,7 +464,7 @@ class _LandingLink:
         now = self.clock.now()
         if self.mode == "AUTO.LAND":
             self.landed = self._states.ON_GROUND
-        status = Stamped(VehicleStatus(Autopilot.PX4, 2, self.armed, 129 if self.armed else 1, 0, self.mode, 4), now)
+        status = Stamped(HeartbeatStatus(Autopilot.PX4, 2, self.armed, 129 if self.armed else 1, 0, self.mode, 4), now)
         z = 0.0 if self.landed is self._states.ON_GROUND else -2.0
         lp = Stamped(self._local(0, (0.0, 0.0, z), (0.0, 0.0, 0.0)), now)
         return TelemetrySnapshot(now, status, lp, None, None, None, Stamped(self.landed, now))
