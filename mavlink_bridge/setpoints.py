@@ -343,7 +343,16 @@ class StreamTarget:
     target_component: int = 1
 
 
+@dataclass
+class _Prepared:
+    stream: _VehicleStream
+    trajectory: SampledTrajectory
+    msg: mavlink2.MAVLink_message | None
+
+
 class _VehicleStream:
+    """One vehicle's stream: its trajectory, last valid setpoint, counters and log streaks."""
+
     def __init__(self, target: StreamTarget, trajectory: SampledTrajectory) -> None:
         self.target = target
         self.trajectory = trajectory  # replaced atomically by swap_trajectory
@@ -352,12 +361,62 @@ class _VehicleStream:
         self.refusing = False
         self.send_failing = False
 
+    def prepare(self, mission_t_s: float, time_boot_ms: int, variant: SetpointVariant) -> _Prepared:
+        """Sample, validate and encode the setpoint for one tick (a hold of the last valid one if refused)."""
+        traj = self.trajectory
+        target = self.target
+        sample = traj.sample(mission_t_s)
+        refusal = target.limits.check(sample)
+        sp: LocalSetpointNed | GlobalSetpoint | None = None
+        if refusal is None:
+            try:
+                if variant is SetpointVariant.LOCAL_NED:
+                    sp = local_setpoint(sample, target.frame, time_boot_ms)
+                else:
+                    sp = global_setpoint(sample, target.frame, time_boot_ms)
+            except (ValueError, OverflowError) as exc:
+                refusal = Refusal(RefusalReason.NOT_FINITE, f"conversion failed: {exc}")
+        if refusal is not None:
+            self._refuse(refusal)
+            if self.last_valid is None:
+                return _Prepared(self, traj, None)
+            self.stats.held += 1
+            sp = hold_setpoint(self.last_valid, time_boot_ms)
+        else:
+            if self.refusing:
+                log.info("vehicle %s: setpoints valid again at t=%.3f s", target.name, sample.t_s)
+            self.refusing = False
+            self.last_valid = sp
+        assert sp is not None
+        if isinstance(sp, LocalSetpointNed):
+            msg: mavlink2.MAVLink_message = encode_local_ned(sp, target.target_system, target.target_component)
+        else:
+            msg = encode_global_int(sp, target.target_system, target.target_component)
+        return _Prepared(self, traj, msg)
 
-@dataclass
-class _Prepared:
-    stream: _VehicleStream
-    trajectory: SampledTrajectory
-    msg: mavlink2.MAVLink_message | None
+    def _refuse(self, refusal: Refusal) -> None:
+        stats = self.stats
+        stats.refused += 1
+        stats.refusals[refusal.reason] += 1
+        stats.last_refusal = refusal
+        level = logging.DEBUG if self.refusing else logging.WARNING
+        log.log(level, "vehicle %s: setpoint refused (%s): %s; holding last valid setpoint",
+                self.target.name, refusal.reason.value, refusal.detail)
+        self.refusing = True
+
+    def send(self, msg: mavlink2.MAVLink_message) -> bool:
+        """Write ``msg`` to the sink; False (counted, logged once per streak) if the sink raised."""
+        try:
+            self.target.sink.send_message(msg)
+        except Exception as exc:  # one vehicle's failing sink must not stop the others' streams
+            self.stats.send_errors += 1
+            level = logging.DEBUG if self.send_failing else logging.WARNING
+            log.log(level, "vehicle %s: setpoint send failed: %s: %s", self.target.name, type(exc).__name__, exc)
+            self.send_failing = True
+            return False
+        self.send_failing = False
+        self.stats.sent += 1
+        return True
 
 
 class SetpointStreamer:
@@ -547,72 +606,13 @@ class SetpointStreamer:
         return [self._prepare_one(s, deadline_s) for s in streams]
 
     def _prepare_one(self, stream: _VehicleStream, deadline_s: float) -> _Prepared:
-        traj = stream.trajectory
-        target = stream.target
-        sample = traj.sample(deadline_s - self.mission_start_s)
-        ms = self._time_boot_ms(deadline_s)
-        refusal = target.limits.check(sample)
-        sp: LocalSetpointNed | GlobalSetpoint | None
-        if refusal is None:
-            try:
-                if self.variant is SetpointVariant.LOCAL_NED:
-                    sp = local_setpoint(sample, target.frame, ms)
-                else:
-                    sp = global_setpoint(sample, target.frame, ms)
-            except (ValueError, OverflowError) as exc:
-                refusal = Refusal(RefusalReason.NOT_FINITE, f"conversion failed: {exc}")
-        if refusal is not None:
-            self._refuse(stream, refusal)
-            last = stream.last_valid
-            if last is None:
-                return _Prepared(stream, traj, None)
-            stream.stats.held += 1
-            sp = hold_setpoint(last, ms)
-        else:
-            if stream.refusing:
-                log.info("vehicle %s: setpoints valid again at t=%.3f s", target.name, sample.t_s)
-            stream.refusing = False
-            stream.last_valid = sp
-        assert sp is not None
-        if isinstance(sp, LocalSetpointNed):
-            msg: mavlink2.MAVLink_message = encode_local_ned(sp, target.target_system, target.target_component)
-        else:
-            msg = encode_global_int(sp, target.target_system, target.target_component)
-        return _Prepared(stream, traj, msg)
-
-    def _refuse(self, stream: _VehicleStream, refusal: Refusal) -> None:
-        stats = stream.stats
-        stats.refused += 1
-        stats.refusals[refusal.reason] += 1
-        stats.last_refusal = refusal
-        level = logging.DEBUG if stream.refusing else logging.WARNING
-        log.log(
-            level,
-            "vehicle %s: setpoint refused (%s): %s; holding last valid setpoint",
-            stream.target.name,
-            refusal.reason.value,
-            refusal.detail,
-        )
-        stream.refusing = True
+        return stream.prepare(deadline_s - self.mission_start_s, self._time_boot_ms(deadline_s), self.variant)
 
     def _fire(self, prepared: list[_Prepared], deadline_s: float) -> None:
         for p in prepared:
-            stream = p.stream
-            if stream.trajectory is not p.trajectory:
-                p = self._prepare_one(stream, deadline_s)  # swapped since prepared
-            if p.msg is None:
-                continue
-            try:
-                stream.target.sink.send_message(p.msg)
-            except Exception as exc:  # one vehicle's failing sink must not stop the others' streams
-                stream.stats.send_errors += 1
-                level = logging.DEBUG if stream.send_failing else logging.WARNING
-                log.log(level, "vehicle %s: setpoint send failed: %s: %s", stream.target.name, type(exc).__name__, exc)
-                stream.send_failing = True
-                continue
-            stream.send_failing = False
-            stream.stats.sent += 1
-            if self.lateness_s is not None:
+            if p.stream.trajectory is not p.trajectory:
+                p = self._prepare_one(p.stream, deadline_s)  # swapped since prepared
+            if p.msg is not None and p.stream.send(p.msg) and self.lateness_s is not None:
                 self.lateness_s.append(self._clock.now() - deadline_s)
 
 
