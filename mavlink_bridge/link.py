@@ -5,7 +5,7 @@
 serial device path) and puts together, MAVSDK-style, one transport and one
 command sender shared by services:
 
-* :attr:`VehicleLink.connection` -- :class:`~mavlink_bridge.connection.MavlinkConnection`:
+* :attr:`VehicleLink.mavlink_connection` -- :class:`~mavlink_bridge.connection.MavlinkConnection`:
   transport, explicit dialect, signing, GCS heartbeat, receive thread,
   system-id lock, listeners;
 * :attr:`VehicleLink.commands` -- :class:`~mavlink_bridge.commands.CommandSender`:
@@ -111,11 +111,12 @@ class VehicleLink:
         poll_interval_s: float = 0.25,
     ) -> None:
         self.name = name or connection
-        self.connection = MavlinkConnection(
+        self.connection = connection
+        self.mavlink_connection = MavlinkConnection(
             connection, clock=clock, source_system=source_system, source_component=source_component,
             target_system=target_system, target_component=target_component, dialect=dialect,
             heartbeat_rate_hz=heartbeat_rate_hz, name=self.name, baud=baud, poll_interval_s=poll_interval_s)
-        conn = self.connection
+        conn = self.mavlink_connection
         self.commands = CommandSender(
             self, dialect.module(), clock,
             lambda: (conn.target_system, conn.target_component, conn.source_system),
@@ -134,66 +135,66 @@ class VehicleLink:
     @property
     def clock(self) -> Clock:
         """The injected clock every wait of this link uses."""
-        return self.connection.clock
+        return self.mavlink_connection.clock
 
     @property
     def source_system(self) -> int:
         """Our system id."""
-        return self.connection.source_system
+        return self.mavlink_connection.source_system
 
     @property
     def source_component(self) -> int:
         """Our component id."""
-        return self.connection.source_component
+        return self.mavlink_connection.source_component
 
     @property
     def target_component(self) -> int:
         """The autopilot component."""
-        return self.connection.target_component
+        return self.mavlink_connection.target_component
 
     @property
     def target_system(self) -> int | None:
         """The vehicle's system id (None until the first heartbeat when not configured)."""
-        return self.connection.target_system
+        return self.mavlink_connection.target_system
 
     @property
     def dialect(self) -> Dialect:
         """The MAVLink dialect the link parses and packs with."""
-        return self.connection.dialect
+        return self.mavlink_connection.dialect
 
     @property
     def stats(self) -> LinkStats:
         """Counters: received, bad_data, bad_signature, other_system, heartbeats_sent, sent."""
-        return self.connection.stats
+        return self.mavlink_connection.stats
 
     @property
     def mav(self) -> Any:
         """The link's pymavlink MAVLink object, for building messages (``link.mav.xxx_encode``)."""
-        return self.connection.mav
+        return self.mavlink_connection.mav
 
     @property
     def local_address(self) -> tuple[str, int] | None:
         """The bound (host, port) of a UDP/TCP transport (e.g. after ``udpin:127.0.0.1:0``)."""
-        return self.connection.local_address
+        return self.mavlink_connection.local_address
 
     @property
     def peer_address(self) -> tuple[str, int] | None:
         """The vehicle's (host, port) a UDP link talks to; None before a ``udpin`` link locked on."""
-        return self.connection.peer_address
+        return self.mavlink_connection.peer_address
 
     @property
     def transport_counters(self) -> dict[str, int]:
         """UDP transport counters (datagrams, ``foreign``, ``unlocked``, ``unsent``); empty for TCP and serial."""
-        return self.connection.transport_counters
+        return self.mavlink_connection.transport_counters
 
     def start(self) -> VehicleLink:
         """Start the service thread (receive + GCS heartbeat); returns self."""
-        self.connection.start()
+        self.mavlink_connection.start()
         return self
 
     def close(self) -> None:
         """Stop the service thread and close the transport."""
-        self.connection.close()
+        self.mavlink_connection.close()
 
     def __enter__(self) -> VehicleLink:
         return self.start()
@@ -204,34 +205,34 @@ class VehicleLink:
     # -- signing ----------------------------------------------------------------------
     def setup_signing(self, config: SigningConfig) -> None:
         """Sign outgoing frames and drop incoming ones without a valid signature."""
-        self.connection.setup_signing(config)
+        self.mavlink_connection.setup_signing(config)
 
     def disable_signing(self) -> None:
         """Stop signing and accept unsigned frames again."""
-        self.connection.disable_signing()
+        self.mavlink_connection.disable_signing()
 
     @property
     def signing_counters(self) -> dict[str, int]:
         """pymavlink's signing counters: good, bad, accepted-unsigned, rejected."""
-        return self.connection.signing_counters
+        return self.mavlink_connection.signing_counters
 
     # -- messages and telemetry ------------------------------------------------------------
     def send_message(self, msg: Any) -> None:
         """Pack (sequence, signature) and write ``msg``; UDP writes never block."""
-        self.connection.send_message(msg)
+        self.mavlink_connection.send_message(msg)
 
     def send_heartbeat(self) -> None:
         """Send one GCS HEARTBEAT (the service thread does this at the configured rate)."""
-        self.send_message(self.connection.heartbeat_message())
-        self.connection.stats.heartbeats_sent += 1
+        self.send_message(self.mavlink_connection.heartbeat_message())
+        self.mavlink_connection.stats.heartbeats_sent += 1
 
     def add_listener(self, listener: MessageListener) -> None:
         """Call ``listener(msg)`` from the receive thread for every message from the vehicle."""
-        self.connection.add_listener(listener)
+        self.mavlink_connection.add_listener(listener)
 
     def remove_listener(self, listener: MessageListener) -> None:
         """Undo :meth:`add_listener`."""
-        self.connection.remove_listener(listener)
+        self.mavlink_connection.remove_listener(listener)
 
     def telemetry(self) -> TelemetrySnapshot:
         """Latest telemetry with ages measured now."""

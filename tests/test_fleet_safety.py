@@ -64,7 +64,7 @@ def _forge(link: VehicleLink, build: Any) -> None:
     enc = mavlink2.MAVLink(None, srcSystem=link.target_system or 1, srcComponent=1)
     buf = build(enc).pack(enc)
     for msg in mavlink2.MAVLink(None).parse_buffer(buf) or []:
-        link.connection.dispatch(msg)
+        link.mavlink_connection.dispatch(msg)
 
 
 def _texts(f: Flown) -> list[str]:

@@ -83,6 +83,10 @@ def test_px4_detected_from_heartbeat(gcs: VehicleLink) -> None:
     assert status.autopilot is Autopilot.PX4 and gcs.autopilot is Autopilot.PX4
     assert status.mode_name == "AUTO.LOITER" and not status.armed
     assert gcs.target_system == 3
+    # The facade keeps its old attributes (gcs/ reads them) and names its firmware's profile.
+    assert gcs.connection == "udpin:127.0.0.1:0" and gcs.name == "uav1"
+    assert gcs.profile.name == "PX4" and gcs.profile.mode_name(status.custom_mode) == status.mode_name
+    assert gcs.mavlink_connection.target_system == 3 and gcs.clock is gcs.mavlink_connection.clock
 
 
 def test_ardupilot_detected_over_udpout() -> None:
