@@ -19,6 +19,8 @@ import numpy as np
 
 # Defined in the dependency-free fleet_types (the bridge speaks them too) and re-exported here.
 from fleet_types import Autopilot, Origin, Vec3
+from planning.geometry import box_contains
+from planning.requirements import RequirementId, RequirementKind
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,7 @@ class Box:
 
     def contains(self, p: Vec3 | np.ndarray, margin_m: float = 0.0) -> bool:
         """Whether ``p`` [m; ENU] lies inside the box shrunk by ``margin_m``."""
-        return all(self.lo[j] + margin_m <= float(p[j]) <= self.hi[j] - margin_m for j in range(3))
+        return box_contains(p, self.lo, self.hi, margin_m)
 
 
 @dataclass(frozen=True)
@@ -161,7 +163,7 @@ class Vehicle:
         """The home box (3c) [m; ENU]."""
         r = self.home_radius_m
         h = self.home_enu_m
-        return Box(f"home:{self.name}", (h[0] - r, h[1] - r, h[2] - r), (h[0] + r, h[1] + r, h[2] + r))
+        return Box(str(RequirementId(RequirementKind.HOME, self.name)), (h[0] - r, h[1] - r, h[2] - r), (h[0] + r, h[1] + r, h[2] + r))
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from planning.errors import ScenarioError
+from planning.geometry import box_contains, box_covers, segment_distance
 from planning.scenario import (
     AssignmentConfig,
     AssignmentSolver,
@@ -432,37 +433,18 @@ def _unique(names: Sequence[tuple[str, _Reader]], what: str) -> None:
         first[name] = r.path
 
 
-def _inside(box: Box, ws: Box) -> bool:
-    return all(ws.lo[j] <= box.lo[j] and box.hi[j] <= ws.hi[j] for j in range(3))
-
-
-def _strictly_inside(p: Vec3, box: Box) -> bool:
-    return all(box.lo[j] < p[j] < box.hi[j] for j in range(3))
-
-
-def _covers(outer: Box, inner: Box) -> bool:
-    return all(outer.lo[j] <= inner.lo[j] and inner.hi[j] <= outer.hi[j] for j in range(3))
-
-
 def _fmt_vec(v: Vec3) -> str:
     return "[" + ", ".join(_fmt(x) for x in v) + "]"
 
 
 def _check_region(r: _Reader, box: Box, ws: Box, obstacles: Sequence[Box], what: str) -> None:
-    if not _inside(box, ws):
+    if not box_covers(ws.lo, ws.hi, box.lo, box.hi):
         raise r.error(f"{what} {box.name!r} {_fmt_vec(box.lo)}..{_fmt_vec(box.hi)} is not inside "
                       f"the workspace {_fmt_vec(ws.lo)}..{_fmt_vec(ws.hi)}")
     for obs in obstacles:
-        if _covers(obs, box):
+        if box_covers(obs.lo, obs.hi, box.lo, box.hi):
             raise r.error(f"{what} {box.name!r} lies entirely inside obstacle {obs.name!r}, "
                           "so no vehicle can enter it")
-
-
-def _segment_point_distance(p: Vec3, a: Vec3, b: Vec3) -> float:
-    ab = [b[j] - a[j] for j in range(3)]
-    t = sum((p[j] - a[j]) * ab[j] for j in range(3)) / sum(x * x for x in ab)
-    t = min(1.0, max(0.0, t))
-    return math.dist(p, tuple(a[j] + t * ab[j] for j in range(3)))
 
 
 def _distance_range(box: Box, a: Vec3, b: Vec3, samples: int = 400) -> tuple[float, float]:
@@ -474,7 +456,7 @@ def _distance_range(box: Box, a: Vec3, b: Vec3, samples: int = 400) -> tuple[flo
     """
     corners = [(x, y, z) for x in (box.lo[0], box.hi[0]) for y in (box.lo[1], box.hi[1])
                for z in (box.lo[2], box.hi[2])]
-    d_max = max(_segment_point_distance(c, a, b) for c in corners)
+    d_max = float(segment_distance(corners, a, b).max())
     d_min = math.inf
     for k in range(samples + 1):
         t = k / samples
@@ -509,29 +491,55 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
         raise f["name"].error("must not be empty")
     description = _opt(f, "description", _Reader.text, "")
     timing = _timing(f["timing"])
-    ws_reader = f["workspace"]
-    workspace = _box(ws_reader, "workspace")
+    workspace = _box(f["workspace"], "workspace")
     origin = _opt(f, "origin", _origin, None)
-
     # Vehicles first: capability lists refer to them.
     vreaders = f["vehicles"].sequence(allow_empty=False)
     vehicles = tuple(_vehicle(v, i) for i, v in enumerate(vreaders))
     _unique([(v.name, r) for v, r in zip(vehicles, vreaders, strict=True)], "vehicle")
     vehicle_names = tuple(v.name for v in vehicles)
+    obstacles = _obstacles(f)
+    targets = _targets(f, vehicle_names, workspace, obstacles)
+    blades = _blades(f, vehicle_names, workspace, obstacles, source)
+    safety = _safety(f["safety"])
+    _check_vehicles(vehicles, vreaders, workspace, obstacles, safety, source)
+    return Scenario(
+        name=name,
+        timing=timing,
+        workspace=workspace,
+        vehicles=vehicles,
+        safety=safety,
+        replan=_opt(f, "replan", _replan, ReplanConfig(threshold_m=1.0)),
+        smoothing=_opt(f, "smoothing", lambda x: x.number(positive=True), 10.0),
+        weights=_opt(f, "weights", _weights, Weights()),
+        obstacles=obstacles,
+        targets=targets,
+        blades=blades,
+        origin=origin,
+        description=description,
+        assignment=_opt(f, "assignment", _assignment, AssignmentConfig()),
+    )
 
-    obstacles: list[Box] = []
+
+def _obstacles(f: Mapping[str, _Reader]) -> tuple[Box, ...]:
     oreaders = f["obstacles"].sequence() if "obstacles" in f else []
-    for o in oreaders:
-        _, box, _ = _named_box(o)
-        obstacles.append(box)
+    obstacles = tuple(_named_box(o)[1] for o in oreaders)
     _unique([(b.name, r) for b, r in zip(obstacles, oreaders, strict=True)], "obstacle")
+    return obstacles
 
+
+def _targets(f: Mapping[str, _Reader], vehicle_names: tuple[str, ...], workspace: Box,
+             obstacles: Sequence[Box]) -> tuple[Target, ...]:
     treaders = f["targets"].sequence() if "targets" in f else []
     targets = tuple(_target(t, vehicle_names) for t in treaders)
     _unique([(t.name, r) for t, r in zip(targets, treaders, strict=True)], "target")
     for t, r in zip(targets, treaders, strict=True):
         _check_region(r, t.region, workspace, obstacles, "target")
+    return targets
 
+
+def _blades(f: Mapping[str, _Reader], vehicle_names: tuple[str, ...], workspace: Box,
+            obstacles: Sequence[Box], source: str) -> tuple[Blade, ...]:
     breaders = f["blades"].sequence() if "blades" in f else []
     blades = tuple(_blade(b, vehicle_names) for b in breaders)
     _unique([(b.name, r) for b, r in zip(blades, breaders, strict=True)], "blade")
@@ -552,12 +560,15 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
                 raise r.error(f"{_fmt_vec(point)} is outside the workspace "
                               f"{_fmt_vec(workspace.lo)}..{_fmt_vec(workspace.hi)}", key)
     _unique(side_entries, "blade side")
+    return blades
 
-    safety = _safety(f["safety"])
 
+def _check_vehicles(vehicles: Sequence[Vehicle], vreaders: Sequence[_Reader], workspace: Box,
+                    obstacles: Sequence[Box], safety: Safety, source: str) -> None:
+    """Homes inside the workspace and outside every obstacle, unique system ids, homes apart."""
     system_ids: dict[int, str] = {}
     for v, r in zip(vehicles, vreaders, strict=True):
-        if not _strictly_inside(v.home_enu_m, workspace):
+        if not box_contains(v.home_enu_m, workspace.lo, workspace.hi, strict=True):
             raise r.error(f"{_fmt_vec(v.home_enu_m)} is not inside the workspace "
                           f"{_fmt_vec(workspace.lo)}..{_fmt_vec(workspace.hi)}", "home")
         for obs in obstacles:
@@ -577,23 +588,6 @@ def parse_scenario(mapping: Mapping[str, Any], source: str) -> Scenario:
             if d < safety.min_separation_m:
                 raise vr.error(f"{d:.3g} m from the home of {other.name!r}, closer than "
                                f"safety.min_separation ({_fmt(safety.min_separation_m)} m)", "home")
-
-    return Scenario(
-        name=name,
-        timing=timing,
-        workspace=workspace,
-        vehicles=vehicles,
-        safety=safety,
-        replan=_opt(f, "replan", _replan, ReplanConfig(threshold_m=1.0)),
-        smoothing=_opt(f, "smoothing", lambda x: x.number(positive=True), 10.0),
-        weights=_opt(f, "weights", _weights, Weights()),
-        obstacles=tuple(obstacles),
-        targets=targets,
-        blades=blades,
-        origin=origin,
-        description=description,
-        assignment=_opt(f, "assignment", _assignment, AssignmentConfig()),
-    )
 
 
 def _box_map(box: Box) -> dict[str, Any]:
