@@ -43,7 +43,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from planning.errors import PlanningError
+from planning.geometry import segment_distance
 from planning.plan import VehiclePlan
+from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Scenario, Vec3, Vehicle
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
@@ -148,16 +150,6 @@ class PathOptions:
             raise ValueError(f"min_speed_mps must be positive, got {self.min_speed_mps}")
 
 
-def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance [m] of each of (N, 3) ``points`` to the segment ``a``-``b``."""
-    ab = b - a
-    denom = float(ab @ ab)
-    if denom <= 0.0:
-        return np.linalg.norm(points - a, axis=1)
-    s = np.clip((points - a) @ ab / denom, 0.0, 1.0)
-    return np.linalg.norm(points - (a + s[:, None] * ab), axis=1)
-
-
 def rdp_indices(points: np.ndarray, tolerance_m: float) -> np.ndarray:
     """Ramer-Douglas-Peucker on a 3D polyline: indices of the vertices kept.
 
@@ -175,7 +167,7 @@ def rdp_indices(points: np.ndarray, tolerance_m: float) -> np.ndarray:
         i, j = stack.pop()
         if j - i < 2:
             continue
-        d = point_segment_distance(pts[i + 1 : j], pts[i], pts[j])
+        d = segment_distance(pts[i + 1 : j], pts[i], pts[j])
         k = int(np.argmax(d))
         if d[k] > tolerance_m:
             m = i + 1 + k
@@ -193,7 +185,7 @@ def polyline_distance(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
         return np.linalg.norm(pts - v[0], axis=1)
     best = np.full(pts.shape[0], np.inf)
     for a, b in zip(v[:-1], v[1:], strict=True):
-        best = np.minimum(best, point_segment_distance(pts, a, b))
+        best = np.minimum(best, segment_distance(pts, a, b))
     return best
 
 
@@ -382,9 +374,11 @@ class MissionPath:
 
 
 def _waypoint_yaw(d: _Dense, v: _Vertex, scenario: Scenario) -> float:
-    if v.task is not None and v.task.startswith("target:"):
+    """An inspection waypoint's target heading when it has one, else the plan's heading at arrival [rad; ENU]."""
+    req = RequirementId.parse(v.task) if v.task is not None else None
+    if req is not None and req.kind is RequirementKind.TARGET:
         for tgt in scenario.targets:
-            if f"target:{tgt.name}" == v.task and tgt.yaw_enu_rad is not None:
+            if tgt.name == req.subject and tgt.yaw_enu_rad is not None:
                 return float(tgt.yaw_enu_rad)
     return float(d.yaw[v.arrive])
 
