@@ -289,3 +289,16 @@ def test_against_mavsdk_mission_raw_server(items: tuple[MissionItem, ...]) -> No
     finally:
         sdk.destroy()
         gcs.close()
+
+
+def test_timeouts_run_on_the_injected_clock(items: tuple[MissionItem, ...]) -> None:
+    """One retry engine on the injected clock: a clock 20x faster makes 3 sends of 1 s take ~0.15 s."""
+    from mavlink_bridge.clock import MonotonicClock
+
+    for client, _veh in _pair(silent=True):
+        client.max_retries, client.item_timeout_s = 2, 1.0
+        client.clock = MonotonicClock(speed=20.0)
+        t0 = time.monotonic()
+        with pytest.raises(MissionTimeout, match="after 3 sends"):
+            client.upload(items)
+        assert time.monotonic() - t0 < 1.0  # real time: 3 x 1.0 clock s / 20
