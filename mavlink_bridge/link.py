@@ -38,7 +38,7 @@ so a streamer can use the link as its sink.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from fleet_types import Autopilot
@@ -58,6 +58,7 @@ from mavlink_bridge.connection import (
     LinkError,
     LinkStats,
     MavlinkConnection,
+    MessageListener,
 )
 from mavlink_bridge.dialects import Dialect
 from mavlink_bridge.mission_client import LinkTransport, MissionClient
@@ -65,8 +66,6 @@ from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.params import ParamService
 from mavlink_bridge.signing import SigningConfig
 from mavlink_bridge.telemetry import HeartbeatStatus, TelemetryService, TelemetrySnapshot
-
-MessageListener = Callable[[Any], None]
 
 
 class VehicleLink:

@@ -302,3 +302,24 @@ def test_timeouts_run_on_the_injected_clock(items: tuple[MissionItem, ...]) -> N
         with pytest.raises(MissionTimeout, match="after 3 sends"):
             client.upload(items)
         assert time.monotonic() - t0 < 1.0  # real time: 3 x 1.0 clock s / 20
+
+
+def test_mission_client_of_a_running_link(items: tuple[MissionItem, ...]) -> None:
+    """``VehicleLink.mission_client()``: the mission service on the link's receive thread and clock."""
+    from mavlink_bridge.clock import MonotonicClock
+    from mavlink_bridge.link import VehicleLink
+
+    port = _free_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", clock=MonotonicClock(), target_system=SYSID)
+    veh = FakeVehicle(port)
+    veh.start()
+    try:
+        link.wait_heartbeat(5.0)
+        client, transport = link.mission_client(item_timeout_s=0.3, overall_timeout_s=8.0)
+        with transport:
+            assert client.clock is link.clock
+            client.upload(items)
+            assert compare_items(items, client.download()) == []
+    finally:
+        veh.stop()
+        link.close()
