@@ -148,12 +148,15 @@ class TakeoffProcedure:
         targets_during_climb: position targets may be streamed while it
             climbs to the safe height (False: none until it is there).
         altitude_reference: NAV_TAKEOFF param7's reference.
+        climb_mode_name: the mode it reports while a NAV_TAKEOFF climbs
+            (PX4 switches to AUTO.TAKEOFF; ArduCopter stays in GUIDED).
     """
 
     arm_mode: FlightMode
     nav_takeoff: bool
     targets_during_climb: bool
     altitude_reference: AltitudeReference
+    climb_mode_name: str
 
 
 @dataclass(frozen=True)
@@ -233,7 +236,7 @@ class AutopilotProfile:
         mav_autopilot: HEARTBEAT ``autopilot`` (MAV_AUTOPILOT_*).
         dialect: the MAVLink dialect to parse and pack with.
         modes: its mode numbers and names.
-        boot_mode: the mode it reports after boot.
+        boot_mode_name: the mode it reports after boot (as HEARTBEAT decodes).
         unused_command_param: what unused COMMAND_LONG params are sent as
             (PX4 NaN = "current/default", ArduPilot 0; as MAVSDK sends them).
         takeoff: the take-off procedure.
@@ -242,7 +245,7 @@ class AutopilotProfile:
         param_encoding: how integer parameters come back in PARAM_VALUE.
         estimator_message_id: the message with the estimator's flags
             (EKF_STATUS_REPORT 193 on ArduPilot, ESTIMATOR_STATUS 230 on PX4).
-        no_arm_modes: modes in which it refuses to arm.
+        no_arm_mode_names: modes (as reported) in which it refuses to arm.
     """
 
     autopilot: Autopilot
@@ -250,14 +253,14 @@ class AutopilotProfile:
     mav_autopilot: int
     dialect: Dialect
     modes: ModeTable
-    boot_mode: FlightMode | None
+    boot_mode_name: str
     unused_command_param: float
     takeoff: TakeoffProcedure
     mission: MissionConventions
     failsafe: FailsafeParameters
     param_encoding: ParamEncoding
     estimator_message_id: int
-    no_arm_modes: frozenset[FlightMode] = field(default_factory=frozenset)
+    no_arm_mode_names: frozenset[str] = field(default_factory=frozenset)
 
     def mode_request(self, mode: FlightMode) -> ModeRequest:
         """DO_SET_MODE numbers for ``mode``; :class:`UnsupportedModeError` if it has none."""
@@ -303,10 +306,10 @@ PX4 = AutopilotProfile(
             FlightMode.POSCTL: (3, 0),
         }),
     ),
-    boot_mode=FlightMode.HOLD,
+    boot_mode_name="AUTO.LOITER",
     unused_command_param=math.nan,
     takeoff=TakeoffProcedure(FlightMode.OFFBOARD, nav_takeoff=False, targets_during_climb=True,
-                             altitude_reference=AltitudeReference.AMSL),
+                             altitude_reference=AltitudeReference.AMSL, climb_mode_name="AUTO.TAKEOFF"),
     mission=MissionConventions(
         home_is_item0=False, legacy_mission_request=False, altitude_resolution_m=0.0,
         hold_resolution_s=0.0, atomic_upload=True, takeoff_at_position=True, waypoint_yaw=True,
@@ -315,7 +318,7 @@ PX4 = AutopilotProfile(
     failsafe=FailsafeParameters("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_DLL_ACT"),
     param_encoding=ParamEncoding.BYTEWISE,
     estimator_message_id=_mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
-    no_arm_modes=frozenset({FlightMode.LAND, FlightMode.RTL}),
+    no_arm_mode_names=frozenset({"AUTO.LAND", "AUTO.RTL"}),
 )
 
 _COPTER_PREFIX = "COPTER_MODE_"
@@ -340,10 +343,10 @@ ARDUCOPTER = AutopilotProfile(
             FlightMode.BRAKE: _apm.COPTER_MODE_BRAKE,
         }),
     ),
-    boot_mode=None,  # STABILIZE: no FlightMode of ours
+    boot_mode_name="STABILIZE",
     unused_command_param=0.0,
     takeoff=TakeoffProcedure(FlightMode.OFFBOARD, nav_takeoff=True, targets_during_climb=False,
-                             altitude_reference=AltitudeReference.HOME),
+                             altitude_reference=AltitudeReference.HOME, climb_mode_name="GUIDED"),
     mission=MissionConventions(
         home_is_item0=True, legacy_mission_request=True, altitude_resolution_m=0.01,
         hold_resolution_s=1.0, atomic_upload=False, takeoff_at_position=False, waypoint_yaw=False,
@@ -353,7 +356,7 @@ ARDUCOPTER = AutopilotProfile(
     failsafe=FailsafeParameters("GUID_TIMEOUT", None, "FS_GCS_ENABLE", "FS_OPTIONS", 2),
     param_encoding=ParamEncoding.C_CAST,
     estimator_message_id=_apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
-    no_arm_modes=frozenset({FlightMode.MISSION, FlightMode.RTL, FlightMode.LAND, FlightMode.BRAKE}),
+    no_arm_mode_names=frozenset({"AUTO", "RTL", "LAND", "BRAKE"}),
 )
 
 PROFILES: Mapping[Autopilot, AutopilotProfile] = MappingProxyType(

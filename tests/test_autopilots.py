@@ -23,6 +23,7 @@ from mavlink_bridge.autopilots import (
     PX4,
     AltitudeReference,
     ParamEncoding,
+    Px4Modes,
     autopilot_from_heartbeat,
     decode_mode,
     mode_request,
@@ -128,6 +129,22 @@ def test_takeoff_procedures() -> None:
     assert not PX4.takeoff.nav_takeoff and PX4.takeoff.targets_during_climb
     assert PX4.takeoff.altitude_reference is AltitudeReference.AMSL
     assert math.isnan(PX4.unused_command_param) and ARDUCOPTER.unused_command_param == 0.0
+
+
+def test_mode_names_of_boot_climb_and_no_arm_are_the_firmwares_own() -> None:
+    for profile in PROFILES.values():
+        modes = profile.modes
+        if isinstance(modes, Px4Modes):
+            known = {n for k, n in modes.main_names.items() if k != modes.auto_main}
+            known |= {f"AUTO.{n}" for n in modes.auto_sub_names.values()}
+        else:
+            known = set(modes.names.values())
+        named = {profile.boot_mode_name, profile.takeoff.climb_mode_name, *profile.no_arm_mode_names}
+        assert named <= known, named - known
+    assert PX4.boot_mode_name == "AUTO.LOITER" and ARDUCOPTER.boot_mode_name == "STABILIZE"
+    assert ARDUCOPTER.mode_name(ardupilotmega.COPTER_MODE_STABILIZE) == "STABILIZE"
+    assert PX4.takeoff.climb_mode_name == PX4.mode_request(FlightMode.TAKEOFF).name
+    assert ARDUCOPTER.takeoff.climb_mode_name == ARDUCOPTER.offboard_mode.name
 
 
 def test_mission_conventions() -> None:
