@@ -156,7 +156,7 @@ class TakeoffProcedure:
     nav_takeoff: bool
     targets_during_climb: bool
     altitude_reference: AltitudeReference
-    climb_mode_name: str
+    climb_mode_name: str = ""
 
 
 @dataclass(frozen=True)
@@ -236,7 +236,7 @@ class AutopilotProfile:
         mav_autopilot: HEARTBEAT ``autopilot`` (MAV_AUTOPILOT_*).
         dialect: the MAVLink dialect to parse and pack with.
         modes: its mode numbers and names.
-        boot_mode_name: the mode it reports after boot (as HEARTBEAT decodes).
+        boot_mode: the mode it reports after boot (None: one that is no FlightMode, ArduCopter STABILIZE).
         unused_command_param: what unused COMMAND_LONG params are sent as
             (PX4 NaN = "current/default", ArduPilot 0; as MAVSDK sends them).
         takeoff: the take-off procedure.
@@ -245,7 +245,7 @@ class AutopilotProfile:
         param_encoding: how integer parameters come back in PARAM_VALUE.
         estimator_message_id: the message with the estimator's flags
             (EKF_STATUS_REPORT 193 on ArduPilot, ESTIMATOR_STATUS 230 on PX4).
-        no_arm_mode_names: modes (as reported) in which it refuses to arm.
+        no_arm_modes: modes in which it refuses to arm.
     """
 
     autopilot: Autopilot
@@ -253,14 +253,14 @@ class AutopilotProfile:
     mav_autopilot: int
     dialect: Dialect
     modes: ModeTable
-    boot_mode_name: str
+    boot_mode: FlightMode | None
     unused_command_param: float
     takeoff: TakeoffProcedure
     mission: MissionConventions
     failsafe: FailsafeParameters
     param_encoding: ParamEncoding
     estimator_message_id: int
-    no_arm_mode_names: frozenset[str] = field(default_factory=frozenset)
+    no_arm_modes: frozenset[FlightMode] = field(default_factory=frozenset)
 
     def mode_request(self, mode: FlightMode) -> ModeRequest:
         """DO_SET_MODE numbers for ``mode``; :class:`UnsupportedModeError` if it has none."""
@@ -306,7 +306,7 @@ PX4 = AutopilotProfile(
             FlightMode.POSCTL: (3, 0),
         }),
     ),
-    boot_mode_name="AUTO.LOITER",
+    boot_mode=FlightMode.HOLD,
     unused_command_param=math.nan,
     takeoff=TakeoffProcedure(FlightMode.OFFBOARD, nav_takeoff=False, targets_during_climb=True,
                              altitude_reference=AltitudeReference.AMSL, climb_mode_name="AUTO.TAKEOFF"),
@@ -318,7 +318,7 @@ PX4 = AutopilotProfile(
     failsafe=FailsafeParameters("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_DLL_ACT"),
     param_encoding=ParamEncoding.BYTEWISE,
     estimator_message_id=_mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
-    no_arm_mode_names=frozenset({"AUTO.LAND", "AUTO.RTL"}),
+    no_arm_modes=frozenset({FlightMode.LAND, FlightMode.RTL}),
 )
 
 _COPTER_PREFIX = "COPTER_MODE_"
@@ -343,7 +343,7 @@ ARDUCOPTER = AutopilotProfile(
             FlightMode.BRAKE: _apm.COPTER_MODE_BRAKE,
         }),
     ),
-    boot_mode_name="STABILIZE",
+    boot_mode=None,  # STABILIZE: no FlightMode of ours
     unused_command_param=0.0,
     takeoff=TakeoffProcedure(FlightMode.OFFBOARD, nav_takeoff=True, targets_during_climb=False,
                              altitude_reference=AltitudeReference.HOME, climb_mode_name="GUIDED"),
@@ -356,7 +356,7 @@ ARDUCOPTER = AutopilotProfile(
     failsafe=FailsafeParameters("GUID_TIMEOUT", None, "FS_GCS_ENABLE", "FS_OPTIONS", 2),
     param_encoding=ParamEncoding.C_CAST,
     estimator_message_id=_apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
-    no_arm_mode_names=frozenset({"AUTO", "RTL", "LAND", "BRAKE"}),
+    no_arm_modes=frozenset({FlightMode.MISSION, FlightMode.RTL, FlightMode.LAND, FlightMode.BRAKE}),
 )
 
 PROFILES: Mapping[Autopilot, AutopilotProfile] = MappingProxyType(

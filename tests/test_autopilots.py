@@ -131,7 +131,7 @@ def test_takeoff_procedures() -> None:
     assert math.isnan(PX4.unused_command_param) and ARDUCOPTER.unused_command_param == 0.0
 
 
-def test_mode_names_of_boot_climb_and_no_arm_are_the_firmwares_own() -> None:
+def test_boot_climb_and_no_arm_modes_are_modes_the_firmware_has() -> None:
     for profile in PROFILES.values():
         modes = profile.modes
         if isinstance(modes, Px4Modes):
@@ -139,10 +139,11 @@ def test_mode_names_of_boot_climb_and_no_arm_are_the_firmwares_own() -> None:
             known |= {f"AUTO.{n}" for n in modes.auto_sub_names.values()}
         else:
             known = set(modes.names.values())
-        named = {profile.boot_mode_name, profile.takeoff.climb_mode_name, *profile.no_arm_mode_names}
-        assert named <= known, named - known
-    assert PX4.boot_mode_name == "AUTO.LOITER" and ARDUCOPTER.boot_mode_name == "STABILIZE"
-    assert ARDUCOPTER.mode_name(ardupilotmega.COPTER_MODE_STABILIZE) == "STABILIZE"
+        assert profile.takeoff.climb_mode_name in known
+        assert {profile.mode_request(m).name for m in profile.no_arm_modes} <= known
+    assert PX4.boot_mode is FlightMode.HOLD and ARDUCOPTER.boot_mode is None  # ArduCopter boots in STABILIZE
+    assert {ARDUCOPTER.mode_request(m).name for m in ARDUCOPTER.no_arm_modes} == {"AUTO", "RTL", "LAND", "BRAKE"}
+    assert {PX4.mode_request(m).name for m in PX4.no_arm_modes} == {"AUTO.LAND", "AUTO.RTL"}
     assert PX4.takeoff.climb_mode_name == PX4.mode_request(FlightMode.TAKEOFF).name
     assert ARDUCOPTER.takeoff.climb_mode_name == ARDUCOPTER.offboard_mode.name
 
