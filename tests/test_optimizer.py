@@ -249,6 +249,7 @@ def test_plan_mission_out_of_reach_task_gives_a_flagged_plan() -> None:
 
 
 def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypatch: pytest.MonkeyPatch) -> None:
+    import planning.optimizer as optimizer
     import planning.smooth_stage as smooth_stage
     from planning.plan_checks import admissibility
 
@@ -265,7 +266,7 @@ def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypat
         seen["admissible"] = float(admissibility(sc, {k: v.trajectory for k, v in new.items()}).ok)
         return new, report
 
-    monkeypatch.setattr(smooth_stage, "optimize_smooth", spy)
+    monkeypatch.setattr(optimizer, "optimize_smooth", spy)
     both = optimize(scn, seed, weighted=True)
     assert [s.name for s in both.stages][0] == "epigraph"
     last = both.stages[-1]
@@ -279,7 +280,7 @@ def test_weighted_stage_is_kept_only_if_exact_robustness_does_not_drop(monkeypat
 
 
 def test_weighted_stage_that_loses_robustness_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
-    import planning.smooth_stage as smooth_stage
+    import planning.optimizer as optimizer
 
     scn = load_scenario(SCENARIOS / "single_drone.yaml")
     seed = seed_plan(scn, assign_tasks(scn))
@@ -291,7 +292,7 @@ def test_weighted_stage_that_loses_robustness_is_refused(monkeypatch: pytest.Mon
 
         return dict(seed), StageReport("weighted", 0.0, 0.0, 1, "Solve_Succeeded", 0.0, False)
 
-    monkeypatch.setattr(smooth_stage, "optimize_smooth", returns_the_seed)
+    monkeypatch.setattr(optimizer, "optimize_smooth", returns_the_seed)
     both = optimize(scn, seed, weighted=True)
     seed_exact = evaluate(scn, {k: v.trajectory for k, v in seed.items()}).exact
     assert seed_exact < r1 - 0.05  # the stand-in result really is worse
@@ -339,3 +340,73 @@ def test_sparse_dynamics_matrix_matches_the_symbolic_defects() -> None:
     symbolic = np.asarray(ca.Function("d", [fleet.x], [fleet.dynamics])(x)).ravel()
     sparse = np.asarray(ca.mtimes(dynamics_matrix(fleet), ca.DM(x))).ravel()
     np.testing.assert_allclose(sparse, symbolic, atol=1e-12)
+
+
+def test_separation_rows_are_linearised_at_a_time_stretched_seed() -> None:
+    """A stretched seed (resampled, so its columns disagree a little with the discretisation) is still a
+    place the vehicles can be: its separation rows must be tangent there (value = true distance margin),
+    not the home-direction fallback of an unrealizable seed (which made stage 1 infeasible at 6 x 20 x 600)."""
+    from planning.epigraph import build_margins
+    from planning.optimizer import stretch_seed
+    from planning.plan_checks import trajectory_limit_margins
+    from planning.transcription import build_fleet
+
+    scn = small_scenario()
+    stretched = stretch_seed(scn, seed_plan(scn, assign_tasks(scn)))
+    trajs = {k: v.trajectory for k, v in stretched.items()}
+    margins = trajectory_limit_margins(scn, trajs)
+    assert margins.violated() and not margins.limits_violated()  # only the resampling's disagreement
+    fleet = build_fleet(scn.vehicles, scn.timing.n_steps, scn.timing.dt_s, n_extra=1)
+    rows = build_margins(scn, fleet, stretched)
+    x = fleet.pack([0.0], trajs)
+    (pair,) = rows.pairs
+    true = np.linalg.norm(trajs["u1"].position_enu_m - trajs["u2"].position_enu_m, axis=1) - scn.safety.min_separation_m
+    np.testing.assert_allclose(pair.values(x), true, atol=1e-9)
+
+
+def test_weighted_stage_starts_from_the_stage_1_plan_not_the_refined_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    # From the refined windows the weighted objective is nearly stationary (wind turbine: refused at
+    # -0.004 m); from stage 1 it frees the visits (+0.08 m). Plans are deterministic (iteration limits).
+    import planning.optimizer as optimizer
+
+    scn = small_scenario()
+    seed = seed_plan(scn, assign_tasks(scn))
+    refined = optimize(scn, seed)
+    assert refined.source == "refine"  # else this test would not tell the two starts apart
+    stage1 = optimize(scn, seed, refine_passes=0)
+    started: dict[str, np.ndarray] = {}
+
+    def spy(sc, plans, **kw):  # type: ignore[no-untyped-def]
+        started.update({k: v.trajectory.position_enu_m for k, v in plans.items()})
+        return dict(plans), optimizer.StageReport("weighted", 0.0, 0.0, 1, "Solve_Succeeded", 0.0, False)
+
+    monkeypatch.setattr(optimizer, "optimize_smooth", spy)
+    optimize(scn, seed, weighted=True)
+    for name, vp in stage1.vehicles.items():
+        np.testing.assert_allclose(started[name], vp.trajectory.position_enu_m, atol=1e-9)
+    assert any(not np.allclose(started[k], v.trajectory.position_enu_m) for k, v in refined.vehicles.items())
+
+
+def test_decision_layout_indices_are_the_transcription_symbols() -> None:
+    # The one home of every offset: its indices must name exactly the symbols build_fleet made,
+    # and pack/unpack must round-trip.
+    import casadi as ca
+
+    from planning.transcription import build_fleet
+
+    scn = small_scenario(horizon_s=1.0)
+    fleet = build_fleet(scn.vehicles, scn.timing.n_steps, scn.timing.dt_s, n_extra=1)
+    lay = fleet.layout
+    assert lay.size == int(fleet.x.numel())
+    x = np.random.default_rng(5).normal(size=lay.size)
+    for vv in fleet.vehicles:
+        for sym, index in ((vv.pos, lay.position_index(vv.name)), (vv.vel, lay.velocity_index(vv.name)),
+                           (vv.acc, lay.acceleration_index(vv.name))):
+            value = np.asarray(ca.Function("f", [fleet.x], [sym])(x))  # (3, samples)
+            np.testing.assert_array_equal(value.T, x[index])
+        pos, vel, acc = lay.unpack(x, vv.name)
+        assert pos.shape == (scn.timing.n_steps + 1, 3) and acc.shape == (scn.timing.n_steps, 3)
+    states = {v: lay.unpack(x, v) for v in lay.vehicles}
+    np.testing.assert_array_equal(lay.pack([x[lay.extra_index(0)]], states), x)
+    with pytest.raises(IndexError):
+        lay.extra_index(1)
