@@ -23,6 +23,7 @@ from mavlink_bridge.autopilots import (
     PX4,
     AltitudeReference,
     ParamEncoding,
+    Px4Modes,
     autopilot_from_heartbeat,
     decode_mode,
     mode_request,
@@ -128,6 +129,23 @@ def test_takeoff_procedures() -> None:
     assert not PX4.takeoff.nav_takeoff and PX4.takeoff.targets_during_climb
     assert PX4.takeoff.altitude_reference is AltitudeReference.AMSL
     assert math.isnan(PX4.unused_command_param) and ARDUCOPTER.unused_command_param == 0.0
+
+
+def test_boot_climb_and_no_arm_modes_are_modes_the_firmware_has() -> None:
+    for profile in PROFILES.values():
+        modes = profile.modes
+        if isinstance(modes, Px4Modes):
+            known = {n for k, n in modes.main_names.items() if k != modes.auto_main}
+            known |= {f"AUTO.{n}" for n in modes.auto_sub_names.values()}
+        else:
+            known = set(modes.names.values())
+        assert profile.takeoff.climb_mode_name in known
+        assert {profile.mode_request(m).name for m in profile.no_arm_modes} <= known
+    assert PX4.boot_mode is FlightMode.HOLD and ARDUCOPTER.boot_mode is None  # ArduCopter boots in STABILIZE
+    assert {ARDUCOPTER.mode_request(m).name for m in ARDUCOPTER.no_arm_modes} == {"AUTO", "RTL", "LAND", "BRAKE"}
+    assert {PX4.mode_request(m).name for m in PX4.no_arm_modes} == {"AUTO.LAND", "AUTO.RTL"}
+    assert PX4.takeoff.climb_mode_name == PX4.mode_request(FlightMode.TAKEOFF).name
+    assert ARDUCOPTER.takeoff.climb_mode_name == ARDUCOPTER.offboard_mode.name
 
 
 def test_mission_conventions() -> None:
