@@ -148,12 +148,15 @@ class TakeoffProcedure:
         targets_during_climb: position targets may be streamed while it
             climbs to the safe height (False: none until it is there).
         altitude_reference: NAV_TAKEOFF param7's reference.
+        climb_mode_name: the mode it reports while a NAV_TAKEOFF climbs
+            (PX4 switches to AUTO.TAKEOFF; ArduCopter stays in GUIDED).
     """
 
     arm_mode: FlightMode
     nav_takeoff: bool
     targets_during_climb: bool
     altitude_reference: AltitudeReference
+    climb_mode_name: str = ""
 
 
 @dataclass(frozen=True)
@@ -233,7 +236,7 @@ class AutopilotProfile:
         mav_autopilot: HEARTBEAT ``autopilot`` (MAV_AUTOPILOT_*).
         dialect: the MAVLink dialect to parse and pack with.
         modes: its mode numbers and names.
-        boot_mode: the mode it reports after boot.
+        boot_mode: the mode it reports after boot (None: one that is no FlightMode, ArduCopter STABILIZE).
         unused_command_param: what unused COMMAND_LONG params are sent as
             (PX4 NaN = "current/default", ArduPilot 0; as MAVSDK sends them).
         takeoff: the take-off procedure.
@@ -306,7 +309,7 @@ PX4 = AutopilotProfile(
     boot_mode=FlightMode.HOLD,
     unused_command_param=math.nan,
     takeoff=TakeoffProcedure(FlightMode.OFFBOARD, nav_takeoff=False, targets_during_climb=True,
-                             altitude_reference=AltitudeReference.AMSL),
+                             altitude_reference=AltitudeReference.AMSL, climb_mode_name="AUTO.TAKEOFF"),
     mission=MissionConventions(
         home_is_item0=False, legacy_mission_request=False, altitude_resolution_m=0.0,
         hold_resolution_s=0.0, atomic_upload=True, takeoff_at_position=True, waypoint_yaw=True,
@@ -343,7 +346,7 @@ ARDUCOPTER = AutopilotProfile(
     boot_mode=None,  # STABILIZE: no FlightMode of ours
     unused_command_param=0.0,
     takeoff=TakeoffProcedure(FlightMode.OFFBOARD, nav_takeoff=True, targets_during_climb=False,
-                             altitude_reference=AltitudeReference.HOME),
+                             altitude_reference=AltitudeReference.HOME, climb_mode_name="GUIDED"),
     mission=MissionConventions(
         home_is_item0=True, legacy_mission_request=True, altitude_resolution_m=0.01,
         hold_resolution_s=1.0, atomic_upload=False, takeoff_at_position=False, waypoint_yaw=False,
