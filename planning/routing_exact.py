@@ -139,17 +139,13 @@ def _size_groups(n: int) -> tuple[_SizeGroup, ...]:
     return tuple(groups)
 
 
-def _n_nodes(cost: np.ndarray) -> int:
-    return int(cost.shape[1]).bit_length() - 1
-
-
 def _convolve(prev: np.ndarray, route: np.ndarray, combine: np.ufunc,
               wanted: np.ndarray | None = None) -> np.ndarray:
     """One vehicle more: ``out[S] = min over subsets s of S of combine(prev[S - s], route[s])``.
 
     For every node set, or only for ``wanted`` sets (all of one size; inf elsewhere).
     """
-    groups = _size_groups(_n_nodes(route[None, :]))
+    groups = _size_groups(int(route.shape[0]).bit_length() - 1)  # route: one value per node set
     out = np.full(prev.shape, np.inf)
     if wanted is None:
         for g in groups:
