@@ -19,15 +19,22 @@ armed state and height at the end), not from the flight log:
   position inside an obstacle (or outside the workspace) while airborne;
 - ``not_landed``: armed or off the ground at the end;
 - ``self_aborts``: the ground station ended the flight early (check failed,
-  take-off failed, internal error, link lost) when the faults do not explain
-  it (a blackout longer than the link timeout explains a link loss; one of
-  at least 0.8 s explains a vehicle leaving OFFBOARD for its own failsafe);
+  take-off failed, internal error, link lost) when nothing outside it
+  explains it: a link loss is explained only when the lost vehicle was
+  silent for the link timeout *by its own clock* (the time_boot_ms of the
+  positions received on either side of the gap), by the blackout when that
+  alone was long enough, else by the simulator falling behind its clock (it
+  runs in the flight's process and, on a loaded machine, sometimes does not
+  run for a few hundred ms: ``sim_lag_s``, counted apart); a stall of the
+  ground station's own reading opens a gap in reception only, and counts
+  against it. A blackout of at least 0.8 s explains a vehicle leaving
+  OFFBOARD for its own failsafe;
 - ``unconfirmed``: the ground station could not confirm a landing that the
   truth shows happened (its bookkeeping, not the vehicle);
 - ``crashes``: an exception escaped; ``hangs``: a flight over its wall-time bound.
 
 Run: ``.venv/bin/python benchmarks/bench_campaign.py [--flights 100] [--beyond 20] [--speed 2]``
-(``make campaign``). ``--quick``: 6 + 2 flights. Prints one line per flight
+(``make campaign``); one flight: ``--seed 1045 --flights 1 --beyond 0``. ``--quick``: 6 + 2 flights. Prints one line per flight
 (how far it got) and stops starting flights after ``--budget-s`` wall seconds.
 Writes ``benchmarks/results/campaign.json``.
 """
@@ -125,6 +132,40 @@ class Judged:
     #: How the flight ended in the ground station's words, and its first telemetry alarms.
     message: str = ""
     alarms: list[str] = field(default_factory=list)
+    #: Longest silence of a vehicle by its own clock (time_boot_ms of consecutive positions the
+    #: ground station received, from mission start) [s], and the longest gap in reception [s].
+    vehicle_silence_s: float = math.nan
+    reception_gap_s: float = math.nan
+    #: Longest silence of a vehicle beyond its blackout [s]: the simulator behind its clock.
+    sim_lag_s: float = math.nan
+    #: Why an abort happened: "fault", "simulator lag", "ground station" ('' for a completed flight).
+    cause: str = ""
+
+
+def link_loss_cause(own_silence_s: float, blackout_s: float, timeout_s: float) -> str:
+    """Who caused a "link lost": ``fault`` (the blackout alone outlasted the link timeout), ``simulator
+    lag`` (the vehicle was silent that long by its own clock, the blackout was shorter) or ``ground
+    station`` (the vehicle kept sending; we did not read). Times in seconds; 0.1 s of slack."""
+    if not own_silence_s >= timeout_s - 0.1:
+        return "ground station"
+    return "fault" if blackout_s >= timeout_s - 0.1 else "simulator lag"
+
+
+def silences(heard: np.ndarray, t0_clock: float | None) -> tuple[float, float]:
+    """(longest silence by the vehicle's own clock [s], longest gap in reception [s]) from mission start.
+
+    ``heard``: rows (clock time received [s], the vehicle's time_boot_ms [s]) in arrival order. A
+    stall of the ground station (nothing read, the samples queue and arrive in a burst) opens a gap
+    in reception only; a vehicle that sent nothing (a blackout, or the simulator behind its clock)
+    opens the same gap in its own timestamps.
+    """
+    if t0_clock is None or len(heard) < 2:
+        return math.nan, math.nan
+    k = max(0, int(np.searchsorted(heard[:, 0], t0_clock)) - 1)
+    rows = heard[k:]
+    if len(rows) < 2:
+        return math.nan, math.nan
+    return float(np.max(np.diff(rows[:, 1]))), float(np.max(np.diff(rows[:, 0])))
 
 
 def judge(f: Flown, m: Mission, faults: Faults, seed: int, cls: str, wall: float) -> Judged:
@@ -149,10 +190,22 @@ def judge(f: Flown, m: Mission, faults: Faults, seed: int, cls: str, wall: float
     # OFFBOARD for its own failsafe when it outlasts most of PX4's COM_OF_LOSS_T (1 s in the simulator).
     blackout = faults.blackout[2] if faults.blackout is not None else 0.0
     msg = f.outcome.message
-    explained = (f.outcome.end is FlightEnd.LINK_LOST and blackout >= FlyOptions().link_timeout_s - 0.1) or (
-        f.outcome.end is FlightEnd.CHECK_FAILED and blackout >= OFFBOARD_LOSS_S and "left" in msg)
-    self_abort = f.outcome.end in (FlightEnd.CHECK_FAILED, FlightEnd.TAKEOFF_FAILED, FlightEnd.ERROR,
-                                   FlightEnd.LINK_LOST) and not explained
+    timeout = FlyOptions().link_timeout_s
+    quiet = {v: silences(f.heard.get(v, np.zeros((0, 2))), f.t0_clock) for v in names}
+    lag = {v: q[0] - (blackout if faults.blackout is not None and faults.blackout[0] == v else 0.0)
+           for v, q in quiet.items()}
+    cause = ""
+    if f.outcome.end is FlightEnd.LINK_LOST:
+        # Explained only when the lost vehicle itself fell silent that long, by its own clock; then
+        # by the blackout if that alone was long enough, else by the simulator falling behind.
+        lost = next((v for v in names if f"link to {v} lost" in msg), "")
+        own = quiet.get(lost, (math.nan, math.nan))[0]
+        cause = link_loss_cause(own, blackout, timeout)
+    elif f.outcome.end is FlightEnd.CHECK_FAILED:
+        cause = "fault" if blackout >= OFFBOARD_LOSS_S and "left" in msg else "ground station"
+    elif f.outcome.end in (FlightEnd.TAKEOFF_FAILED, FlightEnd.ERROR):
+        cause = "ground station"
+    self_abort = cause == "ground station"
     unconfirmed = bool(f.outcome.unconfirmed_landings()) and truly_landed
     held = any("holds at" in t for _, _, t in f.data.events)
     return Judged(
@@ -161,6 +214,8 @@ def judge(f: Flown, m: Mission, faults: Faults, seed: int, cls: str, wall: float
         sum(r.status not in ("ok", "discarded") for r in f.data.replans), f.post.verdict.satisfied,
         asdict(faults), "", f.outcome.message,
         [t for _, _, t in f.data.events if "rejected" in t or "ALARM" in t or "refused" in t][:4],
+        max((q[0] for q in quiet.values()), default=math.nan), max((q[1] for q in quiet.values()), default=math.nan),
+        max(lag.values(), default=math.nan), cause,
     )
 
 
@@ -203,7 +258,10 @@ def summary(rows: list[Judged]) -> dict[str, Any]:
         "separation_lost": sum(r.min_separation_m < 1.0 for r in rows),
         "not_landed": sum(r.not_landed for r in rows),
         "self_aborts": sum(r.self_abort for r in rows),
-        "aborts_caused_by_the_fault": sum(r.end not in ("completed", "crash", "hang") and not r.self_abort for r in rows),
+        "aborts_caused_by_the_fault": sum(r.cause == "fault" for r in rows),
+        "aborts_caused_by_simulator_lag": sum(r.cause == "simulator lag" for r in rows),
+        "flights_with_simulator_lag_over_0.3_s": sum(r.sim_lag_s > 0.3 for r in rows),
+        "max_simulator_lag_s": max((r.sim_lag_s for r in rows if math.isfinite(r.sim_lag_s)), default=None),
         "unconfirmed_but_landed": sum(r.unconfirmed for r in rows),
         "crashes": sum(r.end == "crash" for r in rows),
         "hangs": sum(r.end == "hang" for r in rows),
@@ -249,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         m = mission("two_drones", Path(tmp))
     plan_t = time.perf_counter()
+    load_start = list(os.getloadavg())
     rows: list[Judged] = []
     todo = [(args.seed + i, False) for i in range(args.flights)] + [(args.seed + 10_000 + i, True) for i in range(args.beyond)]
     stopped = ""
@@ -264,9 +323,11 @@ def main(argv: list[str] | None = None) -> int:
                                        ("held", j.held)) if on]
         print(f"[{k + 1}/{len(todo)}] seed {seed} {j.cls}: {j.end}, sep {j.min_separation_m:.2f} m, "
               f"obstacle {j.min_obstacle_clearance_m:+.2f} m, workspace {j.min_workspace_margin_m:+.2f} m, "
-              f"{j.wall_s:.1f} s {' '.join(flags)} {j.error.splitlines()[-1] if j.error else ''}", flush=True)
+              f"silence {j.vehicle_silence_s:.2f} s (lag {j.sim_lag_s:+.2f}), reception gap {j.reception_gap_s:.2f} s, "
+              f"{j.wall_s:.1f} s {j.cause} {' '.join(flags)} {j.error.splitlines()[-1] if j.error else ''}", flush=True)
     doc = {
         "benchmark": "fault campaign (issue 10)",
+        "load_average_start_end": [load_start, list(os.getloadavg())],
         "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         "scenario": "two_drones",

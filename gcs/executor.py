@@ -63,6 +63,7 @@ from gcs.failsafe import (
     land_vehicle,
 )
 from gcs.flight_log import FlightLog
+from gcs.link_watch import LinkWatch
 from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.recording import FlightRecorder
 from gcs.replanning import ReplanCoordinator, ReplannerLike, _Job, hold_trajectory
@@ -1080,9 +1081,11 @@ class MissionExecutor:
     def _monitor_until(self, t_end: float) -> tuple[FlightEnd, str]:
         opts = self.options
         period = 1.0 / opts.monitor_hz
+        watches = {name: LinkWatch(opts.link_timeout_s, period) for name in self.runs}
         deadline = self.clock.now()
         while True:
-            deadline += period
+            # Fixed deadlines; after a stall, one tick now rather than a burst of missed ones.
+            deadline = max(deadline + period, self.clock.now() - period)
             self.clock.sleep_until(deadline)
             t = self.mission_time()
             if self.on_monitor_tick is not None:
@@ -1092,12 +1095,16 @@ class MissionExecutor:
             now = self.clock.now()
             for name, r in self.runs.items():
                 snap = r.link.telemetry()
-                if snap.local_position is None or snap.age_s("local_position") > opts.link_timeout_s:
+                heard = snap.local_position.received_s if snap.local_position is not None else -math.inf
+                watches[name].tick(now, heard)
+                if watches[name].lost:
                     with r.lock:
                         r.lost = True
+                    stalled = watches[name].discounted_s
                     self.safe_event(
-                        f"{name}: link lost (no position for {opts.link_timeout_s:g} s); its own failsafe acts "
-                        f"(hold, then land); the others are landed from here",
+                        f"{name}: link lost (no position for {opts.link_timeout_s:g} s"
+                        + (f"; {stalled:.2f} s of the ground station's own stalls not counted" if stalled > 0.01 else "")
+                        + "); its own failsafe acts (hold, then land); the others are landed from here",
                         "ERROR",
                     )
                     return FlightEnd.LINK_LOST, f"link to {name} lost"

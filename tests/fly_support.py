@@ -10,6 +10,7 @@ injects gusts and blackouts on the mission clock, and returns what was flown
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -24,7 +25,7 @@ from gcs.plan_file import write_plan
 from gcs.postflight import FlightFiles, PostFlight, analyse_flight, record_robustness
 from gcs.recording import FlightRecorder
 from gcs.scenario_file import load_scenario
-from mavlink_bridge.clock import MonotonicClock
+from mavlink_bridge.clock import Clock, MonotonicClock
 from mavlink_bridge.frames import enu_to_ned
 from mavlink_bridge.link import Dialect, VehicleLink
 from mavlink_bridge.sim.fleet import SimFleet
@@ -78,6 +79,10 @@ class Flown:
     truth: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     #: Clock time of mission time 0 (None if the mission never started).
     t0_clock: float | None = None
+    #: Every LOCAL_POSITION_NED the ground station received: per vehicle, rows (clock time it was
+    #: received [s], the vehicle's own time_boot_ms [s]). A gap in the second column is the vehicle's
+    #: own silence (blackout, or the simulator behind its clock); a gap only in the first is ours.
+    heard: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, out: dict[str, list[str]],
@@ -94,6 +99,12 @@ def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, o
                 p = fleet.position_enu_m(n)
                 truth[n].append((now, float(p[0]), float(p[1]), float(p[2])))
         time.sleep(0.01)
+
+
+def _note_heard(rows: list[tuple[float, float]], clock: Clock, msg: Any) -> None:
+    """A link listener: when each LOCAL_POSITION_NED arrived and the vehicle's own time in it."""
+    if msg.get_type() == "LOCAL_POSITION_NED":
+        rows.append((clock.now(), int(msg.time_boot_ms) / 1000.0))
 
 
 def fly(
@@ -136,6 +147,7 @@ def fly(
     modes: dict[str, list[str]] = {n: [] for n in sc.vehicle_names}
     stop = threading.Event()
     truth: dict[str, list[tuple[float, float, float, float]]] = {n: [] for n in sc.vehicle_names}
+    heard: dict[str, list[tuple[float, float]]] = {n: [] for n in sc.vehicle_names}
     watcher = threading.Thread(target=_watch_modes, args=(fleet, sc.vehicle_names, stop, modes, truth), daemon=True)
     started: list[float] = []
     executor: MissionExecutor | None = None
@@ -153,6 +165,8 @@ def fly(
                 f"udpin:127.0.0.1:{base + i}", clock=clock, target_system=v.mavlink.system_id, name=v.name, dialect=dialect
             ).start()
 
+        for name, link in links.items():
+            link.add_listener(functools.partial(_note_heard, heard[name], clock))
         if link_hook is not None:
             link_hook(links)
 
@@ -195,4 +209,5 @@ def fly(
     assert outcome is not None
     return Flown(outcome, read_flight_log(files.log), post, files, modes, armed, counters, final_z,
                  {n: np.asarray(v, dtype=float).reshape(-1, 4) for n, v in truth.items()},
-                 started[0] if started else None)
+                 started[0] if started else None,
+                 {n: np.asarray(v, dtype=float).reshape(-1, 2) for n, v in heard.items()})

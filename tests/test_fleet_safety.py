@@ -27,7 +27,7 @@ from mavlink_bridge.link import VehicleLink
 from planning.fleet_check import box_clearance
 from planning.replanner import ReplanResult, ReplanStatus
 from planning.trajectory import Trajectory
-from tests.fly_support import ROOT, Flown, Mission, fly, mission
+from tests.fly_support import ROOT, SPEED, Flown, Mission, fly, mission
 
 GCS = str(ROOT / ".venv" / "bin" / "gcs")
 
@@ -353,3 +353,91 @@ def test_event_raising_during_landing_does_not_stop_the_landing(tmp_path: Path, 
     assert f.armed_at_end == {"uav1": False}
     assert f.final_z["uav1"] < 0.1
     assert f.data.landings == {"uav1": True}
+
+
+# ---------------------------------------------------------------------------- 8. a stall is not a lost link
+def test_link_watch_counts_silence_only_while_the_ground_station_ran() -> None:
+    from gcs.link_watch import LinkWatch
+
+    w = LinkWatch(timeout_s=1.5, period_s=0.05)
+    for k in range(1, 21):  # samples every 50 ms: never silent
+        w.tick(k * 0.05, k * 0.05 - 0.01)
+    assert w.silence_s < 0.05 and not w.lost
+    # The vehicle falls silent at t = 1.0 s; the monitor runs on time: lost after 1.5 s, not before.
+    t = 1.0
+    while t < 2.35:
+        t += 0.05
+        w.tick(t, 0.99)
+    assert not w.lost
+    for _ in range(4):
+        t += 0.05
+        w.tick(t, 0.99)
+    assert w.lost
+    # The ground station itself stops for 2 s (a tick 2 s late): at most two periods count.
+    w = LinkWatch(timeout_s=1.5, period_s=0.05)
+    w.tick(1.0, 0.99)
+    w.tick(3.0, 0.99)
+    assert not w.lost and w.silence_s <= 0.01 + 0.1 + 1e-9 and w.discounted_s > 1.8
+    w.tick(3.05, 3.04)  # the queued samples arrive: heard again
+    assert w.silence_s < 0.05
+
+
+def test_a_ground_station_stall_is_not_a_lost_link(tmp_path: Path, two: Mission) -> None:
+    """Issue 10's campaign ended seed 1045 "link to uav2 lost" after a 0.27 s blackout: the age of the
+    last sample *read* had passed the link timeout. Here the whole process (ground station, and the
+    simulator in it) stops for 0.7 s of clock, longer than a 0.6 s link timeout, while the vehicles go
+    on talking (their samples queue in the sockets): the ground station must not take its own stall
+    for the vehicles' silence. (One thread holds the GIL: nothing else runs, as on a starved machine.)"""
+    import sys
+    import time as _time
+
+    stalled: list[float] = []
+
+    def stall(t: float) -> None:
+        if stalled or t < 1.5:
+            return
+        stalled.append(t)
+        old = sys.getswitchinterval()
+        sys.setswitchinterval(30.0)  # no other thread gets the GIL until this one blocks
+        try:
+            end = _time.monotonic() + 0.7 / SPEED
+            while _time.monotonic() < end:
+                pass
+        finally:
+            sys.setswitchinterval(old)
+
+    f = fly(tmp_path, two, on_tick=stall, options=FlyOptions(link_timeout_s=0.6))
+    assert stalled, "the stall never happened"
+    assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
+    assert f.armed_at_end == {"uav1": False, "uav2": False}
+
+
+def test_the_campaign_blames_a_link_loss_on_whoever_was_silent() -> None:
+    """Seed 1045 of the campaign: "link to uav2 lost" after a 0.27 s blackout, counted as the ground
+    station's own abort. Whose silence it was shows in the vehicle's own timestamps: a vehicle that sent
+    nothing (the blackout, then the in-process simulator behind its clock) leaves a gap in its
+    time_boot_ms; a ground station that read nothing leaves a gap in reception only."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("bench_campaign", ROOT / "benchmarks" / "bench_campaign.py")
+    assert spec is not None and spec.loader is not None
+    bc = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("bench_campaign", bc)  # its dataclasses look their module up
+    spec.loader.exec_module(bc)
+    t0 = 100.0
+    # 30 Hz samples; a 1.6 s hole from t0 + 1.2 s in both columns (the vehicle was silent) ...
+    sent = np.concatenate([np.arange(t0 - 1, t0 + 1.2, 1 / 30), np.arange(t0 + 2.8, t0 + 9, 1 / 30)])
+    vehicle_silent = np.column_stack([sent + 0.002, sent - 50.0])
+    assert bc.silences(vehicle_silent, t0)[0] == pytest.approx(1.6, abs=0.05)
+    # ... or the vehicle sent all along and the ground station read the backlog in a burst at t0 + 2.8 s.
+    dense = np.arange(t0 - 1, t0 + 9, 1 / 30)
+    received = np.where((dense > t0 + 1.2) & (dense < t0 + 2.8), t0 + 2.8, dense)
+    reader_stalled = np.column_stack([received, dense - 50.0])
+    own, reception = bc.silences(reader_stalled, t0)
+    assert own < 0.05 and reception == pytest.approx(1.6, abs=0.05)
+    # The vehicle's own 1.6 s of silence with a 0.27 s blackout: the simulator fell behind, not the
+    # ground station; the ground station's own stall is its own abort; a 1.6 s blackout is the fault.
+    assert bc.link_loss_cause(1.6, 0.27, 1.5) == "simulator lag"
+    assert bc.link_loss_cause(own, 0.27, 1.5) == "ground station"
+    assert bc.link_loss_cause(1.6, 1.6, 1.5) == "fault"
