@@ -101,9 +101,9 @@ class ReplanCoordinator:
             if n == name or o.in_states(VehicleState.LANDED):
                 continue
             err = o.error_m if math.isfinite(o.error_m) else 0.0
-            margin = max(f.threshold_m(o), err)
+            margin = max(f.trigger.threshold_m(o), err)
             measured = None
-            if o.trusted is not None and f._t0 is not None:
+            if o.trusted is not None and f.t0 is not None:
                 tm, pm, vm = o.trusted
                 measured = (tm, pm, vm)
             amax = float(np.linalg.norm(self.scenario.vehicle(n).replan_max_acceleration_mps2))
@@ -152,7 +152,7 @@ class ReplanCoordinator:
                 log.exception("replanner raised")
                 window, status, message = None, "error", f"{type(exc).__name__}: {exc}"
             compute_s = time.perf_counter() - t_start
-            f.note_compute(f.clock.now() - c_start)
+            f.trigger.note_compute(f.clock.now() - c_start)
             if window is None:
                 self._record(r, job, status, compute_s, None, message, None)
                 self.hold(r, f"no safe replan ({status}: {message})")
@@ -163,7 +163,7 @@ class ReplanCoordinator:
             self._record(r, job, "discarded", compute_s, None, f"{refused}; {message}", None)
             if not r.in_states(VehicleState.REPLANNING) or f.phase != "mission":
                 return
-            nxt = f.next_job(r)
+            nxt = f.trigger.next_job(r)
             if nxt is None or attempt == self.attempts:
                 break
             f.safe_event(f"{r.name}: replan discarded ({refused}); retrying from t={nxt.t_event_s:.2f} s "
@@ -211,7 +211,7 @@ class ReplanCoordinator:
                 message: str, window: Trajectory | None) -> None:
         f = self.fleet
         record = ReplanRecord(r.name, job.t_event_s, status, compute_s, latency, message)
-        with f._records_lock:
+        with f.records_lock:
             f.replan_records.append(record)
         try:
             f.log.replan(record, window)
@@ -259,7 +259,7 @@ class ReplanCoordinator:
         f = self.fleet
         horizon = self.scenario.timing.horizon_s + f.options.hold_at_end_s
         run = f.runs[r.name]
-        margin = max(f.threshold_m(run), r.error_m if math.isfinite(r.error_m) else 0.0)
+        margin = max(f.trigger.threshold_m(run), r.error_m if math.isfinite(r.error_m) else 0.0)
         me = {r.name: OtherVehicle(hold, margin, None)}
         for n, o in f.runs.items():
             if n == r.name or not o.in_states(VehicleState.MISSION, VehicleState.REPLANNING, VehicleState.HOLDING):
@@ -268,7 +268,7 @@ class ReplanCoordinator:
             if not problems:
                 continue
             f.safe_event(f"{n}: its path passes {r.name}'s hold ({problems[0]}); {n} replans around it", "WARN")
-            f.request_replan(o, f"{r.name} holds in its path")
+            f.trigger.request_replan(o, f"{r.name} holds in its path")
 
 
 __all__ = ["ReplanCoordinator", "ReplannerLike", "hold_trajectory"]

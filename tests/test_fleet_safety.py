@@ -303,7 +303,7 @@ def test_two_simultaneous_replans_cannot_plan_into_each_other(tmp_path: Path) ->
             ex = box[0]
             ex.replan_asked = True
             for r in ex.runs.values():
-                ex.request_replan(r, "the test asks")
+                ex.trigger.request_replan(r, "the test asks")
 
     def keep(ex: Any) -> None:
         ex.replan_asked = False

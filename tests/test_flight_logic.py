@@ -310,8 +310,10 @@ def test_a_hold_point_inside_an_obstacle_is_moved_out_and_kept_in_the_workspace(
 
 # ---------------------------------------------------------------------------- holds and the fleet
 def _fleet(tmp_path: Any, replanners: dict[str, Any]) -> Any:
-    from gcs.executor import EstimateAccuracy, MissionExecutor, _VehicleRun
+    from gcs.accuracy import EstimateAccuracy
+    from gcs.executor import MissionExecutor
     from gcs.flight_log import FlightLog
+    from gcs.vehicle_run import VehicleRun
 
     clock = ManualClock(100.0)
     log = FlightLog(tmp_path / "f.jsonl", {})
@@ -321,15 +323,15 @@ def _fleet(tmp_path: Any, replanners: dict[str, Any]) -> Any:
         "uav2": _line(0.0, 10.0, (8.0, 2.0, 1.5), (2.0, 2.0, 1.5)),  # flies west along y = 2 at 0.6 m/s
     }
     for name, plan in plans.items():
-        r = _VehicleRun(name, None, None, plan, autopilot=Autopilot.PX4, offboard_mode_name="OFFBOARD",  # type: ignore[arg-type]
-                        send_targets=True, ground_enu_m=np.zeros(3),
-                        accuracy=EstimateAccuracy(0.05, 0.05, None, "test"), gate=_gate(), confirm_s=2.0,
-                        on_transition=ex._on_transition)
+        r = VehicleRun(name, None, None, plan, autopilot=Autopilot.PX4, offboard_mode_name="OFFBOARD",  # type: ignore[arg-type]
+                       send_targets=True, ground_enu_m=np.zeros(3),
+                       accuracy=EstimateAccuracy(0.05, 0.05, None, "test"), gate=_gate(), confirm_s=2.0,
+                       on_transition=ex.on_transition)
         r.attach(_Sink())
         r.transition(VehicleState.TAKING_OFF, "")
         r.transition(VehicleState.MISSION, "")
         ex.runs[name] = r
-    ex._t0 = clock.now() - 2.0  # mission time 2 s
+    ex.t0 = clock.now() - 2.0  # mission time 2 s
     ex.phase = "mission"
     return ex, log
 
@@ -393,7 +395,7 @@ def test_a_replanner_error_is_never_retried_without_separation(tmp_path: Any) ->
     r1 = ex.runs["uav1"]
     r1.trusted = (2.0, np.array([1.5, 1.5, 1.5]), np.zeros(3))
     r1.try_transition(VehicleState.REPLANNING, "deviation", only_from=[VehicleState.MISSION])
-    job = ex._job(r1, 2.0, ex.clock.now(), np.array([1.5, 1.5, 1.5]), np.zeros(3))
+    job = ex.trigger.job(r1, 2.0, ex.clock.now(), np.array([1.5, 1.5, 1.5]), np.zeros(3))
     ex.replanning.run(r1, job)
     assert fake.calls and all("others" in kw for kw in fake.calls)
     assert r1.state is VehicleState.HOLDING
