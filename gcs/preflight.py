@@ -20,9 +20,10 @@ from gcs.accuracy import EstimateAccuracy, estimate_accuracy, estimate_problem
 from gcs.failsafe import heartbeat_confirm_s
 from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.vehicle_run import VehicleRun
+from mavlink_bridge.autopilots import mode_request
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu
 from mavlink_bridge.link import HeartbeatTimeout, LinkError, VehicleLink
-from mavlink_bridge.modes import FlightMode, UnsupportedModeError, mode_request
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.telemetry import VehicleStatus
 from planning.scenario import Autopilot
 

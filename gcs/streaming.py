@@ -18,9 +18,10 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from gcs.replanning import hold_trajectory
+from gcs.setpoint_limits import setpoint_limits
 from gcs.vehicle_run import VehicleRun
 from mavlink_bridge.clock import Clock
-from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTarget
+from mavlink_bridge.setpoints import SetpointStreamer, StreamTarget
 
 if TYPE_CHECKING:
     from gcs.executor import MissionExecutor
@@ -71,7 +72,7 @@ class FleetStream:
             # Relaxed (replan) limits: the vehicle's own envelope. The velocity slack
             # lets a replan brake a vehicle a gust pushed beyond it; NaN, positions
             # outside the workspace and absurd values are still refused.
-            limits = SetpointLimits.for_vehicle(f.scenario, name, allow_replan_limits=True, velocity_tolerance_mps=1.5)
+            limits = setpoint_limits(f.scenario, name, allow_replan_limits=True, velocity_tolerance_mps=1.5)
             sink = TimedSink(r, f.clock, lambda: f.t0)
             target = StreamTarget(name, sink, r.frame, limits, r.link.target_system or 1, r.link.target_component)
             yaw0 = float(r.reference.sample(r.reference.t0_s).yaw_enu_rad)

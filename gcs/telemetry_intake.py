@@ -22,9 +22,8 @@ import numpy as np
 
 from gcs.vehicle_run import VehicleRun
 from gcs.vehicle_state import VehicleState
+from mavlink_bridge.autopilots import autopilot_from_heartbeat, decode_mode
 from mavlink_bridge.frames import geodetic_to_enu, yaw_ned_to_enu
-from mavlink_bridge.modes import decode_mode
-from mavlink_bridge.telemetry import autopilot_from_heartbeat
 
 if TYPE_CHECKING:
     from gcs.executor import MissionExecutor
