@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 from gcs.plan_file import read_plan
@@ -38,3 +39,26 @@ def load_inputs(scenario_path: str, plan_path: str) -> Inputs:
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
         raise InputError(f"{plan_path} does not match {scenario_path}: {errors[0]}{more}")
     return Inputs(scenario, plan)
+
+
+def refuse(command: str, message: object, code: int = 2) -> int:
+    """Print the one-line refusal ``gcs COMMAND: MESSAGE`` on stderr; returns the exit code (2: bad input)."""
+    print(f"gcs {command}: {message}", file=sys.stderr)
+    return code
+
+
+def input_error_line(exc: Exception, scenario_path: str) -> str:
+    """The one line for an error raised while turning a scenario and plan into something (a
+    ScenarioError raised after loading, e.g. no origin, is named after ``scenario_path``)."""
+    if isinstance(exc, ScenarioError):
+        return (exc.with_source(scenario_path) if exc.source is None and scenario_path else exc).one_line()
+    return str(exc)
+
+
+def load_or_refuse(command: str, scenario_path: str, plan_path: str) -> Inputs | None:
+    """:func:`load_inputs`, or None once the one-line refusal ``gcs COMMAND: ...`` is printed (exit code 2)."""
+    try:
+        return load_inputs(scenario_path, plan_path)
+    except InputError as exc:
+        refuse(command, exc)
+        return None

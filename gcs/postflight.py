@@ -13,7 +13,7 @@ from pathlib import Path
 from gcs.flight_log import FlightData, read_flight_log
 from gcs.plan_file import read_plan
 from gcs.recording import FlightRecorder
-from gcs.report import ReportFiles, write_report
+from gcs.report import FlownMission, ReportFiles, write_report
 from gcs.scenario_file import load_scenario
 from planning.plan import Plan
 from planning.scenario import Scenario
@@ -86,7 +86,7 @@ def analyse_flight(
                              landings=data.landings, untrusted=data.untrusted)
     dt, horizon = scenario.timing.dt_s, scenario.timing.horizon_s
     flown = {n: resample_track(tr, dt, horizon) for n, tr in data.tracks.items()}
-    report = write_report(files.stem, scenario, flown, verdict, reference)
+    report = write_report(files.stem, FlownMission(scenario, flown, verdict, reference))
     return PostFlight(verdict, report, data)
 
 

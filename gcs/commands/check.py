@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from gcs.inputs import InputError, load_inputs
+from gcs.inputs import load_or_refuse
 from gcs.requirements_table import print_requirements, violation_lines
 from planning.plan_checks import (
     DYNAMICS_TOLERANCE_MPS,
@@ -49,10 +49,8 @@ def run(args: argparse.Namespace) -> int:
     from planning.mission import evaluate
     from planning.plan_checks import limit_margins  # noqa: PLC0415 (numpy-heavy only when checking)
 
-    try:
-        inputs = load_inputs(args.scenario, args.plan)
-    except InputError as exc:
-        print(f"gcs check: {exc}", file=sys.stderr)
+    inputs = load_or_refuse("check", args.scenario, args.plan)
+    if inputs is None:
         return 2
     scenario, plan = inputs.scenario, inputs.plan
     rob = evaluate(scenario, plan.trajectories())

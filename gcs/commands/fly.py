@@ -17,7 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gcs.inputs import InputError, load_inputs
+from gcs.commands.connect import add_connect_arguments, add_estimate_timeout, vehicle_urls
+from gcs.inputs import load_or_refuse
 from gcs.plan_file import check_writable
 from planning.plan import Plan
 from planning.scenario import Autopilot, Scenario
@@ -30,9 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("plan", help="plan JSON file (stl-fleet-plan/1)")
     where = parser.add_argument_group("vehicles")
     where.add_argument("--sim", action="store_true", help="fly the in-process simulator (one vehicle per scenario vehicle)")
-    where.add_argument("--connect", action="append", default=[], metavar="NAME=URL",
-                       help="vehicle NAME at pymavlink URL (udpin:0.0.0.0:14540, tcp:127.0.0.1:5760, /dev/ttyACM0); repeatable")
-    where.add_argument("--manifest", help="SITL fleet manifest (sitl_configs/manifests/*.yaml) giving the URLs")
+    add_connect_arguments(where)
     where.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, raw or hex) for every link")
     sim = parser.add_argument_group("simulator (with --sim)")
     sim.add_argument("--speed", type=float, default=1.0, help="fly this many times faster than real time (default 1)")
@@ -60,9 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threshold-sigmas", type=float, default=1.0, metavar="K",
                         help="replan threshold at least K x the vehicle's reported position accuracy "
                              "(default 1; 0: the scenario's replan.threshold as given)")
-    parser.add_argument("--estimate-timeout", type=float, default=60.0, metavar="S",
-                        help="pre-flight wait for a valid position estimate [s] (default 60; "
-                             "a real ArduCopter needs 30-40 s after boot)")
+    add_estimate_timeout(parser, "pre-flight: wait")
     parser.add_argument("--accept-violations", action="store_true",
                         help="fly a plan whose only violations are task requirements (target:*, blade:*; each is listed); "
                              "a plan breaking safety, dynamics or limits is never flown")
@@ -188,10 +185,8 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        inputs = load_inputs(args.scenario, args.plan)
-    except InputError as exc:
-        print(f"gcs fly: {exc}", file=sys.stderr)
+    inputs = load_or_refuse("fly", args.scenario, args.plan)
+    if inputs is None:
         return 2
     scenario, plan = inputs.scenario, inputs.plan
     from planning.mission import evaluate
@@ -325,19 +320,27 @@ def _fly(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_
             signal.signal(signal.SIGINT, previous)
 
 
-def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_Fault], wind: tuple[float, float, float] | None) -> int:
-    import numpy as np
+class _Refusal(Exception):
+    """Bad input found while setting the flight up: the one line to print (exit code 2)."""
 
-    from gcs.commands.report import print_summary
-    from gcs.console import ConsoleView
-    from gcs.executor import FlightEnd, FlyOptions, MissionExecutor, ReplannerLike
-    from gcs.flight_log import FlightLog
-    from gcs.postflight import analyse_flight, record_robustness
-    from gcs.recording import FlightRecorder
+
+@dataclass
+class _Flight:
+    """What one ``gcs fly`` run builds before anything flies."""
+
+    files: Any
+    clock: Any
+    signing: Any
+    fleet: Any
+    urls: dict[str, str]
+    replanners: dict[str, Any]
+    log: Any = None
+    recorder: Any = None
+
+
+def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_Fault], wind: tuple[float, float, float] | None) -> int:
+    """Set the flight up (files, clock, vehicles, replanners), fly it, judge it: the exit code."""
     from mavlink_bridge.clock import MonotonicClock
-    from mavlink_bridge.frames import enu_to_ned
-    from mavlink_bridge.link import Dialect, LinkError, VehicleLink
-    from mavlink_bridge.signing import SigningConfig, SigningKeyError
 
     files = _flight_files(args)
     try:  # refuse an unwritable destination before anything is built or flies
@@ -346,15 +349,35 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
         print(f"gcs fly: cannot write the flight log {files.log}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     clock = MonotonicClock(args.speed if args.sim else 1.0)
-    signing = None
-    if args.signing_key:
-        try:
-            signing = SigningConfig.from_key_file(args.signing_key)
-        except (SigningKeyError, OSError) as exc:
-            print(f"gcs fly: --signing-key: {exc}", file=sys.stderr)
-            return 2
-    fleet = None
-    urls: dict[str, str] = {}
+    try:
+        signing = _signing(args)
+        fleet, urls = _vehicles(args, scenario, clock, signing)
+    except _Refusal as exc:
+        print(f"gcs fly: {exc}", file=sys.stderr)
+        return 2
+    try:
+        replanners = _replanners(args, scenario, plan)
+    except KeyboardInterrupt:
+        print("gcs fly: interrupted before the flight started; nothing was armed", file=sys.stderr)
+        return 130
+    flight = _Flight(files, clock, signing, fleet, urls, replanners)
+    return _fly_and_judge(args, scenario, plan, faults, wind, flight)
+
+
+def _signing(args: argparse.Namespace) -> Any:
+    """The ``--signing-key`` configuration (None without one); _Refusal for a bad key file."""
+    from mavlink_bridge.signing import SigningConfig, SigningKeyError
+
+    if not args.signing_key:
+        return None
+    try:
+        return SigningConfig.from_key_file(args.signing_key)
+    except (SigningKeyError, OSError) as exc:
+        raise _Refusal(f"--signing-key: {exc}") from None
+
+
+def _vehicles(args: argparse.Namespace, scenario: Scenario, clock: Any, signing: Any) -> tuple[Any, dict[str, str]]:
+    """(the simulated fleet or None, vehicle name -> link URL); _Refusal naming what is missing or wrong."""
     if args.sim:
         from mavlink_bridge.ports import free_udp_base
         from mavlink_bridge.sim.fleet import DEFAULT_BASE_PORT, SimFleet
@@ -365,46 +388,45 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
         # vehicle configured with the same key does (it used to fail pre-flight: no heartbeat).
         fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed,
                          signing=signing)
-        urls = {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
-    else:
-        from gcs.commands.upload import parse_connect
+        return fleet, {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
+    try:
+        return None, vehicle_urls(args, scenario, scenario.vehicle_names)
+    except ValueError as exc:  # a ManifestError too
+        raise _Refusal(str(exc)) from None
 
-        try:
-            if args.manifest:
-                from gcs.sitl_manifest import ManifestError, load_manifest
 
-                try:
-                    urls.update({n: v.connect for n, v in load_manifest(args.manifest, scenario).items()})
-                except ManifestError as exc:
-                    print(f"gcs fly: {exc}", file=sys.stderr)
-                    return 2
-            urls.update(parse_connect(args.connect, scenario))
-        except ValueError as exc:
-            print(f"gcs fly: {exc}", file=sys.stderr)
-            return 2
-        missing = [n for n in scenario.vehicle_names if n not in urls]
-        if missing:
-            print(f"gcs fly: no connection for {', '.join(missing)} (use --connect NAME=URL or --manifest)", file=sys.stderr)
-            return 2
+def _replanners(args: argparse.Namespace, scenario: Scenario, plan: Any) -> dict[str, Any]:
+    """One replanner per vehicle, built before anything flies (their build time never lands mid-flight).
 
-    # Replanners are built before anything flies: their build time never lands mid-flight.
-    replanners: dict[str, ReplannerLike] = {}
-    if not args.no_replan:
-        t0 = time.perf_counter()
-        try:
-            from planning.replanner import Replanner
+    None with ``--no-replan``; a replanner that cannot be built disables replanning (said so), it does
+    not stop the flight. KeyboardInterrupt when Ctrl-C came while building.
+    """
+    replanners: dict[str, Any] = {}
+    if args.no_replan:
+        return replanners
+    t0 = time.perf_counter()
+    try:
+        from planning.replanner import Replanner
 
-            for name in scenario.vehicle_names:
-                replanners[name] = Replanner(scenario, plan, name)
-                if _INTERRUPT.pending:
-                    raise KeyboardInterrupt
-            print(f"gcs fly: replanners built in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
-        except KeyboardInterrupt:
-            print("gcs fly: interrupted before the flight started; nothing was armed", file=sys.stderr)
-            return 130
-        except Exception as exc:  # no replanner is a degraded mode, not a reason to crash
-            print(f"gcs fly: warning: replanning disabled ({type(exc).__name__}: {exc})", file=sys.stderr)
-            replanners = {}
+        for name in scenario.vehicle_names:
+            replanners[name] = Replanner(scenario, plan, name)
+            if _INTERRUPT.pending:
+                raise KeyboardInterrupt
+        print(f"gcs fly: replanners built in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:  # no replanner is a degraded mode, not a reason to crash
+        print(f"gcs fly: warning: replanning disabled ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return {}
+    return replanners
+
+
+def _fly_and_judge(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_Fault],
+                   wind: tuple[float, float, float] | None, flight: _Flight) -> int:
+    """Open the flight log and recording, fly, then the verdict and the exit code."""
+    from gcs.executor import FlightEnd
+    from gcs.flight_log import FlightLog
+    from gcs.recording import FlightRecorder
 
     header = {
         "scenario": str(Path(args.scenario).resolve()),
@@ -415,32 +437,58 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
         "speed": args.speed if args.sim else 1.0,
         "faults": [f.__dict__ for f in faults],
     }
-    log = FlightLog(files.log, header)
-    recorder = None if args.no_record else FlightRecorder(files.recording, scenario)
-    if recorder is not None:
-        recorder.log_plan(plan.trajectories())
+    flight.log = FlightLog(flight.files.log, header)
+    flight.recorder = None if args.no_record else FlightRecorder(flight.files.recording, scenario)
+    if flight.recorder is not None:
+        flight.recorder.log_plan(plan.trajectories())
+    try:
+        outcome, executor, code = _fly_fleet(args, scenario, plan, faults, wind, flight)
+    except BaseException:
+        if flight.recorder is not None:
+            flight.recorder.close()
+        raise
+    # Ctrl-C before the mission started: there is nothing to judge, so no verdict
+    # (it used to write a VIOLATED -inf verdict from zero samples).
+    grounded = (
+        outcome is not None and outcome.end is FlightEnd.INTERRUPTED
+        and executor is not None and not math.isfinite(executor.mission_time())
+    )
+    if (outcome is None or outcome.end is FlightEnd.PREFLIGHT_FAILED or grounded) and flight.recorder is not None:
+        flight.recorder.close()
+    if code is not None:
+        return code
+    if outcome is None:
+        return 130
+    if grounded:
+        print(f"gcs fly: interrupted before the mission started; no verdict; flight log {flight.files.log}",
+              file=sys.stderr)
+        return 130
+    if outcome.end is FlightEnd.PREFLIGHT_FAILED:
+        print(f"gcs fly: refusing to fly: {outcome.message}", file=sys.stderr)
+        return 1
+    return _judge(scenario, plan, flight, outcome)
+
+
+def _fly_fleet(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: list[_Fault],
+               wind: tuple[float, float, float] | None, flight: _Flight) -> tuple[Any, Any, int | None]:
+    """Start the simulator (with --sim), open the links, fly: (outcome or None, executor or None, an early
+    exit code or None). The log is closed, the links and the simulator stopped, whatever happens."""
+    import numpy as np
+
+    from gcs.console import ConsoleView
+    from gcs.executor import FlyOptions, MissionExecutor
+    from mavlink_bridge.frames import enu_to_ned
+    from mavlink_bridge.link import VehicleLink
+
+    clock, fleet, log = flight.clock, flight.fleet, flight.log
     links: dict[str, VehicleLink] = {}
     outcome = None
     executor = None
     try:
         if fleet is not None:
-            fleet.start(background=True)
-            if wind is not None:
-                fleet.set_wind_enu(None, wind)
-            for f in faults:
-                if f.kind == "loss":
-                    fleet.set_packet_loss(f.vehicle, f.vector[0], f.vector[1])
-        for v in scenario.vehicles:
-            dialect = Dialect.ARDUPILOTMEGA if (args.autopilot or v.mavlink.autopilot.value) == "ardupilot" else Dialect.COMMON
-            try:
-                links[v.name] = VehicleLink(
-                    urls[v.name], clock=clock, target_system=v.mavlink.system_id, name=v.name,
-                    dialect=dialect, signing=signing,
-                ).start()
-            except (OSError, LinkError, ValueError) as exc:
-                print(f"gcs fly: {v.name}: cannot open {urls[v.name]}: {exc}", file=sys.stderr)
-                log.event(0.0, f"{v.name}: cannot open {urls[v.name]}: {exc}", "ERROR")
-                return 1
+            _start_simulator(fleet, faults, wind)
+        if not _open_links(args, scenario, flight, links):
+            return None, None, 1
 
         def schedule_faults(t0_clock: float) -> None:
             if fleet is None:
@@ -457,8 +505,8 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
 
         with ConsoleView(sys.stderr, threshold_m=scenario.replan.threshold_m) as console:
             executor = MissionExecutor(
-                scenario, plan, links, clock, log, recorder=recorder, console=console,
-                replanners=replanners, options=FlyOptions(
+                scenario, plan, links, clock, log, recorder=flight.recorder, console=console,
+                replanners=flight.replanners, options=FlyOptions(
                     rate_hz=args.rate, replan=not args.no_replan, takeoff_height_m=args.takeoff_height,
                     threshold_sigmas=args.threshold_sigmas, position_timeout_s=args.estimate_timeout,
                     replan_threshold_m=args.replan_threshold,
@@ -477,23 +525,43 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
             link.close()
         if fleet is not None:
             fleet.stop()
-        # Ctrl-C before the mission started: there is nothing to judge, so no verdict
-        # (it used to write a VIOLATED -inf verdict from zero samples).
-        grounded = (
-            outcome is not None and outcome.end is FlightEnd.INTERRUPTED
-            and executor is not None and not math.isfinite(executor.mission_time())
-        )
-        if outcome is None or outcome.end is FlightEnd.PREFLIGHT_FAILED or grounded:
-            if recorder is not None:
-                recorder.close()
-    if outcome is None:
-        return 130
-    if grounded:
-        print(f"gcs fly: interrupted before the mission started; no verdict; flight log {files.log}", file=sys.stderr)
-        return 130
-    if outcome.end is FlightEnd.PREFLIGHT_FAILED:
-        print(f"gcs fly: refusing to fly: {outcome.message}", file=sys.stderr)
-        return 1
+    return outcome, executor, None
+
+
+def _start_simulator(fleet: Any, faults: list[_Fault], wind: tuple[float, float, float] | None) -> None:
+    """Start the simulated fleet with its steady faults (wind, packet loss); the timed ones start with the mission."""
+    fleet.start(background=True)
+    if wind is not None:
+        fleet.set_wind_enu(None, wind)
+    for f in faults:
+        if f.kind == "loss":
+            fleet.set_packet_loss(f.vehicle, f.vector[0], f.vector[1])
+
+
+def _open_links(args: argparse.Namespace, scenario: Scenario, flight: _Flight, links: dict[str, Any]) -> bool:
+    """Open and start one link per vehicle into ``links``; False (said and logged) when one cannot be opened."""
+    from mavlink_bridge.link import Dialect, LinkError, VehicleLink
+
+    for v in scenario.vehicles:
+        dialect = Dialect.ARDUPILOTMEGA if (args.autopilot or v.mavlink.autopilot.value) == "ardupilot" else Dialect.COMMON
+        url = flight.urls[v.name]
+        try:
+            links[v.name] = VehicleLink(url, clock=flight.clock, target_system=v.mavlink.system_id, name=v.name,
+                                        dialect=dialect, signing=flight.signing).start()
+        except (OSError, LinkError, ValueError) as exc:
+            print(f"gcs fly: {v.name}: cannot open {url}: {exc}", file=sys.stderr)
+            flight.log.event(0.0, f"{v.name}: cannot open {url}: {exc}", "ERROR")
+            return False
+    return True
+
+
+def _judge(scenario: Scenario, plan: Any, flight: _Flight, outcome: Any) -> int:
+    """The post-flight verdict from the flight log, its files, and the exit code (docs/flying.md)."""
+    from gcs.commands.report import print_summary
+    from gcs.executor import FlightEnd
+    from gcs.postflight import analyse_flight, record_robustness
+
+    files, recorder = flight.files, flight.recorder
     try:
         result = analyse_flight(files, scenario, plan)
     except (ValueError, KeyError) as exc:

@@ -11,11 +11,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from gcs.inputs import refuse
 from gcs.plan_file import check_writable, write_json_atomic
 from gcs.requirements_table import print_requirements, violation_lines
 from gcs.scenario_file import load_scenario
 from planning.errors import InfeasibleError, PlanningError, ScenarioError
-from planning.plan import plan_to_document
+from planning.plan import Plan, plan_to_document
+from planning.scenario import AssignmentSolver, Scenario
 
 HELP = "Plan a fleet mission (validate -> MILP -> seed -> optimize) and write the plan JSON."
 
@@ -89,28 +91,38 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> int:
-    from planning.pipeline import plan_mission  # heavy imports (casadi, cvxpy) only when planning
-
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
-        print(f"gcs plan: {exc.one_line()}", file=sys.stderr)
-        return 2
+        return refuse("plan", exc.one_line())
     if args.output is not None and not args.output.strip():
-        print("gcs plan: -o: empty file name", file=sys.stderr)
-        return 2
+        return refuse("plan", "-o: empty file name")
     out = Path(args.output) if args.output else Path("out") / f"{scenario.name}.plan.json"
     try:
         check_writable(out)
     except OSError as exc:
-        print(f"gcs plan: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+        return refuse("plan", f"cannot write {out}: {exc.strerror or exc}")
+    plan = _plan(args, scenario, out)
+    if isinstance(plan, int):
+        return plan
+    try:
+        doc = plan_to_document(plan)
+        # Where the plan came from, so that view/fly/report can find the scenario again.
+        doc["scenario_file"] = str(Path(args.scenario).resolve())
+        write_json_atomic(doc, out)
+    except OSError as exc:
+        return refuse("plan", f"cannot write {out}: {exc.strerror or exc}")
+    return _report(args, scenario, plan, out)
+
+
+def _plan(args: argparse.Namespace, scenario: Scenario, out: Path) -> Plan | int:
+    """The plan (progress on stderr; Ctrl-C stops it), or the exit code when there is none."""
+    from planning.pipeline import plan_mission  # heavy imports (casadi, cvxpy) only when planning
+
     progress = _Progress(args.quiet)
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, progress.on_sigint) if in_main else None
     try:
-        from planning.scenario import AssignmentSolver
-
         plan = plan_mission(
             scenario, seed_only=args.seed_only, weighted=args.weighted, progress=progress,
             time_limit_s=args.time_limit,
@@ -119,36 +131,27 @@ def run(args: argparse.Namespace) -> int:
         if progress.interrupted:
             raise KeyboardInterrupt
     except KeyboardInterrupt:
-        print(f"gcs plan: interrupted; {out} not written", file=sys.stderr)
-        return 130
+        return refuse("plan", f"interrupted; {out} not written", 130)
     except InfeasibleError as exc:
-        print(f"gcs plan: {args.scenario}: no plan: {exc}", file=sys.stderr)
-        return 2
+        return refuse("plan", f"{args.scenario}: no plan: {exc}")
     except PlanningError as exc:
-        print(f"gcs plan: {args.scenario}: {exc}", file=sys.stderr)
-        return 2
+        return refuse("plan", f"{args.scenario}: {exc}")
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
-    try:
-        doc = plan_to_document(plan)
-        # Where the plan came from, so that view/fly/report can find the scenario again.
-        doc["scenario_file"] = str(Path(args.scenario).resolve())
-        write_json_atomic(doc, out)
-    except OSError as exc:
-        print(f"gcs plan: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+    return plan
+
+
+def _report(args: argparse.Namespace, scenario: Scenario, plan: Plan, out: Path) -> int:
+    """What the written plan achieves, on stderr; 0 satisfied, 1 a task dropped or a requirement violated."""
     rob = plan.robustness
     margin = scenario.safety.robustness_margin
     if not args.quiet:
         print_requirements(rob.requirements, margin, sys.stderr, title=f"plan {scenario.name}")
     total = plan.solver.get("total_s")
     took = f" in {total:.2f} s" if isinstance(total, (int, float)) else ""
-    print(
-        f"gcs plan: wrote {out}{took}: exact robustness {rob.exact:+.3f} m, "
-        f"smooth {rob.smooth:+.3f} (margin {margin:g} m)",
-        file=sys.stderr,
-    )
+    print(f"gcs plan: wrote {out}{took}: exact robustness {rob.exact:+.3f} m, "
+          f"smooth {rob.smooth:+.3f} (margin {margin:g} m)", file=sys.stderr)
     dropped = plan.solver.get("dropped_tasks") or []
     for d in dropped:
         print(f"gcs plan: dropped task {d['task']}: {d['reason']}", file=sys.stderr)
@@ -160,9 +163,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"gcs plan: VIOLATED mission: robustness {rob.exact:+.3f} m", file=sys.stderr)
         return 1
     if rob.exact < margin:
-        print(
-            f"gcs plan: warning: exact robustness {rob.exact:+.3f} m is below the scenario's "
-            f"robustness_margin {margin:g} m (satisfied, but with less margin than asked)",
-            file=sys.stderr,
-        )
+        print(f"gcs plan: warning: exact robustness {rob.exact:+.3f} m is below the scenario's "
+              f"robustness_margin {margin:g} m (satisfied, but with less margin than asked)", file=sys.stderr)
     return 0

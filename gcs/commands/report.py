@@ -6,6 +6,7 @@ import argparse
 import sys
 from typing import TextIO
 
+from gcs.inputs import input_error_line, refuse
 from gcs.postflight import FlightFiles, PostFlight, analyse_flight
 from planning.errors import PlanFormatError, ScenarioError
 
@@ -40,22 +41,13 @@ def run(args: argparse.Namespace) -> int:
             errors.insert(0, f"the flight flew {', '.join(flown)}, the scenario has {', '.join(scenario.vehicle_names)}")
         if errors:
             more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-            print(
-                f"gcs report: {files.log}: scenario {args.scenario or header['scenario']} and plan "
-                f"{args.plan or header['plan']} do not match this flight: {errors[0]}{more}",
-                file=sys.stderr,
-            )
-            return 2
+            return refuse("report", f"{files.log}: scenario {args.scenario or header['scenario']} and plan "
+                                    f"{args.plan or header['plan']} do not match this flight: {errors[0]}{more}")
         result = analyse_flight(files, scenario, plan)
-    except ScenarioError as exc:
-        print(f"gcs report: {exc.one_line()}", file=sys.stderr)
-        return 2
-    except PlanFormatError as exc:
-        print(f"gcs report: {exc}", file=sys.stderr)
-        return 2
+    except (ScenarioError, PlanFormatError) as exc:
+        return refuse("report", input_error_line(exc, args.scenario or ""))
     except (KeyError, ValueError) as exc:
-        print(f"gcs report: {files.log}: unusable flight log ({exc})", file=sys.stderr)
-        return 2
+        return refuse("report", f"{files.log}: unusable flight log ({exc})")
     print_summary(result, sys.stdout)
     return 0 if result.verdict.satisfied else 1
 

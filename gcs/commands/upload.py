@@ -15,16 +15,18 @@ the common start signal.
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from gcs.commands.connect import add_connect_arguments, add_estimate_timeout, vehicle_urls
+from gcs.inputs import input_error_line, refuse
 from gcs.mission_files import missions_for
 from gcs.missions import VehicleMission
 from gcs.plan_file import read_plan
 from gcs.scenario_file import load_scenario
 from mavlink_bridge.autopilots import AutopilotProfile
+from mavlink_bridge.clock import Clock
 from mavlink_bridge.mission_items import MissionEnd
 from planning.errors import PlanFormatError, PlanningError, ScenarioError
 from planning.scenario import Autopilot, Scenario
@@ -37,18 +39,14 @@ MAV_CMD_MISSION_START = 300
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario YAML file")
     parser.add_argument("plan", help="plan JSON file (stl-fleet-plan/1)")
-    parser.add_argument("--connect", action="append", default=[], metavar="NAME=URL",
-                        help="vehicle NAME at pymavlink URL (udpin:0.0.0.0:14540, tcp:127.0.0.1:5760); repeatable")
-    parser.add_argument("--manifest", help="SITL fleet manifest (sitl_configs/manifests/*.yaml) giving the URLs")
+    add_connect_arguments(parser)
     parser.add_argument("--start", action="store_true", help="arm and start all missions together")
     parser.add_argument("--tolerance", type=float, default=0.3,
                         help="max distance of the waypoint path from the plan [m] (default 0.3)")
     parser.add_argument("--end", choices=[e.value for e in MissionEnd], default="land",
                         help="land at home (default) or return to launch")
     parser.add_argument("--timeout", type=float, default=10.0, help="heartbeat wait per vehicle [s]")
-    parser.add_argument("--estimate-timeout", type=float, default=60.0, metavar="S",
-                        help="with --start: wait for a valid position estimate per vehicle [s] (default 60; "
-                             "a real ArduCopter needs 30-40 s after boot)")
+    add_estimate_timeout(parser, "with --start: wait")
     parser.add_argument("--arm-timeout", type=float, default=15.0, metavar="S",
                         help="with --start: keep retrying an arm TEMPORARILY_REJECTED for this long [s] "
                              "(PX4 refuses until its link check has seen our heartbeat)")
@@ -61,32 +59,8 @@ class _Target:
     system_id: int
 
 
-def parse_connect(values: list[str], scenario: Scenario) -> dict[str, str]:
-    """``NAME=URL`` options -> {name: url}; ValueError naming the bad one."""
-    out: dict[str, str] = {}
-    for v in values:
-        name, sep, url = v.partition("=")
-        if not sep or not name or not url:
-            raise ValueError(f"--connect {v!r}: expected NAME=URL")
-        if name not in scenario.vehicle_names:
-            raise ValueError(f"--connect {name}: no such vehicle in {scenario.name} "
-                             f"(vehicles: {', '.join(scenario.vehicle_names)})")
-        if name in out and out[name] != url:
-            raise ValueError(f"--connect {name}: given twice ({out[name]} and {url})")
-        out[name] = url
-    return out
-
-
 def _targets(args: argparse.Namespace, scenario: Scenario, missions: Mapping[str, VehicleMission]) -> list[_Target]:
-    urls: dict[str, str] = {}
-    if args.manifest:
-        from gcs.sitl_manifest import load_manifest
-
-        urls.update({n: v.connect for n, v in load_manifest(args.manifest, scenario).items()})
-    urls.update(parse_connect(args.connect, scenario))
-    missing = [n for n in missions if n not in urls]
-    if missing:
-        raise ValueError(f"no connection for {', '.join(missing)} (use --connect NAME=URL or --manifest)")
+    urls = vehicle_urls(args, scenario, missions)
     return [_Target(n, urls[n], scenario.vehicle(n).mavlink.system_id) for n in missions]
 
 
@@ -173,35 +147,17 @@ def _start_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
     GCS failsafe would end its mission once we are gone, we stay connected
     (heartbeating) until every vehicle has landed, and say so.
     """
-    import time
 
-    from mavlink_bridge.modes import FlightMode
 
     problems = _wait_estimates(links, args.estimate_timeout)
     if problems:
         for p in problems:
-            print(f"gcs upload: {p}", file=sys.stderr)
-        print("gcs upload: no mission started", file=sys.stderr)
-        return 2
+            refuse("upload", p)
+        return refuse("upload", "no mission started")
     # Read before arming: an armed vehicle waiting on the ground may auto-disarm (PX4 COM_DISARM_PRFLT).
     alone = {name: _flies_alone(link, missions[name].profile) for name, link in links.items()}
-    for name, link in links.items():
-        ap = missions[name].autopilot
-        results_ready = [link.set_mode(FlightMode.HOLD if ap is Autopilot.PX4 else FlightMode.OFFBOARD)]
-        if results_ready[-1].ok:
-            results_ready.append(_arm(link, args.arm_timeout))
-        if ap is Autopilot.ARDUPILOT and results_ready[-1].ok:
-            results_ready.append(link.set_mode(FlightMode.MISSION))
-        bad = next((r for r in results_ready if not r.ok), None)
-        if bad is not None:
-            print(f"gcs upload: {name}: not started: command {bad.command} {bad.describe()}", file=sys.stderr)
-            # Nobody starts alone: disarm every vehicle armed so far (all still on the ground).
-            for other, olink in links.items():
-                res = olink.disarm()
-                if not res.ok and other != name:
-                    print(f"gcs upload: {other}: could not disarm ({res.status.name}); check it", file=sys.stderr)
-            print("gcs upload: no mission started; every vehicle told to disarm", file=sys.stderr)
-            return 2
+    if not _ready_all(args, links, missions):
+        return 2
     results = {name: link.command_long(MAV_CMD_MISSION_START, (0.0, 0.0)) for name, link in links.items()}
     for name, res in results.items():
         print(f"{name}: mission start {res.status.name}" + (f" ({res.reason})" if res.texts else ""))
@@ -214,6 +170,39 @@ def _start_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
         return 0
     print("staying connected until every vehicle has landed: without our heartbeat the GCS failsafe would "
           "end the mission (" + "; ".join(f"{n}: {w}" for n, w in stay.items()) + ")", flush=True)
+    return _stay_until_landed(links, missions)
+
+
+def _ready_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Mapping[str, VehicleMission]) -> bool:
+    """Every vehicle in its mission mode (ArduCopter: armed in GUIDED first) and armed; when one
+    refuses, every vehicle is told to disarm (all still on the ground) and False."""
+    from mavlink_bridge.modes import FlightMode
+
+    for name, link in links.items():
+        ap = missions[name].autopilot
+        steps = [link.set_mode(FlightMode.HOLD if ap is Autopilot.PX4 else FlightMode.OFFBOARD)]
+        if steps[-1].ok:
+            steps.append(_arm(link, args.arm_timeout))
+        if ap is Autopilot.ARDUPILOT and steps[-1].ok:
+            steps.append(link.set_mode(FlightMode.MISSION))
+        bad = next((r for r in steps if not r.ok), None)
+        if bad is None:
+            continue
+        refuse("upload", f"{name}: not started: command {bad.command} {bad.describe()}")
+        # Nobody starts alone: disarm every vehicle armed so far (all still on the ground).
+        for other, olink in links.items():
+            res = olink.disarm()
+            if not res.ok and other != name:
+                refuse("upload", f"{other}: could not disarm ({res.status.name}); check it")
+        refuse("upload", "no mission started; every vehicle told to disarm")
+        return False
+    return True
+
+
+def _stay_until_landed(links: Mapping[str, Any], missions: Mapping[str, VehicleMission]) -> int:
+    """Heartbeat (the links do) until every vehicle is disarmed, bounded by 3 x the longest mission + 60 s."""
+    import time
+
     bound = max(m.fidelity.mission_duration_s for m in missions.values()) * 3 + 60.0
     t0 = time.monotonic()
     for link in links.values():  # the ACKs came before the HEARTBEATs that show it
@@ -226,12 +215,49 @@ def _start_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
             print(f"every vehicle landed and disarmed after {time.monotonic() - t0:.0f} s")
             return 0
         time.sleep(0.5)
-    print(f"gcs upload: still armed after {bound:.0f} s: {', '.join(flying)}; check them", file=sys.stderr)
-    return 2
+    return refuse("upload", f"still armed after {bound:.0f} s: {', '.join(flying)}; check them")
 
 
 def run(args: argparse.Namespace) -> int:
     from mavlink_bridge.clock import MonotonicClock
+    from mavlink_bridge.link import VehicleLink
+
+    try:
+        missions, targets = _missions(args)
+    except (ScenarioError, PlanFormatError, PlanningError, ValueError) as exc:
+        return refuse("upload", input_error_line(exc, args.scenario))
+    clock = MonotonicClock()
+    links: dict[str, VehicleLink] = {}
+    try:
+        uploaded = [_upload(args, t, missions[t.name], clock, links) for t in targets]
+        if not all(uploaded):
+            return 2
+        if args.start:
+            return _start_all(args, links, missions)
+    finally:
+        for link in links.values():
+            link.close()
+    return 0
+
+
+def _missions(args: argparse.Namespace) -> tuple[dict[str, VehicleMission], list[_Target]]:
+    """Every vehicle's mission and where to upload it; the options checked first (ValueError naming one)."""
+    if not args.tolerance > 0:
+        raise ValueError(f"--tolerance must be positive, got {args.tolerance}")
+    for opt, val in (("--timeout", args.timeout), ("--estimate-timeout", args.estimate_timeout),
+                     ("--arm-timeout", args.arm_timeout)):
+        if not 0 < val < float("inf"):
+            raise ValueError(f"{opt} must be a positive number of seconds, got {val}")
+    scenario = load_scenario(args.scenario)
+    plan = read_plan(args.plan)
+    missions = missions_for(scenario, plan, tolerance_m=args.tolerance, end=MissionEnd(args.end),
+                            plan_name=args.plan, scenario_name=args.scenario)
+    return missions, _targets(args, scenario, missions)
+
+
+def _upload(args: argparse.Namespace, t: _Target, m: VehicleMission, clock: Clock, links: dict[str, Any]) -> bool:
+    """Connect to ``t``, upload ``m``, read it back and compare; the link goes into ``links``.
+    True when verified; otherwise False, and the line says what the vehicle now holds."""
     from mavlink_bridge.link import LinkError, VehicleLink
     from mavlink_bridge.mission_client import (
         LinkTransport,
@@ -241,67 +267,29 @@ def run(args: argparse.Namespace) -> int:
         compare_items,
     )
 
+    storage = m.profile.mission
+    stage = "connect"
     try:
-        if not args.tolerance > 0:
-            raise ValueError(f"--tolerance must be positive, got {args.tolerance}")
-        for opt, val in (("--timeout", args.timeout), ("--estimate-timeout", args.estimate_timeout),
-                         ("--arm-timeout", args.arm_timeout)):
-            if not 0 < val < float("inf"):
-                raise ValueError(f"{opt} must be a positive number of seconds, got {val}")
-        scenario = load_scenario(args.scenario)
-        plan = read_plan(args.plan)
-        missions = missions_for(scenario, plan, tolerance_m=args.tolerance, end=MissionEnd(args.end),
-                                plan_name=args.plan, scenario_name=args.scenario)
-        targets = _targets(args, scenario, missions)
-    except ScenarioError as exc:
-        if exc.source is None:  # raised after loading (e.g. no origin): name the file
-            exc = exc.with_source(args.scenario)
-        print(f"gcs upload: {exc.one_line()}", file=sys.stderr)
-        return 2
-    except (PlanFormatError, PlanningError, ValueError) as exc:
-        print(f"gcs upload: {exc}", file=sys.stderr)
-        return 2
-
-    clock = MonotonicClock()
-    links: dict[str, VehicleLink] = {}
-    failed = False
-    try:
-        for t in targets:
-            m = missions[t.name]
-            try:
-                link = VehicleLink(t.url, clock=clock, target_system=t.system_id, name=t.name,
-                                   dialect=m.profile.dialect).start()
-                links[t.name] = link
-                link.wait_heartbeat(args.timeout)
-                storage = m.profile.mission
-                with LinkTransport(link) as transport:
-                    client = MissionClient(transport, t.system_id, link.target_component)
-                    stage = "upload"
-                    report = client.upload(m.items)
-                    stage = "read-back"
-                    back = client.download()
-                    diffs = compare_items(m.items, back, storage=storage)
-                    if diffs:
-                        raise MissionMismatch(t.system_id, diffs)
-            except MissionProtocolError as exc:
-                print(f"gcs upload: {t.name}: {exc} -- {_what_it_holds(stage, storage.atomic_upload)}",
-                      file=sys.stderr)
-                failed = True
-                continue
-            except (LinkError, OSError) as exc:
-                print(f"gcs upload: {t.name}: cannot reach {t.url}: {exc}", file=sys.stderr)
-                failed = True
-                continue
-            extra = [f"{report.resends} resends"] if report.resends else []
-            if report.no_space_retries:
-                extra.append(f"{report.no_space_retries} retries after a transient NO_SPACE")
-            print(_describe(t.name, m) + f"; uploaded and verified ({m.profile.name} storage) in "
-                  f"{report.duration_s:.2f} s" + (f" ({', '.join(extra)})" if extra else ""))
-        if failed:
-            return 2
-        if args.start:
-            return _start_all(args, links, missions)
-    finally:
-        for link in links.values():
-            link.close()
-    return 0
+        link = VehicleLink(t.url, clock=clock, target_system=t.system_id, name=t.name, dialect=m.profile.dialect).start()
+        links[t.name] = link
+        link.wait_heartbeat(args.timeout)
+        with LinkTransport(link) as transport:
+            client = MissionClient(transport, t.system_id, link.target_component)
+            stage = "upload"
+            report = client.upload(m.items)
+            stage = "read-back"
+            diffs = compare_items(m.items, client.download(), storage=storage)
+            if diffs:
+                raise MissionMismatch(t.system_id, diffs)
+    except MissionProtocolError as exc:
+        refuse("upload", f"{t.name}: {exc} -- {_what_it_holds(stage, storage.atomic_upload)}")
+        return False
+    except (LinkError, OSError) as exc:
+        refuse("upload", f"{t.name}: cannot reach {t.url}: {exc}")
+        return False
+    extra = [f"{report.resends} resends"] if report.resends else []
+    if report.no_space_retries:
+        extra.append(f"{report.no_space_retries} retries after a transient NO_SPACE")
+    print(_describe(t.name, m) + f"; uploaded and verified ({m.profile.name} storage) in "
+          f"{report.duration_s:.2f} s" + (f" ({', '.join(extra)})" if extra else ""))
+    return True

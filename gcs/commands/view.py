@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from gcs.inputs import input_error_line, refuse
 from planning.errors import PlanFormatError, ScenarioError
 
 HELP = "Open a plan or a recorded flight in the rerun viewer (or write the .rrd and say how to open it)."
@@ -48,15 +49,10 @@ def run(args: argparse.Namespace) -> int:
             if scenario_path is None:
                 scenario_path = json.loads(path.read_text()).get("scenario_file")
             if not scenario_path:
-                print(f"gcs view: {path}: the plan names no scenario file; pass --scenario", file=sys.stderr)
-                return 2
+                return refuse("view", f"{path}: the plan names no scenario file; pass --scenario")
             scenario = load_scenario(scenario_path)
-        except PlanFormatError as exc:
-            print(f"gcs view: {exc}", file=sys.stderr)
-            return 2
-        except ScenarioError as exc:
-            print(f"gcs view: {exc.one_line()}", file=sys.stderr)
-            return 2
+        except (PlanFormatError, ScenarioError) as exc:
+            return refuse("view", input_error_line(exc, str(scenario_path or "")))
         from planning.plan_checks import consistency_errors
 
         errors = consistency_errors(scenario, plan)
