@@ -175,7 +175,10 @@ def test_a_replanner_exception_does_not_crash_the_flight(tmp_path: Path, single:
     broken = _BrokenReplanner()
     m = dataclasses.replace(single, replanners={"uav1": broken})  # type: ignore[dict-item]
     first = min(single.plan.vehicles["uav1"].tasks, key=lambda w: w.start_s)
-    f = fly(tmp_path, m, gusts=[("uav1", first.end_s + 0.1, (-4.0, 4.0, 0.0), 0.6)])
+    # The gust pushes the vehicle about 1 m off its reference: well past a 0.6 m threshold however
+    # loaded the machine (against the scenario's 1 m it was 0.99-1.03 m, a coin toss).
+    f = fly(tmp_path, m, gusts=[("uav1", first.end_s + 0.1, (-4.0, 4.0, 0.0), 0.6)],
+            options=FlyOptions(replan_threshold_m=0.6))
     assert broken.calls > 2, "the gust should have triggered a replan"
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     assert f.data.replans and f.data.replans[0].status == "error"
