@@ -1,4 +1,5 @@
-"""`gcs` command line: one sub-command per module in :mod:`gcs.commands`.
+"""`gcs` command line: one sub-command per module named in :data:`COMMANDS` (in :mod:`gcs.commands`;
+``commands/connect.py`` is no command, it holds the vehicle options ``fly`` and ``upload`` share).
 
 Each command module exposes ``HELP: str``, ``add_arguments(parser)`` and
 ``run(args) -> int``. Exit codes: 0 success, 1 a result that violates a
