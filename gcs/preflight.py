@@ -24,7 +24,7 @@ from mavlink_bridge.autopilots import mode_request
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu
 from mavlink_bridge.link import HeartbeatTimeout, LinkError, VehicleLink
 from mavlink_bridge.modes import FlightMode, UnsupportedModeError
-from mavlink_bridge.telemetry import VehicleStatus
+from mavlink_bridge.telemetry import HeartbeatStatus
 from planning.scenario import Autopilot
 
 if TYPE_CHECKING:
@@ -88,7 +88,7 @@ class Preflight:
         if failures:
             raise PreflightError(failures)
 
-    def _connect(self, name: str, link: VehicleLink, failures: list[str]) -> VehicleStatus | None:
+    def _connect(self, name: str, link: VehicleLink, failures: list[str]) -> HeartbeatStatus | None:
         """The vehicle's first HEARTBEAT (None, with the failure listed, if none came); asks for telemetry rates."""
         f = self.fleet
         timeout = f.options.heartbeat_timeout_s
@@ -113,7 +113,7 @@ class Preflight:
                 pass  # rates are a wish; the checks below are what matters
         return status
 
-    def _check(self, name: str, link: VehicleLink, status: VehicleStatus, failures: list[str]) -> VehicleRun | None:
+    def _check(self, name: str, link: VehicleLink, status: HeartbeatStatus, failures: list[str]) -> VehicleRun | None:
         """Battery, modes, disarmed, home; the vehicle's run when it can fly (failures listed otherwise)."""
         f = self.fleet
         opts = f.options
