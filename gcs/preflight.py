@@ -20,12 +20,11 @@ from gcs.accuracy import EstimateAccuracy, estimate_accuracy, estimate_problem
 from gcs.failsafe import heartbeat_confirm_s
 from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.vehicle_run import VehicleRun
-from mavlink_bridge.autopilots import mode_request
+from mavlink_bridge.autopilots import mode_request, profile_for
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu
 from mavlink_bridge.link import HeartbeatTimeout, LinkError, VehicleLink
 from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.telemetry import HeartbeatStatus
-from planning.scenario import Autopilot
 
 if TYPE_CHECKING:
     from gcs.executor import MissionExecutor
@@ -36,8 +35,6 @@ _ATTITUDE = 30
 _EXTENDED_SYS_STATE = 245
 _GLOBAL_POSITION_INT = 33
 _GPS_RAW_INT = 24
-_EKF_STATUS_REPORT = 193  # ArduPilot
-_ESTIMATOR_STATUS = 230  # PX4
 
 
 class PreflightError(Exception):
@@ -104,7 +101,7 @@ class Preflight:
         except (LinkError, OSError) as exc:
             failures.append(f"{name}: cannot open {link.connection}: {exc}")
             return None
-        estimator_msg = _EKF_STATUS_REPORT if status.autopilot is Autopilot.ARDUPILOT else _ESTIMATOR_STATUS
+        estimator_msg = profile_for(status.autopilot).estimator_message_id
         for msg_id, hz in ((_LOCAL_POSITION_NED, 30.0), (_ATTITUDE, 20.0), (_EXTENDED_SYS_STATE, 5.0),
                            (_GLOBAL_POSITION_INT, 10.0), (_GPS_RAW_INT, 2.0), (estimator_msg, 2.0)):
             try:
@@ -143,7 +140,7 @@ class Preflight:
             return None  # already listed above
         accuracy = estimate_accuracy(link.telemetry())
         return VehicleRun(name, link, frame, traj, autopilot=status.autopilot, offboard_mode_name=offboard,
-                          send_targets=status.autopilot is not Autopilot.ARDUPILOT,
+                          send_targets=profile_for(status.autopilot).takeoff.targets_during_climb,
                           ground_enu_m=np.asarray(where, dtype=float), accuracy=accuracy,
                           gate=self.gate(name, accuracy), confirm_s=heartbeat_confirm_s(opts.heartbeat_period_s),
                           on_transition=f.on_transition)

@@ -22,10 +22,9 @@ from gcs.commanding import Expectation, expect_armed, expect_landed_state, expec
 from gcs.preflight import texts_hint
 from gcs.vehicle_run import VehicleRun
 from gcs.vehicle_state import VehicleState
+from mavlink_bridge.autopilots import profile_for
 from mavlink_bridge.link import CommandResult
-from mavlink_bridge.modes import FlightMode
 from mavlink_bridge.telemetry import LandedState
-from planning.scenario import Autopilot
 
 if TYPE_CHECKING:
     from gcs.executor import MissionExecutor
@@ -70,18 +69,16 @@ class TakeoffSequence:
     def _steps(self, r: VehicleRun, climb: float) -> list[_Step]:
         """The take-off commands of ``r``, each with the telemetry that proves it took effect."""
         # A lost ACK with the vehicle armed / switched (HEARTBEAT newer than the command) is a success.
-        offboard = expect_mode(r.link, FlightMode.OFFBOARD)
-        if r.autopilot is Autopilot.ARDUPILOT:
-            return [
-                ("GUIDED", functools.partial(r.link.set_mode, FlightMode.OFFBOARD), offboard),
-                ("arm", r.link.arm, expect_armed(True)),
-                (f"take-off to {climb:.1f} m", functools.partial(r.link.takeoff, climb),
-                 expect_landed_state(LandedState.TAKEOFF, LandedState.IN_AIR)),
-            ]
-        return [
-            ("OFFBOARD", functools.partial(r.link.set_mode, FlightMode.OFFBOARD), offboard),
+        procedure = profile_for(r.autopilot).takeoff
+        steps: list[_Step] = [
+            (r.offboard_mode_name, functools.partial(r.link.set_mode, procedure.arm_mode),
+             expect_mode(r.link, procedure.arm_mode)),
             ("arm", r.link.arm, expect_armed(True)),
         ]
+        if procedure.nav_takeoff:  # ArduCopter: a position target alone does not lift it
+            steps.append((f"take-off to {climb:.1f} m", functools.partial(r.link.takeoff, climb),
+                          expect_landed_state(LandedState.TAKEOFF, LandedState.IN_AIR)))
+        return steps
 
     def _command_steps(self, name: str, r: VehicleRun, climb: float) -> bool:
         """Send ``r``'s take-off commands in order; False when one is refused every time."""

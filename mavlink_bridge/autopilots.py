@@ -184,6 +184,10 @@ class MissionConventions:
         land_yaw_param: NAV_LAND param4 is the final yaw (PX4).
         ignored_params: (MAV_CMD, param index 1-4) pairs it does not store
             and returns with its own value (ArduCopter: NAV_LAND param4 = 1).
+        start_arm_mode: the mode to arm in before an uploaded mission starts
+            (PX4 HOLD: AUTO.LOITER; ArduCopter GUIDED: it refuses to arm in AUTO).
+        start_mode_after_arming: the mode to switch to once armed (ArduCopter
+            AUTO); None when MISSION_START alone starts it (PX4).
     """
 
     home_is_item0: bool
@@ -196,6 +200,8 @@ class MissionConventions:
     acceptance_radius_param: bool
     land_yaw_param: bool
     ignored_params: frozenset[tuple[int, int]] = frozenset()
+    start_arm_mode: FlightMode = FlightMode.HOLD
+    start_mode_after_arming: FlightMode | None = None
 
 
 @dataclass(frozen=True)
@@ -352,6 +358,7 @@ ARDUCOPTER = AutopilotProfile(
         hold_resolution_s=1.0, atomic_upload=False, takeoff_at_position=False, waypoint_yaw=False,
         acceptance_radius_param=False, land_yaw_param=False,
         ignored_params=frozenset({(_mav.MAV_CMD_NAV_LAND, 4)}),
+        start_arm_mode=FlightMode.OFFBOARD, start_mode_after_arming=FlightMode.MISSION,
     ),
     failsafe=FailsafeParameters("GUID_TIMEOUT", None, "FS_GCS_ENABLE", "FS_OPTIONS", 2),
     param_encoding=ParamEncoding.C_CAST,

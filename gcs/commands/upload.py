@@ -29,7 +29,7 @@ from mavlink_bridge.autopilots import AutopilotProfile
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.mission_items import MissionEnd
 from planning.errors import PlanFormatError, PlanningError, ScenarioError
-from planning.scenario import Autopilot, Scenario
+from planning.scenario import Scenario
 
 HELP = "Upload every vehicle's mission, read it back and compare; --start arms and starts all together."
 
@@ -176,15 +176,14 @@ def _start_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
 def _ready_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Mapping[str, VehicleMission]) -> bool:
     """Every vehicle in its mission mode (ArduCopter: armed in GUIDED first) and armed; when one
     refuses, every vehicle is told to disarm (all still on the ground) and False."""
-    from mavlink_bridge.modes import FlightMode
 
     for name, link in links.items():
-        ap = missions[name].autopilot
-        steps = [link.set_mode(FlightMode.HOLD if ap is Autopilot.PX4 else FlightMode.OFFBOARD)]
+        conventions = missions[name].profile.mission
+        steps = [link.set_mode(conventions.start_arm_mode)]
         if steps[-1].ok:
             steps.append(_arm(link, args.arm_timeout))
-        if ap is Autopilot.ARDUPILOT and steps[-1].ok:
-            steps.append(link.set_mode(FlightMode.MISSION))
+        if conventions.start_mode_after_arming is not None and steps[-1].ok:
+            steps.append(link.set_mode(conventions.start_mode_after_arming))
         bad = next((r for r in steps if not r.ok), None)
         if bad is None:
             continue
