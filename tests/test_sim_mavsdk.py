@@ -18,6 +18,7 @@ import time
 import pytest
 
 from mavlink_bridge.clock import MonotonicClock
+from mavlink_bridge.sim.firmware import Firmware
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
 from tests.sim_support import free_udp_base, make_scenario
@@ -174,7 +175,7 @@ async def _ardupilot_one(fleet: SimFleet, index: int, system: object) -> None:
     telemetry = TelemetryAsync(system)
     mission = MissionRawAsync(system)
     node = fleet.node(index)
-    assert node.spec.pers.kind is Autopilot.ARDUPILOT
+    assert node.spec.firmware is Firmware.ARDUCOPTER
 
     # MAVSDK's position (GLOBAL_POSITION_INT) and local position (LOCAL_POSITION_NED) match the sim.
     # Like a ground station: wait until the estimate is valid (the simulated EKF start-up).

@@ -28,8 +28,9 @@ import numpy as np
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import enu_to_geodetic, enu_to_ned, ned_to_enu
 from mavlink_bridge.signing import SigningConfig
-from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S, personality
+from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S
 from mavlink_bridge.sim.faults import Blackout, FaultState, Gust
+from mavlink_bridge.sim.firmware import Firmware
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.node import VehicleNode, VehicleSpec
 from mavlink_bridge.sim.vehicle import Limits
@@ -94,7 +95,7 @@ def specs_from_scenario(scenario: Scenario, autopilot: Autopilot | None = None) 
             VehicleSpec(
                 name=v.name,
                 system_id=sysid,
-                pers=personality(autopilot or v.mavlink.autopilot),
+                firmware=Firmware.PX4 if (autopilot or v.mavlink.autopilot) is Autopilot.PX4 else Firmware.ARDUCOPTER,
                 home_enu_m=home,
                 home_geo=HomeGeo(float(lat), float(lon), float(alt)),
                 # The airframe can do what the replanner may ask (the relaxed limits);

@@ -19,18 +19,14 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge.signing import SigningConfig, apply_signing
-from mavlink_bridge.sim.autopilot import (
-    DEFAULT_EKF_STARTUP_S,
-    FORCE_ARM_MAGIC,
-    AutopilotLogic,
-    Behaviour,
-    Personality,
-    param_specs,
-)
+from mavlink_bridge.sim.arducopter import ArduCopterAutopilot
+from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S, FORCE_ARM_MAGIC, AutopilotLogic
 from mavlink_bridge.sim.faults import FaultState
+from mavlink_bridge.sim.firmware import Behaviour, Firmware
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.mission import MissionServer
-from mavlink_bridge.sim.params import ParamStore
+from mavlink_bridge.sim.params import ParamEncoding
+from mavlink_bridge.sim.px4 import Px4Autopilot
 from mavlink_bridge.sim.vehicle import Limits, PointMass, Setpoint
 
 # pymavlink messages carry their fields as dynamic attributes.
@@ -121,7 +117,7 @@ class VehicleSpec:
     Attributes:
         name: vehicle name (the scenario's).
         system_id: MAVLink system id (1-255).
-        pers: autopilot personality.
+        firmware: the autopilot it runs.
         home_enu_m: where the vehicle boots, on the ground below its scenario home;
             also its local NED origin [m; scenario ENU].
         home_geo: WGS84 of the home.
@@ -133,12 +129,19 @@ class VehicleSpec:
 
     name: str
     system_id: int
-    pers: Personality
+    firmware: Firmware
     home_enu_m: tuple[float, float, float]
     home_geo: HomeGeo
     limits: Limits
     component_id: int = 1
     accuracy_m: tuple[float, float] = DEFAULT_ACCURACY_M
+
+
+PERSONALITIES: dict[Firmware, type[AutopilotLogic]] = {
+    Firmware.PX4: Px4Autopilot,
+    Firmware.ARDUCOPTER: ArduCopterAutopilot,
+}
+"""The personality that simulates each firmware."""
 
 
 class _Outbox:
@@ -212,10 +215,11 @@ class VehicleNode:
         self._expired_at_s = now_s
         self.faults = faults
         self.body = PointMass(spec.limits)
-        self.params = ParamStore(param_specs(spec.pers.kind, spec.limits, spec.system_id), spec.pers.encoding)
-        self.mission = MissionServer(ardupilot=spec.pers.mav_autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
-        self.autopilot = AutopilotLogic(spec.pers, self.params, self.mission, self.body, spec.home_geo, spec.limits,
-                                        ekf_startup_s=ekf_startup_s)
+        personality = PERSONALITIES[spec.firmware]
+        self.mission = MissionServer(ardupilot=personality.ARDUPILOT_MISSIONS)
+        self.autopilot = personality(self.mission, self.body, spec.home_geo, spec.limits, spec.system_id,
+                                     ekf_startup_s=ekf_startup_s)
+        self.params = self.autopilot.params
         self.counters: dict[str, int] = {
             "datagrams_in": 0, "messages_in": 0, "messages_out": 0, "bad_crc": 0, "bad_data": 0,
             "truncated": 0, "other_system": 0, "other_component": 0, "unhandled": 0, "reboots": 0,
@@ -354,7 +358,7 @@ class VehicleNode:
             return
         kind = msg.get_type()
         if kind == "HEARTBEAT":
-            self.autopilot.on_heartbeat(msg.get_srcSystem(), now_s)
+            self.autopilot.on_heartbeat(msg.get_srcSystem(), msg.type, now_s)
             return
         if kind == "MISSION_ACK":
             return
@@ -377,7 +381,7 @@ class VehicleNode:
             for reply in self.mission.handle(msg, now_s):
                 self.send(reply, now_s)
         elif kind == "SET_MODE":
-            mode = self.spec.pers.mode_by_custom(int(msg.custom_mode))
+            mode = self.autopilot.FACTS.mode_by_custom(int(msg.custom_mode))
             if mode is not None:
                 self.autopilot.set_mode(mode, now_s)
         elif kind == "TIMESYNC":
@@ -440,7 +444,7 @@ class VehicleNode:
                 return mavlink.MAV_RESULT_DENIED
             if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return mavlink.MAV_RESULT_UNSUPPORTED
-            mode = self.spec.pers.mode_from_set_mode(p[1], p[2])
+            mode = ap.mode_from_set_mode(p[1], p[2])
             if mode is None:
                 return mavlink.MAV_RESULT_UNSUPPORTED
             return ap.set_mode(mode, now_s)
@@ -587,7 +591,7 @@ class VehicleNode:
             if ap.armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             return mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_QUADROTOR, self.spec.pers.mav_autopilot, base, ap.mode.custom_mode, ap.system_status, 3
+                mavlink.MAV_TYPE_QUADROTOR, ap.FACTS.mav_autopilot, base, ap.mode.custom_mode, ap.system_status, 3
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             p, v = st.pos_ned_m, st.vel_ned_mps
@@ -625,13 +629,13 @@ class VehicleNode:
                 int(round(alt * 1000)), int(round(h_acc * 1000)), int(round(v_acc * 1000)), 100, 0, 0,
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
-            if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            if ap.ESTIMATOR_MESSAGE != msg_id:
                 return None
             # Variances are ArduPilot's normalised innovation test ratios (< 0.5 good, > 1 failing).
             flags = _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS
             return mavlink.MAVLink_ekf_status_report_message(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
         if msg_id == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
-            if self.spec.pers.mav_autopilot != mavlink.MAV_AUTOPILOT_PX4:
+            if ap.ESTIMATOR_MESSAGE != msg_id:
                 return None
             h_acc, v_acc = self.spec.accuracy_m if estimate else (99.999, 99.999)
             return mavlink.MAVLink_estimator_status_message(
@@ -675,7 +679,7 @@ class VehicleNode:
     def _autopilot_version(self) -> Message:
         caps = _CAPABILITIES | (
             mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-            if self.spec.pers.encoding.value == "bytewise"
+            if self.autopilot.FACTS.encoding is ParamEncoding.BYTEWISE
             else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
         )
         # Version 1.15.0 (FIRMWARE_VERSION_TYPE_OFFICIAL = 255 in the low byte).

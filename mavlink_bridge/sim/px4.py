@@ -1,0 +1,168 @@
+"""The PX4 personality: OFFBOARD rules, AUTO take-off, PX4's failsafes and parameters.
+
+* OFFBOARD is accepted as soon as a setpoint arrived less than
+  ``COM_OF_LOSS_T`` ago (``HealthAndArmingChecks/checks/offboardCheck.cpp``):
+  MAVSDK's ``set_position_ned`` then at once ``offboard.start()`` works.
+  If setpoints then stop for longer than ``COM_OF_LOSS_T`` it fails safe: it
+  holds (AUTO.LOITER) for ``COM_FAIL_ACT_T`` seconds and then takes the
+  ``COM_OBL_RC_ACT`` action (default here 4, land).
+* Non-finite setpoint fields are "not controlled" (``mavlink_receiver``); a
+  setpoint that leaves an axis with no finite target, or gives only one of
+  x/y, is invalid and PX4's position controller stops and waits
+  (``PositionControl::_inputValid``, ``generateFailsafeSetpoint``): zero
+  velocity where it is.
+* NAV_TAKEOFF param7 is an AMSL altitude (NaN: ``MIS_TAKEOFF_ALT``); the
+  vehicle climbs in AUTO.TAKEOFF and holds (AUTO.LOITER) when there.
+* Auto-disarm: ``COM_DISARM_LAND`` after landing, ``COM_DISARM_PRFLT`` if it never flew.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from mavlink_bridge.sim.autopilot import AutopilotLogic, statustext
+from mavlink_bridge.sim.firmware import PX4_FACTS, Behaviour, Mode, Role, px4_custom_mode
+from mavlink_bridge.sim.params import ParamSpec
+from mavlink_bridge.sim.vehicle import Limits, Setpoint
+
+NO_POSITION_TEXT = "Preflight Fail: No valid global position estimate"
+
+_AUTO_MAIN = 4
+_AUTO_LOITER_SUB = 3
+
+
+def _valid(sp: Setpoint) -> bool:
+    """PX4 ``PositionControl::_inputValid``: every axis has a finite target; x and y positions come in pairs."""
+    def finite(vec: tuple[float, float, float] | None, i: int) -> bool:
+        return vec is not None and math.isfinite(vec[i])
+
+    if not all(finite(sp.pos_ned_m, i) or finite(sp.vel_ned_mps, i) or finite(sp.acc_ned_mps2, i) for i in range(3)):
+        return False
+    return finite(sp.pos_ned_m, 0) == finite(sp.pos_ned_m, 1)
+
+
+class Px4Autopilot(AutopilotLogic):
+    """PX4 (multicopter, main after 1.16) as a ground station sees it."""
+
+    FACTS = PX4_FACTS
+    ESTIMATOR_MESSAGE = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+
+    @classmethod
+    def param_specs(cls, limits: Limits, system_id: int) -> list[ParamSpec]:
+        """PX4's parameters; the MPC_* speed/acceleration caps default to the airframe's ``limits``."""
+        vxy = max(limits.max_velocity_mps[:2])
+        vz = limits.max_velocity_mps[2]
+        axy = max(limits.max_acceleration_mps2[:2])
+        az = limits.max_acceleration_mps2[2]
+        return [
+            ParamSpec("MAV_SYS_ID", system_id, is_int=True, lo=1, hi=255),
+            ParamSpec("COM_OF_LOSS_T", 1.0, lo=0.0, hi=60.0),
+            ParamSpec("COM_OBL_RC_ACT", 4, is_int=True, lo=0, hi=7),
+            ParamSpec("COM_FAIL_ACT_T", 5.0, lo=0.0, hi=25.0),
+            ParamSpec("COM_DISARM_LAND", 2.0, lo=-1.0, hi=20.0),
+            ParamSpec("COM_DISARM_PRFLT", 10.0, lo=-1.0, hi=20.0),
+            ParamSpec("MIS_TAKEOFF_ALT", 2.5, lo=0.0, hi=100.0),
+            ParamSpec("MPC_XY_VEL_MAX", vxy, lo=0.0, hi=20.0),
+            ParamSpec("MPC_XY_CRUISE", min(5.0, vxy), lo=0.0, hi=20.0),
+            ParamSpec("MPC_Z_VEL_MAX_UP", vz, lo=0.5, hi=8.0),
+            ParamSpec("MPC_Z_VEL_MAX_DN", vz, lo=0.5, hi=4.0),
+            ParamSpec("MPC_ACC_HOR_MAX", axy, lo=min(2.0, axy), hi=15.0),
+            ParamSpec("MPC_ACC_UP_MAX", az, lo=min(1.0, az), hi=15.0),
+            ParamSpec("MPC_LAND_SPEED", min(0.7, vz), lo=0.6, hi=4.0),
+            ParamSpec("NAV_ACC_RAD", 2.0, lo=0.05, hi=200.0),
+            ParamSpec("RTL_RETURN_ALT", 10.0, lo=0.0, hi=150.0),
+        ]
+
+    def mode_from_set_mode(self, custom: float, sub: float) -> Mode | None:
+        """DO_SET_MODE param2/param3 are PX4's main and sub mode (AUTO without a sub mode: hold)."""
+        if not math.isfinite(custom):
+            return None
+        main = int(custom)
+        sub_i = int(sub) if math.isfinite(sub) else 0
+        if main == _AUTO_MAIN and sub_i == 0:
+            sub_i = _AUTO_LOITER_SUB
+        return self.FACTS.mode_by_custom(px4_custom_mode(main, sub_i))
+
+    # ----------------------------------------------------------------- navigation parameters
+    def _param_caps(self) -> tuple[float, float, float, float]:
+        vz = min(self._p("MPC_Z_VEL_MAX_UP"), self._p("MPC_Z_VEL_MAX_DN"))
+        return self._p("MPC_XY_VEL_MAX"), vz, self._p("MPC_ACC_HOR_MAX"), self._p("MPC_ACC_UP_MAX")
+
+    def cruise_speed_mps(self) -> float:
+        """MPC_XY_CRUISE [m/s]."""
+        return self._p("MPC_XY_CRUISE")
+
+    def land_speed_mps(self) -> float:
+        """MPC_LAND_SPEED [m/s]."""
+        return self._p("MPC_LAND_SPEED")
+
+    def rtl_alt_m(self) -> float:
+        """RTL_RETURN_ALT [m]."""
+        return self._p("RTL_RETURN_ALT")
+
+    def default_radius_m(self) -> float:
+        """NAV_ACC_RAD [m]."""
+        return self._p("NAV_ACC_RAD")
+
+    # ----------------------------------------------------------------- modes, setpoints, take-off
+    def _mode_refusal(self, mode: Mode, now_s: float) -> int | None:
+        if mode.behaviour is Behaviour.OFFBOARD and not self.setpoint_stream_ok(now_s, self._p("COM_OF_LOSS_T")):
+            return mavlink.MAV_RESULT_DENIED
+        return None
+
+    def on_setpoint(self, sp: Setpoint, now_s: float) -> None:
+        """Kept for OFFBOARD; an invalid one becomes "stop and wait" (zero velocity, counted)."""
+        self.counters["setpoints"] += 1
+        if not _valid(sp):
+            self.counters["setpoints_invalid"] += 1
+            sp = Setpoint(vel_ned_mps=(0.0, 0.0, 0.0), yaw_ned_rad=sp.yaw_ned_rad)
+        self._keep_setpoint(sp, now_s)
+
+    def _offboard_sp(self, now_s: float) -> Setpoint | None:
+        return self._last_sp
+
+    def _begin_takeoff(self, alt_param_m: float, now_s: float) -> float:
+        self.mode = self.FACTS.role(Role.TAKEOFF)
+        if math.isfinite(alt_param_m):
+            return alt_param_m - self.geo.alt_amsl_m
+        return self._p("MIS_TAKEOFF_ALT")
+
+    def _no_position_refusal(self) -> int:
+        self.outbox.append(statustext(NO_POSITION_TEXT, mavlink.MAV_SEVERITY_CRITICAL))
+        return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+    def _on_disarm(self) -> None:
+        if self.mode.behaviour in (Behaviour.LAND, Behaviour.TAKEOFF):
+            self.mode = self.FACTS.role(Role.HOLD)
+
+    def _mission_finished(self) -> None:
+        self._enter(self.FACTS.role(Role.HOLD), 0.0)
+
+    def _disarm_delay_s(self) -> float:
+        return self._p("COM_DISARM_LAND") if self._has_flown else self._p("COM_DISARM_PRFLT")
+
+    # ----------------------------------------------------------------- failsafes
+    def _check_failsafes(self, now_s: float) -> None:
+        hold = self.FACTS.role(Role.HOLD)
+        if self.mode.behaviour is Behaviour.OFFBOARD and not self.setpoint_stream_ok(now_s, self._p("COM_OF_LOSS_T")):
+            self.counters["failsafes"] += 1
+            self._enter(hold, now_s)
+            self.failsafe_since_s = now_s
+            self.outbox.append(statustext("Failsafe: offboard signal lost, holding"))
+        if self.failsafe_since_s is not None and self.mode is hold:
+            if now_s - self.failsafe_since_s >= self._p("COM_FAIL_ACT_T"):
+                self._offboard_loss_action(now_s)
+
+    def _offboard_loss_action(self, now_s: float) -> None:
+        """COM_OBL_RC_ACT: 3 return, 4 land, 6/7 disarm, anything else (0-2 with no RC, 5) hold."""
+        action = int(self._p("COM_OBL_RC_ACT"))
+        self.failsafe_since_s = None
+        if action == 3:
+            self._enter(self.FACTS.role(Role.RTL), now_s)
+        elif action == 4:
+            self._enter(self.FACTS.role(Role.LAND), now_s)
+        elif action in (6, 7):
+            self._disarm()
+        self.outbox.append(statustext(f"Failsafe action {action} after offboard loss"))
