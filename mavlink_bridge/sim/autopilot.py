@@ -1,18 +1,12 @@
-"""The autopilot logic both simulated firmwares share, and the interface of a personality.
+"""The autopilot logic both simulated firmwares share.
 
 :class:`AutopilotLogic` decides, every physics step, which
 :class:`~mavlink_bridge.sim.vehicle.Setpoint` the vehicle's controller
 tracks: modes, arming, take-off, hold, land, return, AUTO missions and
-auto-disarm are written once here. What differs between the firmwares is a
-*personality*, a subclass that answers the hooks below
-(:class:`~mavlink_bridge.sim.px4.Px4Autopilot`,
-:class:`~mavlink_bridge.sim.arducopter.ArduCopterAutopilot`):
-
-* its facts (modes, parameter encoding) and parameters;
-* offboard / guided setpoints: which are accepted and what is flown;
-* the take-off procedure, arming checks and refusal texts;
-* link-loss failsafes (PX4 offboard loss and ``NAV_DLL_ACT``, ArduCopter's GCS failsafe);
-* the navigation parameters (cruise and landing speed, return height, acceptance radius).
+auto-disarm are written once here, and where the firmwares differ it asks
+the :class:`~mavlink_bridge.sim.personality.Personality` hooks that each
+firmware answers (:class:`~mavlink_bridge.sim.px4.Px4Autopilot`,
+:class:`~mavlink_bridge.sim.arducopter.ArduCopterAutopilot`).
 
 Common rules: arming is refused in the air, in a mode that cannot arm, in a
 mission mode without a mission, and before the estimate is valid in a mode
@@ -21,21 +15,20 @@ takes 30-40 s, PX4 SIH a few s); disarming in the air needs the force magic;
 both firmwares disarm by themselves after landing and after arming without
 taking off.
 """
-
 from __future__ import annotations
 
-import abc
 import math
-from typing import Any, ClassVar, TypeAlias
+from typing import Any, TypeAlias
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from mavlink_bridge.sim.firmware import Behaviour, FirmwareFacts, Mode, Role
+from mavlink_bridge.sim.firmware import Behaviour, Mode, Role
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.mission import MissionItem, MissionServer
 from mavlink_bridge.sim.mission_run import MissionRunner
 from mavlink_bridge.sim.navigator import Navigator, Target
-from mavlink_bridge.sim.params import ParamSpec, ParamStore
+from mavlink_bridge.sim.params import ParamStore
+from mavlink_bridge.sim.personality import Personality
 from mavlink_bridge.sim.vehicle import Limits, PointMass, Setpoint
 
 # pymavlink messages carry their fields as dynamic attributes.
@@ -57,7 +50,7 @@ def statustext(text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> Messa
     return mavlink.MAVLink_statustext_message(severity, text.encode("ascii")[:50])
 
 
-class AutopilotLogic(abc.ABC):
+class AutopilotLogic(Personality):
     """Flight logic of one vehicle: modes, arming, commands, failsafes, missions.
 
     Args:
@@ -68,15 +61,6 @@ class AutopilotLogic(abc.ABC):
         system_id: its MAVLink system id (a parameter).
         ekf_startup_s: seconds after (re)boot until the position estimate is valid.
     """
-
-    FACTS: ClassVar[FirmwareFacts]
-    """The firmware's modes and wire identity."""
-    MISSION_START_SEQ: ClassVar[int] = 0
-    """The first mission item AUTO flies (ArduPilot: 1, item 0 is home)."""
-    ARDUPILOT_MISSIONS: ClassVar[bool] = False
-    """Whether its mission store follows ArduPilot (legacy requests, cm altitudes; see MissionServer)."""
-    ESTIMATOR_MESSAGE: ClassVar[int]
-    """The estimator report it sends (EKF_STATUS_REPORT or ESTIMATOR_STATUS)."""
 
     def __init__(
         self, mission: MissionServer, body: PointMass, geo: HomeGeo, physical_limits: Limits,
@@ -100,92 +84,6 @@ class AutopilotLogic(abc.ABC):
         mission.on_change = self.runner.restart
         self.reset(0.0)
 
-    # ----------------------------------------------------------------- the personality's hooks
-    @classmethod
-    @abc.abstractmethod
-    def param_specs(cls, limits: Limits, system_id: int) -> list[ParamSpec]:
-        """The firmware's parameters, speed/acceleration defaults from the airframe's ``limits``."""
-
-    @abc.abstractmethod
-    def on_setpoint(self, sp: Setpoint, now_s: float) -> None:
-        """A SET_POSITION_TARGET_* arrived (already converted to local NED)."""
-
-    @abc.abstractmethod
-    def _param_caps(self) -> tuple[float, float, float, float]:
-        """Caps from parameters: horizontal and vertical speed [m/s], horizontal and vertical acceleration [m/s^2]."""
-
-    @abc.abstractmethod
-    def _offboard_sp(self, now_s: float) -> Setpoint | None:
-        """What OFFBOARD (PX4) / GUIDED (ArduCopter) flies now."""
-
-    @abc.abstractmethod
-    def _begin_takeoff(self, alt_param_m: float, now_s: float) -> float:
-        """Start a take-off from NAV_TAKEOFF's param7 (NaN from a mode change); returns the height [m]."""
-
-    @abc.abstractmethod
-    def _no_position_refusal(self) -> int:
-        """MAV_RESULT_* (and STATUSTEXT) of arming without a position estimate."""
-
-    @abc.abstractmethod
-    def _disarm_delay_s(self) -> float:
-        """How long [s] the vehicle may stay landed and armed before it disarms itself (<= 0: never)."""
-
-    @abc.abstractmethod
-    def cruise_speed_mps(self) -> float:
-        """Horizontal speed of autopilot-generated targets [m/s]."""
-
-    @abc.abstractmethod
-    def land_speed_mps(self) -> float:
-        """Descent speed when landing [m/s]."""
-
-    @abc.abstractmethod
-    def rtl_alt_m(self) -> float:
-        """Height above home of the return leg [m]."""
-
-    @abc.abstractmethod
-    def default_radius_m(self) -> float:
-        """Waypoint acceptance radius when an item gives none [m]."""
-
-    def _reset_firmware(self, now_s: float) -> None:
-        """Boot state of the personality's own bookkeeping."""
-        return None
-
-    def _watch_links(self, now_s: float) -> None:
-        """Link watchdogs that run armed or not (GCS heartbeats)."""
-        return None
-
-    def _check_failsafes(self, now_s: float) -> None:
-        """Failsafes and timeouts of an armed vehicle, before the setpoint is chosen."""
-        return None
-
-    def _mode_refusal(self, mode: Mode, now_s: float) -> int | None:
-        """MAV_RESULT_* refusing a mode change the firmware would not make, else None."""
-        return None
-
-    def _mode_refusal_without_position(self, mode: Mode) -> int:
-        """MAV_RESULT_* (and STATUSTEXT) of a mode change that needs the missing position estimate."""
-        return mavlink.MAV_RESULT_DENIED
-
-    def _arm_refusal(self, force: bool, now_s: float) -> int | None:
-        """MAV_RESULT_* of a firmware-specific arming check that fails, else None."""
-        return None
-
-    def _takeoff_refusal(self, alt_param_m: float) -> int | None:
-        """MAV_RESULT_* refusing NAV_TAKEOFF from an armed vehicle, else None."""
-        return None
-
-    def _holds_on_entry(self, mode: Mode) -> bool:
-        """Whether entering ``mode`` makes the current position the target."""
-        return mode.behaviour in (Behaviour.HOLD, Behaviour.PILOT, Behaviour.RTL)
-
-    def _on_arm(self) -> None:
-        """The vehicle was just armed."""
-        return None
-
-    def _on_disarm(self) -> None:
-        """The vehicle was just disarmed."""
-        return None
-
     def _mission_finished(self) -> None:
         """The last mission item is done."""
         self.nav.hold_here()
@@ -193,16 +91,6 @@ class AutopilotLogic(abc.ABC):
     def _pilot_sp(self) -> Setpoint:
         """What a pilot mode flies with no RC."""
         return self.nav.hold_sp()
-
-    def on_heartbeat(self, system_id: int, mav_type: int, now_s: float) -> None:
-        """A HEARTBEAT from ``system_id`` of MAV_TYPE ``mav_type`` arrived."""
-        return None
-
-    def mode_from_set_mode(self, custom: float, sub: float) -> Mode | None:
-        """The mode DO_SET_MODE param2 (and param3) ask for, if the firmware has it."""
-        if not math.isfinite(custom):
-            return None
-        return self.FACTS.mode_by_custom(int(custom))
 
     # ----------------------------------------------------------------- state
     def reset(self, now_s: float) -> None:
