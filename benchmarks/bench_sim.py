@@ -27,14 +27,14 @@ sys.path.insert(0, str(ROOT))
 
 from mavlink_bridge.clock import ManualClock  # noqa: E402
 from mavlink_bridge.sim.fleet import SimFleet  # noqa: E402
-from tests.sim_support import free_udp_base, make_scenario  # noqa: E402
+from tests.sim_support import fleet_specs, free_udp_base  # noqa: E402
 
 N_VEHICLES = 3
 
 
 def one_run(duration_s: float) -> dict[str, float]:
     """Step a fresh fleet ``duration_s`` simulated seconds; returns the measurements."""
-    fleet = SimFleet(make_scenario(N_VEHICLES), ManualClock(), base_port=free_udp_base(N_VEHICLES), gcs_port=None)
+    fleet = SimFleet(fleet_specs(N_VEHICLES), ManualClock(), base_port=free_udp_base(N_VEHICLES), gcs_port=None)
     with fleet.start():
         fleet.step(fleet.ekf_startup_s + 0.1)  # wait for the simulated estimate, as a ground station does
         for n in fleet.nodes:

@@ -24,6 +24,7 @@ from gcs.plan_file import write_plan
 from gcs.postflight import FlightFiles, PostFlight, analyse_flight, record_robustness
 from gcs.recording import FlightRecorder
 from gcs.scenario_file import load_scenario
+from gcs.sim_vehicles import sim_vehicle_specs
 from mavlink_bridge.clock import MonotonicClock
 from mavlink_bridge.frames import enu_to_ned
 from mavlink_bridge.link import Dialect, VehicleLink
@@ -127,7 +128,7 @@ def fly(
     sc = m.scenario
     clock = MonotonicClock(speed)
     base = free_udp_base(len(sc.vehicles))
-    fleet = SimFleet(sim_scenario or sc, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=seed)
+    fleet = SimFleet(sim_vehicle_specs(sim_scenario or sc, autopilot), clock, base_port=base, gcs_port=None, seed=seed)
     files = FlightFiles.for_path(tmp / "f.flight.rrd")
     log = FlightLog(files.log, {"scenario": str(m.scenario_path), "plan": str(m.plan_path)})
     recorder = FlightRecorder(files.recording, sc)

@@ -7,7 +7,9 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gcs.sim_vehicles import sim_vehicle_specs
 from mavlink_bridge import ports
+from mavlink_bridge.sim.spec import VehicleSpec
 from planning.scenario import (
     Autopilot,
     Box,
@@ -45,6 +47,11 @@ def make_scenario(n: int = 3, autopilot: Autopilot = Autopilot.PX4, origin: Orig
         replan=ReplanConfig(threshold_m=1.0),
         origin=origin,
     )
+
+
+def fleet_specs(n: int = 3, autopilot: Autopilot = Autopilot.PX4, origin: Origin | None = None) -> list[VehicleSpec]:
+    """The simulated vehicles of :func:`make_scenario` (as ``gcs fly --sim`` builds them)."""
+    return sim_vehicle_specs(make_scenario(n, autopilot, origin))
 
 
 def free_udp_base(n: int) -> int:

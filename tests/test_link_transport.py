@@ -23,7 +23,7 @@ from mavlink_bridge.signing import SigningConfig, apply_signing
 from mavlink_bridge.sim.fleet import SimFleet
 from mavlink_bridge.transport import TransportError, UdpTransport
 from tests.mavlink_fake import FakeVehicle
-from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
+from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
 
 FAST = CommandPolicy(retry_interval_s=0.05, attempts=4, in_progress_timeout_s=1.0)
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,7 +136,7 @@ def test_bad_udp_urls_are_named(bad: str) -> None:
 def test_signing_sim_drops_unsigned_frames_and_talks_to_a_signed_link() -> None:
     base = free_udp_base(1)
     signing = SigningConfig(KEY, link_id=1)
-    fleet = SimFleet(make_scenario(1), MonotonicClock(), base_port=base, gcs_port=None, signing=signing)
+    fleet = SimFleet(fleet_specs(1), MonotonicClock(), base_port=base, gcs_port=None, signing=signing)
     fleet.start(background=True)
     link = VehicleLink(f"udpin:127.0.0.1:{base}", clock=MonotonicClock(), target_system=1, signing=signing,
                        command_policy=CommandPolicy(retry_interval_s=0.2))
@@ -163,7 +163,7 @@ def test_signing_sim_drops_unsigned_frames_and_talks_to_a_signed_link() -> None:
 def test_a_signing_sim_signs_every_frame() -> None:
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(make_scenario(1), ManualClock(), base_port=base, gcs_port=None, signing=SigningConfig(KEY))
+    fleet = SimFleet(fleet_specs(1), ManualClock(), base_port=base, gcs_port=None, signing=SigningConfig(KEY))
     apply_signing(gcs.parser, SigningConfig(bytes(32)))  # the wrong key: nothing verifies
     with fleet.start():
         pump(fleet, gcs, 1.5)

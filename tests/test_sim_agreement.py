@@ -18,7 +18,7 @@ from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim import node as sim_node
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
-from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
+from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
 from tests.test_sim_protocol import (
     NAN,
     OFFBOARD,
@@ -357,7 +357,7 @@ def test_ardupilot_mission_legacy_request_int_reply_cm_altitudes_and_land_param4
 def test_no_position_and_no_arming_until_the_estimate_is_ready(kind: Autopilot) -> None:
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(make_scenario(1, kind), ManualClock(), base_port=base, gcs_port=None, ekf_startup_s=4.0)
+    fleet = SimFleet(fleet_specs(1, kind), ManualClock(), base_port=base, gcs_port=None, ekf_startup_s=4.0)
     try:
         with fleet.start():
             assert pump(fleet, gcs, 1.0, lambda m: m.get_type() == "HEARTBEAT") is not None

@@ -26,7 +26,7 @@ from tests.cli_support import (  # single_plan: the fixture in tests/conftest.py
     SINGLE,
     one_error,
 )
-from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
+from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
 
 
 @pytest.mark.parametrize(
@@ -99,7 +99,7 @@ def test_absurd_impulse_and_gust_do_not_stop_the_simulator() -> None:
     # Through the library API (which the CLI bounds): the fleet keeps ticking and sending.
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(make_scenario(1), ManualClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(fleet_specs(1), ManualClock(), base_port=base, gcs_port=None)
     with fleet.start():
         pump(fleet, gcs, 0.5)
         fleet.velocity_impulse(0, (1e9, 0.0, 0.0))

@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
-from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
+from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
 
 PVA_YAW_MASK = 2048  # position + velocity + acceleration + yaw (what our streamer sends)
 POS_YAW_MASK = 2552  # position + yaw
@@ -31,7 +31,7 @@ def guided() -> Iterator[tuple[SimFleet, GcsSocket]]:
     """One ArduCopter, armed in GUIDED and hovering at ALT_M above home."""
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(make_scenario(1, Autopilot.ARDUPILOT), ManualClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(fleet_specs(1, Autopilot.ARDUPILOT), ManualClock(), base_port=base, gcs_port=None)
     with fleet.start():
         assert pump(fleet, gcs, 1.1, lambda m: m.get_type() == "HEARTBEAT") is not None
         # Pre-flight as a ground station does it: wait until the estimate is valid (EKF start-up).

@@ -21,7 +21,7 @@ from mavlink_bridge.clock import MonotonicClock
 from mavlink_bridge.sim.firmware import Firmware
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
-from tests.sim_support import free_udp_base, make_scenario
+from tests.sim_support import fleet_specs, free_udp_base
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 
@@ -158,7 +158,7 @@ async def _scenario(fleet: SimFleet, ports: list[int]) -> None:
 def test_mavsdk_discovers_flies_and_round_trips_missions() -> None:
     base = free_udp_base(N_VEHICLES)
     ports = [base + i for i in range(N_VEHICLES)]
-    fleet = SimFleet(make_scenario(N_VEHICLES), MonotonicClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(fleet_specs(N_VEHICLES), MonotonicClock(), base_port=base, gcs_port=None)
     with fleet.start(background=True):
         asyncio.run(asyncio.wait_for(_scenario(fleet, ports), TOTAL_TIMEOUT_S))
         for i in range(N_VEHICLES):
@@ -260,7 +260,7 @@ async def _ardupilot_scenario(fleet: SimFleet, ports: list[int]) -> None:
 def test_mavsdk_accepts_the_ardupilot_personality() -> None:
     base = free_udp_base(N_ARDUPILOT)
     ports = [base + i for i in range(N_ARDUPILOT)]
-    fleet = SimFleet(make_scenario(N_ARDUPILOT, Autopilot.ARDUPILOT), MonotonicClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(fleet_specs(N_ARDUPILOT, Autopilot.ARDUPILOT), MonotonicClock(), base_port=base, gcs_port=None)
     with fleet.start(background=True):
         asyncio.run(asyncio.wait_for(_ardupilot_scenario(fleet, ports), ARDUPILOT_TIMEOUT_S))
         for i in range(N_ARDUPILOT):

@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
-from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
+from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
 
 NAN = math.nan
 POS_YAW_MASK = 2552  # position + yaw, as MAVSDK sends
@@ -36,7 +36,7 @@ def ardupilot() -> Iterator[tuple[SimFleet, GcsSocket]]:
 def _fleet(kind: Autopilot) -> Iterator[tuple[SimFleet, GcsSocket]]:
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(make_scenario(1, kind), ManualClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(fleet_specs(1, kind), ManualClock(), base_port=base, gcs_port=None)
     with fleet.start():
         assert pump(fleet, gcs, 1.1, lambda m: m.get_type() == "HEARTBEAT") is not None
         # Pre-flight as a ground station does it: wait until the estimate is valid (EKF start-up).
@@ -303,7 +303,7 @@ def test_request_message_and_set_message_interval(px4) -> None:  # type: ignore[
 def _fault_run(seed: int) -> tuple[dict[str, int], list[float]]:
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(make_scenario(1), ManualClock(), base_port=base, gcs_port=None, seed=seed)
+    fleet = SimFleet(fleet_specs(1), ManualClock(), base_port=base, gcs_port=None, seed=seed)
     with fleet.start():
         fleet.step(fleet.ekf_startup_s + 0.1)  # the estimate is valid: arming is allowed
         fleet.set_packet_loss(0, outgoing=0.3)
@@ -342,7 +342,7 @@ def test_reboot_goes_silent_then_boots_disarmed(px4) -> None:  # type: ignore[no
 
 
 def test_faster_than_real_time_on_manual_clock() -> None:
-    fleet = SimFleet(make_scenario(3), ManualClock(), base_port=free_udp_base(3), gcs_port=None)
+    fleet = SimFleet(fleet_specs(3), ManualClock(), base_port=free_udp_base(3), gcs_port=None)
     with fleet.start():
         t0 = time.perf_counter()
         fleet.step(5.0)

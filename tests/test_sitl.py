@@ -32,6 +32,7 @@ from gcs.flight_log import read_flight_log
 from gcs.plan_file import read_plan
 from gcs.postflight import spliced_reference
 from gcs.scenario_file import load_scenario
+from gcs.sim_vehicles import sim_vehicle_specs
 from gcs.sitl_manifest import load_manifest, manifest_document, write_manifest
 from mavlink_bridge.clock import MonotonicClock
 from mavlink_bridge.frames import geodetic_to_enu, ned_to_enu
@@ -71,7 +72,7 @@ def test_upload_and_start_against_simulator(tmp_path: Path, autopilot: Autopilot
     sc = scenario(autopilots=(autopilot, autopilot))
     s_path, p_path = write_inputs(tmp_path, sc)
     base = _free_base_port(2)
-    fleet = SimFleet(sc, MonotonicClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(sim_vehicle_specs(sc), MonotonicClock(), base_port=base, gcs_port=None)
     fleet.start(background=True)
     result: list[int] = []
     cli = threading.Thread(target=lambda: result.append(main([

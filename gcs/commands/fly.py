@@ -356,6 +356,7 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
     fleet = None
     urls: dict[str, str] = {}
     if args.sim:
+        from gcs.sim_vehicles import sim_vehicle_specs
         from mavlink_bridge.ports import free_udp_base
         from mavlink_bridge.sim.fleet import DEFAULT_BASE_PORT, SimFleet
 
@@ -363,8 +364,8 @@ def _fly_inner(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
         autopilot = Autopilot(args.autopilot) if args.autopilot else None
         # With --signing-key the simulated vehicles sign too and drop unsigned frames, as a
         # vehicle configured with the same key does (it used to fail pre-flight: no heartbeat).
-        fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed,
-                         signing=signing)
+        fleet = SimFleet(sim_vehicle_specs(scenario, autopilot), clock, base_port=base, gcs_port=None,
+                         seed=args.seed, signing=signing)
         urls = {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
     else:
         from gcs.commands.upload import parse_connect

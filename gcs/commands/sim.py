@@ -14,6 +14,7 @@ from contextlib import contextmanager
 from types import FrameType
 
 from gcs.scenario_file import load_scenario
+from gcs.sim_vehicles import sim_vehicle_specs
 from mavlink_bridge.clock import MonotonicClock
 from mavlink_bridge.signing import SigningConfig, SigningKeyError
 from mavlink_bridge.sim.fleet import (
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
             print(f"gcs sim: --signing-key: {exc}", file=sys.stderr)
             return 2
     fleet = SimFleet(
-        scenario, MonotonicClock(), autopilot=autopilot, base_port=args.base_port,
+        sim_vehicle_specs(scenario, autopilot), MonotonicClock(), base_port=args.base_port,
         gcs_port=args.gcs_port or None, local_base_port=args.local_base_port, seed=args.seed, signing=signing,
     )
     waiter = stop or threading.Event()

@@ -1,4 +1,4 @@
-"""The simulated fleet: every vehicle of a scenario on its own MAVLink UDP endpoint.
+"""The simulated fleet: every vehicle on its own MAVLink UDP endpoint.
 
 PX4 SITL conventions: vehicle ``i`` (0-based) sends to ``127.0.0.1:base_port+i``
 (14540+i, where MAVSDK and our GCS listen with ``udpin``) and to ``gcs_port``
@@ -26,20 +26,14 @@ from types import TracebackType
 import numpy as np
 
 from mavlink_bridge.clock import Clock
-from mavlink_bridge.frames import enu_to_geodetic, enu_to_ned, ned_to_enu
+from mavlink_bridge.frames import enu_to_ned, ned_to_enu
 from mavlink_bridge.signing import SigningConfig
 from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S
 from mavlink_bridge.sim.faults import Blackout, FaultState, Gust
-from mavlink_bridge.sim.firmware import Firmware
-from mavlink_bridge.sim.geo import HomeGeo
-from mavlink_bridge.sim.node import VehicleNode, VehicleSpec
-from mavlink_bridge.sim.vehicle import Limits
-from planning.scenario import Autopilot, Origin, Scenario
+from mavlink_bridge.sim.node import VehicleNode
+from mavlink_bridge.sim.spec import VehicleSpec
 
 log = logging.getLogger(__name__)
-
-DEFAULT_ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
-"""Used when a scenario has no origin (PX4 SITL's default home, Zurich)."""
 
 DEFAULT_BASE_PORT = 14540
 DEFAULT_GCS_PORT = 14550
@@ -76,54 +70,15 @@ def _finite_time(value: float, what: str) -> float:
     return v
 
 
-def specs_from_scenario(scenario: Scenario, autopilot: Autopilot | None = None) -> list[VehicleSpec]:
-    """One :class:`VehicleSpec` per scenario vehicle, homes in scenario ENU.
-
-    Args:
-        scenario: the fleet (homes, limits, MAVLink ids).
-        autopilot: overrides every vehicle's firmware if given.
-    """
-    origin = scenario.origin or DEFAULT_ORIGIN
-    specs = []
-    for i, v in enumerate(scenario.vehicles):
-        # A vehicle boots on the ground below its scenario home (the workspace floor):
-        # that point is its EKF origin, and the plan's home is above it.
-        home = (float(v.home_enu_m[0]), float(v.home_enu_m[1]), float(scenario.workspace.lo[2]))
-        lat, lon, alt = enu_to_geodetic(home, origin)
-        sysid = v.mavlink.system_id if v.mavlink.system_id else i + 1
-        specs.append(
-            VehicleSpec(
-                name=v.name,
-                system_id=sysid,
-                firmware=Firmware.PX4 if (autopilot or v.mavlink.autopilot) is Autopilot.PX4 else Firmware.ARDUCOPTER,
-                home_enu_m=home,
-                home_geo=HomeGeo(float(lat), float(lon), float(alt)),
-                # The airframe can do what the replanner may ask (the relaxed limits);
-                # the normal limits are the planner's choice, not the vehicle's.
-                limits=Limits.from_enu(
-                    _axis_max(v.max_velocity_mps, v.replan_max_velocity_mps),
-                    _axis_max(v.max_acceleration_mps2, v.replan_max_acceleration_mps2),
-                ),
-                component_id=v.mavlink.component_id,
-            )
-        )
-    return specs
-
-
 VehicleRef = int | str
-
-
-def _axis_max(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
-    return (max(a[0], b[0]), max(a[1], b[1]), max(a[2], b[2]))
 
 
 class SimFleet:
     """An in-process fleet of simulated vehicles speaking MAVLink 2 over UDP.
 
     Args:
-        vehicles: a scenario, or explicit vehicle specs.
+        vehicles: one spec per vehicle (``gcs.sim_vehicles.sim_vehicle_specs`` builds them from a scenario).
         clock: the time source (ManualClock for faster than real time).
-        autopilot: firmware of every vehicle (overrides the scenario's).
         base_port: vehicle i sends to ``host:base_port+i``.
         gcs_port: every vehicle also sends here; None for no GCS port.
         local_base_port: vehicle i binds ``local_base_port+i``; None for ephemeral ports.
@@ -142,10 +97,9 @@ class SimFleet:
 
     def __init__(
         self,
-        vehicles: Scenario | Sequence[VehicleSpec],
+        vehicles: Sequence[VehicleSpec],
         clock: Clock,
         *,
-        autopilot: Autopilot | None = None,
         base_port: int = DEFAULT_BASE_PORT,
         gcs_port: int | None = DEFAULT_GCS_PORT,
         local_base_port: int | None = None,
@@ -155,10 +109,7 @@ class SimFleet:
         signing: SigningConfig | None = None,
         ekf_startup_s: float = DEFAULT_EKF_STARTUP_S,
     ) -> None:
-        if isinstance(vehicles, Scenario):
-            self.specs = specs_from_scenario(vehicles, autopilot)
-        else:
-            self.specs = list(vehicles)
+        self.specs = list(vehicles)
         ids = [s.system_id for s in self.specs]
         if len(set(ids)) != len(ids):
             raise SimError(f"duplicate MAVLink system ids {ids}; give each vehicle its own")
@@ -308,7 +259,7 @@ class SimFleet:
             return self.node(vehicle).body.state.vel_ned_mps.copy()
 
     def position_enu_m(self, vehicle: VehicleRef) -> np.ndarray:
-        """Position [m; scenario ENU]."""
+        """Position [m; the ENU frame of ``VehicleSpec.home_enu_m``]."""
         with self._lock:
             n = self.node(vehicle)
             return ned_to_enu(n.body.state.pos_ned_m) + np.asarray(n.spec.home_enu_m)
@@ -362,7 +313,7 @@ class SimFleet:
                 n.faults.wind_ned_mps = w
 
     def set_wind_enu(self, vehicle: VehicleRef | None, wind_enu_mps: Sequence[float]) -> None:
-        """Steady wind [m/s; scenario ENU]."""
+        """Steady wind [m/s; ENU]."""
         self.set_wind(vehicle, tuple(enu_to_ned(np.asarray(wind_enu_mps, dtype=float))))
 
     def set_packet_loss(self, vehicle: VehicleRef | None, incoming: float = 0.0, outgoing: float = 0.0) -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import heapq
 import math
 import socket
-from dataclasses import dataclass
 from typing import Any, TypeAlias
 
 import numpy as np
@@ -23,11 +22,11 @@ from mavlink_bridge.sim.arducopter import ArduCopterAutopilot
 from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S, FORCE_ARM_MAGIC, AutopilotLogic
 from mavlink_bridge.sim.faults import FaultState
 from mavlink_bridge.sim.firmware import Behaviour, Firmware
-from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.mission import MissionServer
 from mavlink_bridge.sim.params import ParamEncoding
 from mavlink_bridge.sim.px4 import Px4Autopilot
-from mavlink_bridge.sim.vehicle import Limits, PointMass, Setpoint
+from mavlink_bridge.sim.spec import VehicleSpec
+from mavlink_bridge.sim.vehicle import PointMass, Setpoint
 
 # pymavlink messages carry their fields as dynamic attributes.
 Message: TypeAlias = Any
@@ -101,41 +100,6 @@ _NEEDS_ESTIMATE = frozenset({
     mavlink.MAVLINK_MSG_ID_HOME_POSITION,
 })
 """Messages a vehicle does not send before its position estimate is valid."""
-
-DEFAULT_ACCURACY_M = (0.005, 0.005)
-"""Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]. The
-simulated estimate is the true state, exact to the telemetry's encoding (float32 metres,
-GLOBAL_POSITION_INT millimetres), so 5 mm is stated, not an error it makes; a VehicleSpec
-can state another (real SIH: about 0.5 m vertical). A larger default would mark small
-but real margins NOT VERIFIED in the product's verdict."""
-
-
-@dataclass(frozen=True)
-class VehicleSpec:
-    """What the fleet needs to build one simulated vehicle.
-
-    Attributes:
-        name: vehicle name (the scenario's).
-        system_id: MAVLink system id (1-255).
-        firmware: the autopilot it runs.
-        home_enu_m: where the vehicle boots, on the ground below its scenario home;
-            also its local NED origin [m; scenario ENU].
-        home_geo: WGS84 of the home.
-        limits: airframe limits [NED axes].
-        component_id: MAVLink component id of the autopilot.
-        accuracy_m: horizontal and vertical position accuracy reported in GPS_RAW_INT
-            (h_acc, v_acc) and ESTIMATOR_STATUS [m, 1 sigma].
-    """
-
-    name: str
-    system_id: int
-    firmware: Firmware
-    home_enu_m: tuple[float, float, float]
-    home_geo: HomeGeo
-    limits: Limits
-    component_id: int = 1
-    accuracy_m: tuple[float, float] = DEFAULT_ACCURACY_M
-
 
 PERSONALITIES: dict[Firmware, type[AutopilotLogic]] = {
     Firmware.PX4: Px4Autopilot,
