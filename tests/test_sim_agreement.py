@@ -260,6 +260,72 @@ def test_ardupilot_gcs_failsafe_never_armed_gcs_never_seen(ardupilot) -> None:  
     assert fleet.mode_name(0) == "GUIDED" and fleet.counters(0)["gcs_failsafes"] == 0
 
 
+# --------------------------------------------------------------------------- PX4 GCS link loss (NAV_DLL_ACT)
+def _texts(gcs: GcsSocket) -> list[str]:
+    return [m.text for m in gcs.received if m.get_type() == "STATUSTEXT"]
+
+
+def _stream_until(fleet: SimFleet, gcs: GcsSocket, t_end_s: float, target: tuple[float, float, float]) -> None:
+    """Offboard setpoints at 20 Hz (a companion computer: no GCS heartbeat) until clock time ``t_end_s``."""
+    while fleet.clock.now() < t_end_s:
+        setpoint(gcs, *target)
+        pump(fleet, gcs, 0.05)
+
+
+def test_px4_nav_dll_act_defaults_to_disabled_and_a_lost_gcs_changes_nothing(px4) -> None:  # type: ignore[no-untyped-def]
+    # PX4's defaults (commander_params.yaml): NAV_DLL_ACT 0, COM_DL_LOSS_T 10 s; the loss is only reported.
+    fleet, gcs = px4
+    assert fleet.node(0).params.get("NAV_DLL_ACT") == 0 and fleet.node(0).params.get("COM_DL_LOSS_T") == 10
+    _heartbeats(fleet, gcs, 2)
+    takeoff_px4(fleet, gcs)
+    pump(fleet, gcs, 12.0)
+    assert fleet.mode_name(0) == "AUTO.LOITER" and fleet.armed(0)
+    assert fleet.counters(0)["gcs_failsafes"] == 0
+    assert "Connection to ground control station lost" in _texts(gcs)
+
+
+def test_px4_nav_dll_act_return_needs_a_gcs_to_arm_then_holds_and_returns_when_it_is_lost(px4) -> None:  # type: ignore[no-untyped-def]
+    # rcAndDataLinkChecks: with NAV_DLL_ACT > 0 no GCS heartbeat means no arming (SITL: "Preflight Fail:
+    # No connection to the GCS", TEMPORARILY_REJECTED). Commander::dataLinkCheck: COM_DL_LOSS_T without a
+    # MAV_TYPE_GCS heartbeat loses the link; the failsafe framework holds COM_FAIL_ACT_T, then returns.
+    fleet, gcs = px4
+    _set(fleet, gcs, "NAV_DLL_ACT", 2)
+    assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert any(t.startswith("Preflight Fail: No connection to the ground contro") for t in _texts(gcs))
+    _heartbeats(fleet, gcs, 1)
+    last_heartbeat_s = fleet.clock.now() - 1.0
+    takeoff_px4(fleet, gcs)
+    target = (0.0, 0.0, -3.0)
+    setpoint(gcs, *target)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
+    _stream_until(fleet, gcs, last_heartbeat_s + 9.5, target)
+    assert fleet.mode_name(0) == "OFFBOARD" and fleet.counters(0)["gcs_failsafes"] == 0
+    _stream_until(fleet, gcs, last_heartbeat_s + 10.5, target)  # lost after 10 s: hold first
+    assert fleet.mode_name(0) == "AUTO.LOITER" and fleet.counters(0)["gcs_failsafes"] == 1
+    assert fleet.node(0).autopilot.system_status == mavlink.MAV_STATE_CRITICAL  # sent in HEARTBEAT
+    _stream_until(fleet, gcs, last_heartbeat_s + 14.5, target)  # COM_FAIL_ACT_T 5 s of hold
+    assert fleet.mode_name(0) == "AUTO.LOITER"
+    _stream_until(fleet, gcs, last_heartbeat_s + 15.5, target)
+    assert fleet.mode_name(0) == "AUTO.RTL" and fleet.counters(0)["failsafes"] == 0  # not an offboard loss
+    _heartbeats(fleet, gcs, 1)  # the link is back: the return goes on (cleared only by a mode change)
+    assert "GCS connection regained" in _texts(gcs) and fleet.mode_name(0) == "AUTO.RTL"
+
+
+def test_px4_nav_dll_act_excepted_modes_then_disarm_at_once(px4) -> None:  # type: ignore[no-untyped-def]
+    # COM_DLL_EXCEPT bit 1 spares the auto modes (hold); once the exception goes, the still lost link acts,
+    # and NAV_DLL_ACT 6 (disarm) is not delayed by COM_FAIL_ACT_T.
+    fleet, gcs = px4
+    _set(fleet, gcs, "NAV_DLL_ACT", 6)
+    _set(fleet, gcs, "COM_DLL_EXCEPT", 2)
+    _heartbeats(fleet, gcs, 1)
+    takeoff_px4(fleet, gcs)
+    pump(fleet, gcs, 8.0)
+    assert fleet.mode_name(0) == "AUTO.LOITER" and fleet.armed(0) and fleet.counters(0)["gcs_failsafes"] == 0
+    _set(fleet, gcs, "COM_DLL_EXCEPT", 0)
+    pump(fleet, gcs, 0.1)
+    assert not fleet.armed(0) and fleet.counters(0)["gcs_failsafes"] == 1
+
+
 # --------------------------------------------------------------------------- accuracy telemetry
 def test_accuracy_fields_px4(px4) -> None:  # type: ignore[no-untyped-def]
     fleet, gcs = px4

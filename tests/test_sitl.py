@@ -67,13 +67,16 @@ def _free_base_port(n: int) -> int:
 @pytest.mark.parametrize("autopilot", [Autopilot.PX4, Autopilot.ARDUPILOT])
 def test_upload_and_start_against_simulator(tmp_path: Path, autopilot: Autopilot,
                                             capsys: pytest.CaptureFixture[str]) -> None:
-    """Verified upload, a common start, and (the simulator has no GCS-failsafe parameters to
-    read) the ground station stays connected until every vehicle has landed, and says so."""
+    """Verified upload, a common start, and (the GCS failsafe would end the mission: PX4
+    NAV_DLL_ACT 2, ArduCopter FS_GCS_ENABLE 1) the ground station stays connected until
+    every vehicle has landed, and says so."""
     sc = scenario(autopilots=(autopilot, autopilot))
     s_path, p_path = write_inputs(tmp_path, sc)
     base = _free_base_port(2)
     fleet = SimFleet(sim_vehicle_specs(sc), MonotonicClock(), base_port=base, gcs_port=None)
     fleet.start(background=True)
+    if autopilot is Autopilot.PX4:
+        fleet.set_param(None, "NAV_DLL_ACT", 2)  # PX4's default 0 would let it fly on alone
     result: list[int] = []
     cli = threading.Thread(target=lambda: result.append(main([
         "upload", s_path, p_path, "--connect", f"uav1=udpin:127.0.0.1:{base}",

@@ -280,6 +280,13 @@ class SimFleet:
             n = self.node(vehicle)
             return {**n.counters, **n.faults.counters, **n.autopilot.counters, **n.mission.counters}
 
+    def set_param(self, vehicle: VehicleRef | None, name: str, value: float) -> None:
+        """Set parameter ``name`` as a PARAM_SET would (KeyError naming an unknown one, ValueError a refused value)."""
+        with self._lock:
+            for n in self._faulted(vehicle):
+                if not n.params.set(name, value):
+                    raise ValueError(f"{n.spec.name}: {name} = {value!r} is out of range or not finite")
+
     # ----------------------------------------------------------------- faults
     def _faulted(self, vehicle: VehicleRef | None) -> list[VehicleNode]:
         return list(self.nodes) if vehicle is None else [self.node(vehicle)]

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import enum
 import math
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -28,6 +29,31 @@ from mavlink_bridge.sim.params import ParamSpec
 from mavlink_bridge.sim.vehicle import Limits, Setpoint
 
 NO_POSITION_TEXT = "Preflight Fail: No valid global position estimate"
+NO_GCS_TEXT = "Preflight Fail: No connection to the ground control station"
+"""PX4's text; STATUSTEXT carries its first 50 characters."""
+
+DLL_EXCEPT_MISSION = 1 << 0
+DLL_EXCEPT_AUTO_MODES = 1 << 1
+DLL_EXCEPT_OFFBOARD = 1 << 2
+
+
+class FailsafeAction(enum.IntEnum):
+    """A failsafe reaction, in PX4's order of severity (``FailsafeBase::Action``: the worse one wins)."""
+
+    HOLD = 1
+    RTL = 2
+    LAND = 3
+    DISARM = 4
+
+
+_OFFBOARD_LOSS_ACTIONS = {3: FailsafeAction.RTL, 4: FailsafeAction.LAND, 6: FailsafeAction.DISARM,
+                          7: FailsafeAction.DISARM}
+"""COM_OBL_RC_ACT: 3 return, 4 land, 6 terminate, 7 disarm; 0-2 (position, altitude, manual: no RC) and 5 hold."""
+
+_DLL_ACTIONS = {1: FailsafeAction.HOLD, 2: FailsafeAction.RTL, 3: FailsafeAction.LAND, 5: FailsafeAction.DISARM,
+                6: FailsafeAction.DISARM}
+"""NAV_DLL_ACT (``gcs_connection_loss_failsafe_mode``): 0 disabled (PX4's default), 1 hold, 2 return,
+3 land, 5 terminate (motors off: simulated as a disarm), 6 disarm; 7 (hold, no failsafe) does nothing."""
 
 _AUTO_MAIN = 4
 _AUTO_LOITER_SUB = 3
@@ -73,6 +99,9 @@ class Px4Autopilot(AutopilotLogic):
             ParamSpec("MPC_LAND_SPEED", min(0.7, vz), lo=0.6, hi=4.0),
             ParamSpec("NAV_ACC_RAD", 2.0, lo=0.05, hi=200.0),
             ParamSpec("RTL_RETURN_ALT", 10.0, lo=0.0, hi=150.0),
+            ParamSpec("NAV_DLL_ACT", 0, is_int=True, lo=0, hi=7),
+            ParamSpec("COM_DL_LOSS_T", 10, is_int=True, lo=5, hi=300),
+            ParamSpec("COM_DLL_EXCEPT", 0, is_int=True, lo=0, hi=31),
         ]
 
     def mode_from_set_mode(self, custom: float, sub: float) -> Mode | None:
@@ -144,25 +173,95 @@ class Px4Autopilot(AutopilotLogic):
         return self._p("COM_DISARM_LAND") if self._has_flown else self._p("COM_DISARM_PRFLT")
 
     # ----------------------------------------------------------------- failsafes
+    def _reset_firmware(self, now_s: float) -> None:
+        self._pending_action: FailsafeAction | None = None
+        self._gcs_heard_s: float | None = None
+        self._gcs_lost = True
+        """PX4 boots with ``gcs_connection_lost`` set: no GCS heartbeat yet."""
+        self._dll_failsafe_done = False
+
     def _check_failsafes(self, now_s: float) -> None:
-        hold = self.FACTS.role(Role.HOLD)
         if self.mode.behaviour is Behaviour.OFFBOARD and not self.setpoint_stream_ok(now_s, self._p("COM_OF_LOSS_T")):
             self.counters["failsafes"] += 1
-            self._enter(hold, now_s)
-            self.failsafe_since_s = now_s
-            self.outbox.append(statustext("Failsafe: offboard signal lost, holding"))
-        if self.failsafe_since_s is not None and self.mode is hold:
-            if now_s - self.failsafe_since_s >= self._p("COM_FAIL_ACT_T"):
-                self._offboard_loss_action(now_s)
+            action = _OFFBOARD_LOSS_ACTIONS.get(int(self._p("COM_OBL_RC_ACT")), FailsafeAction.HOLD)
+            self._start_failsafe(action, "Failsafe: offboard signal lost, holding", now_s)
+        since = self.failsafe_since_s
+        if since is None or self._pending_action is None:
+            self._pending_action = None  # none started, or a command took over
+        elif self.mode is self.FACTS.role(Role.HOLD) and now_s - since >= self._p("COM_FAIL_ACT_T"):
+            self._take_action(self._pending_action, now_s)
 
-    def _offboard_loss_action(self, now_s: float) -> None:
-        """COM_OBL_RC_ACT: 3 return, 4 land, 6/7 disarm, anything else (0-2 with no RC, 5) hold."""
-        action = int(self._p("COM_OBL_RC_ACT"))
+    def _start_failsafe(self, action: FailsafeAction, text: str, now_s: float) -> None:
+        """Hold for COM_FAIL_ACT_T, then ``action`` (the worse one if a failsafe is already pending).
+
+        As PX4's failsafe framework: the hold-then-act delay, and disarm / terminate at once.
+        """
+        self.outbox.append(statustext(text))
+        if action is FailsafeAction.DISARM:
+            self._take_action(action, now_s)
+            return
+        if self._pending_action is None or self.failsafe_since_s is None:
+            self._enter(self.FACTS.role(Role.HOLD), now_s)
+            self.failsafe_since_s = now_s
+            self._pending_action = action
+        else:
+            self._pending_action = max(self._pending_action, action)
+
+    def _take_action(self, action: FailsafeAction, now_s: float) -> None:
         self.failsafe_since_s = None
-        if action == 3:
+        self._pending_action = None
+        if action is FailsafeAction.RTL:
             self._enter(self.FACTS.role(Role.RTL), now_s)
-        elif action == 4:
+        elif action is FailsafeAction.LAND:
             self._enter(self.FACTS.role(Role.LAND), now_s)
-        elif action in (6, 7):
+        elif action is FailsafeAction.DISARM:
             self._disarm()
-        self.outbox.append(statustext(f"Failsafe action {action} after offboard loss"))
+        self.outbox.append(statustext(f"Failsafe activated: {action.name.lower()}"))
+
+    # ----------------------------------------------------------------- GCS connection (NAV_DLL_ACT)
+    def on_heartbeat(self, system_id: int, mav_type: int, now_s: float) -> None:
+        """A HEARTBEAT of MAV_TYPE_GCS from anyone is the GCS link (``Commander::dataLinkCheck``)."""
+        if mav_type != mavlink.MAV_TYPE_GCS:
+            return
+        if self._gcs_lost:
+            self._gcs_lost = False
+            self._dll_failsafe_done = False
+            if self._gcs_heard_s is not None:
+                self.outbox.append(statustext("GCS connection regained", mavlink.MAV_SEVERITY_INFO))
+        self._gcs_heard_s = now_s
+
+    def _watch_links(self, now_s: float) -> None:
+        """After COM_DL_LOSS_T [s] without a GCS heartbeat the link is lost; armed, NAV_DLL_ACT acts."""
+        heard = self._gcs_heard_s
+        if not self._gcs_lost and heard is not None and now_s - heard > self._p("COM_DL_LOSS_T"):
+            self._gcs_lost = True
+            self.outbox.append(statustext("Connection to ground control station lost"))
+        action = _DLL_ACTIONS.get(int(self._p("NAV_DLL_ACT")))
+        if not self._gcs_lost or self._dll_failsafe_done or action is None or not self.armed:
+            return
+        if self._dll_loss_ignored():
+            return
+        self._dll_failsafe_done = True
+        self.counters["gcs_failsafes"] += 1
+        self._start_failsafe(action, "Failsafe: no connection to the GCS", now_s)
+
+    def _dll_loss_ignored(self) -> bool:
+        """``Failsafe::checkStateAndMode``: never while landing; COM_DLL_EXCEPT excepts mission, auto modes, offboard."""
+        b = self.mode.behaviour
+        if b is Behaviour.LAND:
+            return True
+        except_mask = int(self._p("COM_DLL_EXCEPT"))
+        if b is Behaviour.MISSION:
+            return bool(except_mask & DLL_EXCEPT_MISSION)
+        if b is Behaviour.OFFBOARD:
+            return bool(except_mask & DLL_EXCEPT_OFFBOARD)
+        if self.mode.name.startswith("AUTO."):
+            return bool(except_mask & DLL_EXCEPT_AUTO_MODES)
+        return False
+
+    def _arm_refusal(self, force: bool, now_s: float) -> int | None:
+        """``rcAndDataLinkChecks``: with NAV_DLL_ACT > 0 arming needs a GCS link."""
+        if self._gcs_lost and int(self._p("NAV_DLL_ACT")) > 0 and not force:
+            self.outbox.append(statustext(NO_GCS_TEXT, mavlink.MAV_SEVERITY_CRITICAL))
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        return None
