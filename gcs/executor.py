@@ -66,7 +66,9 @@ from gcs.flight_log import FlightLog
 from gcs.plausibility import PlausibilityLimits, TelemetryGate
 from gcs.recording import FlightRecorder
 from gcs.replanning import ReplanCoordinator, ReplannerLike, _Job, hold_trajectory
+from gcs.setpoint_limits import setpoint_limits
 from gcs.vehicle_state import TransitionError, VehicleMachine, VehicleState
+from mavlink_bridge.autopilots import autopilot_from_heartbeat, decode_mode, mode_request
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu, yaw_ned_to_enu
 from mavlink_bridge.link import (
@@ -75,9 +77,9 @@ from mavlink_bridge.link import (
     LinkError,
     VehicleLink,
 )
-from mavlink_bridge.modes import FlightMode, UnsupportedModeError, decode_mode, mode_request
-from mavlink_bridge.setpoints import SetpointLimits, SetpointStreamer, StreamTarget
-from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot, autopilot_from_heartbeat
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError
+from mavlink_bridge.setpoints import SetpointStreamer, StreamTarget
+from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot
 from planning.fleet_check import safe_hold_point
 from planning.plan import Plan
 from planning.scenario import Autopilot, Scenario
@@ -753,7 +755,7 @@ class MissionExecutor:
             # Relaxed (replan) limits: the vehicle's own envelope. The velocity slack
             # lets a replan brake a vehicle a gust pushed beyond it; NaN, positions
             # outside the workspace and absurd values are still refused.
-            limits = SetpointLimits.for_vehicle(
+            limits = setpoint_limits(
                 self.scenario, name, allow_replan_limits=True, velocity_tolerance_mps=1.5
             )
             target = StreamTarget(name, _TimedSink(r, self.clock, self), r.frame, limits, r.link.target_system or 1, r.link.target_component)

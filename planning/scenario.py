@@ -17,7 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-Vec3 = tuple[float, float, float]
+# Defined in the dependency-free fleet_types (the bridge speaks them too) and re-exported here.
+from fleet_types import Autopilot, Origin, Vec3
+from planning.geometry import box_contains
+from planning.requirements import RequirementId, RequirementKind
 
 
 @dataclass(frozen=True)
@@ -48,22 +51,7 @@ class Box:
 
     def contains(self, p: Vec3 | np.ndarray, margin_m: float = 0.0) -> bool:
         """Whether ``p`` [m; ENU] lies inside the box shrunk by ``margin_m``."""
-        return all(self.lo[j] + margin_m <= float(p[j]) <= self.hi[j] - margin_m for j in range(3))
-
-
-@dataclass(frozen=True)
-class Origin:
-    """Geodetic origin of the scenario's ENU frame (WGS84).
-
-    Attributes:
-        lat_deg: latitude [deg].
-        lon_deg: longitude [deg].
-        alt_m: altitude above mean sea level [m].
-    """
-
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
+        return box_contains(p, self.lo, self.hi, margin_m)
 
 
 @dataclass(frozen=True)
@@ -139,13 +127,6 @@ class Blade:
     sides: tuple[BladeSide, ...]
 
 
-class Autopilot(enum.Enum):
-    """Which autopilot firmware a vehicle runs."""
-
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
-
-
 @dataclass(frozen=True)
 class MavlinkConfig:
     """How to address a vehicle over MAVLink."""
@@ -182,7 +163,7 @@ class Vehicle:
         """The home box (3c) [m; ENU]."""
         r = self.home_radius_m
         h = self.home_enu_m
-        return Box(f"home:{self.name}", (h[0] - r, h[1] - r, h[2] - r), (h[0] + r, h[1] + r, h[2] + r))
+        return Box(str(RequirementId(RequirementKind.HOME, self.name)), (h[0] - r, h[1] - r, h[2] - r), (h[0] + r, h[1] + r, h[2] + r))
 
 
 @dataclass(frozen=True)
