@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from mavlink_bridge.frames import enu_to_geodetic
-from mavlink_bridge.sim.firmware import Firmware
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.spec import VehicleSpec
 from mavlink_bridge.sim.vehicle import Limits
@@ -21,9 +20,6 @@ from planning.scenario import Autopilot, Origin, Scenario
 
 DEFAULT_ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
 """Used when a scenario has no origin (PX4 SITL's default home, Zurich)."""
-
-FIRMWARE: dict[Autopilot, Firmware] = {Autopilot.PX4: Firmware.PX4, Autopilot.ARDUPILOT: Firmware.ARDUCOPTER}
-"""The simulated firmware of each scenario autopilot."""
 
 
 def _axis_max(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
@@ -48,7 +44,7 @@ def sim_vehicle_specs(scenario: Scenario, autopilot: Autopilot | None = None) ->
             VehicleSpec(
                 name=v.name,
                 system_id=v.mavlink.system_id if v.mavlink.system_id else i + 1,
-                firmware=FIRMWARE[autopilot or v.mavlink.autopilot],
+                autopilot=autopilot or v.mavlink.autopilot,
                 home_enu_m=home,
                 home_geo=HomeGeo(float(lat), float(lon), float(alt)),
                 limits=Limits.from_enu(

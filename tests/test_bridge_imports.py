@@ -1,9 +1,9 @@
 """The wire layer does not depend on the planner, and the shared types depend on nothing.
 
 Direction of dependency: ``gcs`` -> ``mavlink_bridge`` -> ``fleet_types`` and
-``gcs`` -> ``planning`` -> ``fleet_types``. ``mavlink_bridge`` (except
-``sim/``, until its restructuring is merged) imports nothing from
-``planning`` or ``gcs``; ``fleet_types`` imports only the standard library.
+``gcs`` -> ``planning`` -> ``fleet_types``. ``mavlink_bridge`` (the
+simulator in ``sim/`` too: it takes VehicleSpecs that gcs builds from the
+scenario) imports nothing from ``planning`` or ``gcs``; ``fleet_types`` imports only the standard library.
 Imports inside functions count too: every import statement is walked.
 """
 
@@ -16,8 +16,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-#: mavlink_bridge/sim/ still builds from a Scenario (SimFleet); it is being restructured separately.
-BRIDGE = sorted(p for p in (ROOT / "mavlink_bridge").rglob("*.py") if "sim" not in p.relative_to(ROOT).parts)
+BRIDGE = sorted((ROOT / "mavlink_bridge").rglob("*.py"))
 FLEET_TYPES = sorted((ROOT / "fleet_types").rglob("*.py"))
 
 

@@ -18,7 +18,6 @@ import time
 import pytest
 
 from mavlink_bridge.clock import MonotonicClock
-from mavlink_bridge.sim.firmware import Firmware
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
 from tests.sim_support import fleet_specs, free_udp_base
@@ -175,7 +174,7 @@ async def _ardupilot_one(fleet: SimFleet, index: int, system: object) -> None:
     telemetry = TelemetryAsync(system)
     mission = MissionRawAsync(system)
     node = fleet.node(index)
-    assert node.spec.firmware is Firmware.ARDUCOPTER
+    assert node.spec.autopilot is Autopilot.ARDUPILOT
 
     # MAVSDK's position (GLOBAL_POSITION_INT) and local position (LOCAL_POSITION_NED) match the sim.
     # Like a ground station: wait until the estimate is valid (the simulated EKF start-up).

@@ -110,7 +110,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
             for ep, spec in zip(fleet.endpoints(), fleet.specs, strict=True):
                 remote = ", ".join(f"127.0.0.1:{p}" for p in ep.remote_ports)
                 print(
-                    f"{ep.name}: system id {ep.system_id} ({spec.firmware.value}), "
+                    f"{ep.name}: system id {ep.system_id} ({spec.autopilot.value}), "
                     f"listening on 127.0.0.1:{ep.local_port}, sending to {remote}",
                     flush=True,
                 )

@@ -59,9 +59,6 @@ class ArduCopterAutopilot(AutopilotLogic):
     """ArduCopter 4.7 (a configured quad X) as a ground station sees it."""
 
     FACTS = ARDUCOPTER_FACTS
-    MISSION_START_SEQ = 1
-    ARDUPILOT_MISSIONS = True
-    ESTIMATOR_MESSAGE = mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
 
     @classmethod
     def param_specs(cls, limits: Limits, system_id: int) -> list[ParamSpec]:

@@ -66,7 +66,7 @@ class AutopilotLogic(Personality):
         self, mission: MissionServer, body: PointMass, geo: HomeGeo, physical_limits: Limits,
         system_id: int, ekf_startup_s: float = DEFAULT_EKF_STARTUP_S,
     ) -> None:
-        self.params = ParamStore(self.param_specs(physical_limits, system_id), self.FACTS.encoding)
+        self.params = ParamStore(self.param_specs(physical_limits, system_id), self.FACTS.profile.param_encoding)
         self.ekf_startup_s = ekf_startup_s
         self.mission = mission
         self.body = body
@@ -151,7 +151,7 @@ class AutopilotLogic(Personality):
         return limits
 
     def _mission_items(self) -> tuple[MissionItem, ...]:
-        return self.mission.items[self.MISSION_START_SEQ:]
+        return self.mission.items[self.FACTS.mission_start_seq:]
 
     # ----------------------------------------------------------------- modes
     def _enter(self, mode: Mode, now_s: float) -> None:
@@ -164,8 +164,8 @@ class AutopilotLogic(Personality):
             self.nav.start_rtl()
         if mode.behaviour is Behaviour.MISSION:
             self.runner.finished = False
-            if self.mission.current_seq < self.MISSION_START_SEQ:
-                self.mission.set_current(self.MISSION_START_SEQ)
+            if self.mission.current_seq < self.FACTS.mission_start_seq:
+                self.mission.set_current(self.FACTS.mission_start_seq)
 
     def set_mode(self, mode: Mode, now_s: float) -> int:
         """A mode change requested by a ground station; returns MAV_RESULT_*."""

@@ -1,27 +1,28 @@
-"""Firmware facts of the simulated autopilots: which firmware, its modes and their roles.
+"""The simulated firmwares' modes: numbers and roles from the autopilot profiles, behaviour from the simulator.
 
-Facts only (numbers and names a ground station sees on the wire); what each
-firmware *does* lives in its personality (:mod:`mavlink_bridge.sim.px4`,
-:mod:`mavlink_bridge.sim.arducopter`). PX4 packs a mode as
-``custom_mode = (main << 16) | (sub << 24)``; ArduCopter uses the plain mode
-number (``mavutil.mode_mapping_acm``).
+Every fact a ground station sees on the wire (mode numbers and names, which
+mode holds, lands, returns, flies missions or follows setpoints, where
+arming is refused, the parameter encoding, the estimator report) is read
+from :mod:`mavlink_bridge.autopilots`; this module only adds what the
+simulator needs to fly a mode: its :class:`Behaviour`, and whether it needs
+a position estimate. What each firmware *does* lives in its personality
+(:mod:`mavlink_bridge.sim.px4`, :mod:`mavlink_bridge.sim.arducopter`).
 """
 
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
-from mavlink_bridge.sim.params import ParamEncoding
-
-
-class Firmware(enum.Enum):
-    """Which autopilot a simulated vehicle runs (the value is what ``gcs sim`` prints)."""
-
-    PX4 = "px4"
-    ARDUCOPTER = "ardupilot"
+from mavlink_bridge.autopilots import (
+    ARDUCOPTER,
+    PX4,
+    AutopilotProfile,
+    NumberedModes,
+    px4_custom_mode,
+)
+from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 
 
 class Behaviour(enum.Enum):
@@ -57,7 +58,6 @@ class Mode:
         name: the firmware's name (``AUTO.LOITER``, ``GUIDED``).
         custom_mode: HEARTBEAT ``custom_mode``.
         behaviour: what the vehicle does in it.
-        roles: the roles it plays.
         can_arm: whether arming is accepted in it.
         needs_position: whether it (and arming in it) needs a valid position estimate.
     """
@@ -65,42 +65,53 @@ class Mode:
     name: str
     custom_mode: int
     behaviour: Behaviour
-    roles: frozenset[Role] = frozenset()
     can_arm: bool = True
     needs_position: bool = True
 
 
+def custom_mode_of(profile: AutopilotProfile, name: str) -> int:
+    """HEARTBEAT ``custom_mode`` of the mode the profile calls ``name`` (KeyError naming it otherwise)."""
+    table = profile.modes
+    if isinstance(table, NumberedModes):
+        candidates = list(table.names)
+    else:
+        candidates = [px4_custom_mode(main) for main in table.main_names if main != table.auto_main]
+        candidates += [px4_custom_mode(table.auto_main, sub) for sub in table.auto_sub_names]
+    numbers = [c for c in candidates if table.name(c) == name]
+    if len(numbers) != 1:
+        raise KeyError(f"{profile.name} has no mode {name!r}")
+    return numbers[0]
+
+
 @dataclass(frozen=True)
 class FirmwareFacts:
-    """The modes and wire identity of one firmware.
+    """The modes of one simulated firmware, with the profile they come from.
 
     Attributes:
-        firmware: which one.
-        mav_autopilot: HEARTBEAT ``autopilot`` (MAV_AUTOPILOT_*).
-        modes: every mode it knows, each role played by exactly one.
-        encoding: how integer parameters travel in PARAM_VALUE.
+        profile: the firmware's facts.
+        modes: every mode the simulator flies.
+        roles: the mode that plays each role.
     """
 
-    firmware: Firmware
-    mav_autopilot: int
+    profile: AutopilotProfile
     modes: tuple[Mode, ...]
-    encoding: ParamEncoding
-
-    def __post_init__(self) -> None:
-        for role in Role:
-            if sum(role in m.roles for m in self.modes) != 1:
-                raise ValueError(f"{self.firmware.value}: exactly one mode must play {role.value}")
+    roles: Mapping[Role, Mode]
 
     def mode(self, name: str) -> Mode:
         """The mode called ``name`` (KeyError naming it otherwise)."""
         for m in self.modes:
             if m.name == name:
                 return m
-        raise KeyError(f"{self.firmware.value} has no mode {name!r}")
+        raise KeyError(f"{self.profile.name} has no mode {name!r}")
+
+    @property
+    def mission_start_seq(self) -> int:
+        """The first mission item AUTO flies (ArduPilot: 1, item 0 is home)."""
+        return 1 if self.profile.mission.home_is_item0 else 0
 
     def role(self, role: Role) -> Mode:
         """The mode that plays ``role``."""
-        return next(m for m in self.modes if role in m.roles)
+        return self.roles[role]
 
     def mode_by_custom(self, custom_mode: int) -> Mode | None:
         """The mode whose HEARTBEAT ``custom_mode`` this is, if any."""
@@ -110,40 +121,46 @@ class FirmwareFacts:
         return None
 
 
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """PX4's HEARTBEAT ``custom_mode`` of a (main, sub) mode pair."""
-    return (main << 16) | (sub << 24)
+_ROLE_MODES = {Role.HOLD: FlightMode.HOLD, Role.LAND: FlightMode.LAND, Role.RTL: FlightMode.RTL,
+               Role.MISSION: FlightMode.MISSION, Role.OFFBOARD: FlightMode.OFFBOARD}
 
 
-_R = Role
+def firmware_facts(
+    profile: AutopilotProfile, behaviours: Mapping[str, Behaviour], position_free: frozenset[str],
+    boot_mode: str | None = None,
+) -> FirmwareFacts:
+    """The simulator's modes of ``profile``.
+
+    Args:
+        profile: numbers, names, roles and no-arm modes come from here.
+        behaviours: the modes the simulator flies, by the profile's names, and how.
+        position_free: the ones that (and arming in them) need no position estimate.
+        boot_mode: the mode after boot when the profile names none (ArduCopter STABILIZE).
+    """
+    no_arm = {profile.mode_request(m).name for m in profile.no_arm_modes}
+    modes = tuple(Mode(name, custom_mode_of(profile, name), b, can_arm=name not in no_arm,
+                       needs_position=name not in position_free) for name, b in behaviours.items())
+    by_name = {m.name: m for m in modes}
+    names = {role: profile.mode_request(flight_mode).name for role, flight_mode in _ROLE_MODES.items()}
+    try:
+        names[Role.TAKEOFF] = profile.mode_request(FlightMode.TAKEOFF).name
+    except UnsupportedModeError:  # ArduCopter takes off in the mode it arms in (GUIDED)
+        names[Role.TAKEOFF] = profile.mode_request(profile.takeoff.arm_mode).name
+    names[Role.BOOT] = profile.mode_request(profile.boot_mode).name if profile.boot_mode else str(boot_mode)
+    return FirmwareFacts(profile, modes, {role: by_name[name] for role, name in names.items()})
+
+
 _B = Behaviour
 
-PX4_FACTS = FirmwareFacts(Firmware.PX4, mavlink.MAV_AUTOPILOT_PX4, (
-    Mode("MANUAL", px4_custom_mode(1), _B.HOLD, needs_position=False),
-    Mode("ALTCTL", px4_custom_mode(2), _B.HOLD, needs_position=False),
-    Mode("POSCTL", px4_custom_mode(3), _B.HOLD),
-    Mode("AUTO.READY", px4_custom_mode(4, 1), _B.HOLD),
-    Mode("AUTO.TAKEOFF", px4_custom_mode(4, 2), _B.TAKEOFF, frozenset({_R.TAKEOFF})),
-    Mode("AUTO.LOITER", px4_custom_mode(4, 3), _B.HOLD, frozenset({_R.BOOT, _R.HOLD})),
-    Mode("AUTO.MISSION", px4_custom_mode(4, 4), _B.MISSION, frozenset({_R.MISSION})),
-    Mode("AUTO.RTL", px4_custom_mode(4, 5), _B.RTL, frozenset({_R.RTL}), can_arm=False),
-    Mode("AUTO.LAND", px4_custom_mode(4, 6), _B.LAND, frozenset({_R.LAND}), can_arm=False),
-    Mode("ACRO", px4_custom_mode(5), _B.HOLD, needs_position=False),
-    Mode("OFFBOARD", px4_custom_mode(6), _B.OFFBOARD, frozenset({_R.OFFBOARD})),
-    Mode("STABILIZED", px4_custom_mode(7), _B.HOLD, needs_position=False),
-), ParamEncoding.BYTEWISE)
-"""PX4 multicopter modes (``px4_custom_mode.h``)."""
+PX4_FACTS = firmware_facts(PX4, {
+    "MANUAL": _B.HOLD, "ALTCTL": _B.HOLD, "POSCTL": _B.HOLD, "AUTO.READY": _B.HOLD,
+    "AUTO.TAKEOFF": _B.TAKEOFF, "AUTO.LOITER": _B.HOLD, "AUTO.MISSION": _B.MISSION, "AUTO.RTL": _B.RTL,
+    "AUTO.LAND": _B.LAND, "ACRO": _B.HOLD, "OFFBOARD": _B.OFFBOARD, "STABILIZED": _B.HOLD,
+}, position_free=frozenset({"MANUAL", "ALTCTL", "ACRO", "STABILIZED"}))
+"""PX4 multicopter modes; the manual ones hold here (no RC)."""
 
-ARDUCOPTER_FACTS = FirmwareFacts(Firmware.ARDUCOPTER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, (
-    Mode("STABILIZE", 0, _B.PILOT, frozenset({_R.BOOT}), needs_position=False),
-    Mode("ACRO", 1, _B.PILOT, needs_position=False),
-    Mode("ALT_HOLD", 2, _B.PILOT, needs_position=False),
-    Mode("AUTO", 3, _B.MISSION, frozenset({_R.MISSION}), can_arm=False),
-    Mode("GUIDED", 4, _B.OFFBOARD, frozenset({_R.TAKEOFF, _R.OFFBOARD})),
-    Mode("LOITER", 5, _B.PILOT, needs_position=False),
-    Mode("RTL", 6, _B.RTL, frozenset({_R.RTL}), can_arm=False),
-    Mode("LAND", 9, _B.LAND, frozenset({_R.LAND}), can_arm=False, needs_position=False),
-    Mode("POSHOLD", 16, _B.PILOT, needs_position=False),
-    Mode("BRAKE", 17, _B.HOLD, frozenset({_R.HOLD}), can_arm=False),
-), ParamEncoding.C_CAST)
-"""ArduCopter modes (``ArduCopter/mode.h``); the pilot modes take the climb rate from the throttle stick."""
+ARDUCOPTER_FACTS = firmware_facts(ARDUCOPTER, {
+    "STABILIZE": _B.PILOT, "ACRO": _B.PILOT, "ALT_HOLD": _B.PILOT, "AUTO": _B.MISSION, "GUIDED": _B.OFFBOARD,
+    "LOITER": _B.PILOT, "RTL": _B.RTL, "LAND": _B.LAND, "POSHOLD": _B.PILOT, "BRAKE": _B.HOLD,
+}, position_free=frozenset({"STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "LAND"}), boot_mode="STABILIZE")
+"""ArduCopter modes; the pilot modes take the climb rate from the throttle stick."""

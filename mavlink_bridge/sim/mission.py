@@ -9,11 +9,15 @@ upload is cancelled and the previous mission kept (uploads are atomic, as in
 PX4). Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then one item per
 request. MISSION_CLEAR_ALL clears; MISSION_SET_CURRENT moves the current item.
 
-ArduPilot's conventions (``ardupilot=True``, measured on ArduCopter 4.7 SITL):
-it asks for every item with the legacy MISSION_REQUEST whatever the client
-speaks, and accepts MISSION_ITEM_INT (or MISSION_ITEM) in reply; it stores
-altitudes in whole centimetres (``Location.alt`` is an int32 [cm]) and
-returns NAV_LAND's param4 as 1.
+The firmware's conventions come from its profile
+(:class:`~mavlink_bridge.autopilots.MissionConventions`; ArduCopter 4.7 SITL
+measured): with ``legacy_mission_request`` it asks for every item with the
+legacy MISSION_REQUEST whatever the client speaks, and accepts
+MISSION_ITEM_INT (or MISSION_ITEM) in reply; altitudes are stored at
+``altitude_resolution_m`` (ArduPilot: ``Location.alt`` is an int32 [cm]); an
+``ignored_params`` entry comes back as the firmware's own value (NAV_LAND
+param4: 1). Uploads are atomic on both (ArduPilot's are not: see
+docs/simulator.md).
 
 One transfer partner at a time (PX4 ``mavlink_mission.cpp``: "IGN MISSION_COUNT:
 Busy"): while a (system, component) uploads, mission messages from anyone
@@ -30,10 +34,14 @@ from typing import Any, TypeAlias
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.autopilots import MissionConventions
 from mavlink_bridge.mission_wire import WireItem as MissionItem
 
 # pymavlink messages carry their fields as dynamic attributes.
 Message: TypeAlias = Any
+
+IGNORED_PARAM_VALUE = 1.0
+"""What a firmware returns for an item parameter it does not store (ArduCopter 4.7 SITL, NAV_LAND param4)."""
 
 
 @dataclass
@@ -53,17 +61,17 @@ class MissionServer:
         item_timeout_s: how long to wait for a requested item before asking again [s].
         max_retries: re-requests of one item before the upload is cancelled.
         on_change: called after the stored mission was replaced or cleared.
-        ardupilot: follow ArduPilot's requests and storage (see the module docstring).
+        conventions: the firmware's requests and storage (see the module docstring).
     """
 
     def __init__(
         self,
+        conventions: MissionConventions,
         item_timeout_s: float = 0.25,
         max_retries: int = 5,
         on_change: Callable[[], None] | None = None,
-        ardupilot: bool = False,
     ) -> None:
-        self.ardupilot = ardupilot
+        self.conventions = conventions
         self.items: tuple[MissionItem, ...] = ()
         self.current_seq = 0
         self.item_timeout_s = item_timeout_s
@@ -114,13 +122,14 @@ class MissionServer:
                 self._upload = None
                 self._replace(())
                 return [self._ack(peer, mavlink.MAV_MISSION_ACCEPTED)]
-            self._upload = _Upload(int(msg.count), [], peer, legacy=self.ardupilot, last_request_s=now_s)
+            legacy = self.conventions.legacy_mission_request
+            self._upload = _Upload(int(msg.count), [], peer, legacy=legacy, last_request_s=now_s)
             return [self._request(self._upload, 0)]
         if kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             up = self._upload
             if up is None or mission_type != 0:
                 return []
-            up.legacy = self.ardupilot or kind == "MISSION_ITEM"
+            up.legacy = self.conventions.legacy_mission_request or kind == "MISSION_ITEM"
             expected = len(up.items)
             if msg.seq != expected:
                 self.counters["out_of_sequence"] += 1
@@ -159,11 +168,16 @@ class MissionServer:
 
     def _stored(self, item: MissionItem) -> MissionItem:
         """The item as the firmware keeps it (ArduPilot: altitude in whole cm, NAV_LAND param4 1)."""
-        if not self.ardupilot:
+        c = self.conventions
+        if c.altitude_resolution_m > 0 and math.isfinite(item.z):
+            steps_per_m = round(1.0 / c.altitude_resolution_m)
+            item = replace(item, z=round(item.z * steps_per_m) / steps_per_m)
+        ignored = {index for command, index in c.ignored_params if command == item.command}
+        if not ignored:
             return item
-        z = round(item.z * 100.0) / 100.0 if math.isfinite(item.z) else item.z
-        param4 = 1.0 if item.command == mavlink.MAV_CMD_NAV_LAND else item.param4
-        return replace(item, z=z, param4=param4)
+        p = [IGNORED_PARAM_VALUE if i in ignored else v
+             for i, v in enumerate((item.param1, item.param2, item.param3, item.param4), start=1)]
+        return replace(item, param1=p[0], param2=p[1], param3=p[2], param4=p[3])
 
     def set_current(self, seq: int) -> bool:
         """Make ``seq`` the current item; False if there is no such item."""

@@ -17,13 +17,14 @@ from typing import Any, TypeAlias
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from fleet_types import Autopilot
+from mavlink_bridge.autopilots import ParamEncoding
 from mavlink_bridge.signing import SigningConfig, apply_signing
 from mavlink_bridge.sim.arducopter import ArduCopterAutopilot
 from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S, FORCE_ARM_MAGIC, AutopilotLogic
 from mavlink_bridge.sim.faults import FaultState
-from mavlink_bridge.sim.firmware import Behaviour, Firmware
+from mavlink_bridge.sim.firmware import Behaviour
 from mavlink_bridge.sim.mission import MissionServer
-from mavlink_bridge.sim.params import ParamEncoding
 from mavlink_bridge.sim.px4 import Px4Autopilot
 from mavlink_bridge.sim.spec import VehicleSpec
 from mavlink_bridge.sim.vehicle import PointMass, Setpoint
@@ -101,9 +102,9 @@ _NEEDS_ESTIMATE = frozenset({
 })
 """Messages a vehicle does not send before its position estimate is valid."""
 
-PERSONALITIES: dict[Firmware, type[AutopilotLogic]] = {
-    Firmware.PX4: Px4Autopilot,
-    Firmware.ARDUCOPTER: ArduCopterAutopilot,
+PERSONALITIES: dict[Autopilot, type[AutopilotLogic]] = {
+    Autopilot.PX4: Px4Autopilot,
+    Autopilot.ARDUPILOT: ArduCopterAutopilot,
 }
 """The personality that simulates each firmware."""
 
@@ -179,8 +180,8 @@ class VehicleNode:
         self._expired_at_s = now_s
         self.faults = faults
         self.body = PointMass(spec.limits)
-        personality = PERSONALITIES[spec.firmware]
-        self.mission = MissionServer(ardupilot=personality.ARDUPILOT_MISSIONS)
+        personality = PERSONALITIES[spec.autopilot]
+        self.mission = MissionServer(personality.FACTS.profile.mission)
         self.autopilot = personality(self.mission, self.body, spec.home_geo, spec.limits, spec.system_id,
                                      ekf_startup_s=ekf_startup_s)
         self.params = self.autopilot.params
@@ -555,7 +556,7 @@ class VehicleNode:
             if ap.armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             return mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_QUADROTOR, ap.FACTS.mav_autopilot, base, ap.mode.custom_mode, ap.system_status, 3
+                mavlink.MAV_TYPE_QUADROTOR, ap.FACTS.profile.mav_autopilot, base, ap.mode.custom_mode, ap.system_status, 3
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             p, v = st.pos_ned_m, st.vel_ned_mps
@@ -593,13 +594,13 @@ class VehicleNode:
                 int(round(alt * 1000)), int(round(h_acc * 1000)), int(round(v_acc * 1000)), 100, 0, 0,
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
-            if ap.ESTIMATOR_MESSAGE != msg_id:
+            if ap.FACTS.profile.estimator_message_id != msg_id:
                 return None
             # Variances are ArduPilot's normalised innovation test ratios (< 0.5 good, > 1 failing).
             flags = _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS
             return mavlink.MAVLink_ekf_status_report_message(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
         if msg_id == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
-            if ap.ESTIMATOR_MESSAGE != msg_id:
+            if ap.FACTS.profile.estimator_message_id != msg_id:
                 return None
             h_acc, v_acc = self.spec.accuracy_m if estimate else (99.999, 99.999)
             return mavlink.MAVLink_estimator_status_message(
@@ -643,7 +644,7 @@ class VehicleNode:
     def _autopilot_version(self) -> Message:
         caps = _CAPABILITIES | (
             mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-            if self.autopilot.FACTS.encoding is ParamEncoding.BYTEWISE
+            if self.autopilot.FACTS.profile.param_encoding is ParamEncoding.BYTEWISE
             else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
         )
         # Version 1.15.0 (FIRMWARE_VERSION_TYPE_OFFICIAL = 255 in the low byte).

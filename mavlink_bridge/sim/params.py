@@ -8,7 +8,6 @@ implemented because MAVSDK decodes according to the autopilot it sees.
 
 from __future__ import annotations
 
-import enum
 import math
 import struct
 from collections.abc import Iterable
@@ -16,14 +15,9 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.autopilots import ParamEncoding
+
 _NAME_LEN = 16
-
-
-class ParamEncoding(enum.Enum):
-    """How an integer parameter is carried in PARAM_VALUE's float."""
-
-    BYTEWISE = "bytewise"
-    C_CAST = "c_cast"
 
 
 @dataclass(frozen=True)

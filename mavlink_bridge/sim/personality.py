@@ -33,13 +33,7 @@ class Personality(abc.ABC):
     """What one firmware decides; every method is called by the shared autopilot logic."""
 
     FACTS: ClassVar[FirmwareFacts]
-    """The firmware's modes and wire identity."""
-    MISSION_START_SEQ: ClassVar[int] = 0
-    """The first mission item AUTO flies (ArduPilot: 1, item 0 is home)."""
-    ARDUPILOT_MISSIONS: ClassVar[bool] = False
-    """Whether its mission store follows ArduPilot (legacy requests, cm altitudes; see MissionServer)."""
-    ESTIMATOR_MESSAGE: ClassVar[int]
-    """The estimator report it sends (EKF_STATUS_REPORT or ESTIMATOR_STATUS)."""
+    """The firmware's modes, and its profile (every wire fact: ids, encoding, mission conventions)."""
 
     @classmethod
     @abc.abstractmethod

@@ -23,8 +23,10 @@ import math
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.autopilots import Px4Modes, px4_custom_mode
+from mavlink_bridge.modes import FlightMode
 from mavlink_bridge.sim.autopilot import AutopilotLogic, statustext
-from mavlink_bridge.sim.firmware import PX4_FACTS, Behaviour, Mode, Role, px4_custom_mode
+from mavlink_bridge.sim.firmware import PX4_FACTS, Behaviour, Mode, Role
 from mavlink_bridge.sim.params import ParamSpec
 from mavlink_bridge.sim.vehicle import Limits, Setpoint
 
@@ -55,8 +57,6 @@ _DLL_ACTIONS = {1: FailsafeAction.HOLD, 2: FailsafeAction.RTL, 3: FailsafeAction
 """NAV_DLL_ACT (``gcs_connection_loss_failsafe_mode``): 0 disabled (PX4's default), 1 hold, 2 return,
 3 land, 5 terminate (motors off: simulated as a disarm), 6 disarm; 7 (hold, no failsafe) does nothing."""
 
-_AUTO_MAIN = 4
-_AUTO_LOITER_SUB = 3
 
 
 def _valid(sp: Setpoint) -> bool:
@@ -73,7 +73,6 @@ class Px4Autopilot(AutopilotLogic):
     """PX4 (multicopter, main after 1.16) as a ground station sees it."""
 
     FACTS = PX4_FACTS
-    ESTIMATOR_MESSAGE = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 
     @classmethod
     def param_specs(cls, limits: Limits, system_id: int) -> list[ParamSpec]:
@@ -110,8 +109,11 @@ class Px4Autopilot(AutopilotLogic):
             return None
         main = int(custom)
         sub_i = int(sub) if math.isfinite(sub) else 0
-        if main == _AUTO_MAIN and sub_i == 0:
-            sub_i = _AUTO_LOITER_SUB
+        table = self.FACTS.profile.modes
+        assert isinstance(table, Px4Modes)
+        hold_main, hold_sub = table.requests[FlightMode.HOLD]
+        if main == hold_main and sub_i == 0:
+            sub_i = hold_sub
         return self.FACTS.mode_by_custom(px4_custom_mode(main, sub_i))
 
     # ----------------------------------------------------------------- navigation parameters

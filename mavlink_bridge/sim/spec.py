@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from mavlink_bridge.sim.firmware import Firmware
+from fleet_types import Autopilot
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.vehicle import Limits
 
@@ -28,7 +28,7 @@ class VehicleSpec:
     Attributes:
         name: vehicle name (in log lines; ``SimFleet.node(name)``).
         system_id: MAVLink system id (1-255).
-        firmware: the autopilot it runs.
+        autopilot: the firmware it runs (its personality and profile).
         home_enu_m: where the vehicle boots, on the ground; also its local NED origin
             [m; the ground station's ENU frame, for ``SimFleet.position_enu_m``].
         home_geo: WGS84 of the home.
@@ -40,7 +40,7 @@ class VehicleSpec:
 
     name: str
     system_id: int
-    firmware: Firmware
+    autopilot: Autopilot
     home_enu_m: tuple[float, float, float]
     home_geo: HomeGeo
     limits: Limits
