@@ -15,8 +15,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge.clock import ManualClock
-from mavlink_bridge.sim import node as sim_node
 from mavlink_bridge.sim.fleet import SimFleet
+from mavlink_bridge.sim.radio import PEER_TIMEOUT_S
 from planning.scenario import Autopilot
 from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
 from tests.test_sim_protocol import (
@@ -163,7 +163,7 @@ def test_telemetry_peers_expire(px4, monkeypatch: pytest.MonkeyPatch) -> None:  
                 n += 1
 
         assert got() > 10
-        pump(fleet, gcs, getattr(sim_node, "PEER_TIMEOUT_S", 5.0) + 1.0)
+        pump(fleet, gcs, PEER_TIMEOUT_S + 1.0)
         got()
         pump(fleet, gcs, 2.0)
         assert got() == 0, "a sender that fell silent still receives telemetry"
