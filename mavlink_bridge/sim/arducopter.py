@@ -34,7 +34,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mavlink_bridge.sim.autopilot import AutopilotLogic, statustext
 from mavlink_bridge.sim.firmware import ARDUCOPTER_FACTS, Behaviour, Mode, Role
 from mavlink_bridge.sim.guided import advanced, guided_target, is_position_only
-from mavlink_bridge.sim.navigator import Target
+from mavlink_bridge.sim.navigator import NavParams, Target
 from mavlink_bridge.sim.params import ParamSpec
 from mavlink_bridge.sim.vehicle import Limits, Setpoint
 
@@ -104,21 +104,11 @@ class ArduCopterAutopilot(AutopilotLogic):
         vz = min(self._p("WPNAV_SPEED_UP"), self._p("WPNAV_SPEED_DN")) / 100.0
         return _NO_CAP, vz, self._p("WPNAV_ACCEL") / 100.0, _NO_CAP
 
-    def cruise_speed_mps(self) -> float:
-        """WPNAV_SPEED [m/s]."""
-        return self._p("WPNAV_SPEED") / 100.0
-
-    def land_speed_mps(self) -> float:
-        """LAND_SPEED [m/s]."""
-        return self._p("LAND_SPEED") / 100.0
-
-    def rtl_alt_m(self) -> float:
-        """RTL_ALT [m]."""
-        return self._p("RTL_ALT") / 100.0
-
-    def default_radius_m(self) -> float:
-        """WPNAV_RADIUS [m]."""
-        return self._p("WPNAV_RADIUS") / 100.0
+    def nav_params(self) -> NavParams:
+        """WPNAV_SPEED, LAND_SPEED, RTL_ALT, WPNAV_RADIUS (ArduPilot's cm and cm/s, in m and m/s)."""
+        p = self._p
+        return NavParams(p("WPNAV_SPEED") / 100.0, p("LAND_SPEED") / 100.0, p("RTL_ALT") / 100.0,
+                         p("WPNAV_RADIUS") / 100.0)
 
     # ----------------------------------------------------------------- modes and arming
     def _holds_on_entry(self, mode: Mode) -> bool:

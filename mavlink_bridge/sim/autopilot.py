@@ -76,17 +76,19 @@ class AutopilotLogic(Personality):
         """Messages the logic wants sent (MISSION_ITEM_REACHED, STATUSTEXT); drained by the node."""
         self.counters = {"setpoints": 0, "setpoints_ignored": 0, "setpoints_invalid": 0, "failsafes": 0,
                          "gcs_failsafes": 0, "takeoffs_replaced": 0}
-        self.nav = Navigator(body, self)
-        self.runner = MissionRunner(mission, self.nav, geo, self.outbox, self.default_radius_m,
-                                    landed=lambda: self.landed, on_finished=self._mission_finished,
-                                    on_return=lambda now_s: self._enter(self.FACTS.role(Role.RTL), now_s))
+        self.nav = Navigator(body, self.nav_params)
+        self.runner = MissionRunner(mission, self.nav, geo, self)
         self._limits_cache: tuple[int, Limits] | None = None
         mission.on_change = self.runner.restart
         self.reset(0.0)
 
-    def _mission_finished(self) -> None:
-        """The last mission item is done."""
+    def mission_finished(self) -> None:
+        """The last mission item is done: hold there (in the mission mode)."""
         self.nav.hold_here()
+
+    def return_to_launch(self, now_s: float) -> None:
+        """A mission's NAV_RETURN_TO_LAUNCH: the RTL mode."""
+        self._enter(self.FACTS.role(Role.RTL), now_s)
 
     def _pilot_sp(self) -> Setpoint:
         """What a pilot mode flies with no RC."""

@@ -78,21 +78,19 @@ class FaultState:
 
     def drop_incoming(self, now_s: float) -> bool:
         """Decide whether a packet to the vehicle is lost (counted)."""
-        if self.blacked_out(now_s):
-            self.counters["blackout_in"] += 1
-            return True
-        if self.loss_in > 0 and self.rng.random() < self.loss_in:
-            self.counters["lost_in"] += 1
-            return True
-        return False
+        return self._drop(now_s, self.loss_in, "in")
 
     def drop_outgoing(self, now_s: float) -> bool:
         """Decide whether a packet from the vehicle is lost (counted)."""
+        return self._drop(now_s, self.loss_out, "out")
+
+    def _drop(self, now_s: float, loss: float, direction: str) -> bool:
+        """A blackout drops every packet; else one is lost with probability ``loss`` (one draw, only if > 0)."""
         if self.blacked_out(now_s):
-            self.counters["blackout_out"] += 1
+            self.counters[f"blackout_{direction}"] += 1
             return True
-        if self.loss_out > 0 and self.rng.random() < self.loss_out:
-            self.counters["lost_out"] += 1
+        if loss > 0 and self.rng.random() < loss:
+            self.counters[f"lost_{direction}"] += 1
             return True
         return False
 

@@ -99,10 +99,10 @@ class FirmwareFacts:
 
     def mode(self, name: str) -> Mode:
         """The mode called ``name`` (KeyError naming it otherwise)."""
-        for m in self.modes:
-            if m.name == name:
-                return m
-        raise KeyError(f"{self.profile.name} has no mode {name!r}")
+        found = [m for m in self.modes if m.name == name]
+        if not found:
+            raise KeyError(f"{self.profile.name} has no mode {name!r}")
+        return found[0]
 
     @property
     def mission_start_seq(self) -> int:

@@ -26,10 +26,11 @@ from types import TracebackType
 import numpy as np
 
 from mavlink_bridge.clock import Clock
-from mavlink_bridge.frames import enu_to_ned, ned_to_enu
+from mavlink_bridge.frames import ned_to_enu
 from mavlink_bridge.signing import SigningConfig
 from mavlink_bridge.sim.autopilot import DEFAULT_EKF_STARTUP_S
-from mavlink_bridge.sim.faults import Blackout, FaultState, Gust
+from mavlink_bridge.sim.fault_controls import FaultControls, VehicleRef
+from mavlink_bridge.sim.faults import FaultState
 from mavlink_bridge.sim.node import VehicleNode
 from mavlink_bridge.sim.spec import VehicleSpec
 
@@ -45,6 +46,40 @@ class SimError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class FleetPorts:
+    """The fleet's UDP layout (PX4 SITL conventions).
+
+    Attributes:
+        base_port: vehicle i sends to ``host:base_port+i``.
+        gcs_port: every vehicle also sends here; None for no GCS port.
+        local_base_port: vehicle i binds ``local_base_port+i``; None for ephemeral ports.
+        host: loopback address to use.
+    """
+
+    base_port: int = DEFAULT_BASE_PORT
+    gcs_port: int | None = DEFAULT_GCS_PORT
+    local_base_port: int | None = None
+    host: str = "127.0.0.1"
+
+    def remotes(self, index: int) -> list[tuple[str, int]]:
+        """Where vehicle ``index`` sends telemetry regardless of traffic."""
+        fixed = [(self.host, self.base_port + index)]
+        return fixed if self.gcs_port is None else [*fixed, (self.host, self.gcs_port)]
+
+    def bind(self, index: int, name: str) -> socket.socket:
+        """Vehicle ``index``'s own non-blocking socket (SimError naming ``name`` and the port if taken)."""
+        local = 0 if self.local_base_port is None else self.local_base_port + index
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setblocking(False)
+        try:
+            sock.bind((self.host, local))
+        except OSError as exc:
+            sock.close()
+            raise SimError(f"vehicle {name!r}: cannot bind UDP {self.host}:{local}: {exc}") from exc
+        return sock
+
+
+@dataclass(frozen=True)
 class Endpoint:
     """Where one simulated vehicle lives on the network."""
 
@@ -54,26 +89,7 @@ class Endpoint:
     remote_ports: tuple[int, ...]
 
 
-def _finite_vec3(values: Sequence[float], what: str) -> tuple[float, float, float]:
-    """Three finite floats, or ValueError naming ``what``."""
-    vec = tuple(float(x) for x in values)
-    if len(vec) != 3 or not all(math.isfinite(x) for x in vec):
-        raise ValueError(f"{what} must be three finite numbers, got {tuple(values)!r}")
-    return (vec[0], vec[1], vec[2])
-
-
-def _finite_time(value: float, what: str) -> float:
-    """A finite, non-negative time [s], or ValueError naming ``what``."""
-    v = float(value)
-    if not (math.isfinite(v) and v >= 0):
-        raise ValueError(f"{what} must be a finite time >= 0 s, got {value!r}")
-    return v
-
-
-VehicleRef = int | str
-
-
-class SimFleet:
+class SimFleet(FaultControls):
     """An in-process fleet of simulated vehicles speaking MAVLink 2 over UDP.
 
     Args:
@@ -116,13 +132,8 @@ class SimFleet:
         if not physics_dt_s > 0:
             raise SimError(f"physics_dt_s must be positive, got {physics_dt_s}")
         self.clock = clock
-        self.base_port = base_port
-        self.gcs_port = gcs_port
-        self.local_base_port = local_base_port
-        self.host = host
-        self.seed = seed
-        self.physics_dt_s = physics_dt_s
-        self.signing = signing
+        self.ports = FleetPorts(base_port, gcs_port, local_base_port, host)
+        self.seed, self.signing, self.physics_dt_s = seed, signing, physics_dt_s
         if not (math.isfinite(ekf_startup_s) and ekf_startup_s >= 0):
             raise SimError(f"ekf_startup_s must be a finite time >= 0 s, got {ekf_startup_s}")
         self.ekf_startup_s = ekf_startup_s
@@ -142,19 +153,9 @@ class SimFleet:
             now = self.clock.now()
             try:
                 for i, spec in enumerate(self.specs):
-                    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                    sock.setblocking(False)
-                    local = 0 if self.local_base_port is None else self.local_base_port + i
-                    try:
-                        sock.bind((self.host, local))
-                    except OSError as exc:
-                        sock.close()
-                        raise SimError(f"vehicle {spec.name!r}: cannot bind UDP {self.host}:{local}: {exc}") from exc
-                    remotes = [(self.host, self.base_port + i)]
-                    if self.gcs_port is not None:
-                        remotes.append((self.host, self.gcs_port))
+                    sock = self.ports.bind(i, spec.name)
                     faults = FaultState(seed=self.seed * 1000 + spec.system_id)
-                    self.nodes.append(VehicleNode(spec, sock, remotes, faults, now, signing=self.signing,
+                    self.nodes.append(VehicleNode(spec, sock, self.ports.remotes(i), faults, now, signing=self.signing,
                                                   ekf_startup_s=self.ekf_startup_s))
             except BaseException:
                 self._close_sockets()
@@ -283,75 +284,6 @@ class SimFleet:
     def set_param(self, vehicle: VehicleRef | None, name: str, value: float) -> None:
         """Set parameter ``name`` as a PARAM_SET would (KeyError naming an unknown one, ValueError a refused value)."""
         with self._lock:
-            for n in self._faulted(vehicle):
+            for n in self._selected(vehicle):
                 if not n.params.set(name, value):
                     raise ValueError(f"{n.spec.name}: {name} = {value!r} is out of range or not finite")
-
-    # ----------------------------------------------------------------- faults
-    def _faulted(self, vehicle: VehicleRef | None) -> list[VehicleNode]:
-        return list(self.nodes) if vehicle is None else [self.node(vehicle)]
-
-    def gust(
-        self, vehicle: VehicleRef | None, acc_ned_mps2: Sequence[float], duration_s: float, start_in_s: float = 0.0
-    ) -> None:
-        """A force gust: extra acceleration [m/s^2; NED] for ``duration_s`` [s], ``start_in_s`` from now."""
-        acc = _finite_vec3(acc_ned_mps2, "gust acceleration")
-        duration_s = _finite_time(duration_s, "gust duration")
-        start_in_s = _finite_time(start_in_s, "gust start")
-        with self._lock:
-            t0 = self.clock.now() + start_in_s
-            for n in self._faulted(vehicle):
-                n.faults.gusts.append(Gust(t0, duration_s, acc))
-
-    def velocity_impulse(self, vehicle: VehicleRef | None, dv_ned_mps: Sequence[float], start_in_s: float = 0.0) -> None:
-        """A sharp gust: add ``dv_ned_mps`` [m/s; NED] to the velocity at once (or ``start_in_s`` from now)."""
-        dv = _finite_vec3(dv_ned_mps, "velocity impulse")
-        start_in_s = _finite_time(start_in_s, "impulse start")
-        with self._lock:
-            t0 = self.clock.now() + start_in_s
-            for n in self._faulted(vehicle):
-                n.faults.impulses.append((t0, dv))
-
-    def set_wind(self, vehicle: VehicleRef | None, wind_ned_mps: Sequence[float]) -> None:
-        """Steady wind [m/s; NED] (the air's velocity)."""
-        w = _finite_vec3(wind_ned_mps, "wind")
-        with self._lock:
-            for n in self._faulted(vehicle):
-                n.faults.wind_ned_mps = w
-
-    def set_wind_enu(self, vehicle: VehicleRef | None, wind_enu_mps: Sequence[float]) -> None:
-        """Steady wind [m/s; ENU]."""
-        self.set_wind(vehicle, tuple(enu_to_ned(np.asarray(wind_enu_mps, dtype=float))))
-
-    def set_packet_loss(self, vehicle: VehicleRef | None, incoming: float = 0.0, outgoing: float = 0.0) -> None:
-        """Probability [0, 1] of losing each packet to (``incoming``) and from (``outgoing``) the vehicle."""
-        if not (0.0 <= incoming <= 1.0 and 0.0 <= outgoing <= 1.0):
-            raise ValueError(f"packet loss must be in [0, 1], got incoming={incoming}, outgoing={outgoing}")
-        with self._lock:
-            for n in self._faulted(vehicle):
-                n.faults.loss_in = incoming
-                n.faults.loss_out = outgoing
-
-    def set_latency(self, vehicle: VehicleRef | None, latency_s: float) -> None:
-        """Delay [s] added to every packet in both directions."""
-        if not (math.isfinite(latency_s) and latency_s >= 0):
-            raise ValueError(f"latency must be >= 0, got {latency_s}")
-        with self._lock:
-            for n in self._faulted(vehicle):
-                n.faults.latency_s = latency_s
-
-    def blackout(self, vehicle: VehicleRef | None, duration_s: float, start_in_s: float = 0.0) -> None:
-        """No packets either way for ``duration_s`` [s], starting ``start_in_s`` from now."""
-        duration_s = _finite_time(duration_s, "blackout duration")
-        start_in_s = _finite_time(start_in_s, "blackout start")
-        with self._lock:
-            t0 = self.clock.now() + start_in_s
-            for n in self._faulted(vehicle):
-                n.faults.blackouts.append(Blackout(t0, duration_s))
-
-    def reboot(self, vehicle: VehicleRef | None, duration_s: float = 2.0, start_in_s: float = 0.0) -> None:
-        """Reboot the autopilot: silent for ``duration_s`` [s], then disarmed on the ground below."""
-        with self._lock:
-            for n in self._faulted(vehicle):
-                n.faults.reboot_at_s = self.clock.now() + start_in_s
-                n.faults.reboot_duration_s = duration_s

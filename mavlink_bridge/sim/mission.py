@@ -126,24 +126,7 @@ class MissionServer:
             self._upload = _Upload(int(msg.count), [], peer, legacy=legacy, last_request_s=now_s)
             return [self._request(self._upload, 0)]
         if kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
-            up = self._upload
-            if up is None or mission_type != 0:
-                return []
-            up.legacy = self.conventions.legacy_mission_request or kind == "MISSION_ITEM"
-            expected = len(up.items)
-            if msg.seq != expected:
-                self.counters["out_of_sequence"] += 1
-                up.last_request_s = now_s
-                return [self._request(up, expected)]
-            up.items.append(self._stored(MissionItem.from_message(msg)))
-            up.retries = 0
-            up.last_request_s = now_s
-            if len(up.items) < up.count:
-                return [self._request(up, len(up.items))]
-            self._upload = None
-            self.counters["uploads"] += 1
-            self._replace(tuple(up.items))
-            return [self._ack(peer, mavlink.MAV_MISSION_ACCEPTED)]
+            return self._item(msg, kind == "MISSION_ITEM", now_s) if mission_type == 0 else []
         if kind == "MISSION_REQUEST_LIST":
             self.counters["downloads"] += 1
             return [mavlink.MAVLink_mission_count_message(peer[0], peer[1], len(self.items), 0)]
@@ -165,6 +148,27 @@ class MissionServer:
                 return [self.current_message()]
             return [self._ack(peer, mavlink.MAV_MISSION_INVALID_SEQUENCE)]
         return []
+
+    def _item(self, msg: Message, legacy: bool, now_s: float) -> list[Message]:
+        """One uploaded item: stored if it is the one asked for (else asked again); the ACK after the last."""
+        up = self._upload
+        if up is None:
+            return []
+        up.legacy = self.conventions.legacy_mission_request or legacy
+        expected = len(up.items)
+        if msg.seq != expected:
+            self.counters["out_of_sequence"] += 1
+            up.last_request_s = now_s
+            return [self._request(up, expected)]
+        up.items.append(self._stored(MissionItem.from_message(msg)))
+        up.retries = 0
+        up.last_request_s = now_s
+        if len(up.items) < up.count:
+            return [self._request(up, len(up.items))]
+        self._upload = None
+        self.counters["uploads"] += 1
+        self._replace(tuple(up.items))
+        return [self._ack(up.peer, mavlink.MAV_MISSION_ACCEPTED)]
 
     def _stored(self, item: MissionItem) -> MissionItem:
         """The item as the firmware keeps it (ArduPilot: altitude in whole cm, NAV_LAND param4 1)."""

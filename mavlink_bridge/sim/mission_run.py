@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -33,33 +33,36 @@ _LAND_ABOVE_M = 0.5
 _MIN_TAKEOFF_M = 0.5
 
 
+class MissionHost(Protocol):
+    """What the mission runner asks of the autopilot that runs it."""
+
+    landed: bool
+    """Whether the autopilot considers the vehicle landed (ends a NAV_LAND)."""
+    outbox: list[Any]
+    """Where MISSION_ITEM_REACHED / MISSION_CURRENT go."""
+
+    def mission_finished(self) -> None:
+        """The last item is done (PX4 switches to hold; ArduCopter holds in AUTO)."""
+
+    def return_to_launch(self, now_s: float) -> None:
+        """A NAV_RETURN_TO_LAUNCH item starts at clock time ``now_s`` [s]."""
+
+
 class MissionRunner:
     """Flies the vehicle's stored mission in AUTO.
 
     Args:
         mission: the stored mission (its current item advances as items complete).
-        nav: the navigator whose target the items set.
+        nav: the navigator whose target the items set (and whose acceptance radius they default to).
         geo: WGS84 of the local origin, for global item frames.
-        outbox: where MISSION_ITEM_REACHED / MISSION_CURRENT go (the autopilot's outbox).
-        default_radius_m: the firmware's waypoint acceptance radius [m] (NAV_ACC_RAD, WPNAV_RADIUS).
-        landed: whether the autopilot considers the vehicle landed (ends a NAV_LAND).
-        on_finished: called after the last item (PX4 switches to hold; ArduCopter holds in AUTO).
-        on_return: called with the clock time [s] when a NAV_RETURN_TO_LAUNCH item starts.
+        host: the autopilot it runs for.
     """
 
-    def __init__(
-        self, mission: MissionServer, nav: Navigator, geo: HomeGeo, outbox: list[Any],
-        default_radius_m: Callable[[], float], landed: Callable[[], bool],
-        on_finished: Callable[[], None], on_return: Callable[[float], None],
-    ) -> None:
+    def __init__(self, mission: MissionServer, nav: Navigator, geo: HomeGeo, host: MissionHost) -> None:
         self.mission = mission
         self.nav = nav
         self.geo = geo
-        self.outbox = outbox
-        self._default_radius_m = default_radius_m
-        self._landed = landed
-        self._on_finished = on_finished
-        self._on_return = on_return
+        self.host = host
         self._handlers: dict[int, Callable[[MissionItem, float], Setpoint | None]] = {
             mavlink.MAV_CMD_NAV_TAKEOFF: self._takeoff,
             mavlink.MAV_CMD_NAV_WAYPOINT: self._waypoint,
@@ -89,12 +92,12 @@ class MissionRunner:
         return handler(item, now_s)
 
     def _advance(self, item: MissionItem) -> None:
-        self.outbox.append(mavlink.MAVLink_mission_item_reached_message(item.seq))
+        self.host.outbox.append(mavlink.MAVLink_mission_item_reached_message(item.seq))
         self.item_since_s = None
         if not self.mission.set_current(item.seq + 1):
             self.finished = True
-            self._on_finished()
-        self.outbox.append(self.mission.current_message())
+            self.host.mission_finished()
+        self.host.outbox.append(self.mission.current_message())
 
     def item_ned(self, item: MissionItem) -> tuple[float, float, float]:
         """Where ``item`` points [m; NED]; lat/lon 0/0 means here, unknown frames here too."""
@@ -115,7 +118,7 @@ class MissionRunner:
     def _acceptance_radius_m(self, item: MissionItem) -> float:
         if math.isfinite(item.param2) and item.param2 > 0:
             return item.param2
-        return self._default_radius_m()
+        return self.nav.params().acceptance_radius_m
 
     def _takeoff(self, item: MissionItem, now_s: float) -> Setpoint | None:
         nav = self.nav
@@ -175,14 +178,14 @@ class MissionRunner:
             if math.hypot(n - goal[0], e - goal[1]) < _LAND_ABOVE_M:
                 self.item_since_s = now_s
             return nav.hold_sp()
-        if self._landed():
+        if self.host.landed:
             self._advance(item)
             return None
         return nav.land_sp((goal[0], goal[1]))
 
     def _return(self, item: MissionItem, now_s: float) -> Setpoint | None:
         self._advance(item)
-        self._on_return(now_s)
+        self.host.return_to_launch(now_s)
         return self.nav.rtl_sp()
 
     def _skip(self, item: MissionItem, now_s: float) -> Setpoint | None:

@@ -9,8 +9,8 @@ whose origin is home on the ground.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
 
 from mavlink_bridge.sim.vehicle import PointMass, Setpoint
 
@@ -30,20 +30,21 @@ class Target:
     yaw_ned_rad: float | None = None
 
 
-class NavSettings(Protocol):
-    """The firmware's navigation parameters, read every step (a PARAM_SET acts at once)."""
+@dataclass(frozen=True)
+class NavParams:
+    """The firmware's navigation parameters in SI units (read every step: a PARAM_SET acts at once).
 
-    def cruise_speed_mps(self) -> float:
-        """Horizontal speed of autopilot-generated targets [m/s]."""
-        ...
+    Attributes:
+        cruise_speed_mps: horizontal speed of autopilot-generated targets [m/s].
+        land_speed_mps: descent speed when landing [m/s].
+        rtl_alt_m: height above home of the return leg [m].
+        acceptance_radius_m: waypoint acceptance radius when an item gives none [m].
+    """
 
-    def land_speed_mps(self) -> float:
-        """Descent speed when landing [m/s]."""
-        ...
-
-    def rtl_alt_m(self) -> float:
-        """Height above home of the return leg [m]."""
-        ...
+    cruise_speed_mps: float
+    land_speed_mps: float
+    rtl_alt_m: float
+    acceptance_radius_m: float
 
 
 class Navigator:
@@ -51,12 +52,12 @@ class Navigator:
 
     Args:
         body: the point mass it flies (its state is read, never written).
-        settings: the firmware's navigation parameters.
+        params: the firmware's navigation parameters now.
     """
 
-    def __init__(self, body: PointMass, settings: NavSettings) -> None:
+    def __init__(self, body: PointMass, params: Callable[[], NavParams]) -> None:
         self.body = body
-        self.settings = settings
+        self.params = params
         self.reset()
 
     def reset(self) -> None:
@@ -87,7 +88,7 @@ class Navigator:
         """The horizontal speed of autopilot targets [m/s] (DO_CHANGE_SPEED or the parameter)."""
         if self.cruise_override_mps is not None:
             return self.cruise_override_mps
-        return self.settings.cruise_speed_mps()
+        return self.params().cruise_speed_mps
 
     def hold_sp(self) -> Setpoint:
         """Fly to the target at cruise speed and hold there."""
@@ -124,7 +125,7 @@ class Navigator:
             north_east = (t.pos_ned_m[0], t.pos_ned_m[1])
         return Setpoint(
             pos_ned_m=(north_east[0], north_east[1], math.nan),
-            vel_ned_mps=(0.0, 0.0, self.settings.land_speed_mps()),
+            vel_ned_mps=(0.0, 0.0, self.params().land_speed_mps),
             yaw_ned_rad=self.target.yaw_ned_rad if self.target else None,
         )
 
@@ -136,7 +137,7 @@ class Navigator:
         """Return to launch: climb to the return height, fly home at cruise speed, land."""
         n, e, d = self.pos()
         if self._rtl_phase == "climb":
-            cruise_d = min(d, -self.settings.rtl_alt_m())
+            cruise_d = min(d, -self.params().rtl_alt_m)
             if abs(d - cruise_d) >= REACHED_ALT_M:
                 above = (self.target.pos_ned_m[0], self.target.pos_ned_m[1]) if self.target else (n, e)
                 return Setpoint(pos_ned_m=(above[0], above[1], cruise_d))

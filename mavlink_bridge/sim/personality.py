@@ -25,6 +25,7 @@ from typing import ClassVar
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge.sim.firmware import Behaviour, FirmwareFacts, Mode
+from mavlink_bridge.sim.navigator import NavParams
 from mavlink_bridge.sim.params import ParamSpec
 from mavlink_bridge.sim.vehicle import Limits, Setpoint
 
@@ -65,20 +66,8 @@ class Personality(abc.ABC):
         """How long [s] the vehicle may stay landed and armed before it disarms itself (<= 0: never)."""
 
     @abc.abstractmethod
-    def cruise_speed_mps(self) -> float:
-        """Horizontal speed of autopilot-generated targets [m/s]."""
-
-    @abc.abstractmethod
-    def land_speed_mps(self) -> float:
-        """Descent speed when landing [m/s]."""
-
-    @abc.abstractmethod
-    def rtl_alt_m(self) -> float:
-        """Height above home of the return leg [m]."""
-
-    @abc.abstractmethod
-    def default_radius_m(self) -> float:
-        """Waypoint acceptance radius when an item gives none [m]."""
+    def nav_params(self) -> NavParams:
+        """The navigation parameters in force (cruise and landing speed, return height, acceptance radius)."""
 
     def _reset_firmware(self, now_s: float) -> None:
         """Boot state of the personality's own bookkeeping."""

@@ -27,6 +27,7 @@ from mavlink_bridge.autopilots import Px4Modes, px4_custom_mode
 from mavlink_bridge.modes import FlightMode
 from mavlink_bridge.sim.autopilot import AutopilotLogic, statustext
 from mavlink_bridge.sim.firmware import PX4_FACTS, Behaviour, Mode, Role
+from mavlink_bridge.sim.navigator import NavParams
 from mavlink_bridge.sim.params import ParamSpec
 from mavlink_bridge.sim.vehicle import Limits, Setpoint
 
@@ -121,21 +122,10 @@ class Px4Autopilot(AutopilotLogic):
         vz = min(self._p("MPC_Z_VEL_MAX_UP"), self._p("MPC_Z_VEL_MAX_DN"))
         return self._p("MPC_XY_VEL_MAX"), vz, self._p("MPC_ACC_HOR_MAX"), self._p("MPC_ACC_UP_MAX")
 
-    def cruise_speed_mps(self) -> float:
-        """MPC_XY_CRUISE [m/s]."""
-        return self._p("MPC_XY_CRUISE")
-
-    def land_speed_mps(self) -> float:
-        """MPC_LAND_SPEED [m/s]."""
-        return self._p("MPC_LAND_SPEED")
-
-    def rtl_alt_m(self) -> float:
-        """RTL_RETURN_ALT [m]."""
-        return self._p("RTL_RETURN_ALT")
-
-    def default_radius_m(self) -> float:
-        """NAV_ACC_RAD [m]."""
-        return self._p("NAV_ACC_RAD")
+    def nav_params(self) -> NavParams:
+        """MPC_XY_CRUISE, MPC_LAND_SPEED, RTL_RETURN_ALT, NAV_ACC_RAD (all SI already)."""
+        p = self._p
+        return NavParams(p("MPC_XY_CRUISE"), p("MPC_LAND_SPEED"), p("RTL_RETURN_ALT"), p("NAV_ACC_RAD"))
 
     # ----------------------------------------------------------------- modes, setpoints, take-off
     def _mode_refusal(self, mode: Mode, now_s: float) -> int | None:
@@ -168,7 +158,8 @@ class Px4Autopilot(AutopilotLogic):
         if self.mode.behaviour in (Behaviour.LAND, Behaviour.TAKEOFF):
             self.mode = self.FACTS.role(Role.HOLD)
 
-    def _mission_finished(self) -> None:
+    def mission_finished(self) -> None:
+        """The last mission item is done: PX4 switches to hold."""
         self._enter(self.FACTS.role(Role.HOLD), 0.0)
 
     def _disarm_delay_s(self) -> float:

@@ -92,6 +92,19 @@ _BATTERY_DRAIN_PCT_PER_S = 0.05
 _UNKNOWN_ACCURACY_M = 99.999
 
 
+Builder: TypeAlias = Callable[["Telemetry", float, bool], Any]
+_BUILDERS: dict[int, Builder] = {}
+"""Message id -> the Telemetry method that builds it (arguments: clock time [s], estimate valid)."""
+
+
+def _reports(msg_id: int) -> Callable[[Builder], Builder]:
+    """Register the decorated method as the builder of message ``msg_id``."""
+    def register(builder: Builder) -> Builder:
+        _BUILDERS[msg_id] = builder
+        return builder
+    return register
+
+
 class Telemetry:
     """The messages one vehicle sends, built from its state, and when each is due.
 
@@ -107,23 +120,6 @@ class Telemetry:
         self.body = body
         self.autopilot = autopilot
         self.mission = mission
-        self._builders: dict[int, Callable[[float, bool], Message | None]] = {
-            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
-            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
-            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
-            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
-            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw,
-            mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: self._ekf_status_report,
-            mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._estimator_status,
-            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery,
-            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
-            mavlink.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
-            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: lambda now_s, estimate: self.mission.current_message(),
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION: lambda now_s, estimate: self.home_position(now_s),
-            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: lambda now_s, estimate: self.autopilot_version(),
-        }
         self.boot(0.0)
 
     def boot(self, now_s: float) -> None:
@@ -177,10 +173,11 @@ class Telemetry:
         estimate = self.autopilot.estimate_valid(now_s)
         if not estimate and msg_id in _NEEDS_ESTIMATE:
             return None
-        builder = self._builders.get(msg_id)
-        return builder(now_s, estimate) if builder is not None else None
+        builder = _BUILDERS.get(msg_id)
+        return builder(self, now_s, estimate) if builder is not None else None
 
     # ----------------------------------------------------------------- the messages
+    @_reports(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
     def _heartbeat(self, now_s: float, estimate: bool) -> Message:
         ap = self.autopilot
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -192,16 +189,19 @@ class Telemetry:
             mavlink.MAV_TYPE_QUADROTOR, ap.FACTS.profile.mav_autopilot, base, ap.mode.custom_mode, ap.system_status, 3
         )
 
+    @_reports(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
     def _local_position(self, now_s: float, estimate: bool) -> Message:
         st = self.body.state
         p, v = st.pos_ned_m, st.vel_ned_mps
         return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(now_s), p[0], p[1], p[2], v[0], v[1], v[2])
 
+    @_reports(mavlink.MAVLINK_MSG_ID_ATTITUDE)
     def _attitude(self, now_s: float, estimate: bool) -> Message:
         st = self.body.state
         roll, pitch, yaw = st.attitude_rad
         return mavlink.MAVLink_attitude_message(self.time_boot_ms(now_s), roll, pitch, yaw, 0.0, 0.0, st.yaw_rate_rps)
 
+    @_reports(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
     def _attitude_quaternion(self, now_s: float, estimate: bool) -> Message:
         st = self.body.state
         q = _quaternion(*st.attitude_rad)
@@ -212,6 +212,7 @@ class Telemetry:
         p = self.body.state.pos_ned_m
         return self.spec.home_geo.ned_to_geodetic((p[0], p[1], p[2]))
 
+    @_reports(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
     def _global_position(self, now_s: float, estimate: bool) -> Message:
         st = self.body.state
         lat, lon, alt = self._geodetic()
@@ -223,6 +224,7 @@ class Telemetry:
             int(round(v[2] * 100)), hdg,
         )
 
+    @_reports(mavlink.MAVLINK_MSG_ID_GPS_RAW_INT)
     def _gps_raw(self, now_s: float, estimate: bool) -> Message:
         if not estimate:  # still acquiring: no fix, accuracy unknown (99.999 m)
             return mavlink.MAVLink_gps_raw_int_message(
@@ -244,6 +246,7 @@ class Telemetry:
         """Whether ``msg_id`` is the firmware's estimator report (its profile's); the other one is not sent."""
         return self.autopilot.FACTS.profile.estimator_message_id == msg_id
 
+    @_reports(mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT)
     def _ekf_status_report(self, now_s: float, estimate: bool) -> Message | None:
         if not self._sends_estimator(mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT):
             return None
@@ -251,6 +254,7 @@ class Telemetry:
         flags = _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS
         return mavlink.MAVLink_ekf_status_report_message(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
 
+    @_reports(mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS)
     def _estimator_status(self, now_s: float, estimate: bool) -> Message | None:
         if not self._sends_estimator(mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS):
             return None
@@ -260,6 +264,7 @@ class Telemetry:
             int(now_s * 1e6), flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0, h_acc, v_acc,
         )
 
+    @_reports(mavlink.MAVLINK_MSG_ID_SYS_STATUS)
     def _sys_status(self, now_s: float, estimate: bool) -> Message:
         armed = self.autopilot.armed
         no_position = mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
@@ -269,6 +274,7 @@ class Telemetry:
             int(self.battery_pct), 0, 0, 0, 0, 0, 0,
         )
 
+    @_reports(mavlink.MAVLINK_MSG_ID_BATTERY_STATUS)
     def _battery(self, now_s: float, estimate: bool) -> Message:
         cells = [4000] * 4 + [65535] * 6
         return mavlink.MAVLink_battery_status_message(
@@ -276,9 +282,11 @@ class Telemetry:
             1200 if self.autopilot.armed else 50, -1, -1, int(self.battery_pct),
         )
 
+    @_reports(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
     def _extended_sys_state(self, now_s: float, estimate: bool) -> Message:
         return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state)
 
+    @_reports(mavlink.MAVLINK_MSG_ID_VFR_HUD)
     def _vfr_hud(self, now_s: float, estimate: bool) -> Message:
         st = self.body.state
         v = st.vel_ned_mps
@@ -286,6 +294,18 @@ class Telemetry:
         hdg = int(round(math.degrees(st.yaw_ned_rad))) % 360
         throttle = 50 if self.autopilot.armed else 0
         return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, throttle, -st.pos_ned_m[2], -v[2])
+
+    @_reports(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
+    def _mission_current(self, now_s: float, estimate: bool) -> Message:
+        return self.mission.current_message()
+
+    @_reports(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    def _home(self, now_s: float, estimate: bool) -> Message:
+        return self.home_position(now_s)
+
+    @_reports(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    def _version(self, now_s: float, estimate: bool) -> Message:
+        return self.autopilot_version()
 
     def home_position(self, now_s: float) -> Message:
         """HOME_POSITION: the local origin."""

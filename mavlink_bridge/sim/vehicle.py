@@ -226,34 +226,51 @@ class PointMass:
         self, h: float, sp: Setpoint | None, armed: bool,
         pos: list[float], vel: list[float], acc: list[float], integ: list[float],
     ) -> None:
+        a_cmd = self._control(h, sp, pos, vel, integ) if armed and sp is not None else self._idle(integ)
+        self._plant(h, armed, a_cmd, pos, vel, acc, integ)
+
+    def _idle(self, integ: list[float]) -> list[float]:
+        """Motors idle: no command, the integrator and the yaw rate reset."""
+        integ[0] = integ[1] = integ[2] = 0.0
+        self.state.yaw_rate_rps = 0.0
+        return [0.0, 0.0, 0.0]
+
+    def _control(self, h: float, sp: Setpoint, pos: list[float], vel: list[float], integ: list[float]) -> list[float]:
+        """The PI velocity loop on the position loop's command: the commanded acceleration [m/s^2; NED].
+
+        Also sets the yaw rate towards the setpoint's heading.
+        """
         st = self.state
         g = self.gains
         amax = self.limits.max_acceleration_mps2
         a_cmd = [0.0, 0.0, 0.0]
-        if armed and sp is not None:
-            v_cmd = self._velocity_command(sp, pos)
-            kp = (g.vel_p_xy, g.vel_p_xy, g.vel_p_z)
-            ki = (g.vel_i_xy, g.vel_i_xy, g.vel_i_z)
-            ff = sp.acc_ned_mps2
-            for i in range(3):
-                err = v_cmd[i] - vel[i]
-                a_raw = kp[i] * err + integ[i]
-                if ff is not None and ff[i] == ff[i]:
-                    a_raw += ff[i]
-                a_cmd[i] = max(-amax[i], min(amax[i], a_raw))
-                # Anti-windup: integrate only on axes that are not saturated.
-                if abs(a_raw) < amax[i]:
-                    integ[i] = max(-amax[i], min(amax[i], integ[i] + ki[i] * err * h))
-            if sp.yaw_ned_rad is not None and math.isfinite(sp.yaw_ned_rad):
-                yaw_err = wrap_angle_rad(sp.yaw_ned_rad - st.yaw_ned_rad)
-                rmax = self.limits.max_yaw_rate_rps
-                st.yaw_rate_rps = max(-rmax, min(rmax, g.yaw_p * yaw_err))
-            else:
-                st.yaw_rate_rps = 0.0
+        v_cmd = self._velocity_command(sp, pos)
+        kp = (g.vel_p_xy, g.vel_p_xy, g.vel_p_z)
+        ki = (g.vel_i_xy, g.vel_i_xy, g.vel_i_z)
+        ff = sp.acc_ned_mps2
+        for i in range(3):
+            err = v_cmd[i] - vel[i]
+            a_raw = kp[i] * err + integ[i]
+            if ff is not None and ff[i] == ff[i]:
+                a_raw += ff[i]
+            a_cmd[i] = max(-amax[i], min(amax[i], a_raw))
+            # Anti-windup: integrate only on axes that are not saturated.
+            if abs(a_raw) < amax[i]:
+                integ[i] = max(-amax[i], min(amax[i], integ[i] + ki[i] * err * h))
+        if sp.yaw_ned_rad is not None and math.isfinite(sp.yaw_ned_rad):
+            yaw_err = wrap_angle_rad(sp.yaw_ned_rad - st.yaw_ned_rad)
+            rmax = self.limits.max_yaw_rate_rps
+            st.yaw_rate_rps = max(-rmax, min(rmax, g.yaw_p * yaw_err))
         else:
-            integ[0] = integ[1] = integ[2] = 0.0
             st.yaw_rate_rps = 0.0
-        # The airframe reaches the commanded acceleration with a lag, and feels drag against the air.
+        return a_cmd
+
+    def _plant(
+        self, h: float, armed: bool, a_cmd: list[float],
+        pos: list[float], vel: list[float], acc: list[float], integ: list[float],
+    ) -> None:
+        """The airframe: lagged acceleration, drag against the air, gusts, gravity when disarmed, the ground."""
+        st = self.state
         alpha = min(1.0, h / self.airframe.accel_lag_s)
         drag = self.airframe.drag_per_s
         wind = self.wind_ned_mps
