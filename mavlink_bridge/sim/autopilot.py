@@ -141,14 +141,7 @@ class AutopilotLogic(Personality):
         """The controller limits in force: the airframe's, capped by parameters."""
         if self._limits_cache is not None and self._limits_cache[0] == self.params.version:
             return self._limits_cache[1]
-        vxy, vz, axy, az = self._param_caps()
-        v, a = self.physical_limits.max_velocity_mps, self.physical_limits.max_acceleration_mps2
-        caps_v, caps_a = (vxy, vxy, vz), (axy, axy, az)
-        limits = Limits(
-            tuple(max(1e-3, min(v[i], caps_v[i])) for i in range(3)),  # type: ignore[arg-type]
-            tuple(max(1e-3, min(a[i], caps_a[i])) for i in range(3)),  # type: ignore[arg-type]
-            self.physical_limits.max_yaw_rate_rps,
-        )
+        limits = self.physical_limits.capped(*self._param_caps())
         self._limits_cache = (self.params.version, limits)
         return limits
 

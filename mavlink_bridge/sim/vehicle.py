@@ -72,6 +72,17 @@ class Limits:
         a = max_acceleration_enu_mps2
         return cls((v[1], v[0], v[2]), (a[1], a[0], a[2]))
 
+    def capped(self, speed_xy_mps: float, speed_z_mps: float, acc_xy_mps2: float, acc_z_mps2: float) -> Limits:
+        """These limits lowered to horizontal/vertical caps [m/s, m/s^2] (never below 1 mm/s, 1 mm/s^2)."""
+        caps_v = (speed_xy_mps, speed_xy_mps, speed_z_mps)
+        caps_a = (acc_xy_mps2, acc_xy_mps2, acc_z_mps2)
+        v, a = self.max_velocity_mps, self.max_acceleration_mps2
+        return Limits(
+            (max(1e-3, min(v[0], caps_v[0])), max(1e-3, min(v[1], caps_v[1])), max(1e-3, min(v[2], caps_v[2]))),
+            (max(1e-3, min(a[0], caps_a[0])), max(1e-3, min(a[1], caps_a[1])), max(1e-3, min(a[2], caps_a[2]))),
+            self.max_yaw_rate_rps,
+        )
+
 
 @dataclass(frozen=True)
 class Gains:
