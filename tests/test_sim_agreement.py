@@ -326,6 +326,29 @@ def test_px4_nav_dll_act_excepted_modes_then_disarm_at_once(px4) -> None:  # typ
     assert not fleet.armed(0) and fleet.counters(0)["gcs_failsafes"] == 1
 
 
+def test_px4_offboard_loss_disarm_action_is_not_delayed(px4) -> None:  # type: ignore[no-untyped-def]
+    # FailsafeBase::getSelectedAction: the COM_FAIL_ACT_T hold is skipped for Disarm and Terminate
+    # (COM_OBL_RC_ACT 7, 6): the vehicle disarms as soon as COM_OF_LOSS_T has passed.
+    fleet, gcs = px4
+    fleet.set_param(0, "COM_OBL_RC_ACT", 7)
+    takeoff_px4(fleet, gcs)
+    target = (0.0, 0.0, -3.0)
+    setpoint(gcs, *target)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
+    stream(fleet, gcs, 1.0, 20.0, target)
+    pump(fleet, gcs, 1.3)  # COM_OF_LOSS_T 1 s, far less than COM_FAIL_ACT_T 5 s
+    assert not fleet.armed(0) and fleet.counters(0)["failsafes"] == 1
+
+
+def test_set_param_refuses_what_a_param_set_would_refuse(px4) -> None:  # type: ignore[no-untyped-def]
+    fleet, _ = px4
+    with pytest.raises(ValueError, match="NAV_DLL_ACT"):
+        fleet.set_param(0, "NAV_DLL_ACT", 9)
+    with pytest.raises(KeyError, match="NO_SUCH"):
+        fleet.set_param(None, "NO_SUCH", 1)
+    assert fleet.node(0).params.get("NAV_DLL_ACT") == 0
+
+
 # --------------------------------------------------------------------------- accuracy telemetry
 def test_accuracy_fields_px4(px4) -> None:  # type: ignore[no-untyped-def]
     fleet, gcs = px4
