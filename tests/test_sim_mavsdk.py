@@ -20,7 +20,7 @@ import pytest
 from mavlink_bridge.clock import MonotonicClock
 from mavlink_bridge.sim.fleet import SimFleet
 from planning.scenario import Autopilot
-from tests.sim_support import free_udp_base, make_scenario
+from tests.sim_support import fleet_specs, free_udp_base
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 
@@ -157,7 +157,7 @@ async def _scenario(fleet: SimFleet, ports: list[int]) -> None:
 def test_mavsdk_discovers_flies_and_round_trips_missions() -> None:
     base = free_udp_base(N_VEHICLES)
     ports = [base + i for i in range(N_VEHICLES)]
-    fleet = SimFleet(make_scenario(N_VEHICLES), MonotonicClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(fleet_specs(N_VEHICLES), MonotonicClock(), base_port=base, gcs_port=None)
     with fleet.start(background=True):
         asyncio.run(asyncio.wait_for(_scenario(fleet, ports), TOTAL_TIMEOUT_S))
         for i in range(N_VEHICLES):
@@ -174,7 +174,7 @@ async def _ardupilot_one(fleet: SimFleet, index: int, system: object) -> None:
     telemetry = TelemetryAsync(system)
     mission = MissionRawAsync(system)
     node = fleet.node(index)
-    assert node.spec.pers.kind is Autopilot.ARDUPILOT
+    assert node.spec.autopilot is Autopilot.ARDUPILOT
 
     # MAVSDK's position (GLOBAL_POSITION_INT) and local position (LOCAL_POSITION_NED) match the sim.
     # Like a ground station: wait until the estimate is valid (the simulated EKF start-up).
@@ -259,7 +259,7 @@ async def _ardupilot_scenario(fleet: SimFleet, ports: list[int]) -> None:
 def test_mavsdk_accepts_the_ardupilot_personality() -> None:
     base = free_udp_base(N_ARDUPILOT)
     ports = [base + i for i in range(N_ARDUPILOT)]
-    fleet = SimFleet(make_scenario(N_ARDUPILOT, Autopilot.ARDUPILOT), MonotonicClock(), base_port=base, gcs_port=None)
+    fleet = SimFleet(fleet_specs(N_ARDUPILOT, Autopilot.ARDUPILOT), MonotonicClock(), base_port=base, gcs_port=None)
     with fleet.start(background=True):
         asyncio.run(asyncio.wait_for(_ardupilot_scenario(fleet, ports), ARDUPILOT_TIMEOUT_S))
         for i in range(N_ARDUPILOT):

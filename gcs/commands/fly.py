@@ -379,6 +379,7 @@ def _signing(args: argparse.Namespace) -> Any:
 def _vehicles(args: argparse.Namespace, scenario: Scenario, clock: Any, signing: Any) -> tuple[Any, dict[str, str]]:
     """(the simulated fleet or None, vehicle name -> link URL); _Refusal naming what is missing or wrong."""
     if args.sim:
+        from gcs.sim_vehicles import sim_vehicle_specs
         from mavlink_bridge.ports import free_udp_base
         from mavlink_bridge.sim.fleet import DEFAULT_BASE_PORT, SimFleet
 
@@ -386,8 +387,8 @@ def _vehicles(args: argparse.Namespace, scenario: Scenario, clock: Any, signing:
         autopilot = Autopilot(args.autopilot) if args.autopilot else None
         # With --signing-key the simulated vehicles sign too and drop unsigned frames, as a
         # vehicle configured with the same key does (it used to fail pre-flight: no heartbeat).
-        fleet = SimFleet(scenario, clock, autopilot=autopilot, base_port=base, gcs_port=None, seed=args.seed,
-                         signing=signing)
+        fleet = SimFleet(sim_vehicle_specs(scenario, autopilot), clock, base_port=base, gcs_port=None,
+                         seed=args.seed, signing=signing)
         return fleet, {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
     try:
         return None, vehicle_urls(args, scenario, scenario.vehicle_names)
