@@ -17,10 +17,11 @@ from typing import Any, Protocol
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from fleet_types import wrap_angle
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.mission import MissionItem, MissionServer
 from mavlink_bridge.sim.navigator import REACHED_ALT_M, Navigator, Target
-from mavlink_bridge.sim.vehicle import Setpoint, wrap_angle_rad
+from mavlink_bridge.sim.vehicle import Setpoint
 
 _GLOBAL_FRAMES = (mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL)
 _RELATIVE_FRAMES = (
@@ -164,7 +165,7 @@ class MissionRunner:
             target = nav.target = Target(target.pos_ned_m, base + sign * math.radians(item.param1))
             self.item_since_s = now_s
         goal_yaw = target.yaw_ned_rad if target.yaw_ned_rad is not None else yaw_now
-        err = wrap_angle_rad(yaw_now - goal_yaw)
+        err = wrap_angle(yaw_now - goal_yaw)
         if abs(err) < _YAW_REACHED_RAD:
             self._advance(item)
         return nav.hold_sp()

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fleet_types import wrap_angle
+
 GRAVITY_MPS2 = 9.80665
 _MAX_SUBSTEP_S = 0.01
 
@@ -32,11 +34,6 @@ an absurd impulse or gust saturates here instead of overflowing the telemetry.""
 
 MAX_EXTERNAL_ACC_MPS2 = 100.0
 """Physical bound on each component of an external (gust) acceleration [m/s^2]."""
-
-def wrap_angle_rad(angle_rad: float) -> float:
-    """An angle wrapped to [-pi, pi) [rad]."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
-
 
 STATIC_FRICTION_MPS2 = 0.6 * GRAVITY_MPS2
 """Horizontal acceleration [m/s^2] that static friction (coefficient 0.6) holds on
@@ -269,7 +266,7 @@ class PointMass:
             if abs(a_raw) < amax[i]:
                 integ[i] = max(-amax[i], min(amax[i], integ[i] + ki[i] * err * h))
         if sp.yaw_ned_rad is not None and math.isfinite(sp.yaw_ned_rad):
-            yaw_err = wrap_angle_rad(sp.yaw_ned_rad - st.yaw_ned_rad)
+            yaw_err = wrap_angle(sp.yaw_ned_rad - st.yaw_ned_rad)
             rmax = self.limits.max_yaw_rate_rps
             st.yaw_rate_rps = max(-rmax, min(rmax, g.yaw_p * yaw_err))
         else:
@@ -305,7 +302,7 @@ class PointMass:
                 v = math.copysign(MAX_SPEED_MPS, v)
             vel[i] = v
             pos[i] += v * h
-        st.yaw_ned_rad = wrap_angle_rad(st.yaw_ned_rad + st.yaw_rate_rps * h)
+        st.yaw_ned_rad = wrap_angle(st.yaw_ned_rad + st.yaw_rate_rps * h)
         if pos[2] >= 0.0:
             # Ground contact: no sinking, and friction holds the vehicle still.
             pos[2] = 0.0
