@@ -4,7 +4,8 @@ Three layers, each testable on its own:
 
 1. **Pure conversion and encoding** -- :func:`local_setpoint`,
    :func:`global_setpoint`, :func:`encode_local_ned`, :func:`encode_global_int`
-   turn one :class:`~planning.trajectory.TrajectorySample` into a MAVLink
+   turn one :class:`SetpointSample` (``planning.trajectory.SetpointSample``
+   is one; the bridge does not import the planner) into a MAVLink
    message object (no socket, no clock). Packing the message (sequence
    number, signing) is the sink's job.
 2. **Validation** -- :class:`SetpointLimits` refuses a sample before it
@@ -13,9 +14,9 @@ Three layers, each testable on its own:
 3. **Streaming** -- :class:`SetpointStreamer` sends every registered
    vehicle's setpoint on fixed deadlines ``t0 + k / rate`` from one thread.
 
-Protocol contract (PX4): setpoints must already stream above 2 Hz for about a
-second before OFFBOARD is requested, and must keep streaming (loss longer than
-``COM_OF_LOSS_T``, default 1 s, triggers the failsafe). ArduCopter GUIDED
+Protocol contract (PX4): OFFBOARD is accepted once a setpoint arrived less
+than ``COM_OF_LOSS_T`` (default 1 s) ago; setpoints must keep streaming above
+2 Hz (a longer loss triggers the failsafe). ArduCopter GUIDED
 needs an armed take-off first and times velocity/acceleration targets out
 after ``GUID_TIMEOUT`` (about 3 s). Start the streamer, then switch modes.
 """
@@ -34,10 +35,60 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fleet_types import Vec3
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import VehicleFrame, enu_to_ned_vec3, yaw_enu_to_ned
-from planning.scenario import Box, Scenario, Vec3
-from planning.trajectory import Trajectory, TrajectorySample
+
+
+class SetpointSample(Protocol):
+    """One state to send (``planning.trajectory.SetpointSample`` is one)."""
+
+    @property
+    def t_s(self) -> float:
+        """Mission time [s]."""
+        ...
+
+    @property
+    def position_enu_m(self) -> Vec3:
+        """Position [m; scenario ENU]."""
+        ...
+
+    @property
+    def velocity_enu_mps(self) -> Vec3:
+        """Velocity [m/s; scenario ENU] (feedforward)."""
+        ...
+
+    @property
+    def acceleration_enu_mps2(self) -> Vec3:
+        """Acceleration [m/s^2; scenario ENU] (feedforward)."""
+        ...
+
+    @property
+    def yaw_enu_rad(self) -> float:
+        """Heading [rad; ENU, 0 = east, CCW]."""
+        ...
+
+
+class SampledTrajectory(Protocol):
+    """What the streamer samples (``planning.trajectory.Trajectory`` is one)."""
+
+    def sample(self, t_s: float) -> SetpointSample:
+        """The state at mission time ``t_s`` [s]."""
+        ...
+
+
+class Bounds(Protocol):
+    """An axis-aligned box [m; scenario ENU] (``planning.scenario.Box`` is one)."""
+
+    @property
+    def lo(self) -> Vec3:
+        """Lower corner [m; ENU]."""
+        ...
+
+    @property
+    def hi(self) -> Vec3:
+        """Upper corner [m; ENU]."""
+        ...
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +148,7 @@ class GlobalSetpoint:
     yaw_ned_rad: float
 
 
-def local_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms: int) -> LocalSetpointNed:
+def local_setpoint(sample: SetpointSample, frame: VehicleFrame, time_boot_ms: int) -> LocalSetpointNed:
     """A trajectory sample [scenario ENU] as a setpoint in the vehicle's local NED frame."""
     return LocalSetpointNed(
         time_boot_ms=time_boot_ms,
@@ -108,7 +159,7 @@ def local_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms: 
     )
 
 
-def global_setpoint(sample: TrajectorySample, frame: VehicleFrame, time_boot_ms: int) -> GlobalSetpoint:
+def global_setpoint(sample: SetpointSample, frame: VehicleFrame, time_boot_ms: int) -> GlobalSetpoint:
     """A trajectory sample [scenario ENU] as a WGS84 setpoint (frame needs an origin)."""
     lat, lon, rel_alt = frame.scenario_to_global_relative(sample.position_enu_m)
     return GlobalSetpoint(
@@ -190,24 +241,14 @@ class SetpointLimits:
         acceleration_tolerance_mps2: slack on the acceleration bound [m/s^2].
     """
 
-    workspace: Box
+    workspace: Bounds
     max_velocity_mps: Vec3
     max_acceleration_mps2: Vec3
     workspace_tolerance_m: float = 0.25
     velocity_tolerance_mps: float = 0.1
     acceleration_tolerance_mps2: float = 0.25
 
-    @classmethod
-    def for_vehicle(
-        cls, scenario: Scenario, vehicle: str, *, allow_replan_limits: bool = False, **tolerances: float
-    ) -> SetpointLimits:
-        """Limits of ``vehicle`` in ``scenario``; the replanner's relaxed ones if allowed."""
-        v = scenario.vehicle(vehicle)
-        vmax = v.replan_max_velocity_mps if allow_replan_limits else v.max_velocity_mps
-        amax = v.replan_max_acceleration_mps2 if allow_replan_limits else v.max_acceleration_mps2
-        return cls(scenario.workspace, vmax, amax, **tolerances)
-
-    def check(self, sample: TrajectorySample) -> Refusal | None:
+    def check(self, sample: SetpointSample) -> Refusal | None:
         """The refusal for ``sample``, or None when it may be sent."""
         values = (*sample.position_enu_m, *sample.velocity_enu_mps, *sample.acceleration_enu_mps2, sample.yaw_enu_rad)
         if not all(math.isfinite(x) for x in values):
@@ -302,8 +343,17 @@ class StreamTarget:
     target_component: int = 1
 
 
+@dataclass
+class _Prepared:
+    stream: _VehicleStream
+    trajectory: SampledTrajectory
+    msg: mavlink2.MAVLink_message | None
+
+
 class _VehicleStream:
-    def __init__(self, target: StreamTarget, trajectory: Trajectory) -> None:
+    """One vehicle's stream: its trajectory, last valid setpoint, counters and log streaks."""
+
+    def __init__(self, target: StreamTarget, trajectory: SampledTrajectory) -> None:
         self.target = target
         self.trajectory = trajectory  # replaced atomically by swap_trajectory
         self.last_valid: LocalSetpointNed | GlobalSetpoint | None = None
@@ -311,12 +361,62 @@ class _VehicleStream:
         self.refusing = False
         self.send_failing = False
 
+    def prepare(self, mission_t_s: float, time_boot_ms: int, variant: SetpointVariant) -> _Prepared:
+        """Sample, validate and encode the setpoint for one tick (a hold of the last valid one if refused)."""
+        traj = self.trajectory
+        target = self.target
+        sample = traj.sample(mission_t_s)
+        refusal = target.limits.check(sample)
+        sp: LocalSetpointNed | GlobalSetpoint | None = None
+        if refusal is None:
+            try:
+                if variant is SetpointVariant.LOCAL_NED:
+                    sp = local_setpoint(sample, target.frame, time_boot_ms)
+                else:
+                    sp = global_setpoint(sample, target.frame, time_boot_ms)
+            except (ValueError, OverflowError) as exc:
+                refusal = Refusal(RefusalReason.NOT_FINITE, f"conversion failed: {exc}")
+        if refusal is not None:
+            self._refuse(refusal)
+            if self.last_valid is None:
+                return _Prepared(self, traj, None)
+            self.stats.held += 1
+            sp = hold_setpoint(self.last_valid, time_boot_ms)
+        else:
+            if self.refusing:
+                log.info("vehicle %s: setpoints valid again at t=%.3f s", target.name, sample.t_s)
+            self.refusing = False
+            self.last_valid = sp
+        assert sp is not None
+        if isinstance(sp, LocalSetpointNed):
+            msg: mavlink2.MAVLink_message = encode_local_ned(sp, target.target_system, target.target_component)
+        else:
+            msg = encode_global_int(sp, target.target_system, target.target_component)
+        return _Prepared(self, traj, msg)
 
-@dataclass
-class _Prepared:
-    stream: _VehicleStream
-    trajectory: Trajectory
-    msg: mavlink2.MAVLink_message | None
+    def _refuse(self, refusal: Refusal) -> None:
+        stats = self.stats
+        stats.refused += 1
+        stats.refusals[refusal.reason] += 1
+        stats.last_refusal = refusal
+        level = logging.DEBUG if self.refusing else logging.WARNING
+        log.log(level, "vehicle %s: setpoint refused (%s): %s; holding last valid setpoint",
+                self.target.name, refusal.reason.value, refusal.detail)
+        self.refusing = True
+
+    def send(self, msg: mavlink2.MAVLink_message) -> bool:
+        """Write ``msg`` to the sink; False (counted, logged once per streak) if the sink raised."""
+        try:
+            self.target.sink.send_message(msg)
+        except Exception as exc:  # one vehicle's failing sink must not stop the others' streams
+            self.stats.send_errors += 1
+            level = logging.DEBUG if self.send_failing else logging.WARNING
+            log.log(level, "vehicle %s: setpoint send failed: %s: %s", self.target.name, type(exc).__name__, exc)
+            self.send_failing = True
+            return False
+        self.send_failing = False
+        self.stats.sent += 1
+        return True
 
 
 class SetpointStreamer:
@@ -381,7 +481,7 @@ class SetpointStreamer:
         )
 
     # -- configuration ----------------------------------------------------------------
-    def add_vehicle(self, target: StreamTarget, trajectory: Trajectory) -> None:
+    def add_vehicle(self, target: StreamTarget, trajectory: SampledTrajectory) -> None:
         """Start streaming ``trajectory`` for ``target`` (from the next tick)."""
         if self.variant is SetpointVariant.GLOBAL_INT and target.frame.origin is None:
             raise ValueError(f"vehicle {target.name!r}: GLOBAL_INT streaming needs a frame with an origin")
@@ -397,7 +497,7 @@ class SetpointStreamer:
                 raise KeyError(f"no stream for vehicle {name!r}")
             del self._streams[name]
 
-    def swap_trajectory(self, name: str, trajectory: Trajectory) -> None:
+    def swap_trajectory(self, name: str, trajectory: SampledTrajectory) -> None:
         """Replace ``name``'s trajectory atomically; the next tick samples the new one.
 
         The caller (the replanner) guarantees continuity with the old one at
@@ -506,72 +606,13 @@ class SetpointStreamer:
         return [self._prepare_one(s, deadline_s) for s in streams]
 
     def _prepare_one(self, stream: _VehicleStream, deadline_s: float) -> _Prepared:
-        traj = stream.trajectory
-        target = stream.target
-        sample = traj.sample(deadline_s - self.mission_start_s)
-        ms = self._time_boot_ms(deadline_s)
-        refusal = target.limits.check(sample)
-        sp: LocalSetpointNed | GlobalSetpoint | None
-        if refusal is None:
-            try:
-                if self.variant is SetpointVariant.LOCAL_NED:
-                    sp = local_setpoint(sample, target.frame, ms)
-                else:
-                    sp = global_setpoint(sample, target.frame, ms)
-            except (ValueError, OverflowError) as exc:
-                refusal = Refusal(RefusalReason.NOT_FINITE, f"conversion failed: {exc}")
-        if refusal is not None:
-            self._refuse(stream, refusal)
-            last = stream.last_valid
-            if last is None:
-                return _Prepared(stream, traj, None)
-            stream.stats.held += 1
-            sp = hold_setpoint(last, ms)
-        else:
-            if stream.refusing:
-                log.info("vehicle %s: setpoints valid again at t=%.3f s", target.name, sample.t_s)
-            stream.refusing = False
-            stream.last_valid = sp
-        assert sp is not None
-        if isinstance(sp, LocalSetpointNed):
-            msg: mavlink2.MAVLink_message = encode_local_ned(sp, target.target_system, target.target_component)
-        else:
-            msg = encode_global_int(sp, target.target_system, target.target_component)
-        return _Prepared(stream, traj, msg)
-
-    def _refuse(self, stream: _VehicleStream, refusal: Refusal) -> None:
-        stats = stream.stats
-        stats.refused += 1
-        stats.refusals[refusal.reason] += 1
-        stats.last_refusal = refusal
-        level = logging.DEBUG if stream.refusing else logging.WARNING
-        log.log(
-            level,
-            "vehicle %s: setpoint refused (%s): %s; holding last valid setpoint",
-            stream.target.name,
-            refusal.reason.value,
-            refusal.detail,
-        )
-        stream.refusing = True
+        return stream.prepare(deadline_s - self.mission_start_s, self._time_boot_ms(deadline_s), self.variant)
 
     def _fire(self, prepared: list[_Prepared], deadline_s: float) -> None:
         for p in prepared:
-            stream = p.stream
-            if stream.trajectory is not p.trajectory:
-                p = self._prepare_one(stream, deadline_s)  # swapped since prepared
-            if p.msg is None:
-                continue
-            try:
-                stream.target.sink.send_message(p.msg)
-            except Exception as exc:  # one vehicle's failing sink must not stop the others' streams
-                stream.stats.send_errors += 1
-                level = logging.DEBUG if stream.send_failing else logging.WARNING
-                log.log(level, "vehicle %s: setpoint send failed: %s: %s", stream.target.name, type(exc).__name__, exc)
-                stream.send_failing = True
-                continue
-            stream.send_failing = False
-            stream.stats.sent += 1
-            if self.lateness_s is not None:
+            if p.stream.trajectory is not p.trajectory:
+                p = self._prepare_one(p.stream, deadline_s)  # swapped since prepared
+            if p.msg is not None and p.stream.send(p.msg) and self.lateness_s is not None:
                 self.lateness_s.append(self._clock.now() - deadline_s)
 
 

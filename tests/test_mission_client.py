@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from gcs.missions import fleet_missions
 from mavlink_bridge.mission_client import (
     ARDUPILOT_STORAGE,
     PX4_STORAGE,
@@ -21,7 +22,7 @@ from mavlink_bridge.mission_client import (
     compare_items,
     connect,
 )
-from planning.mission_items import MissionItem, fleet_missions
+from mavlink_bridge.mission_items import MissionItem
 from tests.mission_fixtures import inspection_plan, scenario
 
 SYSID = 7
@@ -288,3 +289,37 @@ def test_against_mavsdk_mission_raw_server(items: tuple[MissionItem, ...]) -> No
     finally:
         sdk.destroy()
         gcs.close()
+
+
+def test_timeouts_run_on_the_injected_clock(items: tuple[MissionItem, ...]) -> None:
+    """One retry engine on the injected clock: a clock 20x faster makes 3 sends of 1 s take ~0.15 s."""
+    from mavlink_bridge.clock import MonotonicClock
+
+    for client, _veh in _pair(silent=True):
+        client.max_retries, client.item_timeout_s = 2, 1.0
+        client.clock = MonotonicClock(speed=20.0)
+        t0 = time.monotonic()
+        with pytest.raises(MissionTimeout, match="after 3 sends"):
+            client.upload(items)
+        assert time.monotonic() - t0 < 1.0  # real time: 3 x 1.0 clock s / 20
+
+
+def test_mission_client_of_a_running_link(items: tuple[MissionItem, ...]) -> None:
+    """``VehicleLink.mission_client()``: the mission service on the link's receive thread and clock."""
+    from mavlink_bridge.clock import MonotonicClock
+    from mavlink_bridge.link import VehicleLink
+
+    port = _free_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", clock=MonotonicClock(), target_system=SYSID)
+    veh = FakeVehicle(port)
+    veh.start()
+    try:
+        link.wait_heartbeat(5.0)
+        client, transport = link.mission_client(item_timeout_s=0.3, overall_timeout_s=8.0)
+        with transport:
+            assert client.clock is link.clock
+            client.upload(items)
+            assert compare_items(items, client.download()) == []
+    finally:
+        veh.stop()
+        link.close()
