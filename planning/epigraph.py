@@ -35,9 +35,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from planning.geometry import box_inside_margin, segment_distance
 from planning.plan import VehiclePlan
 from planning.plan_checks import trajectory_limit_margins
+from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Blade, Box, Scenario
+from planning.stl.casadi_backend import CasadiOps
 from planning.tasks import Task, TaskKind, TaskWindow, scenario_tasks
 from planning.transcription import DecisionLayout, FleetTranscription
 
@@ -45,8 +48,6 @@ from planning.transcription import DecisionLayout, FleetTranscription
 FACE_RUN_DISTANCE_M = 0.05
 #: A face is admissible for such a run if it leaves this much room to the workspace wall [m].
 FACE_ROOM_M = 0.6
-#: Regularises |p_i - p_j| at coincident seed points (bias below 1e-6 m).
-_SQRT_EPS = 1e-12
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,43 +68,17 @@ class FixedChoice:
     k_end: int
 
 
-def box_margin_numpy(p: np.ndarray, box: Box) -> np.ndarray:
-    """Exact robustness of "inside ``box``" for each row of ``p`` (n, 3) [m]."""
-    lo = np.asarray(box.lo)
-    hi = np.asarray(box.hi)
-    return np.minimum(p - lo, hi - p).min(axis=1)
-
-
-def segment_distance_numpy(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance [m] of each row of ``p`` (n, 3) to the segment [a, b]."""
-    u = b - a
-    s = np.clip(((p - a) @ u) / float(u @ u), 0.0, 1.0)
-    q = a + s[:, None] * u
-    return np.linalg.norm(p - q, axis=1)
-
-
-def segment_closest_numpy(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Closest point of segment [a, b] to each row of ``p`` (n, 3) [m; ENU]."""
-    u = b - a
-    s = np.clip(((p - a) @ u) / float(u @ u), 0.0, 1.0)
-    return a + s[:, None] * u
-
-
 def _blade_band_rows(pos: ca.SX, blade: Blade) -> ca.SX:
-    a = np.asarray(blade.rotor_shaft, dtype=float)
-    b = np.asarray(blade.leading_edge, dtype=float)
-    u = b - a
-    n = pos.shape[1]
-    rel = pos - ca.repmat(ca.DM(a), 1, n)
-    s = ca.fmin(ca.fmax(ca.mtimes(ca.DM(u / float(u @ u)).T, rel), 0.0), 1.0)
-    d = ca.sqrt(ca.sum1((rel - ca.mtimes(ca.DM(u), s)) ** 2) + _SQRT_EPS).T
+    """Both sides of the blade band at positions ``pos`` (3 x k): ``dist - (Gamma - eps)``, ``(Gamma + eps) - dist``."""
+    d = segment_distance(pos.T, blade.rotor_shaft, blade.leading_edge, ops=CasadiOps)
     return ca.vertcat(d - (blade.distance_m - blade.margin_m), (blade.distance_m + blade.margin_m) - d)
 
 
 def _task_margin_numpy(p: np.ndarray, task: Task, blade: Blade | None) -> np.ndarray:
-    m = box_margin_numpy(p, task.region)
+    """Exact robustness [m] of being in ``task`` (and its blade band) at each row of ``p`` (n, 3)."""
+    m = box_inside_margin(p, task.region.lo, task.region.hi)
     if blade is not None:
-        d = segment_distance_numpy(p, np.asarray(blade.rotor_shaft, float), np.asarray(blade.leading_edge, float))
+        d = segment_distance(p, blade.rotor_shaft, blade.leading_edge)
         m = np.minimum(m, np.minimum(d - (blade.distance_m - blade.margin_m), blade.distance_m + blade.margin_m - d))
     return m
 
@@ -316,13 +291,14 @@ def build_margins(scenario: Scenario, fleet: FleetTranscription, seed: Mapping[s
     layout = fleet.layout
     geometry = geometry_seed or seed
     choices = fix_task_windows(scenario, seed)
-    linear = [_box_linear(f"workspace:{v}", layout.position_index(v), scenario.workspace) for v in layout.vehicles]
+    linear = [_box_linear(str(RequirementId(RequirementKind.WORKSPACE, v)), layout.position_index(v), scenario.workspace)
+              for v in layout.vehicles]
     linear += [rows for v in layout.vehicles
                if (rows := _obstacle_rows(scenario, layout, v, geometry[v].trajectory.position_enu_m)) is not None]
     pairs, sep_k = _separation_rows(scenario, layout, geometry, separation_samples)
     task_linear, nonlinear = _task_rows(scenario, fleet, choices)
     # Formula (2)'s home requirement is hm at the final sample (see planning.mission).
-    home = [_box_linear(f"home:{v}", layout.position_index(v, np.array([layout.n_steps])),
+    home = [_box_linear(str(RequirementId(RequirementKind.HOME, v)), layout.position_index(v, np.array([layout.n_steps])),
                         scenario.vehicle(v).home_region) for v in layout.vehicles]
     return EpigraphMargins(tuple(linear + task_linear + home), tuple(nonlinear), tuple(pairs), choices, sep_k)
 
@@ -346,7 +322,8 @@ def _obstacle_rows(scenario: Scenario, layout: DecisionLayout, vehicle: str, see
         const.append(np.where(sgn > 0, -np.asarray(obs.hi)[axis], np.asarray(obs.lo)[axis]))
     if not idx:
         return None
-    return LinearRows(f"obstacles:{vehicle}", np.concatenate(idx), np.concatenate(sign), np.concatenate(const))
+    return LinearRows(str(RequirementId(RequirementKind.OBSTACLES, vehicle)), np.concatenate(idx), np.concatenate(sign),
+                      np.concatenate(const))
 
 
 def _separation_rows(scenario: Scenario, layout: DecisionLayout, geometry: Mapping[str, VehiclePlan],
@@ -405,7 +382,7 @@ def _pair_rows(scenario: Scenario, layout: DecisionLayout, seed: Mapping[str, Ve
     homes = np.asarray(scenario.vehicle(a).home_enu_m, float) - np.asarray(scenario.vehicle(b).home_enu_m, float)
     fallback = homes / max(float(np.linalg.norm(homes)), 1e-9)
     normal = np.where(norm[:, None] > 1e-6, diff / np.maximum(norm, 1e-12)[:, None], fallback[None, :])
-    return PairRows("separation", layout.position_index(a, ks), layout.position_index(b, ks), normal,
+    return PairRows(str(RequirementId.separation()), layout.position_index(a, ks), layout.position_index(b, ks), normal,
                     np.full(ks.size, -scenario.safety.min_separation_m))
 
 

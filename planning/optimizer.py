@@ -57,12 +57,13 @@ from planning.ipopt_stage import (
 )
 from planning.mission import evaluate
 from planning.plan import VehiclePlan
-from planning.plan_checks import (
-    Admissibility,
-    admissibility,
+from planning.plan_checks import Admissibility, admissibility, trajectory_limit_margins
+from planning.requirements import (
+    RequirementId,
+    RequirementKind,
     is_safety_requirement,
     is_task_requirement,
-    trajectory_limit_margins,
+    requirement_kind,
 )
 from planning.scenario import Scenario
 from planning.smooth_stage import optimize_smooth
@@ -234,7 +235,7 @@ def _partial_seed(scenario: Scenario, seed: Mapping[str, VehiclePlan]
                                             for v in scenario.vehicle_names}).failures()
         at_home = np.max(np.abs(tr.position_enu_m[0] - np.asarray(veh.home_enu_m))) <= 1e-9
         rest = max(np.max(np.abs(tr.velocity_enu_mps[0])), np.max(np.abs(tr.velocity_enu_mps[-1]))) <= 1e-9
-        if any(k != "separation" for k in own_fail) or not (at_home and rest):
+        if any(requirement_kind(k) is not RequirementKind.SEPARATION for k in own_fail) or not (at_home and rest):
             hovering.add(veh.name)
     gap = scenario.safety.min_separation_m
     for _ in range(len(scenario.vehicles)):
@@ -592,7 +593,7 @@ def _requirement_bounds(scenario: Scenario, problem: _EpigraphProblem, x: np.nda
     bounds = {name: float(np.min(np.concatenate(v))) for name, v in values.items() if sum(a.size for a in v)}
     if len(scenario.vehicles) > 1:
         dist = separation_distances(positions, scenario.vehicle_names)
-        bounds["separation"] = float(min(d.min() for d in dist.values())) - scenario.safety.min_separation_m
+        bounds[str(RequirementId.separation())] = float(min(d.min() for d in dist.values())) - scenario.safety.min_separation_m
     return bounds
 
 

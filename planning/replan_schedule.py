@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planning.geometry import box_outside_margin
 from planning.min_time import min_time_3d, min_time_to_box
-from planning.replan_window import Dwell, box_outside
+from planning.replan_window import Dwell
 from planning.scenario import Box, Scenario
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory
@@ -139,7 +140,7 @@ def detours(scenario: Scenario, p0: np.ndarray, p_end: np.ndarray, blocked: Sequ
             cands.append(np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), hi[2] + clear]))
         for w in cands:
             if np.all(w >= ws_lo) and np.all(w <= ws_hi) and all(
-                    float(box_outside(w[None, :], b)[0]) > 0 for b in scenario.obstacles):
+                    float(box_outside_margin(w, b.lo, b.hi)[0]) > 0 for b in scenario.obstacles):
                 out.append((float(np.linalg.norm(w - p0) + np.linalg.norm(p_end - w)), w))
     out.sort(key=lambda c: c[0])
     return [w for _, w in out]
@@ -149,4 +150,4 @@ def detour_of(scenario: Scenario, way: np.ndarray | None) -> list[Box]:
     """The obstacles a detour waypoint goes around (the nearest one)."""
     if way is None or not scenario.obstacles:
         return []
-    return [min(scenario.obstacles, key=lambda b: float(box_outside(way[None, :], b)[0]))]
+    return [min(scenario.obstacles, key=lambda b: float(box_outside_margin(way, b.lo, b.hi)[0]))]

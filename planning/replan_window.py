@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planning.geometry import box_outside_margin
 from planning.scenario import Box
 from planning.trajectory import Trajectory
 
@@ -204,7 +205,7 @@ def obstacle_rows(obstacles: Sequence[Box], ref: np.ndarray, n_steps: int, n_row
     faces = [box_faces(ref, np.asarray(b.lo, float), np.asarray(b.hi, float)) for b in obstacles]
     all_normals = np.stack([f[0] for f in faces])  # (n_obs, k, 3)
     all_offsets = np.stack([f[1] for f in faces])  # (n_obs, k)
-    clearance = np.stack([box_outside(ref, b) for b in obstacles])  # (n_obs, k)
+    clearance = np.stack([box_outside_margin(ref, b.lo, b.hi) for b in obstacles])  # (n_obs, k)
     nearest = np.argsort(clearance, axis=0)[:n_rows]  # (rows, k)
     ks = np.arange(1, n_win)
     for r in range(n_rows):
@@ -280,12 +281,6 @@ def box_faces(ref: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarr
     normals[np.arange(ref.shape[0]), axis] = sign
     offsets = np.where(face < 3, hi[axis], -lo[axis])
     return normals, offsets
-
-
-def box_outside(points: np.ndarray, box: Box) -> np.ndarray:
-    """Signed distance-like clearance of each point from ``box`` [m] (exact robustness of "not in box")."""
-    lo, hi = np.asarray(box.lo, dtype=float), np.asarray(box.hi, dtype=float)
-    return np.max(np.concatenate([lo - points, points - hi], axis=1), axis=1)
 
 
 def separating_normals(ref: np.ndarray, other: np.ndarray, plan: np.ndarray) -> np.ndarray:

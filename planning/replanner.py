@@ -50,6 +50,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from planning.errors import PlanningError
+from planning.geometry import box_inside_margin, box_outside_margin
 from planning.min_time import min_time_3d
 from planning.plan import Plan
 from planning.replan_problem import ProblemInputs, ProblemSolution, ProblemWeights, ReplanProblem
@@ -60,7 +61,6 @@ from planning.replan_window import (
     Reference,
     WindowBounds,
     WindowKnots,
-    box_outside,
     obstacle_rows,
     pad,
     reference_path,
@@ -70,6 +70,7 @@ from planning.replan_window import (
     window_bounds,
     window_knots,
 )
+from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Box, Scenario
 from planning.tasks import TaskWindow
 from planning.trajectory import Trajectory, splice
@@ -364,7 +365,7 @@ class Replanner:
         if not ws.contains(p0):
             out.append(f"the vehicle is outside the workspace at {np.round(p0, 2).tolist()}")
         for box in self.scenario.obstacles:
-            if float(box_outside(p0[None, :], box)[0]) < 0:
+            if float(box_outside_margin(p0, box.lo, box.hi)[0]) < 0:
                 out.append(f"the vehicle is inside obstacle {box.name!r}")
         return out
 
@@ -426,7 +427,8 @@ class Replanner:
         prob = self._problem(knots.n_steps)
         p_end, v_end = tr.position_enu_m[knots.k_rejoin], tr.velocity_enu_mps[knots.k_rejoin]
         ref = reference_path(tr, knots, p0, detour)
-        blocked = tuple(b for b in sc.obstacles if float(np.min(box_outside(ref.pos[1:-1], b), initial=np.inf)) < 0)
+        blocked = tuple(b for b in sc.obstacles
+                        if float(np.min(box_outside_margin(ref.pos[1:-1], b.lo, b.hi), initial=np.inf)) < 0)
         # Task requirements inside the window: stay in the task's box over its (possibly delayed)
         # window, widened by one block so the dwell's samples between knots lie between two constrained knots.
         bounds = window_bounds(knots, p0, v0, p_end, v_end, self._vmax, self._amax, dwells, sc.workspace,
@@ -582,14 +584,12 @@ def _margins(vehicle: str, pos: np.ndarray, ws_lo: tuple[float, float, float],
     """Exact robustness [m] of the safety requirements over the knots ``pos``."""
     if pos.shape[0] == 0:
         return {}
-    lo, hi = np.asarray(ws_lo, float), np.asarray(ws_hi, float)
-    out = {f"workspace:{vehicle}": float(np.min(np.minimum(pos - lo, hi - pos)))}
+    out = {str(RequirementId(RequirementKind.WORKSPACE, vehicle)): float(np.min(box_inside_margin(pos, ws_lo, ws_hi)))}
     if obstacles:
-        per_box = [np.max(np.concatenate([np.asarray(b.lo) - pos, pos - np.asarray(b.hi)], axis=1), axis=1)
-                   for b in obstacles]
-        out[f"obstacles:{vehicle}"] = float(np.min(per_box))
+        out[str(RequirementId(RequirementKind.OBSTACLES, vehicle))] = float(
+            min(np.min(box_outside_margin(pos, b.lo, b.hi)) for b in obstacles))
     for other, op in others.items():
-        out[f"separation:{vehicle}-{other}"] = float(np.min(np.linalg.norm(pos - op, axis=1)) - gamma)
+        out[str(RequirementId.separation(vehicle, other))] = float(np.min(np.linalg.norm(pos - op, axis=1)) - gamma)
     return out
 
 
