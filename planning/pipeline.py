@@ -56,11 +56,7 @@ def plan_mission(scenario: Scenario, *, seed_only: bool = False, weighted: bool 
     t0 = timer()
     assignment = _assign(scenario, solver, progress, timer, time_limit_s, assigner)
     stages["milp_s"] = timer() - t0
-    _emit(progress, "assign", {"done": True, "elapsed_s": stages["milp_s"], "solver": assignment.solver,
-                               "objective": assignment.objective, "bound": assignment.lower_bound_s,
-                               "gap": round(assignment.gap, 4), "dropped": len(assignment.dropped)})
-    for d in assignment.dropped:
-        _emit(progress, "assign", {"dropped": d.node, "reason": d.reason})
+    _report_assignment(progress, assignment, stages["milp_s"])
 
     _emit(progress, "seed", {})
     t0 = timer()
@@ -110,6 +106,15 @@ def _assign(scenario: Scenario, solver: dict[str, Any], progress: ProgressFn | N
     }
     solver["dropped_tasks"] = [{"task": d.node, "reason": d.reason, "alone": d.alone} for d in assignment.dropped]
     return assignment
+
+
+def _report_assignment(progress: ProgressFn | None, assignment: Assignment, elapsed_s: float) -> None:
+    """The "assign" progress lines of a finished assignment: incumbent, bound, gap, each dropped task."""
+    _emit(progress, "assign", {"done": True, "elapsed_s": elapsed_s, "solver": assignment.solver,
+                               "objective": assignment.objective, "bound": assignment.lower_bound_s,
+                               "gap": round(assignment.gap, 4), "dropped": len(assignment.dropped)})
+    for d in assignment.dropped:
+        _emit(progress, "assign", {"dropped": d.node, "reason": d.reason})
 
 
 def _separated_seed(scenario: Scenario, assignment: Assignment, solver: dict[str, Any],
