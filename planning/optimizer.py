@@ -862,10 +862,11 @@ def optimize(scenario: Scenario, seed: Mapping[str, VehiclePlan], *, weighted: b
         if safe is not None:
             geometry, e_report, e_bounds = safe
     _give_up_stages(keeper, seed, e_report, e_bounds, geometry, timer)
-    # The smooth stage starts from stage 1's plan, not the refined one: refine's windows leave the
-    # weighted objective nearly stationary (wind turbine: 5 iterations, exact 0.392 -> 0.387 m,
-    # refused), from stage 1 it frees the visits (0.365 -> 0.444 m, docs/optimizer.md).
-    warm = keeper.plans
+    # The smooth stage starts where stage 1 started (the separated, stretched seed) when the seed is
+    # admissible, else from stage 1's plan; never from an optimised epigraph plan, where the weighted
+    # objective is nearly stationary (wind turbine: 5-6 iterations, exact -0.003 m, refused); from the
+    # seed it frees visits and windows (+0.424 m against +0.392 m, docs/optimizer.md).
+    warm = start if seed_check.admissible else keeper.plans
     _refine_stages(keeper, refine_passes, timer)
     if weighted or full_smooth:
         smooth_plans, smooth_report = optimize_smooth(scenario, warm, weighted=weighted, progress=progress,

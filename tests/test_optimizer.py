@@ -364,16 +364,14 @@ def test_separation_rows_are_linearised_at_a_time_stretched_seed() -> None:
     np.testing.assert_allclose(pair.values(x), true, atol=1e-9)
 
 
-def test_weighted_stage_starts_from_the_stage_1_plan_not_the_refined_one(monkeypatch: pytest.MonkeyPatch) -> None:
-    # From the refined windows the weighted objective is nearly stationary (wind turbine: refused at
-    # -0.004 m); from stage 1 it frees the visits (+0.08 m). Plans are deterministic (iteration limits).
+def test_weighted_stage_starts_from_the_stretched_seed_not_an_optimised_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    # From an optimised epigraph plan the weighted objective is nearly stationary (wind turbine: refused
+    # at -0.003 m); from the seed stage 1 started at, it frees visits and windows (+0.03 m).
     import planning.optimizer as optimizer
 
     scn = small_scenario()
     seed = seed_plan(scn, assign_tasks(scn))
-    refined = optimize(scn, seed)
-    assert refined.source == "refine"  # else this test would not tell the two starts apart
-    stage1 = optimize(scn, seed, refine_passes=0)
+    start = optimizer._separated_start(scn, seed)
     started: dict[str, np.ndarray] = {}
 
     def spy(sc, plans, **kw):  # type: ignore[no-untyped-def]
@@ -381,10 +379,11 @@ def test_weighted_stage_starts_from_the_stage_1_plan_not_the_refined_one(monkeyp
         return dict(plans), optimizer.StageReport("weighted", 0.0, 0.0, 1, "Solve_Succeeded", 0.0, False)
 
     monkeypatch.setattr(optimizer, "optimize_smooth", spy)
-    optimize(scn, seed, weighted=True)
-    for name, vp in stage1.vehicles.items():
-        np.testing.assert_allclose(started[name], vp.trajectory.position_enu_m, atol=1e-9)
-    assert any(not np.allclose(started[k], v.trajectory.position_enu_m) for k, v in refined.vehicles.items())
+    result = optimize(scn, seed, weighted=True)
+    assert result.seed_admissible and result.stages[0].accepted
+    for name, vp in start.items():
+        np.testing.assert_allclose(started[name], vp.trajectory.position_enu_m, atol=1e-12)
+    assert any(not np.allclose(started[k], v.trajectory.position_enu_m) for k, v in result.vehicles.items())
 
 
 def test_decision_layout_indices_are_the_transcription_symbols() -> None:
