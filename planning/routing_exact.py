@@ -1,9 +1,9 @@
 """Exact routing for small instances: Held-Karp per vehicle, then an exact split of the nodes.
 
 The default assigner's answer for instances of at most
-:data:`EXACT_MAX_NODES` nodes (proven optimal, gap 0), the pairwise polish of
-the search for larger ones, and the reference optima of the tests and the
-benchmark. Every step is vectorised with numpy over node sets (bit masks).
+:data:`EXACT_MAX_NODES` nodes (proven optimal, gap 0), the re-split of route
+groups in the search's polish for larger ones, and the reference optima of
+the tests and the benchmark. Every step is vectorised with numpy over node sets (bit masks).
 
 1. **Routes** (Held-Karp): for every vehicle d and node set S, ``r_d(S)``,
    the cheapest route from home through one variant of every node of S and
@@ -17,13 +17,14 @@ benchmark. Every step is vectorised with numpy over node sets (bit masks).
 3. **Balanced objective** ``M + w h_M(all)``: the optimum is the minimum over
    the route-cost values M (for optimal routes with makespan M*,
    ``M* + w h_M*(all) <= opt``, and every term is the value of a real
-   solution). The scan starts at the least makespan at all (one min-max
-   convolution) and stops when ``M + w h_inf(all)``, a lower bound on every
-   later term, reaches the best value found. With a time budget it may stop
-   earlier; the answer is then the best found, with that lower bound.
+   solution). The least-total split (no cap) is the first incumbent. The caps
+   tried lie between the least makespan at all (one min-max convolution) and
+   where ``M + w h_inf(all)``, a lower bound on every later term, reaches the
+   incumbent, searched by bisection (:func:`_scan_caps`). With a time budget
+   it may stop earlier; the answer is then the best found, with a lower bound.
 
-Memory and time grow as ``3^n``: 12 nodes take about 0.1 s on one core
-(docs/milp_seed.md), :data:`HARD_MAX_NODES` is refused.
+Memory and time grow as ``3^n``: 12 nodes x 4 vehicles take 0.05-0.1 s of CPU
+(docs/milp_seed.md); more than :data:`HARD_MAX_NODES` is refused.
 """
 
 from __future__ import annotations
@@ -92,11 +93,10 @@ def _route_tables(problem: RoutingProblem, nodes: Sequence[int]) -> _RouteTables
     best_to = np.full((n_veh, 1 << n, n_vis), np.inf)
     best_to[:, visit_bit, np.arange(n_vis)] = from_home
     for size_masks in _masks_by_size(n)[2:]:
-        # best_to[S, j] = min_i best_to[S - node(j), i] + between[i, j]. Where j's node is not in S,
-        # S ^ bit is a set one larger, not filled yet (inf): no mask needed.
-        prev = size_masks[:, None] ^ visit_bit[None, :]  # (m, V to)
-        cand = best_to[:, prev, :] + np.swapaxes(between, 1, 2)[:, None, :, :]  # (D, m, V to, V from)
-        best_to[:, size_masks, :] = cand.min(axis=3)
+        for j in range(n_vis):
+            # best_to[S, j] = min_i best_to[S - node(j), i] + between[i, j], for the sets S holding j's node.
+            sets = size_masks[(size_masks & visit_bit[j]) != 0]
+            best_to[:, sets, j] = (best_to[:, sets ^ visit_bit[j], :] + between[:, None, :, j]).min(axis=2)
     cost = np.min(best_to + to_home[:, None, :], axis=2) if n_vis else np.full((n_veh, 1), np.inf)
     cost[:, 0] = 0.0
     limits = np.asarray([float(problem.limits_s[d]) for d in problem.vehicles])
@@ -119,7 +119,7 @@ class _SizeGroup:
     subsets: np.ndarray
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=HARD_MAX_NODES + 1)  # one entry per size: the polish mixes them
 def _size_groups(n: int) -> tuple[_SizeGroup, ...]:
     """The (set, subset) pairs of ``n`` nodes (``3^n`` in all), one group per set size 0..n.
 
@@ -139,17 +139,13 @@ def _size_groups(n: int) -> tuple[_SizeGroup, ...]:
     return tuple(groups)
 
 
-def _n_nodes(cost: np.ndarray) -> int:
-    return int(cost.shape[1]).bit_length() - 1
-
-
 def _convolve(prev: np.ndarray, route: np.ndarray, combine: np.ufunc,
               wanted: np.ndarray | None = None) -> np.ndarray:
     """One vehicle more: ``out[S] = min over subsets s of S of combine(prev[S - s], route[s])``.
 
     For every node set, or only for ``wanted`` sets (all of one size; inf elsewhere).
     """
-    groups = _size_groups(_n_nodes(route[None, :]))
+    groups = _size_groups(int(route.shape[0]).bit_length() - 1)  # route: one value per node set
     out = np.full(prev.shape, np.inf)
     if wanted is None:
         for g in groups:
