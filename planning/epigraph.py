@@ -41,7 +41,7 @@ from planning.plan_checks import trajectory_limit_margins
 from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Blade, Box, Scenario
 from planning.stl.casadi_backend import CasadiOps
-from planning.tasks import Task, TaskKind, TaskWindow, scenario_tasks
+from planning.tasks import Task, TaskWindow, scenario_tasks
 from planning.transcription import DecisionLayout, FleetTranscription
 
 #: Seed samples less than this outside an obstacle (or inside it) share one fixed face [m].
@@ -115,7 +115,7 @@ def fix_task_windows(scenario: Scenario, seed: Mapping[str, VehiclePlan]) -> tup
                 continue
             seen.add(w.task)
             length = scenario.timing.steps(task.duration_s)
-            blade = blades[task.blade] if task.kind is TaskKind.BLADE_SIDE and task.blade else None
+            blade = blades[task.blade] if task.kind is RequirementKind.BLADE and task.blade else None
             margin = _task_margin_numpy(p, task, blade)
             k0 = _best_subwindow(margin, int(round(w.start_s / dt)), int(round(w.end_s / dt)), length, n)
             out.append(FixedChoice(w.task, vname, k0, k0 + length))
@@ -353,7 +353,7 @@ def _task_rows(scenario: Scenario, fleet: FleetTranscription, choices: tuple[Fix
         task = tasks[c.task]
         ks = np.arange(c.k_start, c.k_end + 1)
         linear.append(_box_linear(c.task, fleet.layout.position_index(c.vehicle, ks), task.region))
-        if task.kind is TaskKind.BLADE_SIDE and task.blade is not None:
+        if task.kind is RequirementKind.BLADE and task.blade is not None:
             pos = fleet.vehicle(c.vehicle).pos[:, c.k_start:c.k_end + 1]
             nonlinear.append(MarginRows(c.task, _blade_band_rows(pos, blades[task.blade])))
     return linear, nonlinear
@@ -414,7 +414,7 @@ def windows_from_trajectories(scenario: Scenario, positions: Mapping[str, np.nda
         length = scenario.timing.steps(task.duration_s)
         if length > n:
             continue
-        blade = blades[task.blade] if task.kind is TaskKind.BLADE_SIDE and task.blade else None
+        blade = blades[task.blade] if task.kind is RequirementKind.BLADE and task.blade else None
         best: tuple[float, str, int] | None = None
         for v in task.vehicles:
             if v not in positions:

@@ -21,7 +21,7 @@ import numpy as np
 from planning.geometry import segment_closest, wrap_angle
 from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Scenario
-from planning.tasks import TaskKind, TaskWindow, scenario_tasks
+from planning.tasks import TaskWindow, scenario_tasks
 
 #: Below this horizontal speed the heading is held [m/s].
 HOLD_SPEED_MPS = 0.15
@@ -59,7 +59,7 @@ def plan_headings(scenario: Scenario, vehicle: str, pos_enu_m: np.ndarray, vel_e
         task = tasks.get(w.task)
         if task is None or k1 < k0:
             continue
-        if task.kind is TaskKind.TARGET:
+        if task.kind is RequirementKind.TARGET:
             target = targets.get(w.task)
             if target is not None and target.yaw_enu_rad is not None:
                 yaw[k0:k1 + 1] = target.yaw_enu_rad

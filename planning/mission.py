@@ -55,7 +55,7 @@ from planning.stl.formula import (
     disjunction,
 )
 from planning.stl.predicates import inside_box, outside_box, segment_distance_band, separated
-from planning.tasks import Task, TaskKind, scenario_tasks
+from planning.tasks import Task, scenario_tasks
 from planning.trajectory import Trajectory
 
 MISSION = "mission"
@@ -88,7 +88,7 @@ def task_stay_formula(scenario: Scenario, task: Task, vehicle: str) -> Formula:
     """
     _, n_ins, n_bla = _steps(scenario)
     stay: Formula = _inside(vehicle, task.region)
-    if task.kind is TaskKind.BLADE_SIDE:
+    if task.kind is RequirementKind.BLADE:
         blade = next(b for b in scenario.blades if b.name == task.blade)
         band = segment_distance_band(position_signal(vehicle), blade.rotor_shaft, blade.leading_edge,
                                      blade.distance_m, blade.margin_m)
@@ -123,9 +123,9 @@ def mission_requirements(scenario: Scenario) -> dict[str, tuple[Formula, float]]
         unknown = [v for v in task.vehicles if v not in scenario.vehicle_names]
         if unknown:
             raise ScenarioError(task.name, f"names unknown vehicle(s) {', '.join(unknown)}")
-        span = n_ins if task.kind is TaskKind.TARGET else n_bla
+        span = n_ins if task.kind is RequirementKind.TARGET else n_bla
         some = disjunction([task_stay_formula(scenario, task, v) for v in task.vehicles])
-        weight = w.targets if task.kind is TaskKind.TARGET else w.blades
+        weight = w.targets if task.kind is RequirementKind.TARGET else w.blades
         out[task.name] = (Eventually(some, Interval(0, n - span), name=task.name), weight)
     for v in scenario.vehicle_names:
         home = scenario.vehicle(v).home_region

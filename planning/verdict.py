@@ -21,7 +21,7 @@ from planning.requirements import RequirementId, RequirementKind, is_task_requir
 from planning.scenario import Scenario
 from planning.stl.exact import robustness_signal
 from planning.stl.formula import Always, Eventually
-from planning.tasks import Task, TaskKind, scenario_tasks
+from planning.tasks import Task, scenario_tasks
 from planning.trajectory import Trajectory
 
 
@@ -183,7 +183,7 @@ def _in_task(task: Task, scenario: Scenario, pos: np.ndarray) -> np.ndarray:
     lo = np.asarray(task.region.lo)
     hi = np.asarray(task.region.hi)
     inside = np.all((pos >= lo) & (pos <= hi), axis=1)
-    if task.kind is TaskKind.BLADE_SIDE and task.blade is not None:
+    if task.kind is RequirementKind.BLADE and task.blade is not None:
         blade = next(b for b in scenario.blades if b.name == task.blade)
         d = segment_distance(pos, blade.rotor_shaft, blade.leading_edge)
         inside &= np.abs(d - blade.distance_m) <= blade.margin_m
