@@ -420,7 +420,10 @@ class FlightModel:
     """Grid-snapped timing of flights and visits for the vehicles of one scenario.
 
     Built once per scenario (it owns the obstacle :class:`Router`); results
-    are cached, so the MILP and the seed share them.
+    are cached, so the MILP and the seed share them. (About 300 lines: one
+    object owns every cache keyed by vehicle limits: flights, links between
+    areas, in-task moves, visit timelines; the placement's DP and its
+    rebuild are module functions.)
 
     Args:
         scenario: the mission.
@@ -634,9 +637,20 @@ class FlightModel:
         holds = [h for v in visits for h in v.pieces]
         if not holds:
             return tuple(visits)
+        layers, costs, sizes = self._placement_layers(vehicle, holds)
+        return _placed_visits(visits, layers, shortest_layer_path(costs), sizes)
+
+    def _placement_layers(self, vehicle: Vehicle, holds: Sequence[Hold]
+                          ) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
+        """:meth:`place`'s layered graph: candidate points per layer [m; ENU], the cost matrices [s]
+        between consecutive layers, and each hold's number of candidates.
+
+        Per hold two layers: its entry points twice (arrival credit, then moving hold) and its
+        exit points; the home at both ends.
+        """
         home = np.asarray([vehicle.home_enu_m], dtype=float)
         layers: list[np.ndarray] = [home]
-        steps: list[np.ndarray] = []  # cost matrices [s] between consecutive layers
+        costs: list[np.ndarray] = []
         sizes: list[int] = []
         for h in holds:
             spot = _hold_spot(h)
@@ -651,45 +665,16 @@ class FlightModel:
                 credit = leg + np.maximum(t_task - tail + self.dt_s, 0.0)
             else:
                 credit = leg + t_task
-            steps.append(np.hstack([credit, leg + t_task]) + np.concatenate([pref, pref])[None, :])
+            costs.append(np.hstack([credit, leg + t_task]) + np.concatenate([pref, pref])[None, :])
             layers.append(np.vstack([pts, pts]))
             stay = np.full((n, n), np.inf)
             np.fill_diagonal(stay, 0.0)
             move = np.where(self._move_ok(h, pts, vehicle), 0.0, np.inf)
-            steps.append(np.vstack([stay, move]))
+            costs.append(np.vstack([stay, move]))
             layers.append(pts)
-        steps.append(self._leg_cost(layers[-1], home, vehicle))
+        costs.append(self._leg_cost(layers[-1], home, vehicle))
         layers.append(home)
-        acc = np.zeros(1)
-        back: list[np.ndarray] = []
-        for cost in steps:
-            total = acc[:, None] + cost
-            back.append(np.argmin(total, axis=0))
-            acc = np.min(total, axis=0)
-        idx = [0]
-        for k in range(len(steps) - 1, -1, -1):
-            idx.append(int(back[k][idx[-1]]))
-        idx.reverse()
-        out: list[Visit] = []
-        k = 1
-        h_no = 0
-        for v in visits:
-            pieces = []
-            for h in v.pieces:
-                e_idx = idx[k]
-                credit_mode = e_idx < sizes[h_no]
-                p = _vec(layers[k][e_idx])
-                x = _vec(layers[k + 1][idx[k + 1]])
-                k += 2
-                h_no += 1
-                yaw = h.yaw_enu_rad
-                if h.area is not None and h.area.band is not None:
-                    yaw = h.area.band.facing_yaw(p)
-                pieces.append(replace(h, point_enu_m=p, yaw_enu_rad=yaw,
-                                      exit_enu_m=None if credit_mode or x == p else x,
-                                      arrive_credit=credit_mode and h.area is not None))
-            out.append(replace(v, pieces=tuple(pieces)))
-        return tuple(out)
+        return layers, costs, sizes
 
     # ------------------------------------------------------------------ timelines
 
@@ -747,6 +732,47 @@ class FlightModel:
     def route_steps(self, vehicle: Vehicle, visits: Sequence[Visit]) -> int:
         """Minimum duration [intervals] of :meth:`timeline`."""
         return sum(s.n_steps for s in self.timeline(vehicle, visits))
+
+
+def shortest_layer_path(costs: Sequence[np.ndarray]) -> list[int]:
+    """Dynamic programming through layers: the index chosen in each layer (the first layer has one
+    node) minimising the sum of ``costs[k][i, j]`` (layer k node i -> layer k+1 node j)."""
+    acc = np.zeros(1)
+    back: list[np.ndarray] = []
+    for cost in costs:
+        total = acc[:, None] + cost
+        back.append(np.argmin(total, axis=0))
+        acc = np.min(total, axis=0)
+    idx = [0]
+    for k in range(len(costs) - 1, -1, -1):
+        idx.append(int(back[k][idx[-1]]))
+    idx.reverse()
+    return idx
+
+
+def _placed_visits(visits: Sequence[Visit], layers: Sequence[np.ndarray], idx: Sequence[int],
+                   sizes: Sequence[int]) -> tuple[Visit, ...]:
+    """The visits with each hold at the points the layer path chose (entry, exit, how it is held)."""
+    out: list[Visit] = []
+    k = 1
+    h_no = 0
+    for v in visits:
+        pieces = []
+        for h in v.pieces:
+            e_idx = idx[k]
+            credit_mode = e_idx < sizes[h_no]
+            p = _vec(layers[k][e_idx])
+            x = _vec(layers[k + 1][idx[k + 1]])
+            k += 2
+            h_no += 1
+            yaw = h.yaw_enu_rad
+            if h.area is not None and h.area.band is not None:
+                yaw = h.area.band.facing_yaw(p)
+            pieces.append(replace(h, point_enu_m=p, yaw_enu_rad=yaw,
+                                  exit_enu_m=None if credit_mode or x == p else x,
+                                  arrive_credit=credit_mode and h.area is not None))
+        out.append(replace(v, pieces=tuple(pieces)))
+    return tuple(out)
 
 
 def _limits(vehicle: Vehicle) -> tuple[tuple[float, ...], tuple[float, ...]]:
