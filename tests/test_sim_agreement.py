@@ -15,10 +15,10 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge.clock import ManualClock
-from mavlink_bridge.sim import node as sim_node
 from mavlink_bridge.sim.fleet import SimFleet
+from mavlink_bridge.sim.radio import PEER_TIMEOUT_S
 from planning.scenario import Autopilot
-from tests.sim_support import GcsSocket, free_udp_base, make_scenario, pump
+from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
 from tests.test_sim_protocol import (
     NAN,
     OFFBOARD,
@@ -163,7 +163,7 @@ def test_telemetry_peers_expire(px4, monkeypatch: pytest.MonkeyPatch) -> None:  
                 n += 1
 
         assert got() > 10
-        pump(fleet, gcs, getattr(sim_node, "PEER_TIMEOUT_S", 5.0) + 1.0)
+        pump(fleet, gcs, PEER_TIMEOUT_S + 1.0)
         got()
         pump(fleet, gcs, 2.0)
         assert got() == 0, "a sender that fell silent still receives telemetry"
@@ -258,6 +258,95 @@ def test_ardupilot_gcs_failsafe_never_armed_gcs_never_seen(ardupilot) -> None:  
     assert command(fleet, gcs, 22, 0, 0, 0, 0, 0, 0, 3.0) == mavlink.MAV_RESULT_ACCEPTED
     pump(fleet, gcs, 10.0)
     assert fleet.mode_name(0) == "GUIDED" and fleet.counters(0)["gcs_failsafes"] == 0
+
+
+# --------------------------------------------------------------------------- PX4 GCS link loss (NAV_DLL_ACT)
+def _texts(gcs: GcsSocket) -> list[str]:
+    return [m.text for m in gcs.received if m.get_type() == "STATUSTEXT"]
+
+
+def _stream_until(fleet: SimFleet, gcs: GcsSocket, t_end_s: float, target: tuple[float, float, float]) -> None:
+    """Offboard setpoints at 20 Hz (a companion computer: no GCS heartbeat) until clock time ``t_end_s``."""
+    while fleet.clock.now() < t_end_s:
+        setpoint(gcs, *target)
+        pump(fleet, gcs, 0.05)
+
+
+def test_px4_nav_dll_act_defaults_to_disabled_and_a_lost_gcs_changes_nothing(px4) -> None:  # type: ignore[no-untyped-def]
+    # PX4's defaults (commander_params.yaml): NAV_DLL_ACT 0, COM_DL_LOSS_T 10 s; the loss is only reported.
+    fleet, gcs = px4
+    assert fleet.node(0).params.get("NAV_DLL_ACT") == 0 and fleet.node(0).params.get("COM_DL_LOSS_T") == 10
+    _heartbeats(fleet, gcs, 2)
+    takeoff_px4(fleet, gcs)
+    pump(fleet, gcs, 12.0)
+    assert fleet.mode_name(0) == "AUTO.LOITER" and fleet.armed(0)
+    assert fleet.counters(0)["gcs_failsafes"] == 0
+    assert "Connection to ground control station lost" in _texts(gcs)
+
+
+def test_px4_nav_dll_act_return_needs_a_gcs_to_arm_then_holds_and_returns_when_it_is_lost(px4) -> None:  # type: ignore[no-untyped-def]
+    # rcAndDataLinkChecks: with NAV_DLL_ACT > 0 no GCS heartbeat means no arming (SITL: "Preflight Fail:
+    # No connection to the GCS", TEMPORARILY_REJECTED). Commander::dataLinkCheck: COM_DL_LOSS_T without a
+    # MAV_TYPE_GCS heartbeat loses the link; the failsafe framework holds COM_FAIL_ACT_T, then returns.
+    fleet, gcs = px4
+    _set(fleet, gcs, "NAV_DLL_ACT", 2)
+    assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert any(t.startswith("Preflight Fail: No connection to the ground contro") for t in _texts(gcs))
+    _heartbeats(fleet, gcs, 1)
+    last_heartbeat_s = fleet.clock.now() - 1.0
+    takeoff_px4(fleet, gcs)
+    target = (0.0, 0.0, -3.0)
+    setpoint(gcs, *target)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
+    _stream_until(fleet, gcs, last_heartbeat_s + 9.5, target)
+    assert fleet.mode_name(0) == "OFFBOARD" and fleet.counters(0)["gcs_failsafes"] == 0
+    _stream_until(fleet, gcs, last_heartbeat_s + 10.5, target)  # lost after 10 s: hold first
+    assert fleet.mode_name(0) == "AUTO.LOITER" and fleet.counters(0)["gcs_failsafes"] == 1
+    assert fleet.node(0).autopilot.system_status == mavlink.MAV_STATE_CRITICAL  # sent in HEARTBEAT
+    _stream_until(fleet, gcs, last_heartbeat_s + 14.5, target)  # COM_FAIL_ACT_T 5 s of hold
+    assert fleet.mode_name(0) == "AUTO.LOITER"
+    _stream_until(fleet, gcs, last_heartbeat_s + 15.5, target)
+    assert fleet.mode_name(0) == "AUTO.RTL" and fleet.counters(0)["failsafes"] == 0  # not an offboard loss
+    _heartbeats(fleet, gcs, 1)  # the link is back: the return goes on (cleared only by a mode change)
+    assert "GCS connection regained" in _texts(gcs) and fleet.mode_name(0) == "AUTO.RTL"
+
+
+def test_px4_nav_dll_act_excepted_modes_then_disarm_at_once(px4) -> None:  # type: ignore[no-untyped-def]
+    # COM_DLL_EXCEPT bit 1 spares the auto modes (hold); once the exception goes, the still lost link acts,
+    # and NAV_DLL_ACT 6 (disarm) is not delayed by COM_FAIL_ACT_T.
+    fleet, gcs = px4
+    _set(fleet, gcs, "NAV_DLL_ACT", 6)
+    _set(fleet, gcs, "COM_DLL_EXCEPT", 2)
+    _heartbeats(fleet, gcs, 1)
+    takeoff_px4(fleet, gcs)
+    pump(fleet, gcs, 8.0)
+    assert fleet.mode_name(0) == "AUTO.LOITER" and fleet.armed(0) and fleet.counters(0)["gcs_failsafes"] == 0
+    _set(fleet, gcs, "COM_DLL_EXCEPT", 0)
+    pump(fleet, gcs, 0.1)
+    assert not fleet.armed(0) and fleet.counters(0)["gcs_failsafes"] == 1
+
+
+def test_px4_offboard_loss_disarm_action_is_not_delayed(px4) -> None:  # type: ignore[no-untyped-def]
+    # FailsafeBase::getSelectedAction: the COM_FAIL_ACT_T hold is skipped for Disarm and Terminate
+    # (COM_OBL_RC_ACT 7, 6): the vehicle disarms as soon as COM_OF_LOSS_T has passed.
+    fleet, gcs = px4
+    fleet.set_param(0, "COM_OBL_RC_ACT", 7)
+    takeoff_px4(fleet, gcs)
+    target = (0.0, 0.0, -3.0)
+    setpoint(gcs, *target)
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
+    stream(fleet, gcs, 1.0, 20.0, target)
+    pump(fleet, gcs, 1.3)  # COM_OF_LOSS_T 1 s, far less than COM_FAIL_ACT_T 5 s
+    assert not fleet.armed(0) and fleet.counters(0)["failsafes"] == 1
+
+
+def test_set_param_refuses_what_a_param_set_would_refuse(px4) -> None:  # type: ignore[no-untyped-def]
+    fleet, _ = px4
+    with pytest.raises(ValueError, match="NAV_DLL_ACT"):
+        fleet.set_param(0, "NAV_DLL_ACT", 9)
+    with pytest.raises(KeyError, match="NO_SUCH"):
+        fleet.set_param(None, "NO_SUCH", 1)
+    assert fleet.node(0).params.get("NAV_DLL_ACT") == 0
 
 
 # --------------------------------------------------------------------------- accuracy telemetry
@@ -357,7 +446,7 @@ def test_ardupilot_mission_legacy_request_int_reply_cm_altitudes_and_land_param4
 def test_no_position_and_no_arming_until_the_estimate_is_ready(kind: Autopilot) -> None:
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(make_scenario(1, kind), ManualClock(), base_port=base, gcs_port=None, ekf_startup_s=4.0)
+    fleet = SimFleet(fleet_specs(1, kind), ManualClock(), base_port=base, gcs_port=None, ekf_startup_s=4.0)
     try:
         with fleet.start():
             assert pump(fleet, gcs, 1.0, lambda m: m.get_type() == "HEARTBEAT") is not None
