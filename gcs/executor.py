@@ -41,7 +41,7 @@ from gcs.accuracy import DEFAULT_ACCURACY_M, EstimateAccuracy, estimate_accuracy
 from gcs.commanding import Expectation, send_checked
 from gcs.console import ConsoleView
 from gcs.failsafe import LandingReport
-from gcs.flight_log import FlightLog
+from gcs.flight_log import FlightLog, ReplanRecord
 from gcs.fly_options import FlightEnd, FlightOutcome, FlyOptions
 from gcs.landing import FleetLanding
 from gcs.monitor import FlightMonitor
@@ -59,7 +59,6 @@ from mavlink_bridge.link import CommandResult, LinkError, VehicleLink
 from mavlink_bridge.modes import UnsupportedModeError
 from planning.plan import Plan
 from planning.scenario import Scenario
-from planning.verdict import ReplanRecord
 
 log = logging.getLogger(__name__)
 

@@ -46,9 +46,31 @@ from typing import Any, TextIO
 import numpy as np
 
 from planning.trajectory import Trajectory
-from planning.verdict import FlownTrack, ReplanRecord
+from planning.verdict import FlownTrack
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ReplanRecord:
+    """One replan attempt as the executor saw it (a ``replan`` line of the log).
+
+    Attributes:
+        vehicle: who was replanned.
+        t_event_s: mission time of the deviating sample [s].
+        status: ``ok``, ``discarded`` (its window had started), ``failed``, ``error``...
+        compute_s: solver time [s].
+        latency_s: from the telemetry sample that crossed the threshold to the
+            first new setpoint [s]; None when no setpoint of it was sent.
+        message: what the replanner or the fleet check said.
+    """
+
+    vehicle: str
+    t_event_s: float
+    status: str
+    compute_s: float
+    latency_s: float | None = None
+    message: str = ""
 
 
 def _finite_list(v: Iterable[float]) -> list[float | None]:

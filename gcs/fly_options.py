@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from gcs.failsafe import LandingReport
-from planning.verdict import ReplanRecord
+from gcs.flight_log import ReplanRecord
 
 
 class FlightEnd(enum.Enum):

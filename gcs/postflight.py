@@ -82,11 +82,11 @@ def analyse_flight(
     if plan is None:
         plan = read_plan(data.header["plan"])
     reference = spliced_reference(plan, data)
-    verdict = flight_verdict(scenario, data.tracks, reference, data.replans, data.end_reason, data.accuracy_m,
+    verdict = flight_verdict(scenario, data.tracks, reference, data.end_reason, data.accuracy_m,
                              landings=data.landings, untrusted=data.untrusted)
     dt, horizon = scenario.timing.dt_s, scenario.timing.horizon_s
     flown = {n: resample_track(tr, dt, horizon) for n, tr in data.tracks.items()}
-    report = write_report(files.stem, FlownMission(scenario, flown, verdict, reference))
+    report = write_report(files.stem, FlownMission(scenario, flown, verdict, reference, data.replans))
     return PostFlight(verdict, report, data)
 
 

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from gcs.flight_log import ReplanRecord
 from gcs.vehicle_state import PendingSwap, SwapRefused, VehicleMachine, VehicleState
 from planning.fleet_check import (
     OtherVehicle,
@@ -39,7 +40,6 @@ from planning.fleet_check import (
 )
 from planning.scenario import Scenario
 from planning.trajectory import Trajectory, splice_window
-from planning.verdict import ReplanRecord
 
 if TYPE_CHECKING:
     from gcs.executor import MissionExecutor

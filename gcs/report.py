@@ -8,13 +8,15 @@ separation, the distance to each blade against its band, task windows shaded.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from gcs.flight_log import ReplanRecord
 from gcs.plan_file import write_json_atomic
 from planning.geometry import segment_distance
 from planning.requirements import RequirementId
@@ -40,6 +42,7 @@ class FlownMission:
     flown: Mapping[str, Trajectory]
     verdict: Verdict
     planned: Mapping[str, Trajectory] | None = None
+    replans: tuple[ReplanRecord, ...] = ()
 
 
 def plot_flight(path: Path, mission: FlownMission) -> Path:
@@ -127,10 +130,33 @@ def _plot_blades(ax: Any, sc: Scenario, names: list[str], colors: list[str], flo
     ax.grid(alpha=0.3)
 
 
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), 6)
+
+
+def replans_document(replans: Sequence[ReplanRecord]) -> list[dict[str, Any]]:
+    """The flight's replans, JSON-ready (the verdict file's ``replans``)."""
+    return [{"vehicle": r.vehicle, "t_event": _num(r.t_event_s), "status": r.status, "compute_s": _num(r.compute_s),
+             "latency_s": _num(r.latency_s), "message": r.message} for r in replans]
+
+
+def replans_markdown(replans: Sequence[ReplanRecord]) -> str:
+    """The replans section of the Markdown verdict."""
+    lines = ["", f"Replans: {len(replans)}"]
+    for r in replans:
+        lat = f", first new setpoint after {r.latency_s * 1000:.0f} ms" if r.latency_s is not None else ""
+        lines.append(f"- {r.vehicle} at t = {r.t_event_s:.2f} s: {r.status}, compute {r.compute_s * 1000:.0f} ms"
+                     f"{lat} {r.message}".rstrip())
+    return "\n".join(lines) + "\n"
+
+
 def write_report(stem: Path, mission: FlownMission) -> ReportFiles:
     """Write ``<stem>.verdict.json``, ``<stem>.verdict.md`` and ``<stem>.png``."""
-    json_path = write_json_atomic(verdict_to_document(mission.verdict), stem.with_name(stem.name + ".verdict.json"))
+    doc = verdict_to_document(mission.verdict)
+    doc["replans"] = replans_document(mission.replans)
+    json_path = write_json_atomic(doc, stem.with_name(stem.name + ".verdict.json"))
     md_path = stem.with_name(stem.name + ".verdict.md")
-    md_path.write_text(verdict_markdown(mission.verdict, mission.scenario.name), encoding="utf-8")
+    md_path.write_text(verdict_markdown(mission.verdict, mission.scenario.name) + replans_markdown(mission.replans),
+                       encoding="utf-8")
     fig_path = plot_flight(stem.with_name(stem.name + ".png"), mission)
     return ReportFiles(json_path, md_path, fig_path)

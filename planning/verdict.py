@@ -55,19 +55,6 @@ class FlownTrack:
 
 
 @dataclass(frozen=True)
-class ReplanRecord:
-    """One replan as the executor saw it."""
-
-    vehicle: str
-    t_event_s: float
-    status: str
-    compute_s: float
-    #: From the telemetry sample that crossed the threshold to the first new setpoint [s].
-    latency_s: float | None = None
-    message: str = ""
-
-
-@dataclass(frozen=True)
 class TaskCompletion:
     """When a task was done in flight, by whom; ``vehicle`` None when it was not done."""
 
@@ -88,7 +75,6 @@ class Verdict:
         tasks: per task, who did it and when (from the flown tracks).
         min_separation_m: smallest distance between two vehicles, with the pair and time.
         max_tracking_error_m: per vehicle, largest distance from the reference plan [m].
-        replans: every replan of the flight.
         flight_end: how the flight ended (completed, interrupted, link lost...).
         accuracy_m: per vehicle, the 3-D 1-sigma accuracy of the position
             estimate the tracks come from [m] (empty: not known).
@@ -106,7 +92,6 @@ class Verdict:
     min_separation_pair: tuple[str, str] | None
     min_separation_t_s: float | None
     max_tracking_error_m: Mapping[str, float]
-    replans: tuple[ReplanRecord, ...] = field(default_factory=tuple)
     #: How the flight ended, from the flight log (None when not known).
     flight_end: str | None = None
     accuracy_m: Mapping[str, float] = field(default_factory=dict)
@@ -220,7 +205,6 @@ def flight_verdict(
     scenario: Scenario,
     tracks: Mapping[str, FlownTrack],
     reference: Mapping[str, Trajectory],
-    replans: Sequence[ReplanRecord] = (),
     flight_end: str | None = None,
     accuracy_m: Mapping[str, float] | None = None,
     *,
@@ -251,7 +235,7 @@ def flight_verdict(
         # A vehicle with no telemetry at all cannot have satisfied anything: it is
         # reported as a violated requirement rather than silently skipped.
         reqs = {str(RequirementId(RequirementKind.TELEMETRY, v)): -math.inf for v in missing}
-        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, tuple(replans), flight_end, acc,
+        return Verdict(False, -math.inf, reqs, (), math.nan, None, None, {}, flight_end, acc,
                        landing_unconfirmed=unconfirmed, untrusted_samples=untrusted_doc)
     gaps = {n: telemetry_gaps(tr, horizon) for n, tr in tracks.items()}
     reqs, task_tracks = _requirements_over_gaps(scenario, flown, gaps)
@@ -269,7 +253,6 @@ def flight_verdict(
         min_separation_pair=pair,
         min_separation_t_s=t_min,
         max_tracking_error_m=errors,
-        replans=tuple(replans),
         flight_end=flight_end,
         accuracy_m=acc,
         not_verified=not_verified,
@@ -366,17 +349,6 @@ def verdict_to_document(verdict: Verdict) -> dict[str, Any]:
             "t": _num(verdict.min_separation_t_s),
         },
         "max_tracking_error_m": {k: _num(v) for k, v in verdict.max_tracking_error_m.items()},
-        "replans": [
-            {
-                "vehicle": r.vehicle,
-                "t_event": _num(r.t_event_s),
-                "status": r.status,
-                "compute_s": _num(r.compute_s),
-                "latency_s": _num(r.latency_s),
-                "message": r.message,
-            }
-            for r in verdict.replans
-        ],
     }
 
 
@@ -417,8 +389,4 @@ def verdict_markdown(verdict: Verdict, scenario_name: str) -> str:
         )
     for k, v in sorted(verdict.max_tracking_error_m.items()):
         lines.append(f"- max tracking error {k}: {v:.2f} m")
-    lines += ["", f"Replans: {len(verdict.replans)}"]
-    for r in verdict.replans:
-        lat = f", first new setpoint after {r.latency_s * 1000:.0f} ms" if r.latency_s is not None else ""
-        lines.append(f"- {r.vehicle} at t = {r.t_event_s:.2f} s: {r.status}, compute {r.compute_s * 1000:.0f} ms{lat} {r.message}".rstrip())
     return "\n".join(lines) + "\n"

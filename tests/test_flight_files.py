@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from gcs.console import ConsoleView, FleetStatus, VehicleStatus
-from gcs.flight_log import FlightLog, MissionClock, read_flight_log
+from gcs.flight_log import FlightLog, MissionClock, ReplanRecord, read_flight_log
 from gcs.postflight import FlightFiles, splice
 from gcs.recording import FlightRecorder, recorded_entities
 from planning.scenario import (
@@ -26,7 +26,6 @@ from planning.scenario import (
     Vehicle,
 )
 from planning.trajectory import Trajectory
-from planning.verdict import ReplanRecord
 
 
 def _scenario() -> Scenario:

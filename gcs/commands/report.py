@@ -77,5 +77,5 @@ def print_summary(result: PostFlight, stream: TextIO) -> None:
         print(f"  min separation: {v.min_separation_m:.2f} m ({'-'.join(v.min_separation_pair)})", file=stream)
     for veh, err in sorted(v.max_tracking_error_m.items()):
         print(f"  max tracking error {veh}: {err:.2f} m", file=stream)
-    print(f"  replans: {len(v.replans)}", file=stream)
+    print(f"  replans: {len(result.data.replans)}", file=stream)
     print(f"  report: {result.files.markdown}  figure: {result.files.figure}  verdict: {result.files.json}", file=stream)
