@@ -171,7 +171,11 @@ def land_vehicle(
     """Land ``m`` and confirm it (runs on its own thread; see the module docstring).
 
     ``event(text, level)`` tells the operator; ``stop`` set ends the wait early
-    (the report then says so).
+    (the report then says so). One loop on purpose (about 70 lines): the
+    confirmation, the (re-)sending of LAND with its fallbacks and the ground
+    station's disarm share the wait's state (first command time, acceptance,
+    time on the ground) and are judged on the same telemetry snapshot each
+    0.1 s tick; split, a reader would have to follow that state across calls.
     """
     link = m.link
     start = clock.now()

@@ -268,96 +268,111 @@ class FlightData:
     clock: MissionClock | None = None
 
 
+class _LogReader:
+    """What :func:`read_flight_log` has gathered so far, one method per line type."""
+
+    def __init__(self) -> None:
+        self.header: dict[str, Any] = {}
+        self.samples: dict[str, list[tuple[float, list[float], list[float], float]]] = {}
+        self.modes: dict[str, list[tuple[float, str]]] = {}
+        self.replans: list[ReplanRecord] = []
+        self.windows: dict[str, list[Trajectory]] = {}
+        self.events: list[tuple[float, str, str]] = []
+        self.end_reason: str | None = None
+        self.accuracy: dict[str, float] = {}
+        self.untrusted: dict[str, int] = {}
+        self.landings: dict[str, bool] = {}
+        self.landing_details: dict[str, str] = {}
+        self.clock: MissionClock | None = None
+
+    def line(self, rec: Mapping[str, Any]) -> None:
+        """Take one parsed line (KeyError/TypeError/ValueError when it is malformed)."""
+        handler = {"header": self._header, "state": self._state, "replan": self._replan, "event": self._event,
+                   "landing": self._landing, "accuracy": self._accuracy, "clock": self._clock,
+                   "end": self._end}.get(rec["type"])
+        if handler is not None:  # an unknown line type is ignored (a newer writer)
+            handler(rec)
+
+    def _header(self, rec: Mapping[str, Any]) -> None:
+        self.header = dict(rec)
+
+    def _state(self, rec: Mapping[str, Any]) -> None:
+        pos, vel = rec["pos"], rec["vel"]
+        if rec.get("trusted", True) is False or None in pos or None in vel:
+            self.untrusted[rec["vehicle"]] = self.untrusted.get(rec["vehicle"], 0) + 1
+            return
+        yaw = rec["yaw"] if rec["yaw"] is not None else math.nan
+        self.samples.setdefault(rec["vehicle"], []).append((float(rec["t"]), pos, vel, yaw))
+        m = self.modes.setdefault(rec["vehicle"], [])
+        if not m or m[-1][1] != rec.get("mode", ""):
+            m.append((float(rec["t"]), str(rec.get("mode", ""))))
+
+    def _replan(self, rec: Mapping[str, Any]) -> None:
+        self.replans.append(ReplanRecord(rec["vehicle"], float(rec["t_event"]), str(rec["status"]),
+                                         float(rec["compute_s"]), rec.get("latency_s"), str(rec.get("message", ""))))
+        if "window" in rec:
+            self.windows.setdefault(rec["vehicle"], []).append(trajectory_from_doc(rec["window"]))
+
+    def _event(self, rec: Mapping[str, Any]) -> None:
+        self.events.append((float(rec["t"]), str(rec["level"]), str(rec["text"])))
+
+    def _landing(self, rec: Mapping[str, Any]) -> None:
+        self.landings[rec["vehicle"]] = bool(rec["confirmed"])
+        if not rec["confirmed"]:
+            pos = rec.get("pos")
+            where = "at (" + ", ".join(f"{x:.2f}" for x in pos) + ") m" if pos and None not in pos else "position unknown"
+            self.landing_details[rec["vehicle"]] = (
+                f"{where}, mode {rec.get('mode') or '?'}, armed {rec.get('armed')}: {rec.get('detail', '')}")
+
+    def _accuracy(self, rec: Mapping[str, Any]) -> None:
+        self.accuracy[str(rec["vehicle"])] = math.hypot(float(rec["horiz_m"]), float(rec["vert_m"]))
+
+    def _clock(self, rec: Mapping[str, Any]) -> None:
+        self.clock = MissionClock(float(rec["mission_t0_monotonic_s"]), str(rec["mission_t0_utc"]),
+                                  float(rec.get("speed", 1.0)))
+
+    def _end(self, rec: Mapping[str, Any]) -> None:
+        self.end_reason = str(rec.get("reason", ""))
+
+    def tracks(self) -> dict[str, FlownTrack]:
+        """Each vehicle's trusted samples in time order (a repeated timestamp keeps its last sample)."""
+        out: dict[str, FlownTrack] = {}
+        for veh, rows in self.samples.items():
+            rows.sort(key=lambda r: r[0])
+            # Telemetry can repeat a timestamp (two messages in one tick): keep the last.
+            dedup: dict[float, tuple[float, list[float], list[float], float]] = {r[0]: r for r in rows}
+            ordered = [dedup[t] for t in sorted(dedup)]
+            if len(ordered) < 2:
+                continue
+            yaw = np.array([r[3] for r in ordered], dtype=float)
+            out[veh] = FlownTrack(veh, np.array([r[0] for r in ordered]), np.array([r[1] for r in ordered], dtype=float),
+                                  np.array([r[2] for r in ordered], dtype=float), np.where(np.isfinite(yaw), yaw, 0.0))
+        return out
+
+
 def read_flight_log(path: str | Path) -> FlightData:
     """Parse a flight log; bad lines are counted and skipped, never fatal."""
-    header: dict[str, Any] = {}
-    samples: dict[str, list[tuple[float, list[float], list[float], float]]] = {}
-    modes: dict[str, list[tuple[float, str]]] = {}
-    replans: list[ReplanRecord] = []
-    windows: dict[str, list[Trajectory]] = {}
-    events: list[tuple[float, str, str]] = []
-    end_reason: str | None = None
-    accuracy: dict[str, float] = {}
+    reader = _LogReader()
     skipped = 0
-    untrusted: dict[str, int] = {}
-    landings: dict[str, bool] = {}
-    landing_details: dict[str, str] = {}
-    mission_clock: MissionClock | None = None
     with Path(path).open(encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, 1):
             try:
-                rec = json.loads(line)
-                kind = rec["type"]
-                if kind == "header":
-                    header = rec
-                elif kind == "state":
-                    pos, vel = rec["pos"], rec["vel"]
-                    if rec.get("trusted", True) is False or None in pos or None in vel:
-                        untrusted[rec["vehicle"]] = untrusted.get(rec["vehicle"], 0) + 1
-                        continue
-                    yaw = rec["yaw"] if rec["yaw"] is not None else math.nan
-                    samples.setdefault(rec["vehicle"], []).append((float(rec["t"]), pos, vel, yaw))
-                    m = modes.setdefault(rec["vehicle"], [])
-                    if not m or m[-1][1] != rec.get("mode", ""):
-                        m.append((float(rec["t"]), str(rec.get("mode", ""))))
-                elif kind == "replan":
-                    replans.append(
-                        ReplanRecord(
-                            rec["vehicle"], float(rec["t_event"]), str(rec["status"]),
-                            float(rec["compute_s"]), rec.get("latency_s"), str(rec.get("message", "")),
-                        )
-                    )
-                    if "window" in rec:
-                        windows.setdefault(rec["vehicle"], []).append(trajectory_from_doc(rec["window"]))
-                elif kind == "event":
-                    events.append((float(rec["t"]), str(rec["level"]), str(rec["text"])))
-                elif kind == "landing":
-                    landings[rec["vehicle"]] = bool(rec["confirmed"])
-                    if not rec["confirmed"]:
-                        pos = rec.get("pos")
-                        where = ("at (" + ", ".join(f"{x:.2f}" for x in pos) + ") m"
-                                 if pos and None not in pos else "position unknown")
-                        landing_details[rec["vehicle"]] = (
-                            f"{where}, mode {rec.get('mode') or '?'}, armed {rec.get('armed')}: {rec.get('detail', '')}")
-                elif kind == "accuracy":
-                    accuracy[str(rec["vehicle"])] = math.hypot(float(rec["horiz_m"]), float(rec["vert_m"]))
-                elif kind == "clock":
-                    mission_clock = MissionClock(float(rec["mission_t0_monotonic_s"]), str(rec["mission_t0_utc"]),
-                                                 float(rec.get("speed", 1.0)))
-                elif kind == "end":
-                    end_reason = str(rec.get("reason", ""))
+                reader.line(json.loads(line))
             except (ValueError, KeyError, TypeError) as exc:
                 skipped += 1
                 log.warning("%s:%d: skipped a bad flight-log line (%s)", path, lineno, exc)
-    tracks: dict[str, FlownTrack] = {}
-    for veh, rows in samples.items():
-        rows.sort(key=lambda r: r[0])
-        # Telemetry can repeat a timestamp (two messages in one tick): keep the last.
-        dedup: dict[float, tuple[float, list[float], list[float], float]] = {r[0]: r for r in rows}
-        ordered = [dedup[t] for t in sorted(dedup)]
-        if len(ordered) < 2:
-            continue
-        yaw = np.array([r[3] for r in ordered], dtype=float)
-        yaw = np.where(np.isfinite(yaw), yaw, 0.0)
-        tracks[veh] = FlownTrack(
-            veh,
-            np.array([r[0] for r in ordered]),
-            np.array([r[1] for r in ordered], dtype=float),
-            np.array([r[2] for r in ordered], dtype=float),
-            yaw,
-        )
     return FlightData(
-        header=header,
-        tracks=tracks,
-        replans=tuple(replans),
-        windows={k: tuple(v) for k, v in windows.items()},
-        events=tuple(events),
-        end_reason=end_reason,
+        header=reader.header,
+        tracks=reader.tracks(),
+        replans=tuple(reader.replans),
+        windows={k: tuple(v) for k, v in reader.windows.items()},
+        events=tuple(reader.events),
+        end_reason=reader.end_reason,
         skipped_lines=skipped,
-        modes={k: tuple(v) for k, v in modes.items()},
-        untrusted=untrusted,
-        landings=landings,
-        landing_details=landing_details,
-        accuracy_m=accuracy,
-        clock=mission_clock,
+        modes={k: tuple(v) for k, v in reader.modes.items()},
+        untrusted=reader.untrusted,
+        landings=reader.landings,
+        landing_details=reader.landing_details,
+        accuracy_m=reader.accuracy,
+        clock=reader.clock,
     )
