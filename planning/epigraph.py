@@ -42,6 +42,7 @@ from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Blade, Box, Scenario
 from planning.stl.casadi_backend import CasadiOps
 from planning.tasks import Task, TaskWindow, scenario_tasks
+from planning.trajectory import true_runs
 from planning.transcription import DecisionLayout, FleetTranscription
 
 #: Seed samples less than this outside an obstacle (or inside it) share one fixed face [m].
@@ -174,24 +175,15 @@ def fix_obstacle_faces(seed_pos: np.ndarray, obstacle: Box, workspace: Box,
     room = np.concatenate([lo - np.asarray(workspace.lo), np.asarray(workspace.hi) - hi])
     admissible = room > FACE_ROOM_M
     close = faces.max(axis=1) < FACE_RUN_DISTANCE_M
-    k = 0
-    n = seed_pos.shape[0]
-    while k < n:
-        if not close[k]:
-            k += 1
-            continue
-        k_end = k
-        while k_end + 1 < n and close[k_end + 1]:
-            k_end += 1
-        push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
-        unreachable = np.isinf(push)
-        push[~admissible] = np.inf
+    for k, k_end in true_runs(close):
+        base = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
+        unreachable = np.isinf(base)
+        push = np.where(admissible, base, np.inf)
         if np.all(np.isinf(push)):
-            push = np.maximum(0.0, FACE_ROOM_M - faces[k:k_end + 1]).sum(axis=0)
+            push = base
         if np.all(np.isinf(push)):
             push = np.where(unreachable, np.inf, 0.0)
         best[k:k_end + 1] = int(np.argmin(push))
-        k = k_end + 1
     return best % 3, np.where(best >= 3, 1.0, -1.0)
 
 

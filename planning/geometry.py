@@ -1,4 +1,4 @@
-"""One home for the mission's geometry: segments and boxes (and angles, from fleet_types).
+"""One home for the mission's geometry: segments and boxes (angles: fleet_types.wrap_angle).
 
 Every function works on points in scenario ENU metres, vectorised over rows
 of an ``(n, 3)`` array (a single ``(3,)`` point is accepted and treated as one
@@ -19,9 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from fleet_types import (
-    wrap_angle as wrap_angle,  # re-exported: the one definition is shared with the bridge
-)
 from planning.stl.ops import NumpyOps
 
 #: Squared segment lengths below this count as a point (a degenerate segment).

@@ -18,7 +18,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from planning.geometry import segment_closest, wrap_angle
+from fleet_types import wrap_angle
+from planning.geometry import segment_closest
 from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Scenario
 from planning.tasks import TaskWindow, scenario_tasks

@@ -48,7 +48,7 @@ from planning.plan import VehiclePlan
 from planning.requirements import RequirementId, RequirementKind
 from planning.scenario import Scenario, Vec3, Vehicle
 from planning.tasks import TaskWindow
-from planning.trajectory import Trajectory
+from planning.trajectory import Trajectory, true_runs
 
 
 class MissionPathError(PlanningError):
@@ -227,19 +227,9 @@ def _dwell_runs(d: _Dense, windows: Sequence[TaskWindow], opts: PathOptions) -> 
         idx = np.flatnonzero((d.t >= w.start_s - 1e-9) & (d.t <= w.end_s + 1e-9))
         if idx.size:
             runs.append(_Run(int(idx[0]), int(idx[-1]), w.task))
-    at_rest = d.speed < opts.rest_speed_mps
-    k = 0
-    n = at_rest.shape[0]
-    while k < n:
-        if not at_rest[k]:
-            k += 1
-            continue
-        j = k
-        while j + 1 < n and at_rest[j + 1]:
-            j += 1
+    for k, j in true_runs(d.speed < opts.rest_speed_mps):
         if d.t[j] - d.t[k] >= opts.min_rest_s - 1e-9:
             runs.append(_Run(k, j, None))
-        k = j + 1
     runs.sort(key=lambda r: (r.a, r.b))
     merged: list[_Run] = []
     for r in runs:

@@ -30,8 +30,7 @@ import numpy as np
 
 from planning.mission import requirement_robustness
 from planning.plan import Plan
-from planning.requirements import is_safety_requirement as is_safety_requirement  # re-exported
-from planning.requirements import is_task_requirement as is_task_requirement  # re-exported
+from planning.requirements import is_safety_requirement
 from planning.scenario import Scenario
 from planning.trajectory import Trajectory
 

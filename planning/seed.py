@@ -37,13 +37,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from fleet_types import wrap_angle
 from planning.errors import InfeasibleError
 from planning.milp import Assignment
 from planning.plan import VehiclePlan
 from planning.primitives import GridProfile, grid_profile
 from planning.scenario import Scenario, Vehicle
 from planning.tasks import TaskWindow
-from planning.trajectory import Trajectory, wrap_angle
+from planning.trajectory import Trajectory
 from planning.visits import FlightModel, Segment, SegmentKind
 
 

@@ -15,7 +15,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning.geometry import wrap_angle as wrap_angle  # re-exported: callers import it from here
+from fleet_types import wrap_angle
+
+
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The maximal runs of True samples of a 1-D boolean array, as inclusive (first, last) indices."""
+    m = np.asarray(mask, dtype=bool).astype(np.int8)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], m, [0]])))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from planning.geometry import segment_distance, wrap_angle
+from fleet_types import wrap_angle
+from planning.geometry import segment_distance
 from planning.mission import mission_requirements, mission_signals, requirement_robustness
 from planning.requirements import RequirementId, RequirementKind, is_task_requirement
 from planning.scenario import Scenario

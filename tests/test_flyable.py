@@ -31,11 +31,10 @@ from planning.plan import Plan, VehiclePlan
 from planning.plan_checks import (
     DYNAMICS_TOLERANCE_MPS,
     admissibility,
-    is_safety_requirement,
-    is_task_requirement,
     plan_admissibility,
     trajectory_limit_margins,
 )
+from planning.requirements import is_safety_requirement, is_task_requirement
 from planning.seed import seed_plan
 from planning.trajectory import Trajectory
 from tests.mission_families import generate_mission

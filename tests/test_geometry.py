@@ -8,6 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from fleet_types import wrap_angle
 from planning.geometry import (
     box_contains,
     box_covers,
@@ -16,7 +17,6 @@ from planning.geometry import (
     nearest_box_points,
     segment_closest,
     segment_distance,
-    wrap_angle,
 )
 from planning.min_time import (
     paired_line_times,
@@ -25,6 +25,7 @@ from planning.min_time import (
     straight_line_times,
 )
 from planning.stl.casadi_backend import CasadiOps
+from planning.trajectory import true_runs
 
 RNG = np.random.default_rng(7)
 
@@ -120,3 +121,18 @@ def test_rest_to_rest_times_agree() -> None:
     assert every[3, 5] == pytest.approx(straight_line_min_time(p[3], q[5], v, a))
     # one axis moving: the straight line is that axis' rest-to-rest time
     assert straight_line_min_time((0, 0, 0), (0, 3.0, 0), v, a) == pytest.approx(rest_to_rest_time_1d(3.0, 2.0, 1.5))
+
+
+def test_true_runs_match_a_scan() -> None:
+    for _ in range(200):
+        mask = RNG.random(int(RNG.integers(0, 30))) < 0.6
+        runs, k = [], 0
+        while k < mask.size:
+            if mask[k]:
+                j = k
+                while j + 1 < mask.size and mask[j + 1]:
+                    j += 1
+                runs.append((k, j))
+                k = j
+            k += 1
+        assert true_runs(mask) == runs

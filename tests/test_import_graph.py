@@ -134,6 +134,7 @@ def test_the_graph_sees_lazy_and_relative_imports() -> None:
     graph = import_graph()
     assert "planning.stl.formula" in graph["planning.stl.evaluator"]
     assert "planning.stl.windows" in graph["planning.stl.evaluator"]  # from planning.stl import windows
-    assert graph["planning.geometry"] >= {"fleet_types", "planning.stl.ops"}
+    assert "planning.stl.ops" in graph["planning.geometry"]
+    assert "fleet_types" in graph["planning.trajectory"]
     # a lazy import inside a function counts (gcs plan imports the pipeline only when planning)
     assert "planning.pipeline" in graph["gcs.commands.plan"]

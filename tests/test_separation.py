@@ -24,7 +24,8 @@ from planning.mission import evaluate
 from planning.optimizer import check_seed, hover_plan
 from planning.pipeline import plan_mission
 from planning.plan import VehiclePlan
-from planning.plan_checks import DYNAMICS_TOLERANCE_MPS, admissibility, is_task_requirement
+from planning.plan_checks import DYNAMICS_TOLERANCE_MPS, admissibility
+from planning.requirements import is_task_requirement
 from planning.seed import insert_wait, seed_plan, separate_seed
 from planning.trajectory import Trajectory
 

@@ -17,9 +17,9 @@ from gcs.requirements_table import print_requirements, violation_lines
 from planning.plan_checks import (
     DYNAMICS_TOLERANCE_MPS,
     LimitMargins,
-    is_safety_requirement,
     margin_unit,
 )
+from planning.requirements import is_safety_requirement
 
 HELP = ("Recompute the exact robustness of every requirement of a plan and its dynamics and limits; "
         "exit 1 if one is violated.")

@@ -241,7 +241,8 @@ def flight_refusal(scenario: Scenario, plan: Plan, *, accept_violations: bool) -
     is flown with ``accept_violations``.
     """
     from planning.mission import evaluate
-    from planning.plan_checks import is_task_requirement, margin_unit, plan_admissibility
+    from planning.plan_checks import margin_unit, plan_admissibility
+    from planning.requirements import is_task_requirement
 
     adm = plan_admissibility(scenario, plan)
     fails = adm.failures()
