@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from mavlink_bridge.clock import ManualClock, MonotonicClock
+from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.retry import RetryPolicy, exchange, wait_for
 
 
@@ -62,13 +62,19 @@ def test_gives_up_after_the_attempts_and_waits_each_interval_on_the_clock() -> N
 
 
 def test_overall_deadline_stops_resending() -> None:
-    clock = MonotonicClock(speed=50.0)
-    empty: queue.SimpleQueue[str] = queue.SimpleQueue()
-    sent: list[int] = []
+    clock = ManualClock(auto_advance=True)
+    sent: list[float] = []
+    waits: list[float] = []
+
+    def wait(until_s: float) -> None:  # no answer ever comes: each wait runs to its end, on the clock alone
+        waits.append(until_s)
+        clock.sleep_until(until_s)
+
     deadline = clock.now() + 1.2
-    got, sends = exchange(clock, sent.append, lambda until: wait_for(clock, empty, until), RetryPolicy(0.5, 10),
-                          deadline)
-    assert got is None and sends == 3 and clock.now() >= deadline  # sends at 0, 0.5, 1.0; gives up at 1.2
+    got, sends = exchange(clock, lambda _a: sent.append(clock.now()), wait, RetryPolicy(0.5, 10), deadline)
+    # Sends at 0, 0.5, 1.0; the third wait is cut to the deadline (1.2), not a full interval (1.5).
+    assert got is None and sends == 3 and sent == [0.0, 0.5, 1.0]
+    assert waits[-1] == deadline and clock.now() == deadline
 
 
 def test_a_closed_source_ends_the_wait_at_once() -> None:
