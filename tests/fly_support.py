@@ -13,6 +13,7 @@ import dataclasses
 import functools
 import threading
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ import numpy as np
 from gcs.executor import FlightOutcome, FlyOptions, MissionExecutor
 from gcs.flight_log import FlightData, FlightLog, read_flight_log
 from gcs.plan_file import write_plan
+from gcs.plausibility import PlausibilityLimits
 from gcs.postflight import FlightFiles, PostFlight, analyse_flight, record_robustness
 from gcs.recording import FlightRecorder
 from gcs.scenario_file import load_scenario
@@ -39,6 +41,10 @@ from tests.sim_support import free_udp_base
 ROOT = Path(__file__).resolve().parents[1]
 #: Default clock speed of the simulated flights (times real time).
 SPEED = 4.0
+#: A flight kept its clock when neither the simulator nor the ground station fell behind it by more
+#: than this [s, clock]: the plausibility gate's own allowance for a receive stall
+#: (``PlausibilityLimits.stall_s``), beyond which the ground station itself calls timing suspect.
+KEPT_CLOCK_S = PlausibilityLimits().stall_s
 
 
 @dataclasses.dataclass
@@ -84,6 +90,53 @@ class Flown:
     #: received [s], the vehicle's own time_boot_ms [s]). A gap in the second column is the vehicle's
     #: own silence (blackout, or the simulator behind its clock); a gap only in the first is ours.
     heard: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    #: How the in-process simulator kept its clock: the clock time [s] between consecutive physics
+    #: ticks (nominally ``physics_dt_s``; a starved simulator integrates a stale setpoint over longer).
+    sim_tick_gaps_s: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    #: Setpoint ticks the ground station's streamer skipped because it fell behind its clock.
+    skipped_ticks: int = 0
+    #: The clock speed it was flown at (times real time).
+    speed: float = SPEED
+
+    def timekeeping(self, horizon_s: float) -> Timekeeping:
+        """How far the simulator and the ground station fell behind the clock in mission time [0, horizon]."""
+        lag = 0.0
+        t0 = self.t0_clock if self.t0_clock is not None else -np.inf
+        for rows in self.heard.values():
+            if len(rows) == 0:
+                continue
+            # Received (clock) minus sent (the vehicle's own stamp, on the same clock): the
+            # smallest is the loopback latency, anything above it a backlog the receiver read late.
+            delay = rows[:, 0] - rows[:, 1]
+            during = (rows[:, 0] >= t0) & (rows[:, 0] <= t0 + horizon_s)
+            if during.any():
+                lag = max(lag, float(np.max(delay[during]) - np.min(delay)))
+        stall = float(self.sim_tick_gaps_s.max()) if self.sim_tick_gaps_s.size else 0.0
+        return Timekeeping(lag, stall)
+
+
+@dataclasses.dataclass(frozen=True)
+class Timekeeping:
+    """Whether a simulated flight ran on its clock, which the in-process simulator cannot promise.
+
+    The simulator and the ground station share one process and the machine's cores; on a starved
+    machine the simulator integrates a stale setpoint over a long step and the ground station reads
+    telemetry late and stamps it with its reception time: both look like tracking error, and neither
+    happens to a real vehicle flying in real time on its own computer.
+    """
+
+    #: Worst delay [s, clock] between a vehicle stamping a LOCAL_POSITION_NED and the ground station
+    #: reading it, beyond the flight's smallest delay (the loopback latency).
+    reception_lag_s: float
+    #: Longest clock time [s] between two physics ticks of the simulator (nominally 0.01 s).
+    sim_stall_s: float
+
+    def kept(self, limit_s: float = KEPT_CLOCK_S) -> bool:
+        """Both below ``limit_s`` [s, clock]."""
+        return self.reception_lag_s <= limit_s and self.sim_stall_s <= limit_s
+
+    def describe(self) -> str:
+        return f"reception lag {self.reception_lag_s:.2f} s, simulator stall {self.sim_stall_s:.2f} s (clock)"
 
 
 def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, out: dict[str, list[str]],
@@ -153,6 +206,14 @@ def fly(
     started: list[float] = []
     executor: MissionExecutor | None = None
     outcome: FlightOutcome | None = None
+    tick_times: list[float] = []
+    sim_tick = fleet.tick
+
+    def timed_tick() -> None:
+        tick_times.append(clock.now())
+        sim_tick()
+
+    fleet.tick = timed_tick  # type: ignore[method-assign]
     try:
         fleet.start(background=True)
         for veh, (p_in, p_out) in (packet_loss or {}).items():
@@ -191,6 +252,8 @@ def fly(
         if on_executor is not None:
             on_executor(executor)
         outcome = executor.run()
+        streamer = executor.stream.streamer
+        skipped = streamer.skipped_ticks if streamer is not None else 0
         deadline = clock.now() + wait_disarmed_s
         while clock.now() < deadline and any(fleet.armed(n) for n in sc.vehicle_names):
             time.sleep(0.02)
@@ -211,4 +274,27 @@ def fly(
     return Flown(outcome, read_flight_log(files.log), post, files, modes, armed, counters, final_z,
                  {n: np.asarray(v, dtype=float).reshape(-1, 4) for n, v in truth.items()},
                  started[0] if started else None,
-                 {n: np.asarray(v, dtype=float).reshape(-1, 2) for n, v in heard.items()})
+                 {n: np.asarray(v, dtype=float).reshape(-1, 2) for n, v in heard.items()},
+                 np.diff(np.asarray(tick_times, dtype=float)), skipped, speed)
+
+
+def fly_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, **kwargs: Any) -> Flown:
+    """:func:`fly`, flown again at half the speed (down to real time) while it did not keep its clock.
+
+    A flight whose simulator or ground station fell behind the clock (:class:`Timekeeping`) tested
+    the machine's load, not the ground station: it is flown again slower, and at real time it is
+    returned whatever happened, so the caller's assertions still judge every flight they see.
+    Only for flights whose arguments hold no state of their own (no hooks that count calls).
+    """
+    attempt = 0
+    while True:
+        attempt += 1
+        flight_dir = tmp / f"attempt{attempt}"
+        flight_dir.mkdir(parents=True, exist_ok=True)
+        f = fly(flight_dir, m, speed=speed, **kwargs)
+        kept = f.timekeeping(m.scenario.timing.horizon_s)
+        if kept.kept() or speed <= 1.0:
+            return f
+        warnings.warn(f"flight at {speed:g}x real time did not keep its clock ({kept.describe()}): "
+                      f"flying it again at {max(1.0, speed / 2):g}x", stacklevel=2)
+        speed = max(1.0, speed / 2)

@@ -31,7 +31,7 @@ from gcs.postflight import (
 )
 from gcs.recording import recorded_entities
 from planning.scenario import Autopilot
-from tests.fly_support import ROOT, Mission, fly, mission
+from tests.fly_support import ROOT, Mission, fly, fly_on_time, mission
 from tests.sim_support import free_udp_base
 
 GCS = str(ROOT / ".venv" / "bin" / "gcs")
@@ -63,7 +63,7 @@ def _errors_from_log(data: FlightData, reference: Mapping[str, Any], horizon_s: 
 
 # ---------------------------------------------------------------------------- (a)
 def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_path: Path, single: Mission) -> None:
-    f = fly(tmp_path, single)
+    f = fly_on_time(tmp_path, single)
     sc = single.scenario
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     verdict = f.post.verdict
@@ -90,7 +90,7 @@ def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_pa
 
 def test_ardupilot_with_packet_loss_flies_the_plan(tmp_path: Path, single: Mission) -> None:
     # GUIDED + NAV_TAKEOFF instead of OFFBOARD, and a fifth of the packets lost both ways.
-    f = fly(tmp_path, single, autopilot=Autopilot.ARDUPILOT, packet_loss={"uav1": (0.2, 0.2)})
+    f = fly_on_time(tmp_path, single, autopilot=Autopilot.ARDUPILOT, packet_loss={"uav1": (0.2, 0.2)})
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     assert "GUIDED" in f.modes["uav1"] and "LAND" in f.modes["uav1"]
     assert f.post.verdict.satisfied, f.post.verdict.violated()
@@ -107,8 +107,8 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     # South-west, away from the pillar, just after uav1's first task (the MILP picks which one).
     first = min(plan.vehicles["uav1"].tasks, key=lambda w: w.start_s)
     # At twice real time the replan's lead (1.5 x its compute time on the mission clock) stays short.
-    speed = 2.0
-    f = fly(tmp_path, two, gusts=[("uav1", first.end_s + 0.2, (-3.0, -3.0, 0.0), 0.6)], speed=speed)
+    f = fly_on_time(tmp_path, two, gusts=[("uav1", first.end_s + 0.2, (-3.0, -3.0, 0.0), 0.6)], speed=2.0)
+    speed = f.speed
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     replans = f.data.replans
     assert replans, "the gust should have pushed uav1 beyond eta"

@@ -118,16 +118,32 @@ def test_heartbeat_timeout_is_typed(gcs: VehicleLink) -> None:
 
 
 def test_gcs_heartbeat_at_1hz_on_the_clock() -> None:
-    # 1 Hz on a clock running 10x faster = 10 Hz real.
-    link = VehicleLink("udpin:127.0.0.1:0", clock=MonotonicClock(speed=10.0))
+    # 1 Hz on the injected clock, whatever real time does: this clock moves only when told
+    # (on a fast real-time clock a loaded machine decided how many heartbeats went out).
+    clock = ManualClock(auto_advance=False)
+    link = VehicleLink("udpin:127.0.0.1:0", clock=clock)
     try:
         with fake_for(link) as fv:
-            link.wait_heartbeat(2.0)
-            time.sleep(1.0)
-            hbs = [m for m in fv.received if m.get_type() == "HEARTBEAT"]
+
+            def heartbeats() -> list[mavlink2.MAVLink_message]:
+                return [m for m in fv.received if m.get_type() == "HEARTBEAT"]
+
+            link.start()
+            assert wait_until(lambda: link.peer_address is not None)  # locked onto the vehicle
+            clock.advance(1.0)
+            assert wait_until(lambda: len(heartbeats()) >= 1)
+            for _ in range(4):
+                n = len(heartbeats())
+                clock.advance(0.6)
+                time.sleep(0.05)  # room for a premature heartbeat to arrive
+                assert len(heartbeats()) == n, "a heartbeat before a second of clock had passed"
+                clock.advance(0.4)
+                assert wait_until(lambda n=n: len(heartbeats()) == n + 1)
+            time.sleep(0.05)
+            hbs = heartbeats()
     finally:
         link.close()
-    assert 8 <= len(hbs) <= 13
+    assert len(hbs) == n + 1
     assert all(m.type == mavlink2.MAV_TYPE_GCS and m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID for m in hbs)
     assert all((m.get_srcSystem(), m.get_srcComponent()) == (255, 190) for m in hbs)
 
@@ -305,18 +321,27 @@ def test_streamer_sends_through_link(gcs: VehicleLink) -> None:
         p = np.stack([t, np.zeros_like(t), np.full_like(t, 2.0)], axis=1)
         traj = Trajectory(t, p, np.tile([1.0, 0.0, 0.0], (t.size, 1)), np.zeros_like(p), np.zeros_like(t))
         limits = SetpointLimits(Box("ws", (-10.0, -10.0, 0.0), (10.0, 10.0, 10.0)), (2.0, 2.0, 1.0), (1.0, 1.0, 1.0))
-        streamer = SetpointStreamer(MonotonicClock(), rate_hz=50.0)
+        clock = MonotonicClock()
+        streamer = SetpointStreamer(clock, rate_hz=50.0)
         assert gcs.target_system is not None
         streamer.add_vehicle(StreamTarget("uav1", gcs, VehicleFrame((0.0, 0.0, 0.0)), limits, gcs.target_system), traj)
+        t_start = clock.now()
         streamer.start()
         time.sleep(0.5)
         streamer.stop()
+        ran_s = clock.now() - t_start
+        assert wait_until(lambda: len([m for m in fv.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"])
+                          >= streamer.ticks, 1.0)
         got = [m for m in fv.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-    assert 20 <= len(got) <= 30
+    # One setpoint per 20 ms deadline while it ran; a deadline it was too late for (a loaded
+    # machine) is skipped and counted, never sent late or in a burst.
+    assert len(got) == streamer.ticks
+    assert ran_s * 50 - 3 <= streamer.ticks + streamer.skipped_ticks <= ran_s * 50 + 1
     assert all(m.target_system == 4 and m.type_mask == 2048 and m.coordinate_frame == 1 for m in got)
     assert all(m.z == pytest.approx(-2.0) and m.vy == pytest.approx(1.0) for m in got)
-    stamps = np.diff([m.time_boot_ms for m in got])
-    assert set(stamps.tolist()) <= {20, 40, 60}
+    gaps = np.diff([m.time_boot_ms for m in got])
+    assert all(g > 0 and g % 20 == 0 for g in gaps.tolist()), gaps
+    assert int(np.sum(gaps // 20 - 1)) <= streamer.skipped_ticks
 
 
 def test_no_global_side_effects_at_import_or_open() -> None:
