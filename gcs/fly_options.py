@@ -42,6 +42,13 @@ class FlyOptions:
     position_timeout_s: float = 60.0
     #: Period of the "waiting for a position estimate" progress line [s].
     progress_every_s: float = 5.0
+    #: Once valid, how long pre-flight waits at most for the estimate's reported
+    #: accuracy to settle [s]: to reach the scenario's robustness margin, or to
+    #: stop improving (less than 10 % better over ``accuracy_stable_s``). PX4
+    #: SIH reports 1.8 m horizontal just after its EKF turns valid, 0.3-0.5 m
+    #: some seconds later; the flight keeps the accuracy pre-flight measured.
+    accuracy_timeout_s: float = 30.0
+    accuracy_stable_s: float = 5.0
     prestream_s: float = 1.2
     #: Climb to at least this height above the ground before anything else [m]:
     #: well above estimator noise (SIH GPS height noise is 0.5 m, 1 sigma), so

@@ -26,6 +26,9 @@ from mavlink_bridge.link import HeartbeatTimeout, LinkError, VehicleLink
 from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.telemetry import HeartbeatStatus
 
+#: A reported 3-D accuracy [m] this small resolves any multirotor mission's geometry: no waiting for better.
+_ACCURATE_ENOUGH_M = 0.1
+
 if TYPE_CHECKING:
     from gcs.executor import MissionExecutor
 
@@ -74,6 +77,7 @@ class Preflight:
                 failures.append(f"{name}: no valid position estimate within {f.options.position_timeout_s:g} s "
                                 f"({problem})" + texts_hint(link))
                 continue
+            self._settle_accuracy(name, link)
             run = self._check(name, link, status, failures)
             if run is None:
                 continue
@@ -170,6 +174,39 @@ class Preflight:
             if f.interrupt_pending():
                 raise KeyboardInterrupt
         return problem
+
+    def _settle_accuracy(self, name: str, link: VehicleLink) -> None:
+        """Wait (at most ``accuracy_timeout_s``) until ``link``'s reported 3-D accuracy is within the
+        scenario's robustness margin or has stopped improving (under 10 % better than
+        ``accuracy_stable_s`` ago); a progress line every ``progress_every_s``, a warning at the bound.
+        A vehicle that reports no accuracy (our simulator) is not waited for."""
+        f = self.fleet
+        opts, clock = f.options, f.clock
+        goal = max(f.scenario.safety.robustness_margin, _ACCURATE_ENOUGH_M)
+        t_start = clock.now()
+        deadline = t_start + opts.accuracy_timeout_s
+        next_progress = t_start + opts.progress_every_s
+        history: list[tuple[float, float]] = []
+        while True:
+            acc = estimate_accuracy(link.telemetry())
+            now = clock.now()
+            history.append((now, acc.position_m))
+            if acc.source.startswith("default") or acc.position_m <= goal:
+                return
+            before = [a for t, a in history if t <= now - opts.accuracy_stable_s]
+            if before and acc.position_m >= 0.9 * before[-1]:
+                return
+            if now >= deadline:
+                f.event(f"{name}: the estimate's accuracy ({acc.describe()}) did not settle within "
+                        f"{opts.accuracy_timeout_s:g} s; flying with it", "WARN")
+                return
+            if now >= next_progress:
+                f.event(f"{name}: waiting for the estimate's accuracy to settle ({acc.position_m:.2f} m 3-D, "
+                        f"the mission's margin {goal:g} m); {now - t_start:.0f} of {opts.accuracy_timeout_s:g} s")
+                next_progress += opts.progress_every_s
+            clock.sleep_until(now + 0.2)
+            if f.interrupt_pending():
+                raise KeyboardInterrupt
 
     def _vehicle_frame(self, name: str, link: VehicleLink) -> tuple[VehicleFrame, np.ndarray, str]:
         """The vehicle's local frame in the scenario, where it is, and how we know.

@@ -3,7 +3,9 @@
 One :class:`~mavlink_bridge.setpoints.SetpointStreamer` thread sends every
 vehicle's setpoints on fixed deadlines (SCHED_FIFO when the OS grants it:
 p99 timing error 1 ms instead of tens of ms on a loaded machine,
-benchmarks/results/streaming.json); it never waits for anything else. Until
+benchmarks/results/streaming.json); it never waits for anything else. A vehicle
+with a ``mavlink.setpoint_lead`` is sent its reference that far ahead of
+mission time (its controller's lag; docs/flying.md). Until
 the climb is done every vehicle is held at its take-off point (PX4 climbs to
 it in OFFBOARD; ArduCopter gets nothing until airborne). Mission time 0 is
 put on a streamer tick, so every setpoint is sampled at a multiple of its
@@ -33,13 +35,16 @@ class TimedSink:
     A setpoint is *new* when it was sampled (its ``time_boot_ms``, which the
     streamer derives from its deadline on the shared clock) at or after the
     replan's ``t_event``: earlier samples of the spliced reference are the old
-    trajectory's. ``t0`` gives the clock time of mission time 0 (None before).
+    trajectory's. A vehicle streamed ``lead_s`` ahead is sent the sample of
+    mission time tick + ``lead_s``. ``t0`` gives the clock time of mission time 0
+    (None before).
     """
 
-    def __init__(self, run: VehicleRun, clock: Clock, t0: Callable[[], float | None]) -> None:
+    def __init__(self, run: VehicleRun, clock: Clock, t0: Callable[[], float | None], lead_s: float = 0.0) -> None:
         self._run = run
         self._clock = clock
         self._t0 = t0
+        self._lead_s = lead_s
 
     def send_message(self, msg: Any) -> None:
         if not self._run.send_targets:
@@ -49,7 +54,7 @@ class TimedSink:
         t0 = self._t0()
         if p is None or p.sent_s is not None or t0 is None:
             return
-        sample_t = getattr(msg, "time_boot_ms", 0) / 1000.0 - t0
+        sample_t = getattr(msg, "time_boot_ms", 0) / 1000.0 - t0 + self._lead_s
         if sample_t >= p.t_event_s - 1e-3:
             p.sent_s = self._clock.now()
             p.done.set()
@@ -73,8 +78,10 @@ class FleetStream:
             # lets a replan brake a vehicle a gust pushed beyond it; NaN, positions
             # outside the workspace and absurd values are still refused.
             limits = setpoint_limits(f.scenario, name, allow_replan_limits=True, velocity_tolerance_mps=1.5)
-            sink = TimedSink(r, f.clock, lambda: f.t0)
-            target = StreamTarget(name, sink, r.frame, limits, r.link.target_system or 1, r.link.target_component)
+            lead_s = f.scenario.vehicle(name).mavlink.setpoint_lead_s
+            sink = TimedSink(r, f.clock, lambda: f.t0, lead_s)
+            target = StreamTarget(name, sink, r.frame, limits, r.link.target_system or 1, r.link.target_component,
+                                  lead_s=lead_s)
             yaw0 = float(r.reference.sample(r.reference.t0_s).yaw_enu_rad)
             takeoff_hold = hold_trajectory(-1e9, f.takeoff.takeoff_point(r), yaw0, 0.0)
             streamer.add_vehicle(target, takeoff_hold)

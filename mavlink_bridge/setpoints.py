@@ -333,6 +333,9 @@ class StreamTarget:
         frame: its local NED frame (EKF origin) and geodetic origin.
         limits: what its setpoints must satisfy.
         target_system / target_component: MAVLink address of the autopilot.
+        lead_s: the setpoint sent at mission time t is the trajectory's sample at
+            t + lead_s [s] (the vehicle's response lag; 0 = on time). The message's
+            ``time_boot_ms`` stays the tick's own time.
     """
 
     name: str
@@ -341,6 +344,11 @@ class StreamTarget:
     limits: SetpointLimits
     target_system: int
     target_component: int = 1
+    lead_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lead_s) and self.lead_s >= 0.0):
+            raise ValueError(f"vehicle {self.name}: setpoint lead must be finite and >= 0 s, got {self.lead_s}")
 
 
 @dataclass
@@ -365,7 +373,7 @@ class _VehicleStream:
         """Sample, validate and encode the setpoint for one tick (a hold of the last valid one if refused)."""
         traj = self.trajectory
         target = self.target
-        sample = traj.sample(mission_t_s)
+        sample = traj.sample(mission_t_s + target.lead_s)
         refusal = target.limits.check(sample)
         sp: LocalSetpointNed | GlobalSetpoint | None = None
         if refusal is None:

@@ -134,6 +134,11 @@ class MavlinkConfig:
     system_id: int
     component_id: int = 1
     autopilot: Autopilot = Autopilot.PX4
+    #: How far ahead of mission time [s] the vehicle's setpoints are sampled: its
+    #: position controller's response lag (0 = none). A vehicle that follows a
+    #: moving setpoint tau seconds late flies on the plan's clock when it is sent
+    #: the plan at t + tau. Measured on PX4 SIH: docs/flying.md "Setpoint lead".
+    setpoint_lead_s: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -318,6 +318,9 @@ def _replan(r: _Reader) -> ReplanConfig:
     return ReplanConfig(threshold_m=_opt(f, "threshold", lambda x: x.number(positive=True), 1.0))
 
 
+#: Largest ``mavlink.setpoint_lead`` [s]: a controller's lag is a fraction of a second; more is a mistake.
+MAX_SETPOINT_LEAD_S = 2.0
+
 _VEHICLE_REQUIRED = ("name", "home", "max_velocity", "max_acceleration")
 _VEHICLE_OPTIONAL = ("home_radius", "replan_max_velocity", "replan_max_acceleration", "mavlink")
 
@@ -325,7 +328,7 @@ _VEHICLE_OPTIONAL = ("home_radius", "replan_max_velocity", "replan_max_accelerat
 def _mavlink(r: _Reader | None, index: int) -> MavlinkConfig:
     if r is None:
         return MavlinkConfig(system_id=index + 1)
-    f = r.mapping((), ("system_id", "component_id", "autopilot"))
+    f = r.mapping((), ("system_id", "component_id", "autopilot", "setpoint_lead"))
     system_id = _opt(f, "system_id", lambda x: x.integer(1, 255), index + 1)
     component_id = _opt(f, "component_id", lambda x: x.integer(1, 255), 1)
     autopilot = Autopilot.PX4
@@ -335,7 +338,11 @@ def _mavlink(r: _Reader | None, index: int) -> MavlinkConfig:
         if text.lower() not in choices:
             raise f["autopilot"].error(f"must be one of {', '.join(choices)}, got {text!r}")
         autopilot = Autopilot(text.lower())
-    return MavlinkConfig(system_id=system_id, component_id=component_id, autopilot=autopilot)
+    lead = _opt(f, "setpoint_lead", lambda x: x.number(non_negative=True), 0.0)
+    if lead > MAX_SETPOINT_LEAD_S:
+        raise f["setpoint_lead"].error(f"must be at most {_fmt(MAX_SETPOINT_LEAD_S)} s (a response lag, "
+                                       f"not a schedule shift), got {_fmt(lead)}")
+    return MavlinkConfig(system_id=system_id, component_id=component_id, autopilot=autopilot, setpoint_lead_s=lead)
 
 
 def _vehicle(r: _Reader, index: int) -> Vehicle:
@@ -633,7 +640,8 @@ def scenario_to_mapping(scenario: Scenario) -> dict[str, Any]:
          "replan_max_velocity": _limit(v.replan_max_velocity_mps),
          "replan_max_acceleration": _limit(v.replan_max_acceleration_mps2),
          "mavlink": {"system_id": v.mavlink.system_id, "component_id": v.mavlink.component_id,
-                     "autopilot": v.mavlink.autopilot.value}}
+                     "autopilot": v.mavlink.autopilot.value}
+         | ({"setpoint_lead": v.mavlink.setpoint_lead_s} if v.mavlink.setpoint_lead_s else {})}
         for v in s.vehicles
     ]
     out["safety"] = {"min_separation": s.safety.min_separation_m,

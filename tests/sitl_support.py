@@ -279,6 +279,11 @@ class Rig:
         return [a for n, url in self.connect.items() for a in ("--connect", f"{n}={url}")]
 
 
+#: PX4 SIH (with sitl_configs/px4_sih.params) follows a streamed plan about this late [s]: measured as
+#: the time shift that minimises the tracking error of a no-replan flight (0.6 s lead left 0.3 s).
+PX4_SIH_SETPOINT_LEAD_S = 0.8
+
+
 def rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Scenario]:
     doc = yaml.safe_load((SCRIPTS / "scenarios" / "sitl_pair.yaml").read_text())
     doc["vehicles"] = doc["vehicles"][: len(instances)]
@@ -286,6 +291,8 @@ def rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Sce
     doc["targets"] = [t for t in doc["targets"] if set(t["vehicles"]) <= names]
     for v, inst in zip(doc["vehicles"], instances, strict=True):
         v["mavlink"] = {"system_id": inst + 1 if kind == "px4" else 50 + inst, "autopilot": kind}
+        if kind == "px4":
+            v["mavlink"]["setpoint_lead"] = PX4_SIH_SETPOINT_LEAD_S
     path = work / f"sitl_{kind}_{len(instances)}.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path, load_scenario(path)

@@ -139,3 +139,58 @@ def test_ardupilot_gets_no_position_target_before_the_takeoff_height(tmp_path: P
     assert first_height >= 1.5 - 0.31, f"first position target at {first_height:.2f} m above the ground"
     # PX4, by contrast, streams before arming: it climbs in OFFBOARD towards the take-off point.
     assert np.isfinite(z0)
+
+
+class _Fleet:
+    """What Preflight._settle_accuracy reads of the executor: options, clock, scenario, events."""
+
+    def __init__(self, margin: float, clock: Any) -> None:
+        from types import SimpleNamespace
+
+        from gcs.fly_options import FlyOptions
+
+        self.options = FlyOptions()
+        self.clock = clock
+        self.scenario = SimpleNamespace(safety=SimpleNamespace(robustness_margin=margin))
+        self.events: list[tuple[float, str, str]] = []
+
+    def event(self, text: str, level: str = "INFO") -> None:
+        self.events.append((self.clock.now(), level, text))
+
+    def interrupt_pending(self) -> bool:
+        return False
+
+
+class _Link:
+    """Telemetry whose ESTIMATOR_STATUS horizontal accuracy is ``accuracy(t)`` at clock time t."""
+
+    def __init__(self, clock: Any, accuracy: Any) -> None:
+        self.clock, self.accuracy = clock, accuracy
+
+    def telemetry(self) -> Any:
+        h = self.accuracy(self.clock.now())
+        return _store(_local(), mav.MAVLink_estimator_status_message(0, 1023, 0, 0, 0, 0, 0, 0, h, 0.1)).snapshot(0.0)
+
+
+@pytest.mark.parametrize(("accuracy", "margin", "ends_s", "warns"), [
+    # PX4 SIH: 1.8 m just after its EKF turns valid, converging: waits until the margin is reached.
+    (lambda t: max(0.3, 1.8 - 0.1 * t), 0.5, (13.0, 14.0), False),
+    # A plain GPS at 1.2 m that does not get better: stops once it no longer improves (5 s window).
+    (lambda t: 1.2, 0.5, (5.0, 5.5), False),
+    # Still improving at the bound: flies with what it has after 30 s, warning.
+    (lambda t: 3.0 * 0.97 ** t, 0.1, (30.0, 30.5), True),
+    # Already within the margin: no wait.
+    (lambda t: 0.2, 0.5, (0.0, 0.0), False),
+])
+def test_preflight_waits_for_the_accuracy_to_settle(accuracy: Any, margin: float, ends_s: tuple[float, float],
+                                                   warns: bool) -> None:
+    from gcs.preflight import Preflight
+    from mavlink_bridge.clock import ManualClock
+
+    clock = ManualClock()
+    fleet = _Fleet(margin, clock)
+    Preflight(fleet)._settle_accuracy("uav1", _Link(clock, accuracy))  # type: ignore[arg-type]
+    assert ends_s[0] <= clock.now() <= ends_s[1], clock.now()
+    assert any(level == "WARN" and "did not settle" in text for _t, level, text in fleet.events) == warns
+    if clock.now() > 6.0:
+        assert any("waiting for the estimate's accuracy to settle" in text for _t, _l, text in fleet.events)

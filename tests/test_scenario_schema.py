@@ -145,6 +145,7 @@ def test_defaults() -> None:
     assert u1.replan_max_acceleration_mps2 == (1.0, 1.0, 1.0)
     assert (u1.mavlink.system_id, u1.mavlink.component_id, u1.mavlink.autopilot) == (1, 1, Autopilot.PX4)
     assert (u2.mavlink.system_id, u2.mavlink.autopilot) == (7, Autopilot.ARDUPILOT)
+    assert u1.mavlink.setpoint_lead_s == u2.mavlink.setpoint_lead_s == 0.0  # default: on time
     assert u2.max_velocity_mps == (1.0, 1.0, 0.5)
     assert s.blades[0].vehicles == ("uav1", "uav2")  # default: everyone
     assert s.targets[0].vehicles == ("uav1",)
@@ -255,6 +256,10 @@ BAD: list[tuple[str, Any, str, str]] = [
      "whole number"),
     ("autopilot", _set("vehicles[1].mavlink.autopilot", "inav"), "vehicles[1].mavlink.autopilot",
      "must be one of px4, ardupilot"),
+    ("lead-negative", _set("vehicles[1].mavlink.setpoint_lead", -0.2), "vehicles[1].mavlink.setpoint_lead",
+     "must be >= 0"),
+    ("lead-too-long", _set("vehicles[1].mavlink.setpoint_lead", 5), "vehicles[1].mavlink.setpoint_lead",
+     "must be at most 2 s"),
     ("replan-below-normal", _set("vehicles[1].replan_max_velocity", 0.8), "vehicles[1].replan_max_velocity",
      "must be >= max_velocity on every axis; on x 0.8 < 1"),
     ("weights-zero", _set("weights", {"home": 0}), "weights.home", "must be > 0"),
@@ -397,6 +402,8 @@ def valid_mappings(draw: st.DrawFn) -> dict[str, Any]:
         m["origin"] = {"lat": draw(st.floats(-90, 90)), "lon": draw(st.floats(-180, 180)),
                        "alt": draw(st.floats(-100, 4000))}
     m["smoothing"] = draw(st.floats(0.5, 100))
+    if draw(st.booleans()):
+        m["vehicles"][1]["mavlink"]["setpoint_lead"] = draw(st.floats(0.0, 2.0))
     return m
 
 

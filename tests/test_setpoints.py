@@ -161,6 +161,27 @@ def test_fixed_deadlines_exact_count_and_timestamps() -> None:
     assert all(s.refused == 0 and s.sent == 100 for s in streamer.stats().values())
 
 
+def test_lead_sends_the_sample_ahead_of_mission_time_on_the_ticks_own_timestamp() -> None:
+    """A vehicle with a 0.6 s response lag is sent, at mission time t, the plan's sample at t + 0.6 s."""
+    clock = ManualClock()
+    sinks = {"on_time": RecordingSink(), "lead": RecordingSink()}
+    streamer = SetpointStreamer(clock, rate_hz=10.0)
+    traj = line_trajectory((0.0, 0.0, 2.0), (1.0, 0.5, 0.0))
+    base = target("uav1", sinks["on_time"])
+    streamer.add_vehicle(base, traj)
+    streamer.add_vehicle(StreamTarget("uav1b", sinks["lead"], base.frame, base.limits, 9, lead_s=0.6), traj)
+    streamer.run_for(1.0)
+    on_time, lead = sinks["on_time"].decoded(), sinks["lead"].decoded()
+    assert [m.time_boot_ms for m in lead] == [m.time_boot_ms for m in on_time]
+    for a, b in zip(on_time, lead, strict=True):
+        t = a.time_boot_ms / 1000.0
+        # NED x is north = ENU y (0.5 m/s); NED y is east = ENU x (1 m/s).
+        assert (a.x, a.y) == pytest.approx((0.5 * t, 1.0 * t), abs=1e-5)
+        assert (b.x, b.y) == pytest.approx((0.5 * (t + 0.6), 1.0 * (t + 0.6)), abs=1e-5)
+    with pytest.raises(ValueError, match="setpoint lead"):
+        StreamTarget("x", RecordingSink(), base.frame, base.limits, 1, lead_s=-0.1)
+
+
 def test_samples_follow_trajectory_between_knots() -> None:
     clock = ManualClock()
     sink = RecordingSink()
