@@ -128,7 +128,7 @@ class LandingPolicy:
         link_timeout_s: a telemetry field older than this does not count.
     """
 
-    timeout_s: float = 25.0
+    timeout_s: float = 45.0
     resend_s: float = 2.0
     fallback_after: int = 2
     disarm_after_s: float = 3.0

@@ -86,8 +86,11 @@ class FlyOptions:
     command_retry_s: float = 0.5
     hold_at_end_s: float = 1.0
     hold_before_land_s: float = 1.0
-    #: Bound on confirming every landing (landed and disarmed) [s].
-    land_timeout_s: float = 25.0
+    #: Bound on confirming every landing (landed and disarmed) [s]. PX4 SIH's land
+    #: detector disarmed 10-23 s after LAND was accepted from 3 m (its estimated
+    #: climb rate must stay below LNDMC_Z_VEL_MAX while the estimate drifts), once
+    #: over 25 s: 45 s leaves room without waiting forever.
+    land_timeout_s: float = 45.0
     #: Re-send LAND this often while a vehicle is not in its land mode [s].
     land_resend_s: float = 2.0
     replan: bool = True

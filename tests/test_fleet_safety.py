@@ -88,7 +88,7 @@ def test_a_landing_not_confirmed_exits_1_naming_the_vehicle_where_and_mode(two: 
     rrd = tmp_path / "x.flight.rrd"
     res = subprocess.run(
         [GCS, "fly", str(two.scenario_path), str(two.plan_path), "--sim", "--speed", "8", "--no-replan",
-         "--blackout", "uav2:7.9:60", "--record", str(rrd)],
+         "--blackout", "uav2:7.9:120", "--record", str(rrd)],
         capture_output=True, text=True, timeout=240,
     )
     assert res.returncode == 1, res.stderr
