@@ -134,9 +134,14 @@ class Preflight:
         traj = f.plan.vehicles[name].trajectory
         start = traj.position_enu_m[0]
         horiz = float(np.linalg.norm(where[:2] - start[:2]))
-        if why and horiz > opts.home_tolerance_m:
+        region = f.scenario.vehicle(name).home_region
+        in_home_xy = all(region.lo[i] <= where[i] <= region.hi[i] for i in range(2))
+        # Within its home region it climbs and transits to the start inside that region (a previous
+        # landing a metre off, PX4 SIH's estimate drift): only a vehicle outside both is elsewhere.
+        if why and horiz > opts.home_tolerance_m and not in_home_xy:
             failures.append(
-                f"{name}: is {horiz:.1f} m from its planned home {tuple(round(float(x), 2) for x in start)} ({why})"
+                f"{name}: is {horiz:.1f} m from its planned home {tuple(round(float(x), 2) for x in start)}, "
+                f"outside its home region ({why})"
             )
         try:
             offboard = mode_request(status.autopilot, FlightMode.OFFBOARD).name

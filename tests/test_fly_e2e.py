@@ -351,7 +351,23 @@ def test_preflight_refuses_a_vehicle_away_from_its_planned_home(tmp_path: Path, 
     assert f.armed_at_end == {"uav1": False, "uav2": False}
     assert f.modes["uav2"] == [f.modes["uav2"][0]]  # nothing was commanded
     errors = [t for _, lvl, t in f.data.events if lvl == "ERROR"]
-    assert errors == ["pre-flight: uav2: is 2.5 m from its planned home (4.5, 4.5, 0.5) (from its global position)"]
+    assert errors == ["pre-flight: uav2: is 2.5 m from its planned home (4.5, 4.5, 0.5), outside its home region "
+                      "(from its global position)"]
+
+
+def test_a_vehicle_inside_its_home_region_but_off_home_takes_off_and_flies(tmp_path: Path, two: Mission) -> None:
+    """A previous landing 1.2 m off home (PX4 SIH's estimate drift did that) is inside a 1.5 m home
+    region: pre-flight lets it fly (it climbs and transits to the start inside that region)."""
+    sc = two.scenario
+    wide = dataclasses.replace(sc, vehicles=tuple(
+        dataclasses.replace(v, home_radius_m=1.5) if v.name == "uav2" else v for v in sc.vehicles))
+    moved = dataclasses.replace(sc, vehicles=tuple(
+        dataclasses.replace(v, home_enu_m=(v.home_enu_m[0] + 1.2, v.home_enu_m[1], v.home_enu_m[2]))
+        if v.name == "uav2" else v for v in sc.vehicles))
+    f = fly(tmp_path, dataclasses.replace(two, scenario=wide), sim_scenario=moved, replan=False,
+            options=FlyOptions(warm_up_replanners=False))
+    assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
+    assert not [t for _, lvl, t in f.data.events if lvl == "ERROR"]
 
 
 def test_preflight_refuses_a_link_where_nothing_answers(single: Mission, tmp_path: Path) -> None:
