@@ -198,8 +198,23 @@ def _ready_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
     return True
 
 
+def _landed(snap: Any) -> tuple[bool, str]:
+    """(disarmed and on the ground, how we know) from one telemetry snapshot: a fresh disarmed
+    HEARTBEAT, and EXTENDED_SYS_STATE ON_GROUND when the vehicle reports a landed state."""
+    from mavlink_bridge.telemetry import LandedState
+
+    if snap.status is None or snap.status.value.armed or not snap.is_fresh("status", 3.0):
+        return False, ""
+    ls = snap.landed_state
+    if ls is None:
+        return True, "disarmed (no landed state reported)"
+    if ls.value is not LandedState.ON_GROUND or not snap.is_fresh("landed_state", 3.0):
+        return False, ""
+    return True, "disarmed, EXTENDED_SYS_STATE ON_GROUND"
+
+
 def _stay_until_landed(links: Mapping[str, Any], missions: Mapping[str, VehicleMission]) -> int:
-    """Heartbeat (the links do) until every vehicle is disarmed, bounded by 3 x the longest mission + 60 s."""
+    """Heartbeat (the links do) until every vehicle is disarmed on the ground, bounded by 3 x the longest mission + 60 s."""
     import time
 
     bound = max(m.fidelity.mission_duration_s for m in missions.values()) * 3 + 60.0
@@ -208,13 +223,14 @@ def _stay_until_landed(links: Mapping[str, Any], missions: Mapping[str, VehicleM
         link.wait_for_armed(True, timeout_s=3.0)
     flying = list(links)
     while time.monotonic() - t0 < bound:
-        flying = [n for n, link in links.items()
-                  if (snap := link.telemetry()).status is None or snap.status.value.armed or not snap.is_fresh("status", 3.0)]
+        state = {n: _landed(link.telemetry()) for n, link in links.items()}
+        flying = [n for n, (done, _how) in state.items() if not done]
         if not flying:
-            print(f"every vehicle landed and disarmed after {time.monotonic() - t0:.0f} s")
+            how = "; ".join(f"{n}: {h}" for n, (_d, h) in state.items())
+            print(f"every vehicle landed and disarmed after {time.monotonic() - t0:.0f} s ({how})")
             return 0
         time.sleep(0.5)
-    return refuse("upload", f"still armed after {bound:.0f} s: {', '.join(flying)}; check them")
+    return refuse("upload", f"not landed and disarmed after {bound:.0f} s: {', '.join(flying)}; check them")
 
 
 def run(args: argparse.Namespace) -> int:
