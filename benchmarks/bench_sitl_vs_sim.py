@@ -5,7 +5,7 @@ on real SITL (ArduCopter and/or PX4 SIH, started by the project's launch
 scripts exactly as ``make sitl`` does) and the same number of times on the
 in-process simulator in the same autopilot personality, all through the real
 ``gcs fly`` command in real time, with the same low replan threshold
-(``--threshold-sigmas 0``; PX4 0.6 m for 1 vehicle, 0.7 m for 2, ArduCopter 0.1 m,
+(``--threshold-sigmas 0``; PX4 0.6 m, ArduCopter 0.1 m,
 as in tests/sitl_support.py). Per flight it keeps, from the verdict: the status, the
 median and max tracking error against the flown reference over both
 vehicles, the number of accepted replans, each replan's compute and

@@ -328,14 +328,13 @@ def sitl_rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
 
 
 #: A replan threshold [m] (with --threshold-sigmas 0) per firmware and fleet size that real
-#: tracking errors cross a few times a flight, not all the time. Without replanning, PX4 SIH's
-#: estimated error was a median 0.55 m, above 0.65 m in 27-33 % of the samples, max 0.8-1.1 m: one
-#: vehicle replanned 11-13 times at 0.45 m, 3 at 0.6 m, once at 0.7 m. Two vehicles replanned 22
-#: times in 24 s at 0.45 m and 8-11 times at 0.6 m, and one solve in such a burst (a rejoin inside
-#: a task window, 30 IPOPT iterations, two solves at once on the loaded 2 cores) hit the
-#: replanner's wall-time limit: the vehicle held and a task ended below the estimate's accuracy.
-#: ArduCopter SITL (noise-free GPS) tracks within a median 0.05 m, max 0.12 m.
-FORCING_THRESHOLD_M = {("px4", 1): 0.6, ("px4", 2): 0.7, ("ardupilot", 1): 0.1, ("ardupilot", 2): 0.1}
+#: tracking errors cross a few times a flight, not all the time. PX4 SIH with px4_sih.params and the
+#: rig's 0.8 s setpoint lead tracks at a median 0.3 m, max 0.6-0.7 m without replans: at 0.6 m one
+#: vehicle replanned 3-4 times (12 once, on a machine at load 7); two vehicles at 0.7 m only once,
+#: too close to none, so 0.6 m for both. (Before the lead, PX4 lagged ~1 s: median 0.55-0.8 m, and
+#: replans at these thresholds chased the lag 11-34 times a flight.) ArduCopter SITL (noise-free GPS)
+#: tracks within a median 0.05 m, max 0.12 m.
+FORCING_THRESHOLD_M = {("px4", 1): 0.6, ("px4", 2): 0.6, ("ardupilot", 1): 0.1, ("ardupilot", 2): 0.1}
 
 
 def forced_replans(kind: str, vehicles: int) -> list[str]:
