@@ -279,6 +279,11 @@ class Rig:
         return [a for n, url in self.connect.items() for a in ("--connect", f"{n}={url}")]
 
 
+#: PX4 SIH (with sitl_configs/px4_sih.params) follows a streamed plan about this late [s]: measured as
+#: the time shift that minimises the tracking error of a no-replan flight (0.6 s lead left 0.3 s).
+PX4_SIH_SETPOINT_LEAD_S = 0.8
+
+
 def rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Scenario]:
     doc = yaml.safe_load((SCRIPTS / "scenarios" / "sitl_pair.yaml").read_text())
     doc["vehicles"] = doc["vehicles"][: len(instances)]
@@ -286,6 +291,8 @@ def rig_scenario(kind: str, instances: list[int], work: Path) -> tuple[Path, Sce
     doc["targets"] = [t for t in doc["targets"] if set(t["vehicles"]) <= names]
     for v, inst in zip(doc["vehicles"], instances, strict=True):
         v["mavlink"] = {"system_id": inst + 1 if kind == "px4" else 50 + inst, "autopilot": kind}
+        if kind == "px4":
+            v["mavlink"]["setpoint_lead"] = PX4_SIH_SETPOINT_LEAD_S
     path = work / f"sitl_{kind}_{len(instances)}.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path, load_scenario(path)
@@ -321,14 +328,13 @@ def sitl_rig(kind: str, n: int, tmp: Path) -> Iterator[Rig]:
 
 
 #: A replan threshold [m] (with --threshold-sigmas 0) per firmware and fleet size that real
-#: tracking errors cross a few times a flight, not all the time. Without replanning, PX4 SIH's
-#: estimated error was a median 0.55 m, above 0.65 m in 27-33 % of the samples, max 0.8-1.1 m: one
-#: vehicle replanned 11-13 times at 0.45 m, 3 at 0.6 m, once at 0.7 m. Two vehicles replanned 22
-#: times in 24 s at 0.45 m and 8-11 times at 0.6 m, and one solve in such a burst (a rejoin inside
-#: a task window, 30 IPOPT iterations, two solves at once on the loaded 2 cores) hit the
-#: replanner's wall-time limit: the vehicle held and a task ended below the estimate's accuracy.
-#: ArduCopter SITL (noise-free GPS) tracks within a median 0.05 m, max 0.12 m.
-FORCING_THRESHOLD_M = {("px4", 1): 0.6, ("px4", 2): 0.7, ("ardupilot", 1): 0.1, ("ardupilot", 2): 0.1}
+#: tracking errors cross a few times a flight, not all the time. PX4 SIH with px4_sih.params and the
+#: rig's 0.8 s setpoint lead tracks at a median 0.3 m, max 0.6-0.7 m without replans: at 0.6 m one
+#: vehicle replanned 3-4 times (12 once, on a machine at load 7); two vehicles at 0.7 m only once,
+#: too close to none, so 0.6 m for both. (Before the lead, PX4 lagged ~1 s: median 0.55-0.8 m, and
+#: replans at these thresholds chased the lag 11-34 times a flight.) ArduCopter SITL (noise-free GPS)
+#: tracks within a median 0.05 m, max 0.12 m.
+FORCING_THRESHOLD_M = {("px4", 1): 0.6, ("px4", 2): 0.6, ("ardupilot", 1): 0.1, ("ardupilot", 2): 0.1}
 
 
 def forced_replans(kind: str, vehicles: int) -> list[str]:
