@@ -278,19 +278,23 @@ def fly(
                  np.diff(np.asarray(tick_times, dtype=float)), skipped, speed)
 
 
-def fly_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, **kwargs: Any) -> Flown:
+def fly_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, before_attempt: Callable[[], None] | None = None,
+                **kwargs: Any) -> Flown:
     """:func:`fly`, flown again at half the speed (down to real time) while it did not keep its clock.
 
     A flight whose simulator or ground station fell behind the clock (:class:`Timekeeping`) tested
     the machine's load, not the ground station: it is flown again slower, and at real time it is
     returned whatever happened, so the caller's assertions still judge every flight they see.
-    Only for flights whose arguments hold no state of their own (no hooks that count calls).
+    Only for flights whose arguments hold no state of their own (no hooks that count calls), or
+    whose caller resets that state in ``before_attempt``.
     """
     attempt = 0
     while True:
         attempt += 1
         flight_dir = tmp / f"attempt{attempt}"
         flight_dir.mkdir(parents=True, exist_ok=True)
+        if before_attempt is not None:
+            before_attempt()
         f = fly(flight_dir, m, speed=speed, **kwargs)
         kept = f.timekeeping(m.scenario.timing.horizon_s)
         if kept.kept() or speed <= 1.0:

@@ -18,7 +18,7 @@ from mavlink_bridge.link import CommandError, VehicleLink
 from mavlink_bridge.telemetry import TelemetryStore
 from planning.scenario import Autopilot
 from planning.verdict import FlownTrack, flight_verdict
-from tests.fly_support import fly, mission
+from tests.fly_support import fly_on_time, mission
 from tests.mavlink_fake import FakeVehicle
 
 
@@ -129,7 +129,7 @@ def test_ardupilot_gets_no_position_target_before_the_takeoff_height(tmp_path: P
 
     monkeypatch.setattr(VehicleLink, "send_message", spy)
     m = mission("single_drone", tmp_path)
-    f = fly(tmp_path, m, autopilot=Autopilot.ARDUPILOT, replan=False)
+    f = fly_on_time(tmp_path, m, autopilot=Autopilot.ARDUPILOT, replan=False, before_attempt=sent.clear)
     assert f.post.verdict.satisfied, f.outcome.message
     takeoff = next(i for i, s in enumerate(sent) if s[0] == "COMMAND_LONG" and s[1] == 22)
     targets = [i for i, s in enumerate(sent) if s[0] == "SET_POSITION_TARGET_LOCAL_NED"]

@@ -31,7 +31,7 @@ from gcs.postflight import (
 )
 from gcs.recording import recorded_entities
 from planning.scenario import Autopilot
-from tests.fly_support import ROOT, Mission, fly, fly_on_time, mission
+from tests.fly_support import ROOT, Flown, Mission, fly, fly_on_time, mission
 from tests.sim_support import free_udp_base
 
 GCS = str(ROOT / ".venv" / "bin" / "gcs")
@@ -61,6 +61,16 @@ def _errors_from_log(data: FlightData, reference: Mapping[str, Any], horizon_s: 
     return out
 
 
+def _late_reading_slack_m(f: Flown, m: Mission) -> float:
+    """How far off a sample read late looks [m]: the plan's top speed times the flight's reception lag.
+
+    The ground station stamps a sample when it reads it; on a starved machine it reads a backlog
+    late (measured per flight, :meth:`Flown.timekeeping`), and the sample seems to lag its reference.
+    """
+    top = max(float(np.max(np.linalg.norm(vp.trajectory.velocity_enu_mps, axis=1))) for vp in m.plan.vehicles.values())
+    return top * f.timekeeping(m.scenario.timing.horizon_s).reception_lag_s
+
+
 # ---------------------------------------------------------------------------- (a)
 def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_path: Path, single: Mission) -> None:
     f = fly_on_time(tmp_path, single)
@@ -72,13 +82,15 @@ def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_pa
     assert not f.outcome.replans
     track = f.data.tracks["uav1"]
     in_mission = track.t_s[(track.t_s >= 0) & (track.t_s <= sc.timing.horizon_s)]
-    # Every telemetry sample was logged: no hole in the track longer than a few samples.
+    # Every telemetry sample was logged: no hole in the track longer than a few samples (or than
+    # the backlog the ground station read late, which it stamps when read).
     assert len(in_mission) >= 10 * sc.timing.horizon_s
-    assert np.max(np.diff(in_mission)) < 0.25
+    assert np.max(np.diff(in_mission)) < 0.25 + f.timekeeping(sc.timing.horizon_s).reception_lag_s
     errors = _errors_from_log(f.data, single.plan.trajectories(), sc.timing.horizon_s)["uav1"]
-    assert errors.max() < PX4_TRACKING_BOUND_M, f"worst error {errors.max():.3f} m"
+    bound = PX4_TRACKING_BOUND_M + _late_reading_slack_m(f, single)
+    assert errors.max() < bound, f"worst error {errors.max():.3f} m (bound {bound:.3f} m)"
     monitored = np.array([e for _, e in f.outcome.errors["uav1"]])
-    assert len(monitored) >= len(errors) - 2 and monitored.max() < PX4_TRACKING_BOUND_M
+    assert len(monitored) >= len(errors) - 2 and monitored.max() < bound
     assert f.armed_at_end == {"uav1": False}
     assert f.data.end_reason == "completed"
     # The recording holds the scenario, the plan, the flight and each requirement's robustness over time.
@@ -97,7 +109,8 @@ def test_ardupilot_with_packet_loss_flies_the_plan(tmp_path: Path, single: Missi
     assert f.counters["uav1"]["lost_in"] > 0 and f.counters["uav1"]["lost_out"] > 0
     # GUIDED feeds velocity and acceleration forward like ArduCopter 4.x: worst 0.03-0.06 m measured.
     errors = _errors_from_log(f.data, single.plan.trajectories(), single.scenario.timing.horizon_s)["uav1"]
-    assert errors.max() < 0.15, f"worst error {errors.max():.3f} m"
+    bound = 0.15 + _late_reading_slack_m(f, single)
+    assert errors.max() < bound, f"worst error {errors.max():.3f} m (bound {bound:.3f} m)"
     assert f.armed_at_end == {"uav1": False}
 
 
@@ -124,13 +137,18 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     # The splice: the window starts at the flown state at t_event, ends on the plan's state.
     track = f.data.tracks["uav1"]
     ref = plan.vehicles["uav1"].trajectory
+    late_m = _late_reading_slack_m(f, two)
+    late_mps = float(np.linalg.norm(sc.vehicle("uav1").replan_max_acceleration_mps2)) * f.timekeeping(
+        sc.timing.horizon_s).reception_lag_s
     for r, window in zip(replans, f.data.windows["uav1"], strict=True):
         assert window.t0_s == pytest.approx(r.t_event_s, abs=1e-6)
         flown_p = np.array([np.interp(r.t_event_s, track.t_s, track.position_enu_m[:, i]) for i in range(3)])
         flown_v = np.array([np.interp(r.t_event_s, track.t_s, track.velocity_enu_mps[:, i]) for i in range(3)])
-        # The window starts at the state predicted for t_event; the vehicle got there.
-        assert np.linalg.norm(window.position_enu_m[0] - flown_p) < 0.15, (window.position_enu_m[0], flown_p)
-        assert np.linalg.norm(window.velocity_enu_mps[0] - flown_v) < 0.4, (window.velocity_enu_mps[0], flown_v)
+        # The window starts at the state predicted for t_event; the vehicle got there (as far as
+        # samples read late, stamped late, let the track show: the plan's top speed and the
+        # relaxed acceleration times the reception lag).
+        assert np.linalg.norm(window.position_enu_m[0] - flown_p) < 0.15 + late_m, (window.position_enu_m[0], flown_p)
+        assert np.linalg.norm(window.velocity_enu_mps[0] - flown_v) < 0.4 + late_mps, (window.velocity_enu_mps[0], flown_v)
         end = ref.sample(window.t_end_s)
         assert np.allclose(window.position_enu_m[-1], end.position_enu_m, atol=1e-3)
         assert np.allclose(window.velocity_enu_mps[-1], end.velocity_enu_mps, atol=1e-3)

@@ -128,6 +128,9 @@ def test_gcs_heartbeat_at_1hz_on_the_clock() -> None:
             def heartbeats() -> list[mavlink2.MAVLink_message]:
                 return [m for m in fv.received if m.get_type() == "HEARTBEAT"]
 
+            def count_is(k: int) -> Callable[[], bool]:
+                return lambda: len(heartbeats()) == k
+
             link.start()
             assert wait_until(lambda: link.peer_address is not None)  # locked onto the vehicle
             clock.advance(1.0)
@@ -138,7 +141,7 @@ def test_gcs_heartbeat_at_1hz_on_the_clock() -> None:
                 time.sleep(0.05)  # room for a premature heartbeat to arrive
                 assert len(heartbeats()) == n, "a heartbeat before a second of clock had passed"
                 clock.advance(0.4)
-                assert wait_until(lambda n=n: len(heartbeats()) == n + 1)
+                assert wait_until(count_is(n + 1))
             time.sleep(0.05)
             hbs = heartbeats()
     finally:
