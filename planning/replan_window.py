@@ -17,12 +17,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from planning.geometry import box_outside_margin
+from planning.min_time import min_time_to_box
 from planning.scenario import Box
 from planning.trajectory import Trajectory
 
 #: Constraints are tightened by this much [m] so that IPOPT's bound
 #: relaxation (~1e-8) never shows up as a (tiny) violation in the samples.
 TIGHTEN_M = 1e-6
+#: A box is tightened by at most this fraction of its extent per axis (just under half), so a task
+#: margin never closes a box; what is left is the region the vehicle dwells in.
+MARGIN_FRACTION = 0.45
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,7 +146,11 @@ def reference_path(plan: Trajectory, knots: WindowKnots, p0: np.ndarray, detour:
 
 @dataclass(frozen=True, eq=False)
 class WindowBounds:
-    """Variable bounds of one window: positions, velocities (n+1, 3), accelerations (n, 3)."""
+    """Variable bounds of one window: positions, velocities (n+1, 3), accelerations (n, 3).
+
+    ``task_margin_m`` is the least margin [m] (over the dwells' and the end box's axes) the task
+    boxes were tightened by: 0 for the plain boxes, NaN when the window has none.
+    """
 
     pos_lo: np.ndarray
     pos_hi: np.ndarray
@@ -150,11 +158,46 @@ class WindowBounds:
     vel_hi: np.ndarray
     acc_lo: np.ndarray
     acc_hi: np.ndarray
+    task_margin_m: float = float("nan")
+
+
+def box_margins(lo: np.ndarray, hi: np.ndarray, desired_m: float) -> np.ndarray:
+    """Per-axis margin [m] to tighten the box [lo, hi] by: ``desired_m``, at most
+    :data:`MARGIN_FRACTION` of the box's extent on each axis."""
+    ext = np.asarray(hi, dtype=float) - np.asarray(lo, dtype=float)
+    return np.clip(np.minimum(max(desired_m, 0.0), MARGIN_FRACTION * ext), 0.0, None)
+
+
+def reachable_margins(p0: np.ndarray, v0: np.ndarray, lo: np.ndarray, hi: np.ndarray, desired_m: float,
+                      available_s: float, vmax: np.ndarray, amax: np.ndarray) -> np.ndarray:
+    """:func:`box_margins`, scaled down until the tightened box is not provably out of reach.
+
+    From (p0 [m], v0 [m/s]) the vehicle must be inside the tightened box after
+    ``available_s`` [s]; the closed-form :func:`~planning.min_time.min_time_to_box` is a lower
+    bound, so a margin it rules out cannot be met and costs no solve. A margin it allows may
+    still be infeasible (the caller falls back to the plain box). Bisection, 8 steps (0.4 %).
+    """
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    full = box_margins(lo, hi, desired_m)
+
+    def fits(m: np.ndarray) -> bool:
+        return min_time_to_box(p0, v0, lo + m, hi - m, vmax, amax) <= available_s + 1e-9
+
+    if not np.any(full > 0) or fits(full):
+        return full
+    if not fits(np.zeros(3)):
+        return np.zeros(3)
+    ok, bad = 0.0, 1.0
+    for _ in range(8):
+        mid = 0.5 * (ok + bad)
+        ok, bad = (mid, bad) if fits(mid * full) else (ok, mid)
+    return ok * full
 
 
 def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.ndarray, v_end: np.ndarray,
                   vmax: np.ndarray, amax: np.ndarray, dwells: Sequence[Dwell], workspace: Box,
-                  widen_s: float) -> WindowBounds | str:
+                  widen_s: float, task_margin_m: float = 0.0,
+                  end_box: tuple[np.ndarray, np.ndarray] | None = None) -> WindowBounds | str:
     """The start and rejoin states fixed, the limits, each dwell's task box and the workspace, or why
     they contradict each other.
 
@@ -163,7 +206,11 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
     hardest braking the airframe can do, not the impossible. Only the last knot is fixed:
     padding knots follow it through ``h = 0`` steps (fixing them too would leave IPOPT
     degenerate 0 = 0 rows). A dwell's box applies at the knots within ``widen_s`` [s] of its
-    window, so that its samples between knots lie between two constrained knots.
+    window, so that its samples between knots lie between two constrained knots, tightened by
+    ``task_margin_m`` [m] per axis (at most :data:`MARGIN_FRACTION` of its extent, less when
+    the closed form rules the full margin out: :func:`reachable_margins`), so the flown dwell
+    keeps a margin an estimate can verify. With ``end_box`` (lo, hi) [m] the last position is
+    not ``p_end`` but anywhere in that box tightened the same way (the velocity stays ``v_end``).
     """
     n, n_win, slack = knots.n_steps, knots.n_win, knots.slack_m
     t_knots = knots.t_knots
@@ -178,19 +225,32 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
     acc_lo = np.tile(-amax, (n, 1))
     acc_hi = np.tile(amax, (n, 1))
     acc_lo[n_win:] = acc_hi[n_win:] = 0.0
+    used: list[float] = []
     for d in dwells:
         inside = (t_knots >= d.start_s - widen_s) & (t_knots <= d.end_s + widen_s)
         inside[0] = inside[-1] = False
         idx = np.nonzero(inside)[0]
-        pos_lo[idx] = np.maximum(pos_lo[idx], d.lo + TIGHTEN_M + slack)
-        pos_hi[idx] = np.minimum(pos_hi[idx], d.hi - TIGHTEN_M - slack)
+        if not idx.size:
+            continue
+        m = reachable_margins(p0, v0, d.lo, d.hi, task_margin_m, float(t_knots[idx[0]] - t_knots[0]), vmax, amax)
+        used.append(float(np.min(m)))
+        pos_lo[idx] = np.maximum(pos_lo[idx], d.lo + m + TIGHTEN_M + slack)
+        pos_hi[idx] = np.minimum(pos_hi[idx], d.hi - m - TIGHTEN_M - slack)
     if np.any(pos_lo > pos_hi):
         return "the task schedule asks for two regions at once"
-    pos_lo[1:n] = np.maximum(pos_lo[1:n], np.asarray(workspace.lo, dtype=float) + TIGHTEN_M + slack)
-    pos_hi[1:n] = np.minimum(pos_hi[1:n], np.asarray(workspace.hi, dtype=float) - TIGHTEN_M - slack)
+    ws_lo = np.asarray(workspace.lo, dtype=float) + TIGHTEN_M + slack
+    ws_hi = np.asarray(workspace.hi, dtype=float) - TIGHTEN_M - slack
+    if end_box is not None:
+        lo, hi = (np.asarray(x, dtype=float) for x in end_box)
+        m = reachable_margins(p0, v0, lo, hi, task_margin_m, float(t_knots[-1] - t_knots[0]), vmax, amax)
+        used.append(float(np.min(m)))
+        pos_lo[n] = np.maximum(lo + m + TIGHTEN_M, ws_lo)
+        pos_hi[n] = np.minimum(hi - m - TIGHTEN_M, ws_hi)
+    pos_lo[1:n] = np.maximum(pos_lo[1:n], ws_lo)
+    pos_hi[1:n] = np.minimum(pos_hi[1:n], ws_hi)
     if np.any(pos_lo > pos_hi):
         return "a task region lies outside the workspace"
-    return WindowBounds(pos_lo, pos_hi, vel_lo, vel_hi, acc_lo, acc_hi)
+    return WindowBounds(pos_lo, pos_hi, vel_lo, vel_hi, acc_lo, acc_hi, min(used) if used else float("nan"))
 
 
 def obstacle_rows(obstacles: Sequence[Box], ref: np.ndarray, n_steps: int, n_rows: int

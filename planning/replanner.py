@@ -118,6 +118,13 @@ class ReplanOptions:
         max_detours: when the reference path runs through an obstacle and the
             solve fails, this many detours around it are tried (each one's
             obstacle faces lead around the box, not through it).
+        task_margin_m: how far inside each task box a replanned dwell stays [m]
+            (per axis, at most just under half the box; less when provably out
+            of reach, the plain box when the tightened one is infeasible);
+            None means the scenario's ``safety.robustness_margin`` (zeta).
+            :meth:`Replanner.replan` may ask for more (the estimate's accuracy).
+        end_box: when the plan's end state is out of reach, fly into the home
+            box instead (still every safety constraint) rather than fail.
     """
 
     time_budget_s: float = 0.5
@@ -132,6 +139,8 @@ class ReplanOptions:
     min_margin_m: float = 0.0
     prebuild: bool = True
     max_detours: int = 2
+    task_margin_m: float | None = None
+    end_box: bool = True
 
 
 @dataclass(frozen=True)
@@ -161,6 +170,10 @@ class ReplanResult:
             them late) [s].
         task_delays_s: per task in the window, how much later than planned it
             starts [s] (the time lost to the disturbance; 0 when on time).
+        task_margin_m: the least margin [m] the window's task boxes (dwells, the
+            end box) were tightened by: 0 for the plain boxes, NaN without any.
+        rejoins_plan: False when the window does not end on the plan's end
+            state but in the home box (that state was out of reach in time).
     """
 
     status: ReplanStatus
@@ -176,6 +189,8 @@ class ReplanResult:
     message: str = ""
     task_windows: tuple[TaskWindow, ...] = ()
     task_delays_s: Mapping[str, float] = field(default_factory=dict)
+    task_margin_m: float = math.nan
+    rejoins_plan: bool = True
 
     @property
     def ok(self) -> bool:
@@ -254,6 +269,7 @@ class Replanner:
         *,
         others: Mapping[str, Trajectory] | None = None,
         separation_margin_m: float = 0.0,
+        task_margin_m: float | None = None,
     ) -> ReplanResult:
         """A new trajectory from the state at ``t_event_s`` back onto the plan.
 
@@ -268,6 +284,8 @@ class Replanner:
             separation_margin_m: kept from the others' trajectories beyond the
                 scenario's minimum separation [m] (their tracking error: they do
                 not fly their references exactly).
+            task_margin_m: how far inside its task boxes the vehicle should dwell [m]
+                (e.g. what its estimate can verify); at least the options' margin.
 
         The rejoin candidates are tried nearest first, each with its task
         schedules; then detours around an obstacle a reference ran through. The
@@ -288,11 +306,18 @@ class Replanner:
             return self._fail(ReplanStatus.INFEASIBLE, t_event, math.nan, 0.0, 0,
                               f"t_event={t_event:g} s leaves no rejoin point on {self.vehicle}'s plan "
                               f"[{self._traj.t0_s:g}, {self._traj.t_end_s:g}] s")
+        if task_margin_m is not None and not (math.isfinite(task_margin_m) and task_margin_m >= 0):
+            raise PlanningError(f"replanner: task_margin_m must be finite and >= 0, got {task_margin_m}")
         other_trajs = {n: (others or {}).get(n, self.plan.vehicles[n].trajectory) for n in self._others}
-        call = _Call(t_event, p0, v0, other_trajs, separation_margin_m)
-        done = self._rejoin_attempts(call, candidates[: max(1, self.options.max_rejoin_attempts)])
+        base_margin = (self.options.task_margin_m if self.options.task_margin_m is not None
+                       else self.scenario.safety.robustness_margin)
+        call = _Call(t_event, p0, v0, other_trajs, separation_margin_m, max(base_margin, task_margin_m or 0.0))
+        tried = candidates[: max(1, self.options.max_rejoin_attempts)]
+        done = self._rejoin_attempts(call, tried)
         if done is None:
             done = self._detour_attempts(call)
+        if done is None and self.options.end_box and abs(tried[-1] - self._traj.t_end_s) < 1e-9:
+            done = self._end_box_attempts(call)
         if done is not None:
             return done
         return self._fail(ReplanStatus.INFEASIBLE, t_event, call.last_t, call.spent, call.attempts,
@@ -314,12 +339,11 @@ class Replanner:
                 if isinstance(variant, str):
                     call.reasons.append(f"rejoin at t={t_rejoin:g} s: {variant}")
                     continue
-                # A solve may take half the budget: start one only while it fits.
-                if call.spent > self.options.time_budget_s / 2:
+                outcome = self._with_margin(call, t_rejoin, variant, None)
+                if outcome is None:
                     return self._fail(ReplanStatus.TIMEOUT, call.t_event, call.last_t, call.spent, call.attempts,
                                       f"time budget {self.options.time_budget_s:g} s spent; "
                                       + "; ".join(call.reasons))
-                outcome = self._counted(call, t_rejoin, variant, None)
                 if isinstance(outcome, _Failure) and outcome.blocked and not outcome.timed_out:
                     call.blocked_seen.append((t_rejoin, variant, outcome.blocked))
                 if isinstance(outcome, ReplanResult):
@@ -340,21 +364,56 @@ class Replanner:
             k_rejoin = self._rejoin_index(t_rejoin)
             for way in detours(self.scenario, call.p0, self._traj.position_enu_m[k_rejoin],
                                blocked)[: self.options.max_detours]:
-                if call.spent > self.options.time_budget_s / 2:
+                outcome = self._with_margin(call, t_rejoin, variant, way)
+                if outcome is None:
                     break
-                outcome = self._counted(call, t_rejoin, variant, way)
                 if isinstance(outcome, ReplanResult):
                     return replace(outcome, solve_time_s=call.spent, attempts=call.attempts,
                                    message=outcome.message + f" (without the detour: {'; '.join(call.reasons)})")
                 call.reasons.append(f"rejoin at t={t_rejoin:g} s via a detour: {outcome.reason}")
         return None
 
-    def _counted(self, call: _Call, t_rejoin: float, dwells: tuple[Dwell, ...],
-                 detour: np.ndarray | None) -> ReplanResult | _Failure:
+    def _end_box_attempts(self, call: _Call) -> ReplanResult | None:
+        """The plan's end state is out of reach in time (or every window to it failed): a window that
+        ends at rest in the home box instead, with every safety constraint, rather than a hold that
+        misses home. Said so in the result (``rejoins_plan`` False, the message)."""
+        t_end = self._traj.t_end_s
+        k_end = self._traj.t_s.shape[0] - 1
+        home = self._spec.home_region
+        box = (np.asarray(home.lo, dtype=float), np.asarray(home.hi, dtype=float))
+        for variant in self._scheduler.variants(call.t_event, t_end, k_end, call.p0, call.v0):
+            if isinstance(variant, str):
+                continue
+            outcome = self._with_margin(call, t_end, variant, None, box)
+            if outcome is None:
+                return None
+            if isinstance(outcome, ReplanResult):
+                return replace(outcome, solve_time_s=call.spent, attempts=call.attempts,
+                               message=outcome.message + f" (the plan's end state: {'; '.join(call.reasons)})")
+            call.reasons.append(f"into the home box by t={t_end:g} s{delay_text(variant)}: {outcome.reason}")
+        return None
+
+    def _with_margin(self, call: _Call, t_rejoin: float, dwells: tuple[Dwell, ...], detour: np.ndarray | None,
+                     end_box: tuple[np.ndarray, np.ndarray] | None = None) -> ReplanResult | _Failure | None:
+        """The window with its task boxes tightened by the call's task margin, else with the plain boxes
+        (today's window) when that fails; None when the time budget allows no (further) solve."""
+        outcome: ReplanResult | _Failure | None = None
+        for margin in (call.task_margin_m, 0.0) if call.task_margin_m > 0 else (0.0,):
+            # A solve may take half the budget: start one only while it fits.
+            if call.spent > self.options.time_budget_s / 2:
+                return outcome
+            outcome = self._counted(call, t_rejoin, dwells, detour, margin, end_box)
+            if isinstance(outcome, ReplanResult) or outcome.timed_out or not outcome.task_margin_m > 0:
+                return outcome  # a window without a tightened box would only be solved again
+        return outcome
+
+    def _counted(self, call: _Call, t_rejoin: float, dwells: tuple[Dwell, ...], detour: np.ndarray | None,
+                 task_margin_m: float = 0.0, end_box: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> ReplanResult | _Failure:
         """One :meth:`_attempt`, counted in ``call`` (attempts, solve time)."""
         call.attempts += 1
         outcome = self._attempt(call.t_event, t_rejoin, call.p0, call.v0, call.others, dwells,
-                                call.separation_margin_m, detour)
+                                call.separation_margin_m, detour, task_margin_m, end_box)
         call.spent += outcome.solve_time_s
         return outcome
 
@@ -417,9 +476,12 @@ class Replanner:
         dwells: tuple[Dwell, ...],
         separation_margin_m: float = 0.0,
         detour: np.ndarray | None = None,
+        task_margin_m: float = 0.0,
+        end_box: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> ReplanResult | _Failure:
         """One solve of the window ``t_event -> t_rejoin`` with the schedule ``dwells`` (and a ``detour``
-        waypoint), checked independently (:meth:`_checked`)."""
+        waypoint), its task boxes (and the ``end_box`` the window ends in instead of the rejoin
+        position) tightened by ``task_margin_m``, checked independently (:meth:`_checked`)."""
         sc, tr = self.scenario, self._traj
         knots = window_knots(tr.t_s, t_event, self._rejoin_index(t_rejoin), self._block, self._amax, self._buckets)
         if isinstance(knots, str):
@@ -432,7 +494,7 @@ class Replanner:
         # Task requirements inside the window: stay in the task's box over its (possibly delayed)
         # window, widened by one block so the dwell's samples between knots lie between two constrained knots.
         bounds = window_bounds(knots, p0, v0, p_end, v_end, self._vmax, self._amax, dwells, sc.workspace,
-                               (self._block - 1) * self.plan.dt_s + 1e-9)
+                               (self._block - 1) * self.plan.dt_s + 1e-9, task_margin_m, end_box)
         if isinstance(bounds, str):
             return _Failure(bounds, 0.0, False)
         gamma = sc.safety.min_separation_m + separation_margin_m
@@ -441,20 +503,29 @@ class Replanner:
         if not sol.solved:
             why = "IPOPT ran out of time" if sol.timed_out else _explain(sol.status)
             return _Failure(f"{why} ({sol.status}, {sol.iterations} iterations)", sol.solve_time_s, sol.timed_out,
-                            blocked)
-        return self._checked(knots, ref, sol, p0, v0, other_trajs, other_pos, dwells, gamma, detour, blocked)
+                            blocked, bounds.task_margin_m)
+        return self._checked(knots, ref, sol, p0, v0, other_trajs, other_pos, dwells, gamma, detour, blocked,
+                             bounds)
 
     def _checked(self, knots: WindowKnots, ref: Reference, sol: ProblemSolution, p0: np.ndarray, v0: np.ndarray,
                  other_trajs: Mapping[str, Trajectory], other_pos: dict[str, np.ndarray],
                  dwells: tuple[Dwell, ...], gamma: float, detour: np.ndarray | None,
-                 blocked: tuple[Box, ...]) -> ReplanResult | _Failure:
+                 blocked: tuple[Box, ...], bounds: WindowBounds) -> ReplanResult | _Failure:
         """The solution back on the plan's grid (each fine step holds its block's acceleration, the
-        rejoin closed exactly), checked in numpy (limits, safety margins) and spliced into the plan."""
+        rejoin closed exactly), checked in numpy (limits, safety margins) and spliced into the plan.
+
+        A window that ends in a box (``bounds``' last position is a box, not a point) is closed on
+        the solver's end position clipped into that box."""
         sc, opts, name, tr = self.scenario, self.options, self.vehicle, self._traj
         t_fine, t_event, n_fine = knots.t_fine, knots.t_fine[0], knots.n_fine
         p_end, v_end = tr.position_enu_m[knots.k_rejoin], tr.velocity_enu_mps[knots.k_rejoin]
         h_fine = np.diff(t_fine)
         block_of = np.searchsorted(knots.cidx, np.arange(n_fine), side="right") - 1
+        end_lo, end_hi = bounds.pos_lo[-1], bounds.pos_hi[-1]
+        in_box = bool(np.any(end_hi - end_lo > 1e-9))
+        if in_box:
+            p_end = np.clip(_integrate(sol.acc_enu_mps2[: knots.n_win][block_of], h_fine, p0, v0)[0][-1],
+                            end_lo, end_hi)
         acc = _exact_rejoin(sol.acc_enu_mps2[: knots.n_win][block_of], h_fine, p0, v0, p_end, v_end)
         pos, vel = _integrate(acc, h_fine, p0, v0)
         pos[-1], vel[-1] = p_end, v_end  # equal to round-off; make the splice bit-exact
@@ -472,19 +543,28 @@ class Replanner:
                      if rho < opts.min_margin_m - CHECK_TOLERANCE]
         if problems:
             return _Failure("the solution fails the independent check: " + ", ".join(problems),
-                            sol.solve_time_s, False, blocked)
+                            sol.solve_time_s, False, blocked, bounds.task_margin_m)
         yaw = plan_yaw.copy()
         yaw[-1] = tr.yaw_enu_rad[knots.k_rejoin]
         window = Trajectory(t_fine, pos, vel, np.vstack([acc, tr.acceleration_enu_mps2[knots.k_rejoin][None, :]]), yaw)
         via = (" via a detour around " + ", ".join(repr(b.name) for b in detour_of(sc, detour))
                if detour is not None else "")
-        msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
-               f"from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{delay_text(dwells)}")
+        tasks = (f"; task margin {bounds.task_margin_m:.2f} m" if math.isfinite(bounds.task_margin_m) else "")
+        if in_box:
+            home = self._spec.home_region
+            inside = float(box_inside_margin(pos[-1][None, :], home.lo, home.hi)[0])
+            msg = (f"{name}: cannot rejoin the plan's end state in time; flies into its home box instead "
+                   f"(at rest {inside:.2f} m inside it at t={t_fine[-1]:g} s) after {n_fine} steps from "
+                   f"t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{tasks}{delay_text(dwells)}")
+        else:
+            msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
+                   f"from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{tasks}{delay_text(dwells)}")
         return ReplanResult(
             ReplanStatus.OK, name, t_event, float(t_fine[-1]), window, splice(tr, window), sol.solve_time_s, 1,
             margins, sol.margin_m, msg,
             task_windows=tuple(TaskWindow(d.task, name, d.start_s, d.end_s) for d in dwells),
             task_delays_s={d.task: d.delay_s for d in dwells},
+            task_margin_m=bounds.task_margin_m, rejoins_plan=not in_box,
         )
 
     def _rejoin_index(self, t_rejoin: float) -> int:
@@ -502,6 +582,7 @@ class _Call:
     v0: np.ndarray
     others: Mapping[str, Trajectory]
     separation_margin_m: float
+    task_margin_m: float = 0.0
     spent: float = 0.0
     attempts: int = 0
     last_t: float = math.nan
@@ -516,6 +597,8 @@ class _Failure:
     timed_out: bool
     #: Obstacles the reference path ran through (a detour around them may work).
     blocked: tuple[Box, ...] = ()
+    #: The least margin [m] the attempt's task boxes were tightened by (NaN: no task box).
+    task_margin_m: float = math.nan
 
 
 def _bucket_sizes(n_total: int) -> tuple[int, ...]:
