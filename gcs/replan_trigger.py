@@ -7,13 +7,20 @@ job to the worker pool (the receive thread never waits for it). A job starts
 from the state predicted a *lead* after the sample, on a streamer tick: the
 lead is 1.5 times the replanner's recent compute time on the mission clock
 plus 10 ms, between ``replan_lead_s`` and ``replan_max_lead_s``, so the
-result is ready before its window starts. The solve, the fleet check and
-the swap are :mod:`gcs.replanning`'s.
+result is ready before its window starts; "recent" is the larger of a smoothed
+average and the slowest of the last :data:`RECENT_SOLVES` solves (one slow solve
+on a loaded machine lengthens the next lead at once, not by 30 %). A retry after
+a window came too late (it started before the solve was done) gets a lead of
+at least 1.5 times *that* solve's compute time, growing by 1.5 per further late
+window, up to twice ``replan_max_lead_s``: the discards cannot cascade into a
+hold while the solves stay that slow. The solve, the fleet check and the swap
+are :mod:`gcs.replanning`'s.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,6 +32,11 @@ from gcs.vehicle_state import VehicleMachine, VehicleState
 if TYPE_CHECKING:
     from gcs.executor import MissionExecutor
 
+#: How many recent solves the lead looks back on (their slowest).
+RECENT_SOLVES = 5
+#: A late retry's lead grows by this factor per late window in a row.
+LATE_GROWTH = 1.5
+
 
 class ReplanTrigger:
     """Decides when each vehicle replans (see the module docstring)."""
@@ -32,6 +44,7 @@ class ReplanTrigger:
     def __init__(self, fleet: MissionExecutor) -> None:
         self.fleet = fleet
         self._compute_clock_s = 0.0
+        self._recent_clock_s: deque[float] = deque(maxlen=RECENT_SOLVES)
 
     def threshold_m(self, r: VehicleRun) -> float:
         """The deviation [m] that triggers a replan for ``r``: eta, at least ``threshold_sigmas`` x its accuracy."""
@@ -40,14 +53,24 @@ class ReplanTrigger:
         return max(eta, opts.threshold_sigmas * r.accuracy.position_m)
 
     def note_compute(self, clock_s: float) -> None:
-        """A replan's compute time on the mission clock [s] (smoothed; sets the lead)."""
+        """A replan's compute time on the mission clock [s] (smoothed and kept among the recent; sets the lead)."""
         self._compute_clock_s = 0.7 * self._compute_clock_s + 0.3 * clock_s
+        self._recent_clock_s.append(clock_s)
 
     def lead_s(self) -> float:
         """How far after the deviating sample the next replan starts [clock s]."""
         o = self.fleet.options
-        lead = max(o.replan_lead_s, 1.5 * self._compute_clock_s + 0.01)
+        recent = max(self._compute_clock_s, max(self._recent_clock_s, default=0.0))
+        lead = max(o.replan_lead_s, 1.5 * recent + 0.01)
         return min(lead, o.replan_max_lead_s)
+
+    def late_retry_lead_s(self, compute_clock_s: float, late_in_a_row: int) -> float:
+        """The least lead [clock s] of a retry after ``late_in_a_row`` windows in a row came too late,
+        the last after a solve of ``compute_clock_s`` [clock s]: 1.5 x that solve + 10 ms, x 1.5 per
+        further late window, at most twice ``replan_max_lead_s``."""
+        o = self.fleet.options
+        lead = (1.5 * compute_clock_s + 0.01) * LATE_GROWTH ** max(late_in_a_row - 1, 0)
+        return min(max(lead, self.lead_s()), 2.0 * o.replan_max_lead_s)
 
     def warm_up(self) -> None:
         """Solve one replan per vehicle before take-off: warms the solver and measures its time.
@@ -114,13 +137,16 @@ class ReplanTrigger:
         except RuntimeError:  # the pool is shutting down: the flight is ending
             r.try_transition(VehicleState.MISSION, "flight ending", only_from=[VehicleState.REPLANNING])
 
-    def job(self, r: VehicleMachine, t_sample: float, received_s: float, pos: np.ndarray, vel: np.ndarray) -> _Job:
-        """A replan from the state predicted a lead ahead of the sample at ``t_sample`` [mission s]."""
+    def job(self, r: VehicleMachine, t_sample: float, received_s: float, pos: np.ndarray, vel: np.ndarray,
+            lead_s: float | None = None) -> _Job:
+        """A replan from the state predicted a lead (``lead_s``, default :meth:`lead_s`) ahead of the
+        sample at ``t_sample`` [mission s]."""
         sc = self.fleet.scenario
         dt = sc.timing.dt_s
         period = 1.0 / self.fleet.options.rate_hz
+        lead = self.lead_s() if lead_s is None else lead_s
         # On a streamer tick: the first new setpoint goes out exactly at t_event.
-        t_event = math.ceil((t_sample + self.lead_s()) / period - 1e-9) * period
+        t_event = math.ceil((t_sample + lead) / period - 1e-9) * period
         k = math.ceil(t_event / dt - 1e-9)
         if 1e-9 < k * dt - t_event < 0.25 * dt:  # no sliver of a first interval for the solver
             t_event = k * dt
@@ -136,8 +162,9 @@ class ReplanTrigger:
         acc = np.clip(r.acc_enu_mps2, -amax, amax)
         return _Job(t_event, pos + vel * tau + 0.5 * acc * tau * tau, vel + acc * tau, received_s)
 
-    def next_job(self, r: VehicleMachine) -> _Job | None:
-        """A fresh replan job for ``r`` from its newest trusted sample (a retry after a refused swap)."""
+    def next_job(self, r: VehicleMachine, lead_s: float | None = None) -> _Job | None:
+        """A fresh replan job for ``r`` from its newest trusted sample (a retry after a refused swap),
+        starting ``lead_s`` [clock s] (default :meth:`lead_s`) past now."""
         f = self.fleet
         with r.lock:
             trusted = r.trusted
@@ -145,7 +172,7 @@ class ReplanTrigger:
             return None
         t_s, pos, vel = trusted
         # The sample is old by now: predict from it to a lead past *now*.
-        job = self.job(r, max(t_s, f.mission_time()), f.t0 + t_s, pos, vel)
+        job = self.job(r, max(t_s, f.mission_time()), f.t0 + t_s, pos, vel, lead_s)
         return self._predicted(r, job.t_event_s, t_s, pos, vel, job.received_s)
 
     def request_replan(self, r: VehicleMachine, why: str) -> None:

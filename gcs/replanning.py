@@ -12,7 +12,8 @@ One replan of one vehicle, on its worker thread:
    window that already started or a vehicle that left the replanning state;
 3. a refused swap is retried from the vehicle's newest trusted state (a late
    window, a conflict with a replan that landed meanwhile), at most
-   ``attempts`` times; then, or when no safe replan exists, the vehicle holds
+   ``attempts`` times (a late window's retry starts further ahead:
+   :meth:`~gcs.replan_trigger.ReplanTrigger.late_retry_lead_s`); then, or when no safe replan exists, the vehicle holds
    at a safe point near where it was last *trusted* to be (inside the
    workspace, clear of the obstacles), and every other vehicle whose
    reference passes too close to that hold is told and replans around it
@@ -51,9 +52,10 @@ class ReplannerLike(Protocol):
     """What the coordinator needs of a replanner (:class:`planning.replanner.Replanner`)."""
 
     def replan(self, t_event_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, *,
-               others: Mapping[str, Trajectory] | None = None, separation_margin_m: float = 0.0) -> Any:
+               others: Mapping[str, Trajectory] | None = None, separation_margin_m: float = 0.0,
+               task_margin_m: float | None = None) -> Any:
         """A result with ``status`` (``OK`` when usable), ``trajectory`` (the new window,
-        None unless OK), ``message`` and optionally ``solve_time_s``."""
+        None unless OK), ``message`` and optionally ``solve_time_s`` and ``rejoins_plan``."""
         ...
 
 
@@ -91,6 +93,13 @@ class ReplanCoordinator:
     @property
     def scenario(self) -> Scenario:
         return self.fleet.scenario
+
+    def task_margin_m(self) -> float:
+        """How far inside its task boxes a replanned dwell should stay [m]: twice the verdict's resolution
+        (the fleet's largest reported 1-sigma accuracy, 3-D): one to let the estimate verify the
+        margin, one for a tracking error of the same order (PX4 SIH: 0.44 m accuracy, 0.3-0.5 m
+        tracking). The replanner keeps at least the scenario's zeta and at most just under half a box."""
+        return 2.0 * max((o.accuracy.position_m for o in self.fleet.runs.values()), default=0.0)
 
     # ------------------------------------------------------------------ fleet views
     def others_view(self, name: str) -> dict[str, OtherVehicle]:
@@ -134,6 +143,7 @@ class ReplanCoordinator:
 
     def _run(self, r: VehicleMachine, job: _Job) -> None:
         f = self.fleet
+        late_in_a_row = 0
         for attempt in range(1, self.attempts + 1):
             if not r.in_states(VehicleState.REPLANNING) or f.phase != "mission":
                 return
@@ -142,28 +152,36 @@ class ReplanCoordinator:
             margin = max((o.tracking_margin_m for o in others_view.values()), default=0.0)
             t_start = time.perf_counter()
             c_start = f.clock.now()
+            note = ""
             try:
                 result = f.replanners[r.name].replan(job.t_event_s, job.pos_enu_m, job.vel_enu_mps,
-                                                     others=others, separation_margin_m=margin)
+                                                     others=others, separation_margin_m=margin,
+                                                     task_margin_m=self.task_margin_m())
                 status = _status_text(result.status)
                 window: Trajectory | None = result.trajectory if status == "ok" else None
                 message = str(getattr(result, "message", ""))
+                if window is not None and not getattr(result, "rejoins_plan", True):
+                    note = ("; its plan's end state is out of reach in time: it flies into its home box instead, "
+                            "keeping every safety constraint")
             except Exception as exc:  # a replanner bug must never take the flight down
                 log.exception("replanner raised")
                 window, status, message = None, "error", f"{type(exc).__name__}: {exc}"
             compute_s = time.perf_counter() - t_start
-            f.trigger.note_compute(f.clock.now() - c_start)
+            compute_clock_s = f.clock.now() - c_start
+            f.trigger.note_compute(compute_clock_s)
             if window is None:
                 self._record(r, job, status, compute_s, None, message, None)
                 self.hold(r, f"no safe replan ({status}: {message})")
                 return
-            refused = self._swap(r, job, window, compute_s, message)
+            refused = self._swap(r, job, window, compute_s, message, note)
             if refused is None:
                 return
             self._record(r, job, "discarded", compute_s, None, f"{refused}; {message}", None)
             if not r.in_states(VehicleState.REPLANNING) or f.phase != "mission":
                 return
-            nxt = f.trigger.next_job(r)
+            late_in_a_row = late_in_a_row + 1 if refused.startswith("late:") else 0
+            lead = f.trigger.late_retry_lead_s(compute_clock_s, late_in_a_row) if late_in_a_row else None
+            nxt = f.trigger.next_job(r, lead)
             if nxt is None or attempt == self.attempts:
                 break
             f.safe_event(f"{r.name}: replan discarded ({refused}); retrying from t={nxt.t_event_s:.2f} s "
@@ -171,8 +189,10 @@ class ReplanCoordinator:
             job = nxt
         self.hold(r, f"no replan could be swapped in after {self.attempts} attempts")
 
-    def _swap(self, r: VehicleMachine, job: _Job, window: Trajectory, compute_s: float, message: str) -> str | None:
-        """Check and swap under the fleet lock; None when swapped, else why it was refused."""
+    def _swap(self, r: VehicleMachine, job: _Job, window: Trajectory, compute_s: float, message: str,
+              note: str = "") -> str | None:
+        """Check and swap under the fleet lock; None when swapped, else why it was refused.
+        ``note`` (what the window gives up, e.g. the plan's end state) goes into the event line."""
         f = self.fleet
         new_ref = splice_window(r.reference, window, r.plan_trajectory)
         pending = PendingSwap(job.t_event_s, job.received_s)
@@ -203,7 +223,8 @@ class ReplanCoordinator:
             r.hold_reason = ""
             r.hold_point_enu_m = None
         lat = f", first new setpoint {latency * 1000:.0f} ms after the deviating sample" if latency is not None else ""
-        f.safe_event(f"{r.name}: replan accepted (compute {compute_s * 1000:.0f} ms{lat})")
+        f.safe_event(f"{r.name}: replan accepted (compute {compute_s * 1000:.0f} ms{lat}){note}",
+                     "WARN" if note else "INFO")
         self._record(r, job, "ok", compute_s, latency, message, window)
         return None
 

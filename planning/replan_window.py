@@ -253,9 +253,10 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
     return WindowBounds(pos_lo, pos_hi, vel_lo, vel_hi, acc_lo, acc_hi, min(used) if used else float("nan"))
 
 
-def obstacle_rows(obstacles: Sequence[Box], ref: np.ndarray, n_steps: int, n_rows: int
+def obstacle_rows(obstacles: Sequence[Box], ref: np.ndarray, n_steps: int, n_rows: int, free_end: bool = False
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Per inner knot, one face of each of the ``n_rows`` obstacles nearest to the reference path ``ref``
+    """Per inner knot (and the last one when the window's end is ``free_end``: not the plan's state),
+    one face of each of the ``n_rows`` obstacles nearest to the reference path ``ref``
     (n_win + 1 rows): normals (n_rows, n_steps + 1, 3) and offsets (n_rows, n_steps + 1), -inf where inactive."""
     n_win = ref.shape[0] - 1
     normal = np.zeros((n_rows, n_steps + 1, 3))
@@ -267,7 +268,7 @@ def obstacle_rows(obstacles: Sequence[Box], ref: np.ndarray, n_steps: int, n_row
     all_offsets = np.stack([f[1] for f in faces])  # (n_obs, k)
     clearance = np.stack([box_outside_margin(ref, b.lo, b.hi) for b in obstacles])  # (n_obs, k)
     nearest = np.argsort(clearance, axis=0)[:n_rows]  # (rows, k)
-    ks = np.arange(1, n_win)
+    ks = np.arange(1, n_win + 1 if free_end else n_win)
     for r in range(n_rows):
         normal[r, ks] = all_normals[nearest[r, ks], ks]
         offset[r, ks] = all_offsets[nearest[r, ks], ks]
@@ -275,8 +276,10 @@ def obstacle_rows(obstacles: Sequence[Box], ref: np.ndarray, n_steps: int, n_row
 
 
 def separation_rows(others: Mapping[str, Trajectory], t_knots: np.ndarray, reference: Reference,
-                    gamma_m: float, n_steps: int) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """Per other vehicle and inner knot, the half-space ``n . p >= n . o + gamma_m`` facing the reference.
+                    gamma_m: float, n_steps: int, free_end: bool = False
+                    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """Per other vehicle and inner knot (and the last one when ``free_end``), the half-space
+    ``n . p >= n . o + gamma_m`` facing the reference.
 
     Returns normals (n_others, n_steps + 1, 3), offsets (n_others, n_steps + 1) (-inf where
     inactive) and the others' positions at the knots.
@@ -285,7 +288,7 @@ def separation_rows(others: Mapping[str, Trajectory], t_knots: np.ndarray, refer
     normal = np.zeros((len(others), n_steps + 1, 3))
     offset = np.full((len(others), n_steps + 1), -np.inf)
     inner = np.zeros(n_win + 1, dtype=bool)
-    inner[1:n_win] = True
+    inner[1: n_win + 1 if free_end else n_win] = True
     positions: dict[str, np.ndarray] = {}
     for o, (name, traj) in enumerate(others.items()):
         op = states_at(traj, t_knots)[0]

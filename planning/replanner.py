@@ -446,12 +446,14 @@ class Replanner:
                             {}, math.nan, message)
 
     def _inputs(self, knots: WindowKnots, ref: Reference, bounds: WindowBounds, v0: np.ndarray,
-                others: Mapping[str, Trajectory], gamma: float) -> tuple[ProblemInputs, dict[str, np.ndarray]]:
-        """The problem's numbers for one window, and the others' positions at its knots."""
+                others: Mapping[str, Trajectory], gamma: float, free_end: bool = False
+                ) -> tuple[ProblemInputs, dict[str, np.ndarray]]:
+        """The problem's numbers for one window, and the others' positions at its knots (the safety rows
+        cover the last knot too when it is ``free_end``: not the plan's own state)."""
         sc, opts, n = self.scenario, self.options, knots.n_steps
-        obs_normal, obs_offset = obstacle_rows(sc.obstacles, ref.pos, n, self._n_obstacle_rows)
+        obs_normal, obs_offset = obstacle_rows(sc.obstacles, ref.pos, n, self._n_obstacle_rows, free_end)
         sep_normal, sep_offset, other_pos = separation_rows({o: others[o] for o in self._others}, knots.t_knots,
-                                                            ref, gamma, n)
+                                                            ref, gamma, n, free_end)
         cap = opts.margin_cap_m if opts.margin_cap_m is not None else sc.safety.robustness_margin
         floor = opts.min_margin_m + TIGHTEN_M + knots.slack_m
         ref_pad = pad(ref.pos, n + 1)
@@ -498,7 +500,7 @@ class Replanner:
         if isinstance(bounds, str):
             return _Failure(bounds, 0.0, False)
         gamma = sc.safety.min_separation_m + separation_margin_m
-        inputs, other_pos = self._inputs(knots, ref, bounds, v0, other_trajs, gamma)
+        inputs, other_pos = self._inputs(knots, ref, bounds, v0, other_trajs, gamma, end_box is not None)
         sol = prob.solve(inputs)
         if not sol.solved:
             why = "IPOPT ran out of time" if sol.timed_out else _explain(sol.status)
@@ -537,8 +539,10 @@ class Replanner:
         problems = _check_limits(vel, acc, velocity_envelope(v0, self._vmax, self._amax, t_fine - t_event),
                                  self._amax)
         margins = _margins(name, pos, ws.lo, ws.hi, sc.obstacles, other_pos, gamma)
-        inner_margins = _margins(name, pos[1:-1], ws.lo, ws.hi, sc.obstacles,
-                                 {k: v[1:-1] for k, v in other_pos.items()}, gamma) if n_fine > 1 else {}
+        # The rejoin sample is the plan's own (checked with the plan); a window's own end is checked too.
+        last = None if in_box else -1
+        inner_margins = _margins(name, pos[1:last], ws.lo, ws.hi, sc.obstacles,
+                                 {k: v[1:last] for k, v in other_pos.items()}, gamma) if n_fine > 1 or in_box else {}
         problems += [f"{req} margin {rho:.3g} m" for req, rho in inner_margins.items()
                      if rho < opts.min_margin_m - CHECK_TOLERANCE]
         if problems:

@@ -239,7 +239,8 @@ class _TowardsTheOther:
         self.flight_calls = 0
 
     def replan(self, t_event_s: float, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, *,
-               others: Mapping[str, Trajectory] | None = None, separation_margin_m: float = 0.0) -> ReplanResult:
+               others: Mapping[str, Trajectory] | None = None, separation_margin_m: float = 0.0,
+               task_margin_m: float | None = None) -> ReplanResult:
         if others is None:  # the warm-up
             return ReplanResult(ReplanStatus.INFEASIBLE, self.name, t_event_s, np.nan, None, None, 0.0, 0)
         self.flight_calls += 1
