@@ -161,15 +161,15 @@ class WindowBounds:
     task_margin_m: float = float("nan")
 
 
-def box_margins(lo: np.ndarray, hi: np.ndarray, desired_m: float) -> np.ndarray:
-    """Per-axis margin [m] to tighten the box [lo, hi] by: ``desired_m``, at most
+def box_margins(lo: np.ndarray, hi: np.ndarray, desired_m: float | np.ndarray) -> np.ndarray:
+    """Per-axis margin [m] to tighten the box [lo, hi] by: ``desired_m`` (scalar or per axis), at most
     :data:`MARGIN_FRACTION` of the box's extent on each axis."""
     ext = np.asarray(hi, dtype=float) - np.asarray(lo, dtype=float)
-    return np.clip(np.minimum(max(desired_m, 0.0), MARGIN_FRACTION * ext), 0.0, None)
+    return np.clip(np.minimum(desired_m, MARGIN_FRACTION * ext), 0.0, None)
 
 
-def reachable_margins(p0: np.ndarray, v0: np.ndarray, lo: np.ndarray, hi: np.ndarray, desired_m: float,
-                      available_s: float, vmax: np.ndarray, amax: np.ndarray) -> np.ndarray:
+def reachable_margins(p0: np.ndarray, v0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                      desired_m: float | np.ndarray, available_s: float, vmax: np.ndarray, amax: np.ndarray) -> np.ndarray:
     """:func:`box_margins`, scaled down until the tightened box is not provably out of reach.
 
     From (p0 [m], v0 [m/s]) the vehicle must be inside the tightened box after
@@ -197,7 +197,8 @@ def reachable_margins(p0: np.ndarray, v0: np.ndarray, lo: np.ndarray, hi: np.nda
 def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.ndarray, v_end: np.ndarray,
                   vmax: np.ndarray, amax: np.ndarray, dwells: Sequence[Dwell], workspace: Box,
                   widen_s: float, task_margin_m: float = 0.0,
-                  end_box: tuple[np.ndarray, np.ndarray] | None = None) -> WindowBounds | str:
+                  end_box: tuple[np.ndarray, np.ndarray] | None = None,
+                  margin_caps: Mapping[str, np.ndarray] | None = None) -> WindowBounds | str:
     """The start and rejoin states fixed, the limits, each dwell's task box and the workspace, or why
     they contradict each other.
 
@@ -211,7 +212,10 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
     the closed form rules the full margin out: :func:`reachable_margins`), so the flown dwell
     keeps a margin an estimate can verify. With ``end_box`` (lo, hi) [m] the last position is
     not ``p_end`` but anywhere in that box tightened the same way (the velocity stays ``v_end``).
+    ``margin_caps`` bound the margin per axis [m] by task (``""``: the end box), e.g. to what
+    the plan itself kept there (its margin is known to be reachable).
     """
+    caps = margin_caps or {}
     n, n_win, slack = knots.n_steps, knots.n_win, knots.slack_m
     t_knots = knots.t_knots
     pos_lo = np.full((n + 1, 3), -np.inf)
@@ -232,7 +236,8 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
         idx = np.nonzero(inside)[0]
         if not idx.size:
             continue
-        m = reachable_margins(p0, v0, d.lo, d.hi, task_margin_m, float(t_knots[idx[0]] - t_knots[0]), vmax, amax)
+        want = np.minimum(task_margin_m, caps.get(d.task, np.inf))
+        m = reachable_margins(p0, v0, d.lo, d.hi, want, float(t_knots[idx[0]] - t_knots[0]), vmax, amax)
         used.append(float(np.min(m)))
         pos_lo[idx] = np.maximum(pos_lo[idx], d.lo + m + TIGHTEN_M + slack)
         pos_hi[idx] = np.minimum(pos_hi[idx], d.hi - m - TIGHTEN_M - slack)
@@ -242,7 +247,8 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
     ws_hi = np.asarray(workspace.hi, dtype=float) - TIGHTEN_M - slack
     if end_box is not None:
         lo, hi = (np.asarray(x, dtype=float) for x in end_box)
-        m = reachable_margins(p0, v0, lo, hi, task_margin_m, float(t_knots[-1] - t_knots[0]), vmax, amax)
+        want = np.minimum(task_margin_m, caps.get("", np.inf))
+        m = reachable_margins(p0, v0, lo, hi, want, float(t_knots[-1] - t_knots[0]), vmax, amax)
         used.append(float(np.min(m)))
         pos_lo[n] = np.maximum(lo + m + TIGHTEN_M, ws_lo)
         pos_hi[n] = np.minimum(hi - m - TIGHTEN_M, ws_hi)

@@ -233,6 +233,8 @@ class Replanner:
         self._others = tuple(n for n in plan.vehicles if n != vehicle)
         self._scheduler = Scheduler(self._traj, self._windows, task_regions(scenario), self._vmax, self._amax,
                                     plan.dt_s)
+        self._margin_caps = _plan_margins(self._traj, self._windows, task_regions(scenario),
+                                          self._spec.home_region)
         self._n_obstacle_rows = min(len(scenario.obstacles), self.options.obstacle_rows)
         n_total = self._traj.t_s.shape[0] - 1
         self._block = max(1, int(round(self.options.knot_spacing_s / plan.dt_s)))
@@ -496,7 +498,7 @@ class Replanner:
         # Task requirements inside the window: stay in the task's box over its (possibly delayed)
         # window, widened by one block so the dwell's samples between knots lie between two constrained knots.
         bounds = window_bounds(knots, p0, v0, p_end, v_end, self._vmax, self._amax, dwells, sc.workspace,
-                               (self._block - 1) * self.plan.dt_s + 1e-9, task_margin_m, end_box)
+                               (self._block - 1) * self.plan.dt_s + 1e-9, task_margin_m, end_box, self._margin_caps)
         if isinstance(bounds, str):
             return _Failure(bounds, 0.0, False)
         gamma = sc.safety.min_separation_m + separation_margin_m
@@ -603,6 +605,26 @@ class _Failure:
     blocked: tuple[Box, ...] = ()
     #: The least margin [m] the attempt's task boxes were tightened by (NaN: no task box).
     task_margin_m: float = math.nan
+
+
+def _plan_margins(traj: Trajectory, windows: tuple[TaskWindow, ...], regions: Mapping[str, tuple],
+                  home: Box) -> dict[str, np.ndarray]:
+    """Per task (``""``: the home box at the plan's end), how far inside its box the plan stays on each
+    axis over its planned window [m]: the most a replanned dwell is asked to keep (the plan shows
+    that much can be flown; more would only cost solves that fail)."""
+    out: dict[str, np.ndarray] = {}
+    pos, t = traj.position_enu_m, traj.t_s
+    for w in windows:
+        if w.task not in regions:
+            continue
+        lo, hi = (np.asarray(x, dtype=float) for x in regions[w.task])
+        during = pos[(t >= w.start_s - 1e-9) & (t <= w.end_s + 1e-9)]
+        if during.shape[0]:
+            out[w.task] = np.clip(np.min(np.minimum(during - lo, hi - during), axis=0), 0.0, None)
+    end = pos[-1]
+    out[""] = np.clip(np.minimum(end - np.asarray(home.lo, dtype=float), np.asarray(home.hi, dtype=float) - end),
+                      0.0, None)
+    return out
 
 
 def _bucket_sizes(n_total: int) -> tuple[int, ...]:
