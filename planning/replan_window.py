@@ -149,7 +149,8 @@ class WindowBounds:
     """Variable bounds of one window: positions, velocities (n+1, 3), accelerations (n, 3).
 
     ``task_margin_m`` is the least margin [m] (over the dwells' and the end box's axes) the task
-    boxes were tightened by: 0 for the plain boxes, NaN when the window has none.
+    boxes were tightened by: 0 for the plain boxes, NaN when the window has none;
+    ``tightened`` whether any box was tightened at all (else the window is the plain one).
     """
 
     pos_lo: np.ndarray
@@ -159,6 +160,7 @@ class WindowBounds:
     acc_lo: np.ndarray
     acc_hi: np.ndarray
     task_margin_m: float = float("nan")
+    tightened: bool = False
 
 
 def box_margins(lo: np.ndarray, hi: np.ndarray, desired_m: float | np.ndarray) -> np.ndarray:
@@ -230,6 +232,8 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
     acc_hi = np.tile(amax, (n, 1))
     acc_lo[n_win:] = acc_hi[n_win:] = 0.0
     used: list[float] = []
+    tightened = False
+    last_end = max((d.end_s for d in dwells), default=-np.inf)
     for d in dwells:
         inside = (t_knots >= d.start_s - widen_s) & (t_knots <= d.end_s + widen_s)
         inside[0] = inside[-1] = False
@@ -238,7 +242,13 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
             continue
         want = np.minimum(task_margin_m, caps.get(d.task, np.inf))
         m = reachable_margins(p0, v0, d.lo, d.hi, want, float(t_knots[idx[0]] - t_knots[0]), vmax, amax)
+        if d.end_s == last_end and end_box is None:
+            # And back out to the rejoin state in time: the same bound, time reversed (from the
+            # rejoin state with its velocity negated back into the box).
+            m = np.minimum(m, reachable_margins(p_end, -np.asarray(v_end, dtype=float), d.lo, d.hi, m,
+                                                float(t_knots[-1] - t_knots[idx[-1]]), vmax, amax))
         used.append(float(np.min(m)))
+        tightened = tightened or bool(np.any(m > 0))
         pos_lo[idx] = np.maximum(pos_lo[idx], d.lo + m + TIGHTEN_M + slack)
         pos_hi[idx] = np.minimum(pos_hi[idx], d.hi - m - TIGHTEN_M - slack)
     if np.any(pos_lo > pos_hi):
@@ -250,13 +260,15 @@ def window_bounds(knots: WindowKnots, p0: np.ndarray, v0: np.ndarray, p_end: np.
         want = np.minimum(task_margin_m, caps.get("", np.inf))
         m = reachable_margins(p0, v0, lo, hi, want, float(t_knots[-1] - t_knots[0]), vmax, amax)
         used.append(float(np.min(m)))
+        tightened = tightened or bool(np.any(m > 0))
         pos_lo[n] = np.maximum(lo + m + TIGHTEN_M, ws_lo)
         pos_hi[n] = np.minimum(hi - m - TIGHTEN_M, ws_hi)
     pos_lo[1:n] = np.maximum(pos_lo[1:n], ws_lo)
     pos_hi[1:n] = np.minimum(pos_hi[1:n], ws_hi)
     if np.any(pos_lo > pos_hi):
         return "a task region lies outside the workspace"
-    return WindowBounds(pos_lo, pos_hi, vel_lo, vel_hi, acc_lo, acc_hi, min(used) if used else float("nan"))
+    return WindowBounds(pos_lo, pos_hi, vel_lo, vel_hi, acc_lo, acc_hi, min(used) if used else float("nan"),
+                        tightened)
 
 
 def obstacle_rows(obstacles: Sequence[Box], ref: np.ndarray, n_steps: int, n_rows: int, free_end: bool = False

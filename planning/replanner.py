@@ -405,7 +405,7 @@ class Replanner:
             if call.spent > self.options.time_budget_s / 2:
                 return outcome
             outcome = self._counted(call, t_rejoin, dwells, detour, margin, end_box)
-            if isinstance(outcome, ReplanResult) or outcome.timed_out or not outcome.task_margin_m > 0:
+            if isinstance(outcome, ReplanResult) or outcome.timed_out or not outcome.tightened:
                 return outcome  # a window without a tightened box would only be solved again
         return outcome
 
@@ -507,7 +507,7 @@ class Replanner:
         if not sol.solved:
             why = "IPOPT ran out of time" if sol.timed_out else _explain(sol.status)
             return _Failure(f"{why} ({sol.status}, {sol.iterations} iterations)", sol.solve_time_s, sol.timed_out,
-                            blocked, bounds.task_margin_m)
+                            blocked, bounds.tightened)
         return self._checked(knots, ref, sol, p0, v0, other_trajs, other_pos, dwells, gamma, detour, blocked,
                              bounds)
 
@@ -549,7 +549,7 @@ class Replanner:
                      if rho < opts.min_margin_m - CHECK_TOLERANCE]
         if problems:
             return _Failure("the solution fails the independent check: " + ", ".join(problems),
-                            sol.solve_time_s, False, blocked, bounds.task_margin_m)
+                            sol.solve_time_s, False, blocked, bounds.tightened)
         yaw = plan_yaw.copy()
         yaw[-1] = tr.yaw_enu_rad[knots.k_rejoin]
         window = Trajectory(t_fine, pos, vel, np.vstack([acc, tr.acceleration_enu_mps2[knots.k_rejoin][None, :]]), yaw)
@@ -603,8 +603,8 @@ class _Failure:
     timed_out: bool
     #: Obstacles the reference path ran through (a detour around them may work).
     blocked: tuple[Box, ...] = ()
-    #: The least margin [m] the attempt's task boxes were tightened by (NaN: no task box).
-    task_margin_m: float = math.nan
+    #: Whether the attempt's task boxes were tightened (else it was the plain window).
+    tightened: bool = False
 
 
 def _plan_margins(traj: Trajectory, windows: tuple[TaskWindow, ...], regions: Mapping[str, tuple],
