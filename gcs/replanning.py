@@ -161,8 +161,11 @@ class ReplanCoordinator:
                 window: Trajectory | None = result.trajectory if status == "ok" else None
                 message = str(getattr(result, "message", ""))
                 if window is not None and not getattr(result, "rejoins_plan", True):
-                    note = ("; its plan's end state is out of reach in time: it flies into its home box instead, "
-                            "keeping every safety constraint")
+                    home_m = float(getattr(result, "home_margin_m", math.nan))
+                    where = ("it flies into its home box instead" if not home_m < 0 else
+                             f"it cannot reach its home box in time either and flies towards it "
+                             f"(ends {-home_m:.2f} m outside it)")
+                    note = f"; its plan's end state is out of reach in time: {where}, keeping every safety constraint"
             except Exception as exc:  # a replanner bug must never take the flight down
                 log.exception("replanner raised")
                 window, status, message = None, "error", f"{type(exc).__name__}: {exc}"

@@ -174,6 +174,9 @@ class ReplanResult:
             end box) were tightened by: 0 for the plain boxes, NaN without any.
         rejoins_plan: False when the window does not end on the plan's end
             state but in the home box (that state was out of reach in time).
+        home_margin_m: when not ``rejoins_plan``, how far inside the home box
+            the window ends at rest [m] (negative: it could not reach the box in
+            time either and ends that far outside, as close as it can); else NaN.
     """
 
     status: ReplanStatus
@@ -191,6 +194,7 @@ class ReplanResult:
     task_delays_s: Mapping[str, float] = field(default_factory=dict)
     task_margin_m: float = math.nan
     rejoins_plan: bool = True
+    home_margin_m: float = math.nan
 
     @property
     def ok(self) -> bool:
@@ -393,7 +397,39 @@ class Replanner:
                 return replace(outcome, solve_time_s=call.spent, attempts=call.attempts,
                                message=outcome.message + f" (the plan's end state: {'; '.join(call.reasons)})")
             call.reasons.append(f"into the home box by t={t_end:g} s{delay_text(variant)}: {outcome.reason}")
+            grown = self._home_within_reach(call, box)
+            if grown is None or call.spent > self.options.time_budget_s / 2:
+                continue
+            outcome = self._counted(call, t_end, variant, None, 0.0, grown)
+            if isinstance(outcome, ReplanResult):
+                return replace(outcome, solve_time_s=call.spent, attempts=call.attempts,
+                               message=outcome.message + f" (the plan's end state: {'; '.join(call.reasons)})")
+            call.reasons.append(f"towards the home box by t={t_end:g} s: {outcome.reason}")
         return None
+
+    def _home_within_reach(self, call: _Call, box: tuple[np.ndarray, np.ndarray]
+                           ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The home box grown just enough (closed form, plus 10 % and 5 cm for the solve) that the vehicle
+        can be at rest in it by the plan's end; None when the box itself is in reach or no growth helps
+        (it cannot even stop in time)."""
+        avail = self._traj.t_end_s - call.t_event
+        lo, hi = box
+        p0, v0 = call.p0, call.v0
+        stop = p0 + v0 * np.abs(v0) / (2.0 * self._amax)
+
+        def need(grow: float) -> float:
+            target = np.clip(stop, lo - grow, hi + grow)
+            return min_time_3d(p0, v0, target, np.zeros(3), self._vmax, self._amax)
+
+        far = float(np.max(np.maximum(np.maximum(lo - stop, stop - hi), 0.0)))
+        if need(0.0) <= avail or need(far) > avail:
+            return None
+        ok, bad = far, 0.0
+        for _ in range(10):
+            mid = 0.5 * (ok + bad)
+            ok, bad = (mid, bad) if need(mid) <= avail else (ok, mid)
+        grow = min(far, 1.1 * ok + 0.05)
+        return lo - grow, hi + grow
 
     def _with_margin(self, call: _Call, t_rejoin: float, dwells: tuple[Dwell, ...], detour: np.ndarray | None,
                      end_box: tuple[np.ndarray, np.ndarray] | None = None) -> ReplanResult | _Failure | None:
@@ -556,12 +592,16 @@ class Replanner:
         via = (" via a detour around " + ", ".join(repr(b.name) for b in detour_of(sc, detour))
                if detour is not None else "")
         tasks = (f"; task margin {bounds.task_margin_m:.2f} m" if math.isfinite(bounds.task_margin_m) else "")
+        inside = math.nan
         if in_box:
             home = self._spec.home_region
             inside = float(box_inside_margin(pos[-1][None, :], home.lo, home.hi)[0])
-            msg = (f"{name}: cannot rejoin the plan's end state in time; flies into its home box instead "
-                   f"(at rest {inside:.2f} m inside it at t={t_fine[-1]:g} s) after {n_fine} steps from "
-                   f"t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{tasks}{delay_text(dwells)}")
+            where = (f"flies into its home box instead (at rest {inside:.2f} m inside it" if inside >= 0 else
+                     f"cannot reach its home box in time either: flies towards it (at rest {-inside:.2f} m "
+                     f"outside it")
+            msg = (f"{name}: cannot rejoin the plan's end state in time; {where} at t={t_fine[-1]:g} s) after "
+                   f"{n_fine} steps from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{tasks}"
+                   f"{delay_text(dwells)}")
         else:
             msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
                    f"from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{tasks}{delay_text(dwells)}")
@@ -570,7 +610,7 @@ class Replanner:
             margins, sol.margin_m, msg,
             task_windows=tuple(TaskWindow(d.task, name, d.start_s, d.end_s) for d in dwells),
             task_delays_s={d.task: d.delay_s for d in dwells},
-            task_margin_m=bounds.task_margin_m, rejoins_plan=not in_box,
+            task_margin_m=bounds.task_margin_m, rejoins_plan=not in_box, home_margin_m=inside,
         )
 
     def _rejoin_index(self, t_rejoin: float) -> int:

@@ -136,3 +136,22 @@ def test_the_home_box_window_keeps_separation_from_a_vehicle_parked_at_home() ->
     d = np.linalg.norm(r.trajectory.position_enu_m[1:] - np.array([4.6, 5.0, 2.0]), axis=1)
     assert d.min() >= 1.0 - 1e-6
     assert r.margins["separation:uav1-uav2"] >= 0.0
+
+
+def test_with_the_home_box_out_of_reach_too_it_flies_towards_it_and_stops_as_close_as_it_can() -> None:
+    scenario, plan = _homing_world()
+    # 2 m east of home (1 m outside its box), drifting east at 1 m/s, 1 s before the end: at rest in
+    # the box needs ~1.3 s. A hold where it is would end 1 m outside, more with the drift.
+    t_event, p0, v0 = HORIZON - 1.0, np.array([7.0, 5.0, 2.0]), np.array([1.0, 0.0, 0.0])
+    r = Replanner(scenario, plan, "uav1", options=ReplanOptions(time_budget_s=BUDGET_S, prebuild=False)).replan(
+        t_event, p0, v0)
+    assert r.status is ReplanStatus.OK, r.message
+    assert not r.rejoins_plan and "cannot reach its home box in time either: flies towards it" in r.message
+    home = scenario.vehicle("uav1").home_region
+    end = r.trajectory.position_enu_m[-1]
+    assert r.home_margin_m == pytest.approx(float(box_inside_margin(end[None, :], home.lo, home.hi)[0]))
+    # Bang-bang at 4 m/s^2 (brake 0.625 s, then stop) ends at rest 0.5625 m outside at best; the
+    # window's box is grown by 10 % + 5 cm beyond the closed form's. A hold would end 1.1 m outside.
+    assert -0.75 < r.home_margin_m <= -0.5625 + 1e-6
+    np.testing.assert_allclose(r.trajectory.velocity_enu_mps[-1], 0.0, atol=1e-9)
+    assert r.margins and all(v >= 0 for v in r.margins.values()), r.margins
