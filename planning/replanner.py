@@ -20,6 +20,12 @@ in the task's box over its window), so the vehicle still does them on time.
 Each call is a fresh event: a caller that sees the vehicle deviate again
 simply calls :meth:`Replanner.replan` again.
 
+Task boxes are tightened by a task margin where the geometry allows it (so a
+flown dwell can be verified, not only skim the box edge), with the plain box
+as the fallback; near the end, when the plan's end state is out of reach, the
+window ends at rest in (or as close as it can to) the home box instead of
+failing (docs/replanner.md, "Task margins" and "Near the end").
+
 Build once, solve many: one parametric IPOPT problem per window size bucket
 (:mod:`planning.replan_problem`) is built in the constructor (``prebuild``)
 and re-solved with new numbers for every event; :attr:`Replanner.build_count`
@@ -206,8 +212,9 @@ class Replanner:
     """Replans one vehicle of a fleet plan from a disturbed state (section 4.3).
 
     Not safe for concurrent calls on one instance (each vehicle gets its own).
-    About 300 lines: it keeps one call's control flow in one place (rejoin
-    candidates, task schedules, detours, one attempt and its independent check);
+    About 400 lines: it keeps one call's control flow in one place (rejoin
+    candidates, task schedules and margins, detours, the home box near the end, one attempt and its
+    independent check);
     the numbers of a window are :mod:`planning.replan_window`'s, the schedules and
     detours :mod:`planning.replan_schedule`'s, the problem :mod:`planning.replan_problem`'s.
     """
