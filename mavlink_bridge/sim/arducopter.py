@@ -36,7 +36,7 @@ from mavlink_bridge.sim.firmware import ARDUCOPTER_FACTS, Behaviour, Mode, Role
 from mavlink_bridge.sim.guided import advanced, guided_target, is_position_only
 from mavlink_bridge.sim.navigator import NavParams, Target
 from mavlink_bridge.sim.params import ParamSpec
-from mavlink_bridge.sim.vehicle import Limits, Setpoint
+from mavlink_bridge.sim.vehicle import AirframeModel, Limits, Setpoint
 
 TAKEOFF_SPOOL_S = 0.5
 """Motor spool-up after NAV_TAKEOFF before the climb (MOT_SPOOL_TIME default) [s]."""
@@ -61,7 +61,7 @@ class ArduCopterAutopilot(AutopilotLogic):
     FACTS = ARDUCOPTER_FACTS
 
     @classmethod
-    def param_specs(cls, limits: Limits, system_id: int) -> list[ParamSpec]:
+    def param_specs(cls, limits: Limits, system_id: int, airframe: AirframeModel) -> list[ParamSpec]:
         """ArduCopter's parameters; the WPNAV_* speed/acceleration caps default to the airframe's ``limits``.
 
         As the project's SITL parameters (sitl_configs/ardupilot_copter.parm): a configured

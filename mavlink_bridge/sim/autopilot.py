@@ -29,7 +29,7 @@ from mavlink_bridge.sim.mission_run import MissionRunner
 from mavlink_bridge.sim.navigator import Navigator, Target
 from mavlink_bridge.sim.params import ParamStore
 from mavlink_bridge.sim.personality import Personality
-from mavlink_bridge.sim.vehicle import Limits, PointMass, Setpoint
+from mavlink_bridge.sim.vehicle import Airframe, AirframeModel, Gains, Limits, PointMass, Setpoint
 
 # pymavlink messages carry their fields as dynamic attributes.
 Message: TypeAlias = Any
@@ -60,13 +60,17 @@ class AutopilotLogic(Personality):
         physical_limits: the airframe's own limits (parameters can only lower them).
         system_id: its MAVLink system id (a parameter).
         ekf_startup_s: seconds after (re)boot until the position estimate is valid.
+        airframe: the physics it flies (its parameters, if it has any, are the firmware's).
     """
 
     def __init__(
         self, mission: MissionServer, body: PointMass, geo: HomeGeo, physical_limits: Limits,
         system_id: int, ekf_startup_s: float = DEFAULT_EKF_STARTUP_S,
+        airframe: AirframeModel = AirframeModel.DEFAULT,
     ) -> None:
-        self.params = ParamStore(self.param_specs(physical_limits, system_id), self.FACTS.profile.param_encoding)
+        self.airframe_model = airframe
+        self.params = ParamStore(self.param_specs(physical_limits, system_id, airframe),
+                                 self.FACTS.profile.param_encoding)
         self.ekf_startup_s = ekf_startup_s
         self.mission = mission
         self.body = body
@@ -78,7 +82,8 @@ class AutopilotLogic(Personality):
                          "gcs_failsafes": 0, "takeoffs_replaced": 0}
         self.nav = Navigator(body, self.nav_params)
         self.runner = MissionRunner(mission, self.nav, geo, self)
-        self._limits_cache: tuple[int, Limits] | None = None
+        self._derived: tuple[int, Limits, Gains, Airframe] | None = None
+        """What the parameters set, at the store's version (recomputed after a PARAM_SET)."""
         mission.on_change = self.runner.restart
         self.reset(0.0)
 
@@ -137,13 +142,25 @@ class AutopilotLogic(Personality):
     def _p(self, name: str) -> float:
         return self.params.get(name)
 
+    def _from_params(self) -> tuple[int, Limits, Gains, Airframe]:
+        d = self._derived
+        if d is None or d[0] != self.params.version:
+            d = (self.params.version, self.physical_limits.capped(*self._param_caps()), self._param_gains(),
+                 self._param_airframe(self.airframe_model))
+            self._derived = d
+        return d
+
     def limits(self) -> Limits:
         """The controller limits in force: the airframe's, capped by parameters."""
-        if self._limits_cache is not None and self._limits_cache[0] == self.params.version:
-            return self._limits_cache[1]
-        limits = self.physical_limits.capped(*self._param_caps())
-        self._limits_cache = (self.params.version, limits)
-        return limits
+        return self._from_params()[1]
+
+    def gains(self) -> Gains:
+        """The controller gains in force (PX4: its ``MPC_*`` parameters)."""
+        return self._from_params()[2]
+
+    def airframe(self) -> Airframe:
+        """The airframe's physics in force (SIH: drag ``SIH_KDV / SIH_MASS``)."""
+        return self._from_params()[3]
 
     def _mission_items(self) -> tuple[MissionItem, ...]:
         return self.mission.items[self.FACTS.mission_start_seq:]

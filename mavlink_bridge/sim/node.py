@@ -73,7 +73,7 @@ class VehicleNode:
         personality = PERSONALITIES[spec.autopilot]
         self.mission = MissionServer(personality.FACTS.profile.mission)
         self.autopilot = personality(self.mission, self.body, spec.home_geo, spec.limits, spec.system_id,
-                                     ekf_startup_s=ekf_startup_s)
+                                     ekf_startup_s=ekf_startup_s, airframe=spec.airframe)
         self.params = self.autopilot.params
         self.telemetry = Telemetry(spec, self.body, self.autopilot, self.mission)
         self.commands = Commands(self.autopilot, self.mission, self.telemetry)
@@ -226,6 +226,8 @@ class VehicleNode:
         ap = self.autopilot
         sp = ap.step(now_s)
         self.body.limits = ap.limits()
+        self.body.gains = ap.gains()
+        self.body.airframe = ap.airframe()
         self.body.step(dt_s, sp, ap.armed)
         if ap.armed:
             self.telemetry.drain_battery(dt_s)

@@ -10,7 +10,9 @@ hooks where the firmwares differ; a personality
 * offboard / guided setpoints: which are accepted and what is flown;
 * the take-off procedure, arming checks and refusal texts;
 * link-loss failsafes (PX4 offboard loss and ``NAV_DLL_ACT``, ArduCopter's GCS failsafe);
-* the navigation parameters (cruise and landing speed, return height, acceptance radius).
+* the navigation parameters (cruise and landing speed, return height, acceptance radius);
+* the controller gains and the airframe's physics its parameters set (PX4: ``MPC_*`` gains,
+  SIH's ``SIH_KDV`` / ``SIH_MASS``).
 
 A hook with a body here is optional (its default is what a firmware without
 that rule does).
@@ -27,7 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mavlink_bridge.sim.firmware import Behaviour, FirmwareFacts, Mode
 from mavlink_bridge.sim.navigator import NavParams
 from mavlink_bridge.sim.params import ParamSpec
-from mavlink_bridge.sim.vehicle import Limits, Setpoint
+from mavlink_bridge.sim.vehicle import Airframe, AirframeModel, Gains, Limits, Setpoint
 
 
 class Personality(abc.ABC):
@@ -38,8 +40,9 @@ class Personality(abc.ABC):
 
     @classmethod
     @abc.abstractmethod
-    def param_specs(cls, limits: Limits, system_id: int) -> list[ParamSpec]:
-        """The firmware's parameters, speed/acceleration defaults from the airframe's ``limits``."""
+    def param_specs(cls, limits: Limits, system_id: int, airframe: AirframeModel) -> list[ParamSpec]:
+        """The firmware's parameters, speed/acceleration defaults from the airframe's ``limits``
+        (and the ``airframe``'s own, if it has any)."""
 
     @abc.abstractmethod
     def on_setpoint(self, sp: Setpoint, now_s: float) -> None:
@@ -68,6 +71,14 @@ class Personality(abc.ABC):
     @abc.abstractmethod
     def nav_params(self) -> NavParams:
         """The navigation parameters in force (cruise and landing speed, return height, acceptance radius)."""
+
+    def _param_gains(self) -> Gains:
+        """The controller gains its parameters set (default: PX4's stock gains, no parameters)."""
+        return Gains()
+
+    def _param_airframe(self, model: AirframeModel) -> Airframe:
+        """The physics of ``model`` as its parameters set (default: our point mass)."""
+        return Airframe()
 
     def _reset_firmware(self, now_s: float) -> None:
         """Boot state of the personality's own bookkeeping."""

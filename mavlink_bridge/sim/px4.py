@@ -14,6 +14,11 @@
 * NAV_TAKEOFF param7 is an AMSL altitude (NaN: ``MIS_TAKEOFF_ALT``); the
   vehicle climbs in AUTO.TAKEOFF and holds (AUTO.LOITER) when there.
 * Auto-disarm: ``COM_DISARM_LAND`` after landing, ``COM_DISARM_PRFLT`` if it never flew.
+* The position controller's gains are its parameters (``MPC_XY_P``, ``MPC_Z_P``,
+  ``MPC_XY_VEL_P_ACC``, ``MPC_XY_VEL_I_ACC``, ``MPC_Z_VEL_P_ACC``, ``MPC_Z_VEL_I_ACC``,
+  ``MC_YAW_P``; PX4's defaults and ranges), so ``sitl_configs/px4_sih.params`` means the
+  same here as on SIH. With the SIH airframe it also has ``SIH_KDV`` and ``SIH_MASS``
+  and flies with SIH's drag ``SIH_KDV / SIH_MASS`` [1/s].
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from mavlink_bridge.sim.autopilot import AutopilotLogic, statustext
 from mavlink_bridge.sim.firmware import PX4_FACTS, Behaviour, Mode, Role
 from mavlink_bridge.sim.navigator import NavParams
 from mavlink_bridge.sim.params import ParamSpec
-from mavlink_bridge.sim.vehicle import Limits, Setpoint
+from mavlink_bridge.sim.vehicle import Airframe, AirframeModel, Gains, Limits, Setpoint
 
 NO_POSITION_TEXT = "Preflight Fail: No valid global position estimate"
 NO_GCS_TEXT = "Preflight Fail: No connection to the ground control station"
@@ -52,6 +57,22 @@ class FailsafeAction(enum.IntEnum):
 _OFFBOARD_LOSS_ACTIONS = {3: FailsafeAction.RTL, 4: FailsafeAction.LAND, 6: FailsafeAction.DISARM,
                           7: FailsafeAction.DISARM}
 """COM_OBL_RC_ACT: 3 return, 4 land, 6 terminate, 7 disarm; 0-2 (position, altitude, manual: no RC) and 5 hold."""
+
+_GAIN_PARAMS: tuple[tuple[str, str, float, float], ...] = (
+    ("MPC_XY_P", "pos_xy", 0.0, 2.0),
+    ("MPC_Z_P", "pos_z", 0.1, 1.5),
+    ("MPC_XY_VEL_P_ACC", "vel_p_xy", 1.2, 5.0),
+    ("MPC_XY_VEL_I_ACC", "vel_i_xy", 0.0, 60.0),
+    ("MPC_Z_VEL_P_ACC", "vel_p_z", 2.0, 15.0),
+    ("MPC_Z_VEL_I_ACC", "vel_i_z", 0.2, 3.0),
+    ("MC_YAW_P", "yaw_p", 0.0, 5.0),
+)
+"""(parameter, ``Gains`` field, min, max): PX4's ranges (``etc/extras/parameters.json`` of the SITL
+build); the defaults are ``Gains()``'s, PX4's own."""
+
+SIH_MIN_MASS_KG = 0.01
+"""Lowest ``SIH_MASS`` [kg] the simulator takes: PX4 states 0 as its minimum, but drag per mass
+needs a mass (the SIH airframe's default is 1 kg)."""
 
 _DLL_ACTIONS = {1: FailsafeAction.HOLD, 2: FailsafeAction.RTL, 3: FailsafeAction.LAND, 5: FailsafeAction.DISARM,
                 6: FailsafeAction.DISARM}
@@ -76,8 +97,17 @@ class Px4Autopilot(AutopilotLogic):
     FACTS = PX4_FACTS
 
     @classmethod
-    def param_specs(cls, limits: Limits, system_id: int) -> list[ParamSpec]:
-        """PX4's parameters; the MPC_* speed/acceleration caps default to the airframe's ``limits``."""
+    def param_specs(cls, limits: Limits, system_id: int, airframe: AirframeModel) -> list[ParamSpec]:
+        """PX4's parameters; the MPC_* speed/acceleration caps default to the airframe's ``limits``,
+        the controller gains to PX4's; the SIH airframe adds SIH_KDV [N/(m/s)] and SIH_MASS [kg]."""
+        stock = Gains()
+        gains = [ParamSpec(name, getattr(stock, field), lo=lo, hi=hi) for name, field, lo, hi in _GAIN_PARAMS]
+        sih = [ParamSpec("SIH_KDV", 1.0, lo=0.0), ParamSpec("SIH_MASS", 1.0, lo=SIH_MIN_MASS_KG)] \
+            if airframe is AirframeModel.SIH else []
+        return cls._core_params(limits, system_id) + gains + sih
+
+    @staticmethod
+    def _core_params(limits: Limits, system_id: int) -> list[ParamSpec]:
         vxy = max(limits.max_velocity_mps[:2])
         vz = limits.max_velocity_mps[2]
         axy = max(limits.max_acceleration_mps2[:2])
@@ -126,6 +156,16 @@ class Px4Autopilot(AutopilotLogic):
         """MPC_XY_CRUISE, MPC_LAND_SPEED, RTL_RETURN_ALT, NAV_ACC_RAD (all SI already)."""
         p = self._p
         return NavParams(p("MPC_XY_CRUISE"), p("MPC_LAND_SPEED"), p("RTL_RETURN_ALT"), p("NAV_ACC_RAD"))
+
+    def _param_gains(self) -> Gains:
+        """The MPC_* position-controller gains and MC_YAW_P."""
+        return Gains(**{field: self._p(name) for name, field, _, _ in _GAIN_PARAMS})
+
+    def _param_airframe(self, model: AirframeModel) -> Airframe:
+        """SIH: linear drag SIH_KDV / SIH_MASS [1/s] (``sih.cpp``: drag force -KDV * v); else ours."""
+        if model is AirframeModel.SIH:
+            return Airframe(drag_per_s=self._p("SIH_KDV") / self._p("SIH_MASS"))
+        return Airframe()
 
     # ----------------------------------------------------------------- modes, setpoints, take-off
     def _mode_refusal(self, mode: Mode, now_s: float) -> int | None:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from fleet_types import Autopilot
 from mavlink_bridge.sim.geo import HomeGeo
-from mavlink_bridge.sim.vehicle import Limits
+from mavlink_bridge.sim.vehicle import AirframeModel, Limits
 
 DEFAULT_ACCURACY_M = (0.005, 0.005)
 """Horizontal and vertical position accuracy the simulated vehicles report [m, 1 sigma]. The
@@ -36,6 +36,8 @@ class VehicleSpec:
         component_id: MAVLink component id of the autopilot.
         accuracy_m: horizontal and vertical position accuracy reported in GPS_RAW_INT
             (h_acc, v_acc) and ESTIMATOR_STATUS [m, 1 sigma].
+        airframe: the physics it flies: our light-drag point mass, or PX4 SIH's quadrotor
+            (PX4 only; its drag from the parameters ``SIH_KDV`` / ``SIH_MASS``).
     """
 
     name: str
@@ -46,7 +48,11 @@ class VehicleSpec:
     limits: Limits
     component_id: int = 1
     accuracy_m: tuple[float, float] = DEFAULT_ACCURACY_M
+    airframe: AirframeModel = AirframeModel.DEFAULT
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
             raise ValueError(f"vehicle {self.name!r}: system id {self.system_id} is not in 1-255")
+        if self.airframe is AirframeModel.SIH and self.autopilot is not Autopilot.PX4:
+            raise ValueError(f"vehicle {self.name!r}: the SIH airframe is PX4's simulator; "
+                             f"{self.autopilot.value} has none (use the default airframe)")

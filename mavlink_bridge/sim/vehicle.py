@@ -18,6 +18,7 @@ the air falls.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -83,7 +84,14 @@ class Limits:
 
 @dataclass(frozen=True)
 class Gains:
-    """Controller gains (PX4 defaults: MPC_XY_P, MPC_Z_P, MPC_*_VEL_P/I_ACC)."""
+    """Controller gains, PX4's defaults (the PX4 personality reads them from its parameters).
+
+    Attributes:
+        pos_xy, pos_z: position P gains, ``MPC_XY_P``, ``MPC_Z_P`` [(m/s)/m].
+        vel_p_xy, vel_p_z: velocity P gains, ``MPC_XY_VEL_P_ACC``, ``MPC_Z_VEL_P_ACC`` [(m/s^2)/(m/s)].
+        vel_i_xy, vel_i_z: velocity I gains, ``MPC_XY_VEL_I_ACC``, ``MPC_Z_VEL_I_ACC`` [(m/s^2)/m].
+        yaw_p: heading P gain, ``MC_YAW_P`` [(rad/s)/rad].
+    """
 
     pos_xy: float = 0.95
     pos_z: float = 1.0
@@ -94,17 +102,36 @@ class Gains:
     yaw_p: float = 2.8
 
 
+class AirframeModel(enum.Enum):
+    """Which airframe a simulated vehicle flies.
+
+    DEFAULT: our point mass with light drag (``Airframe()``: 0.15/s), either firmware.
+    SIH: PX4's simulator-in-hardware quadrotor (``10040_sihsim_quadx``), PX4 only: linear
+    drag ``SIH_KDV / SIH_MASS`` (1 N/(m/s) on 1 kg by default: 1/s), which PX4's
+    position controller does not know, so it follows a moving setpoint late.
+    """
+
+    DEFAULT = "default"
+    SIH = "sih"
+
+
 @dataclass(frozen=True)
 class Airframe:
     """Physical constants of the point mass.
 
     Attributes:
         accel_lag_s: time constant of reaching a commanded acceleration [s].
-        drag_per_s: linear drag coefficient against the air [1/s].
+        drag_per_s: linear drag coefficient against the air [1/s] (SIH: ``SIH_KDV / SIH_MASS``).
     """
 
     accel_lag_s: float = 0.05
     drag_per_s: float = 0.15
+
+    def __post_init__(self) -> None:
+        if not (self.accel_lag_s > 0 and math.isfinite(self.accel_lag_s)):
+            raise ValueError(f"Airframe.accel_lag_s must be a positive number of seconds, got {self.accel_lag_s!r}")
+        if not (self.drag_per_s >= 0 and math.isfinite(self.drag_per_s)):
+            raise ValueError(f"Airframe.drag_per_s must be a non-negative number per second, got {self.drag_per_s!r}")
 
 
 @dataclass(frozen=True)
@@ -164,6 +191,9 @@ class PointMass:
         limits: controller saturation per NED axis.
         gains: controller gains.
         airframe: lag and drag.
+
+    The autopilot may replace ``limits``, ``gains`` and ``airframe`` between steps (from its
+    parameters); the integrator and the state carry over.
     """
 
     def __init__(self, limits: Limits, gains: Gains | None = None, airframe: Airframe | None = None) -> None:
@@ -296,8 +326,11 @@ class PointMass:
                 and total[0] * total[0] + total[1] * total[1] <= STATIC_FRICTION_MPS2 * STATIC_FRICTION_MPS2:
             # Static friction: standing on the ground, a horizontal push below mu*g moves nothing.
             total[0] = total[1] = 0.0
+        # Drag is integrated implicitly (backward Euler): stable for any drag, however strong
+        # (a PARAM_SET of SIH_KDV has no upper bound); for 0.15/s it differs from explicit by 0.15 %.
+        damp = 1.0 / (1.0 + drag * h)
         for i in range(3):
-            v = vel[i] + total[i] * h
+            v = vel[i] + total[i] * h * damp
             if not -MAX_SPEED_MPS <= v <= MAX_SPEED_MPS:
                 v = math.copysign(MAX_SPEED_MPS, v)
             vel[i] = v
