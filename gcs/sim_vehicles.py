@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from mavlink_bridge.frames import enu_to_geodetic
 from mavlink_bridge.sim.geo import HomeGeo
 from mavlink_bridge.sim.spec import VehicleSpec
-from mavlink_bridge.sim.vehicle import Limits
+from mavlink_bridge.sim.vehicle import AirframeModel, Limits
 from planning.scenario import Autopilot, Origin, Scenario
 
 DEFAULT_ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
@@ -26,12 +26,15 @@ def _axis_max(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, flo
     return (max(a[0], b[0]), max(a[1], b[1]), max(a[2], b[2]))
 
 
-def sim_vehicle_specs(scenario: Scenario, autopilot: Autopilot | None = None) -> list[VehicleSpec]:
+def sim_vehicle_specs(
+    scenario: Scenario, autopilot: Autopilot | None = None, airframe: AirframeModel = AirframeModel.DEFAULT,
+) -> list[VehicleSpec]:
     """One spec per scenario vehicle, homes in scenario ENU.
 
     Args:
         scenario: the fleet (homes, limits, MAVLink ids).
         autopilot: overrides every vehicle's firmware if given.
+        airframe: the physics every vehicle flies (SIH: PX4 vehicles only, ValueError otherwise).
     """
     origin = scenario.origin or DEFAULT_ORIGIN
     specs = []
@@ -52,6 +55,7 @@ def sim_vehicle_specs(scenario: Scenario, autopilot: Autopilot | None = None) ->
                     _axis_max(v.max_acceleration_mps2, v.replan_max_acceleration_mps2),
                 ),
                 component_id=v.mavlink.component_id,
+                airframe=airframe,
             )
         )
     return specs

@@ -30,6 +30,7 @@ from mavlink_bridge.clock import Clock, MonotonicClock
 from mavlink_bridge.frames import enu_to_ned
 from mavlink_bridge.link import Dialect, VehicleLink
 from mavlink_bridge.sim.fleet import SimFleet
+from mavlink_bridge.sim.vehicle import AirframeModel
 from planning.pipeline import plan_mission
 from planning.plan import Plan
 from planning.replanner import Replanner
@@ -129,8 +130,13 @@ def fly(
     link_hook: Callable[[dict[str, VehicleLink]], None] | None = None,
     at_mission_start: Callable[[dict[str, VehicleLink], float], None] | None = None,
     on_executor: Callable[[MissionExecutor], None] | None = None,
+    airframe: AirframeModel = AirframeModel.DEFAULT,
+    sim_params: Mapping[str, float] | None = None,
 ) -> Flown:
     """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it.
+
+    ``airframe`` is every simulated vehicle's physics; ``sim_params`` are set on every
+    vehicle before it boots (as a parameter file loaded into the firmware).
 
     ``link_hook`` sees the links once opened (tests make them lose ACKs);
     ``at_mission_start`` is called with the links and the clock time of
@@ -139,7 +145,10 @@ def fly(
     sc = m.scenario
     clock = MonotonicClock(speed)
     base = free_udp_base(len(sc.vehicles))
-    fleet = SimFleet(sim_vehicle_specs(sim_scenario or sc, autopilot), clock, base_port=base, gcs_port=None, seed=seed)
+    fleet = SimFleet(sim_vehicle_specs(sim_scenario or sc, autopilot, airframe), clock, base_port=base, gcs_port=None,
+                     seed=seed)
+    for name, value in (sim_params or {}).items():
+        fleet.set_param(None, name, value)
     files = FlightFiles.for_path(tmp / "f.flight.rrd")
     log = FlightLog(files.log, {"scenario": str(m.scenario_path), "plan": str(m.plan_path)})
     recorder = FlightRecorder(files.recording, sc)
