@@ -193,8 +193,9 @@ def test_px4_sih_gains_and_a_lead_track_markedly_better(pair: Mission) -> None:
 def test_gcs_flight_on_the_sih_airframe_follows_late(tmp_path: Path, pair: Mission) -> None:
     """``gcs fly --sim``'s path (fly_support) with the SIH airframe: the flight log shows the lag.
 
-    Only "at least this late": a loaded machine makes a fast-clock flight later still, never earlier.
+    Measured 0.28-0.29 m median, 0.44-1.0 s late; our default airframe 0.06 m, 0.10 s (0.13 m, 0.18 s
+    at load 7 on 2 cores). Only "at least this late": load makes a fast-clock flight later, never earlier.
     """
     flown = fly(tmp_path, pair, replan=False, airframe=AirframeModel.SIH)
     tr = flown_tracking(pair, flown)["uav1"]
-    assert tr.best_shift_s >= 0.3 and tr.median_m > 0.15, tr
+    assert tr.best_shift_s >= 0.35 and tr.median_m > 0.2, tr
