@@ -136,7 +136,8 @@ def fly(
     """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it.
 
     ``airframe`` is every simulated vehicle's physics; ``sim_params`` are set on every
-    vehicle before it boots (as a parameter file loaded into the firmware).
+    vehicle as soon as it has booted, before the ground station connects (as a parameter
+    file loaded into the firmware).
 
     ``link_hook`` sees the links once opened (tests make them lose ACKs);
     ``at_mission_start`` is called with the links and the clock time of
@@ -147,8 +148,6 @@ def fly(
     base = free_udp_base(len(sc.vehicles))
     fleet = SimFleet(sim_vehicle_specs(sim_scenario or sc, autopilot, airframe), clock, base_port=base, gcs_port=None,
                      seed=seed)
-    for name, value in (sim_params or {}).items():
-        fleet.set_param(None, name, value)
     files = FlightFiles.for_path(tmp / "f.flight.rrd")
     log = FlightLog(files.log, {"scenario": str(m.scenario_path), "plan": str(m.plan_path)})
     recorder = FlightRecorder(files.recording, sc)
@@ -164,6 +163,8 @@ def fly(
     outcome: FlightOutcome | None = None
     try:
         fleet.start(background=True)
+        for name, value in (sim_params or {}).items():
+            fleet.set_param(None, name, value)  # before any ground station is connected
         for veh, (p_in, p_out) in (packet_loss or {}).items():
             fleet.set_packet_loss(veh, p_in, p_out)
         if wind_enu_mps is not None:

@@ -22,7 +22,7 @@ from fleet_types import Autopilot
 from gcs.sim_vehicles import sim_vehicle_specs
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim.firmware import Role
-from mavlink_bridge.sim.fleet import SimFleet
+from mavlink_bridge.sim.fleet import SimError, SimFleet
 from mavlink_bridge.sim.spec import VehicleSpec
 from mavlink_bridge.sim.vehicle import AirframeModel, Gains, Setpoint
 from tests.fly_support import Mission, fly
@@ -199,3 +199,11 @@ def test_gcs_flight_on_the_sih_airframe_follows_late(tmp_path: Path, pair: Missi
     flown = fly(tmp_path, pair, replan=False, airframe=AirframeModel.SIH)
     tr = flown_tracking(pair, flown)["uav1"]
     assert tr.best_shift_s >= 0.35 and tr.median_m > 0.2, tr
+
+
+
+def test_set_param_before_the_fleet_started_is_refused() -> None:
+    """It used to set nothing (no vehicles yet), so a flight meant to use px4_sih.params flew stock gains."""
+    fleet = SimFleet([_sih_spec()], ManualClock(), base_port=free_udp_base(1), gcs_port=None)
+    with pytest.raises(SimError, match="start the fleet first"):
+        fleet.set_param(None, "MPC_XY_VEL_I_ACC", 2.0)

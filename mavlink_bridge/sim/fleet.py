@@ -282,8 +282,13 @@ class SimFleet(FaultControls):
             return {**n.counters, **n.faults.counters, **n.autopilot.counters, **n.mission.counters}
 
     def set_param(self, vehicle: VehicleRef | None, name: str, value: float) -> None:
-        """Set parameter ``name`` as a PARAM_SET would (KeyError naming an unknown one, ValueError a refused value)."""
+        """Set parameter ``name`` as a PARAM_SET would (KeyError naming an unknown one, ValueError a refused value).
+
+        The vehicles' parameters exist once the fleet is started (SimError before: it used to set nothing).
+        """
         with self._lock:
+            if not self.nodes:
+                raise SimError(f"set_param({name!r}): start the fleet first (its vehicles boot with their parameters)")
             for n in self._selected(vehicle):
                 if not n.params.set(name, value):
                     raise ValueError(f"{n.spec.name}: {name} = {value!r} is out of range or not finite")
