@@ -9,8 +9,11 @@ airframe, flies SIH's drag: these tests pin both.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,6 +22,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from fleet_types import Autopilot
+from gcs.cli import main
+from gcs.commands import sim
 from gcs.sim_vehicles import sim_vehicle_specs
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim.firmware import Role
@@ -27,6 +32,7 @@ from mavlink_bridge.sim.spec import VehicleSpec
 from mavlink_bridge.sim.vehicle import AirframeModel, Gains, Setpoint
 from tests.fly_support import Mission, fly
 from tests.lag_support import (
+    SITL_PAIR,
     Tracking,
     flown_tracking,
     sih_params,
@@ -207,3 +213,42 @@ def test_set_param_before_the_fleet_started_is_refused() -> None:
     fleet = SimFleet([_sih_spec()], ManualClock(), base_port=free_udp_base(1), gcs_port=None)
     with pytest.raises(SimError, match="start the fleet first"):
         fleet.set_param(None, "MPC_XY_VEL_I_ACC", 2.0)
+
+
+# ----------------------------------------------------------------- the command line
+def _sim_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    sim.add_arguments(parser)
+    return parser.parse_args([str(SITL_PAIR), *argv])
+
+
+def test_gcs_sim_airframe_sih_serves_sihs_parameters() -> None:
+    base, local = free_udp_base(2), free_udp_base(2)
+    gcs = GcsSocket(base)
+    stop = threading.Event()
+    args = _sim_args("--airframe", "sih", "--base-port", str(base), "--gcs-port", "0",
+                     "--local-base-port", str(local))
+    runner = threading.Thread(target=lambda: sim.run(args, stop))
+    runner.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        value = None
+        while value is None and time.monotonic() < deadline:
+            if gcs.vehicle_addr is not None:
+                gcs.send(mavlink.MAVLink_param_request_read_message(1, 1, b"SIH_KDV", -1))
+            value = next((m.param_value for m in gcs.drain() if m.get_type() == "PARAM_VALUE"), None)
+            time.sleep(0.05)
+        assert value == 1.0
+    finally:
+        stop.set()
+        runner.join(5.0)
+        gcs.close()
+
+
+def test_sih_airframe_for_ardupilot_is_one_line_exit_2(pair: Mission, capsys: pytest.CaptureFixture[str]) -> None:
+    assert sim.run(_sim_args("--airframe", "sih", "--autopilot", "ardupilot")) == 2
+    assert main(["fly", str(pair.scenario_path), str(pair.plan_path), "--sim", "--no-record", "--airframe", "sih",
+                 "--autopilot", "ardupilot"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2, err
+    assert all("--airframe sih" in line and "PX4" in line for line in err), err

@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="probability of losing each packet to (IN) and from (OUT) VEH")
     sim.add_argument("--wind", metavar="E,N,U", help=f"steady wind [m/s; ENU, at most {MAX_WIND_MPS:g}] on every vehicle (--wind -2,0,0 or --wind=-2,0,0)")
     sim.add_argument("--seed", type=int, default=0, help="seed of the simulator's random faults")
+    sim.add_argument("--airframe", choices=["default", "sih"], default="default",
+                     help="physics: our point mass (default) or PX4 SIH's quadrotor, drag SIH_KDV/SIH_MASS (PX4 only)")
     parser.add_argument("--record", help="recording FLIGHT.rrd (default: next to the plan, PLAN-stem.flight.rrd)")
     parser.add_argument("--no-record", action="store_true", help="no rerun recording (the flight log is always kept)")
     parser.add_argument("--no-replan", action="store_true", help="never replan (follow the plan whatever happens)")
@@ -388,8 +390,13 @@ def _vehicles(args: argparse.Namespace, scenario: Scenario, clock: Any, signing:
         autopilot = Autopilot(args.autopilot) if args.autopilot else None
         # With --signing-key the simulated vehicles sign too and drop unsigned frames, as a
         # vehicle configured with the same key does (it used to fail pre-flight: no heartbeat).
-        fleet = SimFleet(sim_vehicle_specs(scenario, autopilot), clock, base_port=base, gcs_port=None,
-                         seed=args.seed, signing=signing)
+        from mavlink_bridge.sim.vehicle import AirframeModel
+
+        try:
+            specs = sim_vehicle_specs(scenario, autopilot, AirframeModel(args.airframe))
+        except ValueError as exc:
+            raise _Refusal(f"--airframe {args.airframe}: {exc}") from None
+        fleet = SimFleet(specs, clock, base_port=base, gcs_port=None, seed=args.seed, signing=signing)
         return fleet, {v.name: f"udpin:127.0.0.1:{base + i}" for i, v in enumerate(scenario.vehicles)}
     try:
         return None, vehicle_urls(args, scenario, scenario.vehicle_names)

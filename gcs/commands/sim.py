@@ -24,6 +24,7 @@ from mavlink_bridge.sim.fleet import (
     SimError,
     SimFleet,
 )
+from mavlink_bridge.sim.vehicle import AirframeModel
 from planning.errors import ScenarioError
 from planning.scenario import Autopilot
 
@@ -44,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"vehicle i binds UDP local-base-port+i (default {DEFAULT_LOCAL_BASE_PORT})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the fault model")
     parser.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, raw or hex): sign every frame, drop unsigned ones")
+    parser.add_argument("--airframe", choices=[a.value for a in AirframeModel], default=AirframeModel.DEFAULT.value,
+                        help="physics: our point mass (default) or PX4 SIH's quadrotor, drag SIH_KDV/SIH_MASS (PX4 only)")
 
 
 _STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
@@ -94,8 +97,13 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         except SigningKeyError as exc:
             print(f"gcs sim: --signing-key: {exc}", file=sys.stderr)
             return 2
+    try:
+        specs = sim_vehicle_specs(scenario, autopilot, AirframeModel(args.airframe))
+    except ValueError as exc:
+        print(f"gcs sim: --airframe {args.airframe}: {exc}", file=sys.stderr)
+        return 2
     fleet = SimFleet(
-        sim_vehicle_specs(scenario, autopilot), MonotonicClock(), base_port=args.base_port,
+        specs, MonotonicClock(), base_port=args.base_port,
         gcs_port=args.gcs_port or None, local_base_port=args.local_base_port, seed=args.seed, signing=signing,
     )
     waiter = stop or threading.Event()
