@@ -48,7 +48,7 @@ from tests.fly_support import Mission, fly  # noqa: E402
 from tests.lag_support import (  # noqa: E402
     Tracking,
     flown_tracking,
-    sih_params,
+    px4_sih_gains,
     sitl_pair_one,
     stream_plan,
     tracking,
@@ -88,14 +88,10 @@ def _doc(t: Tracking) -> dict[str, float]:
     return {"median_m": round(t.median_m, 3), "max_m": round(t.max_m, 3), "best_shift_s": round(t.best_shift_s, 2)}
 
 
-def _gains() -> dict[str, float]:
-    return {n: v for n, v in sih_params().items() if n in ("MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC")}
-
-
 def _streamed(m: Mission, row: Row) -> Tracking:
     ref = m.plan.vehicles["uav1"].trajectory
     spec = sim_vehicle_specs(m.scenario, airframe=row.airframe)[0]
-    t, p = stream_plan(spec, ref, params=_gains() if row.tuned else {}, lead_s=row.lead_s)
+    t, p = stream_plan(spec, ref, params=px4_sih_gains() if row.tuned else {}, lead_s=row.lead_s)
     return tracking(t, p, ref)
 
 
@@ -105,7 +101,7 @@ def _flown(m: Mission, row: Row, runs: int, speed: float, tmp: Path) -> dict[str
         d = tmp / f"{row.label.split(' (')[0].replace(' ', '_').replace(',', '')}_{row.airframe.value}_{k}"
         d.mkdir()
         flown = fly(d, with_lead(m, row.lead_s), replan=False, airframe=row.airframe,
-                    sim_params=_gains() if row.tuned else {}, speed=speed)
+                    sim_params=px4_sih_gains() if row.tuned else {}, speed=speed)
         out.append(flown_tracking(m, flown)["uav1"])
     return {
         "median_m": round(statistics.median(t.median_m for t in out), 3),
@@ -131,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             streamed = _streamed(m, row)
             flown = _flown(m, row, runs, speed, tmp)
             results.append({"row": row.label, "airframe": row.airframe.value, "lead_s": row.lead_s,
-                            "gains": _gains() if row.tuned else "stock", "streamed": _doc(streamed), "flown": flown,
+                            "gains": px4_sih_gains() if row.tuned else "stock", "streamed": _doc(streamed), "flown": flown,
                             "real_sih": REAL_SIH.get(row.label)})
             print(f"{row.label:55s} streamed {streamed.median_m:.2f} / {streamed.max_m:.2f} m, "
                   f"{streamed.best_shift_s:+.2f} s; flown {flown['median_m']:.2f} / {flown['max_m']:.2f} m, "

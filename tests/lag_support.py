@@ -83,6 +83,16 @@ def sih_params() -> dict[str, float]:
     return out
 
 
+GAIN_PARAMS = ("MPC_XY_P", "MPC_Z_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC",
+               "MC_YAW_P")
+"""The simulated PX4's controller-gain parameters."""
+
+
+def px4_sih_gains() -> dict[str, float]:
+    """The controller gains ``sitl_configs/px4_sih.params`` sets (MPC_XY_VEL_P_ACC 3, MPC_XY_VEL_I_ACC 2)."""
+    return {n: v for n, v in sih_params().items() if n in GAIN_PARAMS}
+
+
 def sitl_pair_one(tmp: Path) -> Mission:
     """``sitl_pair`` with uav1 alone (its two targets) on PX4, as the 1-vehicle SITL runs, planned."""
     doc = yaml.safe_load(SITL_PAIR.read_text())

@@ -32,18 +32,17 @@ from mavlink_bridge.sim.spec import VehicleSpec
 from mavlink_bridge.sim.vehicle import AirframeModel, Gains, Setpoint
 from tests.fly_support import Mission, fly
 from tests.lag_support import (
+    GAIN_PARAMS,
     SITL_PAIR,
     Tracking,
     flown_tracking,
+    px4_sih_gains,
     sih_params,
     sitl_pair_one,
     stream_plan,
     tracking,
 )
 from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
-
-GAIN_NAMES = ("MPC_XY_P", "MPC_Z_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC",
-              "MC_YAW_P")
 
 SIM_SIH_LEAD_S = 0.2
 """The lead that suits the simulated SIH airframe with px4_sih.params' gains: it follows them about
@@ -69,7 +68,7 @@ def test_px4_gains_are_parameters_with_px4_defaults() -> None:
 def _check_px4_gains(fleet: SimFleet) -> None:
     node = fleet.node(0)
     stock = Gains()
-    assert [node.params.get(n) for n in GAIN_NAMES] == [
+    assert [node.params.get(n) for n in GAIN_PARAMS] == [
         stock.pos_xy, stock.pos_z, stock.vel_p_xy, stock.vel_i_xy, stock.vel_p_z, stock.vel_i_z, stock.yaw_p]
     assert (0.95, 1.0, 1.8, 0.4, 4.0, 2.0, 2.8) == (stock.pos_xy, stock.pos_z, stock.vel_p_xy, stock.vel_i_xy,
                                                     stock.vel_p_z, stock.vel_i_z, stock.yaw_p)
@@ -172,10 +171,6 @@ def _streamed(m: Mission, airframe: AirframeModel, params: dict[str, float], lea
     return tracking(t, p, ref), float(np.corrcoef(speed, err)[0, 1])
 
 
-def _px4_sih_gains() -> dict[str, float]:
-    return {n: v for n, v in sih_params().items() if n in GAIN_NAMES}
-
-
 def test_sih_airframe_with_stock_gains_follows_late(pair: Mission) -> None:
     ours, _ = _streamed(pair, AirframeModel.DEFAULT, {}, 0.0)
     sih, speed_corr = _streamed(pair, AirframeModel.SIH, {}, 0.0)
@@ -187,8 +182,8 @@ def test_sih_airframe_with_stock_gains_follows_late(pair: Mission) -> None:
 
 def test_px4_sih_gains_and_a_lead_track_markedly_better(pair: Mission) -> None:
     stock, _ = _streamed(pair, AirframeModel.SIH, {}, 0.0)
-    gains, _ = _streamed(pair, AirframeModel.SIH, _px4_sih_gains(), 0.0)
-    led, _ = _streamed(pair, AirframeModel.SIH, _px4_sih_gains(), SIM_SIH_LEAD_S)
+    gains, _ = _streamed(pair, AirframeModel.SIH, px4_sih_gains(), 0.0)
+    led, _ = _streamed(pair, AirframeModel.SIH, px4_sih_gains(), SIM_SIH_LEAD_S)
     assert gains.best_shift_s < stock.best_shift_s - 0.2, (stock, gains)  # measured 0.46 -> 0.18 s
     assert gains.median_m < 0.5 * stock.median_m, (stock, gains)
     assert led.median_m < 0.5 * stock.median_m and led.max_m < 0.5 * stock.max_m, (stock, led)
