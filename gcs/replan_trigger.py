@@ -113,7 +113,10 @@ class ReplanTrigger:
         holding = r.in_states(VehicleState.HOLDING)
         retry = holding and r.retry_at_s is not None and t_sample >= r.retry_at_s
         asked = bool(r.replan_requested)
-        deviating = r.error_m > self.threshold_m(r) and not holding
+        # An accepted replan whose window has not begun yet (its first new setpoint not sent: a late
+        # retry starts up to 1.2 s ahead) already answers this deviation, which is measured against
+        # the reference it replaces: a second replan now would only supersede it unseen.
+        deviating = r.error_m > self.threshold_m(r) and not holding and r.pending is None
         if not (deviating or retry or asked) or not (0.0 <= t_sample < horizon - 1.0):
             return
         if t_sample - r.last_replan_t < opts.replan_cooldown_s and not asked:

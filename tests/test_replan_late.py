@@ -86,3 +86,30 @@ def test_the_lead_follows_the_slowest_recent_solve_at_once(tmp_path: Any) -> Non
     for _ in range(5):
         ex.trigger.note_compute(0.02)
     assert ex.trigger.lead_s() < 0.1  # and forgets it after a few calm solves
+
+
+def test_no_second_replan_while_an_accepted_window_has_not_begun(tmp_path: Any) -> None:
+    """A late retry's window starts up to 1.2 s ahead; a deviation measured against the reference it
+    replaces must not start another replan meanwhile (seen on ArduCopter SITL: the second replan
+    superseded the first before any of its setpoints went out)."""
+    from gcs.vehicle_state import PendingSwap
+
+    class _Pool:  # records the replans handed to a worker
+        def __init__(self) -> None:
+            self.jobs: list[Any] = []
+
+        def submit(self, fn: Any, *args: Any) -> None:
+            self.jobs.append(args)
+
+    ex, r1, _fake = _replan_once(tmp_path, lambda clock: _SlowReplanner(clock, 0.01))
+    assert r1.state is VehicleState.MISSION and r1.pending is None
+    pool = _Pool()
+    ex.replan_pool = pool
+    t = ex.mission_time() + 1.0  # past the cooldown
+    r1.error_m = 10.0 * ex.trigger.threshold_m(r1)
+    r1.pending = PendingSwap(t + 0.6, ex.clock.now())  # swapped in, not begun
+    ex.trigger.maybe_replan(r1, t, ex.clock.now(), np.array([1.5, 1.5, 1.5]), np.zeros(3))
+    assert not pool.jobs and r1.state is VehicleState.MISSION, "a second replan started before the window began"
+    r1.pending = None  # its first setpoint went out: a deviation now is a new one
+    ex.trigger.maybe_replan(r1, t, ex.clock.now(), np.array([1.5, 1.5, 1.5]), np.zeros(3))
+    assert len(pool.jobs) == 1 and r1.state is VehicleState.REPLANNING

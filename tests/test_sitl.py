@@ -155,6 +155,16 @@ def test_manifest_round_trip(tmp_path: Path) -> None:
 # tests of its class in order: each flow ends with the vehicles landed.
 
 
+def _assert_latencies(ok: list[dict[str, Any]]) -> None:
+    """Sample -> first new setpoint: a median under 0.6 s (it includes the deliberate lead, at most
+    0.6 s), each under 1.5 s (a late window's retry starts up to 1.2 s ahead). A replan superseded
+    (by another vehicle's hold in its path) before its window began sent nothing: no latency, but
+    at most one may lack it."""
+    measured = [r["latency_s"] for r in ok if r["latency_s"] is not None]
+    assert measured and len(measured) >= len(ok) - 1, ok
+    assert float(np.median(measured)) < 0.6 and max(measured) < 1.5, ok
+
+
 def _estimate_bound_m(kind: str) -> float:
     """Largest tracking error [m] by the estimate in a flight with forced replans. ArduCopter SITL
     tracks within 0.15 m. PX4 SIH: replans hold the estimate near the 0.6-0.7 m threshold, but a replan
@@ -329,8 +339,7 @@ class _OneVehicle:
         assert max(verdict["max_tracking_error_m"].values()) < _estimate_bound_m(rig.kind)
         ok = [r for r in verdict["replans"] if r["status"] == "ok"]
         assert ok, f"a {FORCING_THRESHOLD_M[rig.kind, len(rig.instances)]} m threshold must replan on a real vehicle"
-        # Sample -> first new setpoint includes the deliberate lead (at most replan_max_lead_s 0.6 s).
-        assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
+        _assert_latencies(ok)
         if rig.kind == "px4":
             _check_truth(rig, log, verdict, _truth_bound_m(rig, log))
 
@@ -388,7 +397,7 @@ class _TwoVehicles:
         assert max(verdict["max_tracking_error_m"].values()) < _estimate_bound_m(rig.kind)
         ok = [r for r in verdict["replans"] if r["status"] == "ok"]
         assert ok, f"a {FORCING_THRESHOLD_M[rig.kind, len(rig.instances)]} m threshold must replan on a real vehicle"
-        assert all(r["latency_s"] is not None and r["latency_s"] < 1.0 for r in ok), ok
+        _assert_latencies(ok)
         assert verdict["min_separation"]["distance_m"] > rig.scenario.safety.min_separation_m
         if rig.kind == "px4":
             _check_truth(rig, log, verdict, _truth_bound_m(rig, log))
