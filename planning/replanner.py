@@ -20,6 +20,12 @@ in the task's box over its window), so the vehicle still does them on time.
 Each call is a fresh event: a caller that sees the vehicle deviate again
 simply calls :meth:`Replanner.replan` again.
 
+Task boxes are tightened by a task margin where the geometry allows it (so a
+flown dwell can be verified, not only skim the box edge), with the plain box
+as the fallback; near the end, when the plan's end state is out of reach, the
+window ends at rest in (or as close as it can to) the home box instead of
+failing (docs/replanner.md, "Task margins" and "Near the end").
+
 Build once, solve many: one parametric IPOPT problem per window size bucket
 (:mod:`planning.replan_problem`) is built in the constructor (``prebuild``)
 and re-solved with new numbers for every event; :attr:`Replanner.build_count`
@@ -118,6 +124,13 @@ class ReplanOptions:
         max_detours: when the reference path runs through an obstacle and the
             solve fails, this many detours around it are tried (each one's
             obstacle faces lead around the box, not through it).
+        task_margin_m: how far inside each task box a replanned dwell stays [m]
+            (per axis, at most just under half the box; less when provably out
+            of reach, the plain box when the tightened one is infeasible);
+            None means the scenario's ``safety.robustness_margin`` (zeta).
+            :meth:`Replanner.replan` may ask for more (the estimate's accuracy).
+        end_box: when the plan's end state is out of reach, fly into the home
+            box instead (still every safety constraint) rather than fail.
     """
 
     time_budget_s: float = 0.5
@@ -132,6 +145,8 @@ class ReplanOptions:
     min_margin_m: float = 0.0
     prebuild: bool = True
     max_detours: int = 2
+    task_margin_m: float | None = None
+    end_box: bool = True
 
 
 @dataclass(frozen=True)
@@ -161,6 +176,13 @@ class ReplanResult:
             them late) [s].
         task_delays_s: per task in the window, how much later than planned it
             starts [s] (the time lost to the disturbance; 0 when on time).
+        task_margin_m: the least margin [m] the window's task boxes (dwells, the
+            end box) were tightened by: 0 for the plain boxes, NaN without any.
+        rejoins_plan: False when the window does not end on the plan's end
+            state but in the home box (that state was out of reach in time).
+        home_margin_m: when not ``rejoins_plan``, how far inside the home box
+            the window ends at rest [m] (negative: it could not reach the box in
+            time either and ends that far outside, as close as it can); else NaN.
     """
 
     status: ReplanStatus
@@ -176,6 +198,9 @@ class ReplanResult:
     message: str = ""
     task_windows: tuple[TaskWindow, ...] = ()
     task_delays_s: Mapping[str, float] = field(default_factory=dict)
+    task_margin_m: float = math.nan
+    rejoins_plan: bool = True
+    home_margin_m: float = math.nan
 
     @property
     def ok(self) -> bool:
@@ -187,8 +212,9 @@ class Replanner:
     """Replans one vehicle of a fleet plan from a disturbed state (section 4.3).
 
     Not safe for concurrent calls on one instance (each vehicle gets its own).
-    About 300 lines: it keeps one call's control flow in one place (rejoin
-    candidates, task schedules, detours, one attempt and its independent check);
+    About 400 lines: it keeps one call's control flow in one place (rejoin
+    candidates, task schedules and margins, detours, the home box near the end, one attempt and its
+    independent check);
     the numbers of a window are :mod:`planning.replan_window`'s, the schedules and
     detours :mod:`planning.replan_schedule`'s, the problem :mod:`planning.replan_problem`'s.
     """
@@ -218,6 +244,8 @@ class Replanner:
         self._others = tuple(n for n in plan.vehicles if n != vehicle)
         self._scheduler = Scheduler(self._traj, self._windows, task_regions(scenario), self._vmax, self._amax,
                                     plan.dt_s)
+        self._margin_caps = _plan_margins(self._traj, self._windows, task_regions(scenario),
+                                          self._spec.home_region)
         self._n_obstacle_rows = min(len(scenario.obstacles), self.options.obstacle_rows)
         n_total = self._traj.t_s.shape[0] - 1
         self._block = max(1, int(round(self.options.knot_spacing_s / plan.dt_s)))
@@ -254,6 +282,7 @@ class Replanner:
         *,
         others: Mapping[str, Trajectory] | None = None,
         separation_margin_m: float = 0.0,
+        task_margin_m: float | None = None,
     ) -> ReplanResult:
         """A new trajectory from the state at ``t_event_s`` back onto the plan.
 
@@ -268,6 +297,8 @@ class Replanner:
             separation_margin_m: kept from the others' trajectories beyond the
                 scenario's minimum separation [m] (their tracking error: they do
                 not fly their references exactly).
+            task_margin_m: how far inside its task boxes the vehicle should dwell [m]
+                (e.g. what its estimate can verify); at least the options' margin.
 
         The rejoin candidates are tried nearest first, each with its task
         schedules; then detours around an obstacle a reference ran through. The
@@ -288,11 +319,18 @@ class Replanner:
             return self._fail(ReplanStatus.INFEASIBLE, t_event, math.nan, 0.0, 0,
                               f"t_event={t_event:g} s leaves no rejoin point on {self.vehicle}'s plan "
                               f"[{self._traj.t0_s:g}, {self._traj.t_end_s:g}] s")
+        if task_margin_m is not None and not (math.isfinite(task_margin_m) and task_margin_m >= 0):
+            raise PlanningError(f"replanner: task_margin_m must be finite and >= 0, got {task_margin_m}")
         other_trajs = {n: (others or {}).get(n, self.plan.vehicles[n].trajectory) for n in self._others}
-        call = _Call(t_event, p0, v0, other_trajs, separation_margin_m)
-        done = self._rejoin_attempts(call, candidates[: max(1, self.options.max_rejoin_attempts)])
+        base_margin = (self.options.task_margin_m if self.options.task_margin_m is not None
+                       else self.scenario.safety.robustness_margin)
+        call = _Call(t_event, p0, v0, other_trajs, separation_margin_m, max(base_margin, task_margin_m or 0.0))
+        tried = candidates[: max(1, self.options.max_rejoin_attempts)]
+        done = self._rejoin_attempts(call, tried)
         if done is None:
             done = self._detour_attempts(call)
+        if done is None and self.options.end_box and abs(tried[-1] - self._traj.t_end_s) < 1e-9:
+            done = self._end_box_attempts(call)
         if done is not None:
             return done
         return self._fail(ReplanStatus.INFEASIBLE, t_event, call.last_t, call.spent, call.attempts,
@@ -314,12 +352,11 @@ class Replanner:
                 if isinstance(variant, str):
                     call.reasons.append(f"rejoin at t={t_rejoin:g} s: {variant}")
                     continue
-                # A solve may take half the budget: start one only while it fits.
-                if call.spent > self.options.time_budget_s / 2:
+                outcome = self._with_margin(call, t_rejoin, variant, None)
+                if outcome is None:
                     return self._fail(ReplanStatus.TIMEOUT, call.t_event, call.last_t, call.spent, call.attempts,
                                       f"time budget {self.options.time_budget_s:g} s spent; "
                                       + "; ".join(call.reasons))
-                outcome = self._counted(call, t_rejoin, variant, None)
                 if isinstance(outcome, _Failure) and outcome.blocked and not outcome.timed_out:
                     call.blocked_seen.append((t_rejoin, variant, outcome.blocked))
                 if isinstance(outcome, ReplanResult):
@@ -340,21 +377,88 @@ class Replanner:
             k_rejoin = self._rejoin_index(t_rejoin)
             for way in detours(self.scenario, call.p0, self._traj.position_enu_m[k_rejoin],
                                blocked)[: self.options.max_detours]:
-                if call.spent > self.options.time_budget_s / 2:
+                outcome = self._with_margin(call, t_rejoin, variant, way)
+                if outcome is None:
                     break
-                outcome = self._counted(call, t_rejoin, variant, way)
                 if isinstance(outcome, ReplanResult):
                     return replace(outcome, solve_time_s=call.spent, attempts=call.attempts,
                                    message=outcome.message + f" (without the detour: {'; '.join(call.reasons)})")
                 call.reasons.append(f"rejoin at t={t_rejoin:g} s via a detour: {outcome.reason}")
         return None
 
-    def _counted(self, call: _Call, t_rejoin: float, dwells: tuple[Dwell, ...],
-                 detour: np.ndarray | None) -> ReplanResult | _Failure:
+    def _end_box_attempts(self, call: _Call) -> ReplanResult | None:
+        """The plan's end state is out of reach in time (or every window to it failed): a window that
+        ends at rest in the home box instead, with every safety constraint, rather than a hold that
+        misses home. Said so in the result (``rejoins_plan`` False, the message)."""
+        t_end = self._traj.t_end_s
+        k_end = self._traj.t_s.shape[0] - 1
+        home = self._spec.home_region
+        box = (np.asarray(home.lo, dtype=float), np.asarray(home.hi, dtype=float))
+        for variant in self._scheduler.variants(call.t_event, t_end, k_end, call.p0, call.v0):
+            if isinstance(variant, str):
+                continue
+            outcome = self._with_margin(call, t_end, variant, None, box)
+            if outcome is None:
+                return None
+            if isinstance(outcome, ReplanResult):
+                return replace(outcome, solve_time_s=call.spent, attempts=call.attempts,
+                               message=outcome.message + f" (the plan's end state: {'; '.join(call.reasons)})")
+            call.reasons.append(f"into the home box by t={t_end:g} s{delay_text(variant)}: {outcome.reason}")
+            grown = self._home_within_reach(call, box)
+            if grown is None or call.spent > self.options.time_budget_s / 2:
+                continue
+            outcome = self._counted(call, t_end, variant, None, 0.0, grown)
+            if isinstance(outcome, ReplanResult):
+                return replace(outcome, solve_time_s=call.spent, attempts=call.attempts,
+                               message=outcome.message + f" (the plan's end state: {'; '.join(call.reasons)})")
+            call.reasons.append(f"towards the home box by t={t_end:g} s: {outcome.reason}")
+        return None
+
+    def _home_within_reach(self, call: _Call, box: tuple[np.ndarray, np.ndarray]
+                           ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The home box grown just enough (closed form, plus 10 % and 5 cm for the solve) that the vehicle
+        can be at rest in it by the plan's end; None when the box itself is in reach or no growth helps
+        (it cannot even stop in time)."""
+        avail = self._traj.t_end_s - call.t_event
+        lo, hi = box
+        p0, v0 = call.p0, call.v0
+        stop = p0 + v0 * np.abs(v0) / (2.0 * self._amax)
+
+        def need(grow: float) -> float:
+            target = np.clip(stop, lo - grow, hi + grow)
+            return min_time_3d(p0, v0, target, np.zeros(3), self._vmax, self._amax)
+
+        far = float(np.max(np.maximum(np.maximum(lo - stop, stop - hi), 0.0)))
+        if need(0.0) <= avail or need(far) > avail:
+            return None
+        ok, bad = far, 0.0
+        for _ in range(10):
+            mid = 0.5 * (ok + bad)
+            ok, bad = (mid, bad) if need(mid) <= avail else (ok, mid)
+        grow = min(far, 1.1 * ok + 0.05)
+        return lo - grow, hi + grow
+
+    def _with_margin(self, call: _Call, t_rejoin: float, dwells: tuple[Dwell, ...], detour: np.ndarray | None,
+                     end_box: tuple[np.ndarray, np.ndarray] | None = None) -> ReplanResult | _Failure | None:
+        """The window with its task boxes tightened by the call's task margin, else with the plain boxes
+        (today's window) when that fails; None when the time budget allows no (further) solve."""
+        outcome: ReplanResult | _Failure | None = None
+        for margin in (call.task_margin_m, 0.0) if call.task_margin_m > 0 else (0.0,):
+            # A solve may take half the budget: start one only while it fits.
+            if call.spent > self.options.time_budget_s / 2:
+                return outcome
+            outcome = self._counted(call, t_rejoin, dwells, detour, margin, end_box)
+            if isinstance(outcome, ReplanResult) or outcome.timed_out or not outcome.tightened:
+                return outcome  # a window without a tightened box would only be solved again
+        return outcome
+
+    def _counted(self, call: _Call, t_rejoin: float, dwells: tuple[Dwell, ...], detour: np.ndarray | None,
+                 task_margin_m: float = 0.0, end_box: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> ReplanResult | _Failure:
         """One :meth:`_attempt`, counted in ``call`` (attempts, solve time)."""
         call.attempts += 1
         outcome = self._attempt(call.t_event, t_rejoin, call.p0, call.v0, call.others, dwells,
-                                call.separation_margin_m, detour)
+                                call.separation_margin_m, detour, task_margin_m, end_box)
         call.spent += outcome.solve_time_s
         return outcome
 
@@ -387,12 +491,14 @@ class Replanner:
                             {}, math.nan, message)
 
     def _inputs(self, knots: WindowKnots, ref: Reference, bounds: WindowBounds, v0: np.ndarray,
-                others: Mapping[str, Trajectory], gamma: float) -> tuple[ProblemInputs, dict[str, np.ndarray]]:
-        """The problem's numbers for one window, and the others' positions at its knots."""
+                others: Mapping[str, Trajectory], gamma: float, free_end: bool = False
+                ) -> tuple[ProblemInputs, dict[str, np.ndarray]]:
+        """The problem's numbers for one window, and the others' positions at its knots (the safety rows
+        cover the last knot too when it is ``free_end``: not the plan's own state)."""
         sc, opts, n = self.scenario, self.options, knots.n_steps
-        obs_normal, obs_offset = obstacle_rows(sc.obstacles, ref.pos, n, self._n_obstacle_rows)
+        obs_normal, obs_offset = obstacle_rows(sc.obstacles, ref.pos, n, self._n_obstacle_rows, free_end)
         sep_normal, sep_offset, other_pos = separation_rows({o: others[o] for o in self._others}, knots.t_knots,
-                                                            ref, gamma, n)
+                                                            ref, gamma, n, free_end)
         cap = opts.margin_cap_m if opts.margin_cap_m is not None else sc.safety.robustness_margin
         floor = opts.min_margin_m + TIGHTEN_M + knots.slack_m
         ref_pad = pad(ref.pos, n + 1)
@@ -417,9 +523,12 @@ class Replanner:
         dwells: tuple[Dwell, ...],
         separation_margin_m: float = 0.0,
         detour: np.ndarray | None = None,
+        task_margin_m: float = 0.0,
+        end_box: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> ReplanResult | _Failure:
         """One solve of the window ``t_event -> t_rejoin`` with the schedule ``dwells`` (and a ``detour``
-        waypoint), checked independently (:meth:`_checked`)."""
+        waypoint), its task boxes (and the ``end_box`` the window ends in instead of the rejoin
+        position) tightened by ``task_margin_m``, checked independently (:meth:`_checked`)."""
         sc, tr = self.scenario, self._traj
         knots = window_knots(tr.t_s, t_event, self._rejoin_index(t_rejoin), self._block, self._amax, self._buckets)
         if isinstance(knots, str):
@@ -432,29 +541,38 @@ class Replanner:
         # Task requirements inside the window: stay in the task's box over its (possibly delayed)
         # window, widened by one block so the dwell's samples between knots lie between two constrained knots.
         bounds = window_bounds(knots, p0, v0, p_end, v_end, self._vmax, self._amax, dwells, sc.workspace,
-                               (self._block - 1) * self.plan.dt_s + 1e-9)
+                               (self._block - 1) * self.plan.dt_s + 1e-9, task_margin_m, end_box, self._margin_caps)
         if isinstance(bounds, str):
             return _Failure(bounds, 0.0, False)
         gamma = sc.safety.min_separation_m + separation_margin_m
-        inputs, other_pos = self._inputs(knots, ref, bounds, v0, other_trajs, gamma)
+        inputs, other_pos = self._inputs(knots, ref, bounds, v0, other_trajs, gamma, end_box is not None)
         sol = prob.solve(inputs)
         if not sol.solved:
             why = "IPOPT ran out of time" if sol.timed_out else _explain(sol.status)
             return _Failure(f"{why} ({sol.status}, {sol.iterations} iterations)", sol.solve_time_s, sol.timed_out,
-                            blocked)
-        return self._checked(knots, ref, sol, p0, v0, other_trajs, other_pos, dwells, gamma, detour, blocked)
+                            blocked, bounds.tightened)
+        return self._checked(knots, ref, sol, p0, v0, other_trajs, other_pos, dwells, gamma, detour, blocked,
+                             bounds)
 
     def _checked(self, knots: WindowKnots, ref: Reference, sol: ProblemSolution, p0: np.ndarray, v0: np.ndarray,
                  other_trajs: Mapping[str, Trajectory], other_pos: dict[str, np.ndarray],
                  dwells: tuple[Dwell, ...], gamma: float, detour: np.ndarray | None,
-                 blocked: tuple[Box, ...]) -> ReplanResult | _Failure:
+                 blocked: tuple[Box, ...], bounds: WindowBounds) -> ReplanResult | _Failure:
         """The solution back on the plan's grid (each fine step holds its block's acceleration, the
-        rejoin closed exactly), checked in numpy (limits, safety margins) and spliced into the plan."""
+        rejoin closed exactly), checked in numpy (limits, safety margins) and spliced into the plan.
+
+        A window that ends in a box (``bounds``' last position is a box, not a point) is closed on
+        the solver's end position clipped into that box."""
         sc, opts, name, tr = self.scenario, self.options, self.vehicle, self._traj
         t_fine, t_event, n_fine = knots.t_fine, knots.t_fine[0], knots.n_fine
         p_end, v_end = tr.position_enu_m[knots.k_rejoin], tr.velocity_enu_mps[knots.k_rejoin]
         h_fine = np.diff(t_fine)
         block_of = np.searchsorted(knots.cidx, np.arange(n_fine), side="right") - 1
+        end_lo, end_hi = bounds.pos_lo[-1], bounds.pos_hi[-1]
+        in_box = bool(np.any(end_hi - end_lo > 1e-9))
+        if in_box:
+            p_end = np.clip(_integrate(sol.acc_enu_mps2[: knots.n_win][block_of], h_fine, p0, v0)[0][-1],
+                            end_lo, end_hi)
         acc = _exact_rejoin(sol.acc_enu_mps2[: knots.n_win][block_of], h_fine, p0, v0, p_end, v_end)
         pos, vel = _integrate(acc, h_fine, p0, v0)
         pos[-1], vel[-1] = p_end, v_end  # equal to round-off; make the splice bit-exact
@@ -466,25 +584,40 @@ class Replanner:
         problems = _check_limits(vel, acc, velocity_envelope(v0, self._vmax, self._amax, t_fine - t_event),
                                  self._amax)
         margins = _margins(name, pos, ws.lo, ws.hi, sc.obstacles, other_pos, gamma)
-        inner_margins = _margins(name, pos[1:-1], ws.lo, ws.hi, sc.obstacles,
-                                 {k: v[1:-1] for k, v in other_pos.items()}, gamma) if n_fine > 1 else {}
+        # The rejoin sample is the plan's own (checked with the plan); a window's own end is checked too.
+        last = None if in_box else -1
+        inner_margins = _margins(name, pos[1:last], ws.lo, ws.hi, sc.obstacles,
+                                 {k: v[1:last] for k, v in other_pos.items()}, gamma) if n_fine > 1 or in_box else {}
         problems += [f"{req} margin {rho:.3g} m" for req, rho in inner_margins.items()
                      if rho < opts.min_margin_m - CHECK_TOLERANCE]
         if problems:
             return _Failure("the solution fails the independent check: " + ", ".join(problems),
-                            sol.solve_time_s, False, blocked)
+                            sol.solve_time_s, False, blocked, bounds.tightened)
         yaw = plan_yaw.copy()
         yaw[-1] = tr.yaw_enu_rad[knots.k_rejoin]
         window = Trajectory(t_fine, pos, vel, np.vstack([acc, tr.acceleration_enu_mps2[knots.k_rejoin][None, :]]), yaw)
         via = (" via a detour around " + ", ".join(repr(b.name) for b in detour_of(sc, detour))
                if detour is not None else "")
-        msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
-               f"from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{delay_text(dwells)}")
+        tasks = (f"; task margin {bounds.task_margin_m:.2f} m" if math.isfinite(bounds.task_margin_m) else "")
+        inside = math.nan
+        if in_box:
+            home = self._spec.home_region
+            inside = float(box_inside_margin(pos[-1][None, :], home.lo, home.hi)[0])
+            where = (f"flies into its home box instead (at rest {inside:.2f} m inside it" if inside >= 0 else
+                     f"cannot reach its home box in time either: flies towards it (at rest {-inside:.2f} m "
+                     f"outside it")
+            msg = (f"{name}: cannot rejoin the plan's end state in time; {where} at t={t_fine[-1]:g} s) after "
+                   f"{n_fine} steps from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{tasks}"
+                   f"{delay_text(dwells)}")
+        else:
+            msg = (f"{name}: rejoins the plan at t={t_fine[-1]:g} s after {n_fine} steps "
+                   f"from t={t_event:g} s{via}; safety margin {sol.margin_m:.3g} m{tasks}{delay_text(dwells)}")
         return ReplanResult(
             ReplanStatus.OK, name, t_event, float(t_fine[-1]), window, splice(tr, window), sol.solve_time_s, 1,
             margins, sol.margin_m, msg,
             task_windows=tuple(TaskWindow(d.task, name, d.start_s, d.end_s) for d in dwells),
             task_delays_s={d.task: d.delay_s for d in dwells},
+            task_margin_m=bounds.task_margin_m, rejoins_plan=not in_box, home_margin_m=inside,
         )
 
     def _rejoin_index(self, t_rejoin: float) -> int:
@@ -502,6 +635,7 @@ class _Call:
     v0: np.ndarray
     others: Mapping[str, Trajectory]
     separation_margin_m: float
+    task_margin_m: float = 0.0
     spent: float = 0.0
     attempts: int = 0
     last_t: float = math.nan
@@ -516,6 +650,28 @@ class _Failure:
     timed_out: bool
     #: Obstacles the reference path ran through (a detour around them may work).
     blocked: tuple[Box, ...] = ()
+    #: Whether the attempt's task boxes were tightened (else it was the plain window).
+    tightened: bool = False
+
+
+def _plan_margins(traj: Trajectory, windows: tuple[TaskWindow, ...], regions: Mapping[str, tuple],
+                  home: Box) -> dict[str, np.ndarray]:
+    """Per task (``""``: the home box at the plan's end), how far inside its box the plan stays on each
+    axis over its planned window [m]: the most a replanned dwell is asked to keep (the plan shows
+    that much can be flown; more would only cost solves that fail)."""
+    out: dict[str, np.ndarray] = {}
+    pos, t = traj.position_enu_m, traj.t_s
+    for w in windows:
+        if w.task not in regions:
+            continue
+        lo, hi = (np.asarray(x, dtype=float) for x in regions[w.task])
+        during = pos[(t >= w.start_s - 1e-9) & (t <= w.end_s + 1e-9)]
+        if during.shape[0]:
+            out[w.task] = np.clip(np.min(np.minimum(during - lo, hi - during), axis=0), 0.0, None)
+    end = pos[-1]
+    out[""] = np.clip(np.minimum(end - np.asarray(home.lo, dtype=float), np.asarray(home.hi, dtype=float) - end),
+                      0.0, None)
+    return out
 
 
 def _bucket_sizes(n_total: int) -> tuple[int, ...]:
