@@ -28,7 +28,7 @@ vehicles:
     max_acceleration: 1.0
     replan_max_velocity: 2.5
     replan_max_acceleration: 2.5
-    mavlink: {system_id: 1, autopilot: px4}
+    mavlink: {system_id: 1, autopilot: px4, setpoint_lead: 0.8}  # PX4 SIH lags ~0.8 s (sitl_configs/README.md)
   - name: uav2
     home: [12.0, 0.0, 1.5]
     home_radius: 1.5
@@ -36,7 +36,7 @@ vehicles:
     max_acceleration: 1.0
     replan_max_velocity: 2.5
     replan_max_acceleration: 2.5
-    mavlink: {system_id: 2, autopilot: px4}
+    mavlink: {system_id: 2, autopilot: px4, setpoint_lead: 0.8}
 
 safety: {min_separation: 2.0, robustness_margin: 0.5}
 smoothing: 10
