@@ -16,6 +16,7 @@ from gcs.inputs import load_or_refuse
 from gcs.requirements_table import print_requirements, violation_lines
 from planning.plan_checks import (
     DYNAMICS_TOLERANCE_MPS,
+    LIMIT_TOLERANCE,
     LimitMargins,
     margin_unit,
 )
@@ -82,7 +83,10 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         print_requirements(rob.requirements, margin, sys.stdout, title=f"check {args.plan}")
-        print_requirements(limits.margins, 0.0, sys.stdout, title="vehicle limits (margin)")
+        # A limit ridden exactly (-0.000 to rounding) is "at limit", not VIOLATED: the same
+        # tolerance decides the table, the error lines and the exit code.
+        tolerances = {k: limits.tolerances.get(k, LIMIT_TOLERANCE) for k in limits.margins}
+        print_requirements(limits.margins, 0.0, sys.stdout, title="vehicle limits (margin)", tolerances=tolerances)
         print_dynamics(limits, sys.stdout)
         print(f"mission robustness (exact): {rob.exact:+.3f} m")
     for line in violation_lines(rob.requirements):
