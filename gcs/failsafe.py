@@ -32,7 +32,7 @@ from gcs.commanding import expect_armed, expect_mode, send_checked
 from gcs.vehicle_state import VehicleMachine
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.modes import FlightMode
-from mavlink_bridge.telemetry import LandedState
+from mavlink_bridge.telemetry import LandedState, TelemetrySnapshot
 
 
 class StatusWatch:
@@ -136,16 +136,26 @@ class LandingPolicy:
     link_timeout_s: float = 1.5
 
 
+def landed_state_on_ground(snap: TelemetrySnapshot, since_s: float, fresh_s: float) -> bool | None:
+    """EXTENDED_SYS_STATE's word on being on the ground: whether a report received after ``since_s``
+    [clock s] and fresher than ``fresh_s`` says ON_GROUND; None without such a report."""
+    ls = snap.landed_state
+    if ls is None or ls.received_s <= since_s or not snap.is_fresh("landed_state", fresh_s):
+        return None
+    return ls.value is LandedState.ON_GROUND
+
+
 def _ground_evidence(m: VehicleMachine, policy: LandingPolicy, since_s: float) -> str:
     """Why ``m`` counts as on the ground, from telemetry received after ``since_s`` [clock s]
     ('' when it does not): EXTENDED_SYS_STATE ON_GROUND, or, only without a fresh
     EXTENDED_SYS_STATE, a still LOCAL_POSITION_NED near where it took off."""
     snap = m.link.telemetry()
-    ls = snap.landed_state
-    if ls is not None and ls.received_s > since_s and snap.is_fresh("landed_state", policy.link_timeout_s):
-        if ls.value is not LandedState.ON_GROUND:
+    on_ground = landed_state_on_ground(snap, since_s, policy.link_timeout_s)
+    if on_ground is not None:
+        if not on_ground:
             return ""
-        return f"EXTENDED_SYS_STATE {ls.received_s - since_s:.2f} s after it: landed_state ON_GROUND"
+        assert snap.landed_state is not None
+        return f"EXTENDED_SYS_STATE {snap.landed_state.received_s - since_s:.2f} s after it: landed_state ON_GROUND"
     lp = snap.local_position
     if lp is None or lp.received_s <= since_s or not snap.is_fresh("local_position", policy.link_timeout_s):
         return ""

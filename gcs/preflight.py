@@ -12,6 +12,7 @@ threshold and the verdict's resolution). Every failure is listed
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,6 +26,7 @@ from mavlink_bridge.frames import VehicleFrame, geodetic_to_enu, ned_to_enu
 from mavlink_bridge.link import HeartbeatTimeout, LinkError, VehicleLink
 from mavlink_bridge.modes import FlightMode, UnsupportedModeError
 from mavlink_bridge.telemetry import HeartbeatStatus
+from planning.geometry import box_contains
 
 #: A reported 3-D accuracy [m] this small resolves any multirotor mission's geometry: no waiting for better.
 _ACCURATE_ENOUGH_M = 0.1
@@ -135,7 +137,7 @@ class Preflight:
         start = traj.position_enu_m[0]
         horiz = float(np.linalg.norm(where[:2] - start[:2]))
         region = f.scenario.vehicle(name).home_region
-        in_home_xy = all(region.lo[i] <= where[i] <= region.hi[i] for i in range(2))
+        in_home_xy = box_contains((where[0], where[1], region.center[2]), region.lo, region.hi)
         # Within its home region it climbs and transits to the start inside that region (a previous
         # landing a metre off, PX4 SIH's estimate drift): only a vehicle outside both is elsewhere.
         if why and horiz > opts.home_tolerance_m and not in_home_xy:
@@ -154,6 +156,25 @@ class Preflight:
                           gate=self.gate(name, accuracy), confirm_s=heartbeat_confirm_s(opts.heartbeat_period_s),
                           on_transition=f.on_transition)
 
+    def _poll(self, timeout_s: float, step_s: float, done: Callable[[], bool], progress: Callable[[float], str]) -> bool:
+        """Ask ``done()`` every ``step_s`` [clock s] until it is true (True) or ``timeout_s`` has passed
+        (False); the event ``progress(elapsed_s)`` every ``progress_every_s``; Ctrl-C honoured."""
+        f = self.fleet
+        clock = f.clock
+        t_start = clock.now()
+        next_progress = t_start + f.options.progress_every_s
+        while not done():
+            now = clock.now()
+            if now - t_start >= timeout_s:
+                return False
+            if now >= next_progress:
+                f.event(progress(now - t_start))
+                next_progress += f.options.progress_every_s
+            clock.sleep_until(now + step_s)
+            if f.interrupt_pending():
+                raise KeyboardInterrupt
+        return True
+
     def _wait_estimate(self, name: str, link: VehicleLink) -> str:
         """Wait (at most ``position_timeout_s``) until ``link``'s position estimate is valid; '' or why not.
 
@@ -163,22 +184,17 @@ class Preflight:
         reports them. A progress line goes out every ``progress_every_s``.
         """
         f = self.fleet
-        opts, clock = f.options, f.clock
+        timeout = f.options.position_timeout_s
         need_global = f.scenario.origin is not None
-        t_start = clock.now()
-        deadline = t_start + opts.position_timeout_s
-        next_progress = t_start + opts.progress_every_s
-        problem = estimate_problem(link.telemetry(), need_global)
-        while problem and clock.now() < deadline:
-            if clock.now() >= next_progress:
-                f.event(f"{name}: waiting for a valid position estimate ({problem}); "
-                        f"{clock.now() - t_start:.0f} of {opts.position_timeout_s:g} s")
-                next_progress += opts.progress_every_s
-            clock.sleep_until(clock.now() + 0.1)
-            problem = estimate_problem(link.telemetry(), need_global)
-            if f.interrupt_pending():
-                raise KeyboardInterrupt
-        return problem
+        problem = [""]
+
+        def valid() -> bool:
+            problem[0] = estimate_problem(link.telemetry(), need_global)
+            return not problem[0]
+
+        self._poll(timeout, 0.1, valid, lambda elapsed: f"{name}: waiting for a valid position estimate "
+                   f"({problem[0]}); {elapsed:.0f} of {timeout:g} s")
+        return problem[0]
 
     def _settle_accuracy(self, name: str, link: VehicleLink) -> None:
         """Wait (at most ``accuracy_timeout_s``) until ``link``'s reported 3-D accuracy is within the
@@ -188,30 +204,23 @@ class Preflight:
         f = self.fleet
         opts, clock = f.options, f.clock
         goal = max(f.scenario.safety.robustness_margin, _ACCURATE_ENOUGH_M)
-        t_start = clock.now()
-        deadline = t_start + opts.accuracy_timeout_s
-        next_progress = t_start + opts.progress_every_s
         history: list[tuple[float, float]] = []
-        while True:
-            acc = estimate_accuracy(link.telemetry())
+        last = [estimate_accuracy(link.telemetry())]
+
+        def settled() -> bool:
+            acc = last[0] = estimate_accuracy(link.telemetry())
             now = clock.now()
             history.append((now, acc.position_m))
             if acc.source.startswith("default") or acc.position_m <= goal:
-                return
+                return True
             before = [a for t, a in history if t <= now - opts.accuracy_stable_s]
-            if before and acc.position_m >= 0.9 * before[-1]:
-                return
-            if now >= deadline:
-                f.event(f"{name}: the estimate's accuracy ({acc.describe()}) did not settle within "
-                        f"{opts.accuracy_timeout_s:g} s; flying with it", "WARN")
-                return
-            if now >= next_progress:
-                f.event(f"{name}: waiting for the estimate's accuracy to settle ({acc.position_m:.2f} m 3-D, "
-                        f"the mission's margin {goal:g} m); {now - t_start:.0f} of {opts.accuracy_timeout_s:g} s")
-                next_progress += opts.progress_every_s
-            clock.sleep_until(now + 0.2)
-            if f.interrupt_pending():
-                raise KeyboardInterrupt
+            return bool(before) and acc.position_m >= 0.9 * before[-1]
+
+        if not self._poll(opts.accuracy_timeout_s, 0.2, settled, lambda elapsed: (
+                f"{name}: waiting for the estimate's accuracy to settle ({last[0].position_m:.2f} m 3-D, "
+                f"the mission's margin {goal:g} m); {elapsed:.0f} of {opts.accuracy_timeout_s:g} s")):
+            f.event(f"{name}: the estimate's accuracy ({last[0].describe()}) did not settle within "
+                    f"{opts.accuracy_timeout_s:g} s; flying with it", "WARN")
 
     def _vehicle_frame(self, name: str, link: VehicleLink) -> tuple[VehicleFrame, np.ndarray, str]:
         """The vehicle's local frame in the scenario, where it is, and how we know.

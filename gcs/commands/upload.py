@@ -15,6 +15,7 @@ the common start signal.
 from __future__ import annotations
 
 import argparse
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -201,14 +202,13 @@ def _ready_all(args: argparse.Namespace, links: Mapping[str, Any], missions: Map
 def _landed(snap: Any) -> tuple[bool, str]:
     """(disarmed and on the ground, how we know) from one telemetry snapshot: a fresh disarmed
     HEARTBEAT, and EXTENDED_SYS_STATE ON_GROUND when the vehicle reports a landed state."""
-    from mavlink_bridge.telemetry import LandedState
+    from gcs.failsafe import landed_state_on_ground
 
     if snap.status is None or snap.status.value.armed or not snap.is_fresh("status", 3.0):
         return False, ""
-    ls = snap.landed_state
-    if ls is None:
+    if snap.landed_state is None:
         return True, "disarmed (no landed state reported)"
-    if ls.value is not LandedState.ON_GROUND or not snap.is_fresh("landed_state", 3.0):
+    if not landed_state_on_ground(snap, -math.inf, 3.0):
         return False, ""
     return True, "disarmed, EXTENDED_SYS_STATE ON_GROUND"
 
