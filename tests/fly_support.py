@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from gcs.executor import FlightOutcome, FlyOptions, MissionExecutor
-from gcs.flight_log import FlightData, FlightLog, read_flight_log
+from gcs.flight_log import FlightData, FlightLog, ReplanRecord, read_flight_log
 from gcs.plan_file import write_plan
 from gcs.plausibility import PlausibilityLimits
 from gcs.postflight import FlightFiles, PostFlight, analyse_flight, record_robustness
@@ -160,6 +160,44 @@ def _note_heard(rows: list[tuple[float, float]], clock: Clock, msg: Any) -> None
     """A link listener: when each LOCAL_POSITION_NED arrived and the vehicle's own time in it."""
     if msg.get_type() == "LOCAL_POSITION_NED":
         rows.append((clock.now(), int(msg.time_boot_ms) / 1000.0))
+
+
+def slow_replans(f: Flown) -> list[ReplanRecord]:
+    """The replans of ``f`` that the machine's speed decided: a solve that took longer on the mission
+    clock than the lead it was given (1.5 x the recent compute time), so its window had started before
+    it was ready and was discarded (``late:``), or one that ran out of the replanner's real-time
+    deadline (``timeout``)."""
+    return [r for r in f.data.replans
+            if (r.status == "discarded" and r.message.startswith("late:")) or r.status == "timeout"]
+
+
+def fly_replanning_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, **kwargs: Any) -> Flown:
+    """:func:`fly`, flown again at half the speed (down to real time) while a replan was too slow.
+
+    A replan's lead is measured by the warm-up solve; on a starved machine one solve can take ten
+    times that (0.19 s against 0.017 s seen, at 2x real time), so its window is discarded and retried
+    from later, with less mission time left, or it runs out of its deadline (:func:`slow_replans`).
+    Near the horizon the retry has no time left at all, and the vehicle holds: the flight then tested
+    the machine's load, not the replanner. Flown slower, the same solve costs less mission time; at
+    real time the flight is returned whatever happened, so the caller's assertions judge every flight
+    they see. Also flown again when it did not keep its clock (:class:`Timekeeping`: tracking error
+    from a stall can trigger a replan of its own). Only for flights whose arguments hold no state.
+    """
+    attempt = 0
+    while True:
+        attempt += 1
+        flight_dir = tmp / f"attempt{attempt}"
+        flight_dir.mkdir(parents=True, exist_ok=True)
+        f = fly(flight_dir, m, speed=speed, **kwargs)
+        slow = slow_replans(f)
+        kept = f.timekeeping(m.scenario.timing.horizon_s)
+        if (not slow and kept.kept()) or speed <= 1.0:
+            return f
+        why = (f"{len(slow)} replan(s) too slow ({slow[0].status}: {slow[0].message.split(';')[0]})" if slow
+               else f"it did not keep its clock ({kept.describe()})")
+        warnings.warn(f"flight at {speed:g}x real time: {why}: flying it again at {max(1.0, speed / 2):g}x",
+                      stacklevel=2)
+        speed = max(1.0, speed / 2)
 
 
 def fly(

@@ -11,7 +11,7 @@ import pytest
 from gcs.executor import FlightEnd, FlyOptions
 from gcs.postflight import spliced_reference
 from planning.geometry import box_inside_margin
-from tests.fly_support import Mission, fly, mission
+from tests.fly_support import Mission, fly_replanning_on_time, mission
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +23,10 @@ def test_a_gust_before_the_horizon_ends_in_the_home_box_not_in_a_hold(tmp_path: 
     horizon = single.scenario.timing.horizon_s
     # 1.7 s before the end, north-east for 0.4 s: ~0.7 m off at ~1.2 s left, drifting away at ~1 m/s;
     # the plan's end point (at rest) then needs ~1.3 s under the relaxed limits, its home box less.
-    f = fly(tmp_path, single, gusts=[("uav1", horizon - 1.7, (6.0, 6.0, 0.0), 0.4)], speed=2.0,
-            options=FlyOptions(replan_threshold_m=0.6))
+    # A solve slower than its lead (a starved machine) is retried from later, with no time left at
+    # all this near the horizon: such a flight is flown again slower (fly_replanning_on_time).
+    f = fly_replanning_on_time(tmp_path, single, gusts=[("uav1", horizon - 1.7, (6.0, 6.0, 0.0), 0.4)], speed=2.0,
+                               options=FlyOptions(replan_threshold_m=0.6))
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     texts = [t for _, _, t in f.data.events]
     assert any("replanning from" in t for t in texts), "the gust should have pushed uav1 beyond 0.6 m"
