@@ -31,7 +31,15 @@ from gcs.postflight import (
 )
 from gcs.recording import recorded_entities
 from planning.scenario import Autopilot
-from tests.fly_support import ROOT, Flown, Mission, fly, fly_on_time, mission
+from tests.fly_support import (
+    ROOT,
+    Flown,
+    Mission,
+    fly,
+    fly_on_time,
+    fly_replanning_on_time,
+    mission,
+)
 from tests.sim_support import free_udp_base
 
 GCS = str(ROOT / ".venv" / "bin" / "gcs")
@@ -119,8 +127,9 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     sc, plan = two.scenario, two.plan
     # South-west, away from the pillar, just after uav1's first task (the MILP picks which one).
     first = min(plan.vehicles["uav1"].tasks, key=lambda w: w.start_s)
-    # At twice real time the replan's lead (1.5 x its compute time on the mission clock) stays short.
-    f = fly_on_time(tmp_path, two, gusts=[("uav1", first.end_s + 0.2, (-3.0, -3.0, 0.0), 0.6)], speed=2.0)
+    # At twice real time the replan's lead (1.5 x its compute time on the mission clock) stays short;
+    # a solve too slow for its lead or its deadline (a starved machine) is flown again slower.
+    f = fly_replanning_on_time(tmp_path, two, gusts=[("uav1", first.end_s + 0.2, (-3.0, -3.0, 0.0), 0.6)], speed=2.0)
     speed = f.speed
     assert f.outcome.end is FlightEnd.COMPLETED, f.outcome.message
     replans = f.data.replans
