@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import math
 import struct
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -341,14 +343,30 @@ def test_reboot_goes_silent_then_boots_disarmed(px4) -> None:  # type: ignore[no
     assert fleet.counters(0)["reboots"] == 1
 
 
-def test_faster_than_real_time_on_manual_clock() -> None:
+def test_stepping_on_a_manual_clock_never_waits_on_real_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Why a fleet on a ManualClock runs faster than real time: stepping reads no real clock and never
+    sleeps or blocks, so its speed is the machine's alone. (How fast: benchmarks/bench_sim.py's
+    real-time factor. Timed here as "5 simulated s in under 5 wall s", it took 4.2 s niced at load 4.)"""
     fleet = SimFleet(fleet_specs(3), ManualClock(), base_port=free_udp_base(3), gcs_port=None)
+    real_time: list[str] = []
+
+    def forbidden(name: str, orig: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*args: Any, **kwargs: Any) -> Any:
+            real_time.append(name)
+            return orig(*args, **kwargs)
+        return call
+
     with fleet.start():
-        t0 = time.perf_counter()
-        fleet.step(5.0)
-        wall = time.perf_counter() - t0
+        ticks = fleet.ticks
+        with monkeypatch.context() as mp:
+            for name in ("sleep", "monotonic", "monotonic_ns", "perf_counter", "perf_counter_ns", "time", "time_ns"):
+                mp.setattr(time, name, forbidden(f"time.{name}", getattr(time, name)))
+            for cls in (threading.Condition, threading.Event):
+                mp.setattr(cls, "wait", forbidden(f"{cls.__name__}.wait", cls.wait))
+            fleet.step(5.0)
+    assert real_time == []
     assert fleet.clock.now() == pytest.approx(5.0)
-    assert 5.0 / wall > 1.0
+    assert fleet.ticks - ticks == round(5.0 / fleet.physics_dt_s)  # every tick ran, none waited
 
 
 def test_rtl_climbs_returns_home_and_lands(px4) -> None:  # type: ignore[no-untyped-def]
