@@ -301,7 +301,9 @@ def test_timeouts_run_on_the_injected_clock(items: tuple[MissionItem, ...]) -> N
         t0 = time.monotonic()
         with pytest.raises(MissionTimeout, match="after 3 sends"):
             client.upload(items)
-        assert time.monotonic() - t0 < 1.0  # real time: 3 x 1.0 clock s / 20
+        # 3 x 1.0 clock s take 0.15 s at 20x; on a real clock they would take the whole 3 s, which
+        # only a machine stalled for nearly all of them could reach with the injected clock.
+        assert time.monotonic() - t0 < 3 * client.item_timeout_s
 
 
 def test_mission_client_of_a_running_link(items: tuple[MissionItem, ...]) -> None:
