@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -106,15 +107,44 @@ def test_ardupilot_detected_over_udpout() -> None:
 
 
 def test_heartbeat_timeout_is_typed(gcs: VehicleLink) -> None:
-    t0 = time.monotonic()
     with pytest.raises(HeartbeatTimeout, match=r"udpin:127\.0\.0\.1:0.*0\.3 s") as info:
         gcs.wait_heartbeat(0.3)
-    assert 0.25 < time.monotonic() - t0 < 1.5
     assert info.value.timeout_s == 0.3
     with pytest.raises(LinkError, match="no HEARTBEAT"):
         _ = gcs.autopilot
     with pytest.raises(LinkError, match="no target system"):
         gcs.arm()
+
+
+def test_heartbeat_timeout_falls_due_on_the_clock() -> None:
+    # The timeout counts clock seconds, whatever real time does: this clock moves only when told, in
+    # 10 ms steps (timed in real seconds, "0.3 s within 0.25-1.5 s" measured the machine's load too).
+    clock = ManualClock(auto_advance=False)
+    link = VehicleLink("udpin:127.0.0.1:0", clock=clock).start()
+    started: list[float] = []
+    raised_at: list[tuple[float, BaseException]] = []
+
+    def wait() -> None:
+        started.append(clock.now())
+        try:
+            link.wait_heartbeat(0.3)
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            raised_at.append((clock.now(), exc))
+
+    waiter = threading.Thread(target=wait, daemon=True)
+    try:
+        waiter.start()
+        assert wait_until(lambda: bool(started))
+        while waiter.is_alive() and clock.now() < 10.0:
+            clock.advance(0.01)
+            waiter.join(0.02)
+    finally:
+        link.close()
+    assert len(raised_at) == 1 and isinstance(raised_at[0][1], HeartbeatTimeout), raised_at
+    waited_s = raised_at[0][0] - started[0]
+    # Never before 0.3 s of clock; after it by as many 10 ms steps as the waiter took to read its
+    # deadline once it had started (a few, unless the waiter did not run for ~50 of our steps).
+    assert 0.3 - 1e-9 <= waited_s < 0.8, waited_s
 
 
 def test_gcs_heartbeat_at_1hz_on_the_clock() -> None:
