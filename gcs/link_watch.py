@@ -13,6 +13,11 @@ monitor periods (a tick that comes late was late because the ground station
 was stalled). A sample received since the previous tick restarts the count.
 On a machine that runs the monitor on time this is the plain age of the
 latest sample, so a real blackout is "link lost" after ``timeout_s``.
+
+A tick may also learn that datagrams wait unread in the link's socket (the
+receive thread, not the vehicle, is behind): such a tick counts no silence,
+for at most ``timeout_s`` per silent spell, so a sender that keeps the
+socket busy without positions still loses the link, one timeout later.
 """
 
 from __future__ import annotations
@@ -33,9 +38,11 @@ class LinkWatch:
         self.timeout_s = timeout_s
         self.credit_s = credit_periods * period_s
         self._silence_s = 0.0
+        self._backlog_excused_s = 0.0
         self._heard_s = -math.inf
         self._tick_s: float | None = None
-        #: Clock seconds of silence not counted because the monitor itself ran late.
+        #: Clock seconds of silence not counted because the monitor itself ran late, or the
+        #: receive thread had not read what waited in the socket.
         self.discounted_s = 0.0
 
     @property
@@ -48,16 +55,22 @@ class LinkWatch:
         """Whether the counted silence is beyond ``timeout_s``."""
         return self._silence_s > self.timeout_s
 
-    def tick(self, now_s: float, heard_s: float) -> float:
+    def tick(self, now_s: float, heard_s: float, backlog: bool = False) -> float:
         """One monitor tick at clock ``now_s``; ``heard_s``: clock time the latest sample was
-        received (-inf: none yet). Returns the silence counted so far [clock s]."""
+        received (-inf: none yet); ``backlog``: datagrams wait unread in the link's socket.
+        Returns the silence counted so far [clock s]."""
         previous, self._tick_s = self._tick_s, now_s
         if heard_s > self._heard_s:
             self._heard_s = heard_s
             self._silence_s = min(max(0.0, now_s - heard_s), self.credit_s)
+            self._backlog_excused_s = 0.0
         elif previous is not None:
             elapsed = max(0.0, now_s - previous)
             counted = min(elapsed, self.credit_s)
+            if backlog and self._backlog_excused_s + counted <= self.timeout_s:
+                self._backlog_excused_s += counted  # the reader is behind, not the vehicle
+                self.discounted_s += elapsed
+                return self._silence_s
             self.discounted_s += elapsed - counted
             self._silence_s += counted
         return self._silence_s

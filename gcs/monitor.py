@@ -67,14 +67,15 @@ class FlightMonitor:
         opts = f.options
         now = f.clock.now()
         lp = r.link.telemetry().local_position
-        watch.tick(now, lp.received_s if lp is not None else -math.inf)
+        watch.tick(now, lp.received_s if lp is not None else -math.inf, backlog=r.link.backlogged())
         if watch.lost:
             with r.lock:
                 r.lost = True
             stalled = watch.discounted_s
             f.safe_event(
                 f"{r.name}: link lost (no position for {opts.link_timeout_s:g} s"
-                + (f"; {stalled:.2f} s of the ground station's own stalls not counted" if stalled > 0.01 else "")
+                + (f"; {stalled:.2f} s of the ground station's own stalls or unread backlog not counted"
+                   if stalled > 0.01 else "")
                 + "); its own failsafe acts (hold, then land); the others are landed from here",
                 "ERROR",
             )

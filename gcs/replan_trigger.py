@@ -142,28 +142,33 @@ class ReplanTrigger:
 
     def job(self, r: VehicleMachine, t_sample: float, received_s: float, pos: np.ndarray, vel: np.ndarray,
             lead_s: float | None = None) -> _Job:
-        """A replan from the state predicted a lead (``lead_s``, default :meth:`lead_s`) ahead of the
-        sample at ``t_sample`` [mission s]."""
+        """A replan from the state at ``t_sample`` [mission s, when the vehicle measured it] predicted
+        to a lead (``lead_s``, default :meth:`lead_s`) past its reading at ``received_s`` [clock s]."""
         sc = self.fleet.scenario
         dt = sc.timing.dt_s
         period = 1.0 / self.fleet.options.rate_hz
         lead = self.lead_s() if lead_s is None else lead_s
+        # The lead counts from when the sample was read (``received_s``, clock): a sample read late
+        # from a backlog is older than its reading, and the solve starts only now.
+        t0 = self.fleet.t0
+        t_read = max(t_sample, received_s - t0) if t0 is not None else t_sample
+        measured_s = t0 + t_sample if t0 is not None else received_s
         # On a streamer tick: the first new setpoint goes out exactly at t_event.
-        t_event = math.ceil((t_sample + lead) / period - 1e-9) * period
+        t_event = math.ceil((t_read + lead) / period - 1e-9) * period
         k = math.ceil(t_event / dt - 1e-9)
         if 1e-9 < k * dt - t_event < 0.25 * dt:  # no sliver of a first interval for the solver
             t_event = k * dt
         # Predict the state at t_event (constant acceleration, bounded by the
         # relaxed limits): by the time the replan is ready the vehicle is there.
-        return self._predicted(r, t_event, t_sample, pos, vel, received_s)
+        return self._predicted(r, t_event, t_sample, pos, vel, measured_s)
 
     def _predicted(self, r: VehicleMachine, t_event: float, t_s: float, pos: np.ndarray, vel: np.ndarray,
-                   received_s: float) -> _Job:
+                   measured_s: float) -> _Job:
         """The job starting at ``t_event`` from the state at ``t_s`` carried forward [mission s; m, m/s ENU]."""
         tau = t_event - t_s
         amax = np.asarray(self.fleet.scenario.vehicle(r.name).replan_max_acceleration_mps2, dtype=float)
         acc = np.clip(r.acc_enu_mps2, -amax, amax)
-        return _Job(t_event, pos + vel * tau + 0.5 * acc * tau * tau, vel + acc * tau, received_s)
+        return _Job(t_event, pos + vel * tau + 0.5 * acc * tau * tau, vel + acc * tau, measured_s)
 
     def next_job(self, r: VehicleMachine, lead_s: float | None = None) -> _Job | None:
         """A fresh replan job for ``r`` from its newest trusted sample (a retry after a refused swap),
@@ -176,7 +181,7 @@ class ReplanTrigger:
         t_s, pos, vel = trusted
         # The sample is old by now: predict from it to a lead past *now*.
         job = self.job(r, max(t_s, f.mission_time()), f.t0 + t_s, pos, vel, lead_s)
-        return self._predicted(r, job.t_event_s, t_s, pos, vel, job.received_s)
+        return self._predicted(r, job.t_event_s, t_s, pos, vel, f.t0 + t_s)
 
     def request_replan(self, r: VehicleMachine, why: str) -> None:
         """Ask ``r`` to replan on its next trusted sample (another vehicle holds in its path)."""

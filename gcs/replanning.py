@@ -75,7 +75,8 @@ class _Job:
     t_event_s: float
     pos_enu_m: np.ndarray
     vel_enu_mps: np.ndarray
-    received_s: float
+    #: When the vehicle measured the sample that triggered it [clock s]: the latency counts from here.
+    measured_s: float
 
 
 class ReplanCoordinator:
@@ -198,7 +199,7 @@ class ReplanCoordinator:
         ``note`` (what the window gives up, e.g. the plan's end state) goes into the event line."""
         f = self.fleet
         new_ref = splice_window(r.reference, window, r.plan_trajectory)
-        pending = PendingSwap(job.t_event_s, job.received_s)
+        pending = PendingSwap(job.t_event_s, job.measured_s)
 
         def fleet_check() -> str:
             problems = self.conflicts(r.name, new_ref, max(job.t_event_s, f.mission_time()))
@@ -215,7 +216,7 @@ class ReplanCoordinator:
         until = max(f.clock.now(), f.t0_or_now() + job.t_event_s) + 3.0 / f.options.rate_hz
         while not pending.done.is_set() and f.clock.now() < until and f.streaming:
             pending.done.wait(0.002)
-        latency = pending.sent_s - job.received_s if pending.sent_s is not None else None
+        latency = pending.sent_s - job.measured_s if pending.sent_s is not None else None
         if f.recorder is not None:
             try:
                 f.recorder.log_replan(job.t_event_s, r.name, window)

@@ -1,9 +1,12 @@
 """Telemetry intake: every message of a vehicle's link, on that link's receive thread.
 
 - LOCAL_POSITION_NED: judged by the vehicle's
-  :class:`~gcs.plausibility.TelemetryGate`, written to the flight log (marked
+  :class:`~gcs.plausibility.TelemetryGate`, stamped with the time the vehicle
+  measured it (:class:`~gcs.sample_clock.SampleClock`: its time_boot_ms on
+  the ground station's clock, so a sample read late from a backlog is not
+  compared with a later reference), written to the flight log (marked
   when untrusted), and, when trusted and in the mission, measured against
-  the vehicle's reference; the error may trigger a replan
+  the vehicle's reference at that time; the error may trigger a replan
   (:class:`~gcs.replan_trigger.ReplanTrigger`), which never blocks this thread.
 - HEARTBEAT: armed and in the offboard mode, or not, into the vehicle's
   status watch (confirmed over two periods before it counts), only for
@@ -82,10 +85,12 @@ class TelemetryIntake:
             return
         r.last_sample_s = lp.received_s
         pos, vel = lp.value.to_scenario(r.frame)
-        check = r.gate.check(lp.value.time_boot_ms / 1000.0, pos, vel, received_s=lp.received_s)
+        vehicle_s = lp.value.time_boot_ms / 1000.0
+        check = r.gate.check(vehicle_s, pos, vel, received_s=lp.received_s)
+        measured_s = r.sample_clock.stamp(vehicle_s, lp.received_s, learn=check.trusted)
         if f.t0 is None:
             return
-        t_sample = lp.received_s - f.t0
+        t_sample = measured_s - f.t0  # when the vehicle measured it, not when it was read
         st = snap.status.value if snap.status is not None else None
         yaw = yaw_ned_to_enu(snap.attitude.value.yaw_ned_rad) if snap.attitude is not None else math.nan
         try:

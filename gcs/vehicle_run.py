@@ -16,6 +16,7 @@ import numpy as np
 from gcs.accuracy import EstimateAccuracy
 from gcs.failsafe import StatusWatch
 from gcs.plausibility import TelemetryGate
+from gcs.sample_clock import SampleClock
 from gcs.vehicle_state import VehicleMachine
 from mavlink_bridge.frames import VehicleFrame
 from mavlink_bridge.link import VehicleLink
@@ -29,6 +30,8 @@ class VehicleRun(VehicleMachine):
         name, link, frame, plan_trajectory: as :class:`~gcs.vehicle_state.VehicleMachine`.
         accuracy: what its estimate reports (1 sigma).
         gate: judges each of its position samples.
+        (Its samples are stamped by :attr:`sample_clock`: the vehicle's own time on the ground
+        station's clock, back-dated by at most the gate's ``stall_s``.)
         confirm_s: an odd HEARTBEAT / SYS_STATUS counts once confirmed over this long [clock s].
         send_targets: whether setpoints reach it from the start (ArduCopter: not until airborne).
         ground_enu_m: where it stands [m; scenario ENU].
@@ -43,6 +46,8 @@ class VehicleRun(VehicleMachine):
         self.ground_enu_m = np.zeros(3) if ground_enu_m is None else ground_enu_m
         self.accuracy = accuracy
         self.gate = gate
+        #: When the vehicle measured each sample, on the ground station's clock (receive thread).
+        self.sample_clock = SampleClock(max_backdate_s=gate.limits.stall_s)
         #: HEARTBEAT: armed and in the offboard mode, confirmed over two periods.
         self.status_watch = StatusWatch(confirm_s)
         #: SYS_STATUS: battery below half the minimum, confirmed the same way.

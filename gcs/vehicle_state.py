@@ -97,7 +97,8 @@ class PendingSwap:
     """A swapped-in replan whose first new setpoint has not been sent yet (clock seconds)."""
 
     t_event_s: float
-    received_s: float
+    #: When the vehicle measured the sample that triggered the replan.
+    measured_s: float
     sent_s: float | None = None
     done: threading.Event = field(default_factory=threading.Event)
 

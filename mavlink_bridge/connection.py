@@ -203,6 +203,19 @@ class MavlinkConnection:
         """UDP transport counters (datagrams, ``foreign``, ``unlocked``, ``unsent``); empty for TCP and serial."""
         return dict(getattr(self._conn, "counters", {}))
 
+    def backlogged(self) -> bool:
+        """Whether data waits unread in the transport (the receive thread is behind); never blocks.
+
+        False for transports without a file descriptor to ask."""
+        fd = getattr(self._conn, "fd", None)
+        if fd is None or self._stop.is_set():
+            return False
+        try:
+            readable, _, _ = select.select([fd], [], [], 0.0)
+        except (OSError, ValueError):  # closed meanwhile
+            return False
+        return bool(readable)
+
     @property
     def peer_address(self) -> tuple[str, int] | None:
         """The vehicle's (host, port) a UDP link talks to; None before a ``udpin`` link locked on."""

@@ -176,6 +176,10 @@ class VehicleLink:
         """The bound (host, port) of a UDP/TCP transport (e.g. after ``udpin:127.0.0.1:0``)."""
         return self.mavlink_connection.local_address
 
+    def backlogged(self) -> bool:
+        """Whether received data waits unread (the receive thread is behind the vehicle)."""
+        return self.mavlink_connection.backlogged()
+
     @property
     def peer_address(self) -> tuple[str, int] | None:
         """The vehicle's (host, port) a UDP link talks to; None before a ``udpin`` link locked on."""

@@ -484,6 +484,8 @@ class SetpointStreamer:
         self.mission_start_s = 0.0
         self.ticks = 0
         self.skipped_ticks = 0
+        #: The furthest the stream fell behind its deadlines after a tick [s, clock].
+        self.max_behind_s = 0.0
         self.lateness_s: collections.deque[float] | None = (
             collections.deque(maxlen=1_000_000) if record_lateness else None
         )
@@ -598,6 +600,8 @@ class SetpointStreamer:
             self.ticks += 1
             k += 1
             behind = self._clock.now() - (t0 + k * period)
+            if behind > self.max_behind_s:
+                self.max_behind_s = behind
             if behind > period:
                 skip = int(behind // period)
                 k += skip

@@ -98,6 +98,8 @@ class Flown:
     skipped_ticks: int = 0
     #: The clock speed it was flown at (times real time).
     speed: float = SPEED
+    #: The furthest the streamer fell behind its deadlines [s, clock] (the vehicle flew a stale setpoint).
+    stream_behind_s: float = 0.0
 
     def timekeeping(self, horizon_s: float) -> Timekeeping:
         """How far the simulator and the ground station fell behind the clock in mission time [0, horizon]."""
@@ -113,7 +115,7 @@ class Flown:
             if during.any():
                 lag = max(lag, float(np.max(delay[during]) - np.min(delay)))
         stall = float(self.sim_tick_gaps_s.max()) if self.sim_tick_gaps_s.size else 0.0
-        return Timekeeping(lag, stall)
+        return Timekeeping(lag, stall, self.stream_behind_s)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,9 +123,11 @@ class Timekeeping:
     """Whether a simulated flight ran on its clock, which the in-process simulator cannot promise.
 
     The simulator and the ground station share one process and the machine's cores; on a starved
-    machine the simulator integrates a stale setpoint over a long step and the ground station reads
-    telemetry late and stamps it with its reception time: both look like tracking error, and neither
-    happens to a real vehicle flying in real time on its own computer.
+    machine the simulator integrates a stale setpoint over a long step, the streamer sends late, and
+    the ground station reads telemetry late (it stamps a sample with the time the vehicle measured
+    it, :class:`~gcs.sample_clock.SampleClock`, back-dating by at most ``KEPT_CLOCK_S``). A stale
+    setpoint looks like tracking error that a real vehicle flying in real time on its own computer,
+    fed by a ground station on its own, does not have.
     """
 
     #: Worst delay [s, clock] between a vehicle stamping a LOCAL_POSITION_NED and the ground station
@@ -131,13 +135,23 @@ class Timekeeping:
     reception_lag_s: float
     #: Longest clock time [s] between two physics ticks of the simulator (nominally 0.01 s).
     sim_stall_s: float
+    #: The furthest the ground station's setpoint streamer fell behind its deadlines [s, clock].
+    stream_behind_s: float = 0.0
+
+    @property
+    def stale_s(self) -> float:
+        """How long [s, clock] the vehicle may have flown a setpoint older than its reference's: the
+        simulator's longest stall plus the streamer's, plus any reception lag beyond what the
+        ground station back-dates (its samples then look late by the rest)."""
+        return self.sim_stall_s + self.stream_behind_s + max(0.0, self.reception_lag_s - KEPT_CLOCK_S)
 
     def kept(self, limit_s: float = KEPT_CLOCK_S) -> bool:
-        """Both below ``limit_s`` [s, clock]."""
-        return self.reception_lag_s <= limit_s and self.sim_stall_s <= limit_s
+        """All three below ``limit_s`` [s, clock]."""
+        return max(self.reception_lag_s, self.sim_stall_s, self.stream_behind_s) <= limit_s
 
     def describe(self) -> str:
-        return f"reception lag {self.reception_lag_s:.2f} s, simulator stall {self.sim_stall_s:.2f} s (clock)"
+        return (f"reception lag {self.reception_lag_s:.2f} s, simulator stall {self.sim_stall_s:.2f} s, "
+                f"streamer behind {self.stream_behind_s:.2f} s (clock)")
 
 
 def _watch_modes(fleet: SimFleet, names: Sequence[str], stop: threading.Event, out: dict[str, list[str]],
@@ -264,6 +278,7 @@ def fly(
         outcome = executor.run()
         streamer = executor.stream.streamer
         skipped = streamer.skipped_ticks if streamer is not None else 0
+        stream_behind = streamer.max_behind_s if streamer is not None else 0.0
         deadline = clock.now() + wait_disarmed_s
         while clock.now() < deadline and any(fleet.armed(n) for n in sc.vehicle_names):
             time.sleep(0.02)
@@ -285,7 +300,7 @@ def fly(
                  {n: np.asarray(v, dtype=float).reshape(-1, 4) for n, v in truth.items()},
                  started[0] if started else None,
                  {n: np.asarray(v, dtype=float).reshape(-1, 2) for n, v in heard.items()},
-                 np.diff(np.asarray(tick_times, dtype=float)), skipped, speed)
+                 np.diff(np.asarray(tick_times, dtype=float)), skipped, speed, stream_behind)
 
 
 def fly_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, before_attempt: Callable[[], None] | None = None,

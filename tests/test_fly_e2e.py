@@ -61,14 +61,12 @@ def _errors_from_log(data: FlightData, reference: Mapping[str, Any], horizon_s: 
     return out
 
 
-def _late_reading_slack_m(f: Flown, m: Mission) -> float:
-    """How far off a sample read late looks [m]: the plan's top speed times the flight's reception lag.
-
-    The ground station stamps a sample when it reads it; on a starved machine it reads a backlog
-    late (measured per flight, :meth:`Flown.timekeeping`), and the sample seems to lag its reference.
-    """
+def _stale_setpoint_slack_m(f: Flown, m: Mission) -> float:
+    """How far a stale setpoint can put the vehicle off [m]: the plan's top speed times how long the
+    in-process harness fell behind its clock in this flight (:attr:`Timekeeping.stale_s`: the
+    simulator's and the streamer's longest stalls; zero on a machine that keeps up)."""
     top = max(float(np.max(np.linalg.norm(vp.trajectory.velocity_enu_mps, axis=1))) for vp in m.plan.vehicles.values())
-    return top * f.timekeeping(m.scenario.timing.horizon_s).reception_lag_s
+    return top * f.timekeeping(m.scenario.timing.horizon_s).stale_s
 
 
 # ---------------------------------------------------------------------------- (a)
@@ -82,12 +80,12 @@ def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_pa
     assert not f.outcome.replans
     track = f.data.tracks["uav1"]
     in_mission = track.t_s[(track.t_s >= 0) & (track.t_s <= sc.timing.horizon_s)]
-    # Every telemetry sample was logged: no hole in the track longer than a few samples (or than
-    # the backlog the ground station read late, which it stamps when read).
+    # Every telemetry sample was logged, stamped when the vehicle measured it: no hole in the track
+    # longer than a few samples (or than the simulator stalled, sending nothing).
     assert len(in_mission) >= 10 * sc.timing.horizon_s
-    assert np.max(np.diff(in_mission)) < 0.25 + f.timekeeping(sc.timing.horizon_s).reception_lag_s
+    assert np.max(np.diff(in_mission)) < 0.25 + f.timekeeping(sc.timing.horizon_s).sim_stall_s
     errors = _errors_from_log(f.data, single.plan.trajectories(), sc.timing.horizon_s)["uav1"]
-    bound = PX4_TRACKING_BOUND_M + _late_reading_slack_m(f, single)
+    bound = PX4_TRACKING_BOUND_M + _stale_setpoint_slack_m(f, single)
     assert errors.max() < bound, f"worst error {errors.max():.3f} m (bound {bound:.3f} m)"
     monitored = np.array([e for _, e in f.outcome.errors["uav1"]])
     assert len(monitored) >= len(errors) - 2 and monitored.max() < bound
@@ -109,7 +107,7 @@ def test_ardupilot_with_packet_loss_flies_the_plan(tmp_path: Path, single: Missi
     assert f.counters["uav1"]["lost_in"] > 0 and f.counters["uav1"]["lost_out"] > 0
     # GUIDED feeds velocity and acceleration forward like ArduCopter 4.x: worst 0.03-0.06 m measured.
     errors = _errors_from_log(f.data, single.plan.trajectories(), single.scenario.timing.horizon_s)["uav1"]
-    bound = 0.15 + _late_reading_slack_m(f, single)
+    bound = 0.15 + _stale_setpoint_slack_m(f, single)
     assert errors.max() < bound, f"worst error {errors.max():.3f} m (bound {bound:.3f} m)"
     assert f.armed_at_end == {"uav1": False}
 
@@ -137,16 +135,16 @@ def test_gust_replans_only_the_gusted_vehicle_and_the_flight_still_satisfies(tmp
     # The splice: the window starts at the flown state at t_event, ends on the plan's state.
     track = f.data.tracks["uav1"]
     ref = plan.vehicles["uav1"].trajectory
-    late_m = _late_reading_slack_m(f, two)
+    late_m = _stale_setpoint_slack_m(f, two)
     late_mps = float(np.linalg.norm(sc.vehicle("uav1").replan_max_acceleration_mps2)) * f.timekeeping(
-        sc.timing.horizon_s).reception_lag_s
+        sc.timing.horizon_s).stale_s
     for r, window in zip(replans, f.data.windows["uav1"], strict=True):
         assert window.t0_s == pytest.approx(r.t_event_s, abs=1e-6)
         flown_p = np.array([np.interp(r.t_event_s, track.t_s, track.position_enu_m[:, i]) for i in range(3)])
         flown_v = np.array([np.interp(r.t_event_s, track.t_s, track.velocity_enu_mps[:, i]) for i in range(3)])
-        # The window starts at the state predicted for t_event; the vehicle got there (as far as
-        # samples read late, stamped late, let the track show: the plan's top speed and the
-        # relaxed acceleration times the reception lag).
+        # The window starts at the state predicted for t_event; the vehicle got there (as far as a
+        # harness that fell behind its clock let it: the plan's top speed and the relaxed
+        # acceleration times how long it flew a stale setpoint).
         assert np.linalg.norm(window.position_enu_m[0] - flown_p) < 0.15 + late_m, (window.position_enu_m[0], flown_p)
         assert np.linalg.norm(window.velocity_enu_mps[0] - flown_v) < 0.4 + late_mps, (window.velocity_enu_mps[0], flown_v)
         end = ref.sample(window.t_end_s)
