@@ -8,18 +8,22 @@ machine, then reading a burst). A backlogged sample compared with the
 reference at read time looks like tracking error that the vehicle never had.
 
 :class:`SampleClock` maps vehicle time to ground-station time with the
-smallest offset ``received - vehicle`` seen over a recent window: the sample
-that waited least is the best estimate of the latency plus the clocks'
-offset (the window follows slow drift between the two clocks). The stamp is
-kept inside ``[received - max_backdate_s, received]``: a sample is never
-stamped after it arrived, and a lying timestamp (or a reboot that restarts
-``time_boot_ms``) can move a stamp back by at most ``max_backdate_s``.
-Offsets are learnt only from samples the caller trusts.
+lower envelope of the offsets ``received - vehicle`` seen so far, each
+allowed to grow at ``drift_rate`` seconds per second since it arrived: the
+sample that waited least is the best estimate of the latency plus the
+clocks' offset, and the allowed growth follows a vehicle clock that runs
+slower than ours (a SITL build starved of CPU runs late by a few per cent;
+a faster one lowers the envelope by itself). A backlog of ``B`` seconds is
+corrected by ``(1 - drift_rate) B``. The stamp is kept inside
+``[received - max_backdate_s, received]``: a sample is never stamped after
+it arrived, and a lying timestamp can move a stamp back by at most
+``max_backdate_s``. Offsets are learnt only from samples the caller trusts;
+a trusted sample whose vehicle time runs backwards (a reboot restarts
+``time_boot_ms``) restarts the estimate.
 """
 
 from __future__ import annotations
 
-import collections
 import math
 
 
@@ -28,25 +32,25 @@ class SampleClock:
 
     Args:
         max_backdate_s: how much earlier than its arrival a sample may be stamped [clock s].
-        window_s: how long an offset counts towards the smallest [clock s, arrival time].
+        drift_rate: how fast a learnt offset may grow [s per clock s]: the largest rate at which
+            the vehicle's clock is expected to fall behind ours.
     """
 
-    def __init__(self, max_backdate_s: float, window_s: float = 10.0) -> None:
-        if not (max_backdate_s >= 0.0 and window_s > 0.0):
-            raise ValueError(f"max_backdate_s must be >= 0 and window_s > 0, got {max_backdate_s}, {window_s}")
+    def __init__(self, max_backdate_s: float, drift_rate: float = 0.1) -> None:
+        if not (max_backdate_s >= 0.0 and 0.0 < drift_rate < 1.0):
+            raise ValueError(f"max_backdate_s must be >= 0 and 0 < drift_rate < 1, got {max_backdate_s}, {drift_rate}")
         self.max_backdate_s = max_backdate_s
-        self.window_s = window_s
-        #: (arrival [s], offset [s]) with increasing offsets: the front is the window's smallest.
-        self._offsets: collections.deque[tuple[float, float]] = collections.deque()
+        self.drift_rate = drift_rate
+        #: min over learnt samples of (offset - drift_rate * arrival) [s]; the envelope at t adds drift_rate * t.
+        self._envelope = math.inf
         self._last_vehicle_s = -math.inf
         self._last_stamp_s = -math.inf
-        #: How often a trusted sample's vehicle time ran backwards (a reboot) and the window restarted.
+        #: How often a trusted sample's vehicle time ran backwards (a reboot) and the estimate restarted.
         self.restarts = 0
 
-    @property
-    def offset_s(self) -> float | None:
-        """Current estimate of arrival minus vehicle time [s] (None before the first learnt sample)."""
-        return self._offsets[0][1] if self._offsets else None
+    def offset_s(self, at_s: float) -> float | None:
+        """The estimate of arrival minus vehicle time [s] at clock ``at_s`` (None before the first learnt sample)."""
+        return self._envelope + self.drift_rate * at_s if math.isfinite(self._envelope) else None
 
     def stamp(self, vehicle_s: float, received_s: float, *, learn: bool = True) -> float:
         """Ground-station time [s, clock] at which the vehicle measured a sample.
@@ -60,22 +64,14 @@ class SampleClock:
             return self._monotonic(received_s)
         if learn:
             if vehicle_s < self._last_vehicle_s - 1.0:  # its time ran backwards: the vehicle rebooted
-                self._offsets.clear()
+                self._envelope = math.inf
                 self.restarts += 1
                 self._last_vehicle_s = vehicle_s
             self._last_vehicle_s = max(self._last_vehicle_s, vehicle_s)
-            self._learn(received_s, received_s - vehicle_s)
-        offset = self.offset_s
+            self._envelope = min(self._envelope, (received_s - vehicle_s) - self.drift_rate * received_s)
+        offset = self.offset_s(received_s)
         stamp = received_s if offset is None else vehicle_s + offset
         return self._monotonic(min(received_s, max(received_s - self.max_backdate_s, stamp)))
-
-    def _learn(self, received_s: float, offset_s: float) -> None:
-        q = self._offsets
-        while q and q[-1][1] >= offset_s:
-            q.pop()
-        q.append((received_s, offset_s))
-        while q[0][0] < received_s - self.window_s:
-            q.popleft()
 
     def _monotonic(self, stamp_s: float) -> float:
         # Samples keep their order: an offset that shrank never stamps a sample before its predecessor.

@@ -23,8 +23,10 @@ def test_a_backlog_read_late_keeps_the_times_it_was_measured() -> None:
     # The receive thread is starved from 2.0 to 2.2 s, then reads the queued samples in a burst.
     backlog = (measured > 2.0) & (measured < 2.2)
     received[backlog] = 2.2 + LATENCY_S
-    stamps = _stream(SampleClock(max_backdate_s=0.25), measured, received)
-    assert np.max(np.abs(stamps - (measured + LATENCY_S))) < 1e-9
+    clock = SampleClock(max_backdate_s=0.25)
+    stamps = _stream(clock, measured, received)
+    # Corrected but for the drift the estimate allows over the 0.2 s backlog.
+    assert np.max(np.abs(stamps - (measured + LATENCY_S))) <= clock.drift_rate * 0.2 + 1e-9
     # Stamped when read (the old behaviour), the burst's first sample is 0.18 s late: 0.18 m at 1 m/s.
     assert np.max(received - measured) > 0.18
 
@@ -48,9 +50,9 @@ def test_untrusted_samples_do_not_teach_the_offset() -> None:
     c = SampleClock(max_backdate_s=0.25)
     for k in range(10):
         c.stamp(0.02 * k - BOOT_OFFSET_S, 0.02 * k + LATENCY_S)
-    learnt = c.offset_s
+    learnt = c.offset_s(0.2)
     c.stamp(5.0 - BOOT_OFFSET_S, 0.2 + LATENCY_S, learn=False)  # a lying timestamp, rejected by the gate
-    assert c.offset_s == learnt
+    assert c.offset_s(0.2) == learnt
     t = 0.3
     assert c.stamp(t - BOOT_OFFSET_S, t + LATENCY_S) == pytest.approx(t + LATENCY_S)
 
@@ -65,15 +67,27 @@ def test_a_reboot_restarts_the_estimate_and_samples_keep_their_order() -> None:
     assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False))
 
 
-def test_the_window_follows_a_drifting_vehicle_clock() -> None:
-    # The vehicle's clock runs 0.1 % slow: over 60 s a fixed offset would be 60 ms off.
-    c = SampleClock(max_backdate_s=0.25, window_s=5.0)
+@pytest.mark.parametrize("rate", [0.999, 0.95])
+def test_the_estimate_follows_a_vehicle_clock_that_runs_slow(rate: float) -> None:
+    # 0.1 % slow (a crystal), 5 % slow (a SITL build starved of CPU): a fixed offset would be
+    # 3 s off after 60 s at 5 %.
+    c = SampleClock(max_backdate_s=0.25)
     measured = np.arange(0.0, 60.0, 0.02)
     rng = np.random.default_rng(3)
     received = measured + LATENCY_S + rng.exponential(0.003, measured.size)  # jittered delivery
-    stamps = np.array([c.stamp(m * 0.999, r) for m, r in zip(measured, received, strict=True)])
-    late = measured > 10.0
-    assert np.max(np.abs(stamps[late] - (measured[late] + LATENCY_S))) < 0.01
+    stamps = np.array([c.stamp(m * rate, r) for m, r in zip(measured, received, strict=True)])
+    assert np.max(np.abs(stamps - (measured + LATENCY_S))) < 0.01
+
+
+def test_a_fast_vehicle_clock_is_never_worse_than_stamping_on_arrival() -> None:
+    c = SampleClock(max_backdate_s=0.25)
+    measured = np.arange(0.0, 60.0, 0.02)
+    rng = np.random.default_rng(4)
+    received = measured + LATENCY_S + rng.exponential(0.003, measured.size)
+    stamps = np.array([c.stamp(m * 1.02, r) for m, r in zip(measured, received, strict=True)])
+    truth = measured + LATENCY_S
+    assert np.all(stamps <= received + 1e-12)
+    assert np.all(np.abs(stamps - truth) <= np.abs(received - truth) + 1e-9)
 
 
 def test_link_watch_does_not_count_silence_while_data_waits_unread() -> None:
