@@ -13,7 +13,10 @@ One replan of one vehicle, on its worker thread:
 3. a refused swap is retried from the vehicle's newest trusted state (a late
    window, a conflict with a replan that landed meanwhile), at most
    ``attempts`` times (a late window's retry starts further ahead:
-   :meth:`~gcs.replan_trigger.ReplanTrigger.late_retry_lead_s`); then, or when no safe replan exists, the vehicle holds
+   :meth:`~gcs.replan_trigger.ReplanTrigger.late_retry_lead_s`); then, or when no safe replan exists,
+   a vehicle still within the plan's robustness margin of its reference (and
+   in conflict with nobody) keeps flying it and replans again if it deviates;
+   any other vehicle holds
    at a safe point near where it was last *trusted* to be (inside the
    workspace, clear of the obstacles), and every other vehicle whose
    reference passes too close to that hold is told and replans around it
@@ -175,7 +178,7 @@ class ReplanCoordinator:
             f.trigger.note_compute(compute_clock_s)
             if window is None:
                 self._record(r, job, status, compute_s, None, message, None)
-                self.hold(r, f"no safe replan ({status}: {message})")
+                self.fail(r, f"no safe replan ({status}: {message})")
                 return
             refused = self._swap(r, job, window, compute_s, message, note)
             if refused is None:
@@ -191,7 +194,41 @@ class ReplanCoordinator:
             f.safe_event(f"{r.name}: replan discarded ({refused}); retrying from t={nxt.t_event_s:.2f} s "
                          f"(attempt {attempt + 1} of {self.attempts})", "WARN")
             job = nxt
-        self.hold(r, f"no replan could be swapped in after {self.attempts} attempts")
+        self.fail(r, f"no replan could be swapped in after {self.attempts} attempts")
+
+    def fail(self, r: VehicleMachine, why: str) -> None:
+        """A replan of ``r`` that could not be swapped in: it keeps flying its reference while that
+        is safe (:meth:`keeps_reference`), else it holds."""
+        keep = self.keeps_reference(r)
+        if not keep:
+            self.hold(r, why)
+            return
+        f = self.fleet
+        if r.try_transition(VehicleState.MISSION, f"{why}; keeps its reference",
+                            only_from=[VehicleState.REPLANNING]):
+            r.note_replan_done(False, 0.0, None, None)
+            f.safe_event(f"{r.name}: {why}; {keep}: it keeps flying its reference and replans again "
+                         "if it deviates", "WARN")
+
+    def keeps_reference(self, r: VehicleMachine) -> str:
+        """Why ``r`` may go on flying its current reference after a failed replan ('' when it must hold).
+
+        Only when that reference is a plan (not a hold), the vehicle's latest error is below the
+        robustness margin the plan was built with (zeta: every requirement keeps that much
+        robustness, so a tracking error below it breaks none), its last trusted sample is recent,
+        and the reference conflicts with no other vehicle from now on."""
+        f = self.fleet
+        zeta = self.scenario.safety.robustness_margin
+        t_now = f.mission_time()
+        with r.lock:
+            error, trusted, holding = r.error_m, r.trusted, r.hold_point_enu_m is not None
+        if holding or not (math.isfinite(error) and error < zeta) or trusted is None or not math.isfinite(t_now):
+            return ""
+        if t_now - trusted[0] > 0.5:  # the error is not current
+            return ""
+        if self.conflicts(r.name, r.reference, t_now):
+            return ""
+        return f"its error {error:.2f} m is within the plan's robustness margin {zeta:g} m"
 
     def _swap(self, r: VehicleMachine, job: _Job, window: Trajectory, compute_s: float, message: str,
               note: str = "") -> str | None:

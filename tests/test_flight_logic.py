@@ -528,3 +528,48 @@ def test_land_refused_falls_back_and_times_out_naming_where_and_the_mode() -> No
     assert not rep.confirmed and "LAND never accepted" in rep.detail
     assert any("NAV_LAND" in e and "RTL" in e for e in events), events  # the fallbacks were tried
     assert "at (0.00, 0.00, 2.00) m, mode OFFBOARD, armed" in rep.describe()
+
+
+class _Infeasible:
+    """A replanner that never finds a window (IPOPT out of time on a loaded machine)."""
+
+    def replan(self, t_event_s: float, pos: Any, vel: Any, **kw: Any) -> Any:
+        from planning.replanner import ReplanResult, ReplanStatus
+
+        return ReplanResult(ReplanStatus.TIMEOUT, "uav1", t_event_s, float("nan"), None, None, 0.0, 0,
+                            message="IPOPT ran out of time")
+
+
+def _failed_replan(tmp_path: Any, error_m: float, alone: bool) -> tuple[Any, Any]:
+    ex, log = _fleet(tmp_path, {"uav1": _Infeasible()})
+    if alone:
+        del ex.runs["uav2"]
+    r1 = ex.runs["uav1"]
+    here = np.array([1.5, 1.5 + error_m, 1.5])
+    r1.trusted = (2.0, here, np.zeros(3))
+    r1.error_m = error_m
+    r1.try_transition(VehicleState.REPLANNING, "deviation", only_from=[VehicleState.MISSION])
+    ex.replanning.run(r1, ex.trigger.job(r1, 2.0, ex.clock.now(), here, np.zeros(3)))
+    return r1, log
+
+
+def test_a_failed_replan_within_the_margin_keeps_the_reference_and_beyond_it_holds(tmp_path: Any) -> None:
+    """A vehicle 0.05 m off (the plan's robustness margin is 0.1 m) whose replan timed out keeps flying
+    its plan: every requirement still holds by the margin, while a hold would leave the plan behind
+    (seen on ArduCopter SITL: a 0.10 m deviation, IPOPT out of time, held 1.6 s: 1.45 m off the plan)."""
+    r1, log = _failed_replan(tmp_path / "a", 0.05, alone=True)
+    assert r1.state is VehicleState.MISSION
+    assert r1.hold_point_enu_m is None
+    assert np.allclose(r1.reference.sample(5.0).position_enu_m, (1.5, 1.5, 1.5))  # the plan, not a hold
+    assert any("keeps flying its reference" in t and "0.05 m is within the plan's robustness margin 0.1 m" in t
+               for t in _events(log.path)), _events(log.path)
+    # Beyond the margin the plan no longer promises anything: it holds.
+    r1, log = _failed_replan(tmp_path / "b", 0.3, alone=True)
+    assert r1.state is VehicleState.HOLDING
+    assert r1.hold_point_enu_m is not None
+
+
+def test_a_failed_replan_holds_when_its_reference_conflicts_with_the_fleet(tmp_path: Any) -> None:
+    # uav2 passes 0.7 m from uav1's plan at t = 10 s (separation 1.0 m): its reference is not safe to keep.
+    r1, _ = _failed_replan(tmp_path, 0.05, alone=False)
+    assert r1.state is VehicleState.HOLDING
