@@ -129,11 +129,15 @@ class FlightLog:
         *,
         trusted: bool = True,
         why: str = "",
+        vehicle_t_s: float = math.nan,
+        read_t_s: float = math.nan,
     ) -> None:
         """One telemetry sample of ``vehicle`` (non-finite values are written as null).
 
-        A sample the plausibility gate did not trust is written with
-        ``trusted: false`` and the reason: kept for the record, never used as truth.
+        ``t_s`` is the mission time the vehicle measured it; ``vehicle_t_s`` its own
+        time_boot_ms [s] (``vt``) and ``read_t_s`` the mission time the ground station
+        read it (``rx``), when given. A sample the plausibility gate did not trust is
+        written with ``trusted: false`` and the reason: kept for the record, never used as truth.
         """
         rec: dict[str, Any] = {
             "type": "state",
@@ -145,6 +149,9 @@ class FlightLog:
             "mode": mode,
             "armed": bool(armed),
         }
+        if math.isfinite(vehicle_t_s) and math.isfinite(read_t_s):
+            rec["vt"] = round(float(vehicle_t_s), 4)
+            rec["rx"] = round(float(read_t_s), 4)
         if not trusted:
             rec["trusted"] = False
             rec["why"] = why
@@ -266,6 +273,23 @@ class FlightData:
     accuracy_m: Mapping[str, float] = field(default_factory=dict)
     #: Where mission time 0 lies on the system-wide clocks (None in a log from before the line existed).
     clock: MissionClock | None = None
+    #: Per vehicle, rows (mission time measured, mission time read, the vehicle's own time [s]) of
+    #: its trusted samples (empty in a log from before the fields existed).
+    timing: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    def clock_lag_s(self, vehicle: str, t_from_s: float, t_to_s: float) -> float:
+        """How far ``vehicle``'s samples fell behind the ground station's reading of them over
+        mission time [t_from, t_to] [s]: the growth of (read - vehicle time) beyond its smallest
+        so far. A vehicle whose own clock ran slow (a SITL build starved of CPU) or a ground
+        station that read a backlog late both show; 0 without timing fields."""
+        rows = self.timing.get(vehicle)
+        if rows is None or len(rows) == 0:
+            return 0.0
+        keep = (rows[:, 0] >= t_from_s) & (rows[:, 0] <= t_to_s)
+        if not keep.any():
+            return 0.0
+        d = rows[keep, 1] - rows[keep, 2]
+        return float(np.max(d - np.minimum.accumulate(d)))
 
 
 class _LogReader:
@@ -274,6 +298,7 @@ class _LogReader:
     def __init__(self) -> None:
         self.header: dict[str, Any] = {}
         self.samples: dict[str, list[tuple[float, list[float], list[float], float]]] = {}
+        self.timing: dict[str, list[tuple[float, float, float]]] = {}
         self.modes: dict[str, list[tuple[float, str]]] = {}
         self.replans: list[ReplanRecord] = []
         self.windows: dict[str, list[Trajectory]] = {}
@@ -303,6 +328,8 @@ class _LogReader:
             return
         yaw = rec["yaw"] if rec["yaw"] is not None else math.nan
         self.samples.setdefault(rec["vehicle"], []).append((float(rec["t"]), pos, vel, yaw))
+        if rec.get("vt") is not None and rec.get("rx") is not None:
+            self.timing.setdefault(rec["vehicle"], []).append((float(rec["t"]), float(rec["rx"]), float(rec["vt"])))
         m = self.modes.setdefault(rec["vehicle"], [])
         if not m or m[-1][1] != rec.get("mode", ""):
             m.append((float(rec["t"]), str(rec.get("mode", ""))))
@@ -373,6 +400,7 @@ def read_flight_log(path: str | Path) -> FlightData:
         untrusted=reader.untrusted,
         landings=reader.landings,
         landing_details=reader.landing_details,
+        timing={k: np.asarray(v, dtype=float).reshape(-1, 3) for k, v in reader.timing.items()},
         accuracy_m=reader.accuracy,
         clock=reader.clock,
     )

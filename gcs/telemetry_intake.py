@@ -95,7 +95,7 @@ class TelemetryIntake:
         yaw = yaw_ned_to_enu(snap.attitude.value.yaw_ned_rad) if snap.attitude is not None else math.nan
         try:
             f.log.state(r.name, t_sample, pos, vel, yaw, st.mode_name if st else "", bool(st and st.armed),
-                        trusted=check.trusted, why=check.reason)
+                        trusted=check.trusted, why=check.reason, vehicle_t_s=vehicle_s, read_t_s=lp.received_s - f.t0)
         except Exception:
             log.exception("logging a state failed")
         r.note_sample(t_sample, pos, vel, check.trusted)

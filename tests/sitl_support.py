@@ -28,6 +28,7 @@ import sys
 import tempfile
 import threading
 import time
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +38,7 @@ import pytest
 import yaml
 
 from gcs.cli import main
-from gcs.flight_log import FlightData
+from gcs.flight_log import FlightData, read_flight_log
 from gcs.scenario_file import load_scenario
 from gcs.sitl_manifest import manifest_document, write_manifest
 from mavlink_bridge.frames import geodetic_to_enu, ned_to_enu
@@ -342,14 +343,42 @@ def forced_replans(kind: str, vehicles: int) -> list[str]:
     return ["--replan-threshold", str(FORCING_THRESHOLD_M[kind, vehicles]), "--threshold-sigmas", "0"]
 
 
+#: A flight whose autopilot samples fell further behind the ground station's reading of them than
+#: this [s] did not run on its clock (the plausibility gate's own allowance for a stall): a SITL
+#: build starved of CPU runs its clock, and the vehicle, a few per cent slow (measured: 0.95-1.02
+#: over 5 s at load 5), and a vehicle 0.3 s behind its setpoints is 0.45 m off at 1.5 m/s.
+SITL_KEPT_CLOCK_S = 0.25
+
+
 def fly_rig(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple[int, dict[str, Any], Path, str]:
-    """``gcs fly`` on the rig to the end: (exit code, verdict document, flight log, output)."""
-    record = rig.work / f"{name}.flight.rrd"
-    res = run_gcs(["fly", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--no-record",
-                   "--record", str(record), *extra],
-                  rig.work / f"{name}.out", timeout_s)
-    verdict_path = rig.work / f"{name}.flight.verdict.json"
-    verdict = json.loads(verdict_path.read_text()) if verdict_path.exists() else {}
-    return res.returncode, verdict, rig.work / f"{name}.flight.jsonl", res.stdout
+    """``gcs fly`` on the rig to the end: (exit code, verdict document, flight log, output).
+
+    Flown once more when the autopilots did not keep the ground station's clock
+    (:data:`SITL_KEPT_CLOCK_S`, from the flight log's vehicle and reading times): that flight
+    tested the machine's load, not the ground station. The second flight is returned whatever
+    happened, so the caller's assertions still judge a flight they see."""
+    for attempt in (1, 2):
+        stem = name if attempt == 1 else f"{name}_again"
+        record = rig.work / f"{stem}.flight.rrd"
+        res = run_gcs(["fly", str(rig.scenario_path), str(rig.plan_path), *rig.connect_args, "--no-record",
+                       "--record", str(record), *extra],
+                      rig.work / f"{stem}.out", timeout_s)
+        verdict_path = rig.work / f"{stem}.flight.verdict.json"
+        verdict = json.loads(verdict_path.read_text()) if verdict_path.exists() else {}
+        log = rig.work / f"{stem}.flight.jsonl"
+        lag = _clock_lag_s(log, rig.scenario.timing.horizon_s)
+        if attempt == 2 or lag <= SITL_KEPT_CLOCK_S:
+            return res.returncode, verdict, log, res.stdout
+        warnings.warn(f"{name}: the autopilots' samples fell {lag:.2f} s behind the ground station's clock "
+                      f"(limit {SITL_KEPT_CLOCK_S:g} s; a starved SITL); flying it again", stacklevel=2)
+    raise AssertionError("unreachable")
+
+
+def _clock_lag_s(log: Path, horizon_s: float) -> float:
+    """The worst :meth:`FlightData.clock_lag_s` over the vehicles in mission time [0, horizon] (0 without a log)."""
+    if not log.exists():
+        return 0.0
+    data = read_flight_log(log)
+    return max((data.clock_lag_s(v, 0.0, horizon_s) for v in data.timing), default=0.0)
 
 

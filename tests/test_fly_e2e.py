@@ -84,6 +84,10 @@ def test_undisturbed_flight_satisfies_the_formula_and_tracks_within_bound(tmp_pa
     # longer than a few samples (or than the simulator stalled, sending nothing).
     assert len(in_mission) >= 10 * sc.timing.horizon_s
     assert np.max(np.diff(in_mission)) < 0.25 + f.timekeeping(sc.timing.horizon_s).sim_stall_s
+    # Each logged sample keeps the vehicle's own time and when it was read: the flight log's measure of
+    # how far reading fell behind agrees with the harness's own (every datagram, timed at the socket).
+    assert len(f.data.timing["uav1"]) >= len(track.t_s) - 1
+    assert f.data.clock_lag_s("uav1", 0.0, sc.timing.horizon_s) <= f.timekeeping(sc.timing.horizon_s).reception_lag_s + 0.01
     errors = _errors_from_log(f.data, single.plan.trajectories(), sc.timing.horizon_s)["uav1"]
     bound = PX4_TRACKING_BOUND_M + _stale_setpoint_slack_m(f, single)
     assert errors.max() < bound, f"worst error {errors.max():.3f} m (bound {bound:.3f} m)"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -112,3 +114,21 @@ def test_link_watch_does_not_count_silence_while_data_waits_unread() -> None:
         w.tick(t, heard, backlog=True)
         assert ticks < 40, "a busy socket must not hide a silent vehicle for ever"
     assert 0.6 / 0.05 < ticks <= 2 * 0.6 / 0.05 + 2
+
+
+def test_the_flight_log_keeps_vehicle_and_reading_times_and_measures_a_slow_vehicle_clock(tmp_path: Path) -> None:
+    from gcs.flight_log import FlightLog, read_flight_log
+
+    log = FlightLog(tmp_path / "f.jsonl", {})
+    for k in range(201):  # 4 s at 50 Hz; uav1's clock runs 5 % slow (a starved SITL), uav2's keeps time
+        t = 0.02 * k
+        log.state("uav1", t, (t, 0, 1), (1, 0, 0), 0.0, vehicle_t_s=50.0 + 0.95 * t, read_t_s=t + 0.003)
+        log.state("uav2", t, (0, t, 1), (0, 1, 0), 0.0, vehicle_t_s=7.0 + t, read_t_s=t + 0.003)
+    log.state("uav2", 4.1, (0, 4.1, 1), (0, 1, 0), 0.0)  # no timing fields: still a sample
+    log.close(4.1, "done")
+    data = read_flight_log(tmp_path / "f.jsonl")
+    assert data.timing["uav1"].shape == (201, 3) and len(data.tracks["uav2"].t_s) == 202
+    assert data.clock_lag_s("uav1", 0.0, 4.0) == pytest.approx(0.2, abs=1e-3)
+    assert data.clock_lag_s("uav1", 0.0, 2.0) == pytest.approx(0.1, abs=1e-3)
+    assert data.clock_lag_s("uav2", 0.0, 4.0) < 1e-3
+    assert data.clock_lag_s("uav3", 0.0, 4.0) == 0.0
