@@ -8,22 +8,24 @@ machine, then reading a burst). A backlogged sample compared with the
 reference at read time looks like tracking error that the vehicle never had.
 
 :class:`SampleClock` maps vehicle time to ground-station time with the
-lower envelope of the offsets ``received - vehicle`` seen so far, each
-allowed to grow at ``drift_rate`` seconds per second since it arrived: the
-sample that waited least is the best estimate of the latency plus the
-clocks' offset, and the allowed growth follows a vehicle clock that runs
-slower than ours (a SITL build starved of CPU runs late by a few per cent;
-a faster one lowers the envelope by itself). A backlog of ``B`` seconds is
-corrected by ``(1 - drift_rate) B``. The stamp is kept inside
-``[received - max_backdate_s, received]``: a sample is never stamped after
-it arrived, and a lying timestamp can move a stamp back by at most
-``max_backdate_s``. Offsets are learnt only from samples the caller trusts;
-a trusted sample whose vehicle time runs backwards (a reboot restarts
-``time_boot_ms``) restarts the estimate.
+smallest offset ``received - vehicle`` among the samples read in the last
+``window_s``: the sample that waited least is the best estimate of the
+latency plus the clocks' offset. A backlog shorter than the window is
+corrected in full (a prompt sample read just before it is still in the
+window). The window is short on purpose: a vehicle whose own clock runs
+slow, such as a SITL build starved of CPU (measured 0.95-1.02 of real time
+over 5 s at load 5, and worse under more), really measured its sample about
+when it arrived, and the short window lets its growing offset through after
+``window_s`` (error at most the dilation times the window). The stamp is
+kept inside ``[received - max_backdate_s, received]``: a sample is never
+stamped after it arrived, and a lying timestamp can move a stamp back by at
+most ``max_backdate_s``, for one window. Offsets are learnt only from samples
+the caller trusts.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 
 
@@ -32,25 +34,24 @@ class SampleClock:
 
     Args:
         max_backdate_s: how much earlier than its arrival a sample may be stamped [clock s].
-        drift_rate: how fast a learnt offset may grow [s per clock s]: the largest rate at which
-            the vehicle's clock is expected to fall behind ours.
+        window_s: how long a learnt offset counts [clock s, arrival time].
     """
 
-    def __init__(self, max_backdate_s: float, drift_rate: float = 0.1) -> None:
-        if not (max_backdate_s >= 0.0 and 0.0 < drift_rate < 1.0):
-            raise ValueError(f"max_backdate_s must be >= 0 and 0 < drift_rate < 1, got {max_backdate_s}, {drift_rate}")
+    def __init__(self, max_backdate_s: float, window_s: float = 0.5) -> None:
+        if not (max_backdate_s >= 0.0 and window_s > 0.0):
+            raise ValueError(f"max_backdate_s must be >= 0 and window_s > 0, got {max_backdate_s}, {window_s}")
         self.max_backdate_s = max_backdate_s
-        self.drift_rate = drift_rate
-        #: min over learnt samples of (offset - drift_rate * arrival) [s]; the envelope at t adds drift_rate * t.
-        self._envelope = math.inf
-        self._last_vehicle_s = -math.inf
+        self.window_s = window_s
+        #: (arrival [s], offset [s]) with increasing offsets: the front is the window's smallest.
+        self._offsets: collections.deque[tuple[float, float]] = collections.deque()
         self._last_stamp_s = -math.inf
-        #: How often a trusted sample's vehicle time ran backwards (a reboot) and the estimate restarted.
-        self.restarts = 0
 
     def offset_s(self, at_s: float) -> float | None:
-        """The estimate of arrival minus vehicle time [s] at clock ``at_s`` (None before the first learnt sample)."""
-        return self._envelope + self.drift_rate * at_s if math.isfinite(self._envelope) else None
+        """Arrival minus vehicle time [s] estimated at clock ``at_s`` (None without a learnt sample in the window)."""
+        q = self._offsets
+        while q and q[0][0] < at_s - self.window_s:
+            q.popleft()
+        return q[0][1] if q else None
 
     def stamp(self, vehicle_s: float, received_s: float, *, learn: bool = True) -> float:
         """Ground-station time [s, clock] at which the vehicle measured a sample.
@@ -63,14 +64,13 @@ class SampleClock:
         if not math.isfinite(vehicle_s):
             return self._monotonic(received_s)
         if learn:
-            if vehicle_s < self._last_vehicle_s - 1.0:  # its time ran backwards: the vehicle rebooted
-                self._envelope = math.inf
-                self.restarts += 1
-                self._last_vehicle_s = vehicle_s
-            self._last_vehicle_s = max(self._last_vehicle_s, vehicle_s)
-            self._envelope = min(self._envelope, (received_s - vehicle_s) - self.drift_rate * received_s)
-        offset = self.offset_s(received_s)
-        stamp = received_s if offset is None else vehicle_s + offset
+            offset = received_s - vehicle_s
+            q = self._offsets
+            while q and q[-1][1] >= offset:
+                q.pop()
+            q.append((received_s, offset))
+        est = self.offset_s(received_s)
+        stamp = received_s if est is None else vehicle_s + est
         return self._monotonic(min(received_s, max(received_s - self.max_backdate_s, stamp)))
 
     def _monotonic(self, stamp_s: float) -> float:

@@ -25,10 +25,8 @@ def test_a_backlog_read_late_keeps_the_times_it_was_measured() -> None:
     # The receive thread is starved from 2.0 to 2.2 s, then reads the queued samples in a burst.
     backlog = (measured > 2.0) & (measured < 2.2)
     received[backlog] = 2.2 + LATENCY_S
-    clock = SampleClock(max_backdate_s=0.25)
-    stamps = _stream(clock, measured, received)
-    # Corrected but for the drift the estimate allows over the 0.2 s backlog.
-    assert np.max(np.abs(stamps - (measured + LATENCY_S))) <= clock.drift_rate * 0.2 + 1e-9
+    stamps = _stream(SampleClock(max_backdate_s=0.25), measured, received)
+    assert np.max(np.abs(stamps - (measured + LATENCY_S))) < 1e-9
     # Stamped when read (the old behaviour), the burst's first sample is 0.18 s late: 0.18 m at 1 m/s.
     assert np.max(received - measured) > 0.18
 
@@ -59,26 +57,25 @@ def test_untrusted_samples_do_not_teach_the_offset() -> None:
     assert c.stamp(t - BOOT_OFFSET_S, t + LATENCY_S) == pytest.approx(t + LATENCY_S)
 
 
-def test_a_reboot_restarts_the_estimate_and_samples_keep_their_order() -> None:
-    c = SampleClock(max_backdate_s=0.25)
+def test_a_reboot_is_followed_within_a_window_and_samples_keep_their_order() -> None:
+    c = SampleClock(max_backdate_s=0.25, window_s=0.5)
     stamps = [c.stamp(100.0 + 0.02 * k, 0.02 * k + LATENCY_S) for k in range(20)]
-    # time_boot_ms restarts at 0: a new offset, learnt from the first sample after the reboot.
-    stamps += [c.stamp(0.02 * k, 0.5 + 0.02 * k + LATENCY_S) for k in range(20)]
-    assert c.restarts == 1
-    assert stamps[-1] == pytest.approx(0.5 + 0.38 + LATENCY_S)
+    # time_boot_ms restarts at 0: the new offset is larger; the old one leaves the window.
+    stamps += [c.stamp(0.02 * k, 0.5 + 0.02 * k + LATENCY_S) for k in range(60)]
+    assert stamps[-1] == pytest.approx(0.5 + 0.02 * 59 + LATENCY_S)
     assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False))
 
 
-@pytest.mark.parametrize("rate", [0.999, 0.95])
-def test_the_estimate_follows_a_vehicle_clock_that_runs_slow(rate: float) -> None:
-    # 0.1 % slow (a crystal), 5 % slow (a SITL build starved of CPU): a fixed offset would be
-    # 3 s off after 60 s at 5 %.
-    c = SampleClock(max_backdate_s=0.25)
+@pytest.mark.parametrize(("rate", "bound_s"), [(0.999, 0.003), (0.95, 0.03), (0.7, 0.16)])
+def test_a_vehicle_clock_that_runs_slow_is_stamped_about_when_it_arrived(rate: float, bound_s: float) -> None:
+    # 0.1 % slow (a crystal), 5 % and 30 % slow (a SITL build starved of CPU: the vehicle really measured
+    # each sample about when it arrived). The error is at most the dilation over the 0.5 s window.
+    c = SampleClock(max_backdate_s=0.25, window_s=0.5)
     measured = np.arange(0.0, 60.0, 0.02)
     rng = np.random.default_rng(3)
     received = measured + LATENCY_S + rng.exponential(0.003, measured.size)  # jittered delivery
     stamps = np.array([c.stamp(m * rate, r) for m, r in zip(measured, received, strict=True)])
-    assert np.max(np.abs(stamps - (measured + LATENCY_S))) < 0.01
+    assert np.max(np.abs(stamps - (measured + LATENCY_S))) < bound_s
 
 
 def test_a_fast_vehicle_clock_is_never_worse_than_stamping_on_arrival() -> None:
