@@ -277,19 +277,22 @@ class FlightData:
     #: its trusted samples (empty in a log from before the fields existed).
     timing: Mapping[str, np.ndarray] = field(default_factory=dict)
 
-    def clock_lag_s(self, vehicle: str, t_from_s: float, t_to_s: float) -> float:
-        """How far ``vehicle``'s samples fell behind the ground station's reading of them over
-        mission time [t_from, t_to] [s]: the growth of (read - vehicle time) beyond its smallest
-        so far. A vehicle whose own clock ran slow (a SITL build starved of CPU) or a ground
-        station that read a backlog late both show; 0 without timing fields."""
+    def clock_lag_s(self, vehicle: str, t_from_s: float, t_to_s: float, window_s: float = 1.0) -> float:
+        """How far ``vehicle``'s own clock fell behind the ground station's over mission time
+        [t_from, t_to] [s]: the growth of (read - vehicle time), taking in each ``window_s`` of
+        samples the one read most promptly, beyond the smallest so far. A vehicle whose clock ran
+        slow (a SITL build starved of CPU) shows; a backlog the ground station read late for less
+        than the window does not (the samples just before it were read on time); 0 without timing fields."""
         rows = self.timing.get(vehicle)
         if rows is None or len(rows) == 0:
             return 0.0
         keep = (rows[:, 0] >= t_from_s) & (rows[:, 0] <= t_to_s)
         if not keep.any():
             return 0.0
-        d = rows[keep, 1] - rows[keep, 2]
-        return float(np.max(d - np.minimum.accumulate(d)))
+        t, d = rows[keep, 0], rows[keep, 1] - rows[keep, 2]
+        start = np.searchsorted(t, t - window_s, side="left")
+        prompt = np.array([d[i:k + 1].min() for k, i in enumerate(start)])  # the window ending at each sample
+        return float(np.max(prompt - np.minimum.accumulate(prompt)))
 
 
 class _LogReader:

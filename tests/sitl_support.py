@@ -343,8 +343,8 @@ def forced_replans(kind: str, vehicles: int) -> list[str]:
     return ["--replan-threshold", str(FORCING_THRESHOLD_M[kind, vehicles]), "--threshold-sigmas", "0"]
 
 
-#: A flight whose autopilot samples fell further behind the ground station's reading of them than
-#: this [s] did not run on its clock (the plausibility gate's own allowance for a stall): a SITL
+#: A flight whose autopilots' own clocks fell further behind the ground station's than this [s]
+#: (:meth:`FlightData.clock_lag_s`: a backlog read late does not count) did not run on its clock (the plausibility gate's own allowance for a stall): a SITL
 #: build starved of CPU runs its clock, and the vehicle, a few per cent slow (measured: 0.95-1.02
 #: over 5 s at load 5), and a vehicle 0.3 s behind its setpoints is 0.45 m off at 1.5 m/s.
 SITL_KEPT_CLOCK_S = 0.25
@@ -369,7 +369,7 @@ def fly_rig(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple
         lag = _clock_lag_s(log, rig.scenario.timing.horizon_s)
         if attempt == 2 or lag <= SITL_KEPT_CLOCK_S:
             return res.returncode, verdict, log, res.stdout
-        warnings.warn(f"{name}: the autopilots' samples fell {lag:.2f} s behind the ground station's clock "
+        warnings.warn(f"{name}: the autopilots' own clocks fell {lag:.2f} s behind the ground station's "
                       f"(limit {SITL_KEPT_CLOCK_S:g} s; a starved SITL); flying it again", stacklevel=2)
     raise AssertionError("unreachable")
 

@@ -121,11 +121,16 @@ def test_the_flight_log_keeps_vehicle_and_reading_times_and_measures_a_slow_vehi
         t = 0.02 * k
         log.state("uav1", t, (t, 0, 1), (1, 0, 0), 0.0, vehicle_t_s=50.0 + 0.95 * t, read_t_s=t + 0.003)
         log.state("uav2", t, (0, t, 1), (0, 1, 0), 0.0, vehicle_t_s=7.0 + t, read_t_s=t + 0.003)
+    for k in range(201):  # uav3 keeps time, but the ground station read 0.4 s of it late, in a burst at 2.4 s
+        t = 0.02 * k
+        log.state("uav3", t, (0, t, 1), (0, 1, 0), 0.0, vehicle_t_s=t, read_t_s=max(t, 2.4) if 2.0 < t < 2.4 else t)
     log.state("uav2", 4.1, (0, 4.1, 1), (0, 1, 0), 0.0)  # no timing fields: still a sample
     log.close(4.1, "done")
     data = read_flight_log(tmp_path / "f.jsonl")
     assert data.timing["uav1"].shape == (201, 3) and len(data.tracks["uav2"].t_s) == 202
-    assert data.clock_lag_s("uav1", 0.0, 4.0) == pytest.approx(0.2, abs=1e-3)
-    assert data.clock_lag_s("uav1", 0.0, 2.0) == pytest.approx(0.1, abs=1e-3)
+    assert data.clock_lag_s("uav1", 0.0, 4.0) == pytest.approx(0.2, abs=0.06)  # less the last window's prompt sample
+    assert data.clock_lag_s("uav1", 0.0, 2.0) == pytest.approx(0.1, abs=0.06)
     assert data.clock_lag_s("uav2", 0.0, 4.0) < 1e-3
-    assert data.clock_lag_s("uav3", 0.0, 4.0) == 0.0
+    assert data.clock_lag_s("uav3", 0.0, 4.0) < 1e-3  # a backlog, not a slow clock
+    assert data.clock_lag_s("uav3", 0.0, 4.0, window_s=0.1) > 0.25  # unless the window is shorter than it
+    assert data.clock_lag_s("uav4", 0.0, 4.0) == 0.0
