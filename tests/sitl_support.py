@@ -344,10 +344,12 @@ def forced_replans(kind: str, vehicles: int) -> list[str]:
 
 
 #: A flight whose autopilots' own clocks fell further behind the ground station's than this [s]
-#: (:meth:`FlightData.clock_lag_s`: a backlog read late does not count) did not run on its clock (the plausibility gate's own allowance for a stall): a SITL
-#: build starved of CPU runs its clock, and the vehicle, a few per cent slow (measured: 0.95-1.02
-#: over 5 s at load 5), and a vehicle 0.3 s behind its setpoints is 0.45 m off at 1.5 m/s.
-SITL_KEPT_CLOCK_S = 0.25
+#: (:meth:`FlightData.clock_lag_s`: a backlog read late does not count) did not run on its clock:
+#: a SITL build starved of CPU runs its clock, and the vehicle, a few per cent slow (ArduCopter
+#: measured 0.95-1.02 over 5 s at load 5; 0.62-0.68 s behind over a mission), and a vehicle 0.3 s
+#: behind its setpoints is 0.45 m off at 1.5 m/s. PX4 SIH's clock falls 0.29-0.40 s behind over a
+#: mission even on an idle machine (load 0.5, two CI-like runs), hence the limit above that.
+SITL_KEPT_CLOCK_S = 0.5
 
 
 def fly_rig(rig: Rig, name: str, *extra: str, timeout_s: float = 300.0) -> tuple[int, dict[str, Any], Path, str]:
