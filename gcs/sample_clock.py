@@ -13,8 +13,8 @@ smallest offset ``received - vehicle`` among the samples read in the last
 latency plus the clocks' offset. A backlog shorter than the window is
 corrected in full (a prompt sample read just before it is still in the
 window). The window is short on purpose: a vehicle whose own clock runs
-slow, such as a SITL build starved of CPU (measured 0.95-1.02 of real time
-over 5 s at load 5, and worse under more), really measured its sample about
+slow, such as a SITL build (ArduCopter starved of CPU: 0.95-1.02 of real time
+over 5 s at load 5; PX4 SIH up to 23 % slow in one idle run), really measured its sample about
 when it arrived, and the short window lets its growing offset through after
 ``window_s`` (error at most the dilation times the window). The stamp is
 kept inside ``[received - max_backdate_s, received]``: a sample is never
@@ -37,7 +37,7 @@ class SampleClock:
         window_s: how long a learnt offset counts [clock s, arrival time].
     """
 
-    def __init__(self, max_backdate_s: float, window_s: float = 0.5) -> None:
+    def __init__(self, max_backdate_s: float, window_s: float = 0.3) -> None:
         if not (max_backdate_s >= 0.0 and window_s > 0.0):
             raise ValueError(f"max_backdate_s must be >= 0 and window_s > 0, got {max_backdate_s}, {window_s}")
         self.max_backdate_s = max_backdate_s

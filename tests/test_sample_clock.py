@@ -66,11 +66,11 @@ def test_a_reboot_is_followed_within_a_window_and_samples_keep_their_order() -> 
     assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False))
 
 
-@pytest.mark.parametrize(("rate", "bound_s"), [(0.999, 0.003), (0.95, 0.03), (0.7, 0.16)])
+@pytest.mark.parametrize(("rate", "bound_s"), [(0.999, 0.003), (0.95, 0.02), (0.77, 0.08)])
 def test_a_vehicle_clock_that_runs_slow_is_stamped_about_when_it_arrived(rate: float, bound_s: float) -> None:
-    # 0.1 % slow (a crystal), 5 % and 30 % slow (a SITL build starved of CPU: the vehicle really measured
-    # each sample about when it arrived). The error is at most the dilation over the 0.5 s window.
-    c = SampleClock(max_backdate_s=0.25, window_s=0.5)
+    # 0.1 % slow (a crystal), 5 % and 23 % slow (SITL builds: ArduCopter starved of CPU, PX4 SIH seen idle: the vehicle really measured
+    # each sample about when it arrived). The error is at most the dilation over the 0.3 s window.
+    c = SampleClock(max_backdate_s=0.25)
     measured = np.arange(0.0, 60.0, 0.02)
     rng = np.random.default_rng(3)
     received = measured + LATENCY_S + rng.exponential(0.003, measured.size)  # jittered delivery
