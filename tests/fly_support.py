@@ -186,32 +186,19 @@ def slow_replans(f: Flown) -> list[ReplanRecord]:
 
 
 def fly_replanning_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, **kwargs: Any) -> Flown:
-    """:func:`fly`, flown again at half the speed (down to real time) while a replan was too slow.
+    """:func:`fly_on_time`, also flown again slower while a replan was too slow.
 
     A replan's lead is measured by the warm-up solve; on a starved machine one solve can take ten
     times that (0.19 s against 0.017 s seen, at 2x real time), so its window is discarded and retried
     from later, with less mission time left, or it runs out of its deadline (:func:`slow_replans`).
     Near the horizon the retry has no time left at all, and the vehicle holds: the flight then tested
-    the machine's load, not the replanner. Flown slower, the same solve costs less mission time; at
-    real time the flight is returned whatever happened, so the caller's assertions judge every flight
-    they see. Also flown again when it did not keep its clock (:class:`Timekeeping`: tracking error
-    from a stall can trigger a replan of its own). Only for flights whose arguments hold no state.
+    the machine's load, not the replanner. Flown slower, the same solve costs less mission time.
     """
-    attempt = 0
-    while True:
-        attempt += 1
-        flight_dir = tmp / f"attempt{attempt}"
-        flight_dir.mkdir(parents=True, exist_ok=True)
-        f = fly(flight_dir, m, speed=speed, **kwargs)
+    def too_slow(f: Flown) -> str:
         slow = slow_replans(f)
-        kept = f.timekeeping(m.scenario.timing.horizon_s)
-        if (not slow and kept.kept()) or speed <= 1.0:
-            return f
-        why = (f"{len(slow)} replan(s) too slow ({slow[0].status}: {slow[0].message.split(';')[0]})" if slow
-               else f"it did not keep its clock ({kept.describe()})")
-        warnings.warn(f"flight at {speed:g}x real time: {why}: flying it again at {max(1.0, speed / 2):g}x",
-                      stacklevel=2)
-        speed = max(1.0, speed / 2)
+        return f"{len(slow)} replan(s) too slow ({slow[0].status}: {slow[0].message.split(';')[0]})" if slow else ""
+
+    return fly_on_time(tmp, m, speed=speed, again_if=too_slow, **kwargs)
 
 
 def fly(
@@ -342,14 +329,15 @@ def fly(
 
 
 def fly_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, before_attempt: Callable[[], None] | None = None,
-                **kwargs: Any) -> Flown:
+                again_if: Callable[[Flown], str] | None = None, **kwargs: Any) -> Flown:
     """:func:`fly`, flown again at half the speed (down to real time) while it did not keep its clock.
 
     A flight whose simulator or ground station fell behind the clock (:class:`Timekeeping`) tested
     the machine's load, not the ground station: it is flown again slower, and at real time it is
     returned whatever happened, so the caller's assertions still judge every flight they see.
     Only for flights whose arguments hold no state of their own (no hooks that count calls), or
-    whose caller resets that state in ``before_attempt``.
+    whose caller resets that state in ``before_attempt``. ``again_if`` names another reason to fly
+    again slower ('' when none).
     """
     attempt = 0
     while True:
@@ -360,8 +348,10 @@ def fly_on_time(tmp: Path, m: Mission, *, speed: float = SPEED, before_attempt: 
             before_attempt()
         f = fly(flight_dir, m, speed=speed, **kwargs)
         kept = f.timekeeping(m.scenario.timing.horizon_s)
-        if kept.kept() or speed <= 1.0:
+        why = "" if kept.kept() else f"did not keep its clock ({kept.describe()})"
+        why = why or (again_if(f) if again_if is not None else "")
+        if not why or speed <= 1.0:
             return f
-        warnings.warn(f"flight at {speed:g}x real time did not keep its clock ({kept.describe()}): "
-                      f"flying it again at {max(1.0, speed / 2):g}x", stacklevel=2)
+        warnings.warn(f"flight at {speed:g}x real time: {why}: flying it again at {max(1.0, speed / 2):g}x",
+                      stacklevel=2)
         speed = max(1.0, speed / 2)
