@@ -181,14 +181,42 @@ def _truth_bound_m(rig: Rig, log: Path) -> float:
     return _estimate_bound_m(rig.kind) + 3.0 * max(accuracy.values())
 
 
+#: How far [s] from the clock line the estimate may fit the truth best (a grid of 0.05 s). In the
+#: 8 vehicle-flights of one CI run the best fit lay -0.25..+0.10 s away; with the clock line moved
+#: 1 s it lay 0.75-1.00 s away.
+_CLOCK_FIT_TOLERANCE_S = 0.4
+
+
+def _clock_fit(est_t_s: Any, est_enu_m: Any, truth_t_s: Any, truth_enu_m: Any) -> tuple[float, float]:
+    """(horizontal median [m] of estimate minus truth at the same mission time, the time shift [s]
+    of the truth in -1..1 s that makes that median smallest)."""
+    def median_at(shift_s: float) -> float:
+        xy = np.column_stack([np.interp(est_t_s + shift_s, truth_t_s, truth_enu_m[:, i]) for i in range(2)])
+        return float(np.median(np.linalg.norm(est_enu_m[:, :2] - xy, axis=1)))
+
+    shifts = np.round(np.arange(-1.0, 1.0001, 0.05), 2)
+    fits = [median_at(float(s)) for s in shifts]
+    return median_at(0.0), float(shifts[int(np.argmin(fits))])
+
+
+def _horizontal_accuracy_m(log: Path, name: str) -> float:
+    """The flight's reported horizontal position accuracy (1 sigma) [m] of ``name``: its log's accuracy line."""
+    for line in log.read_text().splitlines():
+        rec = json.loads(line)
+        if rec.get("type") == "accuracy" and rec.get("vehicle") == name:
+            return float(rec["horiz_m"])
+    raise AssertionError(f"{log}: no accuracy line for {name}")
+
+
 def _check_truth(rig: Rig, log: Path, verdict: dict[str, Any], bound_m: float) -> dict[str, dict[str, float]]:
     """Judge a PX4 flight from SIH's ground truth: the true track against the reference
     flown, every requirement on the true tracks against what ``verdict`` (the flight's own,
     from the estimate) claims, safety outright, and where each vehicle truly ended and landed.
 
     Returns per vehicle the true tracking error's median and max [m] over the mission, the
-    median distance between the estimate and the truth [m] (a cross-check of the clock line:
-    a wrong mission time 0 would put the moving vehicle's truth far from its estimate) and how
+    horizontal median distance between the estimate and the truth [m], the time shift [s] of the
+    truth that fits the estimate best (a cross-check of the clock line: a wrong mission time 0
+    would move the best fit away from 0) and how
     far from home it truly landed; also written beside the log as ``*.truth.json``."""
     data = read_flight_log(log)
     reference = spliced_reference(read_plan(rig.plan_path), data)
@@ -205,15 +233,21 @@ def _check_truth(rig: Rig, log: Path, verdict: dict[str, Any], bound_m: float) -
         assert err[inside].max() < bound_m, f"{name}: true tracking error {err[inside].max():.2f} m"
         est = data.tracks[name]
         e_in = (est.t_s >= 0) & (est.t_s <= horizon)
-        truth_at_est = np.column_stack([np.interp(est.t_s[e_in], t, p[:, i]) for i in range(3)])
-        est_vs_truth = float(np.median(np.linalg.norm(est.position_enu_m[e_in] - truth_at_est, axis=1)))
-        # With the right mission time 0 the median sits near the reported 3-D accuracy (0.18-0.44 m
-        # against 0.42-0.43 m reported); a clock 1 s off puts it at 0.76-0.96 m.
-        sigma_3d = data.accuracy_m[name]
-        assert est_vs_truth < 1.5 * sigma_3d, (f"{name}: estimate a median {est_vs_truth:.2f} m from the truth, "
-                                               f"over 1.5 x its {sigma_3d:.2f} m accuracy (clock line wrong?)")
+        est_vs_truth, best_shift_s = _clock_fit(est.t_s[e_in], est.position_enu_m[e_in], t, p)
+        # The clock line, checked by the time shift of the truth that fits the estimate best: -0.25 to
+        # +0.10 s in one CI run's flights; with the clock line moved 1 s, 0.75 to 1.0 s. Horizontally:
+        # EKF2's height estimate carries a slow bias that is the estimator's, not the clock's (0.62 m
+        # below the truth over a whole 24 s flight in a CI run, 2.2 x its vertical sigma 0.28 m; the
+        # verdict check below bounds it). The horizontal median itself (0.09-0.36 m against a
+        # reported 0.29-0.39 m there; 0.56-1.47 m with the clock line 1 s off) must stay within
+        # 2 sigma: the estimate follows the vehicle at all.
+        sigma_h = _horizontal_accuracy_m(log, name)
+        assert est_vs_truth < 2.0 * sigma_h, (f"{name}: estimate a horizontal median {est_vs_truth:.2f} m from the "
+                                              f"truth, over 2 x its {sigma_h:.2f} m accuracy")
+        assert abs(best_shift_s) <= _CLOCK_FIT_TOLERANCE_S, (
+            f"{name}: the estimate fits the truth best {best_shift_s:+.2f} s away from the clock line")
         figures[name] = {"true_error_median_m": float(np.median(err[inside])), "true_error_max_m": float(err[inside].max()),
-                         "estimate_vs_truth_median_m": est_vs_truth}
+                         "estimate_vs_truth_median_m": est_vs_truth, "estimate_vs_truth_best_shift_s": best_shift_s}
         vel = np.gradient(p, t, axis=0)
         tracks[name] = FlownTrack(name, t, p, vel, np.zeros(len(t)))
     # The verdict's claim, checked against the truth. It says each requirement's robustness on the
