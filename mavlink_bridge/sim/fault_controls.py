@@ -1,4 +1,5 @@
-"""Fault injection into a running simulated fleet: gusts, impulses, wind, packet loss, latency, blackouts, reboots.
+"""Fault injection into a running simulated fleet: gusts, impulses, wind, packet loss, latency, blackouts, reboots,
+and an error in the position estimate.
 
 Every call is thread-safe (under the fleet lock), takes a vehicle by index
 or name (None: every vehicle) and checks its numbers: vectors and times must
@@ -17,7 +18,7 @@ import numpy as np
 
 from mavlink_bridge.clock import Clock
 from mavlink_bridge.frames import enu_to_ned
-from mavlink_bridge.sim.faults import Blackout, Gust
+from mavlink_bridge.sim.faults import Blackout, EstimateError, Gust
 from mavlink_bridge.sim.node import VehicleNode
 
 VehicleRef = int | str
@@ -37,6 +38,14 @@ def _finite_time(value: float, what: str) -> float:
     v = float(value)
     if not (math.isfinite(v) and v >= 0):
         raise ValueError(f"{what} must be a finite time >= 0 s, got {value!r}")
+    return v
+
+
+def _nonnegative(value: float, what: str) -> float:
+    """A finite number >= 0, or ValueError naming ``what``."""
+    v = float(value)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{what} must be a finite number >= 0, got {value!r}")
     return v
 
 
@@ -119,3 +128,37 @@ class FaultControls:
             for n in self._selected(vehicle):
                 n.faults.reboot_at_s = self.clock.now() + start_in_s
                 n.faults.reboot_duration_s = duration_s
+
+    def estimate_error(
+        self, vehicle: VehicleRef | None, sigma_h_m: float, sigma_v_m: float, tau_s: float, start_in_s: float = 0.0
+    ) -> None:
+        """An error in the position estimate, ``start_in_s`` [s] from now: a Gauss-Markov process per NED axis.
+
+        Stationary 1-sigma ``sigma_h_m`` [m] on north and east, ``sigma_v_m`` [m] on down,
+        correlation time ``tau_s`` [s] (:class:`~mavlink_bridge.sim.faults.EstimateError`).
+        While it acts, the vehicle reports truth + error in every position and flies on it
+        (the true vehicle settles at setpoint - error), and reports these sigmas as its
+        accuracy; the truth stays :meth:`~mavlink_bridge.sim.fleet.SimFleet.position_enu_m`.
+        Calling it again replaces the error (it restarts with a fresh draw).
+        """
+        sigma_h_m = _nonnegative(sigma_h_m, "estimate error sigma_h_m")
+        sigma_v_m = _nonnegative(sigma_v_m, "estimate error sigma_v_m")
+        tau = float(tau_s)
+        if not (math.isfinite(tau) and tau > 0):
+            raise ValueError(f"estimate error tau_s must be a finite time > 0 s, got {tau_s!r}")
+        start_in_s = _finite_time(start_in_s, "estimate error start")
+        with self._lock:
+            model = EstimateError(sigma_h_m, sigma_v_m, tau, self.clock.now() + start_in_s)
+            for n in self._selected(vehicle):
+                n.faults.set_estimate_error(model)
+
+    def clear_estimate_error(self, vehicle: VehicleRef | None) -> None:
+        """The estimate is the truth again (the spec's accuracy is reported again)."""
+        with self._lock:
+            for n in self._selected(vehicle):
+                n.faults.set_estimate_error(None)
+
+    def estimate_error_ned_m(self, vehicle: VehicleRef) -> np.ndarray:
+        """The vehicle's current estimate error: reported minus true position [m; NED] (zero while off)."""
+        with self._lock:
+            return np.asarray(self.node(vehicle).faults.estimate_error_ned_m, dtype=float)

@@ -250,7 +250,7 @@ class SimFleet(FaultControls):
             ]
 
     def position_ned_m(self, vehicle: VehicleRef) -> np.ndarray:
-        """Position [m; the vehicle's local NED, origin at its home]."""
+        """True position [m; the vehicle's local NED, origin at its home]: ground truth, not the estimate it reports."""
         with self._lock:
             return self.node(vehicle).body.state.pos_ned_m.copy()
 
@@ -260,7 +260,8 @@ class SimFleet(FaultControls):
             return self.node(vehicle).body.state.vel_ned_mps.copy()
 
     def position_enu_m(self, vehicle: VehicleRef) -> np.ndarray:
-        """Position [m; the ENU frame of ``VehicleSpec.home_enu_m``]."""
+        """True position [m; the ENU frame of ``VehicleSpec.home_enu_m``]: ground truth, not the estimate it reports
+        (that is this plus :meth:`estimate_error_ned_m` in ENU, while an estimate error acts)."""
         with self._lock:
             n = self.node(vehicle)
             return ned_to_enu(n.body.state.pos_ned_m) + np.asarray(n.spec.home_enu_m)

@@ -127,7 +127,7 @@ class MissionRunner:
             n, e, _ = nav.pos()
             nav.target = Target((n, e, -max(-self.item_ned(item)[2], _MIN_TAKEOFF_M)), nav.body.state.yaw_ned_rad)
             self.item_since_s = now_s
-        if abs(nav.body.state.pos_ned_m[2] - nav.target.pos_ned_m[2]) < REACHED_ALT_M:
+        if abs(nav.body.estimated_pos_ned_m[2] - nav.target.pos_ned_m[2]) < REACHED_ALT_M:
             self._advance(item)
         return nav.hold_sp()
 
@@ -142,7 +142,7 @@ class MissionRunner:
         nav.target = Target(goal, yaw)
         hold_s = item.param1 if math.isfinite(item.param1) and item.param1 > 0 else 0.0
         if self.item_since_s is None:
-            dist = float(np.linalg.norm(np.asarray(nav.body.state.pos_ned_m) - np.asarray(goal)))
+            dist = float(np.linalg.norm(np.asarray(nav.body.estimated_pos_ned_m) - np.asarray(goal)))
             if dist < self._acceptance_radius_m(item):
                 self.item_since_s = now_s
         if self.item_since_s is not None and now_s - self.item_since_s >= hold_s:

@@ -70,7 +70,7 @@ class Navigator:
 
     def pos(self) -> tuple[float, float, float]:
         """The vehicle's position [m; NED] as floats."""
-        p = self.body.state.pos_ned_m
+        p = self.body.estimated_pos_ned_m
         return float(p[0]), float(p[1]), float(p[2])
 
     def hold_here(self) -> None:
@@ -105,12 +105,12 @@ class Navigator:
     def takeoff_reached(self) -> bool:
         """Whether the vehicle is within :data:`REACHED_ALT_M` of the target's height."""
         t = self.target
-        return t is not None and abs(self.body.state.pos_ned_m[2] - t.pos_ned_m[2]) < REACHED_ALT_M
+        return t is not None and abs(self.body.estimated_pos_ned_m[2] - t.pos_ned_m[2]) < REACHED_ALT_M
 
     def climbing_to_takeoff(self) -> bool:
         """Whether the vehicle is still below the take-off target by more than :data:`REACHED_ALT_M`."""
         t = self.target
-        return t is not None and self.body.state.pos_ned_m[2] > t.pos_ned_m[2] + REACHED_ALT_M
+        return t is not None and self.body.estimated_pos_ned_m[2] > t.pos_ned_m[2] + REACHED_ALT_M
 
     def pilot_sp(self, down_mps: float) -> Setpoint:
         """A pilot mode with the throttle stick low: position held horizontally, descending at ``down_mps``."""

@@ -209,12 +209,15 @@ class VehicleNode:
     # ----------------------------------------------------------------- step
     def step(self, now_s: float, dt_s: float) -> None:
         """Advance physics and autopilot by ``dt_s`` [s], then send what is due."""
+        f = self.faults
+        # The estimate's error runs on with the physics, through a reboot too (it is the GPS's).
+        self.body.estimate_error_ned_m = np.asarray(f.advance_estimate_error(now_s, dt_s), dtype=float)
+        self.telemetry.accuracy_m = f.reported_accuracy_m(now_s) or self.spec.accuracy_m
         if self.offline_until_s is not None:
             if now_s < self.offline_until_s:
                 self.body.step(dt_s, None, armed=False)
                 return
             self._boot(now_s)
-        f = self.faults
         self.body.wind_ned_mps = np.asarray(f.wind_ned_mps, dtype=float)
         self.body.external_acc_ned_mps2 = f.external_acc(now_s)
         for dv in f.due_impulses(now_s):

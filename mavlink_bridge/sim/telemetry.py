@@ -3,8 +3,11 @@
 Default rates (SET_MESSAGE_INTERVAL changes them) follow PX4's onboard link,
 trimmed. Before the position estimate is valid there is no
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT or HOME_POSITION, GPS_RAW_INT has no
-fix and the estimator flags lack absolute position. The reported accuracy is
-the spec's (the simulated estimate is exact to the encoding).
+fix and the estimator flags lack absolute position. Every position reported
+is the autopilot's estimate (``PointMass.estimated_pos_ned_m``: the truth, plus
+the estimate-error fault's error while it acts); velocities are the true ones.
+The reported accuracy is :attr:`Telemetry.accuracy_m`: the spec's, or the
+estimate error's sigmas while it acts.
 """
 
 from __future__ import annotations
@@ -120,6 +123,8 @@ class Telemetry:
         self.body = body
         self.autopilot = autopilot
         self.mission = mission
+        self.accuracy_m: tuple[float, float] = spec.accuracy_m
+        """(horizontal, vertical) 1-sigma position accuracy reported [m]; the node sets it each step."""
         self.boot(0.0)
 
     def boot(self, now_s: float) -> None:
@@ -191,8 +196,7 @@ class Telemetry:
 
     @_reports(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
     def _local_position(self, now_s: float, estimate: bool) -> Message:
-        st = self.body.state
-        p, v = st.pos_ned_m, st.vel_ned_mps
+        p, v = self.body.estimated_pos_ned_m, self.body.state.vel_ned_mps
         return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(now_s), p[0], p[1], p[2], v[0], v[1], v[2])
 
     @_reports(mavlink.MAVLINK_MSG_ID_ATTITUDE)
@@ -209,7 +213,7 @@ class Telemetry:
             self.time_boot_ms(now_s), q[0], q[1], q[2], q[3], 0.0, 0.0, st.yaw_rate_rps)
 
     def _geodetic(self) -> tuple[float, float, float]:
-        p = self.body.state.pos_ned_m
+        p = self.body.estimated_pos_ned_m
         return self.spec.home_geo.ned_to_geodetic((p[0], p[1], p[2]))
 
     @_reports(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
@@ -220,7 +224,7 @@ class Telemetry:
         hdg = int(round(math.degrees(st.yaw_ned_rad) * 100)) % 36000
         return mavlink.MAVLink_global_position_int_message(
             self.time_boot_ms(now_s), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            int(round(-st.pos_ned_m[2] * 1000)), int(round(v[0] * 100)), int(round(v[1] * 100)),
+            int(round(-self.body.estimated_pos_ned_m[2] * 1000)), int(round(v[0] * 100)), int(round(v[1] * 100)),
             int(round(v[2] * 100)), hdg,
         )
 
@@ -235,7 +239,7 @@ class Telemetry:
         v = self.body.state.vel_ned_mps
         gs = math.hypot(v[0], v[1])
         cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100)) % 36000 if gs > 0.1 else 65535
-        h_acc, v_acc = self.spec.accuracy_m
+        h_acc, v_acc = self.accuracy_m
         return mavlink.MAVLink_gps_raw_int_message(
             int(now_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round(alt * 1000)), 80, 120, int(round(gs * 100)), cog, 14,
@@ -259,7 +263,7 @@ class Telemetry:
         if not self._sends_estimator(mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS):
             return None
         flags = _EKF_GOOD_FLAGS if estimate else _EKF_STARTING_FLAGS
-        h_acc, v_acc = self.spec.accuracy_m if estimate else (_UNKNOWN_ACCURACY_M, _UNKNOWN_ACCURACY_M)
+        h_acc, v_acc = self.accuracy_m if estimate else (_UNKNOWN_ACCURACY_M, _UNKNOWN_ACCURACY_M)
         return mavlink.MAVLink_estimator_status_message(
             int(now_s * 1e6), flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0, h_acc, v_acc,
         )
@@ -293,7 +297,7 @@ class Telemetry:
         gs = math.hypot(v[0], v[1])
         hdg = int(round(math.degrees(st.yaw_ned_rad))) % 360
         throttle = 50 if self.autopilot.armed else 0
-        return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, throttle, -st.pos_ned_m[2], -v[2])
+        return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, throttle, -self.body.estimated_pos_ned_m[2], -v[2])
 
     @_reports(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
     def _mission_current(self, now_s: float, estimate: bool) -> Message:

@@ -14,6 +14,12 @@ attitude dynamics) and feels linear drag against the air, so steady wind and
 gusts push it off track and the integrator must work against them. Gravity is
 compensated by thrust and is not modelled, except that a disarmed vehicle in
 the air falls.
+
+The controller acts on the autopilot's position *estimate*: the truth plus
+``PointMass.estimate_error_ned_m`` (zero unless the fault model sets it), so
+with an estimate error the true vehicle settles at setpoint - error, as a real
+autopilot does. On the ground the vertical part of the error is not applied
+(:attr:`PointMass.estimated_pos_ned_m`).
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ from fleet_types import wrap_angle
 
 GRAVITY_MPS2 = 9.80665
 _MAX_SUBSTEP_S = 0.01
+_GROUND_M = -1e-3
+"""Below this local z [m; down] the vehicle is off the ground (as :attr:`State.on_ground`)."""
 
 MAX_SPEED_MPS = 100.0
 """Physical bound on each velocity component [m/s]: no multirotor goes faster, so
@@ -206,6 +214,21 @@ class PointMass:
         """Steady wind [m/s; NED]: the air moves at this velocity."""
         self.external_acc_ned_mps2 = np.zeros(3)
         """Extra acceleration from a gust force [m/s^2; NED], set by the fault model."""
+        self.estimate_error_ned_m = np.zeros(3)
+        """The position estimate minus the truth [m; NED], set by the fault model."""
+
+    @property
+    def estimated_pos_ned_m(self) -> np.ndarray:
+        """The position the autopilot believes, flies on and reports [m; vehicle-local NED].
+
+        The truth plus :attr:`estimate_error_ned_m`, except that on the ground (z = 0) the
+        height is the truth's: the land detector knows the vehicle stands on the ground, so
+        a landed vehicle never climbs because its height estimate wandered (PX4 idles the
+        motors of a landed vehicle until a take-off is asked for; ArduCopter likewise).
+        """
+        p = self.state.pos_ned_m
+        e = self.estimate_error_ned_m
+        return np.array([p[0] + e[0], p[1] + e[1], p[2] + (e[2] if p[2] < _GROUND_M else 0.0)])
 
     def reset(self, pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_ned_rad: float = 0.0) -> None:
         """Put the vehicle at rest at ``pos_ned_m`` [m; NED]."""
@@ -218,7 +241,7 @@ class PointMass:
 
     def velocity_command(self, sp: Setpoint) -> np.ndarray:
         """The velocity the position loop asks for [m/s; NED], saturated per axis."""
-        return np.array(self._velocity_command(sp, self.state.pos_ned_m.tolist()))
+        return np.array(self._velocity_command(sp, self.estimated_pos_ned_m.tolist()))
 
     def _velocity_command(self, sp: Setpoint, pos: list[float]) -> list[float]:
         # Scalar arithmetic: numpy's per-call overhead dominates on 3-vectors.
@@ -253,8 +276,10 @@ class PointMass:
         st = self.state
         pos, vel, acc = st.pos_ned_m.tolist(), st.vel_ned_mps.tolist(), st.acc_ned_mps2.tolist()
         integ = self._vel_integral.tolist()
+        err = self.estimate_error_ned_m.tolist()
+        error = err if any(err) else None
         for _ in range(n):
-            self._substep(h, sp, armed, pos, vel, acc, integ)
+            self._substep(h, sp, armed, pos, vel, acc, integ, error)
         st.pos_ned_m = np.array(pos)
         st.vel_ned_mps = np.array(vel)
         st.acc_ned_mps2 = np.array(acc)
@@ -262,9 +287,15 @@ class PointMass:
 
     def _substep(
         self, h: float, sp: Setpoint | None, armed: bool,
-        pos: list[float], vel: list[float], acc: list[float], integ: list[float],
+        pos: list[float], vel: list[float], acc: list[float], integ: list[float], error: list[float] | None = None,
     ) -> None:
-        a_cmd = self._control(h, sp, pos, vel, integ) if armed and sp is not None else self._idle(integ)
+        if armed and sp is not None:
+            # The controller acts on the estimate (see estimated_pos_ned_m: no height error on the ground).
+            est = pos if error is None else [pos[0] + error[0], pos[1] + error[1],
+                                             pos[2] + (error[2] if pos[2] < _GROUND_M else 0.0)]
+            a_cmd = self._control(h, sp, est, vel, integ)
+        else:
+            a_cmd = self._idle(integ)
         self._plant(h, armed, a_cmd, pos, vel, acc, integ)
 
     def _idle(self, integ: list[float]) -> list[float]:
