@@ -224,12 +224,15 @@ def fly(
     on_executor: Callable[[MissionExecutor], None] | None = None,
     airframe: AirframeModel = AirframeModel.DEFAULT,
     sim_params: Mapping[str, float] | None = None,
+    estimate_error: tuple[float, float, float] | None = None,
 ) -> Flown:
     """Fly ``m`` on a fresh simulated fleet, the way ``gcs fly --sim`` does, and judge it.
 
     ``airframe`` is every simulated vehicle's physics; ``sim_params`` are set on every
     vehicle as soon as it has booted, before the ground station connects (as a parameter
-    file loaded into the firmware).
+    file loaded into the firmware). ``estimate_error`` (sigma_h [m], sigma_v [m], tau [s]) puts that
+    error in every vehicle's position estimate from boot (``SimFleet.estimate_error``); ``Flown.truth``
+    stays the true track.
 
     ``link_hook`` sees the links once opened (tests make them lose ACKs);
     ``at_mission_start`` is called with the links and the clock time of
@@ -265,6 +268,8 @@ def fly(
         fleet.start(background=True)
         for name, value in (sim_params or {}).items():
             fleet.set_param(None, name, value)  # before any ground station is connected
+        if estimate_error is not None:
+            fleet.estimate_error(None, *estimate_error)
         for veh, (p_in, p_out) in (packet_loss or {}).items():
             fleet.set_packet_loss(veh, p_in, p_out)
         if wind_enu_mps is not None:

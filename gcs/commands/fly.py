@@ -44,6 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="no packets to or from VEH for DUR [s] from mission time T")
     sim.add_argument("--packet-loss", action="append", default=[], metavar="VEH:IN,OUT",
                      help="probability of losing each packet to (IN) and from (OUT) VEH")
+    sim.add_argument("--estimate-error", action="append", default=[], metavar="[VEH:]SIGMA_H,SIGMA_V,TAU",
+                     help="an error in the position estimate of VEH (default every vehicle), as GPS gives PX4 SIH's EKF2: "
+                          f"a Gauss-Markov process, 1 sigma SIGMA_H [m] north/east and SIGMA_V [m] down (at most "
+                          f"{MAX_ESTIMATE_SIGMA_M:g}), correlation time TAU [s]; the vehicle flies on it and reports the sigmas")
     sim.add_argument("--wind", metavar="E,N,U", help=f"steady wind [m/s; ENU, at most {MAX_WIND_MPS:g}] on every vehicle (--wind -2,0,0 or --wind=-2,0,0)")
     sim.add_argument("--seed", type=int, default=0, help="seed of the simulator's random faults")
     sim.add_argument("--airframe", choices=["default", "sih"], default="default",
@@ -83,9 +87,11 @@ MAX_IMPULSE_MPS = 30.0
 MAX_WIND_MPS = 30.0
 """Largest steady wind speed accepted [m/s] (a storm; multirotors are rated for about 10-15)."""
 MAX_FAULT_DURATION_S = 3600.0
-"""Longest gust or blackout accepted [s]."""
+"""Longest gust or blackout accepted [s]; also the longest estimate-error correlation time."""
+MAX_ESTIMATE_SIGMA_M = 10.0
+"""Largest estimate-error 1 sigma accepted [m] (a GPS without corrections is 2-5 m)."""
 
-_FAULT_OPTIONS = ("--gust", "--impulse", "--blackout", "--packet-loss", "--wind")
+_FAULT_OPTIONS = ("--gust", "--impulse", "--blackout", "--packet-loss", "--wind", "--estimate-error")
 
 
 def prepare_argv(argv: list[str]) -> list[str]:
@@ -183,7 +189,33 @@ def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
         if not (0 <= i <= 1 and 0 <= o <= 1):
             raise ValueError(f"--packet-loss {pl!r}: probabilities must be in [0, 1]")
         out.append(_Fault("loss", vehicle(p[0], "--packet-loss"), 0.0, (i, o, 0.0)))
+    out += _estimate_errors(getattr(args, "estimate_error", []), scenario)
     return out
+
+
+def _estimate_errors(values: list[str], scenario: Scenario) -> list[_Fault]:
+    """``--estimate-error [VEH:]SIGMA_H,SIGMA_V,TAU``: one fault per vehicle it names (none: every one)."""
+    out: dict[str, _Fault] = {}
+    for text in values:
+        veh, _, numbers = text.rpartition(":")
+        parts = numbers.split(",")
+        if len(parts) != 3:
+            raise ValueError(f"--estimate-error {text!r}: expected [VEH:]SIGMA_H,SIGMA_V,TAU")
+        if veh and veh not in scenario.vehicle_names:
+            raise ValueError(f"--estimate-error: no vehicle {veh!r} in the scenario "
+                             f"(vehicles: {', '.join(scenario.vehicle_names)})")
+        sh, sv = (_float(x, f"--estimate-error {name}") for x, name in zip(parts[:2], ("SIGMA_H", "SIGMA_V"), strict=True))
+        tau = _float(parts[2], "--estimate-error TAU")
+        for name, sigma in (("SIGMA_H", sh), ("SIGMA_V", sv)):
+            if not 0 <= sigma <= MAX_ESTIMATE_SIGMA_M:
+                raise ValueError(f"--estimate-error {name}: {sigma:g} m is not in [0, {MAX_ESTIMATE_SIGMA_M:g}] m")
+        if not 0 < tau <= MAX_FAULT_DURATION_S:
+            raise ValueError(f"--estimate-error TAU: {tau:g} s is not in (0, {MAX_FAULT_DURATION_S:g}] s")
+        for v in [veh] if veh else scenario.vehicle_names:
+            if v in out:
+                raise ValueError(f"--estimate-error: {v} is given an estimate error twice")
+            out[v] = _Fault("estimate_error", v, 0.0, (sh, sv, tau))
+    return list(out.values())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -544,13 +576,16 @@ def _fly_fleet(args: argparse.Namespace, scenario: Scenario, plan: Any, faults: 
 
 
 def _start_simulator(fleet: Any, faults: list[_Fault], wind: tuple[float, float, float] | None) -> None:
-    """Start the simulated fleet with its steady faults (wind, packet loss); the timed ones start with the mission."""
+    """Start the simulated fleet with its steady faults (wind, packet loss, estimate errors: before pre-flight
+    reads the accuracy); the timed ones start with the mission."""
     fleet.start(background=True)
     if wind is not None:
         fleet.set_wind_enu(None, wind)
     for f in faults:
         if f.kind == "loss":
             fleet.set_packet_loss(f.vehicle, f.vector[0], f.vector[1])
+        elif f.kind == "estimate_error":
+            fleet.estimate_error(f.vehicle, *f.vector)
 
 
 def _open_links(args: argparse.Namespace, scenario: Scenario, flight: _Flight, links: dict[str, Any]) -> bool:
