@@ -10,6 +10,7 @@ in-process simulator checks the verdict's claim against the true tracks, as
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,40 +30,30 @@ from planning.verdict import FlownTrack, flight_verdict
 from tests.cli_support import SINGLE, one_error
 from tests.fly_support import Flown, Mission, fly_on_time, mission
 from tests.sim_support import GcsSocket, fleet_specs, free_udp_base, pump
+from tests.test_sim_protocol import OFFBOARD, POS_YAW_MASK, command
 
 NAN = math.nan
-POS_YAW_MASK = 2552
-OFFBOARD = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
 HOVER_NED_M = (1.0, -2.0, -5.0)
 
 
 # ---------------------------------------------------------------------------- helpers
+@contextlib.contextmanager
 def _fleet(kind: Autopilot, seed: int = 0) -> Iterator[tuple[SimFleet, GcsSocket]]:
+    """One vehicle on a ManualClock, heard once: its estimate is not valid yet, so a fault set now acts before it is."""
     base = free_udp_base(1)
     gcs = GcsSocket(base)
-    fleet = SimFleet(fleet_specs(1, kind), ManualClock(), base_port=base, gcs_port=None, seed=seed)
-    with fleet.start():
-        assert pump(fleet, gcs, 1.1, lambda m: m.get_type() == "HEARTBEAT") is not None
-        yield fleet, gcs
-    gcs.close()
+    try:
+        with SimFleet(fleet_specs(1, kind), ManualClock(), base_port=base, gcs_port=None, seed=seed) as fleet:
+            assert pump(fleet, gcs, 1.1, lambda m: m.get_type() == "HEARTBEAT") is not None
+            yield fleet, gcs
+    finally:
+        gcs.close()
 
 
 @pytest.fixture
 def px4() -> Iterator[tuple[SimFleet, GcsSocket]]:
-    yield from _fleet(Autopilot.PX4)
-
-
-@pytest.fixture
-def ardupilot() -> Iterator[tuple[SimFleet, GcsSocket]]:
-    yield from _fleet(Autopilot.ARDUPILOT)
-
-
-def _command(fleet: SimFleet, gcs: GcsSocket, cmd: int, *params: float) -> int:
-    p = list(params) + [0.0] * (7 - len(params))
-    gcs.send(mavlink.MAVLink_command_long_message(1, 1, cmd, 0, *p))
-    ack = pump(fleet, gcs, 0.5, lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)
-    assert ack is not None, f"no COMMAND_ACK for {cmd}"
-    return int(ack.result)
+    with _fleet(Autopilot.PX4) as fg:
+        yield fg
 
 
 def _setpoint(gcs: GcsSocket, ned: tuple[float, float, float]) -> None:
@@ -80,8 +71,8 @@ def _offboard_hover(fleet: SimFleet, gcs: GcsSocket, seconds: float) -> None:
     for _ in range(5):
         _setpoint(gcs, HOVER_NED_M)
         pump(fleet, gcs, 0.1)
-    assert _command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
-    assert _command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
+    assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
+    assert command(fleet, gcs, 176, *OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
     for _ in range(int(round(seconds * 10))):
         _setpoint(gcs, HOVER_NED_M)
         pump(fleet, gcs, 0.1)
@@ -176,13 +167,13 @@ def test_offboard_hover_flies_the_estimate(px4: tuple[SimFleet, GcsSocket]) -> N
 def test_take_off_and_hold_fly_the_estimate(kind: Autopilot) -> None:
     # The autopilot's own take-off and hold (navigator, not a GCS setpoint) act on the estimate too:
     # a slow, large error (quasi-constant over the test) puts the truth at target - error.
-    for fleet, gcs in _fleet(kind, seed=4):
+    with _fleet(kind, seed=4) as (fleet, gcs):
         fleet.estimate_error(0, 1.0, 1.0, 1000.0)
         _wait_estimate(fleet, gcs)
         if kind is Autopilot.ARDUPILOT:
-            assert _command(fleet, gcs, 176, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4) == mavlink.MAV_RESULT_ACCEPTED
-        assert _command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
-        assert _command(fleet, gcs, 22, 0, 0, 0, NAN, NAN, NAN, NAN if kind is Autopilot.PX4 else 3.0) \
+            assert command(fleet, gcs, 176, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4) == mavlink.MAV_RESULT_ACCEPTED
+        assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert command(fleet, gcs, 22, 0, 0, 0, NAN, NAN, NAN, NAN if kind is Autopilot.PX4 else 3.0) \
             == mavlink.MAV_RESULT_ACCEPTED
         home = pump(fleet, gcs, 2.0, lambda m: m.get_type() == "LOCAL_POSITION_NED")
         assert home is not None
@@ -203,7 +194,7 @@ def test_reported_accuracy_is_the_configured_sigmas(kind: Autopilot) -> None:
     # Decoded from the wire: GPS_RAW_INT h_acc / v_acc [mm] (both firmwares) and PX4's
     # ESTIMATOR_STATUS pos_horiz / pos_vert_accuracy [m]: the spec's 5 mm before the error starts,
     # the sigmas after. (ArduPilot's EKF_STATUS_REPORT variances are innovation test ratios, not metres.)
-    for fleet, gcs in _fleet(kind):
+    with _fleet(kind) as (fleet, gcs):
         start = fleet.clock.now() + 6.0
         fleet.estimate_error(0, 0.29, 0.41, 5.0, start_in_s=6.0)
         _wait_estimate(fleet, gcs)
@@ -242,7 +233,7 @@ def test_a_landed_vehicle_stays_on_the_ground_and_the_fault_off_is_the_truth(px4
     fleet, gcs = px4
     fleet.estimate_error(0, 0.5, 1.0, 1000.0)
     _wait_estimate(fleet, gcs)
-    assert _command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED  # armed in hold, on the ground
+    assert command(fleet, gcs, 400, 1) == mavlink.MAV_RESULT_ACCEPTED  # armed in hold, on the ground
     pump(fleet, gcs, 1.0)
     assert fleet.position_ned_m(0)[2] == 0.0
     local = pump(fleet, gcs, 0.2, lambda m: m.get_type() == "LOCAL_POSITION_NED")
