@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.cli import main
 from gcs.executor import FlightEnd
+from gcs.flight_log import read_flight_log
 from gcs.postflight import spliced_reference
 from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.sim.faults import EstimateError, FaultState
@@ -299,6 +300,21 @@ def test_estimate_error_option_names_each_vehicle_once(single_plan: Path, capsys
     assert main(["fly", str(SINGLE), str(single_plan), "--sim", "--estimate-error", "0.3,0.3,5",
                  "--estimate-error", "uav1:0.5,0.5,5"]) == 2
     assert "twice" in one_error(capsys)
+
+
+def test_gcs_fly_option_flies_with_the_error_and_logs_it(single_plan: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    # End to end through the CLI: the flight log header lists the fault, and pre-flight read the sigmas
+    # as the vehicle's accuracy (the verdict's resolution).
+    code = main(["fly", str(SINGLE), str(single_plan), "--sim", "--speed", "4", "--no-record", "--record", str(tmp_path),
+                 "--estimate-error", "uav1:0.3,0.2,5"])
+    err = capsys.readouterr().err
+    assert code in (0, 1) and "Traceback" not in err, err
+    (log,) = tmp_path.glob("*.flight.jsonl")
+    data = read_flight_log(log)
+    assert {"kind": "estimate_error", "vehicle": "uav1", "t_s": 0.0, "vector": [0.3, 0.2, 5.0],
+            "duration_s": 0.0} in data.header["faults"]
+    assert data.accuracy_m["uav1"] == pytest.approx(math.hypot(0.3, 0.2), abs=1e-3)
 
 
 # ---------------------------------------------------------------------------- flights
