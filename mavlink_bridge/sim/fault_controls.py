@@ -41,14 +41,6 @@ def _finite_time(value: float, what: str) -> float:
     return v
 
 
-def _nonnegative(value: float, what: str) -> float:
-    """A finite number >= 0, or ValueError naming ``what``."""
-    v = float(value)
-    if not (math.isfinite(v) and v >= 0):
-        raise ValueError(f"{what} must be a finite number >= 0, got {value!r}")
-    return v
-
-
 class FaultControls:
     """The fault-injection half of :class:`~mavlink_bridge.sim.fleet.SimFleet` (which provides the state below)."""
 
@@ -141,14 +133,10 @@ class FaultControls:
         accuracy; the truth stays :meth:`~mavlink_bridge.sim.fleet.SimFleet.position_enu_m`.
         Calling it again replaces the error (it restarts with a fresh draw).
         """
-        sigma_h_m = _nonnegative(sigma_h_m, "estimate error sigma_h_m")
-        sigma_v_m = _nonnegative(sigma_v_m, "estimate error sigma_v_m")
-        tau = float(tau_s)
-        if not (math.isfinite(tau) and tau > 0):
-            raise ValueError(f"estimate error tau_s must be a finite time > 0 s, got {tau_s!r}")
         start_in_s = _finite_time(start_in_s, "estimate error start")
         with self._lock:
-            model = EstimateError(sigma_h_m, sigma_v_m, tau, self.clock.now() + start_in_s)
+            # EstimateError refuses bad sigmas and tau_s, naming the argument.
+            model = EstimateError(float(sigma_h_m), float(sigma_v_m), float(tau_s), self.clock.now() + start_in_s)
             for n in self._selected(vehicle):
                 n.faults.set_estimate_error(model)
 
