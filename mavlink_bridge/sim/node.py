@@ -211,7 +211,7 @@ class VehicleNode:
         """Advance physics and autopilot by ``dt_s`` [s], then send what is due."""
         f = self.faults
         # The estimate's error runs on with the physics, through a reboot too (it is the GPS's).
-        self.body.estimate_error_ned_m = np.asarray(f.advance_estimate_error(now_s, dt_s), dtype=float)
+        self.body.estimate_error_ned_m = f.advance_estimate_error(now_s, dt_s)
         self.telemetry.accuracy_m = f.reported_accuracy_m(now_s) or self.spec.accuracy_m
         if self.offline_until_s is not None:
             if now_s < self.offline_until_s:

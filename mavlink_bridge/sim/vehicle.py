@@ -214,7 +214,7 @@ class PointMass:
         """Steady wind [m/s; NED]: the air moves at this velocity."""
         self.external_acc_ned_mps2 = np.zeros(3)
         """Extra acceleration from a gust force [m/s^2; NED], set by the fault model."""
-        self.estimate_error_ned_m = np.zeros(3)
+        self.estimate_error_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
         """The position estimate minus the truth [m; NED], set by the fault model."""
 
     @property
@@ -228,6 +228,8 @@ class PointMass:
         """
         p = self.state.pos_ned_m
         e = self.estimate_error_ned_m
+        if not any(e):
+            return p  # the truth itself (read only), as before there was an estimate error
         return np.array([p[0] + e[0], p[1] + e[1], p[2] + (e[2] if p[2] < _GROUND_M else 0.0)])
 
     def reset(self, pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_ned_rad: float = 0.0) -> None:
@@ -276,8 +278,8 @@ class PointMass:
         st = self.state
         pos, vel, acc = st.pos_ned_m.tolist(), st.vel_ned_mps.tolist(), st.acc_ned_mps2.tolist()
         integ = self._vel_integral.tolist()
-        err = self.estimate_error_ned_m.tolist()
-        error = err if any(err) else None
+        err = self.estimate_error_ned_m
+        error = list(err) if any(err) else None
         for _ in range(n):
             self._substep(h, sp, armed, pos, vel, acc, integ, error)
         st.pos_ned_m = np.array(pos)
