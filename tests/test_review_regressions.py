@@ -220,6 +220,31 @@ def test_report_says_when_the_flight_log_has_no_end_record(
     assert "INCOMPLETE" not in capsys.readouterr().out
 
 
+def test_report_says_when_a_vehicle_clock_ran_slow(
+    single_plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A starved PX4 SIH ran its own clock 6.3 s behind over a CI flight; the summary read like any other.
+    log = tmp_path / "f.jsonl"
+    header = {"type": "header", "scenario": str(SINGLE), "plan": str(single_plan), "vehicles": ["uav1"]}
+
+    def write(rate: float) -> None:
+        lines = [json.dumps(header)] + [
+            json.dumps({"type": "state", "vehicle": "uav1", "t": 0.05 * i, "pos": [1.0, 1.0, 0.5],
+                        "vel": [0.0, 0.0, 0.0], "yaw": 0.0, "mode": "OFFBOARD", "armed": True,
+                        "vt": 30.0 + rate * 0.05 * i, "rx": 0.05 * i + 0.004})
+            for i in range(400)  # 20 s
+        ] + [json.dumps({"type": "end", "t": 20.0, "reason": "completed"})]
+        log.write_text("\n".join(lines) + "\n")
+
+    write(0.95)  # 1 s behind over 20 s
+    main(["report", str(log)])
+    out = capsys.readouterr().out
+    assert "uav1: its own clock fell 0.9" in out and "ran slow" in out, out
+    write(0.99)  # 0.2 s: within what an idle SITL does
+    main(["report", str(log)])
+    assert "clock fell" not in capsys.readouterr().out
+
+
 def test_output_into_a_closed_pipe_is_no_traceback() -> None:
     # `gcs check S P | head -1` ended in a BrokenPipeError traceback.
     import subprocess

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import TextIO
 
@@ -11,6 +12,12 @@ from gcs.postflight import FlightFiles, PostFlight, analyse_flight
 from planning.errors import PlanFormatError, ScenarioError
 
 HELP = "Recompute the post-flight verdict of a recorded flight from its flight log."
+
+#: How far [s] a vehicle's own clock may fall behind the ground station's over a flight before the
+#: summary says so. A real autopilot keeps time; a SITL build short of CPU paces its own clock and
+#: falls behind (PX4 SIH 0.3-0.4 s over a 40 s flight on an idle machine, 0.6-6.3 s in loaded runs):
+#: its whole world ran slow, so it flew the plan late.
+CLOCK_LAG_NOTE_S = 0.5
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,6 +76,11 @@ def print_summary(result: PostFlight, stream: TextIO) -> None:
     for name in v.landing_unconfirmed:
         detail = result.data.landing_details.get(name, "no landing record in the log")
         print(f"  NOT CONFIRMED landed and disarmed: {name} ({detail})", file=stream)
+    for name in sorted(result.data.timing):
+        lag = result.data.clock_lag_s(name, 0.0, math.inf)
+        if lag > CLOCK_LAG_NOTE_S:
+            print(f"  {name}: its own clock fell {lag:.2f} s behind the ground station's during the flight, so it "
+                  "ran slow and flew the plan late (a simulator short of CPU?)", file=stream)
     for name, n in sorted(v.untrusted_samples.items()):
         print(f"  {name}: {n} telemetry sample(s) not trusted, left out of the verdict", file=stream)
     done = sum(1 for t in v.tasks if t.vehicle is not None)
