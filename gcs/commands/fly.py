@@ -140,16 +140,20 @@ def parse_wind(text: str) -> tuple[float, float, float]:
     return _vec3(text, "--wind", MAX_WIND_MPS, "m/s")
 
 
+def _vehicle(scenario: Scenario, v: str, opt: str) -> str:
+    """``v`` if the scenario has that vehicle; else ValueError naming the option ``opt``."""
+    if v not in scenario.vehicle_names:
+        raise ValueError(f"{opt}: no vehicle {v!r} in the scenario (vehicles: {', '.join(scenario.vehicle_names)})")
+    return v
+
+
 def parse_faults(args: argparse.Namespace, scenario: Scenario) -> list[_Fault]:
     """The fault options as data, range-checked; ValueError naming the bad option."""
-    names = set(scenario.vehicle_names)
     horizon = scenario.timing.horizon_s
     out: list[_Fault] = []
 
     def vehicle(v: str, opt: str) -> str:
-        if v not in names:
-            raise ValueError(f"{opt}: no vehicle {v!r} in the scenario (vehicles: {', '.join(scenario.vehicle_names)})")
-        return v
+        return _vehicle(scenario, v, opt)
 
     def when(text: str, opt: str) -> float:
         t = _float(text, f"{opt} T")
@@ -201,9 +205,8 @@ def _estimate_errors(values: list[str], scenario: Scenario) -> list[_Fault]:
         parts = numbers.split(",")
         if len(parts) != 3:
             raise ValueError(f"--estimate-error {text!r}: expected [VEH:]SIGMA_H,SIGMA_V,TAU")
-        if veh and veh not in scenario.vehicle_names:
-            raise ValueError(f"--estimate-error: no vehicle {veh!r} in the scenario "
-                             f"(vehicles: {', '.join(scenario.vehicle_names)})")
+        if veh:
+            _vehicle(scenario, veh, "--estimate-error")
         sh, sv = (_float(x, f"--estimate-error {name}") for x, name in zip(parts[:2], ("SIGMA_H", "SIGMA_V"), strict=True))
         tau = _float(parts[2], "--estimate-error TAU")
         for name, sigma in (("SIGMA_H", sh), ("SIGMA_V", sv)):

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,7 +36,13 @@ from fleet_types import wrap_angle
 GRAVITY_MPS2 = 9.80665
 _MAX_SUBSTEP_S = 0.01
 _GROUND_M = -1e-3
-"""Below this local z [m; down] the vehicle is off the ground (as :attr:`State.on_ground`)."""
+"""Below this local z [m; down] the vehicle is off the ground (:attr:`State.on_ground`)."""
+
+
+def _estimate(pos: Sequence[float], error: Sequence[float]) -> list[float]:
+    """The estimated position [m; NED]: ``pos`` (the truth) plus ``error``, but no height error on
+    the ground (the land detector knows the vehicle stands there)."""
+    return [pos[0] + error[0], pos[1] + error[1], pos[2] + (error[2] if pos[2] < _GROUND_M else 0.0)]
 
 MAX_SPEED_MPS = 100.0
 """Physical bound on each velocity component [m/s]: no multirotor goes faster, so
@@ -178,7 +185,7 @@ class State:
     @property
     def on_ground(self) -> bool:
         """Whether the vehicle touches the ground (z = 0 is ground level)."""
-        return bool(self.pos_ned_m[2] >= -1e-3)
+        return bool(self.pos_ned_m[2] >= _GROUND_M)
 
     @property
     def attitude_rad(self) -> tuple[float, float, float]:
@@ -230,7 +237,7 @@ class PointMass:
         e = self.estimate_error_ned_m
         if not any(e):
             return p  # the truth itself (read only), as before there was an estimate error
-        return np.array([p[0] + e[0], p[1] + e[1], p[2] + (e[2] if p[2] < _GROUND_M else 0.0)])
+        return np.array(_estimate(p.tolist(), e))
 
     def reset(self, pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_ned_rad: float = 0.0) -> None:
         """Put the vehicle at rest at ``pos_ned_m`` [m; NED]."""
@@ -293,9 +300,7 @@ class PointMass:
     ) -> None:
         if armed and sp is not None:
             # The controller acts on the estimate (see estimated_pos_ned_m: no height error on the ground).
-            est = pos if error is None else [pos[0] + error[0], pos[1] + error[1],
-                                             pos[2] + (error[2] if pos[2] < _GROUND_M else 0.0)]
-            a_cmd = self._control(h, sp, est, vel, integ)
+            a_cmd = self._control(h, sp, pos if error is None else _estimate(pos, error), vel, integ)
         else:
             a_cmd = self._idle(integ)
         self._plant(h, armed, a_cmd, pos, vel, acc, integ)
@@ -353,7 +358,7 @@ class PointMass:
             if not -MAX_EXTERNAL_ACC_MPS2 <= ext_i <= MAX_EXTERNAL_ACC_MPS2:
                 ext_i = math.copysign(MAX_EXTERNAL_ACC_MPS2, ext_i)
             total[i] = acc[i] - drag * (vel[i] - float(wind[i])) + ext_i
-        if not armed and pos[2] < -1e-3:
+        if not armed and pos[2] < _GROUND_M:
             total[2] += GRAVITY_MPS2  # a disarmed vehicle in the air falls
         if pos[2] >= 0.0 and vel[2] >= 0.0 and vel[0] == 0.0 and vel[1] == 0.0 \
                 and total[0] * total[0] + total[1] * total[1] <= STATIC_FRICTION_MPS2 * STATIC_FRICTION_MPS2:
