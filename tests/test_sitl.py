@@ -194,9 +194,8 @@ def _clock_fit(est_t_s: Any, est_enu_m: Any, truth_t_s: Any, truth_enu_m: Any) -
         xy = np.column_stack([np.interp(est_t_s + shift_s, truth_t_s, truth_enu_m[:, i]) for i in range(2)])
         return float(np.median(np.linalg.norm(est_enu_m[:, :2] - xy, axis=1)))
 
-    shifts = np.round(np.arange(-1.0, 1.0001, 0.05), 2)
-    fits = [median_at(float(s)) for s in shifts]
-    return median_at(0.0), float(shifts[int(np.argmin(fits))])
+    fits = {float(s): median_at(float(s)) for s in np.round(np.arange(-1.0, 1.0001, 0.05), 2)}
+    return fits[0.0], min(fits, key=fits.__getitem__)
 
 
 def _horizontal_accuracy_m(log: Path, name: str) -> float:
